@@ -1,0 +1,42 @@
+"""jaxsbw: a differentiable steer-by-wire road-feel simulator in JAX.
+
+Importing jaxsbw enables JAX's float64 mode (see `jaxsbw._config`).
+"""
+
+from . import _config  # noqa: F401  (enables float64 before anything else runs)
+from ._actuator import (
+    actuator_energy as actuator_energy,
+    actuator_power_balance as actuator_power_balance,
+    actuator_state_space as actuator_state_space,
+    actuator_vector_field as actuator_vector_field,
+)
+from ._bicycle import (
+    aligning_moment as aligning_moment,
+    bicycle_state_space as bicycle_state_space,
+    bicycle_vector_field as bicycle_vector_field,
+)
+from ._errors import SimulationError as SimulationError
+from ._loop import (
+    STATE_NAMES as STATE_NAMES,
+    closed_loop_vector_field as closed_loop_vector_field,
+    eq48_current as eq48_current,
+)
+from ._params import (
+    ROAD_INPUTS as ROAD_INPUTS,
+    STEER_INPUTS as STEER_INPUTS,
+    SURFACES as SURFACES,
+    Params as Params,
+    paper_params as paper_params,
+)
+from ._quarter_car import (
+    quarter_car_state_space as quarter_car_state_space,
+    quarter_car_vector_field as quarter_car_vector_field,
+)
+from ._simulate import (
+    SIGNAL_UNITS as SIGNAL_UNITS,
+    Trajectory as Trajectory,
+    simulate as simulate,
+    simulate_surfaces as simulate_surfaces,
+)
+
+__version__ = "0.1.0"

@@ -1,0 +1,56 @@
+"""Exogenous inputs: the driver's handwheel angle and the road height, as functions of time.
+
+The paper drives its models with a sinusoidal handwheel angle and a sinusoidal road but gives
+neither frequency nor the steering amplitude; docs/choices.md records the values chosen.
+"""
+
+import jax.numpy as jnp
+
+from ._params import Params
+
+
+def handwheel_angle(t, params: Params):
+    """Driver's handwheel angle `delta_sw(t)` (rad) and its rate (rad/s).
+
+    - `"sine"`: `steer_amp sin(2 pi steer_freq t)`;
+    - `"step"`: `steer_amp` from `t = steer_t0` on;
+    - `"ramp_hold"`: a linear ramp from 0 at `steer_t0` to `steer_amp` over
+      `steer_ramp_time`, held afterwards.
+    """
+    p = params
+    if p.steer_input == "sine":
+        omega = 2 * jnp.pi * p.steer_freq
+        return p.steer_amp * jnp.sin(omega * t), p.steer_amp * omega * jnp.cos(omega * t)
+    if p.steer_input == "step":
+        on = t >= p.steer_t0
+        return jnp.where(on, p.steer_amp, 0.0), jnp.zeros_like(t * p.steer_amp)
+    if p.steer_input == "ramp_hold":
+        s = (t - p.steer_t0) / p.steer_ramp_time
+        ramping = (s > 0) & (s < 1)
+        angle = p.steer_amp * jnp.clip(s, 0.0, 1.0)
+        return angle, jnp.where(ramping, p.steer_amp / p.steer_ramp_time, 0.0)
+    raise ValueError(f"steer_input={p.steer_input!r} is not allowed")
+
+
+def steering_discontinuities(params: Params):
+    """Times (s) where the handwheel input or its rate jumps, for the step-size controller."""
+    if params.steer_input == "step":
+        return jnp.stack([params.steer_t0])
+    if params.steer_input == "ramp_hold":
+        return jnp.stack([params.steer_t0, params.steer_t0 + params.steer_ramp_time])
+    return None
+
+
+def road_height(t, params: Params):
+    """Road height `w(t)` (m) under the front wheel and its rate `dw/dt` (m/s).
+
+    `"sine"`: `w_amp sin(2 pi road_freq t)` (Table 5 amplitudes); `"flat"`: zero.
+    """
+    p = params
+    if p.road_input == "sine":
+        omega = 2 * jnp.pi * p.road_freq
+        return p.w_amp * jnp.sin(omega * t), p.w_amp * omega * jnp.cos(omega * t)
+    if p.road_input == "flat":
+        zero = jnp.zeros_like(t * p.w_amp)
+        return zero, zero
+    raise ValueError(f"road_input={p.road_input!r} is not allowed")

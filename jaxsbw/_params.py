@@ -1,0 +1,242 @@
+"""The parameter pytree: Tables 1, 4 and 5 of the paper plus the project's own choices.
+
+Every number is a float64 array leaf, so `jax.grad` and `jax.vmap` reach each one. Structural
+choices (which driver and road input) are static fields. Each field's unit, admissible range
+and source live once, in its metadata, and drive validation, documentation and CSV headers.
+"""
+
+import dataclasses
+import math
+from typing import Any, Literal
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._config import require_x64
+
+SURFACES: tuple[str, ...] = ("dry", "wet", "icy")
+STEER_INPUTS: tuple[str, ...] = ("sine", "step", "ramp_hold")
+ROAD_INPUTS: tuple[str, ...] = ("sine", "flat")
+
+# Admissible ranges, by kind of quantity.
+_RANGES = {
+    "positive": ("> 0", lambda v: v > 0),
+    "nonnegative": (">= 0", lambda v: v >= 0),
+    "real": ("finite", lambda v: np.isfinite(v)),
+}
+
+
+def _param(unit: str, kind: str, source: str, doc: str):
+    return eqx.field(
+        converter=_to_float64,
+        metadata=dict(unit=unit, kind=kind, source=source, doc=doc),
+    )
+
+
+def _to_float64(x):
+    # Leave tracers and existing float64 arrays alone (vmap, grad, tree_at); convert the rest.
+    if isinstance(x, jax.Array) and x.dtype == jnp.float64:
+        return x
+    return jnp.asarray(x, dtype=jnp.float64)
+
+
+class Params(eqx.Module):
+    """All parameters of the coupled steer-by-wire model, in SI units unless stated.
+
+    Build one with [`jaxsbw.paper_params`][]; change fields with `params.replace(name=value)`.
+    Every numeric field is a float64 scalar array (or a batch of them under `jax.vmap`).
+    The metadata of each field (`Params.describe()`) gives its unit, admissible range and
+    source (the paper's table, or "project" for the choices the paper leaves open).
+    """
+
+    # --- Front-wheel actuator, Table 4, Eqs. (3)-(14) -------------------------------------
+    Gmr: Any = _param("m", "positive", "Table 4", "pinion radius (transformer motor shaft -> rack)")
+    Mr: Any = _param("kg", "positive", "Table 4", "rack mass")
+    Ctr: Any = _param("rad/(N m)", "positive", "Table 4", "tie-rod compliance")
+    Btr: Any = _param("N m s/rad", "nonnegative", "Table 4", "tie-rod damping (listed; unused by Eqs. 3-9)")
+    Jwm: Any = _param("kg m^2", "positive", "Table 4", "front-wheel motor rotor inertia")
+    Bwm: Any = _param("N m s/rad", "nonnegative", "Table 4", "motor rotor damping")
+    Cwm: Any = _param("rad/(N m)", "positive", "Table 4", "motor shaft compliance")
+    Gr: Any = _param("rad/m", "positive", "Table 4", "steering-arm ratio (wheel angle per rack travel)")
+    Kwm: Any = _param("N m/A", "positive", "Table 4", "motor torque constant (= back-EMF constant, V s/rad)")
+    Rwa: Any = _param("ohm", "positive", "Table 4", "motor armature resistance")
+    Lwa: Any = _param("H", "positive", "Table 4", "motor armature inductance")
+    Br: Any = _param("N s/m", "nonnegative", "Table 4", "rack damping")
+    Bt: Any = _param("N m s/rad", "nonnegative", "Table 4", "wheel damping about the steering axis")
+    Ktr: Any = _param("A/(N m)", "real", "Table 4", "listed; unused by the printed equations")
+    Jt: Any = _param("kg m^2", "positive", "Table 4", "wheel inertia about the steering axis")
+    # --- Bicycle model, Table 4, Eqs. (15)-(31) --------------------------------------------
+    Caf: Any = _param("N/rad", "positive", "Table 4", "front axle cornering stiffness")
+    Car: Any = _param("N/rad", "positive", "Table 4", "rear axle cornering stiffness")
+    Cf: Any = _param("N/rad", "positive", "Table 4", "cornering stiffness in the aligning moment, Eq. (31)")
+    Iz: Any = _param("kg m^2", "positive", "Table 4", "yaw moment of inertia")
+    m: Any = _param("kg", "positive", "Table 4", "vehicle mass")
+    lf: Any = _param("m", "positive", "Table 4", "distance from centre of gravity to front axle")
+    lr: Any = _param("m", "positive", "Table 4", "distance from centre of gravity to rear axle")
+    V: Any = _param("m/s", "positive", "Table 4", "vehicle speed")
+    tp: Any = _param("m", "nonnegative", "Table 4", "pneumatic trail")
+    tm: Any = _param("m", "nonnegative", "Table 4", "mechanical trail")
+    # --- Quarter car, Table 4, Eqs. (32)-(45) ----------------------------------------------
+    m1: Any = _param("kg", "positive", "Table 4", "sprung mass")
+    m2: Any = _param("kg", "positive", "Table 4", "unsprung mass")
+    k1: Any = _param("N/m", "positive", "Table 4", "suspension stiffness")
+    k2: Any = _param("N/m", "positive", "Table 5", "tire vertical stiffness (per surface)")
+    b1: Any = _param("N s/m", "nonnegative", "Table 4", "suspension damping")
+    b2: Any = _param("N s/m", "nonnegative", "Table 4", "tire damping")
+    # --- Road-feel law, Table 1, Eqs. (48)-(49) --------------------------------------------
+    a: Any = _param("A/cm", "real", "Table 1", "scale factor of X2 (in cm, as the paper's tables) in Eq. (48)")
+    b: Any = _param("A/rad", "real", "Table 1", "scale factor of delta_fw in Eq. (48)")
+    c: Any = _param("A/(N m)", "real", "Table 1", "scale factor of tau_e in Eq. (48)")
+    # --- Road input, Table 5 and project ---------------------------------------------------
+    w_amp: Any = _param("m", "nonnegative", "Table 5", "amplitude of the sinusoidal road (per surface)")
+    road_freq: Any = _param("Hz", "nonnegative", "project", "frequency of the sinusoidal road")
+    # --- Driver input, project -------------------------------------------------------------
+    steer_amp: Any = _param("rad", "real", "project", "handwheel angle amplitude (sine) or final value (step, ramp)")
+    steer_freq: Any = _param("Hz", "nonnegative", "project", "handwheel sine frequency")
+    steer_t0: Any = _param("s", "nonnegative", "project", "start time of the step or ramp")
+    steer_ramp_time: Any = _param("s", "positive", "project", "duration of the ramp of the ramp-and-hold input")
+    steering_ratio: Any = _param("-", "positive", "project", "handwheel angle / front-wheel reference angle")
+    # --- Front-wheel position controller, project ------------------------------------------
+    ctrl_kp: Any = _param("V/rad", "real", "project", "proportional gain on the front-wheel angle error")
+    ctrl_ki: Any = _param("V/(rad s)", "real", "project", "integral gain on the front-wheel angle error")
+    ctrl_kd: Any = _param("V s/rad", "real", "project", "derivative gain on the front-wheel rate error")
+    ctrl_ff: Any = _param("-", "real", "project", "fraction of back-EMF feed-forward (1 = full)")
+    v_max: Any = _param("V", "positive", "project", "motor voltage limit (symmetric clip)")
+    # --- Structure ------------------------------------------------------------------------
+    steer_input: Literal["sine", "step", "ramp_hold"] = eqx.field(static=True, default="sine")
+    road_input: Literal["sine", "flat"] = eqx.field(static=True, default="sine")
+
+    def __check_init__(self):
+        _check_structure(self.steer_input, self.road_input)
+        for name in numeric_names():
+            _check_value(name, getattr(self, name))
+
+    def replace(self, **overrides) -> "Params":
+        """Return a copy with the named fields replaced (validated as in `paper_params`)."""
+        _check_names(overrides)
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        values.update(overrides)
+        return Params(**values)
+
+    @staticmethod
+    def describe() -> dict[str, dict[str, str]]:
+        """Unit, admissible range, source and meaning of every numeric field."""
+        return {
+            f.name: dict(
+                unit=f.metadata["unit"],
+                allowed=_RANGES[f.metadata["kind"]][0],
+                source=f.metadata["source"],
+                doc=f.metadata["doc"],
+            )
+            for f in dataclasses.fields(Params)
+            if "unit" in f.metadata
+        }
+
+
+def numeric_names() -> tuple[str, ...]:
+    return tuple(f.name for f in dataclasses.fields(Params) if "unit" in f.metadata)
+
+
+def _all_names() -> tuple[str, ...]:
+    return tuple(f.name for f in dataclasses.fields(Params))
+
+
+def _check_names(overrides: dict) -> None:
+    allowed = _all_names()
+    for name in overrides:
+        if name not in allowed:
+            raise ValueError(
+                f"unknown parameter {name!r}; allowed names: {', '.join(allowed)}"
+            )
+
+
+def _check_structure(steer_input, road_input) -> None:
+    if steer_input not in STEER_INPUTS:
+        raise ValueError(
+            f"steer_input={steer_input!r} is not allowed; choose one of {STEER_INPUTS}"
+        )
+    if road_input not in ROAD_INPUTS:
+        raise ValueError(
+            f"road_input={road_input!r} is not allowed; choose one of {ROAD_INPUTS}"
+        )
+
+
+def _check_value(name: str, value) -> None:
+    # Only concrete values can be checked in Python; traced values (inside jit, vmap or
+    # grad) were checked when the concrete Params they came from was built.
+    if isinstance(value, jax.core.Tracer):
+        return
+    kind = Params.__dataclass_fields__[name].metadata["kind"]
+    allowed, ok = _RANGES[kind]
+    arr = np.asarray(value)
+    bad = ~(np.isfinite(arr) & ok(arr))
+    if np.any(bad):
+        shown = arr[bad].flat[0] if arr.ndim else arr.item()
+        where = "" if arr.ndim == 0 else f" (at batch index {np.argwhere(bad)[0].tolist()})"
+        rule = "finite" if allowed == "finite" else f"finite and {allowed}"
+        unit = Params.__dataclass_fields__[name].metadata["unit"]
+        raise ValueError(f"parameter {name}={shown!r}{where} is not allowed; it must be {rule} ({unit})")
+
+
+# Table 4 (vehicle), with Table 5's dry k2 replaced per surface below.
+_TABLE_4 = dict(
+    Gmr=7.367e-3, Mr=2.0, Ctr=6.72e-5, Btr=40.0, Jwm=9.8e-4, Bwm=5.7e-4, Cwm=1.29e-3,
+    Gr=0.49, Kwm=2.00, Rwa=0.21, Lwa=0.52e-3, Br=90.0, Bt=40.0, Ktr=2.00, Jt=1.8,
+    Caf=165000.0, Car=165000.0, Cf=165000.0, Iz=1808.0, m=1300.0, lf=1.22, lr=1.22,
+    V=10.0, tp=0.035, tm=0.035,
+    m1=466.5, m2=49.8, k1=5700.0, b1=290.0, b2=1400.0,
+)
+
+# Tables 1 and 5. w_amp in metres (the paper prints cm).
+_SURFACE_VALUES = {
+    "dry": dict(k2=15000.0, w_amp=0.009, a=5.0, b=2.0, c=10.0),
+    "wet": dict(k2=8000.0, w_amp=0.005, a=3.5, b=4.0, c=7.0),
+    "icy": dict(k2=3000.0, w_amp=0.003, a=2.5, b=5.5, c=5.0),
+}
+
+# The project's choices where the paper is silent (docs/choices.md explains each).
+_PROJECT = dict(
+    road_freq=1.0,
+    steer_amp=math.radians(30.0),
+    steer_freq=0.5,
+    steer_t0=0.5,
+    steer_ramp_time=1.0,
+    steering_ratio=15.0,
+    ctrl_kp=2.5e4,
+    ctrl_ki=2.0e5,
+    ctrl_kd=0.0,
+    ctrl_ff=1.0,
+    v_max=100.0,
+)
+
+
+def paper_params(surface: str = "dry", **overrides) -> Params:
+    """The paper's parameters for one road surface, with optional overrides.
+
+    **Arguments:**
+
+    - `surface`: one of `SURFACES` (`"dry"`, `"wet"`, `"icy"`); selects Table 5's tire
+      stiffness `k2` (N/m) and road amplitude `w_amp` (m), and Table 1's scale factors
+      `a` (A/cm), `b` (A/rad), `c` (A/(N m)).
+    - `**overrides`: any field of [`jaxsbw.Params`][] by its MODEL.md name, for example
+      `paper_params("wet", V=25.0, lf=1.1, Caf=90000.0, k2=9000.0)`; also
+      `steer_input="sine" | "step" | "ramp_hold"` and `road_input="sine" | "flat"`.
+
+    **Returns:** a [`jaxsbw.Params`][] of float64 scalars.
+
+    **Raises:** `ValueError` for an unknown surface or parameter name, or a value outside
+    its admissible range (the message names the parameter, its value and what is allowed).
+    """
+    require_x64()
+    if surface not in SURFACES:
+        raise ValueError(f"surface={surface!r} is not allowed; choose one of {SURFACES}")
+    _check_names(overrides)
+    values = {**_TABLE_4, **_SURFACE_VALUES[surface], **_PROJECT, **overrides}
+    return Params(**values)
+
+
+def stack_params(params_list) -> Params:
+    """Stack several `Params` along a new leading axis (for `jax.vmap`)."""
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *params_list)
