@@ -1,0 +1,13 @@
+import jax
+import pytest
+
+import jaxsbw  # noqa: F401  (enables float64)
+
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_numpy_dtype_promotion", "strict")
+
+
+@pytest.fixture
+def getkey():
+    keys = iter(jax.random.split(jax.random.key(5678), 1000))
+    return lambda: next(keys)
