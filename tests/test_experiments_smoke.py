@@ -1,0 +1,36 @@
+"""Smoke runs of the experiment scripts: each finishes in seconds and checks its own result."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
+
+
+def _load(name):
+    # experiments/ is a folder of scripts, not a package: load the file itself.
+    spec = importlib.util.spec_from_file_location(f"experiments_{name}", EXPERIMENTS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_bench_simulate_smoke(tmp_path):
+    bench = _load("bench_simulate")
+    results = bench.main(smoke=True, out=tmp_path)
+    md, js = tmp_path / "bench_simulate.md", tmp_path / "bench_simulate.json"
+    assert md.is_file() and js.is_file()
+    assert json.loads(js.read_text())["config"]["smoke"] is True
+    assert "| tsit5 |" in md.read_text()
+    assert not list(tmp_path.glob(".*.tmp"))  # no temp file left behind by the atomic write
+    # The hand-written NumPy model under scipy and jaxsbw under diffrax are the same model:
+    # both solve it far below rtol (the step size is stability-capped), so they agree to
+    # ~1e-10; 1e-6 leaves margin yet catches a wrong coefficient or sign.
+    for signal, diff in results["agreement"]["scipy_vs_jaxsbw"].items():
+        assert diff < 1e-6, (signal, diff)
+    clipped = results["agreement"]["clipped"]
+    assert clipped["fraction_of_samples_at_limit"] > 0.01  # the voltage limit is exercised
+    for signal, diff in clipped["scipy_vs_jaxsbw"].items():
+        assert diff < 1e-6, ("clipped", signal, diff)
+    assert results["jaxsbw"]["surfaces"]["steps"][0] > 0
+    assert results["solvers"]["tsit5"]["error"]["delta_fw"] < 1e-6
