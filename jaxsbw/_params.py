@@ -204,9 +204,9 @@ _PROJECT = dict(
     steer_t0=0.5,
     steer_ramp_time=1.0,
     steering_ratio=15.0,
-    ctrl_kp=2.5e4,
+    ctrl_kp=1.2e4,
     ctrl_ki=2.0e5,
-    ctrl_kd=0.0,
+    ctrl_kd=300.0,
     ctrl_ff=1.0,
     v_max=100.0,
 )

@@ -13,7 +13,7 @@ from ._config import require_x64
 from ._errors import (
     STATUS_MAX_STEPS,
     STATUS_MESSAGES,
-    STATUS_NONFINITE,
+    STATUS_DIVERGED,
     STATUS_OK,
     STATUS_SOLVER_FAILED,
     SimulationError,
@@ -108,15 +108,34 @@ def _default_solver():
     return diffrax.Tsit5()
 
 
+# Bounds no physical run of this model reaches; a state beyond them means the loop diverged
+# (for instance a destabilising controller), and the solve stops there instead of returning
+# astronomically large but finite numbers.
+DIVERGENCE_BOUNDS = dict(delta_fw=jnp.pi, beta=jnp.pi / 2, x2=1.0)  # rad, rad, m
+
+
+def _diverged(t, y, args, **kwargs):
+    return (
+        ~jnp.all(jnp.isfinite(y))
+        | (jnp.abs(y[6]) > DIVERGENCE_BOUNDS["delta_fw"])
+        | (jnp.abs(y[7]) > DIVERGENCE_BOUNDS["beta"])
+        | (jnp.abs(y[11]) > DIVERGENCE_BOUNDS["x2"])
+    )
+
+
 def _status(result, ys):
+    # The solver's own verdict first: after a failed or stopped solve diffrax pads unsaved
+    # times with inf, which is a symptom, not the cause.
     finite = jnp.all(jnp.isfinite(ys))
+    solver_code = jnp.where(
+        result == diffrax.RESULTS.max_steps_reached, STATUS_MAX_STEPS, STATUS_SOLVER_FAILED
+    )
     code = jnp.where(
         result == diffrax.RESULTS.successful,
-        STATUS_OK,
-        jnp.where(result == diffrax.RESULTS.max_steps_reached, STATUS_MAX_STEPS, STATUS_SOLVER_FAILED),
+        jnp.where(finite, STATUS_OK, STATUS_DIVERGED),
+        jnp.where(result == diffrax.RESULTS.event_occurred, STATUS_DIVERGED, solver_code),
     )
-    # A NaN state usually ends as a collapsed step; name the cause the user can act on.
-    return jnp.where(finite, code, STATUS_NONFINITE).astype(jnp.int32)
+    return code.astype(jnp.int32)
 
 
 def _solve(params: Params, road_feel, n: int, dt: float, solver, rtol, atol, max_steps, adjoint):
@@ -136,6 +155,7 @@ def _solve(params: Params, road_feel, n: int, dt: float, solver, rtol, atol, max
         stepsize_controller=controller,
         max_steps=max_steps,
         adjoint=adjoint,
+        event=diffrax.Event(_diverged),
         throw=False,
     )
     ys = sol.ys

@@ -1,0 +1,108 @@
+"""Bad input gets a ValueError that names the parameter, its value and what is allowed."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+import jaxsbw
+
+
+def test_unknown_surface():
+    with pytest.raises(ValueError, match=r"surface='snow'.*dry.*wet.*icy"):
+        jaxsbw.paper_params("snow")
+
+
+def test_unknown_override():
+    with pytest.raises(ValueError, match=r"unknown parameter 'mass'.*allowed names"):
+        jaxsbw.paper_params("dry", mass=1300.0)
+
+
+@pytest.mark.parametrize(
+    "name, value",
+    [
+        ("m", -1.0),  # mass
+        ("m2", 0.0),
+        ("Jt", 0.0),  # inertia
+        ("Iz", -5.0),
+        ("Ctr", -1e-5),  # compliance
+        ("Cwm", 0.0),
+        ("k2", 0.0),  # stiffness
+        ("Caf", -1.0),
+        ("V", 0.0),  # speed
+        ("Lwa", 0.0),  # inductance
+        ("Rwa", -0.1),  # resistance
+    ],
+)
+def test_non_positive_physical_parameter(name, value):
+    with pytest.raises(ValueError, match=rf"parameter {name}={value!r} .*> 0"):
+        jaxsbw.paper_params("dry", **{name: value})
+
+
+@pytest.mark.parametrize("name", ["Br", "tp", "b1"])
+def test_negative_damping_or_trail(name):
+    with pytest.raises(ValueError, match=rf"parameter {name}=-1.0 .*>= 0"):
+        jaxsbw.paper_params("dry", **{name: -1.0})
+    jaxsbw.paper_params("dry", **{name: 0.0})  # zero is admissible
+
+
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
+def test_non_finite_values(value):
+    with pytest.raises(ValueError, match=r"parameter a=.*finite"):
+        jaxsbw.paper_params("dry", a=value)
+
+
+def test_replace_validates_too():
+    p = jaxsbw.paper_params("dry")
+    with pytest.raises(ValueError, match=r"parameter V=-3.0"):
+        p.replace(V=-3.0)
+    with pytest.raises(ValueError, match=r"unknown parameter 'speed'"):
+        p.replace(speed=3.0)
+
+
+def test_bad_structure_choice():
+    with pytest.raises(ValueError, match=r"steer_input='zigzag'.*sine"):
+        jaxsbw.paper_params("dry", steer_input="zigzag")
+
+
+@pytest.mark.parametrize(
+    "kwargs, pattern",
+    [
+        (dict(t1=0.0), r"t1=0.0 .*> 0"),
+        (dict(t1=-1.0), r"t1=-1.0 .*> 0"),
+        (dict(t1=math.nan), r"t1=nan"),
+        (dict(t1=1.0, dt=0.0), r"dt=0.0 .*> 0"),
+        (dict(t1=1.0, dt=-1e-3), r"dt=-0.001"),
+        (dict(t1=1.0, dt=2.0), r"dt=2.0 .*<= t1"),
+        (dict(t1="10"), r"t1='10'"),
+        (dict(t1=1.0, rtol=0.0), r"rtol=0.0"),
+        (dict(t1=1.0, max_steps=0), r"max_steps=0"),
+        (dict(t1=1.0, road_feel=3.0), r"road_feel=3.0"),
+    ],
+)
+def test_bad_simulation_options(kwargs, pattern):
+    with pytest.raises(ValueError, match=pattern):
+        jaxsbw.simulate(jaxsbw.paper_params("dry"), **kwargs)
+
+
+def test_simulate_surfaces_validates_overrides():
+    with pytest.raises(ValueError, match=r"parameter k2=-1.0"):
+        jaxsbw.simulate_surfaces(t1=1.0, k2=-1.0)
+
+
+def test_params_are_float64_pytree_leaves():
+    p = jaxsbw.paper_params("dry")
+    leaves = jax.tree.leaves(p)
+    assert len(leaves) == len(jaxsbw.Params.describe())
+    assert all(leaf.dtype == jnp.float64 for leaf in leaves)
+    assert jaxsbw.Params.describe()["Ctr"]["unit"] == "rad/(N m)"
+
+
+def test_float32_is_refused():
+    jax.config.update("jax_enable_x64", False)
+    try:
+        with pytest.raises(RuntimeError, match="jax_enable_x64"):
+            jaxsbw.paper_params("dry")
+    finally:
+        jax.config.update("jax_enable_x64", True)
