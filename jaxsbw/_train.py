@@ -1,0 +1,326 @@
+"""Training of the road-feel network: Levenberg-Marquardt (optimistix) and Adam / SGD (optax).
+
+The paper trains with MATLAB's `trainlm` (Levenberg-Marquardt back-propagation) on the mean
+squared error, with `learngdm` (gradient descent with momentum) as the adaptation function
+(MODEL.md section 5). Here `"lm"` is `optimistix.LevenbergMarquardt` driven one step at a
+time through its `init`/`step` API, so that every iteration's loss is recorded and training
+can stop early on a validation set; `"adam"` and `"sgd"` (with momentum) are full-batch optax.
+"""
+
+import math
+import time
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import optimistix as optx
+from jax.flatten_util import ravel_pytree
+
+from ._config import require_x64
+from ._mlp import RoadFeelMLP, fit_normalisation
+
+METHODS: tuple[str, ...] = ("lm", "adam", "sgd")
+
+
+class TrainHistory(eqx.Module):
+    """Per-iteration record of one training run.
+
+    Fields (numpy arrays of length `n_iterations + 1`; entry 0 is the initial network):
+
+    - `iteration`: 0, 1, 2, ...
+    - `train_mse` (A^2): mean squared error on the training set, in amperes squared.
+    - `val_mse` (A^2): the same on the validation set (NaN when none was given).
+    - `wall_time` (s): time since the start of the (already compiled) loop.
+    - `compile_time` (s): the time of the first, compiling call, kept out of `wall_time`.
+    - `best_iteration`: the iteration whose network was returned (lowest validation MSE,
+      or lowest training MSE without a validation set).
+    - `method`, `stop_reason`: the method and why the loop ended.
+    """
+
+    iteration: Any
+    train_mse: Any
+    val_mse: Any
+    wall_time: Any
+    compile_time: float
+    best_iteration: int
+    method: str
+    stop_reason: str
+
+    def to_csv(self, path) -> None:
+        """Write `iteration, train_mse_A2, val_mse_A2, wall_time_s` (one row per iteration)."""
+        data = np.column_stack([self.iteration, self.train_mse, self.val_mse, self.wall_time])
+        np.savetxt(
+            path,
+            data,
+            delimiter=",",
+            header=f"method={self.method} compile_time_s={self.compile_time:.6g} "
+            f"best_iteration={self.best_iteration} stop_reason={self.stop_reason}\n"
+            "iteration,train_mse_A2,val_mse_A2,wall_time_s",
+            fmt=["%d", "%.17g", "%.17g", "%.9g"],
+        )
+
+
+def _check_data(name: str, inputs, targets, n_inputs: int | None):
+    x = np.asarray(inputs)
+    y = np.asarray(targets)
+    if x.ndim != 2 or (n_inputs is not None and x.shape[1] != n_inputs) or x.shape[0] < 1:
+        want = "(N, 3) or (N, 6)" if n_inputs is None else f"(N, {n_inputs})"
+        raise ValueError(
+            f"{name} inputs have shape {x.shape}; they must be {want}: "
+            "(X2 [cm], delta_fw [rad], tau_e [N m]) per row, optionally followed by (a, b, c)"
+        )
+    if x.shape[1] not in (3, 6):
+        raise ValueError(f"{name} inputs have shape {x.shape}; they must be (N, 3) or (N, 6)")
+    if y.ndim != 1:
+        raise ValueError(f"{name} targets have shape {y.shape}; they must be (N,), the current in A")
+    if y.shape[0] != x.shape[0]:
+        raise ValueError(
+            f"{name} inputs have {x.shape[0]} rows but targets have {y.shape[0]}; they must match"
+        )
+    for what, arr in (("inputs", x), ("targets", y)):
+        if not np.issubdtype(arr.dtype, np.number) or np.issubdtype(arr.dtype, np.complexfloating):
+            raise ValueError(f"{name} {what} have dtype {arr.dtype}; they must be real numbers")
+        bad = ~np.isfinite(arr)
+        if np.any(bad):
+            raise ValueError(
+                f"{name} {what} contain {int(bad.sum())} non-finite value(s) (first at index "
+                f"{np.argwhere(bad)[0].tolist()}); all values must be finite"
+            )
+    return jnp.asarray(x, dtype=jnp.float64), jnp.asarray(y, dtype=jnp.float64)
+
+
+def _check_int(name, value, minimum):
+    if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < minimum:
+        raise ValueError(f"{name}={value!r} is not allowed; it must be an integer >= {minimum}")
+    return int(value)
+
+
+def _mse(model: RoadFeelMLP, x, y):
+    return jnp.mean((jax.vmap(model)(x) - y) ** 2)
+
+
+def train_loss(weights, model: RoadFeelMLP, inputs, targets):
+    """Training loss: mean squared error in the standardised output scale (dimensionless).
+
+    `weights` is the flat vector of `(w1, b1, w2, b2, w_skip)` (as `jax.flatten_util.ravel_pytree`
+    orders them). The MSE in A^2 is this times `model.out_std ** 2`. Exposed for the
+    gradient test against finite differences.
+    """
+    r = _residuals(weights, (model, inputs, targets))
+    return jnp.mean(r**2)
+
+
+def _residuals(flat, args):
+    model, x, y = args
+    _, unravel = ravel_pytree(model.trainable())
+    m = model.with_trainable(unravel(flat))
+    z = (x - m.in_mean) / m.in_std
+    # Standardised residuals: every problem has the same O(1) scale whatever the units.
+    return jax.vmap(m.standardised)(z) - (y - m.out_mean) / m.out_std
+
+
+def train_mlp(
+    inputs,
+    targets,
+    *,
+    method: str = "lm",
+    validation=None,
+    hidden: int = 10,
+    skip: bool = False,
+    seed: int = 0,
+    max_steps: int = 500,
+    patience: int = 50,
+    target_mse: float | None = None,
+    learning_rate: float | None = None,
+    momentum: float = 0.9,
+    rtol: float = 1e-13,
+    atol: float = 1e-13,
+    model: RoadFeelMLP | None = None,
+    callback=None,
+) -> tuple[RoadFeelMLP, TrainHistory]:
+    """Train a [`jaxsbw.RoadFeelMLP`][] on `(inputs, targets)` (MODEL.md section 5).
+
+    The loss is the mean squared error of the standardised current; the model's input and
+    output standardisation is fitted from the training set (so training is invariant to the
+    units of the inputs, for example X2 in cm or in m) and kept fixed.
+
+    **Arguments:**
+
+    - `inputs`: `(N, 3)` rows `(X2 [cm], delta_fw [rad], tau_e [N m])`, or `(N, 6)` with the
+      scale factors `(a, b, c)` appended ([`jaxsbw.add_scale_factors`][]).
+    - `targets`: `(N,)` currents (A), for example Eq. (48)'s.
+    - `method`: `"lm"` (Levenberg-Marquardt, `optimistix.LevenbergMarquardt`, the paper's
+      `trainlm`), `"adam"` (`optax.adam`) or `"sgd"` (`optax.sgd` with momentum, the
+      paper's `learngdm`). All are full-batch.
+    - `validation`: `None` or an `(inputs, targets)` pair for early stopping: the network
+      with the lowest validation MSE is returned, and training stops after `patience`
+      iterations without improvement.
+    - `hidden`: hidden width (default 10, Table 3).
+    - `skip`: add the linear input-to-output term of [`jaxsbw.RoadFeelMLP`][] (not in the
+      paper; it lets the network represent the linear Eq. (48) exactly).
+    - `seed`: seed of the initial weights; the result is deterministic for a given seed.
+    - `max_steps`: maximum number of iterations (LM steps, accepted or rejected, or
+      optimiser updates).
+    - `patience`: iterations without improvement of the monitored MSE before stopping.
+    - `target_mse`: stop once the training MSE (A^2) is at or below this (MATLAB's `goal`).
+    - `learning_rate`: optax step size (default 1e-2 for Adam, 1e-1 for SGD); unused by LM.
+    - `momentum`: SGD momentum (default 0.9).
+    - `rtol`, `atol`: LM's convergence tolerances (optimistix's Cauchy termination).
+    - `model`: start from this model's weights and standardisation instead of a fresh one.
+    - `callback`: called as `callback(iteration, train_mse, val_mse)` after each iteration
+      (for progress printing).
+
+    **Returns:** `(model, history)`: the best network and a [`jaxsbw.TrainHistory`][].
+
+    **Raises:** `ValueError` for inputs not `(N, 3)` / `(N, 6)`, targets not `(N,)`,
+    mismatched `N`, non-finite data, an unknown method or a bad option.
+    """
+    require_x64()
+    if method not in METHODS:
+        raise ValueError(f"method={method!r} is not allowed; choose one of {METHODS}")
+    x, y = _check_data("training", inputs, targets, None if model is None else model.n_inputs)
+    if validation is not None:
+        if not (isinstance(validation, (tuple, list)) and len(validation) == 2):
+            raise ValueError(
+                f"validation={type(validation).__name__} is not allowed; give None or an (inputs, targets) pair"
+            )
+        xv, yv = _check_data("validation", validation[0], validation[1], x.shape[1])
+    else:
+        xv = yv = None
+    hidden = _check_int("hidden", hidden, 1)
+    seed = _check_int("seed", seed, 0)
+    max_steps = _check_int("max_steps", max_steps, 1)
+    patience = _check_int("patience", patience, 1)
+    if target_mse is not None and not (math.isfinite(target_mse) and target_mse >= 0):
+        raise ValueError(f"target_mse={target_mse!r} is not allowed; it must be None or a finite number >= 0")
+    if model is None:
+        model = RoadFeelMLP(
+            x.shape[1], hidden, key=jax.random.PRNGKey(seed), skip=bool(skip), **fit_normalisation(x, y)
+        )
+    flat0, unravel = ravel_pytree(model.trainable())
+    args = (model, x, y)
+
+    def losses(flat):
+        m = model.with_trainable(unravel(flat))
+        tr = _mse(m, x, y)
+        va = jnp.nan if xv is None else _mse(m, xv, yv)
+        return tr, va
+
+    if method == "lm":
+        solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+        fn = _NoAux(_residuals)
+        f_struct = jax.ShapeDtypeStruct(y.shape, jnp.float64)
+        tags = frozenset()
+        # Forward-mode Jacobian: P = 51 JVPs rather than N VJPs. Its operator holds a
+        # jaxpr, so the whole loop runs inside one jit (as optimistix's own loop does).
+        options = dict(jac="fwd")
+
+        def init():
+            return solver.init(fn, flat0, args, options, f_struct, None, tags)
+
+        def step(flat, state):
+            flat, state, _ = solver.step(fn, flat, args, options, state, tags)
+            done, _ = solver.terminate(fn, flat, args, options, state, tags)
+            return flat, state, done
+
+    else:
+        if learning_rate is None:
+            learning_rate = 1e-2 if method == "adam" else 1e-1
+        if not (isinstance(learning_rate, (int, float)) and math.isfinite(learning_rate) and learning_rate > 0):
+            raise ValueError(f"learning_rate={learning_rate!r} is not allowed; it must be a finite number > 0")
+        opt = optax.adam(learning_rate) if method == "adam" else optax.sgd(learning_rate, momentum=momentum)
+
+        def init():
+            return opt.init(flat0)
+
+        def loss_fn(flat):
+            return jnp.mean(_residuals(flat, args) ** 2)
+
+        def step(flat, opt_state):
+            grad = jax.grad(loss_fn)(flat)
+            updates, opt_state = opt.update(grad, opt_state, flat)
+            return optax.apply_updates(flat, updates), opt_state, jnp.array(False)
+
+    clock: list[float] = []
+
+    def tick(it, tr, va):
+        clock.append(time.perf_counter())
+        if callback is not None and int(it) > 0:
+            callback(int(it), float(tr), float(va))
+
+    has_val = xv is not None
+    goal = -1.0 if target_mse is None else float(target_mse)
+
+    @jax.jit
+    def run():
+        tr0, va0 = losses(flat0)
+        jax.debug.callback(tick, 0, tr0, va0, ordered=True)
+        state0 = init()
+        dyn0, static = eqx.partition(state0, eqx.is_array)
+        hist = jnp.full((2, max_steps + 1), jnp.nan).at[:, 0].set(jnp.stack([tr0, va0]))
+        mon0 = va0 if has_val else tr0
+        carry0 = (jnp.array(0), flat0, dyn0, flat0, mon0, jnp.array(0), hist, jnp.array(_RUNNING))
+
+        def cond(c):
+            return c[-1] == _RUNNING
+
+        def body(c):
+            it, flat, dyn, best_flat, best_mon, best_it, hist, _ = c
+            flat, state, done = step(flat, eqx.combine(dyn, static))
+            dyn, _ = eqx.partition(state, eqx.is_array)
+            it = it + 1
+            tr, va = losses(flat)
+            jax.debug.callback(tick, it, tr, va, ordered=True)
+            hist = hist.at[:, it].set(jnp.stack([tr, va]))
+            mon = va if has_val else tr
+            better = mon < best_mon
+            best_flat = jnp.where(better, flat, best_flat)
+            best_mon = jnp.where(better, mon, best_mon)
+            best_it = jnp.where(better, it, best_it)
+            reason = jnp.select(
+                [~jnp.isfinite(tr), tr <= goal, it - best_it >= patience, done, it >= max_steps],
+                [_NONFINITE, _TARGET, _PATIENCE, _CONVERGED, _MAX_STEPS],
+                _RUNNING,
+            )
+            return it, flat, dyn, best_flat, best_mon, best_it, hist, reason
+
+        it, _, _, best_flat, _, best_it, hist, reason = jax.lax.while_loop(cond, body, carry0)
+        return it, best_flat, best_it, hist, reason
+
+    t_call = time.perf_counter()
+    it, best_flat, best_it, hist, reason = jax.block_until_ready(run())
+    n = int(it) + 1
+    clock = np.asarray(clock[:n])
+    history = TrainHistory(
+        iteration=np.arange(n),
+        train_mse=np.asarray(hist[0, :n]),
+        val_mse=np.asarray(hist[1, :n]),
+        wall_time=clock - clock[0],
+        # Tracing and XLA compilation happen before the first callback fires.
+        compile_time=float(clock[0] - t_call),
+        best_iteration=int(best_it),
+        method=method,
+        stop_reason=_REASONS[int(reason)],
+    )
+    return model.with_trainable(unravel(best_flat)), history
+
+
+_RUNNING, _MAX_STEPS, _TARGET, _PATIENCE, _CONVERGED, _NONFINITE = range(6)
+_REASONS = ("running", "max_steps", "target_mse", "patience", "converged", "non-finite loss")
+
+
+class _NoAux(eqx.Module):
+    # optimistix's solver API takes `fn(y, args) -> (residual, aux)`.
+    fn: Any
+
+    def __call__(self, y, args):
+        return self.fn(y, args), None
+
+
+def mse(model, inputs, targets) -> float:
+    """Mean squared error (A^2) of `model` on `inputs` `(N, n)` against `targets` `(N,)`."""
+    x, y = _check_data("evaluation", inputs, targets, model.n_inputs)
+    return float(eqx.filter_jit(_mse)(model, x, y))
