@@ -11,9 +11,9 @@ import numpy as np
 
 from ._config import require_x64
 from ._errors import (
+    STATUS_DIVERGED,
     STATUS_MAX_STEPS,
     STATUS_MESSAGES,
-    STATUS_DIVERGED,
     STATUS_OK,
     STATUS_SOLVER_FAILED,
     SimulationError,
@@ -138,7 +138,7 @@ def _status(result, ys):
     return code.astype(jnp.int32)
 
 
-def _solve(params: Params, road_feel, n: int, dt: float, solver, rtol, atol, max_steps, adjoint):
+def _solve(params: Params, road_feel, n: int, dt: float, solver, rtol, atol, max_steps, adjoint, progress):
     ts = jnp.arange(n, dtype=jnp.float64) * dt
     pid = diffrax.PIDController(rtol=rtol, atol=atol)
     jumps = steering_discontinuities(params)
@@ -156,6 +156,7 @@ def _solve(params: Params, road_feel, n: int, dt: float, solver, rtol, atol, max
         max_steps=max_steps,
         adjoint=adjoint,
         event=diffrax.Event(_diverged),
+        progress_meter=diffrax.TextProgressMeter(minimum_increase=0.1) if progress else diffrax.NoProgressMeter(),
         throw=False,
     )
     ys = sol.ys
@@ -171,7 +172,7 @@ def _solve(params: Params, road_feel, n: int, dt: float, solver, rtol, atol, max
 
 _solve_jit = eqx.filter_jit(_solve)
 _solve_vmap_jit = eqx.filter_jit(
-    eqx.filter_vmap(_solve, in_axes=(0, None, None, None, None, None, None, None, None))
+    eqx.filter_vmap(_solve, in_axes=(0,) + (None,) * 9)
 )
 
 
@@ -239,6 +240,7 @@ def simulate(
     max_steps: int | None = None,
     adjoint=None,
     throw: bool = True,
+    progress: bool = False,
 ) -> Trajectory:
     """Simulate the coupled steer-by-wire loop from rest.
 
@@ -257,6 +259,7 @@ def simulate(
     - `adjoint`: a diffrax adjoint for gradients (default `RecursiveCheckpointAdjoint`).
     - `throw`: raise [`jaxsbw.SimulationError`][] when the solve fails; with `False` the
       failure is reported in `Trajectory.status` instead.
+    - `progress`: print the solve's progress in percent (for long runs).
 
     **Returns:** a [`jaxsbw.Trajectory`][] on the grid `0, dt, ..., t1`.
 
@@ -270,7 +273,7 @@ def simulate(
     rtol, atol, max_steps = _options(rtol, atol, max_steps, n, dt)
     solver = _default_solver() if solver is None else solver
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
-    traj = _solve_jit(params, road_feel, n, dt, solver, rtol, atol, max_steps, adjoint)
+    traj = _solve_jit(params, road_feel, n, dt, solver, rtol, atol, max_steps, adjoint, progress)
     if throw:
         if _is_traced(traj.status):
             # Inside a user's jit/grad: fail at run time rather than return garbage.
@@ -292,6 +295,7 @@ def simulate_surfaces(
     atol: float = 1e-9,
     max_steps: int | None = None,
     throw: bool = True,
+    progress: bool = False,
     **overrides,
 ) -> Trajectory:
     """Simulate every surface of `SURFACES` in one jit-compiled, vmapped call.
@@ -308,7 +312,7 @@ def simulate_surfaces(
     rtol, atol, max_steps = _options(rtol, atol, max_steps, n, dt)
     solver = _default_solver() if solver is None else solver
     adjoint = diffrax.RecursiveCheckpointAdjoint()
-    traj = _solve_vmap_jit(params, road_feel, n, dt, solver, rtol, atol, max_steps, adjoint)
+    traj = _solve_vmap_jit(params, road_feel, n, dt, solver, rtol, atol, max_steps, adjoint, progress)
     if throw:
         _raise_on_failure(traj, labels=[f"surface {s!r}" for s in SURFACES])
     return traj
