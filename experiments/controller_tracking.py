@@ -1,0 +1,67 @@
+"""Tracking, voltage and current of the front-wheel position controller at the defaults.
+
+Prints the figures quoted in docs/choices.md (the controller section) for each surface and
+input, and the closed-loop eigenvalue check with and without the road load.
+
+    .venv/bin/python experiments/controller_tracking.py [--t1 10] [--smoke]
+"""
+
+import argparse
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxsbw
+
+
+def tracking_figures(params, t1, settle=2.0):
+    traj = jaxsbw.simulate(params, t1=t1)
+    amplitude = float(params.steer_amp / params.steering_ratio)
+    error = np.asarray(traj.delta_ref - traj.delta_fw)
+    after = np.asarray(traj.t) >= min(settle, t1 / 2)
+    return dict(
+        rms_error_pct=100 * np.sqrt(np.mean(error**2)) / amplitude,
+        rms_error_after_settle_pct=100 * np.sqrt(np.mean(error[after] ** 2)) / amplitude,
+        peak_voltage=float(np.max(np.abs(traj.motor_voltage))),
+        peak_voltage_after_settle=float(np.max(np.abs(traj.motor_voltage[after]))),
+        peak_current=float(np.max(np.abs(traj.motor_current))),
+        peak_current_after_settle=float(np.max(np.abs(traj.motor_current[after]))),
+        peak_lateral_acceleration=float(np.max(np.abs(traj.lateral_acceleration))),
+        peak_tau_e=float(np.max(np.abs(traj.tau_e))),
+        peak_feedback_torque=float(np.max(np.abs(traj.feedback_torque))),
+        steps=int(traj.num_steps),
+    )
+
+
+def max_real_eigenvalue(params):
+    J = jax.jacfwd(lambda y: jaxsbw.closed_loop_vector_field(0.0, y, params))(jnp.zeros(14))
+    return float(np.max(np.linalg.eigvals(np.asarray(J)).real))
+
+
+def main(t1=10.0, smoke=False):
+    if smoke:
+        t1 = 1.0
+    rows = []
+    for surface in jaxsbw.SURFACES:
+        for steer in jaxsbw.STEER_INPUTS:
+            figures = tracking_figures(jaxsbw.paper_params(surface, steer_input=steer), t1)
+            rows.append((surface, steer, figures))
+    keys = list(rows[0][2])
+    print("| surface | input | " + " | ".join(keys) + " |")
+    print("|---|---|" + "---|" * len(keys))
+    for surface, steer, figures in rows:
+        print(f"| {surface} | {steer} | " + " | ".join(f"{figures[k]:.4g}" for k in keys) + " |")
+    print("\nmax Re(lambda) of the closed loop (quarter car included):")
+    for Cf in (1e-6, 165000.0, 500000.0):
+        worst = max(max_real_eigenvalue(jaxsbw.paper_params("dry", Cf=Cf, V=V)) for V in (3.0, 10.0, 40.0))
+        print(f"  Cf = {Cf:g} N/rad, V in 3..40 m/s: {worst:.4g} 1/s")
+    return rows
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--t1", type=float, default=10.0)
+    parser.add_argument("--smoke", action="store_true")
+    args = parser.parse_args()
+    main(t1=args.t1, smoke=args.smoke)
