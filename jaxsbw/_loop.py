@@ -14,7 +14,7 @@ The aligning moment tau_e of the bicycle model (Eq. 31) is the actuator's road t
 in the road-feel law, Eq. (48).
 """
 
-from typing import Callable
+from collections.abc import Callable
 
 import jax.numpy as jnp
 
