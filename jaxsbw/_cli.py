@@ -106,12 +106,20 @@ def build_parser():
     parser = _OneLineParser(prog="jaxsbw", description="Steer-by-wire road-feel simulator")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_OneLineParser)
     _simulate_parser(sub)
-    try:
-        from ._cli_train import add_train_parser
-    except ImportError:  # the network's command lands with the network
-        pass
-    else:
-        add_train_parser(sub)
+    import importlib
+
+    # Each feature's subcommand lives beside the feature: (module, function adding its parser).
+    for module, function in (
+        ("._cli_train", "add_train_parser"),
+        ("._cli_fit", "add_fit_parser"),
+        ("._cli_sweep", "add_sweep_parser"),
+        ("._cli_reproduce", "add_reproduce_parser"),
+    ):
+        try:
+            add = getattr(importlib.import_module(module, __package__), function)
+        except (ImportError, AttributeError):  # the feature has not landed
+            continue
+        add(sub)
     return parser
 
 
