@@ -1,6 +1,7 @@
 """The `jaxsbw` command line. Errors print one line and exit non-zero, never a traceback."""
 
 import argparse
+import importlib
 import sys
 import time
 from pathlib import Path
@@ -106,8 +107,6 @@ def build_parser():
     parser = _OneLineParser(prog="jaxsbw", description="Steer-by-wire road-feel simulator")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_OneLineParser)
     _simulate_parser(sub)
-    import importlib
-
     # Each feature's subcommand lives beside the feature: (module, function adding its parser).
     for module, function in (
         ("._cli_train", "add_train_parser"),
@@ -116,10 +115,12 @@ def build_parser():
         ("._cli_reproduce", "add_reproduce_parser"),
     ):
         try:
-            add = getattr(importlib.import_module(module, __package__), function)
-        except (ImportError, AttributeError):  # the feature has not landed
+            feature = importlib.import_module(module, __package__)
+        except ModuleNotFoundError as e:
+            if e.name != __package__ + module:
+                raise  # a real import error inside the feature, not a missing feature
             continue
-        add(sub)
+        getattr(feature, function)(sub)
     return parser
 
 
