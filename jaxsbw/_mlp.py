@@ -101,7 +101,12 @@ class RoadFeelMLP(eqx.Module):
         lim2 = 1.0 / np.sqrt(self.hidden)
         self.w1 = jax.random.uniform(k1, (self.hidden, self.n_inputs), minval=-lim1, maxval=lim1)
         self.b1 = jax.random.uniform(jax.random.fold_in(k1, 1), (self.hidden,), minval=-lim1, maxval=lim1)
-        self.w2 = jax.random.uniform(k2, (self.hidden,), minval=-lim2, maxval=lim2)
+        if self.skip:
+            # Start as the linear model: the hidden layer then only picks up what the
+            # linear term cannot fit, and does not add wiggles where there are no data.
+            self.w2 = jnp.zeros(self.hidden)
+        else:
+            self.w2 = jax.random.uniform(k2, (self.hidden,), minval=-lim2, maxval=lim2)
         self.b2 = jnp.zeros((), dtype=jnp.float64)
         self.in_mean = jnp.zeros(self.n_inputs) if in_mean is None else _as_f64(in_mean)
         self.in_std = jnp.ones(self.n_inputs) if in_std is None else _as_f64(in_std)

@@ -291,7 +291,10 @@ def train_mlp(
         return it, best_flat, best_it, hist, reason
 
     t_call = time.perf_counter()
-    it, best_flat, best_it, hist, reason = jax.block_until_ready(run())
+    # optax mixes Python floats with int32 step counts (Adam's bias correction), which
+    # fails under a caller's `jax_numpy_dtype_promotion="strict"`.
+    with jax.numpy_dtype_promotion("standard"):
+        it, best_flat, best_it, hist, reason = jax.block_until_ready(run())
     n = int(it) + 1
     clock = np.asarray(clock[:n])
     history = TrainHistory(
