@@ -1,0 +1,134 @@
+"""`jaxsbw train`: train road-feel networks on simulated data and write models, histories, plots."""
+
+import argparse
+import os
+
+import numpy as np
+
+from ._params import SURFACES
+
+CLI_SURFACES = SURFACES + ("all",)
+CLI_METHODS = ("lm", "adam", "sgd")
+
+
+def add_train_parser(subparsers) -> argparse.ArgumentParser:
+    """Add the `train` sub-command to an `argparse` sub-parser collection."""
+    p = subparsers.add_parser(
+        "train",
+        help="train the neural road-feel estimator on simulated data",
+        description="Train the road-feel network (paper Section 3) on Eq. (48) currents of simulated "
+        "manoeuvres; write <surface>.mlp, <surface>_history.csv and plots to --out.",
+    )
+    p.add_argument("--surface", choices=CLI_SURFACES, default="dry",
+                   help="one surface, or 'all' for one network taking (a, b, c) as extra inputs")
+    p.add_argument("--method", choices=CLI_METHODS, default="lm", help="lm (trainlm), adam or sgd (learngdm)")
+    p.add_argument("--out", required=True, help="output directory (created if missing)")
+    p.add_argument("--n-scenarios", type=int, default=20, help="simulated manoeuvres per surface")
+    p.add_argument("--t1", type=float, default=3.0, help="duration of each manoeuvre (s)")
+    p.add_argument("--subsample", type=int, default=10, help="keep every n-th 1 kHz sample")
+    p.add_argument("--hidden", type=int, default=10, help="hidden tanh neurons (Table 3: 10)")
+    p.add_argument("--skip", action="store_true", help="add a linear input-to-output term (not in the paper)")
+    p.add_argument("--max-steps", type=int, default=1000, help="maximum training iterations")
+    p.add_argument("--patience", type=int, default=200, help="early-stopping patience (iterations)")
+    p.add_argument("--seed", type=int, default=0, help="seed of data draws and initial weights")
+    p.set_defaults(func=run_train)
+    return p
+
+
+def run_train(args) -> int:
+    """Run `jaxsbw train` with parsed `args`; returns the exit status.
+
+    **Raises:** `ValueError` / `OSError` for bad arguments or unwritable output (the CLI
+    prints them as one line).
+    """
+    from ._dataset import make_dataset, split_by_scenario
+    from ._mlp import SurfaceRoadFeel, add_scale_factors, scale_factors
+    from ._params import paper_params
+    from ._serialise import save_model
+    from ._simulate import simulate
+    from ._train import mse, train_mlp
+
+    os.makedirs(args.out, exist_ok=True)
+    surfaces = SURFACES if args.surface == "all" else (args.surface,)
+    parts = {"train": [], "val": [], "test": []}
+    for k, s in enumerate(surfaces):
+        print(f"simulating {args.n_scenarios} scenarios on {s} (t1={args.t1} s) ...", flush=True)
+        x, y = make_dataset(s, n_scenarios=args.n_scenarios, t1=args.t1, seed=args.seed + 1000 * k,
+                            subsample=args.subsample)
+        split = split_by_scenario(x, y, n_scenarios=args.n_scenarios, seed=args.seed)
+        for name, (xi, yi) in zip(parts, split):
+            parts[name].append((add_scale_factors(xi, s) if args.surface == "all" else xi, yi))
+    data = {k: (np.concatenate([a for a, _ in v]), np.concatenate([b for _, b in v])) for k, v in parts.items()}
+    every = max(1, args.max_steps // 20)
+
+    def progress(it, tr, va):
+        if it % every == 0:
+            print(f"  iteration {it:6d}  train MSE {tr:.3e} A^2  validation MSE {va:.3e} A^2", flush=True)
+
+    print(f"training ({args.method}, {len(data['train'][1])} samples) ...", flush=True)
+    model, hist = train_mlp(*data["train"], method=args.method, validation=data["val"], hidden=args.hidden,
+                            skip=args.skip, seed=args.seed, max_steps=args.max_steps, patience=args.patience,
+                            callback=progress)
+    test_mse = mse(model, *data["test"])
+    print(f"done: {hist.stop_reason} after {len(hist.iteration) - 1} iterations, best {hist.best_iteration}; "
+          f"compile {hist.compile_time:.2f} s, train {hist.wall_time[-1]:.2f} s; test MSE {test_mse:.3e} A^2")
+    stem = os.path.join(args.out, args.surface)
+    save_model(stem + ".mlp", model)
+    hist.to_csv(stem + "_history.csv")
+    plot_losses({args.method: hist}, stem + "_loss.png", title=f"{args.surface}: training")
+    # Fig. 10 kind: target and network current over time, on one surface's manoeuvre.
+    s = surfaces[0]
+    params = paper_params(s)
+    net = model if args.surface != "all" else SurfaceRoadFeel(model, scale_factors(params))
+    ref = simulate(params, t1=args.t1)
+    out = simulate(params, t1=args.t1, road_feel=net)
+    plot_currents(np.asarray(ref.t), np.asarray(ref.road_feel_current), np.asarray(out.road_feel_current),
+                  stem + "_current.png", title=f"{s}: Eq. (48) target and network current")
+    print(f"wrote {stem}.mlp, {stem}_history.csv, {stem}_loss.png, {stem}_current.png")
+    return 0
+
+
+def plot_losses(histories: dict, path, *, title: str = "") -> None:
+    """MSE (A^2) against iteration and against wall time for each `TrainHistory`."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for label, h in histories.items():
+        for ax, xs in zip(axes, (h.iteration, h.wall_time)):
+            ax.semilogy(xs, h.train_mse, label=f"{label} train")
+            if np.any(np.isfinite(h.val_mse)):
+                ax.semilogy(xs, h.val_mse, "--", label=f"{label} validation")
+    axes[0].set_xlabel("iteration")
+    axes[1].set_xlabel("wall time (s, compile excluded)")
+    for ax in axes:
+        ax.set_ylabel("MSE (A$^2$)")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_currents(t, target, network, path, *, title: str = "") -> None:
+    """Fig. 10 kind: the Eq. (48) target and the network's current (A) over time (s)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax, ax_err) = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
+    ax.plot(t, target, label="target, Eq. (48)")
+    ax.plot(t, network, "--", label="network")
+    ax.set_ylabel("current (A)")
+    ax.legend()
+    ax_err.plot(t, np.asarray(network) - np.asarray(target))
+    ax_err.set_ylabel("error (A)")
+    ax_err.set_xlabel("t (s)")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
