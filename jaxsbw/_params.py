@@ -180,6 +180,29 @@ def _check_value(name: str, value) -> None:
         raise ValueError(f"parameter {name}={shown!r}{where} is not allowed; it must be {rule} ({unit})")
 
 
+def check_traced_params(params: "Params") -> "Params":
+    """Range checks for traced parameters (inside the user's `jit`, `vmap` or `grad`).
+
+    Concrete values were checked when their `Params` was built; a traced one can only be
+    checked at run time, with `eqx.error_if`, which raises there (under `vmap`, if any
+    element of the batch is out of range) with a message naming the parameter.
+    """
+    values = {}
+    for f in dataclasses.fields(params):
+        value = getattr(params, f.name)
+        if "unit" in f.metadata and isinstance(value, jax.core.Tracer):
+            kind, unit = f.metadata["kind"], f.metadata["unit"]
+            ok = jnp.isfinite(value)
+            if kind == "positive":
+                ok = ok & (value > 0)
+            elif kind == "nonnegative":
+                ok = ok & (value >= 0)
+            rule = "finite" if kind == "real" else f"finite and {_RANGES[kind][0]}"
+            value = eqx.error_if(value, ~ok, f"parameter {f.name} is not allowed; it must be {rule} ({unit})")
+        values[f.name] = value
+    return Params(**values)
+
+
 # Table 4 (vehicle), with Table 5's dry k2 replaced per surface below.
 _TABLE_4 = dict(
     Gmr=7.367e-3, Mr=2.0, Ctr=6.72e-5, Btr=40.0, Jwm=9.8e-4, Bwm=5.7e-4, Cwm=1.29e-3,

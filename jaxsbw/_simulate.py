@@ -20,7 +20,7 @@ from ._errors import (
 )
 from ._inputs import steering_discontinuities
 from ._loop import N_STATES, closed_loop_vector_field, loop_signals
-from ._params import SURFACES, Params, paper_params, stack_params
+from ._params import SURFACES, Params, check_traced_params, paper_params, stack_params
 
 # Unit of every recorded signal; the CSV header and the docs read them from here.
 SIGNAL_UNITS = dict(
@@ -273,6 +273,8 @@ def simulate(
     rtol, atol, max_steps = _options(rtol, atol, max_steps, n, dt)
     solver = _default_solver() if solver is None else solver
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
+    if _is_traced(params):
+        params = check_traced_params(params)
     traj = _solve_jit(params, road_feel, n, dt, solver, rtol, atol, max_steps, adjoint, progress)
     if throw:
         if _is_traced(traj.status):

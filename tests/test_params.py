@@ -106,3 +106,14 @@ def test_float32_is_refused():
             jaxsbw.paper_params("dry")
     finally:
         jax.config.update("jax_enable_x64", True)
+
+
+def test_traced_parameter_out_of_range_raises_under_jit_and_vmap():
+    def peak(V):
+        return jnp.max(jnp.abs(jaxsbw.simulate(jaxsbw.paper_params("dry").replace(V=V), t1=0.05).tau_e))
+
+    assert float(jax.jit(peak)(12.0)) > 0
+    with pytest.raises(Exception, match=r"parameter V is not allowed; it must be finite and > 0"):
+        jax.block_until_ready(jax.jit(peak)(-1.0))
+    with pytest.raises(Exception, match=r"parameter V is not allowed"):
+        jax.block_until_ready(jax.vmap(peak)(jnp.array([10.0, 0.0, 20.0])))
