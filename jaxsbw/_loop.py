@@ -53,7 +53,17 @@ def _controller_inputs(t, y, p: Params):
 
 
 def closed_loop_vector_field(t, y, params: Params):
-    """Time derivative of the 14-entry coupled state (see the module table), SI units."""
+    """Time derivative of the 14-entry coupled state, Eqs. (3)-(9), (13), (17)-(23), (31)-(33).
+
+    **Arguments:**
+
+    - `t`: time (s), for the driver and road inputs.
+    - `y`: the state `(14,)` in the order of `jaxsbw.STATE_NAMES` (SI units: Wb, N m s, rad,
+      N s, rad, N m s, rad; rad, rad/s; m, m/s, m, m/s; rad s).
+    - `params`: a [`jaxsbw.Params`][].
+
+    **Returns:** `dy/dt` `(14,)`, each entry in its state's unit per second.
+    """
     p = params
     _, delta_ref, vw = _controller_inputs(t, y, p)
     delta_fw = y[6]
