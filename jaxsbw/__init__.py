@@ -15,11 +15,24 @@ from ._bicycle import (
     bicycle_state_space as bicycle_state_space,
     bicycle_vector_field as bicycle_vector_field,
 )
+from ._dataset import (
+    SCENARIO_RANGES as SCENARIO_RANGES,
+    make_dataset as make_dataset,
+    paper_table as paper_table,
+    split_by_scenario as split_by_scenario,
+)
 from ._errors import SimulationError as SimulationError
 from ._loop import (
     STATE_NAMES as STATE_NAMES,
     closed_loop_vector_field as closed_loop_vector_field,
     eq48_current as eq48_current,
+)
+from ._mlp import (
+    RoadFeelMLP as RoadFeelMLP,
+    SurfaceRoadFeel as SurfaceRoadFeel,
+    add_scale_factors as add_scale_factors,
+    fit_normalisation as fit_normalisation,
+    scale_factors as scale_factors,
 )
 from ._params import (
     ROAD_INPUTS as ROAD_INPUTS,
@@ -32,11 +45,21 @@ from ._quarter_car import (
     quarter_car_state_space as quarter_car_state_space,
     quarter_car_vector_field as quarter_car_vector_field,
 )
+from ._serialise import (
+    ModelFileError as ModelFileError,
+    load_model as load_model,
+    save_model as save_model,
+)
 from ._simulate import (
     SIGNAL_UNITS as SIGNAL_UNITS,
     Trajectory as Trajectory,
     simulate as simulate,
     simulate_surfaces as simulate_surfaces,
+)
+from ._train import (
+    TrainHistory as TrainHistory,
+    mse as mse,
+    train_mlp as train_mlp,
 )
 
 __version__ = "0.1.0"
