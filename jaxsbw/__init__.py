@@ -63,3 +63,16 @@ from ._train import (
 )
 
 __version__ = "0.1.0"
+
+# --- issue 4: fitting ---
+from ._fit import (  # noqa: E402
+    FeelObjective as FeelObjective,
+    FitResult as FitResult,
+    closed_form_factors as closed_form_factors,
+    default_feel as default_feel,
+    fit_loss as fit_loss,
+    fit_scale_factors as fit_scale_factors,
+    simulate_factors as simulate_factors,
+)
+from ._presets import PRESETS as PRESETS, TUNED_SCALE_FACTORS as TUNED_SCALE_FACTORS  # noqa: E402
+from ._sysid import SysIdResult as SysIdResult, identify_parameter as identify_parameter  # noqa: E402

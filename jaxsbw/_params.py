@@ -235,7 +235,7 @@ _PROJECT = dict(
 )
 
 
-def paper_params(surface: str = "dry", **overrides) -> Params:
+def paper_params(surface: str = "dry", *, preset: str = "paper", **overrides) -> Params:
     """The paper's parameters for one road surface, with optional overrides.
 
     **Arguments:**
@@ -243,20 +243,27 @@ def paper_params(surface: str = "dry", **overrides) -> Params:
     - `surface`: one of `SURFACES` (`"dry"`, `"wet"`, `"icy"`); selects Table 5's tire
       stiffness `k2` (N/m) and road amplitude `w_amp` (m), and Table 1's scale factors
       `a` (A/cm), `b` (A/rad), `c` (A/(N m)).
+    - `preset`: `"paper"` (Table 1's scale factors) or `"tuned"` (the factors tuned to a
+      plausible road feel, `jaxsbw._presets`, docs/tuning.md); `**overrides` apply on top.
     - `**overrides`: any field of [`jaxsbw.Params`][] by its MODEL.md name, for example
       `paper_params("wet", V=25.0, lf=1.1, Caf=90000.0, k2=9000.0)`; also
       `steer_input="sine" | "step" | "ramp_hold"` and `road_input="sine" | "flat"`.
 
     **Returns:** a [`jaxsbw.Params`][] of float64 scalars.
 
-    **Raises:** `ValueError` for an unknown surface or parameter name, or a value outside
+    **Raises:** `ValueError` for an unknown surface, preset or parameter name, or a value outside
     its admissible range (the message names the parameter, its value and what is allowed).
     """
     require_x64()
     if surface not in SURFACES:
         raise ValueError(f"surface={surface!r} is not allowed; choose one of {SURFACES}")
+    from ._presets import PRESETS, TUNED_SCALE_FACTORS
+
+    if preset not in PRESETS:
+        raise ValueError(f"preset={preset!r} is not allowed; choose one of {PRESETS}")
     _check_names(overrides)
-    values = {**_TABLE_4, **_SURFACE_VALUES[surface], **_PROJECT, **overrides}
+    tuned = TUNED_SCALE_FACTORS[surface] if preset == "tuned" else {}
+    values = {**_TABLE_4, **_SURFACE_VALUES[surface], **tuned, **_PROJECT, **overrides}
     return Params(**values)
 
 

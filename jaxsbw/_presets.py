@@ -1,0 +1,17 @@
+"""Preset scale factors `(a [A/cm], b [A/rad], c [A/(N m)])` of Eq. (48), per surface.
+
+`"tuned"`: fitted to the project's road feel ([`jaxsbw.default_feel`][], docs/tuning.md) at the
+default manoeuvre (30 deg handwheel sine at 0.5 Hz, 1 Hz road, V = 10 m/s, t1 = 10 s,
+dt = 1 ms) by `.venv/bin/python experiments/fit_scale_factors.py`, which prints this table.
+With physically simulated tau_e, Table 1's factors give handwheel torques near 1500 N m
+(MODEL.md section 6); these give a peak of 1-5 N m on dry, less on wet, less still on icy.
+"""
+
+PRESETS: tuple[str, ...] = ("paper", "tuned")
+
+# Produced by experiments/fit_scale_factors.py (full size); do not edit by hand.
+TUNED_SCALE_FACTORS: dict[str, dict[str, float]] = {
+    "dry": dict(a=0.198510249, b=21.4752911, c=0.00482847671),
+    "wet": dict(a=0.26429045, b=14.3147508, c=0.00321997757),
+    "icy": dict(a=0.247525929, b=8.58923568, c=0.00193204726),
+}
