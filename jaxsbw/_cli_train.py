@@ -5,6 +5,7 @@ import os
 
 import numpy as np
 
+from ._io import save_figure
 from ._params import SURFACES
 
 CLI_SURFACES = SURFACES + ("all",)
@@ -17,10 +18,12 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
         "train",
         help="train the neural road-feel estimator on simulated data",
         description="Train the road-feel network (paper Section 3) on Eq. (48) currents of simulated "
-        "manoeuvres; write <surface>.mlp, <surface>_history.csv and plots to --out.",
+        "manoeuvres; write <name>.mlp, <name>_history.csv and plots to --out.",
     )
     p.add_argument("--surface", choices=CLI_SURFACES, default="dry",
-                   help="one surface, or 'all' for one network taking (a, b, c) as extra inputs")
+                   help="one surface, or 'all' for one network per surface (see --shared)")
+    p.add_argument("--shared", action="store_true",
+                   help="with --surface all: one network for all surfaces, taking (a, b, c) as extra inputs")
     p.add_argument("--method", choices=CLI_METHODS, default="lm", help="lm (trainlm), adam or sgd (learngdm)")
     p.add_argument("--out", required=True, help="output directory (created if missing)")
     p.add_argument("--n-scenarios", type=int, default=20, help="simulated manoeuvres per surface")
@@ -31,25 +34,26 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=1000, help="maximum training iterations")
     p.add_argument("--patience", type=int, default=200, help="early-stopping patience (iterations)")
     p.add_argument("--seed", type=int, default=0, help="seed of data draws and initial weights")
-    p.set_defaults(func=run_train)
+    p.set_defaults(run=run_train)
     return p
 
 
-def run_train(args) -> int:
-    """Run `jaxsbw train` with parsed `args`; returns the exit status.
+def _check_args(args):
+    for name in ("n_scenarios", "subsample", "hidden", "max_steps", "patience"):
+        value = getattr(args, name)
+        minimum = 3 if name == "n_scenarios" else 1
+        if value < minimum:
+            raise ValueError(f"--{name.replace('_', '-')}={value} is not allowed; it must be >= {minimum}")
+    if not (args.t1 > 0 and np.isfinite(args.t1)):
+        raise ValueError(f"--t1={args.t1} is not allowed; it must be finite and > 0 (s)")
+    if args.shared and args.surface != "all":
+        raise ValueError("--shared needs --surface all")
 
-    **Raises:** `ValueError` / `OSError` for bad arguments or unwritable output (the CLI
-    prints them as one line).
-    """
+
+def _datasets(surfaces, args, with_factors):
     from ._dataset import make_dataset, split_by_scenario
-    from ._mlp import SurfaceRoadFeel, add_scale_factors, scale_factors
-    from ._params import paper_params
-    from ._serialise import save_model
-    from ._simulate import simulate
-    from ._train import mse, train_mlp
+    from ._mlp import add_scale_factors
 
-    os.makedirs(args.out, exist_ok=True)
-    surfaces = SURFACES if args.surface == "all" else (args.surface,)
     parts = {"train": [], "val": [], "test": []}
     for k, s in enumerate(surfaces):
         print(f"simulating {args.n_scenarios} scenarios on {s} (t1={args.t1} s) ...", flush=True)
@@ -57,34 +61,66 @@ def run_train(args) -> int:
                             subsample=args.subsample)
         split = split_by_scenario(x, y, n_scenarios=args.n_scenarios, seed=args.seed)
         for name, (xi, yi) in zip(parts, split):
-            parts[name].append((add_scale_factors(xi, s) if args.surface == "all" else xi, yi))
-    data = {k: (np.concatenate([a for a, _ in v]), np.concatenate([b for _, b in v])) for k, v in parts.items()}
+            parts[name].append((add_scale_factors(xi, s) if with_factors else xi, yi))
+    return {k: (np.concatenate([a for a, _ in v]), np.concatenate([b for _, b in v])) for k, v in parts.items()}
+
+
+def _train_one(name, surfaces, args, with_factors):
+    from ._mlp import SurfaceRoadFeel, scale_factors
+    from ._params import paper_params
+    from ._simulate import simulate
+    from ._train import mse, train_mlp
+
+    data = _datasets(surfaces, args, with_factors)
     every = max(1, args.max_steps // 20)
 
     def progress(it, tr, va):
         if it % every == 0:
             print(f"  iteration {it:6d}  train MSE {tr:.3e} A^2  validation MSE {va:.3e} A^2", flush=True)
 
-    print(f"training ({args.method}, {len(data['train'][1])} samples) ...", flush=True)
+    print(f"training {name} ({args.method}, {len(data['train'][1])} samples) ...", flush=True)
     model, hist = train_mlp(*data["train"], method=args.method, validation=data["val"], hidden=args.hidden,
                             skip=args.skip, seed=args.seed, max_steps=args.max_steps, patience=args.patience,
                             callback=progress)
     test_mse = mse(model, *data["test"])
     print(f"done: {hist.stop_reason} after {len(hist.iteration) - 1} iterations, best {hist.best_iteration}; "
           f"compile {hist.compile_time:.2f} s, train {hist.wall_time[-1]:.2f} s; test MSE {test_mse:.3e} A^2")
-    stem = os.path.join(args.out, args.surface)
-    save_model(stem + ".mlp", model)
-    hist.to_csv(stem + "_history.csv")
-    plot_losses({args.method: hist}, stem + "_loss.png", title=f"{args.surface}: training")
-    # Fig. 10 kind: target and network current over time, on one surface's manoeuvre.
-    s = surfaces[0]
-    params = paper_params(s)
-    net = model if args.surface != "all" else SurfaceRoadFeel(model, scale_factors(params))
+    # Fig. 10 kind: target and network current over time, on the surface's default manoeuvre.
+    params = paper_params(surfaces[0])
+    net = SurfaceRoadFeel(model, scale_factors(params)) if with_factors else model
     ref = simulate(params, t1=args.t1)
     out = simulate(params, t1=args.t1, road_feel=net)
-    plot_currents(np.asarray(ref.t), np.asarray(ref.road_feel_current), np.asarray(out.road_feel_current),
-                  stem + "_current.png", title=f"{s}: Eq. (48) target and network current")
-    print(f"wrote {stem}.mlp, {stem}_history.csv, {stem}_loss.png, {stem}_current.png")
+    return model, hist, (np.asarray(ref.t), np.asarray(ref.road_feel_current), np.asarray(out.road_feel_current))
+
+
+def run_train(args) -> int:
+    """Run `jaxsbw train` with parsed `args`; returns the exit status.
+
+    `--surface all` trains one network per surface (the paper's way), or with `--shared` one
+    6-input network for all surfaces. Nothing is written until training has succeeded, and
+    every file is written atomically.
+
+    **Raises:** `ValueError` / `OSError` for bad arguments or unwritable output (the CLI
+    prints them as one line).
+    """
+    from ._io import write_text
+    from ._serialise import save_model
+
+    _check_args(args)
+    if args.surface == "all" and args.shared:
+        jobs = [("all", SURFACES, True)]
+    elif args.surface == "all":
+        jobs = [(s, (s,), False) for s in SURFACES]
+    else:
+        jobs = [(args.surface, (args.surface,), False)]
+    results = [(name, *_train_one(name, surfaces, args, factors)) for name, surfaces, factors in jobs]
+    for name, model, hist, (t, target, network) in results:
+        stem = os.path.join(args.out, name)
+        save_model(stem + ".mlp", model)
+        write_text(stem + "_history.csv", hist.csv_text())
+        plot_losses({args.method: hist}, stem + "_loss.png", title=f"{name}: training")
+        plot_currents(t, target, network, stem + "_current.png", title=f"{name}: Eq. (48) target and network current")
+        print(f"wrote {stem}.mlp, {stem}_history.csv, {stem}_loss.png, {stem}_current.png")
     return 0
 
 
@@ -109,7 +145,7 @@ def plot_losses(histories: dict, path, *, title: str = "") -> None:
         ax.legend(fontsize=8)
     fig.suptitle(title)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
 
 
@@ -130,5 +166,5 @@ def plot_currents(t, target, network, path, *, title: str = "") -> None:
     ax_err.set_xlabel("t (s)")
     fig.suptitle(title)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)

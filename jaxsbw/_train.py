@@ -49,11 +49,14 @@ class TrainHistory(eqx.Module):
     method: str
     stop_reason: str
 
-    def to_csv(self, path) -> None:
-        """Write `iteration, train_mse_A2, val_mse_A2, wall_time_s` (one row per iteration)."""
+    def csv_text(self) -> str:
+        """`iteration, train_mse_A2, val_mse_A2, wall_time_s` as CSV text, one row per iteration."""
+        import io
+
         data = np.column_stack([self.iteration, self.train_mse, self.val_mse, self.wall_time])
+        buf = io.StringIO()
         np.savetxt(
-            path,
+            buf,
             data,
             delimiter=",",
             header=f"method={self.method} compile_time_s={self.compile_time:.6g} "
@@ -61,6 +64,13 @@ class TrainHistory(eqx.Module):
             "iteration,train_mse_A2,val_mse_A2,wall_time_s",
             fmt=["%d", "%.17g", "%.17g", "%.9g"],
         )
+        return buf.getvalue()
+
+    def to_csv(self, path) -> None:
+        """Write `csv_text()` to `path` atomically."""
+        from ._io import write_text
+
+        write_text(path, self.csv_text())
 
 
 def _check_data(name: str, inputs, targets, n_inputs: int | None):

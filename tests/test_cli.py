@@ -78,3 +78,61 @@ def test_no_traceback_from_the_installed_command(tmp_path):
         "jaxsbw simulate: error: parameter k2=0.0 is not allowed; it must be finite and > 0 (N/m)"
     ]
     assert not out.exists()
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    out = tmp_path_factory.mktemp("train")
+    argv = ["train", "--surface", "wet", "--method", "lm", "--n-scenarios", "4", "--t1", "0.5",
+            "--subsample", "5", "--max-steps", "40", "--skip", "--out", str(out)]
+    assert main(argv) == 0
+    return out
+
+
+def test_train_writes_model_history_and_plots(trained):
+    names = sorted(p.name for p in trained.iterdir())
+    assert names == ["wet.mlp", "wet_current.png", "wet_history.csv", "wet_loss.png"]
+    history = np.loadtxt(trained / "wet_history.csv", delimiter=",")
+    assert history.shape[1] == 4 and history[-1, 1] < history[0, 1]  # training lowered the MSE
+
+
+def test_simulate_with_saved_model(trained, tmp_path):
+    out = tmp_path / "sim"
+    assert main(["simulate", "--surface", "wet", "--t1", "0.5", "--model", str(trained / "wet.mlp"), "--out", str(out)]) == 0
+    data = np.loadtxt(out / "trajectory_wet.csv", delimiter=",", comments="#", skiprows=3)
+    # The network learnt Eq. (48) (linear, exactly representable with --skip): the current
+    # it drives agrees with the law recomputed from the recorded signals.
+    header = (out / "trajectory_wet.csv").read_text().splitlines()[2].split(",")
+    col = {h.split(" [")[0]: i for i, h in enumerate(header)}
+    law = 3.5 * 100 * data[:, col["x2"]] + 4.0 * data[:, col["delta_fw"]] + 7.0 * data[:, col["tau_e"]]
+    np.testing.assert_allclose(data[:, col["road_feel_current"]], law, atol=1e-3 * np.abs(law).max())
+
+
+@pytest.mark.parametrize("content", [None, b"", b"JAXSBW-ROADFEEL-MLP\n{", b"not a model at all"])
+def test_simulate_with_missing_or_corrupt_model(content, tmp_path, capsys):
+    model = tmp_path / "model.mlp"
+    if content is not None:
+        model.write_bytes(content)
+    out = tmp_path / "never"
+    code = main(["simulate", "--t1", "0.1", "--model", str(model), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1 and str(model) in err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "argv, pattern",
+    [
+        (["train", "--n-scenarios", "1"], "--n-scenarios=1 is not allowed"),
+        (["train", "--t1", "-1"], "--t1=-1.0 is not allowed"),
+        (["train", "--method", "bfgs"], "invalid choice: 'bfgs'"),
+        (["train", "--surface", "dry", "--shared"], "--shared needs --surface all"),
+    ],
+)
+def test_train_bad_input(argv, pattern, tmp_path, capsys):
+    out = tmp_path / "never"
+    assert main(argv + ["--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert pattern in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
