@@ -13,6 +13,7 @@ import numpy as np
 
 import jaxsbw
 from jaxsbw._cli_train import plot_currents, plot_losses
+from jaxsbw._io import write_text
 
 TARGET_MSE = 1e-8  # A^2, issue 3
 
@@ -86,8 +87,7 @@ def tables(out, *, max_steps, seed):
     for i in range(len(x)):
         lines.append(",".join(f"{v:.6g}" for v in x[i]) + "," + ",".join(
             f"{t[f'target_{s}'][i]:.6f},{t[f'nn_{s}'][i]:.6f},{ours[s][i]:.6f}" for s in jaxsbw.SURFACES))
-    with open(os.path.join(out, "table6.csv"), "w") as f:
-        f.write("\n".join(lines) + "\n")
+    write_text(os.path.join(out, "table6.csv"), "\n".join(lines) + "\n")
     print("\nTables 2 and 6: target (Table 2), paper's network (Table 6), ours")
     print("\n".join(line.replace(",", "  ") for line in lines))
     for s in jaxsbw.SURFACES:
@@ -117,8 +117,7 @@ def main(*, out="results/train_mlp", smoke=False, seed=0, **options):
     result = dict(options=dict(smoke=smoke, seed=seed, **size), target_mse_A2=TARGET_MSE)
     result["simulated"] = simulated(out, seed=seed, **size)
     result["tables_2_and_6"] = tables(out, max_steps=size["max_steps"] * (1 if smoke else 2), seed=seed)
-    with open(os.path.join(out, "results.json"), "w") as f:
-        json.dump(result, f, indent=2)
+    write_text(os.path.join(out, "results.json"), json.dumps(result, indent=2))
     print(f"\nwrote {out}/results.json")
     return result
 

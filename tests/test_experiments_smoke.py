@@ -4,6 +4,9 @@ import importlib.util
 import json
 from pathlib import Path
 
+import numpy as np
+import pytest
+
 EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
 
 
@@ -34,3 +37,20 @@ def test_bench_simulate_smoke(tmp_path):
         assert diff < 1e-6, ("clipped", signal, diff)
     assert results["jaxsbw"]["surfaces"]["steps"][0] > 0
     assert results["solvers"]["tsit5"]["error"]["delta_fw"] < 1e-6
+
+
+@pytest.mark.slow  # about 90 s on 2 busy cores: LM compiles for every configuration
+def test_train_mlp_smoke(tmp_path):
+    experiment = _load("train_mlp")
+    result = experiment.main(out=str(tmp_path), smoke=True)
+    assert (tmp_path / "results.json").is_file() and (tmp_path / "table6.csv").is_file()
+    columns = result["tables_2_and_6"]["columns"]
+    # MODEL.md section 6, as measured: Eq. (48) produces the wet column, not dry or icy.
+    assert columns["nn_wet"]["can_produce"] and not columns["target_dry"]["can_produce"]
+    assert not columns["target_icy"]["can_produce"]
+    np.testing.assert_allclose(columns["nn_wet"]["abc"], [0.6, 0.6, 0.6], rtol=1e-4)
+    for surface in ("dry", "wet", "icy"):
+        row = result["simulated"][surface]
+        # Even the smoke run's network (skip term, 60 LM steps) beats the target's variance
+        # by many orders of magnitude; a broken training loop would not.
+        assert row["lm_skip"]["test_mse_A2"] < 1e-4 * row["target_std_A"] ** 2
