@@ -1,0 +1,156 @@
+"""`jaxsbw sweep`: a grid of scenarios to metrics (CSV, NPZ) and heat maps (PNG)."""
+
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def add_sweep_parser(subparsers):
+    from ._params import SURFACES
+
+    p = subparsers.add_parser(
+        "sweep",
+        help="sweep parameters over a grid; write metrics (CSV, NPZ) and heat maps",
+        description="Every combination of the --param values, simulated for --t1 seconds. "
+        "VALUES is START:STOP:COUNT (COUNT evenly spaced values, both ends included) or a "
+        "comma-separated list.",
+    )
+    p.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        required=True,
+        metavar="NAME=VALUES",
+        help="a swept parameter, e.g. --param V=5:30:26 or --param k2=3000,8000,15000 (repeatable)",
+    )
+    p.add_argument("--surface", default="dry", choices=list(SURFACES), help="base parameters (default dry)")
+    p.add_argument(
+        "--set", action="append", default=[], metavar="NAME=VALUE", help="fix a parameter, e.g. --set w_amp=0.01"
+    )
+    p.add_argument("--t1", type=float, default=10.0, help="simulated time [s]")
+    p.add_argument("--dt", type=float, default=0.001, help="sampling interval [s]")
+    p.add_argument("--chunk-size", type=int, default=256, help="scenarios per compiled call")
+    p.add_argument("--method", default="auto", choices=["auto", "exact", "ode", "ode_vmap"])
+    p.add_argument(
+        "--cache-dir", default=None, help="persistent compilation cache (default ~/.cache/jaxsbw/xla; 'none' to disable)"
+    )
+    p.add_argument("--no-plots", action="store_true", help="write only the CSV and NPZ files")
+    p.add_argument("--out", required=True, help="output directory")
+    p.set_defaults(run=_run_sweep)
+
+
+def _parse_values(item):
+    name, sep, text = item.partition("=")
+    name = name.strip()
+    if not sep or not name or not text.strip():
+        raise ValueError(f"--param {item!r} is not allowed; use NAME=START:STOP:COUNT or NAME=V1,V2,...")
+    if ":" in text:
+        parts = text.split(":")
+        if len(parts) != 3:
+            raise ValueError(f"--param {item!r}: a range is START:STOP:COUNT, e.g. V=5:30:26")
+        try:
+            start, stop = float(parts[0]), float(parts[1])
+            count = int(parts[2])
+        except ValueError:
+            raise ValueError(f"--param {item!r}: START and STOP must be numbers, COUNT an integer") from None
+        if count < 1 or not (math.isfinite(start) and math.isfinite(stop)):
+            raise ValueError(f"--param {item!r}: COUNT must be >= 1 and START, STOP finite")
+        return name, np.linspace(start, stop, count)
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise ValueError(f"--param {item!r}: values must be numbers separated by commas") from None
+    return name, np.asarray(values)
+
+
+def _run_sweep(args) -> int:
+    from ._cli import _parse_overrides
+    from ._params import paper_params
+    from ._sweep import _batched_params, _scenarios, enable_compilation_cache, sweep
+
+    # Validate everything before any work or any file.
+    grid = {}
+    for item in args.param:
+        name, values = _parse_values(item)
+        if name in grid:
+            raise ValueError(f"--param {name} is given twice")
+        grid[name] = values
+    overrides = _parse_overrides(args.set)
+    clash = set(grid) & set(overrides)
+    if clash:
+        raise ValueError(f"{', '.join(sorted(clash))} is both swept (--param) and fixed (--set)")
+    base = paper_params(args.surface, **overrides)
+    swept = _scenarios(grid, None)  # checks the names
+    _batched_params(base, swept, len(next(iter(swept.values()))))  # checks every value's range
+    if args.chunk_size < 1:
+        raise ValueError(f"--chunk-size {args.chunk_size} is not allowed; it must be >= 1")
+    for name, value in (("t1", args.t1), ("dt", args.dt)):
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError(f"{name}={value!r} is not allowed; it must be finite and > 0 (s)")
+    if args.dt > args.t1:
+        raise ValueError(f"dt={args.dt!r} is not allowed; it must be <= t1={args.t1!r} (s)")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} exists and is not a directory")
+
+    if (args.cache_dir or "").lower() != "none":
+        enable_compilation_cache(args.cache_dir)
+    n = int(np.prod([len(v) for v in grid.values()]))
+    print(f"jaxsbw sweep: {n} scenarios ({' x '.join(f'{k}[{len(v)}]' for k, v in grid.items())}), "
+          f"t1={args.t1} s, surface {args.surface}", flush=True)
+    start = time.perf_counter()
+    result = sweep(base, grid=grid, t1=args.t1, dt=args.dt, chunk_size=args.chunk_size, method=args.method)
+    elapsed = time.perf_counter() - start
+    ok = result.ok
+    print(f"  {int(ok.sum())}/{n} scenarios ok in {elapsed:.1f} s (compilation included)", flush=True)
+    for i, reason in list(result.failures().items())[:5]:
+        row = ", ".join(f"{k}={float(np.asarray(v)[i]):g}" for k, v in result.params.items())
+        print(f"  failed: {row}: {reason}", flush=True)
+    files = result.save(out)
+    written = [files["csv"], files["npz"]]
+    if not args.no_plots:
+        written += write_heatmaps(result, grid, out)
+    print(f"  wrote {len(written)} files to {out}", flush=True)
+    return 0
+
+
+def write_heatmaps(result, grid: dict, out):
+    """One PNG per metric of a grid sweep: a heat map over the first two swept names (a line
+    plot for one); further swept names are fixed at their first value."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ._io import save_figure
+
+    units = result.units()
+    names = list(grid)
+    values = {k: np.asarray(v) for k, v in grid.items()}
+    shape = tuple(len(v) for v in values.values())
+    paths = []
+    for metric, data in result.metrics.items():
+        grid = np.asarray(data).reshape(shape)
+        while grid.ndim > 2:
+            grid = grid[..., 0]
+        fig, ax = plt.subplots(figsize=(6, 4.5))
+        if grid.ndim == 1:
+            ax.plot(values[names[0]], grid, "o-")
+            ax.set_xlabel(f"{names[0]} [{units[names[0]]}]")
+            ax.set_ylabel(f"{metric} [{units[metric]}]")
+        else:
+            x, y = values[names[1]], values[names[0]]
+            mesh = ax.pcolormesh(x, y, np.ma.masked_invalid(grid), shading="nearest", cmap="viridis")
+            fig.colorbar(mesh, ax=ax, label=f"{metric} [{units[metric]}]")
+            ax.set_xlabel(f"{names[1]} [{units[names[1]]}]")
+            ax.set_ylabel(f"{names[0]} [{units[names[0]]}]")
+        fixed = ", ".join(f"{k}={values[k][0]:g}" for k in names[2:])
+        ax.set_title(metric + (f" ({fixed})" if fixed else "") + "; blank = failed")
+        fig.tight_layout()
+        path = out / f"heatmap_{metric}.png"
+        save_figure(fig, path)
+        plt.close(fig)
+        paths.append(path)
+    return paths
