@@ -510,11 +510,12 @@ def _exact_linear(params, Phi, z0, n, names, all_specs, keep):
     Qs = min(EXACT_SEGMENT, q)
     n_seg = -(-q // Qs)
     # G[b, k, l, :] = C[b, k] Phi^(l+1): the signals l+1 samples after a block start.
-    powers, R = [], C
-    for _ in range(L):
-        R = jnp.einsum("bkj,bji->bki", R, Phi)  # K x 18 rows times Phi: C Phi^(l+1)
-        powers.append(R)
-    G = jnp.stack(powers, axis=2).reshape(B, K * L, N_AUG)
+    def power(R, _):
+        R = jnp.einsum("bkj,bji->bki", R, Phi)  # C Phi^(l+1), K x 18 rows at a time
+        return R, R
+
+    _, powers = jax.lax.scan(power, C, None, length=L)  # (L, B, K, 18)
+    G = jnp.transpose(powers, (1, 2, 0, 3)).reshape(B, K * L, N_AUG)
     Phi_L = _matrix_power(Phi, L)
     # Sample index of output (segment s, block j, signal k, lane l): (s Qs + j) L + l + 1.
     lane = jnp.arange(L)
@@ -885,7 +886,7 @@ def sweep(
     good = status == STATUS_OK
     # Never a number that looks like a result for a failed scenario.
     metrics_out = {k: jnp.where(good, v, jnp.nan) for k, v in metrics_out.items()}
-    return SweepResult(
+    result = SweepResult(
         params={k: v for k, v in swept.items()},
         metrics=metrics_out,
         status=status,
@@ -895,6 +896,8 @@ def sweep(
         t1=float(t1),
         dt=dt,
     )
+    # Concrete results as NumPy arrays (on the host); traced ones stay JAX arrays for grad.
+    return result if _is_traced(result) else jax.tree.map(np.asarray, result)
 
 
 def _ode_rows(p, road_feel, n_t, dt, specs, keep, solver, rtol, atol, max_steps, mesh, vmapped, traced):

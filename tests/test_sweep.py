@@ -1,0 +1,293 @@
+"""Parameter sweeps: metrics equal per-scenario `jaxsbw.simulate`, failures stay local,
+files round-trip, gradients match finite differences, sharding equals one device."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxsbw
+from jaxsbw import _sweep
+from jaxsbw._cli import main
+
+T1 = 1.0
+
+
+def metrics_of(traj):
+    """The sweep's default metrics, computed here from a `simulate` trajectory."""
+    tracking = np.asarray(traj.delta_ref - traj.delta_fw)
+    fb = np.asarray(traj.feedback_torque)
+    return dict(
+        peak_feedback_torque=np.max(np.abs(fb)),
+        rms_feedback_torque=np.sqrt(np.mean(fb**2)),
+        peak_tau_e=np.max(np.abs(traj.tau_e)),
+        peak_x2=np.max(np.abs(traj.x2)),
+        tracking_rms_error=np.sqrt(np.mean(tracking**2)),
+        peak_motor_voltage=np.max(np.abs(traj.motor_voltage)),
+        peak_motor_current=np.max(np.abs(traj.motor_current)),
+    )
+
+
+# Rows: two linear scenarios (exact path), one whose voltage reaches the limit (ODE path),
+# and one with a 5-m road that leaves the physical bounds (|x2| > 1 m): diverged.
+ROWS = dict(V=[10.0, 25.0, 10.0, 10.0], steer_amp=[0.52, 0.3, 1.2, 0.52], w_amp=[0.009, 0.005, 0.009, 5.0])
+
+
+@pytest.fixture(scope="module")
+def mixed():
+    base = jaxsbw.paper_params("wet")
+    result = jaxsbw.sweep(base, samples=ROWS, t1=T1, chunk_size=4, progress=False, keep_trajectories=True)
+    return base, result
+
+
+def test_augmented_system_is_the_loop():
+    """`M z` equals the loop's vector field and `C z` its recorded signals, below the clip."""
+    p = jaxsbw.paper_params("icy", V=17.0, road_freq=1.7)
+    M, C = _sweep.augmented_matrix(p), _sweep.output_matrix(p)
+    rng = np.random.default_rng(0)
+    for t in (0.0, 0.37, 2.1):
+        ws, wr = 2 * np.pi * p.steer_freq, 2 * np.pi * p.road_freq
+        y = rng.normal(size=14) * 1e-5
+        y[6] += p.steer_amp * np.sin(ws * t) / p.steering_ratio  # near the reference: below the clip
+        z = np.concatenate([y, [p.steer_amp * np.sin(ws * t), p.steer_amp * np.cos(ws * t),
+                                p.w_amp * np.sin(wr * t), p.w_amp * np.cos(wr * t)]])
+        s = _sweep._signals(t, jnp.asarray(y), p, None)
+        assert abs(s["motor_voltage"]) < p.v_max
+        f = np.asarray(jaxsbw.closed_loop_vector_field(t, jnp.asarray(y), p))
+        np.testing.assert_allclose(M[:14] @ z, f, rtol=1e-10, atol=1e-12 * np.max(np.abs(f)))
+        for i, name in enumerate(_sweep.SWEEP_SIGNAL_UNITS):
+            np.testing.assert_allclose(C[i] @ z, s[name], rtol=1e-9, atol=1e-12, err_msg=name)
+
+
+def test_metrics_equal_simulate_per_scenario(mixed):
+    base, result = mixed
+    assert result.n == 4
+    np.testing.assert_array_equal(result.ok, [True, True, True, False])
+    np.testing.assert_array_equal(result.path[:3], [_sweep.PATH_EXACT, _sweep.PATH_EXACT, _sweep.PATH_ODE])
+    for i in range(3):
+        row = {k: v[i] for k, v in ROWS.items()}
+        traj = jaxsbw.simulate(base.replace(**row), t1=T1)
+        expected = metrics_of(traj)
+        # simulate solves with Tsit5 at rtol 1e-6, stability-capped steps: ~1e-10 relative;
+        # the exact path is exact to rounding. The clipped row is Tsit5 in both, but with a
+        # shared (different) step sequence, and the clip's kink costs accuracy: 1e-6.
+        rtol = 1e-8 if i < 2 else 1e-6
+        for name, value in expected.items():
+            # The current peaks in the first milliseconds' electrical transient (~3200 rad/s),
+            # where Tsit5 at rtol 1e-6 is ~1e-6 off; the signals after it are far more accurate.
+            tol = max(rtol, 1e-5) if name == "peak_motor_current" else rtol
+            np.testing.assert_allclose(result.metrics[name][i], value, rtol=tol, err_msg=f"row {i} {name}")
+        for name in ("delta_fw", "tau_e", "x2", "feedback_torque"):
+            ref = np.asarray(getattr(traj, name))
+            np.testing.assert_allclose(result.trajectories[name][i], ref, rtol=0,
+                                       atol=1e-6 * np.max(np.abs(ref)), err_msg=name)
+    assert float(result.metrics["peak_motor_voltage"][2]) == pytest.approx(base.v_max)
+
+
+def test_failure_stays_local(mixed):
+    _, result = mixed
+    assert "diverged" in result.reasons[3] and result.reasons[0] == "ok"
+    assert list(result.failures()) == [3]
+    for name, values in result.metrics.items():
+        assert np.isnan(values[3]), name  # never a number for a failed row
+        assert np.all(np.isfinite(values[:3])), name
+
+
+def test_ode_path_freezes_a_diverged_scenario_without_hurting_the_rest():
+    base = jaxsbw.paper_params("dry")
+    rows = dict(w_amp=[0.009, 5.0, 0.003])
+    ode = jaxsbw.sweep(base, samples=rows, t1=T1, method="ode", chunk_size=3, progress=False,
+                       metrics=["peak_x2", "rms_feedback_torque"])
+    exact = jaxsbw.sweep(base, samples=rows, t1=T1, method="exact", chunk_size=3, progress=False,
+                         metrics=["peak_x2", "rms_feedback_torque"])
+    for r in (ode, exact):
+        np.testing.assert_array_equal(r.ok, [True, False, True])
+        assert "diverged" in r.reasons[1]
+    for name in ode.metrics:
+        np.testing.assert_allclose(ode.metrics[name][[0, 2]], exact.metrics[name][[0, 2]], rtol=1e-8)
+
+
+@pytest.mark.slow
+def test_step_limit_is_reported_per_row():
+    r = jaxsbw.sweep(jaxsbw.paper_params("dry"), grid={"V": [10.0, 20.0]}, t1=0.5, method="ode",
+                     max_steps=20, progress=False, metrics=["peak_x2"])
+    assert not r.ok.any() and all("max_steps" in m for m in r.reasons)
+    assert np.all(np.isnan(r.metrics["peak_x2"]))
+    assert np.all(r.path == _sweep.PATH_ODE_VMAP)  # the shared solve failed, each row redone alone
+
+
+def test_grid_order_chunking_and_padding():
+    base = jaxsbw.paper_params("dry")
+    grid = {"V": [8.0, 16.0, 24.0], "k2": [4000.0, 12000.0]}
+    # chunk_size 4 (two chunks, the second padded) against one chunk of 6.
+    a = jaxsbw.sweep(base, grid=grid, t1=0.3, chunk_size=4, progress=False, metrics=["peak_x2", "peak_tau_e"])
+    b = jaxsbw.sweep(base, samples=a.params, t1=0.3, chunk_size=6, progress=False, metrics=["peak_x2", "peak_tau_e"])
+    np.testing.assert_array_equal(a.params["V"], [8, 8, 16, 16, 24, 24])
+    np.testing.assert_array_equal(a.params["k2"], [4000, 12000] * 3)
+    for name in a.metrics:
+        np.testing.assert_allclose(a.metrics[name], b.metrics[name], rtol=1e-13)
+    # Each metric depends on its own row only: k2 changes x2, not the bicycle's tau_e.
+    x2 = np.asarray(a.metrics["peak_x2"]).reshape(3, 2)
+    tau = np.asarray(a.metrics["peak_tau_e"]).reshape(3, 2)
+    assert np.all(x2[:, 0] != x2[:, 1]) and np.allclose(tau[:, 0], tau[:, 1], rtol=1e-12)
+
+
+def test_custom_metrics_and_odd_grid_length():
+    # n - 1 = 277 samples is not a multiple of the exact path's block: the tail is masked.
+    base = jaxsbw.paper_params("icy")
+    specs = {"final_x2": ("x2", "final"), "mean_delta_fw": ("delta_fw", "mean"), "min_tau": ("tau_e", "min")}
+    r = jaxsbw.sweep(base, grid={"V": [12.0]}, t1=0.277, metrics=specs, progress=False)
+    traj = jaxsbw.simulate(base.replace(V=12.0), t1=0.277)
+    np.testing.assert_allclose(r.metrics["final_x2"][0], traj.x2[-1], rtol=1e-7)
+    np.testing.assert_allclose(r.metrics["mean_delta_fw"][0], np.mean(traj.delta_fw), rtol=1e-7)
+    np.testing.assert_allclose(r.metrics["min_tau"][0], np.min(traj.tau_e), rtol=1e-7)
+
+
+def test_save_npz_and_csv(mixed, tmp_path):
+    _, result = mixed
+    files = result.save(tmp_path)
+    data = np.load(files["npz"])
+    np.testing.assert_array_equal(data["param_V"], ROWS["V"])
+    np.testing.assert_array_equal(data["ok"], result.ok)
+    assert "diverged" in str(data["reasons"][3])
+    np.testing.assert_allclose(data["metric_peak_x2"], result.metrics["peak_x2"])
+    lines = files["csv"].read_text().splitlines()
+    header = [line for line in lines if not line.startswith("#")][0].split(",")
+    assert header[:3] == ["V [m/s]", "steer_amp [rad]", "w_amp [m]"] and "peak_tau_e [N m]" in header
+    table = np.loadtxt(files["csv"], delimiter=",", skiprows=lines.index(",".join(header)) + 1)
+    np.testing.assert_allclose(table[:, header.index("tracking_rms_error [rad]")],
+                               result.metrics["tracking_rms_error"], rtol=1e-9)
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+@pytest.mark.parametrize(
+    "kwargs, pattern",
+    [
+        (dict(grid={"mass": [1.0]}), "unknown or non-numeric parameter 'mass'"),
+        (dict(grid={"steer_input": [1.0]}), "non-numeric parameter 'steer_input'"),
+        (dict(grid={"V": [10.0, -1.0]}), r"parameter V=.*-1.0.* \(at batch index \[1\]\) is not allowed"),
+        (dict(grid={"V": [1.0]}, samples={"V": [1.0]}), "not both"),
+        (dict(samples={"V": [1.0, 2.0], "k2": [5000.0]}), "same length"),
+        (dict(grid={"V": []}), "non-empty"),
+        (dict(grid={"V": [10.0]}, metrics=["peak_speed"]), "unknown metric"),
+        (dict(grid={"V": [10.0]}, metrics={"m": ("x2", "median")}), "unknown reduction"),
+        (dict(grid={"V": [10.0]}, method="rk4"), "method='rk4'"),
+        (dict(grid={"V": [10.0]}, chunk_size=0), "chunk_size=0"),
+        (dict(grid={"V": [10.0]}, t1=-1.0), "t1=-1.0"),
+    ],
+)
+def test_bad_arguments_raise_before_any_work(kwargs, pattern):
+    kwargs = {"t1": 1.0, **kwargs}
+    with pytest.raises(ValueError, match=pattern):
+        jaxsbw.sweep(jaxsbw.paper_params("dry"), **kwargs)
+
+
+def test_grad_of_a_sweep_metric_matches_finite_differences():
+    base = jaxsbw.paper_params("dry")
+
+    def loss(V, k2):
+        r = jaxsbw.sweep(base.replace(k2=k2), samples={"V": V}, t1=0.3, chunk_size=2, method="exact",
+                         progress=False, metrics=["rms_feedback_torque", "peak_x2"])
+        return jnp.sum(r.metrics["rms_feedback_torque"]) + 1e3 * jnp.sum(r.metrics["peak_x2"])
+
+    V, k2 = jnp.array([8.0, 20.0]), jnp.asarray(9000.0)
+    gV, gk2 = jax.grad(loss, argnums=(0, 1))(V, k2)
+    h = 1e-4
+    for i in range(2):
+        fd = (loss(V.at[i].add(h), k2) - loss(V.at[i].add(-h), k2)) / (2 * h)
+        np.testing.assert_allclose(gV[i], fd, rtol=1e-6)
+    fd_k2 = (loss(V, k2 + 1.0) - loss(V, k2 - 1.0)) / 2.0
+    np.testing.assert_allclose(gk2, fd_k2, rtol=1e-5)
+    assert abs(float(gk2)) > 0
+
+
+SHARDED = textwrap.dedent(
+    """
+    import json, sys
+    import numpy as np, jax
+    import jaxsbw
+    assert len(jax.devices()) == 4, jax.devices()
+    base = jaxsbw.paper_params("dry")
+    rows = dict(V=np.linspace(6.0, 22.0, 7), steer_amp=[0.5, 0.5, 0.5, 1.2, 0.5, 0.5, 0.5])
+    out = {}
+    for method in sys.argv[1:]:
+        kw = dict(samples=rows, t1=0.4, chunk_size=6, method=method, progress=False,
+                  metrics=["peak_tau_e", "rms_feedback_torque", "tracking_rms_error"])
+        many = jaxsbw.sweep(base, **kw)
+        one = jaxsbw.sweep(base, devices=jax.devices()[:1], **kw)
+        out[method] = dict(
+            status=[np.asarray(many.status).tolist(), np.asarray(one.status).tolist()],
+            path=np.asarray(many.path).tolist(),
+            diff={k: float(np.max(np.abs(np.asarray(many.metrics[k]) / np.asarray(one.metrics[k]) - 1)))
+                  for k in many.metrics},
+        )
+    print("RESULT" + json.dumps(out))
+    """
+)
+
+
+def _run_sharded(methods):
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
+    proc = subprocess.run([sys.executable, "-c", SHARDED, *methods], env=env, capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout.split("RESULT", 1)[1])
+    for method, r in out.items():
+        assert r["status"][0] == r["status"][1] == [0] * 7, method
+        # The exact rows do the same arithmetic on any device: equal to rounding. The batched
+        # ODE path shares one step per device's slice, so its step sequence (and its small
+        # solver error, larger at the voltage clip's kink) depends on how rows are grouped.
+        for k, d in r["diff"].items():
+            assert d < 1e-6, (method, k, d)
+    return out
+
+
+def test_sharded_over_four_cpu_devices_equals_one_device():
+    out = _run_sharded(["auto"])
+    assert out["auto"]["path"] == [0, 0, 0, 1, 0, 0, 0]  # both paths, sharded
+
+
+@pytest.mark.slow
+def test_sharded_batched_ode_equals_one_device():
+    _run_sharded(["ode"])
+
+
+def test_cli_sweep_writes_metrics_and_heatmaps(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    argv = ["sweep", "--param", "V=5:30:3", "--param", "k2=3000,15000", "--t1", "0.2", "--out", str(out),
+            "--cache-dir", "none"]
+    assert main(argv) == 0
+    names = sorted(p.name for p in out.iterdir())
+    assert "sweep.csv" in names and "sweep.npz" in names
+    assert "heatmap_peak_feedback_torque.png" in names and "heatmap_tracking_rms_error.png" in names
+    data = np.load(out / "sweep.npz")
+    np.testing.assert_allclose(data["param_V"], [5, 5, 17.5, 17.5, 30, 30])
+    assert data["ok"].all()
+    assert "6/6 scenarios ok" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "args, pattern",
+    [
+        (["--param", "mass=1:2:3"], "unknown or non-numeric parameter 'mass'"),
+        (["--param", "V=-5:30:3"], "parameter V=.* is not allowed"),
+        (["--param", "V=5:30"], "START:STOP:COUNT"),
+        (["--param", "V=fast"], "values must be numbers"),
+        (["--param", "V=5,10", "--set", "V=3"], "both swept"),
+        (["--param", "V=5,10", "--t1", "0"], "t1=0.0 is not allowed"),
+    ],
+)
+def test_cli_bad_input_one_line_and_nothing_written(args, pattern, tmp_path, capsys):
+    import re
+
+    out = tmp_path / "never"
+    assert main(["sweep", *args, "--out", str(out), "--cache-dir", "none"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and re.search(pattern, err), err
+    assert not out.exists()
