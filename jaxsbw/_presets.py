@@ -11,7 +11,7 @@ PRESETS: tuple[str, ...] = ("paper", "tuned")
 
 # Produced by experiments/fit_scale_factors.py (full size); do not edit by hand.
 TUNED_SCALE_FACTORS: dict[str, dict[str, float]] = {
-    "dry": dict(a=0.198510249, b=21.4752911, c=0.00482847671),
-    "wet": dict(a=0.26429045, b=14.3147508, c=0.00321997757),
-    "icy": dict(a=0.247525929, b=8.58923568, c=0.00193204726),
+    "dry": dict(a=0.197990253, b=21.5154829, c=0.00480599238),
+    "wet": dict(a=0.263425456, b=14.3435776, c=0.00320409417),
+    "icy": dict(a=0.246561776, b=8.6062344, c=0.00192243073),
 }

@@ -1,0 +1,254 @@
+"""Scale-factor fitting through the simulation (issue 4): recovery, gradient check, gradient
+cost per diffrax adjoint, and the feel tuning that produces the "tuned" preset.
+
+    .venv/bin/python experiments/fit_scale_factors.py [--smoke] [--out results/fit_scale_factors]
+
+Full size: recovery and gradients at t1 = 2 s, dt = 10 ms; the feel tuning at the default
+manoeuvre (t1 = 10 s, dt = 1 ms). Prints the `TUNED_SCALE_FACTORS` table of
+jaxsbw/_presets.py and writes results.json, results.md and the before/after plot.
+"""
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxsbw
+from jaxsbw._fit import make_fit_loss
+from jaxsbw._io import save_figure, write_text
+
+DEFAULT_OUT = Path("results/fit_scale_factors")
+TABLE_1 = np.array([[5.0, 2.0, 10.0], [3.5, 4.0, 7.0], [2.5, 5.5, 5.0]])
+
+
+def recovery(t1, dt):
+    """Torque from Table 1's factors, fitted from factors off by 2x; against the closed form."""
+    target = np.asarray(jaxsbw.simulate_factors(TABLE_1, t1=t1, dt=dt).feedback_torque)
+    fit = jaxsbw.fit_scale_factors(target, t1=t1, dt=dt, init=2.0 * TABLE_1)
+    closed, _ = jaxsbw.closed_form_factors(target, t1=t1, dt=dt)
+    return dict(
+        max_relative_error_vs_table_1=float(np.max(np.abs(fit.scale_factors / TABLE_1 - 1))),
+        max_relative_error_closed_form_vs_table_1=float(np.max(np.abs(closed / TABLE_1 - 1))),
+        max_relative_difference_fit_vs_closed_form=float(np.max(np.abs(fit.scale_factors / closed - 1))),
+        iterations=len(fit.history) - 1,
+        history=fit.history.tolist(),
+        fitted=fit.scale_factors.tolist(),
+    )
+
+
+def central_difference(f, x, rel_step):
+    x = np.asarray(x, dtype=np.float64)
+    g = np.zeros_like(x)
+    for idx in np.ndindex(x.shape):
+        h = rel_step * max(abs(x[idx]), 1e-12)
+        xp, xm = x.copy(), x.copy()
+        xp[idx] += h
+        xm[idx] -= h
+        g[idx] = (float(f(jnp.asarray(xp))) - float(f(jnp.asarray(xm)))) / (2 * h)
+    return g
+
+
+def gradient_check(t1, dt):
+    """`jax.grad` of the torque-target loss and of the feel loss against central differences,
+    every fitted factor, at a point away from the optimum (the loss is quadratic in the
+    factors for a torque target, so central differences are exact up to rounding)."""
+    target = np.asarray(jaxsbw.simulate_factors(TABLE_1, t1=t1, dt=dt).feedback_torque)
+    out = {}
+    for name, tgt, point in (
+        ("torque_target", target, 1.3 * TABLE_1),
+        ("feel", "feel", np.array([[0.3, 20.0, 0.01], [0.2, 15.0, 0.004], [0.1, 10.0, 0.002]])),
+    ):
+        loss, _ = make_fit_loss(tgt, t1=t1, dt=dt)
+        f = eqx.filter_jit(loss)
+        g = np.asarray(_grad(loss, jnp.asarray(point)))
+        fd = central_difference(f, point, 1e-4)
+        out[name] = dict(
+            max_relative_error=float(np.max(np.abs(g - fd) / np.abs(fd))),
+            grad=g.tolist(),
+            finite_difference=fd.tolist(),
+        )
+    return out
+
+
+@eqx.filter_jit
+def _grad(loss, x):
+    return jax.grad(loss)(x)
+
+
+def _time(fn, x, repeats):
+    jax.block_until_ready(fn(x))  # compile
+    best = np.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(fn(x))
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
+ADJOINTS = {
+    "recursive_checkpoint": lambda: diffrax.RecursiveCheckpointAdjoint(),
+    "recursive_checkpoint_64": lambda: diffrax.RecursiveCheckpointAdjoint(checkpoints=64),
+    "recursive_checkpoint_1024": lambda: diffrax.RecursiveCheckpointAdjoint(checkpoints=1024),
+    "direct": lambda: diffrax.DirectAdjoint(),
+    "backsolve": lambda: diffrax.BacksolveAdjoint(),
+    "forward_mode": lambda: diffrax.ForwardMode(),
+}
+
+
+def gradient_cost(t1, dt, repeats, adjoints=tuple(ADJOINTS)):
+    """Time of one gradient over one forward solve, per adjoint, for two losses:
+    the scale-factor loss (9 parameters; the solve does not depend on them) and the k2
+    identification loss (1 parameter; the solve does). Reverse mode by `jax.grad`,
+    `ForwardMode` by `jax.jacfwd` (it supports only forward mode). Minimum of `repeats`."""
+    params = jaxsbw.paper_params("dry")
+    x2_meas = jaxsbw.simulate(params.replace(k2=12000.0), t1=t1, dt=dt).x2
+
+    def k2_loss(adjoint):
+        def f(k2):
+            tr = jaxsbw.simulate(params.replace(k2=k2), t1=t1, dt=dt, adjoint=adjoint)
+            return jnp.mean((tr.x2 - x2_meas) ** 2)
+
+        return f
+
+    target = np.asarray(jaxsbw.simulate_factors(TABLE_1, t1=t1, dt=dt).feedback_torque)
+    results = {}
+    for loss_name in ("scale_factors", "k2"):
+        row = {}
+        for name in adjoints:
+            adjoint = ADJOINTS[name]()
+            if loss_name == "k2":
+                f, x = k2_loss(adjoint), jnp.asarray(15000.0)
+            else:
+                f, _ = make_fit_loss(target, t1=t1, dt=dt, adjoint=adjoint)
+                x = jnp.asarray(1.3 * TABLE_1)
+            diff = jax.jacfwd if name == "forward_mode" else jax.grad
+            try:
+                forward = _time(jax.jit(lambda z, f=f: f(z)), x, repeats)
+                gradient = _time(jax.jit(lambda z, f=f, diff=diff: diff(f)(z)), x, repeats)
+            except Exception as e:  # an adjoint that cannot differentiate this solve
+                row[name] = dict(error=f"{type(e).__name__}: {str(e).splitlines()[0][:160]}")
+                continue
+            row[name] = dict(forward_s=forward, gradient_s=gradient, ratio=gradient / forward)
+        results[loss_name] = row
+    return results
+
+
+def tune(t1, dt, smoke):
+    """Fit the feel objective on all surfaces from Table 1's factors."""
+    fit = jaxsbw.fit_scale_factors("feel", t1=t1, dt=dt)
+    before = jaxsbw.simulate_factors(TABLE_1, t1=t1, dt=dt)
+    after = jaxsbw.simulate_factors(fit.scale_factors, t1=t1, dt=dt)
+    feel = jaxsbw.default_feel()
+    return fit, before, after, feel.report(after.feedback_torque, after, jaxsbw.SURFACES), feel.report(
+        before.feedback_torque, before, jaxsbw.SURFACES
+    )
+
+
+def plot(before, after, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 2, figsize=(9, 5.5))
+    colours = dict(dry="C3", wet="C0", icy="C2")
+    for i, s in enumerate(jaxsbw.SURFACES):
+        t = np.asarray(before.t[i])
+        axes[0, 0].plot(t, np.asarray(before.feedback_torque[i]), colours[s], lw=0.8, label=s)
+        axes[0, 1].plot(t, np.asarray(after.feedback_torque[i]), colours[s], lw=0.8, label=s)
+        ay = np.asarray(after.lateral_acceleration[i])
+        axes[1, 0].plot(np.asarray(before.lateral_acceleration[i]), np.asarray(before.feedback_torque[i]),
+                        colours[s], lw=0.6)
+        axes[1, 1].plot(ay, np.asarray(after.feedback_torque[i]), colours[s], lw=0.6)
+    axes[0, 0].set_title("before: Table 1 factors")
+    axes[0, 1].set_title("after: tuned to the feel objective")
+    axes[0, 1].axhspan(1.0, 5.0, color="0.9", zorder=0)
+    axes[0, 1].axhspan(-5.0, -1.0, color="0.9", zorder=0, label="dry peak band")
+    for ax in axes[0]:
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel("handwheel torque [N m]")
+        ax.legend(fontsize=7, loc="upper right")
+    for ax in axes[1]:
+        ax.set_xlabel("lateral acceleration [m/s^2]")
+        ax.set_ylabel("handwheel torque [N m]")
+    fig.tight_layout()
+    save_figure(fig, path, dpi=80)
+    plt.close(fig)
+
+
+def main(*, smoke: bool = False, out=DEFAULT_OUT, figure=None, repeats: int | None = None) -> dict:
+    """Run everything; return the figures (also written to `out`). `smoke`: t1 = 1 s,
+    dt = 10 ms throughout, one repeat, three adjoints; `figure`: where to put the plot
+    (default `out/tuning_before_after.png`)."""
+    out = Path(out)
+    small = (1.0, 0.01)
+    t_fit = small if smoke else (2.0, 0.01)
+    t_feel = small if smoke else (10.0, 0.001)
+    repeats = (1 if smoke else 5) if repeats is None else repeats
+    adjoints = ("recursive_checkpoint", "backsolve", "forward_mode") if smoke else tuple(ADJOINTS)
+    results = dict(config=dict(smoke=smoke, t_fit=t_fit, t_feel=t_feel, repeats=repeats))
+    results["recovery"] = recovery(*t_fit)
+    results["gradient_check"] = gradient_check(*t_fit)
+    results["gradient_cost"] = gradient_cost(*t_fit, repeats, adjoints)
+    fit, before, after, report_after, report_before = tune(*t_feel, smoke)
+    results["tuned"] = fit.as_dict()
+    results["feel_after"] = report_after
+    results["feel_before"] = report_before
+    figure = out / "tuning_before_after.png" if figure is None else Path(figure)
+    plot(before, after, figure)
+    results["figure"] = str(figure)
+    write_text(out / "results.json", json.dumps(results, indent=2))
+    write_text(out / "results.md", _markdown(results))
+    print(_markdown(results))
+    if not smoke:
+        print("TUNED_SCALE_FACTORS: dict[str, dict[str, float]] = {")
+        for i, s in enumerate(fit.surfaces):
+            a, b, c = fit.scale_factors[i]
+            print(f'    "{s}": dict(a={a:.9g}, b={b:.9g}, c={c:.9g}),')
+        print("}")
+    return results
+
+
+def _markdown(r) -> str:
+    lines = [f"# Scale-factor fitting (smoke={r['config']['smoke']})", ""]
+    rec = r["recovery"]
+    lines += [
+        f"Recovery from 2x Table 1: max relative error {rec['max_relative_error_vs_table_1']:.2e} "
+        f"after {rec['iterations']} iterations (closed form {rec['max_relative_error_closed_form_vs_table_1']:.2e}).",
+        "",
+        "Gradient check (jax.grad vs central differences, max relative error over all 9 factors):",
+    ]
+    for k, v in r["gradient_check"].items():
+        lines.append(f"- {k}: {v['max_relative_error']:.2e}")
+    lines += ["", "| loss | adjoint | forward (s) | gradient (s) | gradient / forward |", "|---|---|---|---|---|"]
+    for loss, row in r["gradient_cost"].items():
+        for name, v in row.items():
+            if "error" in v:
+                lines.append(f"| {loss} | {name} | - | - | not supported: {v['error']} |")
+            else:
+                lines.append(f"| {loss} | {name} | {v['forward_s']:.4f} | {v['gradient_s']:.4f} | {v['ratio']:.2f} |")
+    lines += ["", "| surface | a (A/cm) | b (A/rad) | c (A/(N m)) | peak before (N m) | peak after (N m) | "
+              "dT/da_y after (N m per m/s^2) |", "|---|---|---|---|---|---|---|"]
+    for s in r["tuned"]["surfaces"]:
+        f = r["tuned"]["scale_factors"][s]
+        lines.append(
+            f"| {s} | {f['a']:.4g} | {f['b']:.4g} | {f['c']:.4g} | {r['feel_before'][s]['peak_torque']:.4g} | "
+            f"{r['feel_after'][s]['peak_torque']:.4g} | {r['feel_after'][s]['torque_gradient']:.4g} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--smoke", action="store_true", help="t1 = 1 s, dt = 10 ms, one repeat")
+    parser.add_argument("--out", default=str(DEFAULT_OUT))
+    parser.add_argument("--figure", default=None, help="path of the before/after plot")
+    parser.add_argument("--repeats", type=int, default=None)
+    args = parser.parse_args()
+    main(smoke=args.smoke, out=args.out, figure=args.figure, repeats=args.repeats)

@@ -1,0 +1,167 @@
+"""`jaxsbw fit`: fit Eq. (48)'s scale factors to a torque file or to the road-feel objective.
+
+    jaxsbw fit --target FILE|feel [--surface dry|wet|icy|all] [--t1 10] [--dt 0.001] --out DIR
+
+A target FILE is a CSV (lines starting with `#` are comments) with a column `t` and one
+column `feedback_torque_<surface>` (N m) per fitted surface, on the grid 0, dt, ..., t1;
+a one-surface fit also takes a plain `feedback_torque` column, so the `trajectory_<surface>.csv`
+of `jaxsbw simulate` is a valid target. Header names may carry a unit, `name [unit]`.
+Writes `factors.json`, `history.csv` and `fit_torque.png` to DIR.
+"""
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+
+def add_fit_parser(subparsers) -> None:
+    from ._fit import FIT_METHODS
+    from ._params import SURFACES
+    from ._presets import PRESETS
+
+    p = subparsers.add_parser("fit", help="fit the Eq. (48) scale factors (a, b, c) to a torque file or the feel")
+    p.add_argument("--target", required=True, help="a torque CSV file, or 'feel' for the road-feel objective")
+    p.add_argument("--surface", default="all", choices=list(SURFACES) + ["all"])
+    p.add_argument("--t1", type=float, default=10.0, help="final time [s]")
+    p.add_argument("--dt", type=float, default=0.001, help="sampling interval [s]")
+    p.add_argument("--method", default="gauss_newton", choices=FIT_METHODS)
+    p.add_argument("--init", default="paper", choices=PRESETS, help="starting factors (default Table 1)")
+    p.add_argument("--max-steps", type=int, default=50, help="iteration limit")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="override a parameter")
+    p.add_argument("--out", required=True, help="output directory")
+    p.set_defaults(run=_run_fit)
+
+
+def _strip_unit(name: str) -> str:
+    return name.split("[", 1)[0].strip()
+
+
+def read_target(path, surfaces, t1: float, dt: float) -> np.ndarray:
+    """The `(len(surfaces), n)` torque target of a CSV file, validated against the grid.
+
+    **Raises:** `ValueError` for an unreadable file, missing columns, a wrong number of rows,
+    times off the grid, or non-finite values; `OSError` if the file cannot be opened.
+    """
+    from ._simulate import _grid
+
+    n, dt = _grid(t1, dt)
+    path = Path(path)
+    text = path.read_text()
+    lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+    if not lines:
+        raise ValueError(f"target file {path} has no header and no data")
+    header = [_strip_unit(h) for h in lines[0].split(",")]
+    wanted = {s: f"feedback_torque_{s}" for s in surfaces}
+    if len(surfaces) == 1 and wanted[surfaces[0]] not in header and "feedback_torque" in header:
+        wanted[surfaces[0]] = "feedback_torque"
+    missing = [c for c in ["t", *wanted.values()] if c not in header]
+    if missing:
+        raise ValueError(
+            f"target file {path} lacks column(s) {', '.join(missing)}; it has {', '.join(header)} "
+            f"(need t and feedback_torque_<surface> for {', '.join(surfaces)})"
+        )
+    try:
+        data = np.array([[float(v) for v in ln.split(",")] for ln in lines[1:]], dtype=np.float64)
+    except ValueError as e:
+        raise ValueError(f"target file {path}: a value is not a number ({e})") from None
+    if data.ndim != 2 or data.shape[0] == 0 or data.shape[1] != len(header):
+        raise ValueError(f"target file {path}: every row must have {len(header)} values")
+    if data.shape[0] != n:
+        raise ValueError(
+            f"target file {path} has {data.shape[0]} rows; the grid 0, {dt:g}, ..., {t1:g} s has {n} "
+            "(check --t1 and --dt)"
+        )
+    columns = ["t", *wanted.values()]
+    for c in columns:
+        col = data[:, header.index(c)]
+        bad = ~np.isfinite(col)
+        if np.any(bad):
+            raise ValueError(
+                f"target file {path}: column {c} has {int(bad.sum())} non-finite value(s) "
+                f"(first in data row {int(np.argmax(bad)) + 1})"
+            )
+    t = data[:, header.index("t")]
+    grid = np.arange(n) * dt
+    if np.max(np.abs(t - grid)) > 1e-6 * max(dt, 1e-300) + 1e-9:
+        raise ValueError(f"target file {path}: column t is not the grid 0, {dt:g}, ..., {t1:g} s")
+    return np.stack([data[:, header.index(wanted[s])] for s in surfaces])
+
+
+def _run_fit(args) -> int:
+    from ._cli import _parse_overrides
+    from ._fit import fit_scale_factors, simulate_factors
+    from ._io import write_csv, write_text
+    from ._params import SURFACES, paper_params
+
+    surfaces = tuple(SURFACES) if args.surface == "all" else (args.surface,)
+    overrides = _parse_overrides(args.set)
+    for bad in ("a", "b", "c"):
+        if bad in overrides:
+            raise ValueError(f"--set {bad}=...: the scale factors are what fit fits; use --init to choose the start")
+    for name, value in (("--t1", args.t1), ("--dt", args.dt)):
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError(f"{name}={value!r} is not allowed; it must be finite and > 0 (s)")
+    if args.max_steps < 1:
+        raise ValueError(f"--max-steps={args.max_steps} is not allowed; it must be >= 1")
+    init_params = [paper_params(s, preset=args.init, **overrides) for s in surfaces]
+    init = np.array([[float(p.a), float(p.b), float(p.c)] for p in init_params])
+    # Validate the target before any simulation or file.
+    is_feel = args.target == "feel"
+    target = "feel" if is_feel else read_target(args.target, surfaces, args.t1, args.dt)
+    print(f"jaxsbw fit: {', '.join(surfaces)} to {args.target}; t1={args.t1} s, dt={args.dt} s", flush=True)
+    fit = fit_scale_factors(
+        target, surfaces=surfaces, t1=args.t1, dt=args.dt, init=init, method=args.method,
+        max_steps=args.max_steps, **overrides,
+    )
+    before = simulate_factors(init, surfaces=surfaces, t1=args.t1, dt=args.dt, **overrides)
+    after = simulate_factors(fit.scale_factors, surfaces=surfaces, t1=args.t1, dt=args.dt, **overrides)
+    summary = fit.as_dict()
+    summary["target"] = str(args.target)
+    summary["init"] = args.init
+    if is_feel:
+        from ._fit import default_feel
+
+        summary["feel"] = default_feel().report(after.feedback_torque, after, surfaces)
+    out = Path(args.out)
+    write_text(out / "factors.json", json.dumps(summary, indent=2) + "\n")
+    write_csv(
+        out / "history.csv",
+        dict(iteration=np.arange(len(fit.history)), loss=fit.history),
+        dict(iteration="-", loss="-"),
+        comment=f"jaxsbw fit: method={fit.method} stop_reason={fit.stop_reason}",
+    )
+    _plot(before, after, None if is_feel else target, surfaces, out / "fit_torque.png")
+    for i, s in enumerate(surfaces):
+        a, b, c = fit.scale_factors[i]
+        print(f"  {s}: a={a:.6g} A/cm, b={b:.6g} A/rad, c={c:.6g} A/(N m)", flush=True)
+    print(f"  {fit.stop_reason} after {len(fit.history) - 1} iterations; wrote factors.json, "
+          f"history.csv, fit_torque.png to {out}", flush=True)
+    return 0
+
+
+def _plot(before, after, target, surfaces, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ._io import save_figure
+
+    fig, axes = plt.subplots(len(surfaces), 2, figsize=(9, 2.4 * len(surfaces)), squeeze=False)
+    for i, s in enumerate(surfaces):
+        t = np.asarray(after.t[i])
+        axes[i, 0].plot(t, np.asarray(before.feedback_torque[i]), "0.5", lw=0.8, label="initial factors")
+        axes[i, 1].plot(t, np.asarray(after.feedback_torque[i]), "C3", lw=0.8, label="fitted factors")
+        if target is not None:
+            for ax in axes[i]:
+                ax.plot(t, target[i], "k--", lw=0.6, label="target")
+        for ax in axes[i]:
+            ax.set_ylabel(f"{s}: torque [N m]")
+            ax.legend(fontsize=7, loc="upper right")
+    for ax in axes[-1]:
+        ax.set_xlabel("t [s]")
+    fig.tight_layout()
+    save_figure(fig, path, dpi=80)
+    plt.close(fig)

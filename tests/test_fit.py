@@ -1,0 +1,168 @@
+"""Scale-factor fitting (issue 4): recovery against the closed-form least-squares oracle,
+Gauss-Newton standard errors against the textbook OLS ones, gradients against central
+differences, the tuned preset against the feel objective, and the `jaxsbw fit` command."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxsbw
+from jaxsbw._cli import main as cli_main
+from jaxsbw._fit import make_fit_loss
+from jaxsbw._io import write_csv
+
+# Small grid: every test shares these shapes, so each jit-compiled function compiles once.
+T1, DT = 0.5, 0.01
+TABLE_1 = np.array([[5.0, 2.0, 10.0], [3.5, 4.0, 7.0], [2.5, 5.5, 5.0]])
+
+
+@pytest.fixture(scope="module")
+def table_1_torque():
+    return np.asarray(jaxsbw.simulate_factors(TABLE_1, t1=T1, dt=DT).feedback_torque)
+
+
+def test_recovery_from_factors_off_by_two(table_1_torque):
+    fit = jaxsbw.fit_scale_factors(table_1_torque, t1=T1, dt=DT, init=2.0 * TABLE_1)
+    assert fit.scale_factors.shape == (3, 3) and fit.surfaces == jaxsbw.SURFACES
+    # The torque is linear in (a, b, c): Gauss-Newton solves it in one step; what is left
+    # is rounding, far below the 1e-6 the issue asks for.
+    np.testing.assert_allclose(fit.scale_factors, TABLE_1, rtol=1e-6, atol=0)
+    closed, _ = jaxsbw.closed_form_factors(table_1_torque, t1=T1, dt=DT)
+    np.testing.assert_allclose(closed, TABLE_1, rtol=1e-6, atol=0)
+    assert fit.history[0] > 0.5 and fit.history[-1] < 1e-20
+    assert fit.stop_reason == "converged"
+
+
+def test_noisy_fit_equals_ols_and_its_standard_errors(table_1_torque):
+    rng = np.random.default_rng(0)
+    noise = 0.02 * np.sqrt(np.mean(table_1_torque**2, axis=1, keepdims=True))
+    target = table_1_torque + noise * rng.standard_normal(table_1_torque.shape)
+    fit = jaxsbw.fit_scale_factors(target, t1=T1, dt=DT, init=2.0 * TABLE_1, method="lm")
+    closed, closed_se = jaxsbw.closed_form_factors(target, t1=T1, dt=DT)
+    # Same linear least-squares problem: the same minimiser, and J^T J = X^T X.
+    np.testing.assert_allclose(fit.scale_factors, closed, rtol=1e-7)
+    np.testing.assert_allclose(fit.standard_errors, closed_se, rtol=1e-6)
+    # The noise-free truth lies within a few standard errors (a loose, seed-fixed check).
+    assert np.all(np.abs(fit.scale_factors - TABLE_1) < 5 * fit.standard_errors)
+    np.testing.assert_allclose(fit.residual_rms, noise[:, 0], rtol=0.3)
+
+
+def _central_difference(f, x, rel_step=1e-4):
+    g = np.zeros_like(x)
+    for idx in np.ndindex(x.shape):
+        h = rel_step * abs(x[idx])
+        xp, xm = x.copy(), x.copy()
+        xp[idx] += h
+        xm[idx] -= h
+        g[idx] = (float(f(jnp.asarray(xp))) - float(f(jnp.asarray(xm)))) / (2 * h)
+    return g
+
+
+@pytest.mark.parametrize("target", ["torque", "feel"])
+def test_grad_through_solve_matches_finite_differences(target, table_1_torque):
+    loss, _ = make_fit_loss(table_1_torque if target == "torque" else "feel", t1=T1, dt=DT)
+    # Away from the optimum, with the feel's band and order penalties active at this point.
+    x = 1.3 * TABLE_1 if target == "torque" else np.array([[0.3, 20.0, 0.01], [0.2, 15.0, 0.004], [0.1, 10.0, 0.002]])
+    g = np.asarray(jax.jit(jax.grad(lambda z: loss(z)))(jnp.asarray(x)))
+    fd = _central_difference(jax.jit(lambda z: loss(z)), x)
+    # The loss is piecewise quadratic in the factors: central differences are exact up to
+    # rounding (~1e-9 here), so 1e-5 catches a wrong derivative.
+    np.testing.assert_allclose(g, fd, rtol=1e-5, atol=0)
+    assert np.all(g != 0)
+
+
+def test_tuned_preset_meets_the_feel():
+    tuned = np.array([[jaxsbw.TUNED_SCALE_FACTORS[s][k] for k in "abc"] for s in jaxsbw.SURFACES])
+    t1 = 2.0  # one steering period: the peaks are reached at the first quarter-periods
+    after = jaxsbw.simulate_factors(tuned, t1=t1, dt=DT)
+    report = jaxsbw.default_feel().report(after.feedback_torque, after, jaxsbw.SURFACES)
+    peaks = [report[s]["peak_torque"] for s in jaxsbw.SURFACES]
+    assert 1.0 <= peaks[0] <= 5.0
+    assert peaks[0] > peaks[1] > peaks[2] > 0
+    for s, gradient in zip(jaxsbw.SURFACES, (1.5, 1.0, 0.6)):
+        assert report[s]["torque_gradient"] == pytest.approx(gradient, rel=0.1)
+    # Table 1's factors with physical tau_e give hundreds of N m (MODEL.md section 6).
+    assert np.max(np.abs(np.asarray(after.feedback_torque))) < 5.0
+
+
+def test_paper_params_preset():
+    for s in jaxsbw.SURFACES:
+        p = jaxsbw.paper_params(s, preset="tuned")
+        assert float(p.c) == jaxsbw.TUNED_SCALE_FACTORS[s]["c"]
+        assert float(p.k2) == float(jaxsbw.paper_params(s).k2)
+    assert float(jaxsbw.paper_params("wet").b) == 4.0  # the default is still Table 1
+    assert float(jaxsbw.paper_params("wet", preset="tuned", b=1.5).b) == 1.5  # overrides win
+    with pytest.raises(ValueError, match="preset='nice'.*'paper', 'tuned'"):
+        jaxsbw.paper_params("dry", preset="nice")
+
+
+def test_bad_arguments_are_rejected_before_simulating(table_1_torque):
+    with pytest.raises(ValueError, match="shape"):
+        jaxsbw.fit_scale_factors(table_1_torque[:, :-1], t1=T1, dt=DT)
+    with pytest.raises(ValueError, match="shape"):
+        jaxsbw.fit_scale_factors(table_1_torque[:2], t1=T1, dt=DT)
+    bad = table_1_torque.copy()
+    bad[1, 7] = np.nan
+    with pytest.raises(ValueError, match="non-finite"):
+        jaxsbw.fit_scale_factors(bad, t1=T1, dt=DT)
+    with pytest.raises(ValueError, match="init has shape"):
+        jaxsbw.fit_scale_factors(table_1_torque, t1=T1, dt=DT, init=np.ones(3))
+    with pytest.raises(ValueError, match="method"):
+        jaxsbw.fit_scale_factors(table_1_torque, t1=T1, dt=DT, method="newton")
+    with pytest.raises(ValueError, match="SURFACES order"):
+        jaxsbw.fit_scale_factors("feel", surfaces=("icy", "dry"), t1=T1, dt=DT)
+    with pytest.raises(ValueError, match="target='nice'"):
+        jaxsbw.fit_scale_factors("nice", t1=T1, dt=DT)
+
+
+def _target_file(path, torque, columns=("t", "feedback_torque_dry"), n=None):
+    n = torque.shape[-1] if n is None else n
+    t = np.arange(n) * DT
+    data = {"t": t, "feedback_torque_dry": np.resize(torque, n)}
+    write_csv(path, {c: data[c] for c in columns}, dict(t="s", feedback_torque_dry="N m"))
+    return path
+
+
+def test_cli_fit_writes_factors_history_and_plot(tmp_path, table_1_torque):
+    target = _target_file(tmp_path / "target.csv", table_1_torque[0])
+    out = tmp_path / "out"
+    rc = cli_main(["fit", "--target", str(target), "--surface", "dry", "--t1", str(T1), "--dt", str(DT),
+                   "--init", "tuned", "--out", str(out)])
+    assert rc == 0
+    summary = json.loads((out / "factors.json").read_text())
+    got = [summary["scale_factors"]["dry"][k] for k in "abc"]
+    np.testing.assert_allclose(got, TABLE_1[0], rtol=1e-6)
+    assert (out / "history.csv").is_file() and (out / "fit_torque.png").stat().st_size > 1000
+
+
+@pytest.mark.parametrize(
+    "case, message",
+    [("missing", "lacks column"), ("length", "rows"), ("nan", "non-finite"), ("absent", "No such file")],
+)
+def test_cli_fit_rejects_bad_target_files(tmp_path, capsys, table_1_torque, case, message):
+    torque = table_1_torque[0].copy()
+    path = tmp_path / "target.csv"
+    if case == "missing":
+        _target_file(path, torque, columns=("t",))
+    elif case == "length":
+        _target_file(path, torque, n=torque.size - 3)
+    elif case == "nan":
+        torque[5] = np.inf
+        _target_file(path, torque)
+    out = tmp_path / "out"
+    rc = cli_main(["fit", "--target", str(path), "--surface", "dry", "--t1", str(T1), "--dt", str(DT),
+                   "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and message in err and len(err.splitlines()) == 1
+    assert not out.exists()  # nothing written
+
+
+@pytest.mark.slow
+def test_tuned_preset_is_the_feel_optimum_at_the_default_manoeuvre():
+    # What experiments/fit_scale_factors.py does to produce jaxsbw/_presets.py.
+    fit = jaxsbw.fit_scale_factors("feel", t1=10.0, dt=0.001)
+    tuned = np.array([[jaxsbw.TUNED_SCALE_FACTORS[s][k] for k in "abc"] for s in jaxsbw.SURFACES])
+    np.testing.assert_allclose(fit.scale_factors, tuned, rtol=1e-6)

@@ -1,0 +1,66 @@
+"""System identification (issue 4): k2 from X2, Caf and Cf from tau_e, through the solve."""
+
+import jax
+import numpy as np
+import pytest
+
+import jaxsbw
+
+T1, DT = 1.0, 0.01
+TRUTH = dict(k2=12000.0, Caf=120000.0, Cf=120000.0)
+SIGNAL = dict(k2="x2", Caf="tau_e", Cf="tau_e")
+
+
+def _measured(name, noise=0.0, seed=0):
+    clean = np.asarray(getattr(jaxsbw.simulate(jaxsbw.paper_params("dry", **{name: TRUTH[name]}), t1=T1, dt=DT),
+                               SIGNAL[name]))
+    sigma = noise * np.sqrt(np.mean(clean**2))
+    return clean + sigma * np.random.default_rng(seed).standard_normal(clean.shape), sigma
+
+
+@pytest.mark.parametrize("name", ["k2", pytest.param("Caf", marks=pytest.mark.slow), pytest.param("Cf", marks=pytest.mark.slow)])
+def test_recovers_the_truth_without_noise(name):
+    measured, _ = _measured(name)
+    # Start from the table value (15000 N/m, 165000 N/rad): 25 % and 38 % off.
+    r = jaxsbw.identify_parameter(name, measured, params=jaxsbw.paper_params("dry"), t1=T1, dt=DT)
+    assert r.signal == SIGNAL[name] and r.initial != TRUTH[name]
+    assert abs(r.estimate / TRUTH[name] - 1) < 1e-8
+    assert r.stop_reason == "converged"
+
+
+def test_noisy_k2_error_is_within_its_standard_error():
+    measured, sigma = _measured("k2", noise=0.05, seed=1)
+    r = jaxsbw.identify_parameter("k2", measured, params=jaxsbw.paper_params("dry"), t1=T1, dt=DT)
+    err = r.estimate - TRUTH["k2"]
+    assert 0 < r.standard_error < 0.1 * TRUTH["k2"]
+    assert abs(err) < 4 * r.standard_error  # seed-fixed; a biased estimator would miss
+    assert r.residual_rms == pytest.approx(sigma, rel=0.2)  # the fit leaves the noise
+
+
+def test_grad_of_identification_loss_matches_finite_differences():
+    measured, _ = _measured("k2")
+    base = jaxsbw.paper_params("dry")
+
+    def loss(k2):
+        x2 = jaxsbw.simulate(base.replace(k2=k2), t1=T1, dt=DT).x2
+        return ((x2 - measured) ** 2).mean()
+
+    x, h = 15000.0, 1.5
+    f = jax.jit(loss)
+    fd = (float(f(x + h)) - float(f(x - h))) / (2 * h)
+    g = float(jax.jit(jax.grad(loss))(x))
+    # Tsit5's steps are capped by stability far below the tolerance, so the solution is
+    # smooth in k2 and central differences are accurate to ~1e-8 here.
+    assert g == pytest.approx(fd, rel=1e-5)
+
+
+def test_bad_arguments():
+    p = jaxsbw.paper_params("dry")
+    with pytest.raises(ValueError, match="name='m1'"):
+        jaxsbw.identify_parameter("m1", np.zeros(101), params=p, t1=T1, dt=DT)
+    with pytest.raises(ValueError, match="shape"):
+        jaxsbw.identify_parameter("k2", np.zeros(100), params=p, t1=T1, dt=DT)
+    with pytest.raises(ValueError, match="non-finite"):
+        jaxsbw.identify_parameter("k2", np.full(101, np.nan), params=p, t1=T1, dt=DT)
+    with pytest.raises(ValueError, match="init"):
+        jaxsbw.identify_parameter("k2", np.zeros(101), params=p, t1=T1, dt=DT, init=-1.0)
