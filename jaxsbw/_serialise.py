@@ -38,9 +38,12 @@ def save_model(path, model: RoadFeelMLP) -> None:
     buf = io.BytesIO()
     eqx.tree_serialise_leaves(buf, model)
     payload = buf.getvalue()
+    from . import __version__
+
     header = dict(
         format=FORMAT_VERSION,
         kind="RoadFeelMLP",
+        jaxsbw_version=__version__,
         n_inputs=model.n_inputs,
         hidden=model.hidden,
         skip=model.skip,
