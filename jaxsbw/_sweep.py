@@ -50,6 +50,7 @@ from ._errors import (
     STATUS_OK,
     STATUS_SOLVER_FAILED,
 )
+from ._inputs import steering_discontinuities
 from ._io import atomic_path, write_csv
 from ._loop import N_STATES, closed_loop_vector_field, loop_signals
 from ._params import Params, numeric_names
@@ -604,6 +605,16 @@ def _out_of_bounds(y):
     )
 
 
+def _controller(rtol, atol, norm, params):
+    pid = diffrax.PIDController(rtol=rtol, atol=atol, **({} if norm is None else dict(norm=norm)))
+    jumps = steering_discontinuities(params)
+    if jumps is None:
+        return pid
+    # Step and ramp inputs jump: step exactly to every scenario's jump times (a shared step
+    # visits all of the chunk's).
+    return diffrax.ClipStepSizeController(pid, jump_ts=jnp.sort(jnp.ravel(jumps)))
+
+
 def _max_rms_norm(y):
     # Shared step control: accept a step only if *every* scenario meets the tolerance.
     return jnp.max(jnp.sqrt(jnp.mean(y * y, axis=-1)))
@@ -666,7 +677,7 @@ def _ode_chunk(params: Params, road_feel, n, dt, specs, keep, solver, rtol, atol
         y0=jnp.zeros((batch, N_STATES)),
         args=params,
         saveat=diffrax.SaveAt(ts=ts, fn=save),
-        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol, norm=_max_rms_norm),
+        stepsize_controller=_controller(rtol, atol, _max_rms_norm, params),
         max_steps=max_steps,
         throw=False,
     )
@@ -692,7 +703,7 @@ def _ode_vmap_chunk(params: Params, road_feel, n, dt, specs, keep, solver, rtol,
             dt0=None,
             y0=jnp.zeros(N_STATES),
             saveat=diffrax.SaveAt(ts=ts, fn=save),
-            stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
+            stepsize_controller=_controller(rtol, atol, None, p),
             max_steps=max_steps,
             event=diffrax.Event(lambda t, y, args, **kw: _out_of_bounds(y) | ~jnp.all(jnp.isfinite(y))),
             throw=False,
@@ -735,7 +746,9 @@ def _run_ode(params, road_feel, n, dt, specs, keep, solver, rtol, atol, max_step
 
 def _mesh(devices):
     if devices is None:
-        devices = jax.devices()
+        # This process's devices: under jax.distributed each host sweeps its own share
+        # (docs/sweeps.md), so no result lives on another machine.
+        devices = jax.local_devices()
     devices = list(devices)
     if len(devices) <= 1:
         return None
@@ -792,8 +805,8 @@ def sweep(
       rest), `"exact"` (only the exact path; other rows fail with status 4), `"ode"` (batched
       diffrax solve for all) or `"ode_vmap"` (vmap over per-scenario solves).
     - `road_feel`, `solver`, `rtol`, `atol`, `max_steps`: as [`jaxsbw.simulate`][].
-    - `devices`: devices to shard each chunk over (default `jax.devices()`); for several
-      hosts see docs/sweeps.md (`jax.distributed`).
+    - `devices`: devices to shard each chunk over (default `jax.local_devices()`, which is
+      `jax.devices()` on one machine); for several hosts see docs/sweeps.md (`jax.distributed`).
     - `progress`: print one line per chunk.
     - `compilation_cache`: a directory for JAX's persistent compilation cache (or `None`).
 

@@ -307,3 +307,27 @@ def test_bench_sweep_smoke(tmp_path):
     # Both sides solve the same model: the exact path to rounding, scipy to its tolerance.
     assert r["accuracy"]["worst"]["jaxsbw"] < 1e-9 and r["accuracy"]["worst"]["scipy"] < 1e-5
     assert r["ratio_scipy_over_jaxsbw"] > 1
+
+
+@pytest.mark.slow
+def test_step_input_goes_to_the_ode_path_and_matches_simulate():
+    base = jaxsbw.paper_params("dry", steer_input="step")
+    r = jaxsbw.sweep(base, samples={"steer_t0": [0.1, 0.25]}, t1=0.5, progress=False)
+    assert np.all(r.path == _sweep.PATH_ODE) and r.ok.all()
+    for i, t0 in enumerate([0.1, 0.25]):
+        expected = metrics_of(jaxsbw.simulate(base.replace(steer_t0=t0), t1=0.5))
+        for name in ("peak_tau_e", "rms_feedback_torque", "tracking_rms_error"):
+            np.testing.assert_allclose(r.metrics[name][i], expected[name], rtol=1e-6, err_msg=name)
+
+
+@pytest.mark.slow
+def test_road_feel_callable_equals_eq48():
+    base = jaxsbw.paper_params("wet")
+
+    def eq48(x):  # the same law, as a callable: evaluated per sample, not as a row of C
+        return base.a * x[0] + base.b * x[1] + base.c * x[2]
+
+    kw = dict(grid={"V": [9.0, 14.0]}, t1=0.4, progress=False, metrics=["rms_feedback_torque"])
+    a = jaxsbw.sweep(base, **kw)
+    b = jaxsbw.sweep(base, road_feel=eq48, **kw)
+    np.testing.assert_allclose(b.metrics["rms_feedback_torque"], a.metrics["rms_feedback_torque"], rtol=1e-10)
