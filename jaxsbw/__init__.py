@@ -22,6 +22,15 @@ from ._dataset import (
     split_by_scenario as split_by_scenario,
 )
 from ._errors import SimulationError as SimulationError
+from ._fit import (
+    FeelObjective as FeelObjective,
+    FitResult as FitResult,
+    closed_form_factors as closed_form_factors,
+    default_feel as default_feel,
+    fit_loss as fit_loss,
+    fit_scale_factors as fit_scale_factors,
+    simulate_factors as simulate_factors,
+)
 from ._loop import (
     STATE_NAMES as STATE_NAMES,
     closed_loop_vector_field as closed_loop_vector_field,
@@ -41,6 +50,7 @@ from ._params import (
     Params as Params,
     paper_params as paper_params,
 )
+from ._presets import PRESETS as PRESETS, TUNED_SCALE_FACTORS as TUNED_SCALE_FACTORS
 from ._quarter_car import (
     quarter_car_state_space as quarter_car_state_space,
     quarter_car_vector_field as quarter_car_vector_field,
@@ -56,6 +66,8 @@ from ._simulate import (
     simulate as simulate,
     simulate_surfaces as simulate_surfaces,
 )
+from ._sweep import SweepResult as SweepResult, sweep as sweep
+from ._sysid import SysIdResult as SysIdResult, identify_parameter as identify_parameter
 from ._train import (
     TrainHistory as TrainHistory,
     mse as mse,
@@ -63,16 +75,3 @@ from ._train import (
 )
 
 __version__ = "0.1.0"
-
-# --- issue 4: fitting ---
-from ._fit import (  # noqa: E402
-    FeelObjective as FeelObjective,
-    FitResult as FitResult,
-    closed_form_factors as closed_form_factors,
-    default_feel as default_feel,
-    fit_loss as fit_loss,
-    fit_scale_factors as fit_scale_factors,
-    simulate_factors as simulate_factors,
-)
-from ._presets import PRESETS as PRESETS, TUNED_SCALE_FACTORS as TUNED_SCALE_FACTORS  # noqa: E402
-from ._sysid import SysIdResult as SysIdResult, identify_parameter as identify_parameter  # noqa: E402
