@@ -172,16 +172,13 @@ def _fig10(out: Path, nets, t1, seed):
 
 
 def _fig11(out: Path, nets, t1):
-    import jax
-
     from ._plots import plot_signal
-    from ._simulate import simulate
+    from ._simulate import simulate_surfaces
 
-    trajs = [simulate(paper_params(s), t1=t1, road_feel=nets[s]["model"]) for s in SURFACES]
-    batch = jax.tree.map(lambda *xs: np.stack(xs), *trajs)
+    batch = simulate_surfaces(t1=t1, road_feel=[nets[s]["model"] for s in SURFACES])
     plot_signal(batch, list(SURFACES), "feedback_torque", "T_fb [N m]",
                 "Feedback torque by surface, network in the loop (Fig. 11)", out / "fig11_feedback_torque_network.png")
-    return {s: float(np.max(np.abs(tr.feedback_torque))) for s, tr in zip(SURFACES, trajs)}
+    return {s: float(np.max(np.abs(batch.feedback_torque[i]))) for i, s in enumerate(SURFACES)}
 
 
 def reproduce(out, *, smoke: bool = False, seed: int = 0, log=print) -> dict:

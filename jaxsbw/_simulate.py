@@ -171,9 +171,9 @@ def _solve(params: Params, road_feel, n: int, dt: float, solver, rtol, atol, max
 
 
 _solve_jit = eqx.filter_jit(_solve)
-_solve_vmap_jit = eqx.filter_jit(
-    eqx.filter_vmap(_solve, in_axes=(0,) + (None,) * 9)
-)
+_solve_vmap_jit = eqx.filter_jit(eqx.filter_vmap(_solve, in_axes=(0,) + (None,) * 9))
+# One road-feel network per surface: the networks are stacked and mapped with the parameters.
+_solve_vmap_each_jit = eqx.filter_jit(eqx.filter_vmap(_solve, in_axes=(0, 0) + (None,) * 8))
 
 
 def _grid(t1, dt) -> tuple[int, float]:
@@ -228,6 +228,15 @@ def _check_road_feel(road_feel):
         )
 
 
+def _prepare(t1, dt, rtol, atol, max_steps, solver, adjoint):
+    """Validated static options shared by `simulate` and `simulate_surfaces`."""
+    n, dt = _grid(t1, dt)
+    rtol, atol, max_steps = _options(rtol, atol, max_steps, n, dt)
+    solver = _default_solver() if solver is None else solver
+    adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
+    return n, dt, solver, rtol, atol, max_steps, adjoint
+
+
 def simulate(
     params: Params,
     *,
@@ -269,10 +278,7 @@ def simulate(
     if not isinstance(params, Params):
         raise ValueError(f"params must be a jaxsbw.Params (from paper_params), not {type(params).__name__}")
     _check_road_feel(road_feel)
-    n, dt = _grid(t1, dt)
-    rtol, atol, max_steps = _options(rtol, atol, max_steps, n, dt)
-    solver = _default_solver() if solver is None else solver
-    adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
+    n, dt, solver, rtol, atol, max_steps, adjoint = _prepare(t1, dt, rtol, atol, max_steps, solver, adjoint)
     if _is_traced(params):
         params = check_traced_params(params)
     traj = _solve_jit(params, road_feel, n, dt, solver, rtol, atol, max_steps, adjoint, progress)
@@ -296,6 +302,7 @@ def simulate_surfaces(
     rtol: float = 1e-6,
     atol: float = 1e-9,
     max_steps: int | None = None,
+    adjoint=None,
     throw: bool = True,
     progress: bool = False,
     **overrides,
@@ -303,18 +310,30 @@ def simulate_surfaces(
     """Simulate every surface of `SURFACES` in one jit-compiled, vmapped call.
 
     Takes the options of [`jaxsbw.simulate`][] and the parameter overrides of
-    [`jaxsbw.paper_params`][] (applied to every surface). Every field of the returned
-    [`jaxsbw.Trajectory`][] gains a leading axis of length 3 in `SURFACES` order
-    (dry, wet, icy), equal to three separate `simulate` calls.
+    [`jaxsbw.paper_params`][] (applied to every surface). `road_feel` may also be a
+    sequence of one network per surface (in `SURFACES` order, all of one architecture).
+    Every field of the returned [`jaxsbw.Trajectory`][] gains a leading axis of length 3 in
+    `SURFACES` order (dry, wet, icy), equal to three separate `simulate` calls.
     """
     require_x64()
-    _check_road_feel(road_feel)
+    per_surface = isinstance(road_feel, (list, tuple))
+    if per_surface:
+        if len(road_feel) != len(SURFACES):
+            raise ValueError(
+                f"road_feel has {len(road_feel)} entries; give one per surface ({len(SURFACES)}, in SURFACES order)"
+            )
+        for law in road_feel:
+            _check_road_feel(law)
+        try:
+            road_feel = jax.tree.map(lambda *xs: jnp.stack(xs), *road_feel)
+        except ValueError as e:
+            raise ValueError(f"the per-surface road_feel networks must share one architecture ({e})") from None
+    else:
+        _check_road_feel(road_feel)
     params = stack_params([paper_params(s, **overrides) for s in SURFACES])
-    n, dt = _grid(t1, dt)
-    rtol, atol, max_steps = _options(rtol, atol, max_steps, n, dt)
-    solver = _default_solver() if solver is None else solver
-    adjoint = diffrax.RecursiveCheckpointAdjoint()
-    traj = _solve_vmap_jit(params, road_feel, n, dt, solver, rtol, atol, max_steps, adjoint, progress)
+    n, dt, solver, rtol, atol, max_steps, adjoint = _prepare(t1, dt, rtol, atol, max_steps, solver, adjoint)
+    solve = _solve_vmap_each_jit if per_surface else _solve_vmap_jit
+    traj = solve(params, road_feel, n, dt, solver, rtol, atol, max_steps, adjoint, progress)
     if throw:
         _raise_on_failure(traj, labels=[f"surface {s!r}" for s in SURFACES])
     return traj

@@ -168,3 +168,17 @@ def test_other_solver_agrees():
     b = jaxsbw.simulate(params, t1=1.0, solver=diffrax.Kvaerno5(), rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(a.delta_fw, b.delta_fw, rtol=0, atol=1e-6 * np.max(np.abs(b.delta_fw)))
     np.testing.assert_allclose(a.tau_e, b.tau_e, rtol=0, atol=1e-5 * np.max(np.abs(b.tau_e)))
+
+
+def test_simulate_surfaces_with_one_network_per_surface(getkey):
+    nets = [jaxsbw.RoadFeelMLP(key=getkey()) for _ in jaxsbw.SURFACES]
+    batch = jaxsbw.simulate_surfaces(t1=0.2, road_feel=nets)
+    for i, surface in enumerate(jaxsbw.SURFACES):
+        single = jaxsbw.simulate(jaxsbw.paper_params(surface), t1=0.2, road_feel=nets[i])
+        np.testing.assert_allclose(batch.road_feel_current[i], single.road_feel_current, rtol=1e-9, atol=1e-9)
+    # A different network per surface gives a different current on the same signals.
+    assert not np.allclose(batch.road_feel_current[0], batch.road_feel_current[1])
+    with pytest.raises(ValueError, match="one per surface"):
+        jaxsbw.simulate_surfaces(t1=0.2, road_feel=nets[:2])
+    with pytest.raises(ValueError, match="share one architecture"):
+        jaxsbw.simulate_surfaces(t1=0.2, road_feel=nets[:2] + [jaxsbw.RoadFeelMLP(hidden=4, key=getkey())])
