@@ -5,7 +5,7 @@ Measures, on whatever CPU it is started on:
 1. a jaxsbw sweep of `n` scenarios (default 1024 = 32 speeds x 32 tire stiffnesses, 10 s each):
    first call (compiles) and repeated calls, scenarios per second;
 2. the layouts behind it on a subset: exact discretisation, one batched Tsit5 solve, one
-   batched Kvaerno5 solve, vmap over per-scenario Tsit5 solves;
+   vmap over per-scenario Tsit5 and Kvaerno5 solves;
 3. `scipy.integrate.solve_ivp` (RK45, same rtol/atol, same 1 kHz grid) on the independent
    NumPy model of `experiments/bench_simulate.py`, on a sample of the scenarios, scaled;
 4. the accuracy of each metric, for jaxsbw and scipy, against a tight-tolerance reference
@@ -160,7 +160,7 @@ def main(
     repeats = (1 if smoke else 3) if repeats is None else repeats
     scipy_samples = (1 if smoke else 3) if scipy_samples is None else scipy_samples
     accuracy_samples = (2 if smoke else 4) if accuracy_samples is None else accuracy_samples
-    layout_n = (0 if smoke else 64) if layout_n is None else layout_n
+    layout_n = (0 if smoke else 32) if layout_n is None else layout_n
     cache = (not smoke) if cache is None else cache
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -202,7 +202,9 @@ def main(
         for name, method, kw in (
             ("exact", "exact", {}),
             ("batched Tsit5", "ode", {}),
-            ("batched Kvaerno5", "ode", dict(solver=diffrax.Kvaerno5())),
+            # Not "batched Kvaerno5": one implicit solve over a (chunk, 14) state factorises a
+            # dense (14 chunk)^2 Jacobian every step (tried: minutes for 64 scenarios).
+            ("vmap Kvaerno5", "ode_vmap", dict(solver=diffrax.Kvaerno5())),
             ("vmap Tsit5", "ode_vmap", {}),
         ):
             fn = lambda method=method, kw=kw: jaxsbw.sweep(  # noqa: E731
@@ -285,10 +287,10 @@ def main(
         roofline=roofline,
         compilation_cache=starts,
     )
+    write_text(out / "bench_sweep.json", json.dumps(results, indent=2, default=float) + "\n")
     table = markdown(results)
     print(table)
     write_text(out / "bench_sweep.md", table)
-    write_text(out / "bench_sweep.json", json.dumps(results, indent=2, default=float) + "\n")
     return results
 
 
@@ -321,13 +323,13 @@ def markdown(r) -> str:
         lines.append(
             f"| layout: {name} ({row['n']} scenarios) | {row['per_scenario_s'] * 1e3:.3g} ms "
             f"| {1 / row['per_scenario_s']:.4g} | {r['scipy']['per_scenario_s'] / row['per_scenario_s']:.0f}x "
-            f"| vs exact {acc['layouts'][name]:.1e} | {row['compile_s']:.2f} |"
+            f"| vs exact {acc['max_rel_error']['layouts'][name]:.1e} | {row['compile_s']:.2f} |"
         )
     lines += [
         "",
         f"- sweep: first call {s['first_s']:.2f} s, repeated median {s['median_s']:.3f} s "
         f"(min {s['min_s']:.3f} s) for {s['n']} scenarios; {s['ok']} ok.",
-        "- accuracy per metric (max over sampled scenarios), jaxsbw: "
+        "- accuracy per metric (max rel. error over the sampled scenarios), jaxsbw: "
         + ", ".join(f"{k} {v:.1e}" for k, v in acc["max_rel_error"]["jaxsbw"].items())
         + "; scipy: " + ", ".join(f"{k} {v:.1e}" for k, v in acc["max_rel_error"]["scipy"].items()) + ".",
         f"- roofline: {rf['flops_per_scenario'] / 1e6:.2f} Mflop per scenario (exact path); float64 GEMM "
