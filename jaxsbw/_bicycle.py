@@ -1,13 +1,23 @@
-"""Lateral dynamics: the linear 2-DOF bicycle model of Eqs. (15)-(31).
+"""Lateral dynamics: the 2-DOF bicycle model of Eqs. (15)-(31).
 
 State `(beta, r)` = (side-slip angle rad, yaw rate rad/s); input `delta_fw` (rad);
 output the self-aligning moment `tau_e` (N m).
+
+The axle forces and the aligning moment come from the tire chosen by `params.tire`: the
+paper's linear tire (default, Eqs. 19-23 and 31 exactly), or the brush model or Magic Formula
+of `jaxsbw._tire` with friction `mu` and the static axle loads (issue 7, docs/tires.md).
 """
 
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._params import Params
+from ._tire import (
+    brush_aligning_moment,
+    brush_lateral_force,
+    magic_aligning_moment,
+    magic_lateral_force,
+)
 
 
 def front_slip_angle(state, delta_fw, params: Params):
@@ -22,9 +32,58 @@ def rear_slip_angle(state, params: Params):
     return -beta + params.lr * r / params.V
 
 
+def axle_loads(params: Params):
+    """Static vertical axle loads `(Fz_f, Fz_r) = (m g lr / L, m g lf / L)` (N), `L = lf + lr`."""
+    p = params
+    weight_per_length = p.m * p.g / (p.lf + p.lr)
+    return weight_per_length * p.lr, weight_per_length * p.lf
+
+
+def _tire_force(alpha, Fz, C_alpha, p: Params):
+    if p.tire == "brush":
+        return brush_lateral_force(alpha, mu=p.mu, Fz=Fz, C_alpha=C_alpha)
+    if p.tire == "magic":
+        return magic_lateral_force(alpha, mu=p.mu, Fz=Fz, C_alpha=C_alpha)
+    raise ValueError(f"tire={p.tire!r} is not allowed")
+
+
+def axle_forces(state, delta_fw, params: Params):
+    """Lateral axle forces `(Fy_f, Fy_r)` (N) of the tire `params.tire`.
+
+    Linear: `(Caf alpha_f, Car alpha_r)`, Eqs. (19)-(23). Brush or magic: the saturating
+    force of [`jaxsbw.brush_lateral_force`][] or the Magic Formula, with friction `mu`, the
+    axle's cornering stiffness and its static load ([`jaxsbw.axle_loads`][]).
+    """
+    p = params
+    alpha_f = front_slip_angle(state, delta_fw, p)
+    alpha_r = rear_slip_angle(state, p)
+    if p.tire == "linear":
+        return p.Caf * alpha_f, p.Car * alpha_r
+    Fzf, Fzr = axle_loads(p)
+    return _tire_force(alpha_f, Fzf, p.Caf, p), _tire_force(alpha_r, Fzr, p.Car, p)
+
+
 def aligning_moment(state, delta_fw, params: Params):
-    """Self-aligning moment `tau_e = Cf (tp + tm) alpha_f` (N m), Eqs. (30)-(31)."""
-    return params.Cf * (params.tp + params.tm) * front_slip_angle(state, delta_fw, params)
+    """Self-aligning moment `tau_e` (N m) about the steering axis.
+
+    Linear tire: `tau_e = Cf (tp + tm) alpha_f`, Eqs. (30)-(31). Brush or magic tire: the
+    tire's own aligning moment (pneumatic trail `tp` at zero slip, so the brush model's
+    contact half length is `a = 3 tp`) plus the mechanical trail times the lateral force,
+    `tau_e = Mz(alpha_f) + tm Fy(alpha_f)`, both with stiffness `Cf`; for small slip this
+    is the linear expression.
+    """
+    p = params
+    alpha_f = front_slip_angle(state, delta_fw, p)
+    if p.tire == "linear":
+        return p.Cf * (p.tp + p.tm) * alpha_f
+    Fzf, _ = axle_loads(p)
+    if p.tire == "brush":
+        Mz = brush_aligning_moment(alpha_f, mu=p.mu, Fz=Fzf, C_alpha=p.Cf, a=3.0 * p.tp)
+    elif p.tire == "magic":
+        Mz = magic_aligning_moment(alpha_f, mu=p.mu, Fz=Fzf, C_alpha=p.Cf, trail=p.tp)
+    else:
+        raise ValueError(f"tire={p.tire!r} is not allowed")
+    return Mz + p.tm * _tire_force(alpha_f, Fzf, p.Cf, p)
 
 
 def bicycle_vector_field(
@@ -42,8 +101,7 @@ def bicycle_vector_field(
     """
     p = params
     beta, r = state
-    Fyf = p.Caf * front_slip_angle(state, delta_fw, p)
-    Fyr = p.Car * rear_slip_angle(state, p)
+    Fyf, Fyr = axle_forces(state, delta_fw, p)
     dbeta = (Fyf + Fyr) / (p.m * p.V) - r  # Eqs. (19), (21)
     dr = (p.lf * Fyf - p.lr * Fyr) / p.Iz  # Eqs. (20), (23)
     return jnp.stack([dbeta, dr])
@@ -51,6 +109,9 @@ def bicycle_vector_field(
 
 def bicycle_state_space(params: Params):
     """State-space form `(A, B, C, D)` of the bicycle model with output `tau_e`, Eq. (31).
+
+    This is the linear tire whatever `params.tire` says: the brush and magic tires have the
+    same slopes at zero slip, so it is also their linearisation about straight running.
 
     **Returns:** `A` `(2, 2)`, `B` `(2, 1)`, `C` `(1, 2)`, `D` `(1, 1)`, float64 arrays;
     state `(beta, r)` (rad, rad/s), input `delta_fw` (rad), output `tau_e` (N m).

@@ -19,6 +19,7 @@ from ._config import require_x64
 SURFACES: tuple[str, ...] = ("dry", "wet", "icy")
 STEER_INPUTS: tuple[str, ...] = ("sine", "step", "ramp_hold")
 ROAD_INPUTS: tuple[str, ...] = ("sine", "flat")
+TIRES: tuple[str, ...] = ("linear", "brush", "magic")
 
 # Admissible ranges, by kind of quantity.
 _RANGES = {
@@ -104,12 +105,16 @@ class Params(eqx.Module):
     ctrl_kd: Any = _param("V s/rad", "real", "project", "derivative gain on the front-wheel rate error")
     ctrl_ff: Any = _param("-", "real", "project", "fraction of back-EMF feed-forward (1 = full)")
     v_max: Any = _param("V", "positive", "project", "motor voltage limit (symmetric clip)")
+    # --- Tire friction, project (issue 7, docs/tires.md) -----------------------------------
+    mu: Any = _param("-", "positive", "project", "tire-road friction coefficient (per surface; brush and magic tires)")
+    g: Any = _param("m/s^2", "positive", "project", "gravitational acceleration (static axle loads)")
     # --- Structure ------------------------------------------------------------------------
     steer_input: Literal["sine", "step", "ramp_hold"] = eqx.field(static=True, default="sine")
     road_input: Literal["sine", "flat"] = eqx.field(static=True, default="sine")
+    tire: Literal["linear", "brush", "magic"] = eqx.field(static=True, default="linear")
 
     def __check_init__(self):
-        _check_structure(self.steer_input, self.road_input)
+        _check_structure(self.steer_input, self.road_input, self.tire)
         for name in numeric_names():
             _check_value(name, getattr(self, name))
 
@@ -152,7 +157,7 @@ def _check_names(overrides: dict) -> None:
             )
 
 
-def _check_structure(steer_input, road_input) -> None:
+def _check_structure(steer_input, road_input, tire="linear") -> None:
     if steer_input not in STEER_INPUTS:
         raise ValueError(
             f"steer_input={steer_input!r} is not allowed; choose one of {STEER_INPUTS}"
@@ -161,6 +166,8 @@ def _check_structure(steer_input, road_input) -> None:
         raise ValueError(
             f"road_input={road_input!r} is not allowed; choose one of {ROAD_INPUTS}"
         )
+    if tire not in TIRES:
+        raise ValueError(f"tire={tire!r} is not allowed; choose one of {TIRES}")
 
 
 def _check_value(name: str, value) -> None:
@@ -219,6 +226,10 @@ _SURFACE_VALUES = {
     "icy": dict(k2=3000.0, w_amp=0.003, a=2.5, b=5.5, c=5.0),
 }
 
+# Friction coefficients per surface (issue 7; sources in docs/tires.md). The paper has none:
+# its linear tire does not saturate. Only the "brush" and "magic" tires use them.
+_SURFACE_FRICTION = {"dry": dict(mu=1.0), "wet": dict(mu=0.7), "icy": dict(mu=0.1)}
+
 # The project's choices where the paper is silent (docs/choices.md explains each).
 _PROJECT = dict(
     road_freq=1.0,
@@ -232,6 +243,7 @@ _PROJECT = dict(
     ctrl_kd=300.0,
     ctrl_ff=1.0,
     v_max=100.0,
+    g=9.81,
 )
 
 
@@ -247,7 +259,8 @@ def paper_params(surface: str = "dry", *, preset: str = "paper", **overrides) ->
       plausible road feel, `jaxsbw._presets`, docs/tuning.md); `**overrides` apply on top.
     - `**overrides`: any field of [`jaxsbw.Params`][] by its MODEL.md name, for example
       `paper_params("wet", V=25.0, lf=1.1, Caf=90000.0, k2=9000.0)`; also
-      `steer_input="sine" | "step" | "ramp_hold"` and `road_input="sine" | "flat"`.
+      `steer_input="sine" | "step" | "ramp_hold"`, `road_input="sine" | "flat"` and
+      `tire="linear" | "brush" | "magic"` (the paper's linear tire by default; docs/tires.md).
 
     **Returns:** a [`jaxsbw.Params`][] of float64 scalars.
 
@@ -263,7 +276,7 @@ def paper_params(surface: str = "dry", *, preset: str = "paper", **overrides) ->
         raise ValueError(f"preset={preset!r} is not allowed; choose one of {PRESETS}")
     _check_names(overrides)
     tuned = TUNED_SCALE_FACTORS[surface] if preset == "tuned" else {}
-    values = {**_TABLE_4, **_SURFACE_VALUES[surface], **tuned, **_PROJECT, **overrides}
+    values = {**_TABLE_4, **_SURFACE_VALUES[surface], **_SURFACE_FRICTION[surface], **tuned, **_PROJECT, **overrides}
     return Params(**values)
 
 

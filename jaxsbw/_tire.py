@@ -1,0 +1,130 @@
+"""Lateral tire models with road friction: the brush model and Pacejka's Magic Formula (issue 7).
+
+The paper's tire is linear (Eqs. 19-23, 31): the lateral force `C_alpha alpha` and the aligning
+moment `Cf (tp + tm) alpha` grow without bound and know nothing of the road's friction. The
+models here saturate at `mu Fz`, and their aligning moment falls *before* the grip runs out,
+which is the cue a driver feels on ice (docs/tires.md).
+
+Every function takes one slip angle `alpha` (rad) and is differentiable everywhere, including
+`alpha = 0` and the brush model's sliding limit (the branches are joined with the double-`where`
+pattern, so the unused branch never produces a NaN cotangent).
+"""
+
+import jax.numpy as jnp
+
+# Pacejka's Magic Formula shape factors (Pacejka, *Tire and Vehicle Dynamics*, 3rd ed., 2012,
+# Sec. 4.3.2; Pacejka and Bakker 1992 give C about 1.3 for the lateral force and about 2.4 for
+# the aligning moment of a passenger car tire). E = 0 keeps the curves simple; docs/tires.md.
+MAGIC_C_FORCE = 1.3
+MAGIC_E_FORCE = 0.0
+MAGIC_C_MOMENT = 2.4
+
+
+def brush_slip_ratio(alpha, *, mu, Fz, C_alpha):
+    """The brush model's normalised slip $\\theta = C_\\alpha \\tan\\alpha / (3 \\mu F_z)$ (-).
+
+    $|\\theta| = 1$ is full sliding: every bristle of the contact patch slides.
+    """
+    return C_alpha * jnp.tan(alpha) / (3.0 * mu * Fz)
+
+
+def _adhesion(theta):
+    # Double where: `inside` is evaluated only on a safe value, so that neither branch feeds
+    # NaN or inf cotangents back through the other (the sliding branch is constant).
+    inside = jnp.abs(theta) < 1.0
+    safe = jnp.where(inside, theta, 0.0)
+    return inside, safe
+
+
+def brush_lateral_force(alpha, *, mu, Fz, C_alpha):
+    """Lateral force (N) of the brush tire model with a parabolic pressure distribution.
+
+    $$F_y = 3 \\mu F_z \\theta \\left(1 - |\\theta| + \\theta^2/3\\right)\\ \\ (|\\theta| < 1),
+    \\qquad F_y = \\mu F_z \\operatorname{sign}\\alpha\\ \\ (|\\theta| \\ge 1),$$
+
+    with $\\theta$ from [`jaxsbw.brush_slip_ratio`][] (Pacejka 2012, Sec. 3.2.2). Its slope at
+    zero slip is `C_alpha`; force and slope are continuous at full sliding.
+
+    **Arguments:**
+
+    - `alpha`: slip angle (rad).
+    - `mu`: friction coefficient (-), > 0.
+    - `Fz`: vertical load (N), > 0.
+    - `C_alpha`: cornering stiffness (N/rad), > 0.
+
+    **Returns:** the lateral force (N), with the sign of `alpha`.
+    """
+    theta = brush_slip_ratio(alpha, mu=mu, Fz=Fz, C_alpha=C_alpha)
+    inside, t = _adhesion(theta)
+    adhesive = 3.0 * mu * Fz * (t - t * jnp.abs(t) + t**3 / 3.0)
+    sliding = mu * Fz * jnp.sign(alpha)
+    return jnp.where(inside, adhesive, sliding)
+
+
+def brush_aligning_moment(alpha, *, mu, Fz, C_alpha, a):
+    """Self-aligning moment (N m) of the brush tire model (the pneumatic-trail part).
+
+    $$M_z = \\mu F_z a\\, \\theta (1 - |\\theta|)^3\\ \\ (|\\theta| < 1), \\qquad M_z = 0\\ \\ (|\\theta| \\ge 1).$$
+
+    Slope `a C_alpha / 3` at zero slip (a pneumatic trail of `a/3`); peak `27/256 mu Fz a` at
+    `theta = 1/4`, where the lateral force is still `37/64` (0.58) of `mu Fz`.
+
+    **Arguments:**
+
+    - `alpha`: slip angle (rad).
+    - `mu`: friction coefficient (-); `Fz`: vertical load (N); `C_alpha`: cornering stiffness (N/rad).
+    - `a`: half length of the contact patch (m).
+
+    **Returns:** the aligning moment (N m), with the sign of `alpha` (it turns the wheel back
+    towards zero slip).
+    """
+    theta = brush_slip_ratio(alpha, mu=mu, Fz=Fz, C_alpha=C_alpha)
+    inside, t = _adhesion(theta)
+    adhesive = mu * Fz * a * t * (1.0 - jnp.abs(t)) ** 3
+    return jnp.where(inside, adhesive, jnp.zeros_like(adhesive))
+
+
+def magic_lateral_force(alpha, *, mu, Fz, C_alpha, C=MAGIC_C_FORCE, E=MAGIC_E_FORCE):
+    """Lateral force (N) of Pacejka's Magic Formula with friction scaling.
+
+    $$F_y = D \\sin\\!\\big(C \\arctan(B\\alpha - E(B\\alpha - \\arctan B\\alpha))\\big),\\qquad
+    D = \\mu F_z,\\ \\ B = C_\\alpha / (C D),$$
+
+    so the peak scales with `mu` (Pacejka's friction scaling factor) while the slope at zero
+    slip stays `C_alpha`, as for the brush model.
+
+    **Arguments:**
+
+    - `alpha`: slip angle (rad); `mu` (-); `Fz` (N); `C_alpha` (N/rad).
+    - `C`, `E`: shape and curvature factors (-), default 1.3 and 0.
+
+    **Returns:** the lateral force (N).
+    """
+    D = mu * Fz
+    B = C_alpha / (C * D)
+    x = B * alpha
+    return D * jnp.sin(C * jnp.arctan(x - E * (x - jnp.arctan(x))))
+
+
+def magic_aligning_moment(alpha, *, mu, Fz, C_alpha, trail, C=MAGIC_C_MOMENT):
+    """Self-aligning moment (N m) of a Magic Formula with friction scaling.
+
+    $$M_z = D_z \\sin(C \\arctan(B_z \\alpha)),$$
+
+    with `B_z` putting the peak at the brush model's peak slip, `tan alpha = 3 mu Fz / (4 C_alpha)`,
+    and `D_z = trail C_alpha / (B_z C)` giving the slope `trail * C_alpha` at zero slip. Both the
+    peak moment and its slip scale linearly with `mu`; beyond the peak the moment falls and
+    turns slightly negative, as measured tires do.
+
+    **Arguments:**
+
+    - `alpha`: slip angle (rad); `mu` (-); `Fz` (N); `C_alpha` (N/rad).
+    - `trail`: pneumatic trail at zero slip (m).
+    - `C`: shape factor (-), default 2.4.
+
+    **Returns:** the aligning moment (N m).
+    """
+    alpha_peak = jnp.arctan(3.0 * mu * Fz / (4.0 * C_alpha))
+    Bz = jnp.tan(jnp.pi / (2.0 * C)) / alpha_peak
+    Dz = trail * C_alpha / (Bz * C)
+    return Dz * jnp.sin(C * jnp.arctan(Bz * alpha))
