@@ -270,7 +270,10 @@ def main(
     )
 
     # 6. Compilation cache across processes.
-    starts = cache_starts(t1, chunk_size) if cache else None
+    try:
+        starts = cache_starts(t1, chunk_size) if cache else None
+    except RuntimeError as e:  # a broken fresh process must not cost the figures above
+        starts = dict(error=str(e).strip().splitlines()[-1])
     load.append(list(os.getloadavg()))
 
     results = dict(
@@ -337,7 +340,9 @@ def markdown(r) -> str:
         f"{rf['achieved_gflops']:.1f} GFLOP/s = **{100 * rf['fraction_of_jax_peak']:.0f}%** of the JAX peak "
         f"(roofline {rf['roofline_scenarios_per_s']:.3g} scenarios/s).",
     ]
-    if r["compilation_cache"]:
+    if isinstance(r["compilation_cache"], dict):
+        lines.append(f"- persistent compilation cache: not measured ({r['compilation_cache']['error']}).")
+    elif r["compilation_cache"]:
         a, b = r["compilation_cache"]
         lines.append(
             f"- persistent compilation cache: first sweep call of a fresh process {a['first_sweep_s']:.2f} s "
