@@ -64,16 +64,31 @@ def gradient_check(name, t1, dt, rel_step=1e-4):
     )
 
 
-def main(*, smoke: bool = False, out=DEFAULT_OUT, noises=None, seeds: int | None = None) -> dict:
+def main(
+    *,
+    smoke: bool = False,
+    out=DEFAULT_OUT,
+    noises=None,
+    seeds: int | None = None,
+    names=tuple(TRUTH),
+    t1: float | None = None,
+    dt: float = 0.01,
+    gradients: bool = True,
+) -> dict:
     """Run the study; return the figures (also written to `out`). `smoke`: t1 = 1 s, two
-    noise levels, two seeds."""
+    noise levels, two seeds. `names`: the parameters to identify (default all three);
+    `gradients`: also run the gradient check."""
     out = Path(out)
-    t1, dt = (1.0, 0.01) if smoke else (4.0, 0.01)
+    unknown = [n for n in names if n not in TRUTH]
+    if unknown:
+        raise ValueError(f"names={names!r} is not allowed; choose from {tuple(TRUTH)}")
+    t1 = (1.0 if smoke else 4.0) if t1 is None else float(t1)
     noises = ((0.0, 0.05) if smoke else (0.0, 0.01, 0.05, 0.1)) if noises is None else tuple(noises)
     seeds = (2 if smoke else 10) if seeds is None else seeds
-    results = dict(config=dict(smoke=smoke, t1=t1, dt=dt, noises=list(noises), seeds=seeds, truth=TRUTH))
+    results = dict(config=dict(smoke=smoke, t1=t1, dt=dt, noises=list(noises), seeds=seeds, names=list(names),
+                               truth=TRUTH))
     base = jaxsbw.paper_params("dry")
-    for name in TRUTH:
+    for name in names:
         rows = []
         for noise in noises:
             fits = []
@@ -100,7 +115,8 @@ def main(*, smoke: bool = False, out=DEFAULT_OUT, noises=None, seeds: int | None
                     truth=TRUTH[name],
                 )
             )
-        results[name] = dict(signal=IDENTIFIABLE[name], fits=rows, gradient_check=gradient_check(name, t1, dt))
+        results[name] = dict(signal=IDENTIFIABLE[name], fits=rows,
+                             gradient_check=gradient_check(name, t1, dt) if gradients else None)
     write_text(out / "results.json", json.dumps(results, indent=2))
     md = _markdown(results)
     write_text(out / "results.md", md)
@@ -117,7 +133,8 @@ def _markdown(r) -> str:
         "within 2 SE | residual RMS / noise |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    for name in TRUTH:
+    names = c["names"]
+    for name in names:
         for row in r[name]["fits"]:
             w2 = "-" if row["within_2_standard_errors"] is None else f"{row['within_2_standard_errors']:.0%}"
             rr = "-" if row["residual_rms_over_noise"] is None else f"{row['residual_rms_over_noise']:.3f}"
@@ -126,8 +143,10 @@ def _markdown(r) -> str:
                 f"{row['rms_relative_error']:.2e} | {row['max_abs_relative_error']:.2e} | "
                 f"{row['mean_relative_standard_error']:.2e} | {w2} | {rr} |"
             )
-    lines += ["", "Gradient check of the identification loss (relative error against central differences):"]
-    for name in TRUTH:
+    checked = [name for name in names if r[name]["gradient_check"] is not None]
+    if checked:
+        lines += ["", "Gradient check of the identification loss (relative error against central differences):"]
+    for name in checked:
         g = r[name]["gradient_check"]
         lines.append(
             f"- {name}: jax.grad {g['relative_error_grad']:.2e}, jax.jacfwd (ForwardMode) {g['relative_error_jacfwd']:.2e}"

@@ -54,3 +54,68 @@ def test_train_mlp_smoke(tmp_path):
         # Even the smoke run's network (skip term, 60 LM steps) beats the target's variance
         # by many orders of magnitude; a broken training loop would not.
         assert row["lm_skip"]["test_mse_A2"] < 1e-4 * row["target_std_A"] ** 2
+
+
+# --- issue 4: fit_scale_factors, end_to_end, sysid ---
+
+FIT_T1, FIT_DT = 0.5, 0.01  # tests/test_fit.py's grid: the jit-compiled fit is shared
+
+
+def test_fit_scale_factors_recovery_and_gradients_smoke():
+    experiment = _load("fit_scale_factors")
+    rec = experiment.recovery(FIT_T1, FIT_DT)
+    # Issue 4 section 2: 1e-6 relative from factors 2x off; the closed form agrees.
+    assert rec["max_relative_error_vs_table_1"] < 1e-6
+    assert rec["max_relative_difference_fit_vs_closed_form"] < 1e-6
+    checks = experiment.gradient_check(FIT_T1, FIT_DT)
+    # Issue 4 section 6: jax.grad through the solve against central differences.
+    for name, check in checks.items():
+        assert check["max_relative_error"] < 1e-5, (name, check["max_relative_error"])
+
+
+@pytest.mark.slow  # several minutes on 2 busy cores: every adjoint and the feel fit compile
+def test_fit_scale_factors_main_smoke(tmp_path):
+    experiment = _load("fit_scale_factors")
+    results = experiment.main(smoke=True, out=tmp_path)
+    assert (tmp_path / "results.json").is_file() and (tmp_path / "tuning_before_after.png").is_file()
+    assert results["recovery"]["max_relative_error_vs_table_1"] < 1e-6
+    # BacksolveAdjoint cannot differentiate a solve with a diffrax.Event; the others can.
+    assert "error" in results["gradient_cost"]["k2"]["backsolve"]
+    assert results["gradient_cost"]["k2"]["forward_mode"]["ratio"] > 0
+    after = results["feel_after"]
+    assert after["dry"]["in_band"] and after["wet"]["below_previous"] and after["icy"]["below_previous"]
+
+
+def test_sysid_smoke(tmp_path):
+    experiment = _load("sysid")
+    results = experiment.main(smoke=True, out=tmp_path, names=("k2",), noises=(0.0, 0.05), seeds=2,
+                              gradients=False)
+    assert (tmp_path / "results.md").read_text().count("| k2 | x2 |") == 2
+    clean, noisy = results["k2"]["fits"]
+    assert clean["max_abs_relative_error"] < 1e-8  # noise-free: the truth, to rounding
+    assert 0 < noisy["mean_relative_standard_error"] < 0.1
+    # Seed-fixed: both estimates within 4 standard errors, and the fit leaves the noise.
+    assert noisy["max_abs_relative_error"] < 4 * noisy["mean_relative_standard_error"]
+    assert noisy["residual_rms_over_noise"] == pytest.approx(1.0, rel=0.2)
+
+
+@pytest.mark.slow  # about a minute: three parameters, two noise levels, gradient checks
+def test_sysid_main_smoke(tmp_path):
+    experiment = _load("sysid")
+    results = experiment.main(smoke=True, out=tmp_path)
+    for name in experiment.TRUTH:
+        assert results[name]["fits"][0]["max_abs_relative_error"] < 1e-8
+        check = results[name]["gradient_check"]
+        assert check["relative_error_grad"] < 1e-5 and check["relative_error_jacfwd"] < 1e-5
+
+
+def test_end_to_end_smoke(tmp_path):
+    experiment = _load("end_to_end")
+    results = experiment.main(smoke=True, out=tmp_path, t1=0.3, hidden=4, steps=30, adam_steps=10, n_scenarios=2)
+    assert (tmp_path / "results.md").is_file() and json.loads((tmp_path / "results.json").read_text())
+    e2e, two = results["end_to_end"], results["two_stage"]
+    assert min(e2e["initial_relative_rms_torque_error"]) > 0.2
+    # Joint training through the loop reaches the two-stage fit (tests/test_end_to_end.py
+    # explains the bounds).
+    assert results["end_to_end_reaches_two_stage"] and max(e2e["relative_rms_torque_error"]) < 1e-2
+    assert max(two["relative_rms_torque_error"]) < 0.1
