@@ -842,7 +842,9 @@ def sweep(
     traced = _is_traced((base_params, swept))
     if traced and method == "auto":
         method = "exact"  # no per-scenario choice from traced values; failures stay reported
-    exact_ok = base_params.steer_input == "sine"
+    # The exact path is the linear loop: sine steering and the linear tire (issue 7's brush and
+    # magic tires are nonlinear and go to the ODE path).
+    exact_ok = base_params.steer_input == "sine" and getattr(base_params, "tire", "linear") == "linear"
     keep = bool(keep_trajectories)
 
     n_chunks = -(-n // chunk)
