@@ -75,3 +75,23 @@ from ._train import (
 )
 
 __version__ = "0.1.0"
+
+# --- issue 7: tires and feel ---
+from ._bicycle import axle_forces as axle_forces, axle_loads as axle_loads  # noqa: E402
+from ._controller_rt import RoadFeelController as RoadFeelController  # noqa: E402
+from ._feel import (  # noqa: E402
+    FEEL_METRIC_UNITS as FEEL_METRIC_UNITS,
+    WEAVE_T1 as WEAVE_T1,
+    feel_metrics as feel_metrics,
+    feel_metrics_from_signals as feel_metrics_from_signals,
+    tune_feel as tune_feel,
+    weave_params as weave_params,
+)
+from ._params import TIRES as TIRES  # noqa: E402
+from ._tire import (  # noqa: E402
+    brush_aligning_moment as brush_aligning_moment,
+    brush_lateral_force as brush_lateral_force,
+    brush_slip_ratio as brush_slip_ratio,
+    magic_aligning_moment as magic_aligning_moment,
+    magic_lateral_force as magic_lateral_force,
+)
