@@ -3,6 +3,9 @@
 import re
 from pathlib import Path
 
+import numpy as np
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -18,11 +21,26 @@ def test_ci_runs_readme_test_command_verbatim():
     assert install_and_test in ci.splitlines()
 
 
-def test_readme_api_tour_runs():
+def _tour_blocks():
     readme = (ROOT / "README.md").read_text()
-    code = re.search(r"## API tour\n\n```python\n(.*?)```", readme, re.S).group(1)
-    code = code.replace("t1=10.0", "t1=0.2").replace("(10001,)", "")
+    tour = readme.split("## API tour", 1)[1].split("\n## ", 1)[0]
+    blocks = re.findall(r"```python\n(.*?)```", tour, re.S)
+    assert len(blocks) == 2
+    return [b.replace("t1=10.0", "t1=0.2") for b in blocks]
+
+
+def test_readme_simulation_tour_runs():
     namespace = {}
-    exec(compile(code, "README.md", "exec"), namespace)
+    exec(compile(_tour_blocks()[0], "README.md", "exec"), namespace)
     assert namespace["batch"].feedback_torque.shape == (3, 201)
     assert float(abs(namespace["dJ_dk2"])) > 0
+
+
+@pytest.mark.slow  # trains a network, fits, sweeps: about a minute of compilation
+def test_readme_whole_tour_runs(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # the tour saves a model file
+    namespace = {}
+    exec(compile("\n".join(_tour_blocks()), "README.md", "exec"), namespace)
+    np.testing.assert_allclose(namespace["fit"].scale_factors[0], [5.0, 2.0, 10.0], rtol=1e-6)
+    assert namespace["result"].metrics["peak_feedback_torque"].shape == (6,)
+    assert (tmp_path / "dry.mlp").is_file()
