@@ -167,7 +167,10 @@ class SweepResult(eqx.Module):
         columns["ok"] = self.ok.astype(np.float64)
         columns["status"] = np.asarray(self.status).astype(np.float64)
         codes = sorted({int(s) for s in np.asarray(self.status)})
-        comment = f"jaxsbw sweep: {self.n} scenarios, t1={self.t1} s, dt={self.dt} s\n" + "\n".join(
+        from . import __version__
+
+        arrays_version = f"jaxsbw {__version__}"
+        comment = f"{arrays_version} sweep: {self.n} scenarios, t1={self.t1} s, dt={self.dt} s\n" + "\n".join(
             f"status {c}: {SWEEP_STATUS_MESSAGES[c]}" for c in codes
         )
         csv = directory / f"{name}.csv"
