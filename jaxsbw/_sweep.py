@@ -169,8 +169,7 @@ class SweepResult(eqx.Module):
         codes = sorted({int(s) for s in np.asarray(self.status)})
         from . import __version__
 
-        arrays_version = f"jaxsbw {__version__}"
-        comment = f"{arrays_version} sweep: {self.n} scenarios, t1={self.t1} s, dt={self.dt} s\n" + "\n".join(
+        comment = f"jaxsbw {__version__} sweep: {self.n} scenarios, t1={self.t1} s, dt={self.dt} s\n" + "\n".join(
             f"status {c}: {SWEEP_STATUS_MESSAGES[c]}" for c in codes
         )
         csv = directory / f"{name}.csv"
