@@ -24,6 +24,9 @@ def brush_slip_ratio(alpha, *, mu, Fz, C_alpha):
     """The brush model's normalised slip $\\theta = C_\\alpha \\tan\\alpha / (3 \\mu F_z)$ (-).
 
     $|\\theta| = 1$ is full sliding: every bristle of the contact patch slides.
+
+    **Arguments:** `alpha` slip angle (rad), `mu` friction coefficient (-), `Fz` vertical
+    load (N), `C_alpha` cornering stiffness (N/rad).
     """
     return C_alpha * jnp.tan(alpha) / (3.0 * mu * Fz)
 
