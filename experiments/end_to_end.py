@@ -8,8 +8,9 @@ the default manoeuvre, on every surface. Two paths to a network-driven loop that
   (input, Eq. 48 target) pairs from simulated scenarios, then simulate with it;
 - end-to-end: train a fresh network's weights and the per-surface factors `(a, b, c)` it
   takes as inputs (starting from Table 1's) jointly, with the loss on the torque trace of the
-  network-driven loop (`jaxsbw.simulate(..., road_feel=net)` inside the residual): a few Adam
-  steps, then Levenberg-Marquardt with a forward-mode Jacobian through the solve.
+  network-driven loop (`jaxsbw.simulate(..., road_feel=net)` inside the residual), by
+  Levenberg-Marquardt with a forward-mode Jacobian through the solve (optionally after a
+  few Adam steps).
 
 Both are scored by the relative RMS error of the network-driven loop's torque trace against
 the target.
@@ -23,7 +24,9 @@ mean and spread across surfaces, and the factors are trained in that standardise
 `factors = in_mean + in_std * u`, so `u` is exactly what the network sees and starts O(1).
 The signal columns are standardised from the simulated default manoeuvre (which does not
 depend on the factors: the feedback motor does not act on the vehicle), the output from the
-target current.
+target current. The network's skip term starts at the least-squares linear fit of the target
+on these inputs (the tanh layer starts at zero output), rather than at zero: from there LM
+takes the bilinear rest (Eq. 48's factors times the signals) in the hidden layer.
 
     .venv/bin/python experiments/end_to_end.py [--smoke] [--out results/end_to_end]
 """
@@ -128,10 +131,12 @@ def train_two_stage(*, t1, dt, hidden, steps, n_scenarios, seed, surfaces=jaxsbw
                             seed=seed, max_steps=steps)
 
 
-def end_to_end_problem(target, base, init_factors, signals, *, t1, dt, hidden, seed, model=None):
+def end_to_end_problem(target, base, init_factors, signals, *, t1, dt, hidden, seed, model=None,
+                       linear_init=True):
     """The joint problem and its starting point `y0`. `model`: start from these weights and
     their standardisation (for a warm start) instead of a fresh network standardised as the
-    module docstring says."""
+    module docstring says. `linear_init`: start the skip term at the least-squares linear
+    fit of the target current (the hidden layer starts at zero output either way)."""
     target = np.asarray(target)
     kwm = np.asarray(base.Kwm)
     if model is None:
@@ -147,6 +152,8 @@ def end_to_end_problem(target, base, init_factors, signals, *, t1, dt, hidden, s
             in_std=np.concatenate([x.std(axis=0), f_std]),
             out_mean=float(current.mean()), out_std=float(current.std()),
         )
+    if linear_init:
+        model = _linear_start(model, signals, target / kwm[:, None], init_factors)
     flat0, _ = ravel_pytree(model.trainable())
     problem = EndToEnd(
         model=model,
@@ -158,6 +165,17 @@ def end_to_end_problem(target, base, init_factors, signals, *, t1, dt, hidden, s
         dt=float(dt),
     )
     return problem, problem.pack(model, init_factors)
+
+
+def _linear_start(model, signals, current, factors):
+    """`model` with `(w_skip, b2)` the least-squares fit of the standardised current on the
+    standardised inputs: the best the network does before its tanh layer contributes."""
+    S, n, _ = signals.shape
+    x = np.concatenate([signals, np.broadcast_to(np.asarray(factors)[:, None, :], (S, n, 3))], axis=-1)
+    z = ((x - np.asarray(model.in_mean)) / np.asarray(model.in_std)).reshape(-1, 6)
+    y = (np.asarray(current).ravel() - float(model.out_mean)) / float(model.out_std)
+    coef, *_ = np.linalg.lstsq(np.column_stack([z, np.ones(len(z))]), y, rcond=None)
+    return eqx.tree_at(lambda m: (m.w_skip, m.b2), model, (jnp.asarray(coef[:6]), jnp.asarray(coef[6])))
 
 
 def train_end_to_end(problem, y0, *, adam_steps, lm_steps, learning_rate=1e-2):
@@ -186,16 +204,19 @@ def main(
     adam_steps: int | None = None,
     n_scenarios: int | None = None,
     seed: int = 0,
+    linear_init: bool = True,
 ) -> dict:
     """Run both paths; return the figures (also written to `out`).
 
-    `steps` bounds the LM iterations of both paths; `adam_steps` is the end-to-end warm start.
-    `smoke`: t1 = 0.5 s, 6 hidden units, 3 scenarios per surface, 60 LM steps."""
+    `steps` bounds the LM iterations of both paths; `adam_steps` (default 0) optionally warms
+    the end-to-end path up with Adam. `linear_init`: start the end-to-end skip term at the
+    least-squares linear fit. `smoke`: t1 = 0.5 s, 6 hidden units, 3 scenarios per surface,
+    60 LM steps."""
     out = Path(out)
     t1 = (0.5 if smoke else 2.0) if t1 is None else float(t1)
     hidden = (6 if smoke else 10) if hidden is None else hidden
     steps = (60 if smoke else 200) if steps is None else steps
-    adam_steps = (20 if smoke else 50) if adam_steps is None else adam_steps
+    adam_steps = 0 if adam_steps is None else adam_steps
     n_scenarios = (3 if smoke else 12) if n_scenarios is None else n_scenarios
     surfaces = jaxsbw.SURFACES
     target, base, tuned, table_1, signals = setup(t1, dt)
@@ -207,7 +228,8 @@ def main(
     two_time = time.perf_counter() - start
 
     start = time.perf_counter()
-    problem, y0 = end_to_end_problem(target, base, table_1, signals, t1=t1, dt=dt, hidden=hidden, seed=seed)
+    problem, y0 = end_to_end_problem(target, base, table_1, signals, t1=t1, dt=dt, hidden=hidden, seed=seed,
+                                     linear_init=linear_init)
     model0, factors0 = problem.unpack(y0)
     initial = relative_rms(_loop_torque_jit(model0, factors0, base, t1, dt), target)
     model_e2e, factors_e2e, info = train_end_to_end(problem, y0, adam_steps=adam_steps, lm_steps=steps)
@@ -216,7 +238,7 @@ def main(
 
     results = dict(
         config=dict(smoke=smoke, t1=t1, dt=dt, hidden=hidden, steps=steps, adam_steps=adam_steps,
-                    n_scenarios=n_scenarios, seed=seed),
+                    n_scenarios=n_scenarios, seed=seed, linear_init=linear_init),
         two_stage=dict(
             relative_rms_torque_error=relative_rms(torque_two, target),
             train_mse_A2=float(history.train_mse[history.best_iteration]),
@@ -264,6 +286,7 @@ if __name__ == "__main__":
     parser.add_argument("--hidden", type=int, default=None)
     parser.add_argument("--t1", type=float, default=None)
     parser.add_argument("--scenarios", type=int, default=None)
+    parser.add_argument("--no-linear-init", action="store_true", help="start the skip term at zero")
     args = parser.parse_args()
     main(smoke=args.smoke, out=args.out, steps=args.steps, adam_steps=args.adam_steps, hidden=args.hidden,
-         t1=args.t1, n_scenarios=args.scenarios)
+         t1=args.t1, n_scenarios=args.scenarios, linear_init=not args.no_linear_init)

@@ -45,15 +45,16 @@ def test_joint_training_reaches_the_two_stage_fit(e2e, setup):
     # (what made the first version stall at 20-46 % error).
     assert np.all(np.abs(y0[problem.n_weights :]) < 3)
     err0 = _error(e2e, model0, factors0, base, target)
-    model, factors, info = e2e.train_end_to_end(problem, y0, adam_steps=10, lm_steps=30)
+    model, factors, info = e2e.train_end_to_end(problem, y0, adam_steps=0, lm_steps=30)
     err = _error(e2e, model, factors, base, target)
-    # The starting network is far off (a linear map fitted to nothing); joint training must
-    # get at least as close to the target trace as the two-stage network, itself within a
-    # few per cent here, and below 1 %. A broken loss, a gradient that does not reach the
-    # weights, or saturated factor inputs leave it at 10-50 %.
-    assert err0 > 0.2
+    # As measured: the start (the least-squares linear map) is 4-7 % off, the two-stage
+    # network 0.5-2.3 %, joint training 0.15-0.4 %. It must get at least as close as the
+    # two-stage network, below 1 %, and ten times closer than its start. A broken loss, a
+    # gradient that does not reach the weights, or saturated factor inputs (the first
+    # version: 20-46 %) fail this.
+    assert err0 > 0.03
     assert err_two < 0.1
-    assert err <= err_two and err < 1e-2, (err, err_two)
+    assert err <= err_two and err < 1e-2 and err < 0.1 * err0, (err, err_two, err0)
     assert info["lm"]["loss_history"][-1] < 1e-3 * info["lm"]["loss_history"][0]
     # Trained jointly: the factors moved too (they are network inputs, so any change is free).
     assert np.max(np.abs(factors / table_1 - 1)) > 1e-4

@@ -76,8 +76,9 @@ def test_grad_through_solve_matches_finite_differences(target, table_1_torque):
 
 def test_tuned_preset_meets_the_feel():
     tuned = np.array([[jaxsbw.TUNED_SCALE_FACTORS[s][k] for k in "abc"] for s in jaxsbw.SURFACES])
-    t1 = 2.0  # one steering period: the peaks are reached at the first quarter-periods
-    after = jaxsbw.simulate_factors(tuned, t1=t1, dt=DT)
+    # One steering period: the peaks are reached at the first quarter-periods. (At
+    # t1 = 0.5 s the rise alone gives a torque gradient 11 % off the feel's.)
+    after = jaxsbw.simulate_factors(tuned, t1=2.0, dt=DT)
     report = jaxsbw.default_feel().report(after.feedback_torque, after, jaxsbw.SURFACES)
     peaks = [report[s]["peak_torque"] for s in jaxsbw.SURFACES]
     assert 1.0 <= peaks[0] <= 5.0
@@ -127,14 +128,19 @@ def _target_file(path, torque, columns=("t", "feedback_torque_dry"), n=None):
 
 
 def test_cli_fit_writes_factors_history_and_plot(tmp_path, table_1_torque):
-    target = _target_file(tmp_path / "target.csv", table_1_torque[0])
+    # All three surfaces: the same problem as test_recovery_from_factors_off_by_two, so the
+    # fit is already compiled.
+    t = np.arange(table_1_torque.shape[-1]) * DT
+    columns = {"t": t, **{f"feedback_torque_{s}": table_1_torque[i] for i, s in enumerate(jaxsbw.SURFACES)}}
+    target = tmp_path / "target.csv"
+    write_csv(target, columns, {c: "s" if c == "t" else "N m" for c in columns})
     out = tmp_path / "out"
-    rc = cli_main(["fit", "--target", str(target), "--surface", "dry", "--t1", str(T1), "--dt", str(DT),
+    rc = cli_main(["fit", "--target", str(target), "--surface", "all", "--t1", str(T1), "--dt", str(DT),
                    "--init", "tuned", "--out", str(out)])
     assert rc == 0
     summary = json.loads((out / "factors.json").read_text())
-    got = [summary["scale_factors"]["dry"][k] for k in "abc"]
-    np.testing.assert_allclose(got, TABLE_1[0], rtol=1e-6)
+    got = [[summary["scale_factors"][s][k] for k in "abc"] for s in jaxsbw.SURFACES]
+    np.testing.assert_allclose(got, TABLE_1, rtol=1e-6)
     assert (out / "history.csv").is_file() and (out / "fit_torque.png").stat().st_size > 1000
 
 

@@ -37,6 +37,11 @@ def test_noisy_k2_error_is_within_its_standard_error():
     assert r.residual_rms == pytest.approx(sigma, rel=0.2)  # the fit leaves the noise
 
 
+# Slow: reverse mode through the solve compiles for a minute on 2 cores. The default run
+# checks jax.grad through the solve against central differences in
+# tests/test_loop.py::test_gradient_reaches_parameters (k2 too), and the identification
+# itself uses forward mode, which test_recovers_the_truth_without_noise exercises.
+@pytest.mark.slow
 def test_grad_of_identification_loss_matches_finite_differences():
     measured, _ = _measured("k2")
     base = jaxsbw.paper_params("dry")
