@@ -17,8 +17,8 @@ the target.
 
 Why the end-to-end path needs its own standardisation: the factors are network inputs, and
 the two-stage standardisation is fitted to the tuned factors' spread across surfaces. Table 1's
-factors sit thousands of standard deviations away from it (c = 10 A/(N m) against a tuned
-0.0048 +- 0.0012), so every tanh unit saturates and LM stalls at 20-46 % error (the first
+factors sit thousands of standard deviations away from it (c = 10 A/(N m) against the tuned
+0.0033 +- 0.0012), so every tanh unit saturates and LM stalls at 21-46 % error (the first
 version of this script). Here the factor columns are standardised by the *starting* factors'
 mean and spread across surfaces, and the factors are trained in that standardised space,
 `factors = in_mean + in_std * u`, so `u` is exactly what the network sees and starts O(1).

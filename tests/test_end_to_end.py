@@ -42,7 +42,7 @@ def test_joint_training_reaches_the_two_stage_fit(e2e, setup):
     model0, factors0 = problem.unpack(y0)
     np.testing.assert_allclose(factors0, table_1, rtol=1e-14)  # the standardised space round-trips
     # The factors the network sees start O(1), not thousands of standard deviations out
-    # (what made the first version stall at 20-46 % error).
+    # (what made the first version stall at 21-46 % error).
     assert np.all(np.abs(y0[problem.n_weights :]) < 3)
     err0 = _error(e2e, model0, factors0, base, target)
     model, factors, info = e2e.train_end_to_end(problem, y0, adam_steps=0, lm_steps=30)
@@ -51,7 +51,7 @@ def test_joint_training_reaches_the_two_stage_fit(e2e, setup):
     # network 0.5-2.3 %, joint training 0.15-0.4 %. It must get at least as close as the
     # two-stage network, below 1 %, and ten times closer than its start. A broken loss, a
     # gradient that does not reach the weights, or saturated factor inputs (the first
-    # version: 20-46 %) fail this.
+    # version: 21-46 %) fail this.
     assert err0 > 0.03
     assert err_two < 0.1
     assert err <= err_two and err < 1e-2 and err < 0.1 * err0, (err, err_two, err0)
