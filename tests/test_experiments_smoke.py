@@ -78,7 +78,7 @@ def test_fit_scale_factors_gradient_check_smoke():
         assert check["max_relative_error"] < 1e-5, (name, check["max_relative_error"])
 
 
-@pytest.mark.slow  # several minutes on 2 busy cores: every adjoint and the feel fit compile
+@pytest.mark.slow  # about 70 s on 2 cores: three adjoints and the feel fit compile
 def test_fit_scale_factors_main_smoke(tmp_path):
     experiment = _load("fit_scale_factors")
     results = experiment.main(smoke=True, out=tmp_path)
