@@ -61,6 +61,7 @@ def test_train_mlp_smoke(tmp_path):
 FIT_T1, FIT_DT = 0.5, 0.01  # tests/test_fit.py's grid: the jit-compiled fit is shared
 
 
+@pytest.mark.slow  # tests/test_fit.py covers recovery in the default run
 def test_fit_scale_factors_recovery_smoke():
     experiment = _load("fit_scale_factors")
     rec = experiment.recovery(FIT_T1, FIT_DT)
@@ -91,6 +92,7 @@ def test_fit_scale_factors_main_smoke(tmp_path):
     assert after["dry"]["in_band"] and after["wet"]["below_previous"] and after["icy"]["below_previous"]
 
 
+@pytest.mark.slow  # tests/test_sysid.py covers identification in the default run
 def test_sysid_smoke(tmp_path):
     experiment = _load("sysid")
     results = experiment.main(smoke=True, out=tmp_path, names=("k2",), noises=(0.0, 0.05), seeds=2,
@@ -114,6 +116,7 @@ def test_sysid_main_smoke(tmp_path):
         assert check["relative_error_grad"] < 1e-5 and check["relative_error_jacfwd"] < 1e-5
 
 
+@pytest.mark.slow  # tests/test_end_to_end.py covers joint training in the default run
 def test_end_to_end_smoke(tmp_path):
     experiment = _load("end_to_end")
     results = experiment.main(smoke=True, out=tmp_path, t1=0.3, hidden=4, steps=30, adam_steps=0, n_scenarios=2)

@@ -57,6 +57,11 @@ def test_loop_coupling_tau_e_loads_the_actuator():
     assert abs(unloaded.state[-1, 4]) < 1e-4 * abs(q16)  # residual of the settling transient
 
 
+@jax.jit
+def _loop_jacobian(params):
+    return jax.jacfwd(lambda y: jaxsbw.closed_loop_vector_field(0.0, y, params))(jnp.zeros(14))
+
+
 @pytest.mark.parametrize("Cf", [1e-6, 165000.0, 500000.0])
 @pytest.mark.parametrize("V", [3.0, 10.0, 40.0])
 def test_controller_is_stable_with_and_without_road_load(Cf, V):
@@ -64,8 +69,7 @@ def test_controller_is_stable_with_and_without_road_load(Cf, V):
     unused integrator of a zero-gain controller) lie in the left half plane, for a wheel
     unloaded (Cf -> 0), at the paper's load and at three times it."""
     params = jaxsbw.paper_params("dry", Cf=Cf, V=V)
-    J = jax.jacfwd(lambda y: jaxsbw.closed_loop_vector_field(0.0, y, params))(jnp.zeros(14))
-    eigenvalues = np.linalg.eigvals(np.asarray(J))
+    eigenvalues = np.linalg.eigvals(np.asarray(_loop_jacobian(params)))
     assert np.max(eigenvalues.real) < 0
 
 
