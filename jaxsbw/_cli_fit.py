@@ -120,6 +120,10 @@ def _run_fit(args) -> int:
     summary = fit.as_dict()
     summary["target"] = str(args.target)
     summary["init"] = args.init
+    from . import __version__
+
+    summary["jaxsbw_version"] = __version__
+    summary["overrides"] = overrides
     if is_feel:
         from ._fit import default_feel
 

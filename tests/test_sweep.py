@@ -331,3 +331,13 @@ def test_road_feel_callable_equals_eq48():
     a = jaxsbw.sweep(base, **kw)
     b = jaxsbw.sweep(base, road_feel=eq48, **kw)
     np.testing.assert_allclose(b.metrics["rms_feedback_torque"], a.metrics["rms_feedback_torque"], rtol=1e-10)
+
+
+def test_same_sweep_twice_is_bit_identical():
+    base = jaxsbw.paper_params("dry", v_max=60.0)  # some rows take the ODE path
+    grid = {"V": [8.0, 16.0, 24.0], "steer_amp": [0.2, 0.6]}
+    a = jaxsbw.sweep(base, grid=grid, t1=0.5, chunk_size=4, progress=False)
+    b = jaxsbw.sweep(base, grid=grid, t1=0.5, chunk_size=4, progress=False)
+    for name in a.metrics:
+        np.testing.assert_array_equal(a.metrics[name], b.metrics[name])
+    np.testing.assert_array_equal(a.status, b.status)
