@@ -180,7 +180,7 @@ def _check_value(name: str, value) -> None:
     arr = np.asarray(value)
     bad = ~(np.isfinite(arr) & ok(arr))
     if np.any(bad):
-        shown = arr[bad].flat[0] if arr.ndim else arr.item()
+        shown = arr[bad].flat[0].item() if arr.ndim else arr.item()
         where = "" if arr.ndim == 0 else f" (at batch index {np.argwhere(bad)[0].tolist()})"
         rule = "finite" if allowed == "finite" else f"finite and {allowed}"
         unit = Params.__dataclass_fields__[name].metadata["unit"]
