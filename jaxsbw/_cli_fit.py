@@ -48,7 +48,10 @@ def read_target(path, surfaces, t1: float, dt: float) -> np.ndarray:
 
     n, dt = _grid(t1, dt)
     path = Path(path)
-    text = path.read_text()
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError:
+        raise ValueError(f"target file {path} is not a text CSV file") from None
     lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
     if not lines:
         raise ValueError(f"target file {path} has no header and no data")

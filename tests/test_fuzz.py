@@ -66,3 +66,24 @@ def test_loader_errors_for_missing_file_and_directory(tmp_path):
         jaxsbw.load_model(tmp_path / "absent.mlp")
     with pytest.raises(jaxsbw.ModelFileError, match="cannot be read"):
         jaxsbw.load_model(tmp_path)
+
+
+CSV_TOKENS = ["t", "feedback_torque_dry", ",", "\n", "0", "0.001", "0.002", "1e309", "nan", "-", "x", " ", "#", '"', "1,2,3"]
+
+
+@settings(max_examples=150, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(body=st.lists(st.sampled_from(CSV_TOKENS), max_size=40), raw=st.binary(max_size=80))
+def test_fit_target_loader_rejects_malformed_files(tmp_path, body, raw):
+    from jaxsbw._cli_fit import read_target
+
+    path = tmp_path / "target.csv"
+    for content in ("".join(body).encode(), raw):
+        path.write_bytes(content)
+        # A 3-sample grid, which no malformed file of these tokens can fill correctly.
+        try:
+            read_target(path, ["dry"], t1=0.002, dt=0.001)
+        except ValueError as e:
+            assert "target" in str(e)
+        else:
+            text = content.decode()
+            assert "feedback_torque_dry" in text  # only a well-formed file may pass
