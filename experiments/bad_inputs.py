@@ -25,7 +25,7 @@ def _api(call):
     except Exception as e:  # the point is to show what comes out
         lines = str(e).splitlines()
         # A run-time (eqx.error_if) error leads with equinox's note on stacks; show our line.
-        line = next((ln for ln in lines if ln.strip().startswith("parameter")), lines[0] if lines else "")
+        line = next((ln for ln in lines if "EquinoxRuntimeError: " in ln), lines[0] if lines else "").split("EquinoxRuntimeError: ")[-1]
         return f"{type(e).__name__}: {line.strip()}"
     return "no error"
 
