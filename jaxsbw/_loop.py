@@ -14,8 +14,6 @@ The aligning moment tau_e of the bicycle model (Eq. 31) is the actuator's road t
 in the road-feel law, Eq. (48).
 """
 
-from collections.abc import Callable
-
 import jax.numpy as jnp
 
 from ._actuator import ACTUATOR_STATES, actuator_vector_field
@@ -38,9 +36,6 @@ def eq48_current(x2_cm, delta_fw, tau_e, params: Params):
     `X2` in cm (as the paper's tables quote it), `delta_fw` in rad, `tau_e` in N m.
     """
     return params.a * x2_cm + params.b * delta_fw + params.c * tau_e
-
-
-RoadFeelLaw = Callable  # (x2_cm, delta_fw, tau_e, params) -> current (A)
 
 
 def _controller_inputs(t, y, p: Params):
