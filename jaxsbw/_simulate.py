@@ -114,13 +114,17 @@ def _default_solver():
 DIVERGENCE_BOUNDS = dict(delta_fw=jnp.pi, beta=jnp.pi / 2, x2=1.0)  # rad, rad, m
 
 
-def _diverged(t, y, args, **kwargs):
-    return (
-        ~jnp.all(jnp.isfinite(y))
-        | (jnp.abs(y[6]) > DIVERGENCE_BOUNDS["delta_fw"])
-        | (jnp.abs(y[7]) > DIVERGENCE_BOUNDS["beta"])
-        | (jnp.abs(y[11]) > DIVERGENCE_BOUNDS["x2"])
+def out_of_bounds(y):
+    """`True` where a state `(..., 14)` is non-finite or beyond `DIVERGENCE_BOUNDS`."""
+    return ~jnp.all(jnp.isfinite(y), axis=-1) | ~(
+        (jnp.abs(y[..., 6]) <= DIVERGENCE_BOUNDS["delta_fw"])
+        & (jnp.abs(y[..., 7]) <= DIVERGENCE_BOUNDS["beta"])
+        & (jnp.abs(y[..., 11]) <= DIVERGENCE_BOUNDS["x2"])
     )
+
+
+def _diverged(t, y, args, **kwargs):
+    return out_of_bounds(y)
 
 
 def _status(result, ys):

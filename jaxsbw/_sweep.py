@@ -55,7 +55,7 @@ from ._io import atomic_path, write_csv
 from ._loop import N_STATES, closed_loop_vector_field, loop_signals
 from ._params import Params, numeric_names
 from ._quarter_car import quarter_car_state_space
-from ._simulate import DIVERGENCE_BOUNDS, SIGNAL_UNITS, _grid, _options
+from ._simulate import DIVERGENCE_BOUNDS, SIGNAL_UNITS, _grid, _options, out_of_bounds
 
 # Only with method="exact": a scenario the exact path cannot represent is reported, not run.
 STATUS_NEEDS_ODE = 4
@@ -599,12 +599,8 @@ def _exact_signals(params, Phi, z0, n, dt, names, all_specs, keep, road_feel):
 
 
 def _out_of_bounds(y):
-    # The divergence event of `jaxsbw.simulate`, per scenario; nan compares False, hence `~(<=)`.
-    return ~(
-        (jnp.abs(y[..., 6]) <= DIVERGENCE_BOUNDS["delta_fw"])
-        & (jnp.abs(y[..., 7]) <= DIVERGENCE_BOUNDS["beta"])
-        & (jnp.abs(y[..., 11]) <= DIVERGENCE_BOUNDS["x2"])
-    )
+    # The divergence event of `jaxsbw.simulate`, per scenario.
+    return out_of_bounds(y)
 
 
 def _controller(rtol, atol, norm, params):
@@ -707,7 +703,7 @@ def _ode_vmap_chunk(params: Params, road_feel, n, dt, specs, keep, solver, rtol,
             saveat=diffrax.SaveAt(ts=ts, fn=save),
             stepsize_controller=_controller(rtol, atol, None, p),
             max_steps=max_steps,
-            event=diffrax.Event(lambda t, y, args, **kw: _out_of_bounds(y) | ~jnp.all(jnp.isfinite(y))),
+            event=diffrax.Event(lambda t, y, args, **kw: _out_of_bounds(y)),
             throw=False,
         )
         # A stopped (diverged) solve pads its unsaved samples with inf: the bounds check sees it.
