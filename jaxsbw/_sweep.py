@@ -117,6 +117,8 @@ class SweepResult(eqx.Module):
     trajectories: dict | None
     t1: float = eqx.field(static=True)
     dt: float = eqx.field(static=True)
+    # The unswept parameters as "name=value ..." (empty when they were traced), for the CSV.
+    base_description: str = eqx.field(static=True, default="")
 
     @property
     def n(self) -> int:
@@ -169,12 +171,25 @@ class SweepResult(eqx.Module):
         codes = sorted({int(s) for s in np.asarray(self.status)})
         from . import __version__
 
-        comment = f"jaxsbw {__version__} sweep: {self.n} scenarios, t1={self.t1} s, dt={self.dt} s\n" + "\n".join(
+        comment = f"jaxsbw {__version__} sweep: {self.n} scenarios, t1={self.t1} s, dt={self.dt} s\n"
+        if self.base_description:
+            comment += f"other parameters: {self.base_description}\n"
+        comment += "\n".join(
             f"status {c}: {SWEEP_STATUS_MESSAGES[c]}" for c in codes
         )
         csv = directory / f"{name}.csv"
         write_csv(csv, columns, units, comment=comment)
         return dict(npz=npz, csv=csv)
+
+
+def _describe_base(base_params: Params, swept) -> str:
+    from ._params import numeric_names
+
+    if _is_traced(base_params):
+        return ""
+    values = [f"{n}={float(getattr(base_params, n)):g}" for n in numeric_names() if n not in swept]
+    structure = [f"{f}={getattr(base_params, f)}" for f in ("steer_input", "road_input", "tire")]
+    return " ".join(values + structure)
 
 
 def enable_compilation_cache(directory=None) -> str:
@@ -908,6 +923,7 @@ def sweep(
         trajectories=traj,
         t1=float(t1),
         dt=dt,
+        base_description=_describe_base(base_params, swept),
     )
     # Concrete results as NumPy arrays (on the host); traced ones stay JAX arrays for grad.
     return result if _is_traced(result) else jax.tree.map(np.asarray, result)

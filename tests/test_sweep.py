@@ -164,6 +164,10 @@ def test_save_npz_and_csv(mixed, tmp_path):
     np.testing.assert_allclose(table[:, header.index("tracking_rms_error [rad]")],
                                result.metrics["tracking_rms_error"], rtol=1e-9)
     assert not list(tmp_path.glob(".*.tmp"))
+    # Provenance: the package version and every parameter that was not swept.
+    assert lines[0].startswith("# jaxsbw ")
+    others = next(line for line in lines if line.startswith("# other parameters:"))
+    assert " k2=" in others and " V=" not in others and "tire=linear" in others
 
 
 @pytest.mark.parametrize(
