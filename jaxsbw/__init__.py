@@ -95,3 +95,7 @@ from ._tire import (  # noqa: E402
     magic_aligning_moment as magic_aligning_moment,
     magic_lateral_force as magic_lateral_force,
 )
+
+# --- issue 7, section 3: the network tuned to feel ---
+# isort: split
+from ._feel_network import tune_network_feel as tune_network_feel  # noqa: E402
