@@ -12,9 +12,12 @@ from ._actuator import (
 )
 from ._bicycle import (
     aligning_moment as aligning_moment,
+    axle_forces as axle_forces,
+    axle_loads as axle_loads,
     bicycle_state_space as bicycle_state_space,
     bicycle_vector_field as bicycle_vector_field,
 )
+from ._controller_rt import RoadFeelController as RoadFeelController
 from ._dataset import (
     SCENARIO_RANGES as SCENARIO_RANGES,
     make_dataset as make_dataset,
@@ -22,6 +25,15 @@ from ._dataset import (
     split_by_scenario as split_by_scenario,
 )
 from ._errors import SimulationError as SimulationError
+from ._feel import (
+    FEEL_METRIC_UNITS as FEEL_METRIC_UNITS,
+    WEAVE_T1 as WEAVE_T1,
+    feel_metrics as feel_metrics,
+    feel_metrics_from_signals as feel_metrics_from_signals,
+    tune_feel as tune_feel,
+    weave_params as weave_params,
+)
+from ._feel_network import tune_network_feel as tune_network_feel
 from ._fit import (
     FeelObjective as FeelObjective,
     FitResult as FitResult,
@@ -47,6 +59,7 @@ from ._params import (
     ROAD_INPUTS as ROAD_INPUTS,
     STEER_INPUTS as STEER_INPUTS,
     SURFACES as SURFACES,
+    TIRES as TIRES,
     Params as Params,
     paper_params as paper_params,
 )
@@ -68,6 +81,13 @@ from ._simulate import (
 )
 from ._sweep import SweepResult as SweepResult, sweep as sweep
 from ._sysid import SysIdResult as SysIdResult, identify_parameter as identify_parameter
+from ._tire import (
+    brush_aligning_moment as brush_aligning_moment,
+    brush_lateral_force as brush_lateral_force,
+    brush_slip_ratio as brush_slip_ratio,
+    magic_aligning_moment as magic_aligning_moment,
+    magic_lateral_force as magic_lateral_force,
+)
 from ._train import (
     TrainHistory as TrainHistory,
     mse as mse,
@@ -75,27 +95,3 @@ from ._train import (
 )
 
 __version__ = "0.1.0"
-
-# --- issue 7: tires and feel ---
-from ._bicycle import axle_forces as axle_forces, axle_loads as axle_loads  # noqa: E402
-from ._controller_rt import RoadFeelController as RoadFeelController  # noqa: E402
-from ._feel import (  # noqa: E402
-    FEEL_METRIC_UNITS as FEEL_METRIC_UNITS,
-    WEAVE_T1 as WEAVE_T1,
-    feel_metrics as feel_metrics,
-    feel_metrics_from_signals as feel_metrics_from_signals,
-    tune_feel as tune_feel,
-    weave_params as weave_params,
-)
-from ._params import TIRES as TIRES  # noqa: E402
-from ._tire import (  # noqa: E402
-    brush_aligning_moment as brush_aligning_moment,
-    brush_lateral_force as brush_lateral_force,
-    brush_slip_ratio as brush_slip_ratio,
-    magic_aligning_moment as magic_aligning_moment,
-    magic_lateral_force as magic_lateral_force,
-)
-
-# --- issue 7, section 3: the network tuned to feel ---
-# isort: split
-from ._feel_network import tune_network_feel as tune_network_feel  # noqa: E402
