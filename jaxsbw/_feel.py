@@ -225,6 +225,17 @@ class _FeelProblem(eqx.Module):
         return (values - self.targets) / jnp.abs(self.targets), None
 
 
+def check_feel_targets(targets) -> None:
+    """Raise `ValueError` unless `targets` maps names of `FEEL_METRIC_UNITS` to finite, non-zero values."""
+    if not isinstance(targets, dict) or not targets:
+        raise ValueError("targets must be a non-empty dict of metric name -> value")
+    for name, value in targets.items():
+        if name not in FEEL_METRIC_UNITS:
+            raise ValueError(f"unknown feel metric {name!r}; choose from {tuple(FEEL_METRIC_UNITS)}")
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value != 0):
+            raise ValueError(f"target {name}={value!r} is not allowed; it must be finite and non-zero")
+
+
 def tune_feel(
     targets: dict,
     surface: str = "dry",
@@ -261,13 +272,7 @@ def tune_feel(
     from ._fit import minimise
     from ._params import stack_params
 
-    if not isinstance(targets, dict) or not targets:
-        raise ValueError("targets must be a non-empty dict of metric name -> value")
-    for name, value in targets.items():
-        if name not in FEEL_METRIC_UNITS:
-            raise ValueError(f"unknown feel metric {name!r}; choose from {tuple(FEEL_METRIC_UNITS)}")
-        if not (isinstance(value, (int, float)) and math.isfinite(value) and value != 0):
-            raise ValueError(f"target {name}={value!r} is not allowed; it must be finite and non-zero")
+    check_feel_targets(targets)
     p = weave_params(surface, ay_peak=ay_peak, **overrides)
     names = tuple(targets)
     scale = jnp.stack([p.b, p.c])

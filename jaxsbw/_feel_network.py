@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from ._feel import FEEL_METRIC_UNITS, WEAVE_AY, _as_floats, feel_metrics, weave_params
+from ._feel import WEAVE_AY, _as_floats, check_feel_targets, feel_metrics, weave_params
 from ._mlp import RoadFeelMLP
 from ._params import Params
 
@@ -155,13 +155,7 @@ def tune_network_feel(
     from ._fit import minimise
 
     start = time.perf_counter()
-    if not isinstance(targets, dict) or not targets:
-        raise ValueError("targets must be a non-empty dict of metric name -> value")
-    for name, value in targets.items():
-        if name not in FEEL_METRIC_UNITS:
-            raise ValueError(f"unknown feel metric {name!r}; choose from {tuple(FEEL_METRIC_UNITS)}")
-        if not (isinstance(value, (int, float)) and math.isfinite(value) and value != 0):
-            raise ValueError(f"target {name}={value!r} is not allowed; it must be finite and non-zero")
+    check_feel_targets(targets)
     if not (isinstance(regularisation, (int, float)) and math.isfinite(regularisation) and regularisation >= 0):
         raise ValueError(f"regularisation={regularisation!r} is not allowed; it must be a finite number >= 0")
     if model is None:
