@@ -1,6 +1,8 @@
 """Shared test utilities: independent integration of sub-models and amplitude fitting."""
 
 import functools
+import importlib.util
+from pathlib import Path
 
 import diffrax
 import equinox as eqx
@@ -58,3 +60,12 @@ def sine_amplitude(t, y, freq_hz):
 def rel_err(actual, expected):
     actual, expected = np.asarray(actual), np.asarray(expected)
     return float(np.max(np.abs(actual - expected)) / np.max(np.abs(expected)))
+
+
+def load_experiment(name):
+    """Load `experiments/<name>.py` (a folder of scripts, not a package) as a module."""
+    path = Path(__file__).resolve().parent.parent / "experiments" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(f"experiments_{name}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

@@ -72,13 +72,9 @@ def test_bad_construction_raises():
 
 @pytest.mark.slow  # timing: run alone, not beside other jobs
 def test_controller_latency_experiment_smoke(tmp_path):
-    import importlib.util
-    from pathlib import Path
+    from helpers import load_experiment
 
-    path = Path(__file__).resolve().parent.parent / "experiments" / "controller_latency.py"
-    spec = importlib.util.spec_from_file_location("experiments_controller_latency", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_experiment("controller_latency")
     result = module.main(out=str(tmp_path), smoke=True)
     for row in result["laws"].values():
         assert row["agreement"]["unfiltered"]["max_rel"] < 1e-12

@@ -1,21 +1,14 @@
 """Smoke runs of the experiment scripts: each finishes in seconds and checks its own result."""
 
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
-
-EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
+from helpers import load_experiment
 
 
 def _load(name):
-    # experiments/ is a folder of scripts, not a package: load the file itself.
-    spec = importlib.util.spec_from_file_location(f"experiments_{name}", EXPERIMENTS / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_experiment(name)
 
 
 def test_bench_simulate_smoke(tmp_path):

@@ -79,13 +79,9 @@ def test_weave_reaches_about_0p2g_and_feel_metrics_on_dry():
 
 @pytest.mark.slow  # about 40 s on 2 busy cores: two tires compiled for the weave
 def test_tires_and_feel_experiment_smoke(tmp_path):
-    import importlib.util
-    from pathlib import Path
+    from helpers import load_experiment
 
-    path = Path(__file__).resolve().parent.parent / "experiments" / "tires_and_feel.py"
-    spec = importlib.util.spec_from_file_location("experiments_tires_and_feel", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_experiment("tires_and_feel")
     result = module.main(out=str(tmp_path), smoke=True)
     assert (tmp_path / "aligning_moment.png").is_file() and (tmp_path / "feel_loop.png").is_file()
     m = result["feel_metrics"]
