@@ -26,6 +26,7 @@ saves only the signals the metrics need.
 """
 
 import dataclasses
+import math
 import os
 import sys
 import time
@@ -468,15 +469,19 @@ def _balance(M, iterations=8):
     return jax.lax.stop_gradient(d)
 
 
-# The exact path's time loop, by measurement (docs/sweeps.md): stepping z_{k+1} = Phi z_k one
-# sample at a time is a batch of tiny 18 x 18 matrix-vector products, bound by per-call and
-# memory overhead (~10 GFLOP/s). Instead the state is advanced only to block starts
-# z_{jL} (by Phi^L), and the K signals of the L samples after each start come out of one
-# batched matrix product [C Phi; C Phi^2; ...; C Phi^L] @ [z_0, z_L, ...]: a real GEMM per
-# scenario. Blocks are processed SEGMENT at a time, which bounds the memory to
-# chunk x SEGMENT x L x K doubles.
-EXACT_BLOCK = 40
-EXACT_SEGMENT = 25
+# The exact path's time loop, by measurement (docs/sweeps.md, experiments/bench_sweep.py):
+# stepping z_{k+1} = Phi z_k one sample at a time is a batch of tiny 18 x 18 matrix-vector
+# products, bound by per-step overhead (~10 GFLOP/s on a 125 GFLOP/s CPU). Instead:
+#  - each signal of the L samples after a block start z_{jL} is a row of
+#    G = [C Phi; C Phi^2; ...; C Phi^L] times z_{jL};
+#  - the block starts of a segment come from a two-level recursion: Q1 sequential steps of
+#    Phi^(L Q2), then one batched product with [I, Phi^L, ..., Phi^((Q2-1) L)];
+#  - each (signal, reduction) pair is one product G_k @ [z_0, z_L, ...] immediately reduced
+#    (max |x|, sum x^2, ...): XLA fuses the small-contraction dot into the reduction, so the
+#    signals are never stored and the kernel runs near half the CPU's GEMM rate.
+EXACT_BLOCK = 40  # samples per block, L
+EXACT_SEGMENT = 256  # blocks per segment at most: bounds memory to chunk x 18 x segment doubles
+
 
 def _exact_chunk(params: Params, road_feel, n: int, dt: float, specs: dict, keep: bool):
     """Metrics of a chunk by the exact discretisation; also the validity of each row."""
@@ -517,58 +522,93 @@ def _acc_block(red, acc, x, valid):
     raise AssertionError(red)  # "final" is read directly
 
 
+def _bmm(x, y):
+    return jnp.einsum("bij,bjk->bik", x, y)
+
+
+def _bmv(x, z):
+    return jnp.einsum("bij,bj->bi", x, z)
+
+
+def _stacked_powers(first, base, count):
+    """`[first, first base, first base^2, ..., first base^(count-1)]` as `(B, count, m, 18)`,
+    by doubling: log2(count) batched products instead of `count` sequential ones."""
+    out, power = first[:, None], base  # power = base^(out.shape[1])
+    while out.shape[1] < count:
+        take = min(out.shape[1], count - out.shape[1])
+        c, m = out.shape[1:3]
+        more = _bmm(out[:, :take].reshape(-1, take * m, out.shape[-1]), power).reshape(-1, take, m, power.shape[-1])
+        out = jnp.concatenate([out, more], axis=1)
+        if out.shape[1] < count:
+            power = _bmm(power, power)
+    return out
+
+
 def _exact_linear(params, Phi, z0, n, names, all_specs, keep):
     C = jax.vmap(lambda p: output_matrix(p, names))(params)  # (B, K, 18)
     B, K = C.shape[0], len(names)
     col = {name: i for i, name in enumerate(names)}
     s0 = jnp.einsum("bkj,bj->bk", C, z0)
-    acc = {key: _acc_init(red, s0[:, col[sig]]) for key, (sig, red) in all_specs.items()}
     L = min(EXACT_BLOCK, n - 1)
-    q = -(-(n - 1) // L)  # blocks
-    Qs = min(EXACT_SEGMENT, q)
-    n_seg = -(-q // Qs)
-    # G[b, k, l, :] = C[b, k] Phi^(l+1): the signals l+1 samples after a block start.
-    def power(R, _):
-        R = jnp.einsum("bkj,bji->bki", R, Phi)  # C Phi^(l+1), K x 18 rows at a time
-        return R, R
-
-    _, powers = jax.lax.scan(power, C, None, length=L)  # (L, B, K, 18)
-    G = jnp.transpose(powers, (1, 2, 0, 3)).reshape(B, K * L, N_AUG)
+    q, tail = divmod(n - 1, L)  # full blocks; samples after the last full block
+    n_seg = -(-q // EXACT_SEGMENT)
+    Q2 = math.isqrt(-(-q // n_seg) - 1) + 1  # ceil(sqrt(blocks per segment))
+    Q1 = -(-(-(-q // n_seg)) // Q2)
+    Qs = Q1 * Q2  # blocks per segment, rounded up
+    # G[b, k, l] = C[b, k] Phi^(l+1): signal k, l+1 samples after a block start.
+    G = _stacked_powers(jnp.einsum("bkj,bji->bki", C, Phi), Phi, L)  # (B, L, K, 18)
+    G = jnp.transpose(G, (0, 2, 1, 3))  # (B, K, L, 18)
     Phi_L = _matrix_power(Phi, L)
-    # Sample index of output (segment s, block j, signal k, lane l): (s Qs + j) L + l + 1.
-    lane = jnp.arange(L)
-    block = jnp.arange(Qs)
+    P = _stacked_powers(jnp.broadcast_to(jnp.eye(N_AUG), Phi.shape), Phi_L, Q2)  # Phi^(p L)
+    P = P.reshape(B, Q2 * N_AUG, N_AUG)
+    Phi_LQ2 = _matrix_power(Phi_L, Q2)
+    padded = n_seg * Qs > q
+    pairs = sorted({(sig, red) for sig, red in all_specs.values() if red != "final"})
+    acc = {(sig, red): _acc_init(red, s0[:, col[sig]]) for sig, red in pairs}
 
     def segment(carry, s_index):
         z, acc = carry
 
-        def advance(z, _):
-            return jnp.einsum("bij,bj->bi", Phi_L, z), z
+        def coarse(z, _):
+            return _bmv(Phi_LQ2, z), z
 
-        z_next, starts = jax.lax.scan(advance, z, None, length=Qs)  # starts (Qs, B, 18)
-        out = jnp.einsum("bmj,qbj->bqm", G, starts).reshape(B, Qs, K, L)
-        idx = (s_index * Qs + block)[:, None] * L + lane[None, :] + 1  # (Qs, L)
-        valid = (idx <= n - 1)[None]
-        for key, (sig, red) in all_specs.items():
-            if red != "final":
-                acc = {**acc, key: _acc_block(red, acc[key], out[:, :, col[sig], :], valid)}
-        return (z_next, acc), (out if keep else None)
+        z_next, coarse_starts = jax.lax.scan(coarse, z, None, length=Q1)  # (Q1, B, 18)
+        starts = jnp.einsum("bpj,ibj->bpi", P, coarse_starts)  # (B, Q2 * 18, Q1)
+        starts = jnp.transpose(starts.reshape(B, Q2, N_AUG, Q1), (0, 2, 3, 1)).reshape(B, N_AUG, Qs)
+        # Blocks past the last full one are neutralised in the starts, not by masking the
+        # samples: a mask inside the fused product-reduction stops XLA fusing it (2.5x slower,
+        # measured). A zero start gives zero samples, which no peak, sum or mean notices; max
+        # and min see a copy of the segment's first block instead.
+        zeroed = duplicated = starts
+        if padded:
+            valid = (s_index * Qs + jnp.arange(Qs) < q)[None, None]
+            zeroed = jnp.where(valid, starts, 0.0)
+            duplicated = jnp.where(valid, starts, starts[:, :, :1])
+        new = {}
+        for sig, red in pairs:
+            x = jnp.einsum("blj,bjq->blq", G[:, col[sig]], duplicated if red in ("max", "min") else zeroed)
+            new[(sig, red)] = _acc_block(red, acc[(sig, red)], x, True)
+        out = jnp.einsum("bklj,bjq->bkql", G, zeroed).reshape(B, K, Qs * L) if keep else None
+        return (z_next, new), out
 
     (_, acc), ys = jax.lax.scan(segment, (z0, acc), jnp.arange(n_seg))
+    if tail:
+        # The samples after the last full block, from its end state z_{q L}.
+        x_tail = jnp.einsum("bklj,bj->bkl", G[:, :, :tail], _bmv(_matrix_power(Phi_L, q), z0))
+        acc = {(sig, red): _acc_block(red, acc[(sig, red)], x_tail[:, col[sig]], True) for sig, red in pairs}
+    acc = {key: acc[spec] if spec[1] != "final" else None for key, spec in all_specs.items()}
     final = None
     for key, (sig, red) in all_specs.items():
         if red == "final":
-            # The last sample, n - 1 = j L + l + 1, from its block start z_{jL} = Phi_L^j z0.
             if final is None:
-                j, lane_last = divmod(n - 2, L)
-                zj = jax.lax.fori_loop(0, j, lambda _, z: jnp.einsum("bij,bj->bi", Phi_L, z), z0)
-                final = jnp.einsum("bmj,bj->bm", G, zj).reshape(B, K, L)[:, :, lane_last]
-            acc = {**acc, key: final[:, col[sig]]}
+                final = jnp.einsum("bkj,bj->bk", C, _bmv(_matrix_power(Phi, n - 1), z0))
+            acc[key] = final[:, col[sig]]
     traj = None
     if keep:
-        # (n_seg, B, Qs, K, L) -> (B, samples, K)
-        allv = jnp.transpose(ys, (1, 0, 2, 4, 3)).reshape(B, n_seg * Qs * L, K)[:, : n - 1]
-        allv = jnp.concatenate([s0[:, None, :], allv], axis=1)
+        # (n_seg, B, K, Qs L) -> (B, samples, K)
+        allv = jnp.transpose(ys, (1, 0, 3, 2)).reshape(B, n_seg * Qs * L, K)[:, : q * L]
+        parts = [s0[:, None, :], allv] + ([jnp.transpose(x_tail, (0, 2, 1))] if tail else [])
+        allv = jnp.concatenate(parts, axis=1)
         traj = {name: allv[:, :, col[name]] for name in SWEEP_SIGNAL_UNITS}
     return s0, acc, traj
 
@@ -578,10 +618,10 @@ def _matrix_power(Phi, L):
     result, base, k = None, Phi, L
     while k:
         if k & 1:
-            result = base if result is None else jnp.einsum("bij,bjk->bik", result, base)
+            result = base if result is None else _bmm(result, base)
         k >>= 1
         if k:
-            base = jnp.einsum("bij,bjk->bik", base, base)
+            base = _bmm(base, base)
     return result
 
 
