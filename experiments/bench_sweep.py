@@ -99,15 +99,24 @@ def gemm_peak(size=1024, repeats=5):
     return dict(numpy=flops / min(ts) / 1e9, jax=flops / min(tj) / 1e9)
 
 
-def exact_flops(n_samples, K=8):
-    """Flops per scenario of the exact path (docs/sweeps.md): per block of L samples one
-    (L K + 18) x 18 product with the state at the block start (done as a GEMM over blocks),
-    plus its set-up (expm, L products for the output rows, Phi^L)."""
-    L = _sweep.EXACT_BLOCK
-    n = 18
-    per_sample = 2 * K * n + 2 * n * n / L
-    setup = 30 * 2 * n**3 + L * 2 * K * n * n + 6 * 2 * n**3
-    return per_sample * (n_samples - 1) + setup
+def exact_flops(n_samples, groups=(3, 3, 1, 2), squarings=5):
+    """Flops per scenario that the exact path executes (jaxsbw/_sweep.py, docs/sweeps.md), for
+    the default metrics: 9 (signal, reduction) rows in fused product-reductions of
+    `groups` signals each (7 peak, 2 rms: the feedback torque is computed for both).
+
+    Per block of L samples: the rows' L samples from the block start (2 x 18 per row and
+    sample) and the next start (an 18 x 18 product). Once per scenario: expm (a degree-16
+    Taylor polynomial, 6 products, then `squarings` squarings; 5 at dt = 1 ms), the squarings
+    up to Phi^L, and per group the table C_k Phi^(l+1) in two levels of 8 x 8."""
+    L, n = _sweep.EXACT_BLOCK, 18
+    q, tail = divmod(n_samples - 1, L)
+    rows = sum(groups)
+    per_block = 2 * n * rows * L + 2 * n * n
+    expm = (6 + squarings) * 2 * n**3
+    powers = 6 * 2 * n**3  # Phi^2 ... Phi^64
+    low = 7 * 2 * n**3  # Phi^c, c < 8 (shared by the groups)
+    tables = sum(2 * g * n * n + 7 * 2 * g * n * n + 2 * g * L * n * n for g in groups)
+    return per_block * q + 2 * n * rows * tail + expm + powers + low + tables
 
 
 CACHE_SCRIPT = """
@@ -122,6 +131,44 @@ r = jaxsbw.sweep(jaxsbw.paper_params("dry"), samples={"V": np.linspace(5, 20, in
                  t1=float(sys.argv[2]), chunk_size=int(sys.argv[3]), progress=False, method="exact")
 print("TIMES", t1 - t0, time.perf_counter() - t1)
 """
+
+
+DEVICES_SCRIPT = """
+import json, sys, time
+import numpy as np, jax
+import jaxsbw
+from jaxsbw._sweep import keep_host_memory
+keep_host_memory()
+n_side, t1, chunk, repeats = int(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
+grid = {"V": np.linspace(5.0, 20.0, n_side), "k2": np.linspace(3000.0, 15000.0, n_side)}
+run = lambda: jaxsbw.sweep(jaxsbw.paper_params("dry"), grid=grid, t1=t1, chunk_size=chunk, progress=False)
+t0 = time.perf_counter(); r = run(); first = time.perf_counter() - t0
+times = []
+for _ in range(repeats):
+    t0 = time.perf_counter(); r = run(); times.append(time.perf_counter() - t0)
+print("RESULT", json.dumps(dict(devices=len(jax.local_devices()), first_s=first, repeat_s=times,
+                               ok=int(r.ok.sum()), metrics={k: np.asarray(v).tolist() for k, v in r.metrics.items()})))
+"""
+
+
+def every_core_run(side, t1, chunk, repeats):
+    """The sweep in a fresh process as `jaxsbw sweep` runs it: one XLA CPU device per core
+    (`use_every_core`) and freed buffers kept (`keep_host_memory`)."""
+    from jaxsbw._cli_sweep import use_every_core
+
+    env = dict(os.environ)
+    saved = os.environ.get("XLA_FLAGS")
+    use_every_core()
+    env["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "")
+    if saved is None:
+        os.environ.pop("XLA_FLAGS")
+    else:
+        os.environ["XLA_FLAGS"] = saved
+    proc = subprocess.run([sys.executable, "-c", DEVICES_SCRIPT, str(side), str(t1), str(chunk), str(repeats)],
+                          capture_output=True, text=True, timeout=1800, env=env)
+    if proc.returncode:
+        raise RuntimeError(proc.stderr[-2000:])
+    return json.loads(proc.stdout.split("RESULT", 1)[1])
 
 
 def cache_starts(t1, chunk):
@@ -181,14 +228,27 @@ def main(
         return lambda: jaxsbw.sweep(base, t1=t1, chunk_size=chunk_size, method=method, progress=False,
                                     rtol=RTOL, atol=ATOL, **spec, **kw)
 
-    # 1. The sweep.
+    # 1. The sweep: glibc's default allocator first, then with freed buffers kept for reuse
+    # (`keep_host_memory`, which `jaxsbw sweep` applies; it cannot be undone in a process).
     first, result = _timed(run())
     times = [_timed(run())[0] for _ in range(repeats)]
+    kept = _sweep.keep_host_memory()
+    kept_times = [_timed(run())[0] for _ in range(repeats)] if kept else times
+
+    def row(ts):
+        return dict(repeat_s=ts, median_s=statistics.median(ts), min_s=min(ts),
+                    per_scenario_s=statistics.median(ts) / n, scenarios_per_s=n / statistics.median(ts))
+
+    # ... and in a fresh process with one XLA CPU device per core, as `jaxsbw sweep` runs.
+    cores = every_core_run(side, t1, chunk_size, repeats) if V.size * k2.size == n and side == k2.size else None
+    if cores is not None:
+        same = max(float(np.nanmax(np.abs(np.asarray(cores["metrics"][k]) / np.asarray(result.metrics[k]) - 1)))
+                   for k in COMPARED)
+        cores = dict(devices=cores["devices"], first_s=cores["first_s"], ok=cores["ok"], max_rel_diff_to_one_device=same,
+                     **row(cores["repeat_s"]))
     sweep_row = dict(
-        n=n, first_s=first, repeat_s=times, median_s=statistics.median(times), min_s=min(times),
-        compile_s=max(first - statistics.median(times), 0.0),
-        per_scenario_s=statistics.median(times) / n,
-        scenarios_per_s=n / statistics.median(times),
+        n=n, first_s=first, compile_s=max(first - statistics.median(times), 0.0), **row(kept_times),
+        default_allocator=row(times), kept_host_memory=kept, every_core=cores,
         paths={name: int(np.sum(result.path == i)) for i, name in enumerate(_sweep.PATH_NAMES)},
         ok=int(result.ok.sum()),
     )
@@ -263,10 +323,16 @@ def main(
     peak = gemm_peak(512 if smoke else 2048)
     flops = exact_flops(n_t)
     achieved = flops * sweep_row["scenarios_per_s"] / 1e9
+    achieved_default = flops * sweep_row["default_allocator"]["scenarios_per_s"] / 1e9
+    achieved_cores = flops * cores["scenarios_per_s"] / 1e9 if cores else None
     roofline = dict(
         flops_per_scenario=flops, gemm_gflops=peak, achieved_gflops=achieved,
         roofline_scenarios_per_s=peak["jax"] * 1e9 / flops,
         fraction_of_jax_peak=achieved / peak["jax"], fraction_of_numpy_peak=achieved / peak["numpy"],
+        achieved_gflops_default_allocator=achieved_default,
+        fraction_of_jax_peak_default_allocator=achieved_default / peak["jax"],
+        achieved_gflops_every_core=achieved_cores,
+        fraction_of_jax_peak_every_core=None if cores is None else achieved_cores / peak["jax"],
     )
 
     # 6. Compilation cache across processes.
@@ -315,9 +381,18 @@ def markdown(r) -> str:
         "| what | per scenario | scenarios/s | ratio to scipy | max rel. error of metrics vs reference "
         "| compile (s) |",
         "|---|---|---|---|---|---|",
-        f"| jaxsbw.sweep (auto: {s['paths']['exact']} exact, {s['paths']['ode']} batched ODE) "
+        f"| jaxsbw.sweep (auto: {s['paths']['exact']} exact, {s['paths']['ode']} batched ODE), freed buffers kept "
         f"| {s['per_scenario_s'] * 1e3:.3g} ms | {s['scenarios_per_s']:.4g} | **{r['ratio_scipy_over_jaxsbw']:.0f}x** "
         f"| {_g(acc['worst'].get('jaxsbw'), 2)} | {s['compile_s']:.2f} |",
+        *([f"| jaxsbw.sweep on {s['every_core']['devices']} XLA CPU devices, freed buffers kept (as `jaxsbw sweep` runs) "
+           f"| {s['every_core']['per_scenario_s'] * 1e3:.3g} ms | {s['every_core']['scenarios_per_s']:.4g} "
+           f"| **{r['scipy']['per_scenario_s'] / s['every_core']['per_scenario_s']:.0f}x** "
+           f"| {_g(acc['worst'].get('jaxsbw'), 2)} (equal to 1 device to {s['every_core']['max_rel_diff_to_one_device']:.0e}) "
+           f"| {s['every_core']['first_s'] - s['every_core']['median_s']:.2f} |"] if s.get("every_core") else []),
+        f"| jaxsbw.sweep, glibc's default allocator "
+        f"| {s['default_allocator']['per_scenario_s'] * 1e3:.3g} ms | {s['default_allocator']['scenarios_per_s']:.4g} "
+        f"| {r['scipy']['per_scenario_s'] / s['default_allocator']['per_scenario_s']:.0f}x "
+        f"| {_g(acc['worst'].get('jaxsbw'), 2)} | - |",
         f"| scipy solve_ivp RK45, NumPy RHS, loop ({len(r['scipy']['times_s'])} timed) "
         f"| {r['scipy']['per_scenario_s'] * 1e3:.4g} ms | {1 / r['scipy']['per_scenario_s']:.3g} | 1x "
         f"| {_g(acc['worst'].get('scipy'), 2)} | - |",
@@ -331,14 +406,20 @@ def markdown(r) -> str:
     lines += [
         "",
         f"- sweep: first call {s['first_s']:.2f} s, repeated median {s['median_s']:.3f} s "
-        f"(min {s['min_s']:.3f} s) for {s['n']} scenarios; {s['ok']} ok.",
+        f"(min {s['min_s']:.3f} s) for {s['n']} scenarios with freed buffers kept "
+        f"(`keep_host_memory`: {s['kept_host_memory']}), {s['default_allocator']['median_s']:.3f} s "
+        f"(min {s['default_allocator']['min_s']:.3f} s) with glibc's default allocator; {s['ok']} ok.",
         "- accuracy per metric (max rel. error over the sampled scenarios), jaxsbw: "
         + ", ".join(f"{k} {v:.1e}" for k, v in acc["max_rel_error"]["jaxsbw"].items())
         + "; scipy: " + ", ".join(f"{k} {v:.1e}" for k, v in acc["max_rel_error"]["scipy"].items()) + ".",
         f"- roofline: {rf['flops_per_scenario'] / 1e6:.2f} Mflop per scenario (exact path); float64 GEMM "
         f"{rf['gemm_gflops']['jax']:.0f} GFLOP/s (JAX), {rf['gemm_gflops']['numpy']:.0f} (NumPy); achieved "
         f"{rf['achieved_gflops']:.1f} GFLOP/s = **{100 * rf['fraction_of_jax_peak']:.0f}%** of the JAX peak "
-        f"(roofline {rf['roofline_scenarios_per_s']:.3g} scenarios/s).",
+        f"(roofline {rf['roofline_scenarios_per_s']:.3g} scenarios/s); with glibc's default allocator "
+        f"{rf['achieved_gflops_default_allocator']:.1f} GFLOP/s = "
+        f"{100 * rf['fraction_of_jax_peak_default_allocator']:.0f}%"
+        + (f"; on one XLA CPU device per core {rf['achieved_gflops_every_core']:.1f} GFLOP/s = "
+           f"**{100 * rf['fraction_of_jax_peak_every_core']:.0f}%**." if rf.get("achieved_gflops_every_core") else "."),
     ]
     if isinstance(r["compilation_cache"], dict):
         lines.append(f"- persistent compilation cache: not measured ({r['compilation_cache']['error']}).")

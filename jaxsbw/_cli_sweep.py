@@ -1,6 +1,7 @@
 """`jaxsbw sweep`: a grid of scenarios to metrics (CSV, NPZ) and heat maps (PNG)."""
 
 import math
+import os
 import time
 from pathlib import Path
 
@@ -65,10 +66,23 @@ def _parse_values(item):
     return name, np.asarray(values)
 
 
+def use_every_core() -> None:
+    """One XLA CPU device per core, so `sweep` shards each chunk over them: measured ~20%
+    faster than one device running small products on both cores (docs/sweeps.md). Takes
+    effect only before JAX's backend starts, and only if `XLA_FLAGS` does not set it."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    cores = os.cpu_count() or 1
+    if cores > 1 and "xla_force_host_platform_device_count" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={cores}".strip()
+
+
 def _run_sweep(args) -> int:
+    use_every_core()  # first: before anything creates a JAX array
+    import jax
+
     from ._cli import _parse_overrides
     from ._params import paper_params
-    from ._sweep import _batched_params, _scenarios, enable_compilation_cache, sweep
+    from ._sweep import _batched_params, _scenarios, enable_compilation_cache, keep_host_memory, sweep
 
     # Validate everything before any work or any file.
     grid = {}
@@ -97,9 +111,11 @@ def _run_sweep(args) -> int:
 
     if (args.cache_dir or "").lower() != "none":
         enable_compilation_cache(args.cache_dir)
+    keep_host_memory()  # reuse XLA's freed buffers instead of page-faulting them in again
     n = int(np.prod([len(v) for v in grid.values()]))
     print(f"jaxsbw sweep: {n} scenarios ({' x '.join(f'{k}[{len(v)}]' for k, v in grid.items())}), "
-          f"t1={args.t1} s, surface {args.surface}", flush=True)
+          f"t1={args.t1} s, surface {args.surface}, on {len(jax.local_devices())} "
+          f"{jax.local_devices()[0].platform} device(s)", flush=True)
     start = time.perf_counter()
     result = sweep(base, grid=grid, t1=args.t1, dt=args.dt, chunk_size=args.chunk_size, method=args.method)
     elapsed = time.perf_counter() - start

@@ -191,8 +191,9 @@ def check_traced_params(params: "Params") -> "Params":
     """Range checks for traced parameters (inside the user's `jit`, `vmap` or `grad`).
 
     Concrete values were checked when their `Params` was built; a traced one can only be
-    checked at run time, with `eqx.error_if`, which raises there (under `vmap`, if any
-    element of the batch is out of range) with a message naming the parameter.
+    checked at run time, with `eqx.branched_error_if`, which raises there with a message
+    naming the parameter, its allowed range and, under `vmap`, the first failing batch index
+    (row-major over the flattened batch when vmaps are nested).
     """
     values = {}
     for f in dataclasses.fields(params):
@@ -205,9 +206,54 @@ def check_traced_params(params: "Params") -> "Params":
             elif kind == "nonnegative":
                 ok = ok & (value >= 0)
             rule = "finite" if kind == "real" else f"finite and {_RANGES[kind][0]}"
-            value = eqx.error_if(value, ~ok, f"parameter {f.name} is not allowed; it must be {rule} ({unit})")
+            value = _error_if_with_index(value, ~ok, f"parameter {f.name} is not allowed; it must be {rule} ({unit})")
         values[f.name] = value
     return Params(**values)
+
+
+@jax.custom_batching.custom_vmap
+def _batch_position(x):
+    """-1 outside `vmap`; under `vmap`, each element's position in the (flattened) batch."""
+    del x
+    return jnp.asarray(-1, jnp.int32)
+
+
+@_batch_position.def_vmap
+def _batch_position_rule(axis_size, in_batched, x):
+    (batched,) = in_batched
+    if not batched:
+        return _batch_position(x), False
+    outer = _batch_position(x[0])  # the position among enclosing vmaps, if any
+    return jnp.where(outer >= 0, outer * axis_size, 0) + jnp.arange(axis_size, dtype=jnp.int32), True
+
+
+_INDEX_CODE = 2**30  # codes: 0 = not batched; _INDEX_CODE - i = batch index i
+
+
+class _IndexedMessages:
+    """`eqx.branched_error_if`'s messages, made on demand: the code of the first failing
+    batch index is the largest, which is the one equinox reports under vmap."""
+
+    def __init__(self, message: str):
+        self.message = message
+
+    def __getitem__(self, code: int) -> str:
+        return self.message if code <= 0 else f"{self.message} (at batch index [{_INDEX_CODE - code}])"
+
+    def __len__(self) -> int:
+        return _INDEX_CODE + 1
+
+    def __hash__(self) -> int:
+        return hash(self.message)
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, _IndexedMessages) and other.message == self.message
+
+
+def _error_if_with_index(value, bad, message: str):
+    position = _batch_position(jax.lax.stop_gradient(value))
+    code = jnp.where(bad, jnp.where(position >= 0, _INDEX_CODE - position, 0), 0)
+    return eqx.branched_error_if(value, bad, code, _IndexedMessages(message))
 
 
 # Table 4 (vehicle), with Table 5's dry k2 replaced per surface below.

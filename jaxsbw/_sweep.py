@@ -36,6 +36,7 @@ from typing import Any
 
 import diffrax
 import equinox as eqx
+import equinox.internal as eqxi
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -209,6 +210,27 @@ def enable_compilation_cache(directory=None) -> str:
     return directory
 
 
+def keep_host_memory() -> bool:
+    """Stop glibc's `malloc` from handing large freed blocks back to the operating system.
+
+    XLA CPU allocates each call's temporary buffers afresh. glibc serves blocks over its mmap
+    threshold (128 KiB to 32 MiB, adaptive) with `mmap` and unmaps them on free, so every call
+    page-faults its buffers in again: measured, a quarter of a sweep chunk's time on this
+    project's CPU (docs/sweeps.md). With the mmap and trim thresholds at 1 GiB, freed blocks
+    stay in the heap and are reused. Process-wide and irreversible; the cost is that the
+    process keeps its peak memory. `jaxsbw sweep` calls it. Returns `False` (and does
+    nothing) where the C library is not glibc.
+    """
+    import ctypes
+    import platform
+
+    if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
+        return False
+    libc = ctypes.CDLL("libc.so.6")
+    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+    return bool(libc.mallopt(M_MMAP_THRESHOLD, 1 << 30)) and bool(libc.mallopt(M_TRIM_THRESHOLD, 1 << 30))
+
+
 # ---------------------------------------------------------------------------------------------
 # Scenarios
 # ---------------------------------------------------------------------------------------------
@@ -269,7 +291,9 @@ def _batched_params(base: Params, swept: dict, n: int) -> Params:
 def _take(params: Params, start: int, size: int, n: int) -> Params:
     """Rows `start .. start + size` of a batched Params, padded by repeating the last row."""
     idx = np.minimum(np.arange(start, start + size), n - 1)
-    return jax.tree.map(lambda x: x[idx], params)
+    # Concrete leaves are sliced on the host: one jnp gather per leaf and chunk cost ~1.4 ms
+    # each, about as much as the exact path's computation (measured, 48 leaves).
+    return jax.tree.map(lambda x: x[idx] if isinstance(x, jax.core.Tracer) else np.asarray(x)[idx], params)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -448,12 +472,50 @@ def _initial_z(p: Params):
     return z
 
 
-def _transition(p: Params, dt):
+def _transition(params: Params, dt):
+    """`Phi = expm(M dt)` for a batch of scenarios, `(B, 18, 18)`."""
     # Balance first: the states span ~10 decades of scale (flux linkage vs momenta), and expm's
     # scaling and squaring is accurate relative to the norm of the matrix it is given.
-    M = augmented_matrix(p) * dt
-    d = _balance(M)
-    return (d[:, None] * jax.scipy.linalg.expm(M * (1 / d)[:, None] * d[None, :]) / d[None, :])
+    M = jax.vmap(augmented_matrix)(params) * dt
+    # One scaling for the chunk, from the largest magnitude of each entry: the spread of scales
+    # comes from the units of the states, which every scenario shares (and it costs 1/B).
+    d = _balance(jnp.max(jnp.abs(M), axis=0))
+    return d[:, None] * _expm(M * (1 / d)[:, None] * d[None, :]) / d[None, :]
+
+
+# Taylor polynomial of degree 16 on A / 2^s with ||A / 2^s||_1 <= 0.82, then s squarings: the
+# truncation error ||X||^17 / 17! is below 2^-53 there. By measurement this is ~3x faster than
+# `jax.scipy.linalg.expm` under vmap, which evaluates every Pade degree's branch and all 16
+# possible squarings for every scenario (a batched condition becomes a select), and it needs
+# no linear solve. Scenario b takes its own s_b; the loop runs max_b s_b times.
+_TAYLOR_THETA = 0.82
+_TAYLOR_COEFFICIENTS = [1.0 / math.factorial(k) for k in range(17)]
+
+
+def _expm(A):
+    norm = jnp.max(jnp.sum(jnp.abs(A), axis=-2), axis=-1)  # 1-norm per scenario
+    s = jax.lax.stop_gradient(jnp.maximum(0.0, jnp.ceil(jnp.log2(norm / _TAYLOR_THETA))))
+    s = jnp.where(jnp.isfinite(s), s, 0.0).astype(jnp.int32)  # non-finite M: nan Phi, marked later
+    X = A * jnp.exp2(-s.astype(A.dtype))[:, None, None]
+    c = _TAYLOR_COEFFICIENTS
+    eye = jnp.eye(A.shape[-1], dtype=A.dtype)
+    X2 = _bmm(X, X)
+    X3 = _bmm(X2, X)
+    X4 = _bmm(X2, X2)
+
+    def block(i):  # c_{4i} I + c_{4i+1} X + c_{4i+2} X^2 + c_{4i+3} X^3
+        return c[4 * i] * eye + c[4 * i + 1] * X + c[4 * i + 2] * X2 + c[4 * i + 3] * X3
+
+    R = block(3) + c[16] * X4  # Paterson-Stockmeyer: Horner in X^4
+    for i in (2, 1, 0):
+        R = block(i) + _bmm(X4, R)
+
+    def square(carry):
+        i, R = carry
+        return i + 1, jnp.where((i < s)[:, None, None], _bmm(R, R), R)
+
+    _, R = eqxi.while_loop(lambda carry: carry[0] < jnp.max(s), square, (0, R), max_steps=64, kind="checkpointed")
+    return R
 
 
 def _balance(M, iterations=8):
@@ -472,20 +534,21 @@ def _balance(M, iterations=8):
 # The exact path's time loop, by measurement (docs/sweeps.md, experiments/bench_sweep.py):
 # stepping z_{k+1} = Phi z_k one sample at a time is a batch of tiny 18 x 18 matrix-vector
 # products, bound by per-step overhead (~10 GFLOP/s on a 125 GFLOP/s CPU). Instead:
-#  - each signal of the L samples after a block start z_{jL} is a row of
-#    G = [C Phi; C Phi^2; ...; C Phi^L] times z_{jL};
-#  - the block starts of a segment come from a two-level recursion: Q1 sequential steps of
-#    Phi^(L Q2), then one batched product with [I, Phi^L, ..., Phi^((Q2-1) L)];
-#  - each (signal, reduction) pair is one product G_k @ [z_0, z_L, ...] immediately reduced
-#    (max |x|, sum x^2, ...): XLA fuses the small-contraction dot into the reduction, so the
-#    signals are never stored and the kernel runs near half the CPU's GEMM rate.
-EXACT_BLOCK = 40  # samples per block, L
+#  - the state is advanced only to block starts z_{jL} (a scan of Phi^L products);
+#  - the L samples of signal k after a block start are the rows of
+#    G_k = [C_k Phi; C_k Phi^2; ...; C_k Phi^L] (L x 18) times z_{jL};
+#  - the signals of one reduction are stacked, and their product with [z_0, z_L, ...] is
+#    reduced at once (max |x|, sum x^2, ...): XLA CPU fuses the small-contraction product into
+#    the reduction (YNNPACK), so samples are never stored and the kernel runs near 40% of the
+#    CPU's GEMM rate; a mask or a second consumer inside that fusion breaks it.
+EXACT_BLOCK = 64  # samples per block, L
+EXACT_GROUP = 3  # signals per fused product-reduction
 EXACT_SEGMENT = 256  # blocks per segment at most: bounds memory to chunk x 18 x segment doubles
 
 
 def _exact_chunk(params: Params, road_feel, n: int, dt: float, specs: dict, keep: bool):
     """Metrics of a chunk by the exact discretisation; also the validity of each row."""
-    Phi = jax.vmap(lambda p: _transition(p, dt))(params)  # (B, 18, 18)
+    Phi = _transition(params, dt)  # (B, 18, 18)
     z0 = jax.vmap(_initial_z)(params)  # (B, 18)
     names = tuple(SWEEP_SIGNAL_UNITS) if keep else tuple(
         sorted({s for s, _ in specs.values()} | {s for s, _ in _CHECKS.values()})
@@ -506,42 +569,89 @@ def _exact_chunk(params: Params, road_feel, n: int, dt: float, specs: dict, keep
     return metrics, status, traj
 
 
-def _acc_block(red, acc, x, valid):
-    # Fold samples x (B, ...) into an accumulator; `valid` masks the padding past t1.
-    axes = tuple(range(1, x.ndim))
+def _acc_block(red, acc, x, valid, axes=None):
+    # Fold samples x (B, ...) over `axes` (default all but the first) into an accumulator
+    # (`None`: just reduce); `valid` masks the padding past t1.
+    axes = tuple(range(1, x.ndim)) if axes is None else axes
     if red == "peak":
-        return jnp.maximum(acc, jnp.max(jnp.where(valid, jnp.abs(x), -jnp.inf), axis=axes))
-    if red == "rms":
-        return acc + jnp.sum(jnp.where(valid, x * x, 0.0), axis=axes)
-    if red == "mean":
-        return acc + jnp.sum(jnp.where(valid, x, 0.0), axis=axes)
-    if red == "max":
-        return jnp.maximum(acc, jnp.max(jnp.where(valid, x, -jnp.inf), axis=axes))
+        x = jnp.abs(x)
+    elif red == "rms":
+        x = x * x
+    return _fold(red, acc, x, valid, axes)
+
+
+def _fold(red, acc, x, valid=True, axes=None):
+    # Reduce partial results x (absolute values for "peak", squares for "rms") into acc.
+    axes = tuple(range(1, x.ndim)) if axes is None else axes
+    if red in ("peak", "max"):
+        part = jnp.max(jnp.where(valid, x, -jnp.inf), axis=axes)
+        return part if acc is None else jnp.maximum(acc, part)
+    if red in ("rms", "mean"):
+        part = jnp.sum(jnp.where(valid, x, 0.0), axis=axes)
+        return part if acc is None else acc + part
     if red == "min":
-        return jnp.minimum(acc, jnp.min(jnp.where(valid, x, jnp.inf), axis=axes))
+        part = jnp.min(jnp.where(valid, x, jnp.inf), axis=axes)
+        return part if acc is None else jnp.minimum(acc, part)
     raise AssertionError(red)  # "final" is read directly
 
 
 def _bmm(x, y):
-    return jnp.einsum("bij,bjk->bik", x, y)
+    """`x @ y` per scenario: `x` `(B, m, j)` or `(B, k, m, j)`, `y` `(B, j, i)`."""
+    if x.ndim == 3:
+        return jnp.einsum("bmj,bji->bmi", x, y)
+    return jnp.einsum("bkmj,bji->bkmi", x, y)
 
 
 def _bmv(x, z):
     return jnp.einsum("bij,bj->bi", x, z)
 
 
-def _stacked_powers(first, base, count):
-    """`[first, first base, first base^2, ..., first base^(count-1)]` as `(B, count, m, 18)`,
-    by doubling: log2(count) batched products instead of `count` sequential ones."""
-    out, power = first[:, None], base  # power = base^(out.shape[1])
-    while out.shape[1] < count:
-        take = min(out.shape[1], count - out.shape[1])
-        c, m = out.shape[1:3]
-        more = _bmm(out[:, :take].reshape(-1, take * m, out.shape[-1]), power).reshape(-1, take, m, power.shape[-1])
-        out = jnp.concatenate([out, more], axis=1)
-        if out.shape[1] < count:
-            power = _bmm(power, power)
+class _Powers:
+    """`base^k` for a batch of matrices, squarings computed once and shared."""
+
+    def __init__(self, base):
+        self.squares = [base]  # base^(2^i)
+
+    def square(self, i):
+        while len(self.squares) <= i:
+            self.squares.append(_bmm(self.squares[-1], self.squares[-1]))
+        return self.squares[i]
+
+    def __call__(self, k):
+        result, i = None, 0
+        while k:
+            if k & 1:
+                result = self.square(i) if result is None else _bmm(result, self.square(i))
+            k >>= 1
+            i += 1
+        return result
+
+
+def _doubling_powers(first, powers: _Powers, count):
+    """`[first, first base, ..., first base^(count-1)]` as `(B, m, count, 18)` for `first`
+    `(B, m, 18)`, by doubling: log2(count) batched products instead of `count` sequential ones."""
+    out, i = first[:, :, None], 0
+    while out.shape[2] < count:
+        take = min(out.shape[2], count - out.shape[2])
+        out = jnp.concatenate([out, _bmm(out[:, :, :take], powers.square(i))], axis=2)
+        i += 1
     return out
+
+
+def _power_table(first, powers: _Powers, count):
+    """The same stack as `_doubling_powers`, in two levels: `count = n1 n2` is split as
+    `first base^(a n2) base^c`; the `n1 x n2` table is then one elementwise product, with no
+    concatenation of the large result (XLA fuses a product into a concatenation and runs it
+    ~3x slower, measured)."""
+    n2 = 1 << max(math.isqrt(count - 1).bit_length(), 0)  # a power of two near sqrt(count)
+    n1 = -(-count // n2)
+    eye = jnp.broadcast_to(jnp.eye(first.shape[-1], dtype=first.dtype), first.shape[:1] + (first.shape[-1],) * 2)
+    low = _doubling_powers(eye, powers, n2)  # (B, 18, n2, 18): base^c
+    high = _doubling_powers(first, _Powers(powers(n2)), n1)  # (B, m, n1, 18): first base^(a n2)
+    # Written out as a sum of 18 broadcast products, one elementwise fusion: ~2x faster here
+    # than XLA CPU's batched dot for these shapes (measured).
+    table = sum(high[:, :, :, j, None, None] * low[:, None, None, j] for j in range(first.shape[-1]))
+    return table.reshape(first.shape[:2] + (n1 * n2, first.shape[-1]))[:, :, :count]
 
 
 def _exact_linear(params, Phi, z0, n, names, all_specs, keep):
@@ -552,29 +662,40 @@ def _exact_linear(params, Phi, z0, n, names, all_specs, keep):
     L = min(EXACT_BLOCK, n - 1)
     q, tail = divmod(n - 1, L)  # full blocks; samples after the last full block
     n_seg = -(-q // EXACT_SEGMENT)
-    Q2 = math.isqrt(-(-q // n_seg) - 1) + 1  # ceil(sqrt(blocks per segment))
-    Q1 = -(-(-(-q // n_seg)) // Q2)
-    Qs = Q1 * Q2  # blocks per segment, rounded up
-    # G[b, k, l] = C[b, k] Phi^(l+1): signal k, l+1 samples after a block start.
-    G = _stacked_powers(jnp.einsum("bkj,bji->bki", C, Phi), Phi, L)  # (B, L, K, 18)
-    G = jnp.transpose(G, (0, 2, 1, 3))  # (B, K, L, 18)
-    Phi_L = _matrix_power(Phi, L)
-    P = _stacked_powers(jnp.broadcast_to(jnp.eye(N_AUG), Phi.shape), Phi_L, Q2)  # Phi^(p L)
-    P = P.reshape(B, Q2 * N_AUG, N_AUG)
-    Phi_LQ2 = _matrix_power(Phi_L, Q2)
+    Qs = -(-q // n_seg)  # blocks per segment
     padded = n_seg * Qs > q
+    phi = _Powers(Phi)
+    Phi_L = phi(L)
+
+    def table(rows):
+        # T[b, k, l] = C[b, rows[k]] Phi^(l+1): signal k, l+1 samples after a block start.
+        return _power_table(_bmm(C[:, rows], Phi), phi, L)  # (B, len(rows), L, 18)
+
+    # Signals of one reduction are stacked, EXACT_GROUP at a time, into one product of
+    # (signals x L) rows: fewer, larger fused product-reductions than one per signal, yet
+    # several, which XLA runs concurrently on the cores (measured, L = 64).
     pairs = sorted({(sig, red) for sig, red in all_specs.values() if red != "final"})
+    by_reduction = {}
+    for sig, red in pairs:
+        by_reduction.setdefault(red, []).append(sig)
+    groups = {
+        (red, i): sigs[i : i + EXACT_GROUP] for red, sigs in by_reduction.items() for i in range(0, len(sigs), EXACT_GROUP)
+    }
+    tables = {key: table([col[s] for s in sigs]) for key, sigs in groups.items()}
     acc = {(sig, red): _acc_init(red, s0[:, col[sig]]) for sig, red in pairs}
+    G = table(list(range(K))) if keep else None
 
     def segment(carry, s_index):
         z, acc = carry
 
-        def coarse(z, _):
-            return _bmv(Phi_LQ2, z), z
+        def advance(z, _):
+            return _bmv(Phi_L, z), z
 
-        z_next, coarse_starts = jax.lax.scan(coarse, z, None, length=Q1)  # (Q1, B, 18)
-        starts = jnp.einsum("bpj,ibj->bpi", P, coarse_starts)  # (B, Q2 * 18, Q1)
-        starts = jnp.transpose(starts.reshape(B, Q2, N_AUG, Q1), (0, 2, 3, 1)).reshape(B, N_AUG, Qs)
+        # Sequential, by measurement: a two-level recursion (Phi^(L Q2) steps, then one batched
+        # product with a table of Phi^(p L)) and R starts per step (a product with
+        # [Phi^L, ..., Phi^(R L)]) both cost more than they saved in steps.
+        z_next, starts = jax.lax.scan(advance, z, None, length=Qs)  # (Qs, B, 18)
+        starts = jnp.transpose(starts, (1, 2, 0))  # (B, 18, Qs)
         # Blocks past the last full one are neutralised in the starts, not by masking the
         # samples: a mask inside the fused product-reduction stops XLA fusing it (2.5x slower,
         # measured). A zero start gives zero samples, which no peak, sum or mean notices; max
@@ -584,45 +705,40 @@ def _exact_linear(params, Phi, z0, n, names, all_specs, keep):
             valid = (s_index * Qs + jnp.arange(Qs) < q)[None, None]
             zeroed = jnp.where(valid, starts, 0.0)
             duplicated = jnp.where(valid, starts, starts[:, :, :1])
-        new = {}
-        for sig, red in pairs:
-            x = jnp.einsum("blj,bjq->blq", G[:, col[sig]], duplicated if red in ("max", "min") else zeroed)
-            new[(sig, red)] = _acc_block(red, acc[(sig, red)], x, True)
+        new = dict(acc)
+        for (red, i), sigs in groups.items():
+            rows = tables[red, i].reshape(B, len(sigs) * L, N_AUG)
+            x = jnp.einsum("bmj,bjq->bmq", rows, duplicated if red in ("max", "min") else zeroed)
+            part = _fold(red, None, _acc_block(red, None, x, True, axes=(2,)).reshape(B, len(sigs), L), axes=(2,))
+            for k, sig in enumerate(sigs):
+                new[(sig, red)] = _fold(red, acc[(sig, red)], part[:, k], axes=())
         out = jnp.einsum("bklj,bjq->bkql", G, zeroed).reshape(B, K, Qs * L) if keep else None
         return (z_next, new), out
 
     (_, acc), ys = jax.lax.scan(segment, (z0, acc), jnp.arange(n_seg))
+    z_tail = _bmv(_Powers(Phi_L)(q), z0) if tail else None  # the state at the last full block's end
     if tail:
-        # The samples after the last full block, from its end state z_{q L}.
-        x_tail = jnp.einsum("bklj,bj->bkl", G[:, :, :tail], _bmv(_matrix_power(Phi_L, q), z0))
-        acc = {(sig, red): _acc_block(red, acc[(sig, red)], x_tail[:, col[sig]], True) for sig, red in pairs}
+        for (red, i), sigs in groups.items():
+            x_tail = jnp.einsum("bklj,bj->bkl", tables[red, i][:, :, :tail], z_tail)
+            for k, sig in enumerate(sigs):
+                acc[(sig, red)] = _acc_block(red, acc[(sig, red)], x_tail[:, k], True)
     acc = {key: acc[spec] if spec[1] != "final" else None for key, spec in all_specs.items()}
     final = None
     for key, (sig, red) in all_specs.items():
         if red == "final":
             if final is None:
-                final = jnp.einsum("bkj,bj->bk", C, _bmv(_matrix_power(Phi, n - 1), z0))
+                final = jnp.einsum("bkj,bj->bk", C, _bmv(phi(n - 1), z0))
             acc[key] = final[:, col[sig]]
     traj = None
     if keep:
         # (n_seg, B, K, Qs L) -> (B, samples, K)
         allv = jnp.transpose(ys, (1, 0, 3, 2)).reshape(B, n_seg * Qs * L, K)[:, : q * L]
-        parts = [s0[:, None, :], allv] + ([jnp.transpose(x_tail, (0, 2, 1))] if tail else [])
+        parts = [s0[:, None, :], allv]
+        if tail:
+            parts.append(jnp.transpose(jnp.einsum("bklj,bj->bkl", G[:, :, :tail], z_tail), (0, 2, 1)))
         allv = jnp.concatenate(parts, axis=1)
         traj = {name: allv[:, :, col[name]] for name in SWEEP_SIGNAL_UNITS}
     return s0, acc, traj
-
-
-def _matrix_power(Phi, L):
-    # Phi^L by repeated squaring (batched).
-    result, base, k = None, Phi, L
-    while k:
-        if k & 1:
-            result = base if result is None else _bmm(result, base)
-        k >>= 1
-        if k:
-            base = _bmm(base, base)
-    return result
 
 
 def _exact_signals(params, Phi, z0, n, dt, names, all_specs, keep, road_feel):
