@@ -13,6 +13,8 @@ import tempfile
 from pathlib import Path
 
 import equinox as eqx
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 import jaxsbw
@@ -66,6 +68,7 @@ def main():
         ("diverging controller", lambda: jaxsbw.simulate(p.replace(ctrl_kp=-2.5e4, ctrl_ki=0.0, ctrl_kd=-300.0), t1=30.0)),
         ("step limit", lambda: jaxsbw.simulate(p, t1=1.0, max_steps=50)),
         ("traced V = -1 under eqx.filter_jit", lambda: eqx.filter_jit(lambda V: jaxsbw.simulate(p.replace(V=V), t1=0.05).tau_e)(-1.0).block_until_ready()),
+        ("traced V = 0 in element 2 under jax.vmap", lambda: jax.vmap(lambda V: jaxsbw.simulate(p.replace(V=V), t1=0.05).tau_e)(jnp.array([10.0, 12.0, 0.0])).block_until_ready()),
         ("training inputs (N, 2)", lambda: jaxsbw.train_mlp(np.zeros((5, 2)), np.zeros(5))),
         ("training targets with NaN", lambda: jaxsbw.train_mlp(np.zeros((5, 3)), np.array([0, 1, np.nan, 0, 0.0]))),
         ("unknown training method", lambda: jaxsbw.train_mlp(np.zeros((5, 3)), np.zeros(5), method="bfgs")),
