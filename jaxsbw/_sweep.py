@@ -692,8 +692,8 @@ def _exact_linear(params, Phi, z0, n, names, all_specs, keep):
             return _bmv(Phi_L, z), z
 
         # Sequential, by measurement: a two-level recursion (Phi^(L Q2) steps, then one batched
-        # product with a table of Phi^(p L)) and R starts per step (a product with
-        # [Phi^L, ..., Phi^(R L)]) both cost more than they saved in steps.
+        # product with a table of Phi^(p L)) cost more than it saved in steps, and R starts
+        # per step (one product with [Phi^L, ..., Phi^(R L)]) was no faster.
         z_next, starts = jax.lax.scan(advance, z, None, length=Qs)  # (Qs, B, 18)
         starts = jnp.transpose(starts, (1, 2, 0))  # (B, 18, Qs)
         # Blocks past the last full one are neutralised in the starts, not by masking the
@@ -901,34 +901,58 @@ def _sharded(fn, mesh):
 
 
 @eqx.filter_jit
-def _run_exact(params, road_feel, n, dt, specs, keep, mesh):
+def _run_exact_jit(params, road_feel, n, dt, specs, keep, mesh):
     fn = _sharded(lambda p: _exact_chunk(p, road_feel, n, dt, specs, keep), mesh)
     return fn(params)
 
 
 @eqx.filter_jit
-def _run_ode(params, road_feel, n, dt, specs, keep, solver, rtol, atol, max_steps, mesh, vmapped):
+def _run_ode_jit(params, road_feel, n, dt, specs, keep, solver, rtol, atol, max_steps, mesh, vmapped):
     inner = _ode_vmap_chunk if vmapped else _ode_chunk
     fn = _sharded(lambda p: inner(p, road_feel, n, dt, specs, keep, solver, rtol, atol, max_steps), mesh)
     return fn(params)
 
 
+def _run_exact(params, road_feel, n, dt, specs, keep, mesh):
+    return _gathered(_run_exact_jit(params, road_feel, n, dt, specs, keep, mesh), mesh)
+
+
+def _run_ode(params, road_feel, n, dt, specs, keep, solver, rtol, atol, max_steps, mesh, vmapped):
+    out = _run_ode_jit(params, road_feel, n, dt, specs, keep, solver, rtol, atol, max_steps, mesh, vmapped)
+    return _gathered(out, mesh)
+
+
 def _mesh(devices):
-    if devices is None:
-        # This process's devices: under jax.distributed each host sweeps its own share
-        # (docs/sweeps.md), so no result lives on another machine.
-        devices = jax.local_devices()
-    devices = list(devices)
+    # Default: every device of the job, `jax.devices()`; under `jax.distributed` that is a
+    # mesh over every host, which each process drives with the same call (docs/sweeps.md).
+    devices = list(jax.devices() if devices is None else devices)
     if len(devices) <= 1:
         return None
     return Mesh(np.asarray(devices), ("scenarios",))
+
+
+def _spans_processes(mesh) -> bool:
+    return mesh is not None and any(d.process_index != jax.process_index() for d in mesh.devices.flat)
 
 
 def _put(params, mesh):
     if mesh is None:
         return params
     sharding = NamedSharding(mesh, PartitionSpec("scenarios"))
+    if _spans_processes(mesh):
+        # Every process holds the whole chunk (the same host arrays); each fills its own
+        # devices' shards of the global array.
+        return jax.tree.map(lambda x: jax.make_array_from_callback(x.shape, sharding, lambda i, x=x: x[i]), params)
     return jax.tree.map(lambda x: jax.device_put(x, sharding) if not isinstance(x, jax.core.Tracer) else x, params)
+
+
+def _gathered(out, mesh):
+    # A mesh over several hosts: give every process the whole chunk's results.
+    if not _spans_processes(mesh):
+        return out
+    from jax.experimental import multihost_utils
+
+    return jax.tree.map(np.asarray, multihost_utils.process_allgather(out, tiled=True))
 
 
 def _is_traced(tree) -> bool:
@@ -974,9 +998,10 @@ def sweep(
       rest), `"exact"` (only the exact path; other rows fail with status 4), `"ode"` (batched
       diffrax solve for all) or `"ode_vmap"` (vmap over per-scenario solves).
     - `road_feel`, `solver`, `rtol`, `atol`, `max_steps`: as [`jaxsbw.simulate`][].
-    - `devices`: devices to shard each chunk over (default `jax.local_devices()`, which is
-      `jax.devices()` on one machine); for several hosts see docs/sweeps.md (`jax.distributed`).
-    - `progress`: print one line per chunk.
+    - `devices`: devices to shard each chunk over (default `jax.devices()`). Under
+      `jax.distributed` that spans every host: each process makes the same call and gets the
+      whole result (docs/sweeps.md); `jax.local_devices()` keeps a process to its own.
+    - `progress`: print one line per chunk (from process 0 only).
     - `compilation_cache`: a directory for JAX's persistent compilation cache (or `None`).
 
     **Returns:** a [`jaxsbw.SweepResult`][]. A failed scenario has `ok = False`, its reason in
@@ -1009,6 +1034,10 @@ def sweep(
     n_dev = 1 if mesh is None else mesh.size
     chunk = -(-chunk_size // n_dev) * n_dev
     traced = _is_traced((base_params, swept))
+    if traced and _spans_processes(mesh):
+        raise ValueError("gradients through a sweep over several processes are not supported; "
+                         "pass devices=jax.local_devices()")
+    progress = progress and jax.process_index() == 0
     if traced and method == "auto":
         method = "exact"  # no per-scenario choice from traced values; failures stay reported
     # The exact path is the linear loop: sine steering and the linear tire (issue 7's brush and

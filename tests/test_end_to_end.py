@@ -33,6 +33,7 @@ def _error(e2e, model, factors, base, target):
     return max(e2e.relative_rms(e2e._loop_torque_jit(model, jnp.asarray(factors), base, T1, DT), target))
 
 
+@pytest.mark.slow  # ~65 s; the Jacobian test below keeps the gradient path in the default run
 def test_joint_training_reaches_the_two_stage_fit(e2e, setup):
     target, base, tuned, table_1, signals = setup
     two_stage, _ = e2e.train_two_stage(t1=T1, dt=DT, hidden=HIDDEN, steps=30, n_scenarios=2, seed=0)

@@ -262,6 +262,49 @@ def test_sharded_batched_ode_equals_one_device():
     _run_sharded(["ode"])
 
 
+MULTI_PROCESS = textwrap.dedent(
+    """
+    import json, sys
+    import numpy as np, jax
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(coordinator_address=sys.argv[1], num_processes=2, process_id=int(sys.argv[2]))
+    import jaxsbw
+    assert len(jax.devices()) == 4 and len(jax.local_devices()) == 2, jax.devices()
+    base = jaxsbw.paper_params("dry")
+    rows = dict(V=np.linspace(6.0, 22.0, 7), steer_amp=[0.5, 0.5, 0.5, 1.2, 0.5, 0.5, 0.5])
+    kw = dict(samples=rows, t1=0.4, chunk_size=4, progress=False,
+              metrics=["peak_tau_e", "rms_feedback_torque", "tracking_rms_error"])
+    every = jaxsbw.sweep(base, **kw)  # default: jax.devices(), a mesh over both processes
+    alone = jaxsbw.sweep(base, devices=jax.local_devices()[:1], **kw)
+    print("RESULT" + json.dumps(dict(
+        status=np.asarray(every.status).tolist(), path=np.asarray(every.path).tolist(),
+        diff={k: float(np.max(np.abs(np.asarray(every.metrics[k]) / np.asarray(alone.metrics[k]) - 1)))
+              for k in every.metrics})))
+    """
+)
+
+
+@pytest.mark.slow
+def test_sweep_over_a_mesh_spanning_two_processes_equals_one_device():
+    # jax.distributed on one machine: two processes with two CPU devices each, one global mesh.
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        address = f"localhost:{s.getsockname()[1]}"
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
+    procs = [subprocess.Popen([sys.executable, "-c", MULTI_PROCESS, address, str(i)], env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(2)]
+    outs = [p.communicate(timeout=600) for p in procs]
+    for p, (_, err) in zip(procs, outs):
+        assert p.returncode == 0, err[-3000:]
+    results = [json.loads(out.split("RESULT", 1)[1]) for out, _ in outs]
+    assert results[0] == results[1]  # every process gets the whole result
+    assert results[0]["status"] == [0] * 7 and results[0]["path"] == [0, 0, 0, 1, 0, 0, 0]
+    for k, d in results[0]["diff"].items():
+        assert d < 1e-6, (k, d)
+
+
 def test_cli_sweep_writes_metrics_and_heatmaps(tmp_path, capsys):
     out = tmp_path / "sweep"
     argv = ["sweep", "--param", "V=5:30:3", "--param", "k2=3000,15000", "--t1", "0.2", "--out", str(out),
