@@ -119,6 +119,15 @@ def exact_flops(n_samples, groups=(3, 3, 1, 2), squarings=5):
     return per_block * q + 2 * n * rows * tail + expm + powers + low + tables
 
 
+def stepped_flops(n_samples, signals=8):
+    """The issue's roofline: flops per step of the discretised model times the steps. One step
+    is z_{k+1} = Phi z_k (an 18 x 18 product) and the default metrics' 8 signals s_k = C z_k
+    (an 8 x 18 product). The exact path does ~2.3x fewer flops than stepping (it advances the
+    state only every L samples), so this is the rate it achieves in the model's terms."""
+    n = 18
+    return (2 * n * n + 2 * signals * n) * (n_samples - 1)
+
+
 CACHE_SCRIPT = """
 import sys, time
 t0 = time.perf_counter()
@@ -152,18 +161,10 @@ print("RESULT", json.dumps(dict(devices=len(jax.local_devices()), first_s=first,
 
 
 def every_core_run(side, t1, chunk, repeats):
-    """The sweep in a fresh process as `jaxsbw sweep` runs it: one XLA CPU device per core
-    (`use_every_core`) and freed buffers kept (`keep_host_memory`)."""
-    from jaxsbw._cli_sweep import use_every_core
-
-    env = dict(os.environ)
-    saved = os.environ.get("XLA_FLAGS")
-    use_every_core()
-    env["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "")
-    if saved is None:
-        os.environ.pop("XLA_FLAGS")
-    else:
-        os.environ["XLA_FLAGS"] = saved
+    """The sweep in a fresh process with one XLA CPU device per core (`sweep` shards each
+    chunk over them) and freed buffers kept: does splitting the cores into devices pay?"""
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={os.cpu_count()}"
+    env = {**os.environ, "XLA_FLAGS": flags.strip()}
     proc = subprocess.run([sys.executable, "-c", DEVICES_SCRIPT, str(side), str(t1), str(chunk), str(repeats)],
                           capture_output=True, text=True, timeout=1800, env=env)
     if proc.returncode:
@@ -215,6 +216,9 @@ def main(
     n_t = int(round(t1 / dt)) + 1
     load = [list(os.getloadavg())]
     jax.block_until_ready(jnp.zeros(1) + 1)
+    # The peak is measured before and after the sweeps and the larger kept: this machine's
+    # speed drifts by ~20% within minutes, and a low peak would flatter the fractions.
+    peak_before = gemm_peak(512 if smoke else 2048)
 
     base = jaxsbw.paper_params("dry")
     side = max(int(round(np.sqrt(n))), 1)
@@ -239,7 +243,7 @@ def main(
         return dict(repeat_s=ts, median_s=statistics.median(ts), min_s=min(ts),
                     per_scenario_s=statistics.median(ts) / n, scenarios_per_s=n / statistics.median(ts))
 
-    # ... and in a fresh process with one XLA CPU device per core, as `jaxsbw sweep` runs.
+    # ... and in a fresh process with one XLA CPU device per core.
     cores = every_core_run(side, t1, chunk_size, repeats) if V.size * k2.size == n and side == k2.size else None
     if cores is not None:
         same = max(float(np.nanmax(np.abs(np.asarray(cores["metrics"][k]) / np.asarray(result.metrics[k]) - 1)))
@@ -320,17 +324,24 @@ def main(
             )
 
     # 5. Roofline.
-    peak = gemm_peak(512 if smoke else 2048)
+    peak_after = gemm_peak(512 if smoke else 2048)
+    peak = {k: max(peak_before[k], peak_after[k]) for k in peak_after}
     flops = exact_flops(n_t)
     achieved = flops * sweep_row["scenarios_per_s"] / 1e9
+    model_flops = stepped_flops(n_t)
+    model_rate = model_flops * sweep_row["scenarios_per_s"] / 1e9
     achieved_default = flops * sweep_row["default_allocator"]["scenarios_per_s"] / 1e9
     achieved_cores = flops * cores["scenarios_per_s"] / 1e9 if cores else None
     roofline = dict(
-        flops_per_scenario=flops, gemm_gflops=peak, achieved_gflops=achieved,
+        flops_per_scenario=flops, gemm_gflops=peak, gemm_gflops_before=peak_before, gemm_gflops_after=peak_after,
+        achieved_gflops=achieved,
         roofline_scenarios_per_s=peak["jax"] * 1e9 / flops,
         fraction_of_jax_peak=achieved / peak["jax"], fraction_of_numpy_peak=achieved / peak["numpy"],
         achieved_gflops_default_allocator=achieved_default,
         fraction_of_jax_peak_default_allocator=achieved_default / peak["jax"],
+        stepped_model_flops_per_scenario=model_flops, stepped_model_gflops=model_rate,
+        stepped_model_fraction_of_jax_peak=model_rate / peak["jax"],
+        stepped_model_roofline_scenarios_per_s=peak["jax"] * 1e9 / model_flops,
         achieved_gflops_every_core=achieved_cores,
         fraction_of_jax_peak_every_core=None if cores is None else achieved_cores / peak["jax"],
     )
@@ -384,9 +395,9 @@ def markdown(r) -> str:
         f"| jaxsbw.sweep (auto: {s['paths']['exact']} exact, {s['paths']['ode']} batched ODE), freed buffers kept "
         f"| {s['per_scenario_s'] * 1e3:.3g} ms | {s['scenarios_per_s']:.4g} | **{r['ratio_scipy_over_jaxsbw']:.0f}x** "
         f"| {_g(acc['worst'].get('jaxsbw'), 2)} | {s['compile_s']:.2f} |",
-        *([f"| jaxsbw.sweep on {s['every_core']['devices']} XLA CPU devices, freed buffers kept (as `jaxsbw sweep` runs) "
+        *([f"| jaxsbw.sweep on {s['every_core']['devices']} XLA CPU devices, freed buffers kept "
            f"| {s['every_core']['per_scenario_s'] * 1e3:.3g} ms | {s['every_core']['scenarios_per_s']:.4g} "
-           f"| **{r['scipy']['per_scenario_s'] / s['every_core']['per_scenario_s']:.0f}x** "
+           f"| {r['scipy']['per_scenario_s'] / s['every_core']['per_scenario_s']:.0f}x "
            f"| {_g(acc['worst'].get('jaxsbw'), 2)} (equal to 1 device to {s['every_core']['max_rel_diff_to_one_device']:.0e}) "
            f"| {s['every_core']['first_s'] - s['every_core']['median_s']:.2f} |"] if s.get("every_core") else []),
         f"| jaxsbw.sweep, glibc's default allocator "
@@ -412,14 +423,19 @@ def markdown(r) -> str:
         "- accuracy per metric (max rel. error over the sampled scenarios), jaxsbw: "
         + ", ".join(f"{k} {v:.1e}" for k, v in acc["max_rel_error"]["jaxsbw"].items())
         + "; scipy: " + ", ".join(f"{k} {v:.1e}" for k, v in acc["max_rel_error"]["scipy"].items()) + ".",
-        f"- roofline: {rf['flops_per_scenario'] / 1e6:.2f} Mflop per scenario (exact path); float64 GEMM "
+        f"- roofline as the issue defines it (flops per step of the discretised model, "
+        f"{rf['stepped_model_flops_per_scenario'] / 1e6:.2f} Mflop per scenario, over the measured peak): "
+        f"{rf['stepped_model_roofline_scenarios_per_s']:.3g} scenarios/s; the sweep reaches "
+        f"**{100 * rf['stepped_model_fraction_of_jax_peak']:.0f}%** of it "
+        f"({rf['stepped_model_gflops']:.1f} model GFLOP/s).",
+        f"- hardware use: {rf['flops_per_scenario'] / 1e6:.2f} Mflop per scenario executed (exact path); float64 GEMM "
         f"{rf['gemm_gflops']['jax']:.0f} GFLOP/s (JAX), {rf['gemm_gflops']['numpy']:.0f} (NumPy); achieved "
         f"{rf['achieved_gflops']:.1f} GFLOP/s = **{100 * rf['fraction_of_jax_peak']:.0f}%** of the JAX peak "
         f"(roofline {rf['roofline_scenarios_per_s']:.3g} scenarios/s); with glibc's default allocator "
         f"{rf['achieved_gflops_default_allocator']:.1f} GFLOP/s = "
         f"{100 * rf['fraction_of_jax_peak_default_allocator']:.0f}%"
         + (f"; on one XLA CPU device per core {rf['achieved_gflops_every_core']:.1f} GFLOP/s = "
-           f"**{100 * rf['fraction_of_jax_peak_every_core']:.0f}%**." if rf.get("achieved_gflops_every_core") else "."),
+           f"{100 * rf['fraction_of_jax_peak_every_core']:.0f}%." if rf.get("achieved_gflops_every_core") else "."),
     ]
     if isinstance(r["compilation_cache"], dict):
         lines.append(f"- persistent compilation cache: not measured ({r['compilation_cache']['error']}).")

@@ -1,7 +1,6 @@
 """`jaxsbw sweep`: a grid of scenarios to metrics (CSV, NPZ) and heat maps (PNG)."""
 
 import math
-import os
 import time
 from pathlib import Path
 
@@ -66,18 +65,7 @@ def _parse_values(item):
     return name, np.asarray(values)
 
 
-def use_every_core() -> None:
-    """One XLA CPU device per core, so `sweep` shards each chunk over them: measured ~20%
-    faster than one device running small products on both cores (docs/sweeps.md). Takes
-    effect only before JAX's backend starts, and only if `XLA_FLAGS` does not set it."""
-    flags = os.environ.get("XLA_FLAGS", "")
-    cores = os.cpu_count() or 1
-    if cores > 1 and "xla_force_host_platform_device_count" not in flags:
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={cores}".strip()
-
-
 def _run_sweep(args) -> int:
-    use_every_core()  # first: before anything creates a JAX array
     import jax
 
     from ._cli import _parse_overrides
