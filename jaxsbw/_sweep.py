@@ -539,8 +539,8 @@ def _balance(M, iterations=8):
 #    G_k = [C_k Phi; C_k Phi^2; ...; C_k Phi^L] (L x 18) times z_{jL};
 #  - the signals of one reduction are stacked, and their product with [z_0, z_L, ...] is
 #    reduced at once (max |x|, sum x^2, ...): XLA CPU fuses the small-contraction product into
-#    the reduction (YNNPACK), so samples are never stored and the kernel runs near 40% of the
-#    CPU's GEMM rate; a mask or a second consumer inside that fusion breaks it.
+#    the reduction (YNNPACK), so samples are never stored and the kernel runs near half the
+#    CPU's GEMM rate (profiled); a mask or a second consumer inside that fusion breaks it.
 EXACT_BLOCK = 64  # samples per block, L
 EXACT_GROUP = 3  # signals per fused product-reduction
 EXACT_SEGMENT = 256  # blocks per segment at most: bounds memory to chunk x 18 x segment doubles
@@ -672,8 +672,8 @@ def _exact_linear(params, Phi, z0, n, names, all_specs, keep):
         return _power_table(_bmm(C[:, rows], Phi), phi, L)  # (B, len(rows), L, 18)
 
     # Signals of one reduction are stacked, EXACT_GROUP at a time, into one product of
-    # (signals x L) rows: fewer, larger fused product-reductions than one per signal, yet
-    # several, which XLA runs concurrently on the cores (measured, L = 64).
+    # (signals x L) rows: measured faster (L = 64) than one fused product-reduction per signal
+    # and than all of a reduction's signals in one.
     pairs = sorted({(sig, red) for sig, red in all_specs.values() if red != "final"})
     by_reduction = {}
     for sig, red in pairs:
