@@ -291,9 +291,7 @@ def _batched_params(base: Params, swept: dict, n: int) -> Params:
 def _take(params: Params, start: int, size: int, n: int) -> Params:
     """Rows `start .. start + size` of a batched Params, padded by repeating the last row."""
     idx = np.minimum(np.arange(start, start + size), n - 1)
-    # Concrete leaves are sliced on the host: one jnp gather per leaf and chunk cost ~1.4 ms
-    # each, about as much as the exact path's computation (measured, 48 leaves).
-    return jax.tree.map(lambda x: x[idx] if isinstance(x, jax.core.Tracer) else np.asarray(x)[idx], params)
+    return jax.tree.map(lambda x: x[idx], params)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -569,28 +567,27 @@ def _exact_chunk(params: Params, road_feel, n: int, dt: float, specs: dict, keep
     return metrics, status, traj
 
 
-def _acc_block(red, acc, x, valid, axes=None):
+def _acc_block(red, acc, x, axes=None):
     # Fold samples x (B, ...) over `axes` (default all but the first) into an accumulator
-    # (`None`: just reduce); `valid` masks the padding past t1.
-    axes = tuple(range(1, x.ndim)) if axes is None else axes
+    # (`None`: just reduce). Padding never reaches here: padded blocks have neutral starts.
     if red == "peak":
         x = jnp.abs(x)
     elif red == "rms":
         x = x * x
-    return _fold(red, acc, x, valid, axes)
+    return _fold(red, acc, x, axes)
 
 
-def _fold(red, acc, x, valid=True, axes=None):
+def _fold(red, acc, x, axes=None):
     # Reduce partial results x (absolute values for "peak", squares for "rms") into acc.
     axes = tuple(range(1, x.ndim)) if axes is None else axes
     if red in ("peak", "max"):
-        part = jnp.max(jnp.where(valid, x, -jnp.inf), axis=axes)
+        part = jnp.max(x, axis=axes)
         return part if acc is None else jnp.maximum(acc, part)
     if red in ("rms", "mean"):
-        part = jnp.sum(jnp.where(valid, x, 0.0), axis=axes)
+        part = jnp.sum(x, axis=axes)
         return part if acc is None else acc + part
     if red == "min":
-        part = jnp.min(jnp.where(valid, x, jnp.inf), axis=axes)
+        part = jnp.min(x, axis=axes)
         return part if acc is None else jnp.minimum(acc, part)
     raise AssertionError(red)  # "final" is read directly
 
@@ -709,19 +706,20 @@ def _exact_linear(params, Phi, z0, n, names, all_specs, keep):
         for (red, i), sigs in groups.items():
             rows = tables[red, i].reshape(B, len(sigs) * L, N_AUG)
             x = jnp.einsum("bmj,bjq->bmq", rows, duplicated if red in ("max", "min") else zeroed)
-            part = _fold(red, None, _acc_block(red, None, x, True, axes=(2,)).reshape(B, len(sigs), L), axes=(2,))
+            per_lane = _acc_block(red, None, x, axes=(2,)).reshape(B, len(sigs), L)  # over the blocks
+            part = _fold(red, None, per_lane, axes=(2,))  # over the lanes
             for k, sig in enumerate(sigs):
                 new[(sig, red)] = _fold(red, acc[(sig, red)], part[:, k], axes=())
         out = jnp.einsum("bklj,bjq->bkql", G, zeroed).reshape(B, K, Qs * L) if keep else None
         return (z_next, new), out
 
     (_, acc), ys = jax.lax.scan(segment, (z0, acc), jnp.arange(n_seg))
-    z_tail = _bmv(_Powers(Phi_L)(q), z0) if tail else None  # the state at the last full block's end
+    z_tail = _bmv(phi(q * L), z0) if tail else None  # the state at the last full block's end
     if tail:
         for (red, i), sigs in groups.items():
             x_tail = jnp.einsum("bklj,bj->bkl", tables[red, i][:, :, :tail], z_tail)
             for k, sig in enumerate(sigs):
-                acc[(sig, red)] = _acc_block(red, acc[(sig, red)], x_tail[:, k], True)
+                acc[(sig, red)] = _acc_block(red, acc[(sig, red)], x_tail[:, k])
     acc = {key: acc[spec] if spec[1] != "final" else None for key, spec in all_specs.items()}
     final = None
     for key, (sig, red) in all_specs.items():
@@ -1027,6 +1025,10 @@ def sweep(
     swept = _scenarios(grid, samples)
     n = next(iter(swept.values())).shape[0] if swept else 1
     params = _batched_params(base_params, swept, n)
+    # Concrete leaves go to the host once, so each chunk is sliced by NumPy: one jnp gather per
+    # leaf and chunk cost ~1.4 ms each, about as much as the exact path's computation
+    # (measured, 48 leaves).
+    params = jax.tree.map(lambda x: x if isinstance(x, jax.core.Tracer) else np.asarray(x), params)
     if compilation_cache is not None:
         enable_compilation_cache(compilation_cache)
     solver = diffrax.Tsit5() if solver is None else solver
