@@ -46,7 +46,7 @@ from jax.flatten_util import ravel_pytree
 import jaxsbw
 from jaxsbw._fit import minimise
 from jaxsbw._io import write_text
-from jaxsbw._params import stack_params
+from jaxsbw._model.params import stack_params
 
 DEFAULT_OUT = Path("results/end_to_end")
 

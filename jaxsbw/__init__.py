@@ -4,19 +4,6 @@ Importing jaxsbw enables JAX's float64 mode (see `jaxsbw._config`).
 """
 
 from . import _config  # noqa: F401  (enables float64 before anything else runs)
-from ._actuator import (
-    actuator_energy as actuator_energy,
-    actuator_power_balance as actuator_power_balance,
-    actuator_state_space as actuator_state_space,
-    actuator_vector_field as actuator_vector_field,
-)
-from ._bicycle import (
-    aligning_moment as aligning_moment,
-    axle_forces as axle_forces,
-    axle_loads as axle_loads,
-    bicycle_state_space as bicycle_state_space,
-    bicycle_vector_field as bicycle_vector_field,
-)
 from ._blocks import closed_loop_transition as closed_loop_transition
 from ._controller_rt import RoadFeelController as RoadFeelController
 from ._dataset import (
@@ -44,13 +31,6 @@ from ._fit import (
     fit_scale_factors as fit_scale_factors,
     simulate_factors as simulate_factors,
 )
-from ._loop import (
-    SIGNAL_UNITS as SIGNAL_UNITS,
-    STATE_NAMES as STATE_NAMES,
-    eq48_current as eq48_current,
-    loop_signals as loop_signals,
-    plant_vector_field as plant_vector_field,
-)
 from ._metrics import (
     METRIC_SIGNAL_UNITS as METRIC_SIGNAL_UNITS,
     METRICS as METRICS,
@@ -63,7 +43,27 @@ from ._mlp import (
     fit_normalisation as fit_normalisation,
     scale_factors as scale_factors,
 )
-from ._params import (
+from ._model.actuator import (
+    actuator_energy as actuator_energy,
+    actuator_power_balance as actuator_power_balance,
+    actuator_state_space as actuator_state_space,
+    actuator_vector_field as actuator_vector_field,
+)
+from ._model.bicycle import (
+    aligning_moment as aligning_moment,
+    axle_forces as axle_forces,
+    axle_loads as axle_loads,
+    bicycle_state_space as bicycle_state_space,
+    bicycle_vector_field as bicycle_vector_field,
+)
+from ._model.loop import (
+    SIGNAL_UNITS as SIGNAL_UNITS,
+    STATE_NAMES as STATE_NAMES,
+    eq48_current as eq48_current,
+    loop_signals as loop_signals,
+    plant_vector_field as plant_vector_field,
+)
+from ._model.params import (
     ROAD_INPUTS as ROAD_INPUTS,
     STEER_INPUTS as STEER_INPUTS,
     SURFACES as SURFACES,
@@ -71,10 +71,21 @@ from ._params import (
     Params as Params,
     paper_params as paper_params,
 )
-from ._presets import PRESETS as PRESETS, TUNED_SCALE_FACTORS as TUNED_SCALE_FACTORS
-from ._quarter_car import (
+from ._model.presets import PRESETS as PRESETS, TUNED_SCALE_FACTORS as TUNED_SCALE_FACTORS
+from ._model.quarter_car import (
     quarter_car_state_space as quarter_car_state_space,
     quarter_car_vector_field as quarter_car_vector_field,
+)
+from ._model.tire import (
+    AbstractTire as AbstractTire,
+    BrushTire as BrushTire,
+    LinearTire as LinearTire,
+    MagicFormulaTire as MagicFormulaTire,
+    brush_aligning_moment as brush_aligning_moment,
+    brush_lateral_force as brush_lateral_force,
+    brush_slip_ratio as brush_slip_ratio,
+    magic_aligning_moment as magic_aligning_moment,
+    magic_lateral_force as magic_lateral_force,
 )
 from ._serialise import (
     ModelFileError as ModelFileError,
@@ -89,13 +100,6 @@ from ._simulate import (
 from ._sweep import sweep as sweep
 from ._sweep_result import SweepResult as SweepResult
 from ._sysid import SysIdResult as SysIdResult, identify_parameter as identify_parameter
-from ._tire import (
-    brush_aligning_moment as brush_aligning_moment,
-    brush_lateral_force as brush_lateral_force,
-    brush_slip_ratio as brush_slip_ratio,
-    magic_aligning_moment as magic_aligning_moment,
-    magic_lateral_force as magic_lateral_force,
-)
 from ._train import (
     TrainHistory as TrainHistory,
     mse as mse,

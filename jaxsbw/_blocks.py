@@ -25,7 +25,6 @@ import jax
 import jax.numpy as jnp
 
 from . import _metrics
-from ._controller import next_error_integral
 from ._engine import (
     N_ENGINE,
     Sample,
@@ -35,8 +34,10 @@ from ._engine import (
     initial_state,
     sampled_controller,
 )
-from ._loop import N_STATES
-from ._params import Params
+from ._model.controller import next_error_integral
+from ._model.loop import N_STATES
+from ._model.params import Params
+from ._model.tire import tire_model
 
 BLOCK = 64  # samples per block, L
 GROUP = 3  # signals per fused product-reduction
@@ -46,7 +47,7 @@ SEGMENT = 256  # blocks per segment at most: bounds memory to chunk x 18 x segme
 def applies(params: Params, road_feel) -> bool:
     """Whether the loop is autonomous and linear below the limit: sine steering, linear tire,
     Eq. (48) (a network would make the current nonlinear)."""
-    return params.steer_input == "sine" and params.tire == "linear" and road_feel is None
+    return params.steer_input == "sine" and tire_model(params.tire).linear and road_feel is None
 
 
 def loop_matrices(params: Params, names=()):

@@ -22,8 +22,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ._loop import eq48_current
-from ._params import Params
+from ._model.loop import eq48_current
+from ._model.params import Params
 
 
 class RoadFeelController(eqx.Module):

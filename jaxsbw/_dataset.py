@@ -15,7 +15,7 @@ import jax
 import numpy as np
 
 from ._config import require_x64
-from ._params import SURFACES, numeric_names, paper_params, stack_params
+from ._model.params import SURFACES, numeric_names, paper_params, stack_params
 
 # Ranges of the scenario family (uniform draws). Handwheel amplitude in rad (the front
 # wheel sees it divided by the steering ratio), frequencies in Hz, speed in m/s. They span
@@ -84,14 +84,14 @@ def make_dataset(
 
     **Raises:** `ValueError` for a bad argument; `SimulationError` if a scenario fails.
     """
-    from ._simulate import raise_on_failure, simulate_batch
+    from ._simulate import simulate_batch
+    from ._validation import check_int, raise_on_failure
 
     require_x64()
     if surface not in SURFACES:
         raise ValueError(f"surface={surface!r} is not allowed; choose one of {SURFACES}")
     for name, value, minimum in (("n_scenarios", n_scenarios, 1), ("subsample", subsample, 1), ("seed", seed, 0)):
-        if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < minimum:
-            raise ValueError(f"{name}={value!r} is not allowed; it must be an integer >= {minimum}")
+        check_int(name, value, minimum)
     params = stack_params(sample_scenarios(surface, n_scenarios=n_scenarios, seed=seed, ranges=ranges, **overrides))
     # One batched simulation; failures are reported per scenario.
     traj = simulate_batch(params, t1=t1, dt=dt)

@@ -36,10 +36,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ._actuator import actuator_state_space
 from ._autodiff import checkpointed_scan, per_scenario_jvp
-from ._bicycle import bicycle_state_space, slip_forces
-from ._controller import motor_voltage, next_error_integral
 from ._errors import (
     STATUS_DIVERGED,
     STATUS_MAX_STEPS,
@@ -48,10 +45,14 @@ from ._errors import (
     STATUS_SOLVER_FAILED,
 )
 from ._expm import balanced_expm
-from ._inputs import handwheel_angle, road_height
-from ._loop import N_STATES, loop_signals, plant_vector_field
-from ._params import Params
-from ._quarter_car import quarter_car_state_space
+from ._model.actuator import actuator_state_space
+from ._model.bicycle import bicycle_state_space, slip_forces
+from ._model.controller import motor_voltage, next_error_integral
+from ._model.inputs import handwheel_angle, road_height
+from ._model.loop import N_STATES, loop_signals, plant_vector_field
+from ._model.params import Params
+from ._model.quarter_car import quarter_car_state_space
+from ._model.tire import tire_model
 
 INTEGRATORS = ("exponential", "adaptive")
 
@@ -172,7 +173,7 @@ def discretise(params: Params, substeps: int = 1, order: int = NONLINEAR_ORDER) 
     steering plant (for the nonlinear tires, augmented so that its exponential also gives
     ETDRK4's phi functions) and the quarter car with its road (docs/engine.md).
     """
-    nonlinear = params.tire != "linear"
+    nonlinear = not tire_model(params.tire).linear
     h = params.ctrl_period / substeps
     Ls = jax.vmap(steering_matrix)(params)  # (B, 10, 10)
     Qs = jax.vmap(quarter_car_matrix)(params)  # (B, 6, 6)
@@ -429,7 +430,7 @@ def _rollout(p: Params, signals, *, n, decimation, integrator, observer, adaptiv
     batch = jnp.shape(p.V)
     code0 = jnp.full(batch, STATUS_OK, jnp.int32)
     if integrator == "exponential":
-        m = substeps if p.tire != "linear" else 1
+        m = 1 if tire_model(p.tire).linear else substeps
         disc = discretise(p, m, order)
         exp_advance = _exponential_advance(disc, p, m)
         code0 = jnp.where(disc.valid, code0, STATUS_NOT_DISCRETISED)

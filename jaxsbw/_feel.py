@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._params import Params, paper_params
+from ._model.params import Params, paper_params
 
 G = 9.81  # m/s^2 per g, as the default `Params.g`
 WEAVE_SPEED = 100.0 / 3.6  # m/s
@@ -41,7 +41,7 @@ FEEL_METRIC_UNITS = dict(
 
 def _lateral_gain(p: Params, freq):
     """|a_y / delta_fw| (m/s^2 per rad) of the linear bicycle model at `freq` (Hz)."""
-    from ._bicycle import bicycle_state_space
+    from ._model.bicycle import bicycle_state_space
 
     A, B, _, _ = (np.asarray(x) for x in bicycle_state_space(p))
     s = 2j * np.pi * freq
@@ -270,7 +270,7 @@ def tune_feel(
     **Raises:** `ValueError` for an unknown metric or a non-finite or zero target.
     """
     from ._fit import minimise
-    from ._params import stack_params
+    from ._model.params import stack_params
 
     check_feel_targets(targets)
     p = weave_params(surface, ay_peak=ay_peak, **overrides)

@@ -26,7 +26,7 @@ from jax.flatten_util import ravel_pytree
 
 from ._feel import WEAVE_AY, _as_floats, check_feel_targets, feel_metrics, weave_params
 from ._mlp import RoadFeelMLP
-from ._params import Params
+from ._model.params import Params
 
 NETWORK_FEEL_T1 = 7.5  # s: one and a half weave periods; the first half is dropped as the start transient
 

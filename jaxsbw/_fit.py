@@ -19,8 +19,9 @@ import optax
 import optimistix as optx
 
 from ._config import require_x64
-from ._loop import CM_PER_M
-from ._params import SURFACES, Params, paper_params, stack_params
+from ._model.loop import CM_PER_M
+from ._model.params import SURFACES, Params, paper_params, stack_params
+from ._validation import check_int
 
 FIT_METHODS: tuple[str, ...] = ("gauss_newton", "lm", "bfgs", "adam")
 
@@ -245,8 +246,7 @@ def minimise(fn, y0, *, method: str, max_steps: int, rtol: float, atol: float, l
     """
     if method not in FIT_METHODS:
         raise ValueError(f"method={method!r} is not allowed; choose one of {FIT_METHODS}")
-    if not (isinstance(max_steps, (int, np.integer)) and not isinstance(max_steps, bool) and max_steps >= 1):
-        raise ValueError(f"max_steps={max_steps!r} is not allowed; it must be an integer >= 1")
+    check_int("max_steps", max_steps, 1)
     # optax mixes Python floats with int32 step counts, which strict promotion rejects.
     with jax.numpy_dtype_promotion("standard"):
         y = y0
@@ -393,12 +393,12 @@ def _check_target(target, surfaces, n):
 
 
 def _build(target, surfaces, t1, dt, init, overrides):
-    from ._simulate import _grid, raise_on_failure
+    from ._validation import output_grid, raise_on_failure
 
     require_x64()
     surfaces = _check_surfaces(surfaces)
     params = [paper_params(s, **overrides) for s in surfaces]
-    n, dt, _ = _grid(t1, dt, params[0].ctrl_period)
+    n, dt, _ = output_grid(t1, dt, params[0].ctrl_period)
     t1 = float(t1)
     target = _check_target(target, surfaces, n)
     base = stack_params(params)
@@ -582,11 +582,11 @@ def closed_form_factors(target, *, surfaces=SURFACES, t1: float, dt: float | Non
 def simulate_factors(factors, *, surfaces=SURFACES, t1: float, dt: float | None = None, **overrides):
     """The stacked trajectories of `surfaces` with scale factors `factors` `(S, 3)`
     (a leading surface axis on every field, as [`jaxsbw.simulate_surfaces`][])."""
-    from ._simulate import _grid, raise_on_failure
+    from ._validation import output_grid, raise_on_failure
 
     surfaces = _check_surfaces(surfaces)
     base = stack_params([paper_params(s, **overrides) for s in surfaces])
-    _, dt, _ = _grid(t1, dt, base.ctrl_period)
+    _, dt, _ = output_grid(t1, dt, base.ctrl_period)
     factors = _check_factors("factors", factors, len(surfaces))
     traj = _simulate_jit(base, jnp.asarray(factors), float(t1), dt)
     raise_on_failure(traj, labels=[f"surface {s!r}" for s in surfaces])

@@ -13,7 +13,7 @@ from collections.abc import Mapping
 
 import jax.numpy as jnp
 
-from ._loop import SIGNAL_UNITS
+from ._model.loop import SIGNAL_UNITS
 
 # Signals a metric can reduce: everything a simulation records, plus the tracking error.
 METRIC_SIGNAL_UNITS = {**{k: v for k, v in SIGNAL_UNITS.items() if k != "t"}, "tracking_error": "rad"}

@@ -12,6 +12,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._validation import check_int
+
 # Inputs of the 3-input network, in order, with their units (X2 in cm as the paper's tables).
 INPUT_NAMES: tuple[str, ...] = ("x2_cm", "delta_fw", "tau_e")
 INPUT_UNITS: tuple[str, ...] = ("cm", "rad", "N m")
@@ -84,11 +86,8 @@ class RoadFeelMLP(eqx.Module):
         **Raises:** `ValueError` for a non-positive size or a standardisation of the wrong
         shape or with a non-positive `std`.
         """
-        for name, value in (("n_inputs", n_inputs), ("hidden", hidden)):
-            if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"{name}={value!r} is not allowed; it must be a positive integer")
-        self.n_inputs = int(n_inputs)
-        self.hidden = int(hidden)
+        self.n_inputs = check_int("n_inputs", n_inputs, 1)
+        self.hidden = check_int("hidden", hidden, 1)
         self.skip = bool(skip)
         # Without the skip term the field is an empty array, so the pytree and the
         # trainable weights have one structure per (n_inputs, hidden, skip).
@@ -196,7 +195,7 @@ def add_scale_factors(inputs, surface_or_params):
 
 def scale_factors(surface_or_params) -> np.ndarray:
     """Eq. (48)'s `(a [A/cm], b [A/rad], c [A/(N m)])` of a surface name or a `Params`."""
-    from ._params import Params, paper_params
+    from ._model.params import Params, paper_params
 
     p = paper_params(surface_or_params) if isinstance(surface_or_params, str) else surface_or_params
     if not isinstance(p, Params):

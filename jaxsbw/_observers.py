@@ -13,7 +13,7 @@ import equinox as eqx
 import jax.numpy as jnp
 
 from . import _metrics
-from ._loop import N_STATES, SIGNAL_UNITS
+from ._model.loop import N_STATES, SIGNAL_UNITS
 
 _RECORDED = tuple(k for k in SIGNAL_UNITS if k != "t")
 

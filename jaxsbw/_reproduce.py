@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ._io import write_csv, write_text
-from ._params import SURFACES, Params, paper_params
+from ._model.params import SURFACES, Params, paper_params
 
 # The paper's published figures that a reproduction can be compared with.
 PAPER_MSE_A2 = 3e-3  # Section 4.2: "in the order of 3 x 10^-3"
@@ -79,7 +79,7 @@ def table6_relations(table) -> dict:
 
 def tau_e_consistency(table) -> dict:
     """Table 2's tau_e against the bicycle model's steady tau_e for the same front-wheel angle."""
-    from ._bicycle import bicycle_state_space
+    from ._model.bicycle import bicycle_state_space
 
     p = paper_params("dry")
     A, B, C, D = (np.asarray(M) for M in bicycle_state_space(p))

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._params import Params, numeric_names
+from ._model.params import Params, numeric_names
 
 
 def _as_values(name, values):
@@ -72,7 +72,7 @@ def take(params: Params, start: int, size: int, n: int) -> Params:
 
 def describe_base(base: Params, swept) -> str:
     """The unswept parameters as `name=value ...` (empty when they are traced), for files."""
-    from ._params import structure_names
+    from ._model.params import structure_names
 
     if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(base)):
         return ""

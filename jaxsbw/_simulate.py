@@ -1,20 +1,19 @@
 """Simulations of the coupled loop on a uniform grid: one scenario, or every surface at once."""
 
-import math
 from typing import Any
 
-import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ._config import require_x64
-from ._engine import INTEGRATORS, AdaptiveOptions, PerScenario, run
-from ._errors import STATUS_MESSAGES, STATUS_OK, SimulationError
-from ._loop import SIGNAL_UNITS
+from ._engine import PerScenario, run
+from ._errors import STATUS_MESSAGES, STATUS_OK
+from ._model.loop import SIGNAL_UNITS
+from ._model.params import SURFACES, Params, check_traced_params, paper_params, stack_params
 from ._observers import TrajectoryObserver
-from ._params import SURFACES, Params, check_traced_params, paper_params, stack_params
+from ._validation import adaptive_options, check_road_feel, is_traced, output_grid, raise_on_failure
 
 
 class Trajectory(eqx.Module):
@@ -83,92 +82,6 @@ class Trajectory(eqx.Module):
 
 
 # ---------------------------------------------------------------------------------------------
-# Validation of the options every simulation entry point shares
-# ---------------------------------------------------------------------------------------------
-
-
-def _grid(t1, dt, ctrl_period: float) -> tuple[int, float, int]:
-    """`(n, dt, decimation)`: output samples `0, dt, ..., (n - 1) dt <= t1`, `dt` a whole
-    multiple `decimation` of the controller's period. `dt=None` is the period itself."""
-    if dt is None:
-        dt = ctrl_period
-    for name, value in (("t1", t1), ("dt", dt)):
-        if isinstance(value, jax.core.Tracer):
-            raise ValueError(f"{name} must be a Python number (it fixes the output grid), not a traced value")
-        if not isinstance(value, (int, float, np.floating, np.integer)) or isinstance(value, bool):
-            raise ValueError(f"{name}={value!r} is not allowed; it must be a positive number of seconds")
-        if not math.isfinite(value) or value <= 0:
-            raise ValueError(f"{name}={value!r} is not allowed; it must be finite and > 0 (s)")
-    dt = float(dt)
-    if dt > t1:
-        raise ValueError(f"dt={dt!r} is not allowed; it must be <= t1={t1!r} (s)")
-    ratio = dt / ctrl_period
-    decimation = round(ratio)
-    if decimation < 1 or abs(ratio - decimation) > 1e-9 * ratio:
-        raise ValueError(
-            f"dt={dt!r} is not allowed with ctrl_period={ctrl_period!r}; the output interval must be a "
-            "whole multiple of the controller's sample period (s)"
-        )
-    # The grid is 0, dt, ..., (n - 1) dt <= t1 (t1 rounded down to a multiple of dt).
-    n = int(math.floor(t1 / dt * (1 + 1e-12))) + 1
-    return n, decimation * ctrl_period, decimation
-
-
-def _adaptive_options(integrator, solver, rtol, atol, max_steps, adjoint) -> AdaptiveOptions | None:
-    if integrator not in INTEGRATORS:
-        raise ValueError(f"integrator={integrator!r} is not allowed; choose one of {INTEGRATORS}")
-    given = dict(solver=solver, rtol=rtol, atol=atol, max_steps=max_steps, adjoint=adjoint)
-    if integrator == "exponential":
-        extra = [k for k, v in given.items() if v is not None]
-        if extra:
-            raise ValueError(
-                f"{', '.join(extra)} applies to integrator='adaptive' only; the exponential integrator "
-                "is exact (linear tire) or fixed-step (docs/engine.md) and differentiates without an adjoint"
-            )
-        return None
-    rtol = 1e-6 if rtol is None else rtol
-    atol = 1e-9 if atol is None else atol
-    for name, value in (("rtol", rtol), ("atol", atol)):
-        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-            raise ValueError(f"{name}={value!r} is not allowed; it must be a finite number > 0")
-    max_steps = 4096 if max_steps is None else max_steps
-    if not (isinstance(max_steps, int) and not isinstance(max_steps, bool) and max_steps > 0):
-        raise ValueError(f"max_steps={max_steps!r} is not allowed; it must be a positive integer")
-    return AdaptiveOptions(
-        solver=diffrax.Tsit5() if solver is None else solver,
-        rtol=float(rtol),
-        atol=float(atol),
-        max_steps=max_steps,
-        adjoint=diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint,
-    )
-
-
-def _check_road_feel(road_feel):
-    if road_feel is not None and not callable(road_feel):
-        raise ValueError(
-            f"road_feel={road_feel!r} is not allowed; it must be None (Eq. 48) or a callable "
-            "mapping (X2 [cm], delta_fw [rad], tau_e [N m]) to a current [A]"
-        )
-
-
-def raise_on_failure(traj, labels=None):
-    """Raise `SimulationError` for the first failed scenario of a concrete `traj`."""
-    status = np.atleast_1d(np.asarray(traj.status))
-    bad = np.flatnonzero(status != STATUS_OK)
-    if bad.size:
-        i = int(bad[0])
-        where = "" if labels is None else f" for {labels[i]}"
-        raise SimulationError(
-            f"simulation failed{where}: {STATUS_MESSAGES[int(status[i])]} "
-            f"(status {int(status[i])}); pass throw=False to get the trajectory with its status"
-        )
-
-
-def is_traced(tree) -> bool:
-    return any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(tree))
-
-
-# ---------------------------------------------------------------------------------------------
 # The batched simulation every entry point calls
 # ---------------------------------------------------------------------------------------------
 
@@ -201,9 +114,9 @@ def simulate_batch(params: Params, *, t1, dt=None, road_feel=None, integrator="e
     `single=True` takes one scenario's `params` (scalar leaves) and returns no batch axis."""
     require_x64()
     if not isinstance(road_feel, PerScenario):
-        _check_road_feel(road_feel)
-    n, dt, decimation = _grid(t1, dt, params.ctrl_period)
-    adaptive = _adaptive_options(integrator, solver, rtol, atol, max_steps, adjoint)
+        check_road_feel(road_feel)
+    n, dt, decimation = output_grid(t1, dt, params.ctrl_period)
+    adaptive = adaptive_options(integrator, solver, rtol, atol, max_steps, adjoint)
     if is_traced(params):
         params = check_traced_params(params)
     return _simulate_batch(params, road_feel, n, dt, decimation, integrator, adaptive, bool(progress), single)
@@ -300,7 +213,7 @@ def simulate_surfaces(
                 f"road_feel has {len(road_feel)} entries; give one per surface ({len(SURFACES)}, in SURFACES order)"
             )
         for law in road_feel:
-            _check_road_feel(law)
+            check_road_feel(law)
         try:
             road_feel = PerScenario(jax.tree.map(lambda *xs: jnp.stack(xs), *road_feel))
         except ValueError as e:

@@ -25,13 +25,13 @@ from . import _blocks, _metrics
 from ._config import require_x64
 from ._engine import AdaptiveOptions, run, within_bounds
 from ._errors import STATUS_DIVERGED, STATUS_OK
+from ._model.params import Params
 from ._observers import MetricsObserver, TrajectoryObserver
-from ._params import Params
 from ._process import enable_compilation_cache
 from ._scenarios import batched_params, describe_base, scenarios, take
 from ._sharding import gathered, mesh_of, put, sharded, size_of, spans_processes
-from ._simulate import _adaptive_options, _check_road_feel, _grid, is_traced
 from ._sweep_result import SweepResult
+from ._validation import adaptive_options, check_int, check_road_feel, is_traced, output_grid
 
 
 class SweepOptions(eqx.Module):
@@ -151,13 +151,11 @@ def sweep(
     require_x64()
     if not isinstance(base_params, Params):
         raise ValueError(f"base_params must be a jaxsbw.Params (from paper_params), not {type(base_params).__name__}")
-    if not (isinstance(chunk_size, int) and not isinstance(chunk_size, bool) and chunk_size > 0):
-        raise ValueError(f"chunk_size={chunk_size!r} is not allowed; it must be a positive integer")
-    if workers is not None and not (isinstance(workers, int) and not isinstance(workers, bool) and workers > 0):
-        raise ValueError(f"workers={workers!r} is not allowed; it must be None or a positive integer")
-    _check_road_feel(road_feel)
-    n_t, dt, decimation = _grid(t1, dt, base_params.ctrl_period)
-    adaptive = _adaptive_options(integrator, solver, rtol, atol, max_steps, adjoint)
+    chunk_size = check_int("chunk_size", chunk_size, 1)
+    workers = None if workers is None else check_int("workers", workers, 1)
+    check_road_feel(road_feel)
+    n_t, dt, decimation = output_grid(t1, dt, base_params.ctrl_period)
+    adaptive = adaptive_options(integrator, solver, rtol, atol, max_steps, adjoint)
     specs = _metrics.metric_specs(metrics)
     swept = scenarios(grid, samples)
     n = next(iter(swept.values())).shape[0] if swept else 1

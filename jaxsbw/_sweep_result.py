@@ -8,7 +8,7 @@ import numpy as np
 from ._errors import STATUS_MESSAGES, STATUS_OK
 from ._io import atomic_path, write_csv
 from ._metrics import METRIC_SIGNAL_UNITS
-from ._params import Params
+from ._model.params import Params
 
 
 class SweepResult(eqx.Module):

@@ -19,7 +19,7 @@ import numpy as np
 
 from ._config import require_x64
 from ._fit import FIT_METHODS, minimise
-from ._params import Params
+from ._model.params import Params
 
 # Identifiable parameter -> the signal it is identified from by default.
 IDENTIFIABLE: dict[str, str] = dict(k2="x2", Caf="tau_e", Cf="tau_e")
@@ -116,8 +116,8 @@ def identify_parameter(
     **Raises:** `ValueError` for an unknown parameter or signal, a measured trace of the
     wrong shape or with non-finite values, or a non-positive `init`.
     """
-    from ._loop import SIGNAL_UNITS
-    from ._simulate import _grid
+    from ._model.loop import SIGNAL_UNITS
+    from ._validation import output_grid
 
     require_x64()
     start = time.perf_counter()
@@ -130,7 +130,7 @@ def identify_parameter(
         raise ValueError(f"params must be a jaxsbw.Params, not {type(params).__name__}")
     if method not in FIT_METHODS:
         raise ValueError(f"method={method!r} is not allowed; choose one of {FIT_METHODS}")
-    n, dt, _ = _grid(t1, dt, params.ctrl_period)
+    n, dt, _ = output_grid(t1, dt, params.ctrl_period)
     y = np.asarray(measured)
     if y.shape != (n,):
         raise ValueError(f"measured has shape {y.shape}; it must be ({n},), the {signal} trace on the simulate grid")

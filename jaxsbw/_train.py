@@ -21,6 +21,7 @@ from jax.flatten_util import ravel_pytree
 
 from ._config import require_x64
 from ._mlp import RoadFeelMLP, fit_normalisation
+from ._validation import check_int
 
 METHODS: tuple[str, ...] = ("lm", "adam", "sgd")
 
@@ -100,12 +101,6 @@ def _check_data(name: str, inputs, targets, n_inputs: int | None):
                 f"{np.argwhere(bad)[0].tolist()}); all values must be finite"
             )
     return jnp.asarray(x, dtype=jnp.float64), jnp.asarray(y, dtype=jnp.float64)
-
-
-def _check_int(name, value, minimum):
-    if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < minimum:
-        raise ValueError(f"{name}={value!r} is not allowed; it must be an integer >= {minimum}")
-    return int(value)
 
 
 def _mse(model: RoadFeelMLP, x, y):
@@ -200,10 +195,10 @@ def train_mlp(
         xv, yv = _check_data("validation", validation[0], validation[1], x.shape[1])
     else:
         xv = yv = None
-    hidden = _check_int("hidden", hidden, 1)
-    seed = _check_int("seed", seed, 0)
-    max_steps = _check_int("max_steps", max_steps, 1)
-    patience = _check_int("patience", patience, 1)
+    hidden = check_int("hidden", hidden, 1)
+    seed = check_int("seed", seed, 0)
+    max_steps = check_int("max_steps", max_steps, 1)
+    patience = check_int("patience", patience, 1)
     if target_mse is not None and not (math.isfinite(target_mse) and target_mse >= 0):
         raise ValueError(f"target_mse={target_mse!r} is not allowed; it must be None or a finite number >= 0")
     if model is None:

@@ -74,7 +74,7 @@ CSV_TOKENS = ["t", "feedback_torque_dry", ",", "\n", "0", "0.001", "0.002", "1e3
 @settings(max_examples=150, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(body=st.lists(st.sampled_from(CSV_TOKENS), max_size=40), raw=st.binary(max_size=80))
 def test_fit_target_loader_rejects_malformed_files(tmp_path, body, raw):
-    from jaxsbw._cli_fit import read_target
+    from jaxsbw._cli.fit import read_target
 
     path = tmp_path / "target.csv"
     for content in ("".join(body).encode(), raw):

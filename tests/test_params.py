@@ -127,7 +127,7 @@ def test_traced_parameter_out_of_range_raises_under_jit_and_vmap():
 
 def test_traced_check_batch_index_under_nested_vmap_jit_and_grad():
     # The check itself, on a cheap function: nested vmaps count the flattened batch row-major.
-    from jaxsbw._params import check_traced_params
+    from jaxsbw._model.params import check_traced_params
 
     def k2(value):
         return check_traced_params(jaxsbw.paper_params("dry").replace(k2=value)).k2 ** 2

@@ -5,19 +5,14 @@ output the self-aligning moment `tau_e` (N m).
 
 The axle forces and the aligning moment come from the tire chosen by `params.tire`: the
 paper's linear tire (default, Eqs. 19-23 and 31 exactly), or the brush model or Magic Formula
-of `jaxsbw._tire` with friction `mu` and the static axle loads (issue 7, docs/tires.md).
+with friction `mu` and the static axle loads (`jaxsbw.AbstractTire`, docs/tires.md).
 """
 
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._params import Params
-from ._tire import (
-    brush_aligning_moment,
-    brush_lateral_force,
-    magic_aligning_moment,
-    magic_lateral_force,
-)
+from .params import Params
+from .tire import tire_model
 
 
 def front_slip_angle(state, delta_fw, params: Params):
@@ -39,14 +34,6 @@ def axle_loads(params: Params):
     return weight_per_length * p.lr, weight_per_length * p.lf
 
 
-def _tire_force(alpha, Fz, C_alpha, p: Params):
-    if p.tire == "brush":
-        return brush_lateral_force(alpha, mu=p.mu, Fz=Fz, C_alpha=C_alpha)
-    if p.tire == "magic":
-        return magic_lateral_force(alpha, mu=p.mu, Fz=Fz, C_alpha=C_alpha)
-    raise ValueError(f"tire={p.tire!r} is not allowed")
-
-
 def slip_forces(alpha_f, alpha_r, params: Params):
     """Lateral axle forces `(Fy_f, Fy_r)` (N) and aligning moment `tau_e` (N m) of the tire
     `params.tire` at the slip angles `alpha_f`, `alpha_r` (rad).
@@ -60,17 +47,15 @@ def slip_forces(alpha_f, alpha_r, params: Params):
     stiffness `Cf`. For small slip every tire is the linear one.
     """
     p = params
-    if p.tire == "linear":
+    tire = tire_model(p.tire)
+    if tire.linear:  # Eqs. (19)-(23), (31) as printed: no loads, no friction
         return p.Caf * alpha_f, p.Car * alpha_r, p.Cf * (p.tp + p.tm) * alpha_f
     Fzf, Fzr = axle_loads(p)
-    if p.tire == "brush":
-        Mz = brush_aligning_moment(alpha_f, mu=p.mu, Fz=Fzf, C_alpha=p.Cf, a=3.0 * p.tp)
-    elif p.tire == "magic":
-        Mz = magic_aligning_moment(alpha_f, mu=p.mu, Fz=Fzf, C_alpha=p.Cf, trail=p.tp)
-    else:
-        raise ValueError(f"tire={p.tire!r} is not allowed")
-    tau_e = Mz + p.tm * _tire_force(alpha_f, Fzf, p.Cf, p)
-    return _tire_force(alpha_f, Fzf, p.Caf, p), _tire_force(alpha_r, Fzr, p.Car, p), tau_e
+    Mz = tire.aligning_moment(alpha_f, mu=p.mu, Fz=Fzf, C_alpha=p.Cf, trail=p.tp)
+    tau_e = Mz + p.tm * tire.lateral_force(alpha_f, mu=p.mu, Fz=Fzf, C_alpha=p.Cf)
+    Fyf = tire.lateral_force(alpha_f, mu=p.mu, Fz=Fzf, C_alpha=p.Caf)
+    Fyr = tire.lateral_force(alpha_r, mu=p.mu, Fz=Fzr, C_alpha=p.Car)
+    return Fyf, Fyr, tau_e
 
 
 def axle_forces(state, delta_fw, params: Params):
@@ -87,7 +72,7 @@ def aligning_moment(state, delta_fw, params: Params):
     ([`jaxsbw.slip_forces`][])."""
     p = params
     alpha_f = front_slip_angle(state, delta_fw, p)
-    if p.tire == "linear":
+    if tire_model(p.tire).linear:
         return p.Cf * (p.tp + p.tm) * alpha_f
     return slip_forces(alpha_f, rear_slip_angle(state, p), p)[2]
 

@@ -13,7 +13,7 @@ Inputs `(Vw, tau_e)` = (motor voltage V, road torque N m); output `delta_fw` (ra
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._params import Params
+from .params import Params
 
 ACTUATOR_STATES = ("p2", "p6", "q9", "p13", "q16", "p18", "delta_fw")
 

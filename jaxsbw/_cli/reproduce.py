@@ -12,7 +12,7 @@ def add_reproduce_parser(subparsers):
 
 
 def _run(args) -> int:
-    from ._reproduce import reproduce
+    from .._reproduce import reproduce
 
     reproduce(args.out, smoke=args.smoke, seed=args.seed, log=lambda line: print(line, flush=True))
     return 0

@@ -14,7 +14,7 @@ docs/choices.md gives the design and its measured tracking.
 
 import jax.numpy as jnp
 
-from ._params import Params
+from .params import Params
 
 
 def motor_voltage(delta_ref, delta_ref_rate, delta_fw, wheel_rate, error_integral, params: Params):

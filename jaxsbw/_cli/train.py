@@ -5,8 +5,8 @@ import os
 
 import numpy as np
 
-from ._io import save_figure
-from ._params import SURFACES
+from .._io import save_figure
+from .._model.params import SURFACES
 
 CLI_SURFACES = SURFACES + ("all",)
 CLI_METHODS = ("lm", "adam", "sgd")
@@ -51,8 +51,8 @@ def _check_args(args):
 
 
 def _datasets(surfaces, args, with_factors):
-    from ._dataset import make_dataset, split_by_scenario
-    from ._mlp import add_scale_factors
+    from .._dataset import make_dataset, split_by_scenario
+    from .._mlp import add_scale_factors
 
     parts = {"train": [], "val": [], "test": []}
     for k, s in enumerate(surfaces):
@@ -66,10 +66,10 @@ def _datasets(surfaces, args, with_factors):
 
 
 def _train_one(name, surfaces, args, with_factors):
-    from ._mlp import SurfaceRoadFeel, scale_factors
-    from ._params import paper_params
-    from ._simulate import simulate
-    from ._train import mse, train_mlp
+    from .._mlp import SurfaceRoadFeel, scale_factors
+    from .._model.params import paper_params
+    from .._simulate import simulate
+    from .._train import mse, train_mlp
 
     data = _datasets(surfaces, args, with_factors)
     every = max(1, args.max_steps // 20)
@@ -103,8 +103,8 @@ def run_train(args) -> int:
     **Raises:** `ValueError` / `OSError` for bad arguments or unwritable output (the CLI
     prints them as one line).
     """
-    from ._io import write_text
-    from ._serialise import save_model
+    from .._io import write_text
+    from .._serialise import save_model
 
     _check_args(args)
     if args.surface == "all" and args.shared:

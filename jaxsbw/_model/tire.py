@@ -1,4 +1,4 @@
-"""Lateral tire models with road friction: the brush model and Pacejka's Magic Formula (issue 7).
+"""Lateral tire models with road friction: the brush model and Pacejka's Magic Formula.
 
 The paper's tire is linear (Eqs. 19-23, 31): the lateral force `C_alpha alpha` and the aligning
 moment `Cf (tp + tm) alpha` grow without bound and know nothing of the road's friction. The
@@ -10,6 +10,10 @@ Every function takes one slip angle `alpha` (rad) and is differentiable everywhe
 pattern, so the unused branch never produces a NaN cotangent).
 """
 
+import abc
+from typing import ClassVar
+
+import equinox as eqx
 import jax.numpy as jnp
 
 # Pacejka's Magic Formula shape factors (Pacejka, *Tire and Vehicle Dynamics*, 3rd ed., 2012,
@@ -131,3 +135,90 @@ def magic_aligning_moment(alpha, *, mu, Fz, C_alpha, trail, C=MAGIC_C_MOMENT):
     Bz = jnp.tan(jnp.pi / (2.0 * C)) / alpha_peak
     Dz = trail * C_alpha / (Bz * C)
     return Dz * jnp.sin(C * jnp.arctan(Bz * alpha))
+
+
+# ---------------------------------------------------------------------------------------------
+# Tires as objects: what the bicycle model and the engine ask of a tire
+# ---------------------------------------------------------------------------------------------
+
+
+class AbstractTire(eqx.Module):
+    """A lateral tire model: what the bicycle model and the engine ask of a tire.
+
+    Subclass it to add a tire, as diffrax's solvers subclass `AbstractSolver`; the built-in
+    tires are [`jaxsbw.LinearTire`][], [`jaxsbw.BrushTire`][] and [`jaxsbw.MagicFormulaTire`][].
+    `Params(tire=...)` takes an instance or, for the built-in ones, its `name`.
+
+    A tire must have the slope of the linear tire at zero slip (lateral force `C_alpha alpha`,
+    aligning moment `C_alpha trail alpha`): the engine uses the linear tire as the linear part
+    of its exponential integrator and the frequency response as the linearisation.
+    """
+
+    name: ClassVar[str]
+    linear: ClassVar[bool] = False
+
+    @abc.abstractmethod
+    def lateral_force(self, alpha, *, mu, Fz, C_alpha):
+        """Lateral force (N) at slip angle `alpha` (rad), friction `mu` (-), load `Fz` (N),
+        cornering stiffness `C_alpha` (N/rad)."""
+
+    @abc.abstractmethod
+    def aligning_moment(self, alpha, *, mu, Fz, C_alpha, trail):
+        """The tire's own aligning moment (N m), with pneumatic trail `trail` (m) at zero slip."""
+
+
+class LinearTire(AbstractTire):
+    """The paper's tire, Eqs. (19)-(23) and (31): force `C_alpha alpha`, moment
+    `C_alpha trail alpha`, unbounded and independent of friction."""
+
+    name: ClassVar[str] = "linear"
+    linear: ClassVar[bool] = True
+
+    def lateral_force(self, alpha, *, mu, Fz, C_alpha):
+        del mu, Fz
+        return C_alpha * alpha
+
+    def aligning_moment(self, alpha, *, mu, Fz, C_alpha, trail):
+        del mu, Fz
+        return C_alpha * trail * alpha
+
+
+class BrushTire(AbstractTire):
+    """The brush model ([`jaxsbw.brush_lateral_force`][], [`jaxsbw.brush_aligning_moment`][]);
+    the contact half length is `3 trail`, so the pneumatic trail at zero slip is `trail`."""
+
+    name: ClassVar[str] = "brush"
+
+    def lateral_force(self, alpha, *, mu, Fz, C_alpha):
+        return brush_lateral_force(alpha, mu=mu, Fz=Fz, C_alpha=C_alpha)
+
+    def aligning_moment(self, alpha, *, mu, Fz, C_alpha, trail):
+        return brush_aligning_moment(alpha, mu=mu, Fz=Fz, C_alpha=C_alpha, a=3.0 * trail)
+
+
+class MagicFormulaTire(AbstractTire):
+    """Pacejka's Magic Formula with friction scaling ([`jaxsbw.magic_lateral_force`][],
+    [`jaxsbw.magic_aligning_moment`][]), with the default shape factors."""
+
+    name: ClassVar[str] = "magic"
+
+    def lateral_force(self, alpha, *, mu, Fz, C_alpha):
+        return magic_lateral_force(alpha, mu=mu, Fz=Fz, C_alpha=C_alpha)
+
+    def aligning_moment(self, alpha, *, mu, Fz, C_alpha, trail):
+        return magic_aligning_moment(alpha, mu=mu, Fz=Fz, C_alpha=C_alpha, trail=trail)
+
+
+TIRE_MODELS: dict[str, AbstractTire] = {t.name: t for t in (LinearTire(), BrushTire(), MagicFormulaTire())}
+
+
+def tire_model(tire) -> AbstractTire:
+    """The tire object for `Params.tire` (a built-in tire's name or an `AbstractTire`)."""
+    if isinstance(tire, AbstractTire):
+        return tire
+    try:
+        return TIRE_MODELS[tire]
+    except (KeyError, TypeError):
+        raise ValueError(
+            f"tire={tire!r} is not allowed; choose one of {tuple(TIRE_MODELS)} or pass a jaxsbw.AbstractTire"
+        ) from None

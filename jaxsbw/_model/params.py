@@ -14,12 +14,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._config import require_x64
+from .._config import require_x64
+from .tire import TIRE_MODELS, AbstractTire, tire_model
 
 SURFACES: tuple[str, ...] = ("dry", "wet", "icy")
 STEER_INPUTS: tuple[str, ...] = ("sine", "step", "ramp_hold")
 ROAD_INPUTS: tuple[str, ...] = ("sine", "flat")
-TIRES: tuple[str, ...] = ("linear", "brush", "magic")
+TIRES: tuple[str, ...] = tuple(TIRE_MODELS)
 
 # Admissible ranges, by kind of quantity.
 _RANGES = {
@@ -45,6 +46,12 @@ def _to_period(x):
         return float(np.asarray(x, dtype=np.float64))
     except (TypeError, ValueError):
         return x
+
+
+def _tire_name(tire):
+    if isinstance(tire, AbstractTire) and TIRE_MODELS.get(tire.name) == tire:
+        return tire.name
+    return tire
 
 
 def _to_float64(x):
@@ -122,7 +129,9 @@ class Params(eqx.Module):
     # --- Structure ------------------------------------------------------------------------
     steer_input: Literal["sine", "step", "ramp_hold"] = eqx.field(static=True, default="sine")
     road_input: Literal["sine", "flat"] = eqx.field(static=True, default="sine")
-    tire: Literal["linear", "brush", "magic"] = eqx.field(static=True, default="linear")
+    # A built-in tire is kept as its name (so `params.tire == "brush"` reads as it always has);
+    # any other `AbstractTire` is kept as the object.
+    tire: "str | AbstractTire" = eqx.field(static=True, default="linear", converter=lambda t: _tire_name(t))
     # The controller's sample period fixes how many steps a simulation takes, so it is part of
     # the structure (static), not a traced leaf: it is known inside `jit`, `vmap` and `grad`.
     ctrl_period: float = eqx.field(
@@ -198,8 +207,7 @@ def _check_structure(steer_input, road_input, tire="linear") -> None:
         raise ValueError(
             f"road_input={road_input!r} is not allowed; choose one of {ROAD_INPUTS}"
         )
-    if tire not in TIRES:
-        raise ValueError(f"tire={tire!r} is not allowed; choose one of {TIRES}")
+    tire_model(tire)  # a built-in tire's name or an AbstractTire, else ValueError
 
 
 def _check_value(name: str, value) -> None:
@@ -348,7 +356,7 @@ def paper_params(surface: str = "dry", *, preset: str = "paper", **overrides) ->
     require_x64()
     if surface not in SURFACES:
         raise ValueError(f"surface={surface!r} is not allowed; choose one of {SURFACES}")
-    from ._presets import PRESETS, TUNED_SCALE_FACTORS
+    from .presets import PRESETS, TUNED_SCALE_FACTORS
 
     if preset not in PRESETS:
         raise ValueError(f"preset={preset!r} is not allowed; choose one of {PRESETS}")

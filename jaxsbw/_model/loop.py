@@ -24,10 +24,10 @@ parameter leaves of shape `(B,)` evaluates `B` scenarios at once (the engine's l
 import jax
 import jax.numpy as jnp
 
-from ._actuator import ACTUATOR_STATES, actuator_vector_field
-from ._bicycle import aligning_moment, bicycle_vector_field, front_slip_angle
-from ._params import Params
-from ._quarter_car import quarter_car_vector_field
+from .actuator import ACTUATOR_STATES, actuator_vector_field
+from .bicycle import aligning_moment, bicycle_vector_field, front_slip_angle
+from .params import Params
+from .quarter_car import quarter_car_vector_field
 
 STATE_NAMES = ACTUATOR_STATES + ("beta", "r", "x1", "dx1", "x2", "dx2", "error_integral")
 N_STATES = len(STATE_NAMES)

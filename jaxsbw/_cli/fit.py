@@ -14,11 +14,13 @@ from pathlib import Path
 
 import numpy as np
 
+from .common import parse_overrides
+
 
 def add_fit_parser(subparsers) -> None:
-    from ._fit import FIT_METHODS
-    from ._params import SURFACES
-    from ._presets import PRESETS
+    from .._fit import FIT_METHODS
+    from .._model.params import SURFACES
+    from .._model.presets import PRESETS
 
     p = subparsers.add_parser("fit", help="fit the Eq. (48) scale factors (a, b, c) to a torque file or the feel")
     p.add_argument("--target", required=True, help="a torque CSV file, or 'feel' for the road-feel objective")
@@ -43,9 +45,9 @@ def read_target(path, surfaces, t1: float, dt: float | None, ctrl_period: float)
     **Raises:** `ValueError` for an unreadable file, missing columns, a wrong number of rows,
     times off the grid, or non-finite values; `OSError` if the file cannot be opened.
     """
-    from ._simulate import _grid
+    from .._validation import output_grid
 
-    n, dt, _ = _grid(t1, dt, ctrl_period)
+    n, dt, _ = output_grid(t1, dt, ctrl_period)
     path = Path(path)
     try:
         text = path.read_text()
@@ -92,21 +94,20 @@ def read_target(path, surfaces, t1: float, dt: float | None, ctrl_period: float)
 
 
 def _run_fit(args) -> int:
-    from ._cli import _parse_overrides
-    from ._fit import fit_scale_factors, simulate_factors
-    from ._io import write_csv, write_text
-    from ._params import SURFACES, paper_params
-    from ._simulate import _grid
+    from .._fit import fit_scale_factors, simulate_factors
+    from .._io import write_csv, write_text
+    from .._model.params import SURFACES, paper_params
+    from .._validation import output_grid
 
     surfaces = tuple(SURFACES) if args.surface == "all" else (args.surface,)
-    overrides = _parse_overrides(args.set)
+    overrides = parse_overrides(args.set)
     for bad in ("a", "b", "c"):
         if bad in overrides:
             raise ValueError(f"--set {bad}=...: the scale factors are what fit fits; use --init to choose the start")
     if args.max_steps < 1:
         raise ValueError(f"--max-steps={args.max_steps} is not allowed; it must be >= 1")
     init_params = [paper_params(s, preset=args.init, **overrides) for s in surfaces]
-    _grid(args.t1, args.dt, init_params[0].ctrl_period)  # t1, dt and their fit to the controller's period
+    output_grid(args.t1, args.dt, init_params[0].ctrl_period)  # t1, dt and their fit to the controller's period
     init = np.array([[float(p.a), float(p.b), float(p.c)] for p in init_params])
     # Validate the target before any simulation or file.
     is_feel = args.target == "feel"
@@ -122,12 +123,12 @@ def _run_fit(args) -> int:
     summary = fit.as_dict()
     summary["target"] = str(args.target)
     summary["init"] = args.init
-    from . import __version__
+    from .. import __version__
 
     summary["jaxsbw_version"] = __version__
     summary["overrides"] = overrides
     if is_feel:
-        from ._fit import default_feel
+        from .._fit import default_feel
 
         summary["feel"] = default_feel().report(after.feedback_torque, after, surfaces)
     out = Path(args.out)
@@ -153,7 +154,7 @@ def _plot(before, after, target, surfaces, path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ._io import save_figure
+    from .._io import save_figure
 
     fig, axes = plt.subplots(len(surfaces), 2, figsize=(9, 2.4 * len(surfaces)), squeeze=False)
     for i, s in enumerate(surfaces):

@@ -8,7 +8,7 @@ vertical displacement used by the road-feel law.
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._params import Params
+from .params import Params
 
 
 def quarter_car_vector_field(

@@ -6,7 +6,7 @@ neither frequency nor the steering amplitude; docs/choices.md records the values
 
 import jax.numpy as jnp
 
-from ._params import Params
+from .params import Params
 
 # A breakpoint of the step or ramp within this much of a sample time counts as at the sample:
 # the controller reads the input at t_k = k Ts, and whether k Ts >= t0 must not depend on how

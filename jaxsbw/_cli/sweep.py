@@ -6,9 +6,11 @@ from pathlib import Path
 
 import numpy as np
 
+from .common import parse_overrides
+
 
 def add_sweep_parser(subparsers):
-    from ._params import SURFACES
+    from .._model.params import SURFACES
 
     p = subparsers.add_parser(
         "sweep",
@@ -68,12 +70,11 @@ def _parse_values(item):
 def _run_sweep(args) -> int:
     import jax
 
-    from ._cli import _parse_overrides
-    from ._params import paper_params
-    from ._process import enable_compilation_cache, keep_host_memory
-    from ._scenarios import batched_params, scenarios
-    from ._simulate import _grid
-    from ._sweep import sweep
+    from .._model.params import paper_params
+    from .._process import enable_compilation_cache, keep_host_memory
+    from .._scenarios import batched_params, scenarios
+    from .._sweep import sweep
+    from .._validation import output_grid
 
     # Validate everything before any work or any file.
     grid = {}
@@ -82,7 +83,7 @@ def _run_sweep(args) -> int:
         if name in grid:
             raise ValueError(f"--param {name} is given twice")
         grid[name] = values
-    overrides = _parse_overrides(args.set)
+    overrides = parse_overrides(args.set)
     clash = set(grid) & set(overrides)
     if clash:
         raise ValueError(f"{', '.join(sorted(clash))} is both swept (--param) and fixed (--set)")
@@ -91,7 +92,7 @@ def _run_sweep(args) -> int:
     batched_params(base, swept, len(next(iter(swept.values()))))  # checks every value's range
     if args.chunk_size < 1:
         raise ValueError(f"--chunk-size {args.chunk_size} is not allowed; it must be >= 1")
-    _grid(args.t1, args.dt, base.ctrl_period)  # checks t1, dt and their fit to the controller's period
+    output_grid(args.t1, args.dt, base.ctrl_period)  # checks t1, dt and their fit to the controller's period
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} exists and is not a directory")
@@ -127,7 +128,7 @@ def write_heatmaps(result, grid: dict, out):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ._io import save_figure
+    from .._io import save_figure
 
     units = result.units()
     names = list(grid)

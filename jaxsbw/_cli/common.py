@@ -1,0 +1,24 @@
+"""What every subcommand shares: `--set NAME=VALUE` overrides and one-line usage errors."""
+
+import argparse
+
+
+def parse_overrides(items):
+    overrides = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or not name:
+            raise ValueError(f"--set {item!r} is not allowed; use NAME=VALUE, e.g. --set V=20")
+        try:
+            overrides[name.strip()] = float(value)
+        except ValueError:
+            raise ValueError(f"--set {item!r}: value {value!r} is not a number") from None
+    return overrides
+
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """Usage errors as one line on stderr and exit status 2, like every other CLI error."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")

@@ -1,0 +1,45 @@
+"""The `jaxsbw` command line. Errors print one line and exit non-zero, never a traceback.
+
+Each subcommand lives in its own module of this package; this one only assembles them.
+"""
+
+import sys
+
+from .common import OneLineParser
+from .fit import add_fit_parser
+from .reproduce import add_reproduce_parser
+from .simulate import add_simulate_parser
+from .sweep import add_sweep_parser
+from .train import add_train_parser
+
+
+def build_parser():
+    from .. import __version__
+
+    parser = OneLineParser(prog="jaxsbw", description="Steer-by-wire road-feel simulator")
+    parser.add_argument("--version", action="version", version=f"jaxsbw {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
+    for add in (add_simulate_parser, add_train_parser, add_fit_parser, add_sweep_parser, add_reproduce_parser):
+        add(sub)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # argparse has printed its one-line usage error
+        return int(e.code or 0)
+    try:
+        return int(args.run(args) or 0)
+    except (ValueError, OSError, RuntimeError, ImportError) as e:
+        message = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        print(f"jaxsbw {args.command}: error: {message}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"jaxsbw {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
