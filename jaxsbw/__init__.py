@@ -87,6 +87,13 @@ from ._model.tire import (
     magic_aligning_moment as magic_aligning_moment,
     magic_lateral_force as magic_lateral_force,
 )
+from ._road import (
+    ISO8608_GD_N0 as ISO8608_GD_N0,
+    ROAD_CLASSES as ROAD_CLASSES,
+    iso8608_psd as iso8608_psd,
+    iso8608_road as iso8608_road,
+    iso8608_variance as iso8608_variance,
+)
 from ._serialise import (
     ModelFileError as ModelFileError,
     load_model as load_model,
@@ -96,6 +103,11 @@ from ._simulate import (
     Trajectory as Trajectory,
     simulate as simulate,
     simulate_surfaces as simulate_surfaces,
+)
+from ._step import (
+    STEP_METRIC_UNITS as STEP_METRIC_UNITS,
+    STEP_STEER_RAMP_TIME as STEP_STEER_RAMP_TIME,
+    step_response_metrics as step_response_metrics,
 )
 from ._sweep import sweep as sweep
 from ._sweep_result import SweepResult as SweepResult
