@@ -1,5 +1,5 @@
 """Per-step latency of the 1 kHz road-feel controller on this CPU, and its agreement with the
-continuous simulation (issue 7).
+continuous simulation (docs/tires.md, "The 1 kHz controller").
 
     .venv/bin/python experiments/controller_latency.py [--out results/controller_latency] [--smoke]
 

@@ -1,10 +1,10 @@
-"""End-to-end training through the simulation (issue 4, section 4).
+"""End-to-end training through the simulation (docs/tuning.md, "End-to-end training").
 
 The target is the handwheel torque of Eq. (48) with the tuned factors (`preset="tuned"`) at
 the default manoeuvre, on every surface. Two paths to a network-driven loop that reproduces it:
 
 - two-stage: train the 6-input road-feel network (`(X2, delta_fw, tau_e, a, b, c)`, the
-  all-surfaces option of issue 3, with the linear skip term) by Levenberg-Marquardt on
+  one network for every surface, with the linear skip term) by Levenberg-Marquardt on
   (input, Eq. 48 target) pairs from simulated scenarios, then simulate with it;
 - end-to-end: train a fresh network's weights and the per-surface factors `(a, b, c)` it
   takes as inputs (starting from Table 1's) jointly, with the loss on the torque trace of the

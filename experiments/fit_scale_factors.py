@@ -5,7 +5,7 @@ gradient by reverse and forward mode, and the feel tuning that produces the "tun
 
 Full size: recovery and gradients at t1 = 2 s, dt = 10 ms; the feel tuning at the default
 manoeuvre (t1 = 10 s, dt = 1 ms). Prints the `TUNED_SCALE_FACTORS` table of
-jaxsbw/_presets.py and writes results.json, results.md and the before/after plot.
+jaxsbw/_model/presets.py and writes results.json, results.md and the before/after plot.
 """
 
 import argparse

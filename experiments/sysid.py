@@ -1,4 +1,4 @@
-"""System identification through the simulation (issue 4): k2 from X2, Caf and Cf from tau_e.
+"""System identification through the simulation (docs/tuning.md): k2 from X2, Caf and Cf from tau_e.
 
 A "true" vehicle (dry surface with k2 = 12000 N/m instead of Table 5's 15000, Caf or Cf =
 120000 N/rad instead of Table 4's 165000) is simulated at the default manoeuvre; Gaussian

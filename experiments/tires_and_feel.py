@@ -1,4 +1,4 @@
-"""Friction-aware tires and on-centre feel (issue 7): plots, metrics per surface, tuning.
+"""Friction-aware tires and on-centre feel (docs/tires.md): plots, metrics per surface, tuning.
 
     .venv/bin/python experiments/tires_and_feel.py [--out results/tires_and_feel] [--smoke] [--docs]
 
@@ -126,7 +126,7 @@ def feel_loop_plot(path, runs, t_start, dpi):
 
 def _md(metrics, tuning, peaks, wall):
     names = list(jaxsbw.FEEL_METRIC_UNITS)
-    lines = ["# Tires and feel (issue 7)", "", "## Brush aligning-moment peak per surface (front axle)", "",
+    lines = ["# Tires and feel", "", "## Brush aligning-moment peak per surface (front axle)", "",
              "| surface | mu | peak slip (deg) | peak Mz (N m) | Fy/limit at peak | full sliding (deg) |",
              "|---|---|---|---|---|---|"]
     for s, v in peaks.items():

@@ -1,4 +1,4 @@
-"""Issue 3's figures: held-out MSE per surface, LM time, LM against Adam, Tables 2 and 6.
+"""The road-feel network's figures: held-out MSE per surface, LM time, LM against Adam, Tables 2 and 6.
 
 Run `python experiments/train_mlp.py [--smoke] [--out DIR]`. Writes `results.json`,
 `table6.csv`, loss histories and PNG plots to `--out` (default `results/train_mlp`).
@@ -15,7 +15,7 @@ import jaxsbw
 from jaxsbw._cli.train import plot_currents, plot_losses
 from jaxsbw._io import write_text
 
-TARGET_MSE = 1e-8  # A^2, issue 3
+TARGET_MSE = 1e-8  # A^2: the validation MSE whose time to reach is measured
 
 
 def _first_time_below(hist, level):
@@ -93,7 +93,7 @@ def tables(out, *, max_steps, seed):
     for s in jaxsbw.SURFACES:
         print(f"{s}: MSE ours {res[s]['our_mse_A2']:.3e} A^2, paper's Table 6 {res[s]['paper_mse_A2']:.3e} A^2")
     # Which columns can Eq. (48), I = a X2 + b delta_fw + c tau_e, produce? Least squares.
-    print("\nEq. (48) least-squares fit to each column (MODEL.md section 6):")
+    print("\nEq. (48) least-squares fit to each column (docs/model.md section 12):")
     for col in [f"{k}_{s}" for k in ("target", "nn") for s in jaxsbw.SURFACES]:
         abc, *_ = np.linalg.lstsq(x, t[col], rcond=None)
         rms = float(np.sqrt(np.mean((x @ abc - t[col]) ** 2)))
@@ -109,7 +109,7 @@ def tables(out, *, max_steps, seed):
 
 
 def main(*, out="results/train_mlp", smoke=False, seed=0, **options):
-    """Measure issue 3's figures; `smoke=True` runs in seconds (tiny data, few steps)."""
+    """Measure the network's figures; `smoke=True` runs in seconds (tiny data, few steps)."""
     size = dict(n_scenarios=5, t1=1.0, subsample=20, max_steps=60, adam_steps=200) if smoke else dict(
         n_scenarios=30, t1=3.0, subsample=10, max_steps=1500, adam_steps=15000)
     size.update(options)

@@ -1,4 +1,4 @@
-"""A discrete-time road-feel controller for a 1 kHz real-time loop (issue 7).
+"""A discrete-time road-feel controller for a 1 kHz real-time loop (docs/tires.md).
 
 In the simulation the road-feel law (Eq. 48, or the network) is evaluated on the states at
 each sample, unfiltered. On a car it runs on a controller that samples its three measurements

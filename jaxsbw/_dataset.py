@@ -4,8 +4,8 @@
 `jaxsbw.simulate` trajectories over a random family of sinusoidal manoeuvres and roads
 (one vmapped, jit-compiled solve). Rows are ordered scenario by scenario, so that
 `split_by_scenario` can keep every trajectory within one of train / validation / test.
-With the paper's parameters the Eq. (48) current reaches hundreds of amperes (MODEL.md
-section 6); the network's standardisation handles the scale.
+With the paper's parameters the Eq. (48) current reaches hundreds of amperes (docs/model.md
+section 12); the network's standardisation handles the scale.
 """
 
 import csv
@@ -144,7 +144,7 @@ def split_by_scenario(inputs, targets, *, n_scenarios: int, fractions=(0.7, 0.15
 
 
 def paper_table() -> dict[str, np.ndarray]:
-    """The paper's Tables 2 and 6: 17 published points (MODEL.md section 6).
+    """The paper's Tables 2 and 6: 17 published points (docs/model.md section 12).
 
     **Returns:** a dict of `(17,)` float64 arrays: inputs `x2_cm` (cm), `delta_fw_rad`
     (rad), `tau_e_nm` (N m); Table 2's targets `target_dry`, `target_wet`, `target_icy`

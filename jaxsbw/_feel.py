@@ -1,4 +1,4 @@
-"""On-centre steering feel: the weave manoeuvre and its metrics (issue 7, docs/tires.md).
+"""On-centre steering feel: the weave manoeuvre and its metrics (docs/tires.md).
 
 The weave is the classic on-centre test (Norman, SAE 840069, 1984): a sinusoidal handwheel
 input at constant speed, 0.2 Hz at 100 km/h, of an amplitude that gives about +/-0.2 g of

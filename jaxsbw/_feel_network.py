@@ -1,4 +1,4 @@
-"""Tuning the road-feel network's weights to target feel metrics (issue 7, section 3; docs/tires.md).
+"""Tuning the road-feel network's weights to target feel metrics (docs/tires.md, "Tuning the network to feel").
 
 The counterpart of [`jaxsbw.tune_feel`][] for the network: instead of Eq. (48)'s `(b, c)`, the
 weights of a [`jaxsbw.RoadFeelMLP`][] are trained so that [`jaxsbw.feel_metrics`][] of the

@@ -1,4 +1,4 @@
-"""Fitting Eq. (48)'s scale factors (a, b, c) by gradient through the simulation (issue 4).
+"""Fitting Eq. (48)'s scale factors (a, b, c) by gradient through the simulation (docs/tuning.md).
 
 The handwheel torque is `T = Kwm (a X2 + b delta_fw + c tau_e)` (Eqs. 48-49, X2 in cm). In this
 simulator the driver's handwheel angle is prescribed and the feedback motor does not act on
@@ -32,7 +32,7 @@ FIT_METHODS: tuple[str, ...] = ("gauss_newton", "lm", "bfgs", "adam")
 
 
 class FeelObjective(eqx.Module):
-    """A target road feel for the handwheel torque, per surface (MODEL.md section 6, issue 4).
+    """A target road feel for the handwheel torque, per surface (docs/tuning.md; why Table 1's factors need tuning: docs/model.md section 12).
 
     The feel is a reference torque trace built from the same simulation,
 

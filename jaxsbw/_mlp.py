@@ -1,4 +1,4 @@
-"""The road-feel network of Section 3 of the paper (MODEL.md section 5): a one-hidden-layer tanh MLP.
+"""The road-feel network of Section 3 of the paper (docs/model.md section 6): a one-hidden-layer tanh MLP.
 
 The network replaces Eq. (48), `I_E = a X2 + b delta_fw + c tau_e`, inside the loop. Its
 input and output standardisation are fields of the model, fitted from the training data and
@@ -26,7 +26,7 @@ def _as_f64(x):
 
 
 class RoadFeelMLP(eqx.Module):
-    """One-hidden-layer tanh network for the road-feel current (MODEL.md section 5).
+    """One-hidden-layer tanh network for the road-feel current (docs/model.md section 6).
 
     $$I_E = \\mu_y + \\sigma_y \\left(w_2^\\top \\tanh(W_1 z + b_1) + b_2\\right),
     \\qquad z = (x - \\mu_x) / \\sigma_x$$

@@ -1,4 +1,4 @@
-"""The discrete-time road-feel controller (issue 7) against the continuous law."""
+"""The discrete-time road-feel controller (docs/tires.md) against the continuous law."""
 
 import jax
 import numpy as np

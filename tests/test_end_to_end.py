@@ -1,4 +1,4 @@
-"""End-to-end training (issue 4, section 4): the network's weights and the scale factors it
+"""End-to-end training (docs/tuning.md, "End-to-end training"): the network's weights and the scale factors it
 takes as inputs, trained jointly with the loss on the network-driven loop's torque trace,
 reach the fit of the two-stage path (train on Eq. 48 targets, then simulate).
 

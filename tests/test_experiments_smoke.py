@@ -31,7 +31,7 @@ def test_train_mlp_smoke(tmp_path):
     result = experiment.main(out=str(tmp_path), smoke=True)
     assert (tmp_path / "results.json").is_file() and (tmp_path / "table6.csv").is_file()
     columns = result["tables_2_and_6"]["columns"]
-    # MODEL.md section 6, as measured: Eq. (48) produces the wet column, not dry or icy.
+    # docs/model.md section 12, as measured: Eq. (48) produces the wet column, not dry or icy.
     assert columns["nn_wet"]["can_produce"] and not columns["target_dry"]["can_produce"]
     assert not columns["target_icy"]["can_produce"]
     np.testing.assert_allclose(columns["nn_wet"]["abc"], [0.6, 0.6, 0.6], rtol=1e-4)
@@ -42,7 +42,7 @@ def test_train_mlp_smoke(tmp_path):
         assert row["lm_skip"]["test_mse_A2"] < 1e-4 * row["target_std_A"] ** 2
 
 
-# --- issue 4: fit_scale_factors, end_to_end, sysid ---
+# --- Tuning through the simulation (docs/tuning.md): fit_scale_factors, end_to_end, sysid ---
 
 FIT_T1, FIT_DT = 0.5, 0.01  # tests/test_fit.py's grid: the jit-compiled fit is shared
 
@@ -51,7 +51,7 @@ FIT_T1, FIT_DT = 0.5, 0.01  # tests/test_fit.py's grid: the jit-compiled fit is 
 def test_fit_scale_factors_recovery_smoke():
     experiment = _load("fit_scale_factors")
     rec = experiment.recovery(FIT_T1, FIT_DT)
-    # Issue 4 section 2: 1e-6 relative from factors 2x off; the closed form agrees.
+    # Recovery to 1e-6 relative from factors 2x off; the closed form agrees.
     assert rec["max_relative_error_vs_table_1"] < 1e-6
     assert rec["max_relative_difference_fit_vs_closed_form"] < 1e-6
     assert rec["iterations"] >= 1 and rec["history"][0] > 0.5
@@ -60,7 +60,7 @@ def test_fit_scale_factors_recovery_smoke():
 @pytest.mark.slow  # tests/test_fit.py checks the same gradients in the default run
 def test_fit_scale_factors_gradient_check_smoke():
     experiment = _load("fit_scale_factors")
-    # Issue 4 section 6: jax.grad through the solve against central differences.
+    # jax.grad through the solve against central differences.
     for name, check in experiment.gradient_check(FIT_T1, FIT_DT).items():
         assert check["max_relative_error"] < 1e-5, (name, check["max_relative_error"])
 

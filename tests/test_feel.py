@@ -1,4 +1,4 @@
-"""On-centre feel metrics (issue 7) on synthetic traces with known answers, and the weave."""
+"""On-centre feel metrics (docs/tires.md) on synthetic traces with known answers, and the weave."""
 
 import jax
 import jax.numpy as jnp

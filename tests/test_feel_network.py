@@ -1,4 +1,4 @@
-"""Tuning the road-feel network's weights to feel metrics through the simulation (issue 7, section 3)."""
+"""Tuning the road-feel network's weights to feel metrics through the simulation (docs/tires.md, "Tuning the network to feel")."""
 
 import jax
 import jax.numpy as jnp

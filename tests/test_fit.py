@@ -1,4 +1,4 @@
-"""Scale-factor fitting (issue 4): recovery against the closed-form least-squares oracle,
+"""Scale-factor fitting (docs/tuning.md): recovery against the closed-form least-squares oracle,
 Gauss-Newton standard errors against the textbook OLS ones, gradients against central
 differences, the tuned preset against the feel objective, and the `jaxsbw fit` command."""
 
@@ -28,7 +28,7 @@ def test_recovery_from_factors_off_by_two(table_1_torque):
     fit = jaxsbw.fit_scale_factors(table_1_torque, t1=T1, dt=DT, init=2.0 * TABLE_1)
     assert fit.scale_factors.shape == (3, 3) and fit.surfaces == jaxsbw.SURFACES
     # The torque is linear in (a, b, c): Gauss-Newton solves it in one step; what is left
-    # is rounding, far below the 1e-6 the issue asks for.
+    # is rounding, far below the 1e-6 relative this test allows.
     np.testing.assert_allclose(fit.scale_factors, TABLE_1, rtol=1e-6, atol=0)
     closed, _ = jaxsbw.closed_form_factors(table_1_torque, t1=T1, dt=DT)
     np.testing.assert_allclose(closed, TABLE_1, rtol=1e-6, atol=0)
@@ -85,7 +85,7 @@ def test_tuned_preset_meets_the_feel():
     assert peaks[0] > peaks[1] > peaks[2] > 0
     for s, gradient in zip(jaxsbw.SURFACES, (1.5, 1.0, 0.6)):
         assert report[s]["torque_gradient"] == pytest.approx(gradient, rel=0.1)
-    # Table 1's factors with physical tau_e give hundreds of N m (MODEL.md section 6).
+    # Table 1's factors with physical tau_e give hundreds of N m (docs/model.md section 12).
     assert np.max(np.abs(np.asarray(after.feedback_torque))) < 5.0
 
 
@@ -168,7 +168,7 @@ def test_cli_fit_rejects_bad_target_files(tmp_path, capsys, table_1_torque, case
 
 @pytest.mark.slow
 def test_tuned_preset_is_the_feel_optimum_at_the_default_manoeuvre():
-    # What experiments/fit_scale_factors.py does to produce jaxsbw/_presets.py.
+    # What experiments/fit_scale_factors.py does to produce jaxsbw/_model/presets.py.
     fit = jaxsbw.fit_scale_factors("feel", t1=10.0, dt=0.001)
     tuned = np.array([[jaxsbw.TUNED_SCALE_FACTORS[s][k] for k in "abc"] for s in jaxsbw.SURFACES])
     np.testing.assert_allclose(fit.scale_factors, tuned, rtol=1e-6)

@@ -1,4 +1,4 @@
-"""Tests of the road-feel network (issue 3): model, training, data, save/load, loop."""
+"""Tests of the road-feel network (docs/model.md section 6): model, training, data, save/load, loop."""
 
 
 import equinox as eqx
@@ -63,7 +63,7 @@ def test_gradient_matches_finite_differences(sim_data, getkey):
 def test_lm_reaches_target_on_held_out_scenarios(sim_data, trained):
     _, _, test = sim_data
     model, hist = trained
-    # The issue's target, in absolute A^2, on a scenario that neither training nor early
+    # The target MSE of 1e-8 A^2 (absolute), on a scenario that neither training nor early
     # stopping saw (currents of hundreds of A).
     assert np.std(test[1]) > 10.0
     assert _mse(model, *test) <= 1e-8
@@ -207,7 +207,7 @@ def test_paper_table():
     t = jaxsbw.paper_table()
     assert t["inputs"].shape == (17, 3)
     assert t["target_dry"][0] == 1.240002 and t["nn_icy"][-1] == 1.519758
-    # MODEL.md section 6: the wet column is linear, I = k (X2 + delta_fw + tau_e) with
+    # docs/model.md section 12: the wet column is linear, I = k (X2 + delta_fw + tau_e) with
     # k = 0.6 in Table 6 and 0.6 / 0.999833 in Table 2; dry and icy are not linear.
     np.testing.assert_allclose(t["nn_wet"], 0.6 * t["inputs"].sum(axis=1), atol=5e-6)
     np.testing.assert_allclose(t["target_wet"], 0.6 / 0.999833 * t["inputs"].sum(axis=1), atol=5e-6)

@@ -136,7 +136,7 @@ def _energy_defect(field, t_end):
 
 
 def test_actuator_energy_balance():
-    """H(t) - H(0) equals the integral of the power balance (MODEL.md section 1).
+    """H(t) - H(0) equals the integral of the power balance (docs/model.md section 1).
 
     The energy integral rides along as an extra state, so the check is limited only by the
     solver tolerance (rtol 1e-11), not by a quadrature of sampled power.

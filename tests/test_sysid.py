@@ -1,4 +1,4 @@
-"""System identification (issue 4): k2 from X2, Caf and Cf from tau_e, through the solve."""
+"""System identification (docs/tuning.md): k2 from X2, Caf and Cf from tau_e, through the solve."""
 
 import jax
 import numpy as np

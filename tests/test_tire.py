@@ -1,4 +1,4 @@
-"""The brush and Magic Formula tires (issue 7): closed forms, continuity, gradients, and the
+"""The brush and Magic Formula tires (docs/tires.md): closed forms, continuity, gradients, and the
 simulation's small-slip limit, which must be the paper's linear tire."""
 
 import jax

@@ -3,7 +3,7 @@
 DC motor -> rotor inertia -> shaft compliance -> pinion -> rack -> steering arm -> tie-rod
 compliance -> wheel inertia about the steering axis, loaded by the aligning torque tau_e.
 
-State (MODEL.md section 1), in this order:
+State (docs/model.md section 1), in this order:
 `(p2, p6, q9, p13, q16, p18, delta_fw)` =
 (flux linkage Wb, rotor momentum N m s, shaft twist rad, rack momentum N s,
 tie-rod deflection rad, wheel momentum N m s, front-wheel angle rad).

@@ -123,7 +123,7 @@ class Params(eqx.Module):
     ctrl_kd: Any = _param("V s/rad", "real", "project", "derivative gain on the front-wheel rate error")
     ctrl_ff: Any = _param("-", "real", "project", "fraction of back-EMF feed-forward (1 = full)")
     v_max: Any = _param("V", "positive", "project", "motor voltage limit (symmetric clip)")
-    # --- Tire friction, project (issue 7, docs/tires.md) -----------------------------------
+    # --- Tire friction, project (docs/tires.md) --------------------------------------------
     mu: Any = _param("-", "positive", "project", "tire-road friction coefficient (per surface; brush and magic tires)")
     g: Any = _param("m/s^2", "positive", "project", "gravitational acceleration (static axle loads)")
     # --- Structure ------------------------------------------------------------------------
@@ -312,7 +312,7 @@ _SURFACE_VALUES = {
     "icy": dict(k2=3000.0, w_amp=0.003, a=2.5, b=5.5, c=5.0),
 }
 
-# Friction coefficients per surface (issue 7; sources in docs/tires.md). The paper has none:
+# Friction coefficients per surface (sources in docs/tires.md). The paper has none:
 # its linear tire does not saturate. Only the "brush" and "magic" tires use them.
 _SURFACE_FRICTION = {"dry": dict(mu=1.0), "wet": dict(mu=0.7), "icy": dict(mu=0.1)}
 
@@ -342,8 +342,8 @@ def paper_params(surface: str = "dry", *, preset: str = "paper", **overrides) ->
       stiffness `k2` (N/m) and road amplitude `w_amp` (m), and Table 1's scale factors
       `a` (A/cm), `b` (A/rad), `c` (A/(N m)).
     - `preset`: `"paper"` (Table 1's scale factors) or `"tuned"` (the factors tuned to a
-      plausible road feel, `jaxsbw._presets`, docs/tuning.md); `**overrides` apply on top.
-    - `**overrides`: any field of [`jaxsbw.Params`][] by its MODEL.md name, for example
+      plausible road feel, `jaxsbw._model.presets`, docs/tuning.md); `**overrides` apply on top.
+    - `**overrides`: any field of [`jaxsbw.Params`][] by its name (docs/model.md section 10), for example
       `paper_params("wet", V=25.0, lf=1.1, Caf=90000.0, k2=9000.0)`; also
       `steer_input="sine" | "step" | "ramp_hold"`, `road_input="sine" | "flat"` and
       `tire="linear" | "brush" | "magic"` (the paper's linear tire by default; docs/tires.md).

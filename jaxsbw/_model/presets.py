@@ -5,7 +5,7 @@ default manoeuvre (30 deg handwheel sine at 0.5 Hz, 1 Hz road, V = 10 m/s, t1 = 
 dt = 1 ms, the sampled-data controller at 1 kHz) by `.venv/bin/python experiments/fit_scale_factors.py`,
 which prints this table.
 With physically simulated tau_e, Table 1's factors give handwheel torques near 1500 N m
-(MODEL.md section 6); these give a peak of 1-5 N m on dry, less on wet, less still on icy.
+(docs/model.md section 12); these give a peak of 1-5 N m on dry, less on wet, less still on icy.
 """
 
 PRESETS: tuple[str, ...] = ("paper", "tuned")
