@@ -4,7 +4,7 @@ The loop is a continuous plant closed by a controller that samples every `ctrl_p
 computes one voltage, clips it and holds it (docs/engine.md). So the simulation is a
 recursion over the samples `t_k = k Ts`:
 
-1. read the inputs at `t_k`; compute and clip `u_k` (`_controller.motor_voltage`);
+1. read the inputs at `t_k`; compute and clip `u_k` (`_model.controller.motor_voltage`);
 2. record the signals at `t_k` (every `decimation`-th sample is an output sample);
 3. advance the plant over `[t_k, t_{k+1}]` with `Vw = u_k` held, and `I_{k+1} = I_k + Ts e_k`.
 

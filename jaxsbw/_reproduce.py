@@ -2,7 +2,7 @@
 
 Everything the paper publishes is set beside what the code computes: Tables 1, 4 and 5 (the
 parameters), Tables 2 and 6 (targets and network estimates, with MSEs), Figs. 8-11, and the
-inconsistencies of the paper's own numbers (MODEL.md section 6), each found by a computation
+inconsistencies of the paper's own numbers (docs/model.md section 12), each found by a computation
 rather than asserted.
 """
 
@@ -326,7 +326,7 @@ def _report(s, params_md, tables) -> str:
         "Table 1's factors); unlike the paper's, its magnitude is that of Eq. (48) applied to the",
         "paper's own models, see below.",
         "",
-        "## The paper's inconsistencies, as the code finds them (MODEL.md section 6)",
+        "## The paper's inconsistencies, as the code finds them (docs/model.md section 12)",
         "",
         "Least-squares fit of Eq. (48), I = a X2 + b delta_fw + c tau_e, to each current column:",
         "",

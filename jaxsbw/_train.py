@@ -2,7 +2,7 @@
 
 The paper trains with MATLAB's `trainlm` (Levenberg-Marquardt back-propagation) on the mean
 squared error, with `learngdm` (gradient descent with momentum) as the adaptation function
-(MODEL.md section 5). Here `"lm"` is `optimistix.LevenbergMarquardt` driven one step at a
+(docs/model.md section 6). Here `"lm"` is `optimistix.LevenbergMarquardt` driven one step at a
 time through its `init`/`step` API, so that every iteration's loss is recorded and training
 can stop early on a validation set; `"adam"` and `"sgd"` (with momentum) are full-batch optax.
 """
@@ -146,7 +146,7 @@ def train_mlp(
     model: RoadFeelMLP | None = None,
     callback=None,
 ) -> tuple[RoadFeelMLP, TrainHistory]:
-    """Train a [`jaxsbw.RoadFeelMLP`][] on `(inputs, targets)` (MODEL.md section 5).
+    """Train a [`jaxsbw.RoadFeelMLP`][] on `(inputs, targets)` (docs/model.md section 6).
 
     The loss is the mean squared error of the standardised current; the model's input and
     output standardisation is fitted from the training set (so training is invariant to the
