@@ -3,7 +3,8 @@
 A user has the repository and nothing else, so code, docs, notebooks and README may only point
 at what it holds. The scan covers every tracked text file (`git ls-files`: `.py`, `.md`,
 `.ipynb`, `.toml`, `.txt`, `.cfg`, `.yml`, `.yaml`; in a notebook, the source of its cells)
-except this one, which has to spell out the patterns. It flags:
+except this one, which has to spell out the patterns; what they refer to may be tracked or a
+new file git would pick up (untracked and not ignored). It flags:
 
 1. *Repository paths that do not exist.* A token that starts with a directory git tracks at the
    top level (`docs/`, `jaxsbw/`, `tests/`, `experiments/`, `notebooks/`, ...), and is not the
@@ -50,10 +51,11 @@ _PRIVATE_MODULE = re.compile(r"(?<![\w.])jaxsbw\.(_\w+)")
 _TRAILING = ".,:;!?)]}'\"`*"
 
 
-def tracked_files() -> list[str]:
+def tracked_files(*options: str) -> list[str]:
+    """`git ls-files` (with `options`), as paths relative to the repository root."""
     try:
         listing = subprocess.run(
-            ["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, text=True, check=True, timeout=60
+            ["git", "ls-files", "-z", *options], cwd=ROOT, capture_output=True, text=True, check=True, timeout=60
         ).stdout
     except (OSError, subprocess.SubprocessError):
         pytest.skip("not a git work tree: the tracked files are unknown")
@@ -156,6 +158,9 @@ def _scanned(files) -> list[str]:
 
 def test_the_repository_refers_only_to_what_it_holds():
     files = tracked_files()
+    # A new file that git would pick up (untracked, not ignored) counts as present, so that
+    # work in progress can refer to it; a fresh clone without it still fails here.
+    present = files + tracked_files("--others", "--exclude-standard")
     texts = {}
 
     def read(path):
@@ -163,7 +168,7 @@ def test_the_repository_refers_only_to_what_it_holds():
             texts[path] = (ROOT / path).read_text(encoding="utf-8")
         return texts[path]
 
-    found = [line for f in _scanned(files) for line in dangling_references(f, read(f), files, read)]
+    found = [line for f in _scanned(files) for line in dangling_references(f, read(f), present, read)]
     assert not found, "references to what the repository does not hold:\n" + "\n".join(found)
 
 

@@ -65,7 +65,7 @@ def eq48_current(x2_cm, delta_fw, tau_e, params: Params):
 
 
 def plant_vector_field(x, voltage, road, params: Params):
-    """Time derivative of the 13 plant states, Eqs. (3)-(9), (13), (17)-(23), (31)-(33).
+    """Time derivative of the 13 plant states, Eqs. (3)-(9), (13), (17)-(23), (31), (32)-(43).
 
     **Arguments:**
 

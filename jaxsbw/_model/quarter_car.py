@@ -14,7 +14,7 @@ from .params import Params
 def quarter_car_vector_field(
     state: Float[Array, " 4"], road: Float[Array, " 2"], params: Params
 ) -> Float[Array, " 4"]:
-    """Time derivative of the quarter-car state, Eqs. (32)-(33).
+    """Time derivative of the quarter-car state, Eqs. (32)-(43).
 
     **Arguments:**
 
