@@ -104,7 +104,7 @@ def steering_matrix(p: Params):
 
 def quarter_car_matrix(p: Params):
     """`(6, 6)` with `dq/dt = Q q` for `q = (x1, dx1/dt, x2, dx2/dt, w_amp sin, w_amp cos)`,
-    Eqs. (32)-(33) driven by the sinusoidal road `w = w_amp sin(w_r t)` (zero rows if flat)."""
+    Eqs. (32)-(43) driven by the sinusoidal road `w = w_amp sin(w_r t)` (zero rows if flat)."""
     A_qc, B_qc, _, _ = quarter_car_state_space(p)
     wr = 2 * jnp.pi * p.road_freq if p.road_input == "sine" else jnp.zeros_like(p.road_freq)
     z = jnp.zeros_like(wr)
