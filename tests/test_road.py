@@ -126,3 +126,15 @@ def test_bad_arguments_name_themselves(kwargs, name):
     road_class = args.pop("road_class")
     with pytest.raises(ValueError, match=rf"^{name}="):
         jaxsbw.iso8608_road(road_class, **args)
+
+
+def test_experiment_smoke(tmp_path):
+    from helpers import load_experiment
+
+    result = load_experiment("iso8608_psd").main(out=tmp_path, smoke=True)
+    assert (tmp_path / "iso8608_psd.png").is_file() and (tmp_path / "results.md").is_file()
+    # A 50 s road (1 km), 82 m Welch segments: measured at most 0.043 RMS and 0.11 in one band
+    # (log10), against 0.30 in every band for a class off by a factor 2.
+    for row in result["classes"].values():
+        assert row["rms_log10_error"] < 0.08 and row["max_abs_log10_error"] < 0.2
+        assert abs(row["variance_over_closed_form"] - 1) < 0.05
