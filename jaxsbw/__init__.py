@@ -31,6 +31,7 @@ from ._fit import (
     fit_scale_factors as fit_scale_factors,
     simulate_factors as simulate_factors,
 )
+from ._frequency import frequency_response as frequency_response
 from ._metrics import (
     METRIC_SIGNAL_UNITS as METRIC_SIGNAL_UNITS,
     METRICS as METRICS,
