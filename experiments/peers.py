@@ -36,10 +36,11 @@ def _slip_rows(P, n):
     return af, ar
 
 
-def plant_matrix(params):
+def plant_matrix(params, road_trace=False):
     """`(M, tau)`: `dz/dt = M z` for the linear-tire plant with the voltage held, state
     `z = (actuator 7, beta, r, quarter car 4, voltage, w_amp sin(w_r t), w_amp cos(w_r t))`,
-    and the aligning moment's row over `z` (Eq. 31)."""
+    and the aligning moment's row over `z` (Eq. 31). With `road_trace` the last two states are
+    a sampled road's height and the slope of its straight line over the period."""
     P = values(params)
     R, L, K, Jm, Bm, Cm = P["Rwa"], P["Lwa"], P["Kwm"], P["Jwm"], P["Bwm"], P["Cwm"]
     G, Mr, Br, Gr, Ct, Jt, Bt = P["Gmr"], P["Mr"], P["Br"], P["Gr"], P["Ctr"], P["Jt"], P["Bt"]
@@ -65,6 +66,9 @@ def plant_matrix(params):
     M[11, 12] = 1
     M[12, [9, 10, 11, 12, 14, 15]] = [k1 / m2, b1 / m2, -(k1 + k2) / m2, -(b1 + b2) / m2, k2 / m2, b2 * wr / m2]
     M[14, 15], M[15, 14] = wr, -wr
+    if road_trace:  # w' = s, s' = 0; the tire's damping sees the slope
+        M[12, 15] = b2 / m2
+        M[14, 15], M[15, 14] = 1.0, 0.0
     return M, tau
 
 
@@ -87,18 +91,29 @@ def _voltage(P, ref, rref, z, integral):
     return np.clip(u, -P["v_max"], P["v_max"])
 
 
-def sampled_loop(params, t1):
-    """`(t, signals)`: every signal of `SIGNALS` at every controller sample `0, Ts, ..., t1`."""
+def sampled_loop(params, t1, steering=None, road=None):
+    """`(t, signals)`: every signal of `SIGNALS` at every controller sample `0, Ts, ..., t1`.
+
+    `steering`, `road`: sampled traces on that grid in place of the analytic inputs: the
+    rate the controller reads is the backward difference (zero at the first sample), and the
+    road is held first-order between samples."""
     P = values(params)
     Ts = P["ctrl_period"]
     n = int(math.floor(t1 / Ts * (1 + 1e-12))) + 1
-    M, tau = plant_matrix(params)
+    M, tau = plant_matrix(params, road_trace=road is not None)
     Phi = expm(M * Ts)
     t = np.arange(n) * Ts
-    dsw, rate = handwheel(params, t)
+    if steering is None:
+        dsw, rate = handwheel(params, t)
+    else:
+        dsw = np.asarray(steering, dtype=float)[:n]
+        rate = np.diff(dsw, prepend=dsw[0]) / Ts
     ref, rref = dsw / P["steering_ratio"], rate / P["steering_ratio"]
     z = np.zeros(PLANT)
-    if params.road_input == "sine":
+    if road is not None:
+        road = np.asarray(road, dtype=float)[:n]
+        z[14] = road[0]
+    elif params.road_input == "sine":
         z[15] = P["w_amp"]
     integral = 0.0
     out = {k: np.zeros(n) for k in SIGNALS}
@@ -112,6 +127,8 @@ def sampled_loop(params, t1):
         for name, value in sample.items():
             out[name][k] = value
         integral += Ts * (ref[k] - z[6])  # the forward rectangle rule
+        if road is not None and k + 1 < n:
+            z[14], z[15] = road[k], (road[k + 1] - road[k]) / Ts
         z = Phi @ z
     return t, out
 

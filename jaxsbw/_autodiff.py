@@ -27,30 +27,32 @@ from jax.custom_derivatives import SymbolicZero
 MAX_JACOBIAN_COLUMNS = 16
 
 
-def per_scenario_jvp(fn, leaves):
-    """`fn(*leaves)`, differentiated by forward-mode Jacobians of the perturbed leaves.
+def per_scenario_jvp(fn, leaves, extra=()):
+    """`fn(*leaves, *extra)`, differentiated by forward-mode Jacobians of the perturbed leaves.
 
     Every leaf is `(B,)`, one value per scenario; every output has the scenarios on its last
     axis, `(..., B)`, and output `[..., b]` depends on scenario `b`'s inputs only. Outputs
-    must be float arrays.
+    must be float arrays. `extra` are arrays of any shape `(..., B)` (sampled input traces):
+    with one of them perturbed there are too many columns for forward mode, and the rule
+    is JAX's own `jvp` (reverse mode through `checkpointed_scan`).
     """
     for leaf in leaves:
         if jnp.ndim(leaf) != 1:
             raise ValueError(f"per_scenario_jvp takes leaves of shape (B,), got {jnp.shape(leaf)}")
-    return _jvp_rule_call(fn, *leaves)
+    return _jvp_rule_call(fn, len(leaves), *leaves, *extra)
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def _jvp_rule_call(fn, *leaves):
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _jvp_rule_call(fn, n_leaves, *leaves):
     return fn(*leaves)
 
 
-def _jvp_rule(fn, primals, tangents):
+def _jvp_rule(fn, n_leaves, primals, tangents):
     perturbed = [i for i, t in enumerate(tangents) if not isinstance(t, SymbolicZero)]
     if not perturbed:
         out = fn(*primals)
         return out, jax.tree.map(jnp.zeros_like, out)
-    if len(perturbed) > MAX_JACOBIAN_COLUMNS:
+    if len(perturbed) > MAX_JACOBIAN_COLUMNS or max(perturbed) >= n_leaves:
         dense = tuple(jnp.zeros_like(p) if isinstance(t, SymbolicZero) else t for p, t in zip(primals, tangents))
         return jax.jvp(fn, primals, dense)
     # One tangent per perturbed leaf, equal to one in every scenario: scenario b's outputs then

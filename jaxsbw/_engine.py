@@ -102,10 +102,20 @@ def steering_matrix(p: Params):
     return jnp.concatenate([rows, jnp.zeros((1, N_STEER + 1))])
 
 
-def quarter_car_matrix(p: Params):
+def quarter_car_matrix(p: Params, road_trace: bool = False):
     """`(6, 6)` with `dq/dt = Q q` for `q = (x1, dx1/dt, x2, dx2/dt, w_amp sin, w_amp cos)`,
-    Eqs. (32)-(43) driven by the sinusoidal road `w = w_amp sin(w_r t)` (zero rows if flat)."""
+    Eqs. (32)-(43) driven by the sinusoidal road `w = w_amp sin(w_r t)` (zero rows if flat).
+
+    With `road_trace`, the road is a sampled trace held first-order between samples: the last
+    two rows are `(w, s)` with `dw/dt = s` and `ds/dt = 0`, so over one period the exponential
+    integrates the quarter car exactly under the straight line from `w_k` with slope `s_k`."""
     A_qc, B_qc, _, _ = quarter_car_state_space(p)
+    if road_trace:
+        z = jnp.zeros_like(p.m2)
+        one = jnp.ones_like(p.m2)
+        car = jnp.concatenate([A_qc, B_qc], axis=1)
+        road = jnp.stack([jnp.stack([z, z, z, z, z, one]), jnp.stack([z, z, z, z, z, z])])
+        return jnp.concatenate([car, road])
     wr = 2 * jnp.pi * p.road_freq if p.road_input == "sine" else jnp.zeros_like(p.road_freq)
     z = jnp.zeros_like(wr)
     car = jnp.concatenate([A_qc, B_qc[:, :1], B_qc[:, 1:] * wr], axis=1)
@@ -166,17 +176,19 @@ def _last(x):
     return jnp.moveaxis(x, 0, -1)
 
 
-def discretise(params: Params, substeps: int = 1, order: int = NONLINEAR_ORDER) -> Discretisation:
+def discretise(params: Params, substeps: int = 1, order: int = NONLINEAR_ORDER,
+               road_trace: bool = False) -> Discretisation:
     """The matrices of one controller period for a batch of `params` (leaves `(B,)`).
 
     One balanced matrix exponential per scenario, of one block-diagonal matrix holding the
     steering plant (for the nonlinear tires, augmented so that its exponential also gives
-    ETDRK4's phi functions) and the quarter car with its road (docs/engine.md).
+    ETDRK4's phi functions) and the quarter car with its road (docs/engine.md); `road_trace`:
+    the road is a sampled trace held first-order ([`jaxsbw._engine.quarter_car_matrix`][]).
     """
     nonlinear = not tire_model(params.tire).linear
     h = params.ctrl_period / substeps
     Ls = jax.vmap(steering_matrix)(params)  # (B, 10, 10)
-    Qs = jax.vmap(quarter_car_matrix)(params)  # (B, 6, 6)
+    Qs = jax.vmap(lambda q: quarter_car_matrix(q, road_trace))(params)  # (B, 6, 6)
     B = Ls.shape[0]
     n_s = N_STEER + 1
     if nonlinear:
@@ -287,13 +299,20 @@ class AdaptiveOptions(eqx.Module):
 
 
 def _adaptive_advance(p: Params, options: AdaptiveOptions):
-    """`advance(z, u, I_next, t_k) -> (z, code, steps)`: diffrax integrates the plant of every
-    scenario over `[t_k, t_k + Ts]` with the voltage held; `code` is a status per scenario and
-    `steps` the accepted steps."""
+    """`advance(z, u, I_next, t_k, segment) -> (z, code, steps)`: diffrax integrates the plant
+    of every scenario over `[t_k, t_k + Ts]` with the voltage held; `code` is a status per
+    scenario and `steps` the accepted steps. `segment` `(w_k, s_k)` `(2, B)` is a road trace's
+    straight line over the period (`None`: the analytic road)."""
 
-    def one(x, u, t0, q):
+    def road(t, t0, q, segment):
+        if segment is None:
+            return jnp.stack(road_height(t, q))
+        w0, slope = segment  # the trace's straight line over this period
+        return jnp.stack([w0 + slope * (t - t0), slope])
+
+    def one(x, u, t0, q, segment):
         sol = diffrax.diffeqsolve(
-            diffrax.ODETerm(lambda t, x, args: plant_vector_field(x, args[0], jnp.stack(road_height(t, args[1])), args[1])),
+            diffrax.ODETerm(lambda t, x, args: plant_vector_field(x, args[0], road(t, t0, args[1], segment), args[1])),
             options.solver,
             t0=t0,
             t1=t0 + q.ctrl_period,
@@ -312,8 +331,8 @@ def _adaptive_advance(p: Params, options: AdaptiveOptions):
         )
         return sol.ys[-1], code.astype(jnp.int32), sol.stats["num_accepted_steps"]
 
-    def advance(z, u, error_integral_next, t0):
-        x, code, steps = jax.vmap(one, in_axes=(-1, -1, None, 0), out_axes=-1)(z[:13], u, t0, p)
+    def advance(z, u, error_integral_next, t0, segment=None):
+        x, code, steps = jax.vmap(one, in_axes=(-1, -1, None, 0, -1), out_axes=-1)(z[:13], u, t0, p, segment)
         # The oscillator rows stay as they are: the adaptive path reads the inputs at t.
         return jnp.concatenate([x, error_integral_next[None], z[14:]]), code, steps
 
@@ -335,28 +354,55 @@ def initial_state(p: Params):
     return z
 
 
-def _inputs_at(z, t, p: Params, integrator: str):
-    """Handwheel angle, its rate (rad, rad/s) and road height (m) at a sample.
+class Traces(NamedTuple):
+    """Sampled inputs on the controller's grid `t_k = k Ts`, `(K + 1, B)` (samples first,
+    scenarios last), or `None` for the analytic input of `Params`.
+
+    - `steering`: handwheel angles (rad); the controller's rate is the backward difference
+      `(delta_k - delta_{k-1}) / Ts`, zero at `k = 0`, as an ECU computes it.
+    - `road`: road heights (m), held first-order between samples (`dw/dt` is the slope of
+      each interval), integrated exactly with the quarter car.
+    """
+
+    steering: jax.Array | None = None
+    road: jax.Array | None = None
+
+
+def _at(trace, k):
+    return jax.lax.dynamic_index_in_dim(trace, k, axis=0, keepdims=False)
+
+
+def _inputs_at(z, k, p: Params, integrator: str, traces: Traces):
+    """Handwheel angle, its rate (rad, rad/s) and road height (m) at sample `k` (float).
 
     The exponential integrator carries the sines in its oscillator rows (exact rotations);
     the adaptive one evaluates them at `t`: the two paths agree without sharing this code.
+    A trace is read at its sample.
     """
-    if p.steer_input == "sine" and integrator == "exponential":
+    t = k * p.ctrl_period
+    i = k.astype(jnp.int32)
+    if traces.steering is not None:
+        delta_sw = _at(traces.steering, i)
+        rate = (delta_sw - _at(traces.steering, jnp.maximum(i - 1, 0))) / p.ctrl_period
+    elif p.steer_input == "sine" and integrator == "exponential":
         delta_sw, rate = z[16], 2 * jnp.pi * p.steer_freq * z[17]
     else:
         delta_sw, rate = handwheel_angle(t, p)
-    if p.road_input == "sine" and integrator == "exponential":
+    if traces.road is not None:
+        w = _at(traces.road, i)
+    elif p.road_input == "sine" and integrator == "exponential":
         w = z[14]
     else:
         w, _ = road_height(t, p)
     return delta_sw, rate, w
 
 
-def sampled_controller(z, t, p: Params, integrator: str):
-    """The controller at a sample `t` (s) of state `z`: `(u, delta_ref, delta_sw, w)`, the clipped
-    voltage it holds (V), the front-wheel reference (rad), the handwheel angle (rad) and the road
-    height (m) there (`_controller.motor_voltage`, Eqs. of docs/choices.md)."""
-    delta_sw, rate, w = _inputs_at(z, t, p, integrator)
+def sampled_controller(z, k, p: Params, integrator: str, traces: Traces = Traces()):
+    """The controller at sample `k` (a float, `t_k = k Ts`) of state `z`: `(u, delta_ref,
+    delta_sw, w)`, the clipped voltage it holds (V), the front-wheel reference (rad), the
+    handwheel angle (rad) and the road height (m) there (`motor_voltage` of
+    `jaxsbw/_model/controller.py`, docs/model.md)."""
+    delta_sw, rate, w = _inputs_at(z, jnp.asarray(k, jnp.float64), p, integrator, traces)
     delta_ref, rate_ref = delta_sw / p.steering_ratio, rate / p.steering_ratio
     return motor_voltage(delta_ref, rate_ref, z[6], z[5] / p.Jt, z[13], p), delta_ref, delta_sw, w
 
@@ -373,6 +419,7 @@ def run(
     substeps: int = NONLINEAR_SUBSTEPS,
     order: int = NONLINEAR_ORDER,
     progress: bool = False,
+    traces: Traces = Traces(),
 ):
     """Simulate a batch of scenarios from rest; return what `observer` keeps and the status.
 
@@ -385,6 +432,8 @@ def run(
       network per scenario (leading axis `B`).
     - `observer`: what to keep of the output samples (`_observers.py`): every signal, or
       running reductions.
+    - `traces`: sampled steering and road inputs `(B, K + 1)`, `K = (n - 1) decimation`, in
+      place of the analytic inputs of `params` ([`Traces`][]); differentiable.
 
     **Returns:** `(observed, status (B,) int32, steps (B,) int32)`; `steps` counts controller
     periods (exponential) or accepted diffrax steps (adaptive).
@@ -399,12 +448,18 @@ def run(
         # rule has no Jacobian column to compute for them.
         loop_params = eqx.tree_at(lambda q: (q.a, q.b, q.c), params, replace_fn=jax.lax.stop_gradient)
     leaves, treedef = jax.tree.flatten(loop_params)
+    n_params = len(leaves)
+    # Samples first, scenarios last, as every other array of the loop.
+    trace_leaves = [None if x is None else jnp.moveaxis(x, 0, -1) for x in traces]
+    present = [x is not None for x in trace_leaves]
     network_in_loop = observer.signals_in_loop and road_feel is not None
 
     def rollout(*leaves):
-        p = jax.tree.unflatten(treedef, leaves)
+        p = jax.tree.unflatten(treedef, leaves[:n_params])
+        extra = iter(leaves[n_params:])
+        tr = Traces(*(next(extra) if here else None for here in present))
         loop_signals = _signals_fn(p, road_feel) if observer.signals_in_loop else None
-        partial, outs, last, code, steps = _rollout(p, loop_signals, **config)
+        partial, outs, last, code, steps = _rollout(p, loop_signals, tr, **config)
         # Floats only, for the forward-mode rule (the counts are exact in float64).
         return partial, outs, last, code.astype(jnp.float64), steps.astype(jnp.float64)
 
@@ -412,15 +467,16 @@ def run(
         # Derivatives by forward-mode Jacobians of the perturbed parameters (`_autodiff.py`);
         # a network inside the loop has weights shared by every scenario, which that rule
         # does not cover, so it takes JAX's own reverse mode.
-        out = per_scenario_jvp(rollout, leaves)
+        out = per_scenario_jvp(rollout, leaves, extra=[x for x in trace_leaves if x is not None])
     else:
-        out = rollout(*leaves)
+        out = rollout(*leaves, *[x for x in trace_leaves if x is not None])
     partial, outs, last, status, steps = out
     status, steps = status.astype(jnp.int32), steps.astype(jnp.int32)
     return observer.finish(partial, outs, last, n, _signals_fn(params, road_feel)), status, steps
 
 
-def _rollout(p: Params, signals, *, n, decimation, integrator, observer, adaptive, substeps, order, progress):
+def _rollout(p: Params, signals, traces: Traces, *, n, decimation, integrator, observer, adaptive, substeps, order,
+             progress):
     """The time loop: `(partial, outs, out_last, status, steps)` of `run`.
 
     `code` is each scenario's status, carried through the loop: the first failure (a period
@@ -431,7 +487,7 @@ def _rollout(p: Params, signals, *, n, decimation, integrator, observer, adaptiv
     code0 = jnp.full(batch, STATUS_OK, jnp.int32)
     if integrator == "exponential":
         m = 1 if tire_model(p.tire).linear else substeps
-        disc = discretise(p, m, order)
+        disc = discretise(p, m, order, road_trace=traces.road is not None)
         exp_advance = _exponential_advance(disc, p, m)
         code0 = jnp.where(disc.valid, code0, STATUS_NOT_DISCRETISED)
     else:
@@ -439,18 +495,24 @@ def _rollout(p: Params, signals, *, n, decimation, integrator, observer, adaptiv
 
     def period(z, u, code, steps, k):
         """From sample k (state z, its held voltage u) to sample k + 1 and its voltage."""
-        _, delta_ref, _, _ = sampled_controller(z, k * Ts, p, integrator)
+        _, delta_ref, _, _ = sampled_controller(z, k, p, integrator, traces)
         integral = next_error_integral(z[13], delta_ref, z[6], p)
+        segment = None
+        if traces.road is not None:  # the trace's straight line over [t_k, t_k+1]: (w_k, slope)
+            i = k.astype(jnp.int32)
+            w0 = _at(traces.road, i)
+            segment = jnp.stack([w0, (_at(traces.road, i + 1) - w0) / Ts])
+            z = jnp.concatenate([z[:14], segment, z[16:]])
         if integrator == "exponential":
             z, steps = exp_advance(z, u, integral), steps + 1
         else:
-            z, c, s = ad_advance(z, u, integral, k * Ts)
+            z, c, s = ad_advance(z, u, integral, k * Ts, segment)
             code, steps = jnp.where(code == STATUS_OK, c, code), steps + s
-        return z, sampled_controller(z, (k + 1) * Ts, p, integrator)[0], code, steps
+        return z, sampled_controller(z, k + 1, p, integrator, traces)[0], code, steps
 
     def observe(partial, code, z, u, k):
         """Record output sample k (state z, voltage u): the observer's partial results."""
-        _, _, delta_sw, w = sampled_controller(z, k * Ts, p, integrator)
+        _, _, delta_sw, w = sampled_controller(z, k, p, integrator, traces)
         code = jnp.where((code == STATUS_OK) & ~within_bounds(z[6], z[7], z[11]), STATUS_DIVERGED, code)
         partial, out = observer.update(partial, Sample(z[:N_STATES], u, delta_sw, w), code == STATUS_OK, signals)
         return partial, code, out
@@ -475,7 +537,7 @@ def _rollout(p: Params, signals, *, n, decimation, integrator, observer, adaptiv
         return (z, u, partial, code, steps), out
 
     z0 = initial_state(p)
-    u0 = sampled_controller(z0, jnp.zeros(()), p, integrator)[0]
+    u0 = sampled_controller(z0, jnp.zeros(()), p, integrator, traces)[0]
     carry = (z0, u0, observer.init(batch), code0, jnp.zeros(batch, jnp.int32))
     (z, u, partial, code, steps), outs = checkpointed_scan(interval, carry, n - 1, progress=progress)
     partial, code, last = observe(partial, code, z, u, jnp.asarray((n - 1) * decimation, jnp.float64))

@@ -64,8 +64,8 @@ def batched_params(base: Params, swept: dict, n: int) -> Params:
     return Params(**fields)  # __check_init__ checks every concrete value, naming the bad one
 
 
-def take(params: Params, start: int, size: int, n: int) -> Params:
-    """Rows `start .. start + size` of a batched Params, padded by repeating the last row."""
+def take(params, start: int, size: int, n: int):
+    """Rows `start .. start + size` of a batched pytree (Params, traces), padded by repeating the last row."""
     idx = np.minimum(np.arange(start, start + size), n - 1)
     return jax.tree.map(lambda x: x[idx], params)
 

@@ -8,12 +8,19 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._config import require_x64
-from ._engine import PerScenario, run
+from ._engine import PerScenario, Traces, run
 from ._errors import STATUS_MESSAGES, STATUS_OK
 from ._model.loop import SIGNAL_UNITS
 from ._model.params import SURFACES, Params, check_traced_params, paper_params, stack_params
 from ._observers import TrajectoryObserver
-from ._validation import adaptive_options, check_road_feel, is_traced, output_grid, raise_on_failure
+from ._validation import (
+    adaptive_options,
+    check_road_feel,
+    check_trace,
+    is_traced,
+    output_grid,
+    raise_on_failure,
+)
 
 
 class Trajectory(eqx.Module):
@@ -88,9 +95,10 @@ class Trajectory(eqx.Module):
 
 @eqx.filter_jit
 def _simulate_batch(params: Params, road_feel, n: int, dt: float, decimation: int, integrator: str,
-                    adaptive, progress: bool, single: bool = False) -> Trajectory:
+                    adaptive, progress: bool, single: bool = False, traces: Traces = Traces()) -> Trajectory:
     if single:  # one scenario: a batch of one inside the compiled function (no dispatch per leaf)
         params = jax.tree.map(lambda x: jnp.asarray(x)[None], params)
+        traces = Traces(*(None if x is None else jnp.asarray(x)[None] for x in traces))
     (signals, state), status, steps = run(
         params,
         n=n,
@@ -100,6 +108,7 @@ def _simulate_batch(params: Params, road_feel, n: int, dt: float, decimation: in
         observer=TrajectoryObserver(),
         adaptive=adaptive,
         progress=progress,
+        traces=traces,
     )
     batch = status.shape[0]
     t = jnp.broadcast_to(jnp.arange(n, dtype=jnp.float64) * dt, (batch, n))
@@ -107,19 +116,26 @@ def _simulate_batch(params: Params, road_feel, n: int, dt: float, decimation: in
     return jax.tree.map(lambda x: x[0], traj) if single else traj
 
 
-def simulate_batch(params: Params, *, t1, dt=None, road_feel=None, integrator="exponential", solver=None,
-                   rtol=None, atol=None, max_steps=None, adjoint=None, progress=False, single=False) -> Trajectory:
+def simulate_batch(params: Params, *, t1, dt=None, steering=None, road=None, road_feel=None, integrator="exponential",
+                   solver=None, rtol=None, atol=None, max_steps=None, adjoint=None, progress=False,
+                   single=False) -> Trajectory:
     """[`jaxsbw.simulate`][] for `params` whose leaves are `(B,)`: a `Trajectory` with a leading
-    axis `B`, without raising for failed scenarios. `road_feel` may be a `PerScenario`.
+    axis `B`, without raising for failed scenarios. `road_feel` may be a `PerScenario`;
+    `steering` and `road` one trace `(samples,)` or one per scenario `(B, samples)`.
     `single=True` takes one scenario's `params` (scalar leaves) and returns no batch axis."""
     require_x64()
     if not isinstance(road_feel, PerScenario):
         check_road_feel(road_feel)
     n, dt, decimation = output_grid(t1, dt, params.ctrl_period)
     adaptive = adaptive_options(integrator, solver, rtol, atol, max_steps, adjoint)
+    rows = None if single else int(np.shape(params.V)[0])
+    traces = Traces(*(None if x is None else check_trace(name, x, periods=(n - 1) * decimation,
+                                                         ctrl_period=params.ctrl_period, rows=rows)
+                      for name, x in (("steering", steering), ("road", road))))
     if is_traced(params):
         params = check_traced_params(params)
-    return _simulate_batch(params, road_feel, n, dt, decimation, integrator, adaptive, bool(progress), single)
+    return _simulate_batch(params, road_feel, n, dt, decimation, integrator, adaptive, bool(progress), single,
+                           traces)
 
 
 def simulate(
@@ -127,6 +143,8 @@ def simulate(
     *,
     t1: float,
     dt: float | None = None,
+    steering=None,
+    road=None,
     road_feel=None,
     integrator: str = "exponential",
     solver=None,
@@ -149,6 +167,15 @@ def simulate(
     - `dt`: interval of the output grid (s), a whole multiple of `params.ctrl_period`
       (default: the period itself, the paper's 1 ms); `dt = 10 ctrl_period` records every
       tenth sample and leaves the dynamics as they are.
+    - `steering`: `None` for the analytic input of `params.steer_input`, or a measured
+      handwheel trace: angles (rad) at `t_k = k ctrl_period`, `k = 0, 1, ...`, at least
+      `t1 / ctrl_period + 1` of them (longer traces are cut). The controller reads the angle
+      at its samples and computes the rate as an ECU does, `(delta_k - delta_{k-1}) /
+      ctrl_period`, zero at `k = 0` (the analytic inputs use their exact derivative).
+      Differentiable with respect to the trace values.
+    - `road`: `None` for the analytic road of `params.road_input`, or road heights (m) on the
+      same grid, held first-order between samples (the road's rate is the slope of each
+      interval) and integrated exactly with the quarter car; see [`jaxsbw.iso8608_road`][].
     - `road_feel`: `None` for Eq. (48), or a callable (such as a trained
       [`jaxsbw.RoadFeelMLP`][]) mapping the `(3,)` input `(X2 [cm], delta_fw [rad],
       tau_e [N m])` to the feedback-motor current (A).
@@ -171,8 +198,9 @@ def simulate(
     """
     if not isinstance(params, Params):
         raise ValueError(f"params must be a jaxsbw.Params (from paper_params), not {type(params).__name__}")
-    traj = simulate_batch(params, t1=t1, dt=dt, road_feel=road_feel, integrator=integrator, solver=solver,
-                          rtol=rtol, atol=atol, max_steps=max_steps, adjoint=adjoint, progress=progress, single=True)
+    traj = simulate_batch(params, t1=t1, dt=dt, steering=steering, road=road, road_feel=road_feel,
+                          integrator=integrator, solver=solver, rtol=rtol, atol=atol, max_steps=max_steps,
+                          adjoint=adjoint, progress=progress, single=True)
     if throw:
         if is_traced(traj.status):
             # Inside a user's jit/grad: fail at run time rather than return garbage.
@@ -188,6 +216,8 @@ def simulate_surfaces(
     *,
     t1: float,
     dt: float | None = None,
+    steering=None,
+    road=None,
     road_feel=None,
     integrator: str = "exponential",
     solver=None,
@@ -205,7 +235,8 @@ def simulate_surfaces(
     [`jaxsbw.paper_params`][] (applied to every surface). `road_feel` may also be a
     sequence of one network per surface (in `SURFACES` order, all of one architecture).
     Every field of the returned [`jaxsbw.Trajectory`][] gains a leading axis of length 3 in
-    `SURFACES` order (dry, wet, icy), equal to three separate `simulate` calls.
+    `SURFACES` order (dry, wet, icy), equal to three separate `simulate` calls. `steering` and
+    `road` are one trace for every surface `(samples,)` or one per surface `(3, samples)`.
     """
     if isinstance(road_feel, (list, tuple)):
         if len(road_feel) != len(SURFACES):
@@ -219,7 +250,7 @@ def simulate_surfaces(
         except ValueError as e:
             raise ValueError(f"the per-surface road_feel networks must share one architecture ({e})") from None
     params = stack_params([paper_params(s, **overrides) for s in SURFACES])
-    traj = simulate_batch(params, t1=t1, dt=dt, road_feel=road_feel, integrator=integrator, solver=solver,
+    traj = simulate_batch(params, t1=t1, dt=dt, steering=steering, road=road, road_feel=road_feel, integrator=integrator, solver=solver,
                           rtol=rtol, atol=atol, max_steps=max_steps, adjoint=adjoint, progress=progress)
     if throw:
         raise_on_failure(traj, labels=[f"surface {s!r}" for s in SURFACES])

@@ -23,7 +23,7 @@ import numpy as np
 
 from . import _blocks, _metrics
 from ._config import require_x64
-from ._engine import AdaptiveOptions, run, within_bounds
+from ._engine import AdaptiveOptions, Traces, run, within_bounds
 from ._errors import STATUS_DIVERGED, STATUS_OK
 from ._model.params import Params
 from ._observers import MetricsObserver, TrajectoryObserver
@@ -31,7 +31,7 @@ from ._process import enable_compilation_cache
 from ._scenarios import batched_params, describe_base, scenarios, take
 from ._sharding import gathered, mesh_of, put, sharded, size_of, spans_processes
 from ._sweep_result import SweepResult
-from ._validation import adaptive_options, check_int, check_road_feel, is_traced, output_grid
+from ._validation import adaptive_options, check_int, check_road_feel, check_trace, is_traced, output_grid
 
 
 class SweepOptions(eqx.Module):
@@ -45,11 +45,13 @@ class SweepOptions(eqx.Module):
     adaptive: AdaptiveOptions | None
 
 
-def _chunk(params: Params, road_feel, options: SweepOptions):
-    """Metrics (and, with `keep`, every signal) of one chunk of scenarios."""
+def _chunk(rows, road_feel, options: SweepOptions):
+    """Metrics (and, with `keep`, every signal) of one chunk of scenarios: `rows` is the
+    chunk's `(params, traces)`."""
+    params, traces = rows
     observer = TrajectoryObserver() if options.keep else MetricsObserver(options.specs)
     observed, status, _ = run(params, n=options.n, decimation=options.decimation, integrator=options.integrator,
-                              road_feel=road_feel, observer=observer, adaptive=options.adaptive)
+                              road_feel=road_feel, observer=observer, adaptive=options.adaptive, traces=traces)
     if not options.keep:
         return observed, status, None
     signals = _metrics.with_tracking_error(observed[0])  # name -> (B, n)
@@ -58,8 +60,8 @@ def _chunk(params: Params, road_feel, options: SweepOptions):
 
 
 @eqx.filter_jit
-def _run_chunk(params, road_feel, options, mesh):
-    return sharded(lambda p: _chunk(p, road_feel, options), mesh)(params)
+def _run_chunk(rows, road_feel, options, mesh):
+    return sharded(lambda r: _chunk(r, road_feel, options), mesh)(rows)
 
 
 # A status the block-start path gives a row it cannot represent (the voltage reached the limit);
@@ -99,6 +101,8 @@ def sweep(
     samples: Mapping | None = None,
     t1: float,
     dt: float | None = None,
+    steering=None,
+    road=None,
     metrics=None,
     chunk_size: int = 128,
     keep_trajectories: bool = False,
@@ -124,6 +128,9 @@ def sweep(
       values are validated as `paper_params` validates them.
     - `t1`, `dt`: simulated time and output interval (s), `dt` a whole multiple of
       `ctrl_period` (default: the period); metrics reduce the samples of this grid.
+    - `steering`, `road`: sampled inputs as in [`jaxsbw.simulate`][] (handwheel angles in rad,
+      road heights in m, on the controller's grid): one trace for every scenario
+      `(samples,)`, or one per scenario `(n_scenarios, samples)` in the order of the rows.
     - `metrics`: `None` (all of `METRICS`), a sequence of names from `METRICS`, or a dict
       `name -> (signal, reduction)` with a signal of `METRIC_SIGNAL_UNITS` and a reduction of
       `REDUCTIONS` (`"peak"` = max |x|, `"rms"`, `"mean"`, `"max"`, `"min"`, `"final"`).
@@ -168,7 +175,12 @@ def sweep(
     mesh = mesh_of(devices)
     n_dev = size_of(mesh)
     chunk = -(-chunk_size // n_dev) * n_dev
-    traced = is_traced((base_params, swept))
+    periods = (n_t - 1) * decimation
+    traces = Traces(*(None if x is None else check_trace(name, x, periods=periods, ctrl_period=base_params.ctrl_period,
+                                                         rows=n)
+                      for name, x in (("steering", steering), ("road", road))))
+    rows = (params, traces)
+    traced = is_traced((base_params, swept, traces))
     if traced and spans_processes(mesh):
         raise ValueError("gradients through a sweep over several processes are not supported; "
                          "pass devices=jax.local_devices()")
@@ -208,18 +220,19 @@ def sweep(
     # The block-start path steps from output sample to output sample, so it sees the voltage
     # only there: it needs every controller sample to be an output sample.
     use_blocks = (integrator == "exponential" and _blocks.applies(base_params, road_feel) and not options.keep
-                  and decimation == 1 and not traced and n * (n_t - 1) >= BLOCK_MIN_SAMPLES)
+                  and decimation == 1 and not traced and n * (n_t - 1) >= BLOCK_MIN_SAMPLES
+                  and all(x is None for x in traces))
     if use_blocks:
         metrics_out, status, traj = run_rows(params, n, lambda p: _run_block_chunk(p, options, mesh), "block-start ")
         redo = np.flatnonzero(status == _NEEDS_ENGINE)
         if redo.size:  # the rows whose voltage reached the limit, through the engine
-            sub = jax.tree.map(lambda x: x[redo], params)
+            sub = jax.tree.map(lambda x: x[redo], rows)
             m, st, _ = run_rows(sub, redo.size, engine_fn, "at the voltage limit: ")
             for k in specs:
                 metrics_out[k][redo] = m[k]
             status[redo] = st
     else:
-        metrics_out, status, traj = run_rows(params, n, engine_fn, "")
+        metrics_out, status, traj = run_rows(rows, n, engine_fn, "")
     good = status == STATUS_OK
     # Never a number that looks like a result for a failed scenario.
     where = jnp.where if traced else np.where

@@ -101,3 +101,47 @@ def raise_on_failure(traj, labels=None):
             f"simulation failed{where}: {STATUS_MESSAGES[int(status[i])]} "
             f"(status {int(status[i])}); pass throw=False to get the trajectory with its status"
         )
+
+
+def check_trace(name: str, trace, *, periods: int, ctrl_period: float, rows: int | None = None):
+    """A sampled input as float64 `(rows, periods + 1)` (or `(periods + 1,)` if `rows` is None
+    and it is one trace), its samples on the controller's grid `t_k = k ctrl_period`.
+
+    `trace` is `(samples,)`, one trace (for every scenario where `rows` is given), or
+    `(rows, samples)`, one per scenario; `samples >= periods + 1` (longer traces are cut).
+    Traced values (inside `jax.grad`) are taken as they are, after the shape checks.
+    """
+    unit = "rad" if name == "steering" else "m"
+    what = f"{name} must be an array of {unit} on the controller's grid t_k = k ctrl_period"
+    if isinstance(trace, (str, bytes, dict)) or trace is None:
+        raise ValueError(f"{name}={trace!r} is not allowed; {what}")
+    traced = is_traced(trace)
+    if not traced:
+        try:
+            trace = np.asarray(trace, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"{name} is not allowed: it is not an array of numbers; {what}") from None
+    shape = np.shape(trace)
+    allowed_ndim = (1,) if rows is None else (1, 2)
+    if len(shape) not in allowed_ndim:
+        more = "" if rows is None else f" or (n_scenarios={rows}, samples)"
+        raise ValueError(f"{name} has shape {shape}; it must be (samples,){more}")
+    if len(shape) == 2 and shape[0] != rows:
+        raise ValueError(f"{name} has {shape[0]} rows; give one trace for all or one per scenario ({rows})")
+    needed = periods + 1
+    if shape[-1] < needed:
+        raise ValueError(
+            f"{name} has {shape[-1]} samples; t1 needs at least {needed} (t1/ctrl_period + 1, "
+            f"ctrl_period={ctrl_period!r} s)"
+        )
+    if not traced:
+        bad = ~np.isfinite(trace)
+        if np.any(bad):
+            index = tuple(int(i) for i in np.argwhere(bad)[0])
+            raise ValueError(f"{name}[{', '.join(map(str, index))}]={float(trace[index])!r} is not allowed; "
+                             "every sample must be finite")
+    trace = trace[..., :needed]
+    xp = jax.numpy if traced else np
+    if rows is not None and len(shape) == 1:
+        trace = xp.broadcast_to(trace, (rows, needed))
+    return xp.asarray(trace, dtype=np.float64)

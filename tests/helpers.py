@@ -71,7 +71,7 @@ def load_experiment(name):
     return module
 
 
-def sampled_data_reference(params, t1):
+def sampled_data_reference(params, t1, steering=None, road=None):
     """The independent NumPy and scipy reference of the sampled-data loop (linear tire):
     `experiments/peers.py`, which shares no code with the package."""
-    return load_experiment("peers").sampled_loop(params, t1)
+    return load_experiment("peers").sampled_loop(params, t1, steering=steering, road=road)

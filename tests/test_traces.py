@@ -1,0 +1,185 @@
+"""Sampled inputs: a measured handwheel trace and a road-height trace on the controller's grid.
+
+The engine is held to the independent NumPy and scipy loop of `experiments/peers.py`, which
+reads the same traces its own way (backward-difference rate, first-order-hold road)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import sampled_data_reference
+
+import jaxsbw
+
+T1 = 1.0
+
+
+def _walk(seed, n, scale):
+    """A smooth random trace: a random walk, low-passed (a driver's hand, a road)."""
+    rng = np.random.default_rng(seed)
+    x = np.cumsum(rng.normal(size=n))
+    kernel = np.ones(25) / 25
+    return scale * np.convolve(x, kernel, mode="same")
+
+
+def _n(params, t1=T1):
+    return int(round(t1 / params.ctrl_period)) + 1
+
+
+def _peak_error(actual, expected):
+    return float(np.max(np.abs(np.asarray(actual) - expected)) / max(np.max(np.abs(expected)), 1e-300))
+
+
+@pytest.mark.parametrize(
+    "case",
+    [
+        dict(surface="dry", steer=0.02, road=2e-3),
+        dict(surface="icy", steer=0.3, road=0.0),  # saturates the motor voltage
+        dict(surface="wet", steer=0.0, road=5e-3),
+    ],
+    ids=["steer+road", "saturating steer", "road only"],
+)
+def test_traces_equal_an_independent_sampled_data_loop(case):
+    params = jaxsbw.paper_params(case["surface"], V=20.0)
+    n = _n(params)
+    steering = _walk(0, n + 5, case["steer"])  # longer than needed: cut
+    road = _walk(1, n, case["road"])
+    traj = jaxsbw.simulate(params, t1=T1, steering=steering, road=road)
+    _, ref = sampled_data_reference(params, T1, steering=steering, road=road)
+    for name, expected in ref.items():
+        if np.max(np.abs(expected)) == 0:
+            np.testing.assert_array_equal(getattr(traj, name), 0.0, err_msg=name)
+            continue
+        assert _peak_error(getattr(traj, name), expected) < 1e-9, name
+    np.testing.assert_array_equal(traj.delta_sw, steering[:n])
+    np.testing.assert_allclose(traj.w, road, rtol=0, atol=1e-15)
+    if case["steer"] == 0.3:
+        assert np.sum(np.abs(ref["motor_voltage"]) == params.v_max) > 10  # the clip is exercised
+
+
+def test_the_controller_reads_the_backward_difference_of_a_trace():
+    # A ramp sampled on the grid: its backward difference is the ramp's slope from k = 1 on and
+    # 0 at k = 0, which is what the analytic ramp's exact rate is at those samples (0 at the
+    # corner): the two runs are the same run.
+    params = jaxsbw.paper_params("dry", steer_input="ramp_hold", steer_t0=0.0, steer_ramp_time=2.0, steer_amp=0.2)
+    t = np.arange(_n(params)) * params.ctrl_period
+    trace = jaxsbw.simulate(params, t1=T1, steering=0.1 * t)
+    analytic = jaxsbw.simulate(params, t1=T1)
+    for name in ("motor_voltage", "delta_fw", "feedback_torque"):
+        assert _peak_error(getattr(trace, name), np.asarray(getattr(analytic, name))) < 1e-12, name
+    # A step: the analytic step's rate is 0, the trace's difference is amp / Ts at the step's
+    # sample, so there the voltage differs by the rate's gains (feed-forward and D) times it.
+    step = jaxsbw.paper_params("dry", steer_input="step", steer_t0=0.1, steer_amp=1e-3)
+    k = int(round(0.1 / step.ctrl_period))
+    # (`params` with a trace runs the same loop as `step` with it: the trace replaces the input.)
+    trace = jaxsbw.simulate(params, t1=T1, steering=np.where(np.arange(_n(step)) >= k, 1e-3, 0.0))
+    analytic = jaxsbw.simulate(step, t1=T1)
+    p = {name: float(getattr(step, name)) for name in step.describe()}
+    rate_ref = 1e-3 / p["steering_ratio"] / p["ctrl_period"]
+    gain = p["ctrl_ff"] * p["Kwm"] / (p["Gr"] * p["Gmr"]) + p["ctrl_kd"]
+    expected = np.clip(float(analytic.motor_voltage[k]) + gain * rate_ref, -p["v_max"], p["v_max"])
+    np.testing.assert_array_equal(trace.motor_voltage[:k], analytic.motor_voltage[:k])
+    np.testing.assert_allclose(trace.motor_voltage[k], expected, rtol=1e-12)
+
+
+def test_a_road_trace_of_a_sine_approaches_the_analytic_sine_road():
+    # First-order hold of a 1 Hz sine at 1 kHz: the error of the hold is O((w Ts)^2).
+    params = jaxsbw.paper_params("dry", steer_amp=0.0)
+    n = _n(params)
+    t = np.arange(n) * params.ctrl_period
+    road = float(params.w_amp) * np.sin(2 * np.pi * float(params.road_freq) * t)
+    held = jaxsbw.simulate(params, t1=T1, steering=np.zeros(n), road=road)
+    exact = jaxsbw.simulate(params, t1=T1)
+    error = _peak_error(held.x2, np.asarray(exact.x2))
+    assert 1e-8 < error < 1e-4  # close, and not identical: the hold is not the sine
+
+
+@pytest.mark.parametrize("tire", ["brush", pytest.param("magic", marks=pytest.mark.slow)])
+def test_nonlinear_tires_with_traces_match_the_adaptive_reference(tire):
+    params = jaxsbw.paper_params("icy", tire=tire, V=20.0)
+    n = _n(params, 0.5)
+    steering, road = _walk(2, n, 0.1), _walk(3, n, 3e-3)  # well into the nonlinear range on ice
+    fast = jaxsbw.simulate(params, t1=0.5, steering=steering, road=road)
+    ref = jaxsbw.simulate(params, t1=0.5, steering=steering, road=road, integrator="adaptive", rtol=1e-10, atol=1e-13)
+    for name in ("delta_fw", "yaw_rate", "tau_e", "x2", "feedback_torque", "motor_voltage"):
+        assert _peak_error(getattr(fast, name), np.asarray(getattr(ref, name))) < 1e-6, name
+
+
+def test_decimated_output_of_a_trace_run_is_every_tenth_sample():
+    params = jaxsbw.paper_params("wet")
+    n = _n(params)
+    steering, road = _walk(4, n, 0.05), _walk(5, n, 1e-3)
+    every = jaxsbw.simulate(params, t1=T1, steering=steering, road=road)
+    tenth = jaxsbw.simulate(params, t1=T1, dt=10 * params.ctrl_period, steering=steering, road=road)
+    np.testing.assert_allclose(tenth.feedback_torque, every.feedback_torque[::10], rtol=1e-12, atol=1e-12)
+
+
+def test_sweep_and_surfaces_take_one_trace_or_one_per_scenario():
+    params = jaxsbw.paper_params("dry")
+    n = _n(params, 0.5)
+    traces = np.stack([_walk(5 + i, n, 0.05) for i in range(3)])
+    road = _walk(9, n, 2e-3)
+    speeds = [10.0, 20.0, 30.0]
+    per = jaxsbw.sweep(params, grid={"V": speeds}, t1=0.5, steering=traces, road=road, keep_trajectories=True,
+                       progress=False)
+    for i, V in enumerate(speeds):
+        one = jaxsbw.simulate(params.replace(V=V), t1=0.5, steering=traces[i], road=road)
+        np.testing.assert_allclose(per.trajectories["feedback_torque"][i], one.feedback_torque, rtol=1e-12, atol=1e-9)
+    surfaces = jaxsbw.simulate_surfaces(t1=0.5, steering=traces[0])
+    for i, s in enumerate(jaxsbw.SURFACES):
+        one = jaxsbw.simulate(jaxsbw.paper_params(s), t1=0.5, steering=traces[0])
+        np.testing.assert_allclose(surfaces.feedback_torque[i], one.feedback_torque, rtol=1e-12, atol=1e-9)
+
+
+def test_gradient_with_respect_to_trace_values_matches_central_differences():
+    params = jaxsbw.paper_params("dry", V=20.0)
+    n = _n(params, 0.2)
+    steering, road = jnp.asarray(_walk(6, n, 0.05)), jnp.asarray(_walk(7, n, 2e-3))
+
+    def final_torque(s, w):
+        return jaxsbw.simulate(params, t1=0.2, steering=s, road=w).feedback_torque[-1]
+
+    gs, gw = jax.grad(final_torque, argnums=(0, 1))(steering, road)
+    h = 1e-6
+    for grad, arg, k in ((gs, 0, 100), (gs, 0, 150), (gw, 1, 120)):
+        def f(x):
+            args = [steering, road]
+            args[arg] = args[arg].at[k].add(x)
+            return final_torque(*args)
+        fd = (f(h) - f(-h)) / (2 * h)
+        np.testing.assert_allclose(grad[k], fd, rtol=1e-5)
+
+
+@pytest.mark.slow
+def test_gradient_through_a_sweep_with_respect_to_trace_values():
+    params = jaxsbw.paper_params("dry", V=20.0)
+    steering, h = jnp.asarray(_walk(6, _n(params, 0.2), 0.05)), 1e-6
+
+    def sweep_metric(s):
+        return jaxsbw.sweep(params, grid={"V": [10.0, 20.0]}, t1=0.2, steering=s, metrics=["rms_feedback_torque"],
+                            progress=False).metrics["rms_feedback_torque"].sum()
+
+    g = jax.grad(sweep_metric)(steering)
+    fd = (sweep_metric(steering.at[100].add(h)) - sweep_metric(steering.at[100].add(-h))) / (2 * h)
+    np.testing.assert_allclose(g[100], fd, rtol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(steering=np.zeros(10)), r"steering has 10 samples; t1 needs at least 1001"),
+        (dict(road=np.r_[np.zeros(500), np.nan, np.zeros(600)]), r"road\[500\]=nan is not allowed"),
+        (dict(steering=np.zeros((2, 1001))), r"steering has shape \(2, 1001\)"),
+        (dict(steering="trace.csv"), r"steering='trace.csv' is not allowed"),
+        (dict(road=[[1.0, "x"]]), r"road is not allowed: it is not an array of numbers"),
+    ],
+)
+def test_bad_traces_are_refused(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        jaxsbw.simulate(jaxsbw.paper_params("dry"), t1=1.0, **kwargs)
+
+
+def test_a_sweep_refuses_traces_of_the_wrong_number_of_rows():
+    with pytest.raises(ValueError, match=r"steering has 3 rows; give one trace for all or one per scenario \(2\)"):
+        jaxsbw.sweep(jaxsbw.paper_params("dry"), grid={"V": [10.0, 20.0]}, t1=0.1, steering=np.zeros((3, 101)),
+                     progress=False)
