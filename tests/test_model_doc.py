@@ -73,6 +73,19 @@ def test_state_orders_are_the_code_s():
     assert tuple(listed) == jaxsbw.STATE_NAMES
 
 
+def test_every_name_the_page_cites_exists():
+    cited = set(re.findall(r"\bjaxsbw((?:\.[A-Za-z_]\w*)+)", PAGE))
+    assert cited, "the page cites the API"
+    missing = []
+    for dotted in cited:
+        obj = jaxsbw
+        for part in dotted.strip(".").split("."):
+            obj = getattr(obj, part, None)
+        if obj is None:
+            missing.append("jaxsbw" + dotted)
+    assert not missing, f"docs/model.md cites names jaxsbw does not have: {missing}"
+
+
 def test_recorded_signals_are_signal_units():
     text = _section(8)
     listed = text[text.index("The recorded signals"):].split("\n\n")[0]
