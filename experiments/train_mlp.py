@@ -12,7 +12,7 @@ import time
 import numpy as np
 
 import jaxsbw
-from jaxsbw._cli.train import plot_currents, plot_losses
+from jaxsbw._plots import plot_currents, plot_losses
 from jaxsbw._io import write_text
 
 TARGET_MSE = 1e-8  # A^2: the validation MSE whose time to reach is measured

@@ -76,3 +76,172 @@ def write_paper_figures(traj, labels, out_dir) -> list:
     steering = out / "fig9a_steering.png"
     plot_steering(traj, labels, steering)
     return [steering] + [f[0] for f in figures]
+
+
+def plot_losses(histories: dict, path, *, title: str = "") -> None:
+    """MSE (A^2) against iteration and against wall time (s) for each `TrainHistory` of
+    `histories` (label -> history), train and validation, as a PNG at `path`."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for label, h in histories.items():
+        for ax, xs in zip(axes, (h.iteration, h.wall_time)):
+            ax.semilogy(xs, h.train_mse, label=f"{label} train")
+            if np.any(np.isfinite(h.val_mse)):
+                ax.semilogy(xs, h.val_mse, "--", label=f"{label} validation")
+    axes[0].set_xlabel("iteration")
+    axes[1].set_xlabel("wall time (s, compile excluded)")
+    for ax in axes:
+        ax.set_ylabel("MSE (A$^2$)")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    save_figure(fig, path, dpi=110)
+    plt.close(fig)
+
+
+def plot_currents(t, target, network, path, *, title: str = "") -> None:
+    """Fig. 10 kind: the Eq. (48) target and the network's current (A) over time `t` (s), and
+    their difference, as a PNG at `path`."""
+    plt = _pyplot()
+    fig, (ax, ax_err) = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
+    ax.plot(t, target, label="target, Eq. (48)")
+    ax.plot(t, network, "--", label="network")
+    ax.set_ylabel("current (A)")
+    ax.legend()
+    ax_err.plot(t, np.asarray(network) - np.asarray(target))
+    ax_err.set_ylabel("error (A)")
+    ax_err.set_xlabel("t (s)")
+    fig.suptitle(title)
+    fig.tight_layout()
+    save_figure(fig, path, dpi=110)
+    plt.close(fig)
+
+
+def plot_fit_torque(before, after, target, surfaces, path) -> None:
+    """The feedback torque (N m) with the initial and the fitted scale factors of Eq. (48),
+    one row per surface, beside the fitted `target` (`(len(surfaces), n)`, or `None` for the
+    feel objective); `before` and `after` are batched trajectories, one row per surface."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(len(surfaces), 2, figsize=(9, 2.4 * len(surfaces)), squeeze=False)
+    for i, s in enumerate(surfaces):
+        t = np.asarray(after.t[i])
+        axes[i, 0].plot(t, np.asarray(before.feedback_torque[i]), "0.5", lw=0.8, label="initial factors")
+        axes[i, 1].plot(t, np.asarray(after.feedback_torque[i]), "C3", lw=0.8, label="fitted factors")
+        if target is not None:
+            for ax in axes[i]:
+                ax.plot(t, target[i], "k--", lw=0.6, label="target")
+        for ax in axes[i]:
+            ax.set_ylabel(f"{s}: torque [N m]")
+            ax.legend(fontsize=7, loc="upper right")
+    for ax in axes[-1]:
+        ax.set_xlabel("t [s]")
+    fig.tight_layout()
+    save_figure(fig, path, dpi=80)
+    plt.close(fig)
+
+
+# At most this many tick labels per heat-map axis; more swept values are labelled every k-th.
+MAX_TICK_LABELS = 12
+
+
+def _label_cells(axis, values) -> None:
+    """Ticks at the centres of equal cells, labelled with the swept values themselves."""
+    positions = np.arange(len(values))
+    step = max(1, int(np.ceil(len(values) / MAX_TICK_LABELS)))
+    shown = positions[::step]
+    axis.set_ticks(shown)
+    axis.set_ticklabels([f"{values[i]:g}" for i in shown])
+
+
+def heatmap_figure(data, row_values, column_values, *, row_label: str, column_label: str, value_label: str,
+                   title: str = ""):
+    """A heat map of `data` (`(len(row_values), len(column_values))`; `nan` left blank) with
+    one equal cell per grid point, however unevenly the values are spaced, and the swept
+    values as tick labels (every k-th where there are more than `MAX_TICK_LABELS`).
+
+    **Returns:** the matplotlib `Figure` (the caller saves and closes it).
+    """
+    plt = _pyplot()
+    data = np.asarray(data, dtype=np.float64)
+    rows, columns = np.asarray(row_values), np.asarray(column_values)
+    if data.shape != (len(rows), len(columns)):
+        raise ValueError(f"data has shape {data.shape}; the values give ({len(rows)}, {len(columns)})")
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    image = ax.imshow(np.ma.masked_invalid(data), origin="lower", aspect="auto", cmap="viridis",
+                      interpolation="nearest")
+    fig.colorbar(image, ax=ax, label=value_label)
+    _label_cells(ax.xaxis, columns)
+    _label_cells(ax.yaxis, rows)
+    if max(len(f"{v:g}") for v in columns) * min(len(columns), MAX_TICK_LABELS) > 40:
+        ax.tick_params(axis="x", labelrotation=45)
+    ax.set_xlabel(column_label)
+    ax.set_ylabel(row_label)
+    ax.set_title(title)
+    fig.tight_layout()
+    return fig
+
+
+def write_heatmaps(result, grid: dict, out) -> list:
+    """One PNG per metric of a grid sweep into `out`: a heat map over the first two swept
+    names (rows: the first; a line plot for one name); further swept names are fixed at their
+    first value. `result` is the `SweepResult` of `grid` (name -> values, in grid order).
+
+    **Returns:** the paths written.
+    """
+    from pathlib import Path
+
+    plt = _pyplot()
+    units = result.units()
+    names = list(grid)
+    values = {k: np.asarray(v) for k, v in grid.items()}
+    shape = tuple(len(v) for v in values.values())
+    paths = []
+    for metric, data in result.metrics.items():
+        cube = np.asarray(data).reshape(shape)
+        while cube.ndim > 2:
+            cube = cube[..., 0]
+        fixed = ", ".join(f"{k}={values[k][0]:g}" for k in names[2:])
+        title = metric + (f" ({fixed})" if fixed else "") + "; blank = failed"
+        if cube.ndim == 1:
+            fig, ax = plt.subplots(figsize=(6, 4.5))
+            ax.plot(values[names[0]], cube, "o-")
+            ax.set_xlabel(f"{names[0]} [{units[names[0]]}]")
+            ax.set_ylabel(f"{metric} [{units[metric]}]")
+            ax.set_title(title)
+            fig.tight_layout()
+        else:
+            fig = heatmap_figure(cube, values[names[0]], values[names[1]], row_label=f"{names[0]} [{units[names[0]]}]",
+                                 column_label=f"{names[1]} [{units[names[1]]}]",
+                                 value_label=f"{metric} [{units[metric]}]", title=title)
+        path = Path(out) / f"heatmap_{metric}.png"
+        save_figure(fig, path)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def plot_bode(freqs, panels: dict, title: str, path) -> None:
+    """Bode plot: magnitude (dB of the gain in its unit) and phase (deg) over frequency (Hz, log
+    axis), one column per panel. `panels`: panel title -> {curve label (with the gain's unit)
+    -> complex gains `(len(freqs),)`}, e.g. from `jaxsbw.frequency_response`."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(2, len(panels), figsize=(5.5 * len(panels), 6), sharex=True, squeeze=False)
+    for column, (panel, curves) in enumerate(panels.items()):
+        magnitude, phase = axes[0, column], axes[1, column]
+        for label, gains in curves.items():
+            gains = np.asarray(gains)
+            magnitude.semilogx(freqs, 20 * np.log10(np.abs(gains)), label=label)
+            # Unwrapped, so a phase that keeps falling is drawn as it falls, not folded.
+            phase.semilogx(freqs, np.degrees(np.unwrap(np.angle(gains))), label=label)
+        magnitude.set_title(panel)
+        magnitude.set_ylabel("magnitude [dB re 1 unit/unit]")
+        phase.set_ylabel("phase [deg]")
+        phase.set_xlabel("frequency [Hz]")
+        for ax in (magnitude, phase):
+            ax.grid(True, which="both", alpha=0.3)
+        magnitude.legend(fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    save_figure(fig, path)
+    plt.close(fig)

@@ -181,22 +181,35 @@ def _fig11(out: Path, nets, t1):
     return {s: float(np.max(np.abs(batch.feedback_torque[i]))) for i, s in enumerate(SURFACES)}
 
 
-def reproduce(out, *, smoke: bool = False, seed: int = 0, log=print) -> dict:
+def reproduce(out, *, smoke: bool = False, seed: int = 0, log=print, argument: str = "out") -> dict:
     """Regenerate Tables 1, 2, 4, 5, 6 and Figs. 8-11 into `out`, with `out/report.md`.
 
     **Arguments:**
 
-    - `out`: output directory (created); every file is written atomically.
+    - `out`: output directory, replaced as a whole by the complete set when the run succeeds
+      (a failed or killed run leaves it as it was). It must be new, empty, or an earlier
+      jaxsbw run's output (docs/choices.md, "Output files").
     - `smoke`: a seconds-long version (short runs, few training steps) for tests.
     - `seed`: seed of the simulated training data and of the networks' initial weights.
     - `log`: where progress lines go (`print` by default).
+    - `argument`: how error messages name `out` (the CLI passes `"--out"`).
 
     **Returns:** a dict of every number the report quotes.
+
+    **Raises:** `ValueError` if `out` holds files that no jaxsbw run wrote (before any work).
     """
+    from ._io import output_set
+
+    with output_set(out, "reproduce", argument=argument) as staging:
+        summary = _reproduce_into(staging, smoke=smoke, seed=seed, log=log)
+    log(f"done in {summary['seconds']:.0f} s: {Path(out) / 'report.md'}")
+    return summary
+
+
+def _reproduce_into(out: Path, *, smoke: bool, seed: int, log) -> dict:
     from ._plots import write_paper_figures
     from ._simulate import simulate_surfaces
 
-    out = Path(out)
     start = time.perf_counter()
     t1 = 2.0 if smoke else 10.0
     size = dict(n_scenarios=4, t1=1.0, max_steps=30) if smoke else dict(n_scenarios=12, t1=3.0, max_steps=400)
@@ -243,7 +256,6 @@ def reproduce(out, *, smoke: bool = False, seed: int = 0, log=print) -> dict:
     summary["seconds"] = time.perf_counter() - start
     write_text(out / "report.md", _report(summary, params_md, tables))
     write_text(out / "summary.json", json.dumps(summary, indent=2))
-    log(f"done in {summary['seconds']:.0f} s: {out / 'report.md'}")
     return summary
 
 

@@ -60,10 +60,29 @@ class SweepResult(eqx.Module):
 
     def save(self, directory, name: str = "sweep") -> dict[str, Path]:
         """Write `name.npz` (every array, plus status and reasons) and `name.csv` (parameters,
-        metrics, ok and status, one row per scenario) to `directory`, each atomically.
+        metrics, ok and status, one row per scenario) as one output set: `directory` is
+        replaced as a whole, atomically, so it holds either the previous set or this one.
+
+        `directory` must be new, empty, or an earlier jaxsbw output (it then holds a
+        `.jaxsbw-output.json` manifest); docs/choices.md ("Output files") explains why.
 
         **Returns:** `{"npz": path, "csv": path}`.
+
+        **Raises:** `ValueError` if `directory` holds files that no jaxsbw run wrote, or if
+        `name` is not a plain file name.
         """
+        from ._io import output_set
+
+        if not isinstance(name, str) or not name or name != Path(name).name or name.startswith("."):
+            raise ValueError(f"name={name!r} is not allowed; it must be a plain file name such as 'sweep'")
+        with output_set(directory, "sweep", argument="directory") as staging:
+            self._write_files(staging, name)
+        directory = Path(directory)
+        return dict(npz=directory / f"{name}.npz", csv=directory / f"{name}.csv")
+
+    def _write_files(self, directory, name: str = "sweep") -> dict[str, Path]:
+        """Write `name.npz` and `name.csv` into `directory`, each file atomically but not as a
+        set; `save` (and `jaxsbw sweep`) call it inside a staging folder."""
         directory = Path(directory)
         units = self.units()
         arrays = {f"param_{k}": np.asarray(v) for k, v in self.params.items()}

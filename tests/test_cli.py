@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from jaxsbw._cli import main
+from jaxsbw._io import MANIFEST_NAME, verify_output_dir
 
 
 def test_simulate_writes_csv_and_plots(tmp_path, capsys):
@@ -22,7 +23,10 @@ def test_simulate_writes_csv_and_plots(tmp_path, capsys):
             "fig9c_aligning_moment.png",
             "fig11_feedback_torque.png",
         ]
+        + [MANIFEST_NAME]
     )
+    # The manifest lists exactly the files of the set, with their digests.
+    assert set(verify_output_dir(out)["files"]) == set(names) - {MANIFEST_NAME}
     lines = (out / "trajectory_wet.csv").read_text().splitlines()
     assert lines[0].startswith("# jaxsbw ") and "surface=wet" in lines[0]
     header = [line for line in lines if not line.startswith("#")][0].split(",")
@@ -91,7 +95,8 @@ def trained(tmp_path_factory):
 
 def test_train_writes_model_history_and_plots(trained):
     names = sorted(p.name for p in trained.iterdir())
-    assert names == ["wet.mlp", "wet_current.png", "wet_history.csv", "wet_loss.png"]
+    assert names == [MANIFEST_NAME, "wet.mlp", "wet_current.png", "wet_history.csv", "wet_loss.png"]
+    verify_output_dir(trained)
     history = np.loadtxt(trained / "wet_history.csv", delimiter=",")
     assert history.shape[1] == 4 and history[-1, 1] < history[0, 1]  # training lowered the MSE
 

@@ -2,6 +2,11 @@
 
 import argparse
 
+OUT_HELP = (
+    "output directory, replaced as a whole when the run succeeds (a failed or killed run "
+    "leaves it as it was): new, empty, or an earlier jaxsbw run's output; see docs/choices.md"
+)
+
 
 def parse_overrides(items):
     overrides = {}

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import parse_overrides
+from .common import OUT_HELP, parse_overrides
 
 
 def add_fit_parser(subparsers) -> None:
@@ -31,7 +31,7 @@ def add_fit_parser(subparsers) -> None:
     p.add_argument("--init", default="paper", choices=PRESETS, help="starting factors (default Table 1)")
     p.add_argument("--max-steps", type=int, default=50, help="iteration limit")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="override a parameter")
-    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--out", required=True, help=OUT_HELP)
     p.set_defaults(run=_run_fit)
 
 
@@ -95,8 +95,9 @@ def read_target(path, surfaces, t1: float, dt: float | None, ctrl_period: float)
 
 def _run_fit(args) -> int:
     from .._fit import fit_scale_factors, simulate_factors
-    from .._io import write_csv, write_text
+    from .._io import check_output_dir, output_set, write_csv, write_text
     from .._model.params import SURFACES, paper_params
+    from .._plots import plot_fit_torque
     from .._validation import output_grid
 
     surfaces = tuple(SURFACES) if args.surface == "all" else (args.surface,)
@@ -112,6 +113,7 @@ def _run_fit(args) -> int:
     # Validate the target before any simulation or file.
     is_feel = args.target == "feel"
     target = "feel" if is_feel else read_target(args.target, surfaces, args.t1, args.dt, init_params[0].ctrl_period)
+    check_output_dir(args.out)
     print(f"jaxsbw fit: {', '.join(surfaces)} to {args.target}; t1={args.t1} s, "
           f"dt={init_params[0].ctrl_period if args.dt is None else args.dt} s", flush=True)
     fit = fit_scale_factors(
@@ -131,44 +133,19 @@ def _run_fit(args) -> int:
         from .._fit import default_feel
 
         summary["feel"] = default_feel().report(after.feedback_torque, after, surfaces)
-    out = Path(args.out)
-    write_text(out / "factors.json", json.dumps(summary, indent=2) + "\n")
-    write_csv(
-        out / "history.csv",
-        dict(iteration=np.arange(len(fit.history)), loss=fit.history),
-        dict(iteration="-", loss="-"),
-        comment=f"jaxsbw fit: method={fit.method} stop_reason={fit.stop_reason}",
-    )
-    _plot(before, after, None if is_feel else target, surfaces, out / "fit_torque.png")
+    with output_set(args.out, "fit") as out:
+        write_text(out / "factors.json", json.dumps(summary, indent=2) + "\n")
+        write_csv(
+            out / "history.csv",
+            dict(iteration=np.arange(len(fit.history)), loss=fit.history),
+            dict(iteration="-", loss="-"),
+            comment=f"jaxsbw fit: method={fit.method} stop_reason={fit.stop_reason}",
+        )
+        plot_fit_torque(before, after, None if is_feel else target, surfaces, out / "fit_torque.png")
     for i, s in enumerate(surfaces):
         a, b, c = fit.scale_factors[i]
         print(f"  {s}: a={a:.6g} A/cm, b={b:.6g} A/rad, c={c:.6g} A/(N m)", flush=True)
     print(f"  {fit.stop_reason} after {len(fit.history) - 1} iterations; wrote factors.json, "
-          f"history.csv, fit_torque.png to {out}", flush=True)
+          f"history.csv, fit_torque.png to {args.out}", flush=True)
     return 0
 
-
-def _plot(before, after, target, surfaces, path):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from .._io import save_figure
-
-    fig, axes = plt.subplots(len(surfaces), 2, figsize=(9, 2.4 * len(surfaces)), squeeze=False)
-    for i, s in enumerate(surfaces):
-        t = np.asarray(after.t[i])
-        axes[i, 0].plot(t, np.asarray(before.feedback_torque[i]), "0.5", lw=0.8, label="initial factors")
-        axes[i, 1].plot(t, np.asarray(after.feedback_torque[i]), "C3", lw=0.8, label="fitted factors")
-        if target is not None:
-            for ax in axes[i]:
-                ax.plot(t, target[i], "k--", lw=0.6, label="target")
-        for ax in axes[i]:
-            ax.set_ylabel(f"{s}: torque [N m]")
-            ax.legend(fontsize=7, loc="upper right")
-    for ax in axes[-1]:
-        ax.set_xlabel("t [s]")
-    fig.tight_layout()
-    save_figure(fig, path, dpi=80)
-    plt.close(fig)

@@ -1,11 +1,10 @@
 """`jaxsbw simulate`: the coupled loop on one or all surfaces, to CSVs and plots."""
 
 import time
-from pathlib import Path
 
 import numpy as np
 
-from .common import parse_overrides
+from .common import OUT_HELP, parse_overrides
 
 
 def add_simulate_parser(sub):
@@ -24,14 +23,14 @@ def add_simulate_parser(sub):
         help="override a parameter, e.g. --set V=20 (repeatable)",
     )
     p.add_argument("--model", default=None, help="a saved road-feel network to use in place of Eq. (48)")
-    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--out", required=True, help=OUT_HELP)
     p.set_defaults(run=_run_simulate)
 
 
 def _run_simulate(args) -> int:
     import jax
 
-    from .._io import write_csv
+    from .._io import check_output_dir, output_set, write_csv
     from .._model.loop import SIGNAL_UNITS
     from .._model.params import SURFACES, paper_params, stack_params
     from .._plots import write_paper_figures
@@ -48,6 +47,7 @@ def _run_simulate(args) -> int:
         from .._serialise import load_model
 
         road_feel = load_model(args.model)
+    check_output_dir(args.out)
     dt = paper_params(surfaces[0], **overrides).ctrl_period if args.dt is None else args.dt
     print(f"jaxsbw simulate: {', '.join(surfaces)}; t1={args.t1} s, dt={dt} s", flush=True)
     start = time.perf_counter()
@@ -59,19 +59,19 @@ def _run_simulate(args) -> int:
     jax.block_until_ready(traj)
     print(f"  simulated in {time.perf_counter() - start:.1f} s (compilation included)", flush=True)
 
-    out = Path(args.out)
     batched = np.ndim(traj.t) == 2
     params = stack_params([paper_params(s, **overrides) for s in surfaces])
-    for i, s in enumerate(surfaces):
-        columns = {k: (v[i] if batched else v) for k, v in traj.signals().items()}
-        write_csv(
-            out / f"trajectory_{s}.csv",
-            columns,
-            SIGNAL_UNITS,
-            comment=_provenance(s, params, i),
-        )
-    figures = write_paper_figures(traj, surfaces, out)
-    print(f"  wrote {len(surfaces)} CSV files and {len(figures)} plots to {out}", flush=True)
+    with output_set(args.out, "simulate") as out:
+        for i, s in enumerate(surfaces):
+            columns = {k: (v[i] if batched else v) for k, v in traj.signals().items()}
+            write_csv(
+                out / f"trajectory_{s}.csv",
+                columns,
+                SIGNAL_UNITS,
+                comment=_provenance(s, params, i),
+            )
+        figures = write_paper_figures(traj, surfaces, out)
+    print(f"  wrote {len(surfaces)} CSV files and {len(figures)} plots to {args.out}", flush=True)
     return 0
 
 

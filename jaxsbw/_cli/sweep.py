@@ -2,11 +2,10 @@
 
 import math
 import time
-from pathlib import Path
 
 import numpy as np
 
-from .common import parse_overrides
+from .common import OUT_HELP, parse_overrides
 
 
 def add_sweep_parser(subparsers):
@@ -39,7 +38,7 @@ def add_sweep_parser(subparsers):
         "--cache-dir", default=None, help="persistent compilation cache (default ~/.cache/jaxsbw/xla; 'none' to disable)"
     )
     p.add_argument("--no-plots", action="store_true", help="write only the CSV and NPZ files")
-    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--out", required=True, help=OUT_HELP)
     p.set_defaults(run=_run_sweep)
 
 
@@ -70,7 +69,9 @@ def _parse_values(item):
 def _run_sweep(args) -> int:
     import jax
 
+    from .._io import check_output_dir, output_set
     from .._model.params import paper_params
+    from .._plots import write_heatmaps
     from .._process import enable_compilation_cache, keep_host_memory
     from .._scenarios import batched_params, scenarios
     from .._sweep import sweep
@@ -93,9 +94,7 @@ def _run_sweep(args) -> int:
     if args.chunk_size < 1:
         raise ValueError(f"--chunk-size {args.chunk_size} is not allowed; it must be >= 1")
     output_grid(args.t1, args.dt, base.ctrl_period)  # checks t1, dt and their fit to the controller's period
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out} exists and is not a directory")
+    check_output_dir(args.out)
 
     if (args.cache_dir or "").lower() != "none":
         enable_compilation_cache(args.cache_dir)
@@ -112,49 +111,10 @@ def _run_sweep(args) -> int:
     for i, reason in list(result.failures().items())[:5]:
         row = ", ".join(f"{k}={float(np.asarray(v)[i]):g}" for k, v in result.params.items())
         print(f"  failed: {row}: {reason}", flush=True)
-    files = result.save(out)
-    written = [files["csv"], files["npz"]]
-    if not args.no_plots:
-        written += write_heatmaps(result, grid, out)
-    print(f"  wrote {len(written)} files to {out}", flush=True)
+    with output_set(args.out, "sweep") as staging:
+        written = list(result._write_files(staging).values())
+        if not args.no_plots:
+            written += write_heatmaps(result, grid, staging)
+    print(f"  wrote {len(written)} files to {args.out}", flush=True)
     return 0
 
-
-def write_heatmaps(result, grid: dict, out):
-    """One PNG per metric of a grid sweep: a heat map over the first two swept names (a line
-    plot for one); further swept names are fixed at their first value."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from .._io import save_figure
-
-    units = result.units()
-    names = list(grid)
-    values = {k: np.asarray(v) for k, v in grid.items()}
-    shape = tuple(len(v) for v in values.values())
-    paths = []
-    for metric, data in result.metrics.items():
-        grid = np.asarray(data).reshape(shape)
-        while grid.ndim > 2:
-            grid = grid[..., 0]
-        fig, ax = plt.subplots(figsize=(6, 4.5))
-        if grid.ndim == 1:
-            ax.plot(values[names[0]], grid, "o-")
-            ax.set_xlabel(f"{names[0]} [{units[names[0]]}]")
-            ax.set_ylabel(f"{metric} [{units[metric]}]")
-        else:
-            x, y = values[names[1]], values[names[0]]
-            mesh = ax.pcolormesh(x, y, np.ma.masked_invalid(grid), shading="nearest", cmap="viridis")
-            fig.colorbar(mesh, ax=ax, label=f"{metric} [{units[metric]}]")
-            ax.set_xlabel(f"{names[1]} [{units[names[1]]}]")
-            ax.set_ylabel(f"{names[0]} [{units[names[0]]}]")
-        fixed = ", ".join(f"{k}={values[k][0]:g}" for k in names[2:])
-        ax.set_title(metric + (f" ({fixed})" if fixed else "") + "; blank = failed")
-        fig.tight_layout()
-        path = out / f"heatmap_{metric}.png"
-        save_figure(fig, path)
-        plt.close(fig)
-        paths.append(path)
-    return paths

@@ -5,8 +5,8 @@ import os
 
 import numpy as np
 
-from .._io import save_figure
 from .._model.params import SURFACES
+from .common import OUT_HELP
 
 CLI_SURFACES = SURFACES + ("all",)
 CLI_METHODS = ("lm", "adam", "sgd")
@@ -25,7 +25,7 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--shared", action="store_true",
                    help="with --surface all: one network for all surfaces, taking (a, b, c) as extra inputs")
     p.add_argument("--method", choices=CLI_METHODS, default="lm", help="lm (trainlm), adam or sgd (learngdm)")
-    p.add_argument("--out", required=True, help="output directory (created if missing)")
+    p.add_argument("--out", required=True, help=OUT_HELP)
     p.add_argument("--n-scenarios", type=int, default=20, help="simulated manoeuvres per surface")
     p.add_argument("--t1", type=float, default=3.0, help="duration of each manoeuvre (s)")
     p.add_argument("--subsample", type=int, default=10, help="keep every n-th 1 kHz sample")
@@ -97,16 +97,18 @@ def run_train(args) -> int:
     """Run `jaxsbw train` with parsed `args`; returns the exit status.
 
     `--surface all` trains one network per surface (the paper's way), or with `--shared` one
-    6-input network for all surfaces. Nothing is written until training has succeeded, and
-    every file is written atomically.
+    6-input network for all surfaces. Nothing is written until training has succeeded; the
+    files are written as one set that replaces `--out` as a whole (docs/choices.md, "Output files").
 
     **Raises:** `ValueError` / `OSError` for bad arguments or unwritable output (the CLI
     prints them as one line).
     """
-    from .._io import write_text
+    from .._io import check_output_dir, output_set, write_text
+    from .._plots import plot_currents, plot_losses
     from .._serialise import save_model
 
     _check_args(args)
+    check_output_dir(args.out)
     if args.surface == "all" and args.shared:
         jobs = [("all", SURFACES, True)]
     elif args.surface == "all":
@@ -114,57 +116,16 @@ def run_train(args) -> int:
     else:
         jobs = [(args.surface, (args.surface,), False)]
     results = [(name, *_train_one(name, surfaces, args, factors)) for name, surfaces, factors in jobs]
-    for name, model, hist, (t, target, network) in results:
+    with output_set(args.out, "train") as staging:
+        for name, model, hist, (t, target, network) in results:
+            stem = os.path.join(staging, name)
+            save_model(stem + ".mlp", model)
+            write_text(stem + "_history.csv", hist.csv_text())
+            plot_losses({args.method: hist}, stem + "_loss.png", title=f"{name}: training")
+            plot_currents(t, target, network, stem + "_current.png",
+                          title=f"{name}: Eq. (48) target and network current")
+    for name, *_ in results:
         stem = os.path.join(args.out, name)
-        save_model(stem + ".mlp", model)
-        write_text(stem + "_history.csv", hist.csv_text())
-        plot_losses({args.method: hist}, stem + "_loss.png", title=f"{name}: training")
-        plot_currents(t, target, network, stem + "_current.png", title=f"{name}: Eq. (48) target and network current")
         print(f"wrote {stem}.mlp, {stem}_history.csv, {stem}_loss.png, {stem}_current.png")
     return 0
 
-
-def plot_losses(histories: dict, path, *, title: str = "") -> None:
-    """MSE (A^2) against iteration and against wall time for each `TrainHistory`."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    for label, h in histories.items():
-        for ax, xs in zip(axes, (h.iteration, h.wall_time)):
-            ax.semilogy(xs, h.train_mse, label=f"{label} train")
-            if np.any(np.isfinite(h.val_mse)):
-                ax.semilogy(xs, h.val_mse, "--", label=f"{label} validation")
-    axes[0].set_xlabel("iteration")
-    axes[1].set_xlabel("wall time (s, compile excluded)")
-    for ax in axes:
-        ax.set_ylabel("MSE (A$^2$)")
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.suptitle(title)
-    fig.tight_layout()
-    save_figure(fig, path, dpi=110)
-    plt.close(fig)
-
-
-def plot_currents(t, target, network, path, *, title: str = "") -> None:
-    """Fig. 10 kind: the Eq. (48) target and the network's current (A) over time (s)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (ax, ax_err) = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
-    ax.plot(t, target, label="target, Eq. (48)")
-    ax.plot(t, network, "--", label="network")
-    ax.set_ylabel("current (A)")
-    ax.legend()
-    ax_err.plot(t, np.asarray(network) - np.asarray(target))
-    ax_err.set_ylabel("error (A)")
-    ax_err.set_xlabel("t (s)")
-    fig.suptitle(title)
-    fig.tight_layout()
-    save_figure(fig, path, dpi=110)
-    plt.close(fig)
