@@ -24,7 +24,8 @@ new file git would pick up (untracked and not ignored). It flags:
 4. *Notes that only the developers have*: the restored-model notes' file name in capitals (the
    project's page is the lower-case `docs/model.md`), the developers' `shared` folder
    (`../shared`, `shared/paper`), and tracker references, "issue 7", "issues 3 and 4",
-   "issue #7" (a journal's "Volume 20, Issue 5" is a citation and is allowed).
+   "issue #7" (a journal's "Volume 20, Issue 5" is a citation, and an upstream project's
+   "jax issue 40150" or a URL to its tracker is public: both are allowed).
 """
 
 import fnmatch
@@ -46,6 +47,11 @@ _DEVELOPER_NOTES = re.compile(
 )
 _TRACKER = re.compile(r"\bissues?\s*(?:no\.?\s*)?#?\d+", re.IGNORECASE)
 _JOURNAL_ISSUE = re.compile(r"volume\s+\d+,?\s*$", re.IGNORECASE)
+# An upstream project's tracker is public: "jax issue 40150" is a reference a user can follow.
+_UPSTREAM_ISSUE = re.compile(
+    r"\b(?:jax|jaxlib|xla|diffrax|equinox|optimistix|optax|lineax|numpy|scipy|matplotlib|pytest)\s+$",
+    re.IGNORECASE,
+)
 _MD_LINK = re.compile(r"!?\[[^\]\n]*\]\(\s*<?([^)\s>]+)>?(?:\s+\"[^\"]*\")?\s*\)")
 _PRIVATE_MODULE = re.compile(r"(?<![\w.])jaxsbw\.(_\w+)")
 _TRAILING = ".,:;!?)]}'\"`*"
@@ -119,7 +125,8 @@ def dangling_references(path: str, text: str, files, read=None) -> list[str]:
         for m in _DEVELOPER_NOTES.finditer(segment):
             report(m.start(), f"refers to developer notes a user does not have: {m.group(0)!r}")
         for m in _TRACKER.finditer(segment):
-            if not _JOURNAL_ISSUE.search(segment[max(0, m.start() - 20) : m.start()]):
+            before = segment[max(0, m.start() - 20) : m.start()]
+            if not (_JOURNAL_ISSUE.search(before) or _UPSTREAM_ISSUE.search(before)):
                 report(m.start(), f"refers to an issue tracker a user does not have: {m.group(0)!r}")
         for m in path_pattern.finditer(segment):
             if segment[m.end() : m.end() + 1] in ("{", "<", "$"):
@@ -195,6 +202,7 @@ def _flags(text, path="docs/engine.md"):
         "[home](../README.md), [web](https://example.org/x.md), [here](#the-engine)",
         "`jaxsbw._engine`, `jaxsbw._model.loop`, jaxsbw.simulate",
         "Engineering Journal, Volume 20, Issue 5 (2016).",
+        "slow on scalar carries (jax issue 40150; https://github.com/jax-ml/jax/issues/40150)",
         "This is an issue for later; the tissue 3 is not one.",
     ],
 )
