@@ -8,6 +8,7 @@ import sys
 from .common import OneLineParser
 from .fit import add_fit_parser
 from .reproduce import add_reproduce_parser
+from .response import add_response_parser
 from .simulate import add_simulate_parser
 from .sweep import add_sweep_parser
 from .train import add_train_parser
@@ -19,7 +20,8 @@ def build_parser():
     parser = OneLineParser(prog="jaxsbw", description="Steer-by-wire road-feel simulator")
     parser.add_argument("--version", action="version", version=f"jaxsbw {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
-    for add in (add_simulate_parser, add_train_parser, add_fit_parser, add_sweep_parser, add_reproduce_parser):
+    for add in (add_simulate_parser, add_train_parser, add_fit_parser, add_sweep_parser, add_reproduce_parser,
+                add_response_parser):
         add(sub)
     return parser
 
