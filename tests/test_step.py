@@ -153,3 +153,31 @@ def test_a_bad_row_of_a_batch_is_named():
     batch = SimpleNamespace(**{k: np.stack([getattr(good, k), getattr(bad, k)]) for k in ("t", "delta_sw", "yaw_rate")})
     with pytest.raises(ValueError, match=r"at batch index 1"):
         jaxsbw.step_response_metrics(batch)
+
+
+def test_experiment_writes_only_its_own_section(tmp_path):
+    from helpers import load_experiment
+
+    experiment = load_experiment("step_steer")
+    doc = tmp_path / "inputs.md"
+    experiment.write_section(doc, experiment.SECTION + "\n\nfirst\n")
+    assert doc.read_text().startswith("# Inputs and analyses\n") and "first" in doc.read_text()
+    doc.write_text(doc.read_text() + "\n## Frequency response\n\ntheirs\n")
+    experiment.write_section(doc, experiment.SECTION + "\n\nsecond\n")
+    text = doc.read_text()
+    assert "first" not in text and "second" in text and "## Frequency response\n\ntheirs\n" in text
+    assert text.count(experiment.SECTION) == 1
+
+
+@pytest.mark.slow  # nine step steers, three tires compiled: about 10 s on 2 cores
+def test_experiment_smoke(tmp_path):
+    from helpers import load_experiment
+
+    experiment = load_experiment("step_steer")
+    result = experiment.main(out=tmp_path, smoke=True)
+    rows = result["rows"]
+    # The handwheel was sized for 0.4 g in the linear model; the linear tire gets it, and the
+    # brush tire on ice (mu = 0.1) stays at its friction limit.
+    np.testing.assert_allclose(rows["linear/dry"]["lateral_acceleration"]["steady_state"], 0.4 * 9.81, rtol=1e-3)
+    assert rows["brush/icy"]["lateral_acceleration"]["steady_state"] < 0.1 * 9.81 * 1.001
+    assert (tmp_path / "results.md").read_text().startswith(experiment.SECTION)
