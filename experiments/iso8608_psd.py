@@ -15,10 +15,11 @@ same class C road at 5 ms: error and time for N = 100, 300, 1000.
 
 Writes to `--out`: `results.json`, `results.md` and `iso8608_psd.png` (class C: Welch PSD
 beside the class line, log-log, and 200 m of the trace); `--docs` also writes the figure to
-docs/inputs_iso8608_psd.png.
+docs/inputs_iso8608_psd.png and the tables into docs/inputs.md under "## Road profiles (ISO 8608)".
 """
 
 import argparse
+import importlib.util
 import json
 import math
 import time
@@ -128,8 +129,43 @@ def main(out="results/iso8608_psd", smoke: bool = False, docs: bool = False):
                   long_road=dict(V=30.0, t1=600.0, dt=1e-3, samples=int(long_road.size), seconds=long_s))
     write_text(out / "results.json", json.dumps(result, indent=2))
     write_text(out / "results.md", _md(result))
+    if docs:
+        _sibling("step_steer").write_section(DOCS / "inputs.md", section(result))
     print(_md(result))
     return result
+
+
+SECTION = "## Road profiles (ISO 8608)"
+
+
+def section(result):
+    """This experiment's section of docs/inputs.md."""
+    return "\n".join([
+        SECTION,
+        "",
+        "`jaxsbw.iso8608_road(road_class, V=..., t1=..., dt=..., seed=...)` gives the road height (m) "
+        "under the wheel on the simulator's time grid, for the ISO 8608 classes A to H: the "
+        "displacement PSD G_d(n) = G_d(n0) (n / n0)^-2, n0 = 0.1 cycles/m, G_d(n0) the class's "
+        "geometric mean (16e-6 m^3 for A, four times more per class), over 0.011-2.83 cycles/m, as a "
+        "sum of cosines with seeded random phases, each line carrying the PSD's exact integral over "
+        "its cell, summed exactly by one inverse FFT (the docstring gives the construction). "
+        "`jaxsbw.iso8608_psd` and `jaxsbw.iso8608_variance` give the class line and its closed-form "
+        "variance.",
+        "",
+        "![Class C road: Welch PSD beside the class line, and its first 200 m](inputs_iso8608_psd.png)",
+        "",
+        _md(result).rstrip("\n"),
+        "",
+        "Measured by `.venv/bin/python experiments/iso8608_psd.py --docs`.",
+    ]) + "\n"
+
+
+def _sibling(name):
+    """Another script of experiments/ (a folder of scripts, not a package) as a module."""
+    spec = importlib.util.spec_from_file_location(f"experiments_{name}", Path(__file__).with_name(f"{name}.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def figure(path, spectrum, dx, dpi):

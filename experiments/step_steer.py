@@ -145,11 +145,13 @@ def section(rows, amplitude, t1):
 
 
 def write_section(path, body):
-    """Replace (or append) this experiment's section of `path`, leaving the others."""
+    """Replace (or append) the section of `path` whose "## " header is `body`'s first line,
+    leaving the others (docs/inputs.md is shared with other analyses' sections)."""
     path = Path(path)
+    header = body.splitlines()[0].rstrip()
     old = path.read_text() if path.exists() else "# Inputs and analyses\n"
     lines = old.splitlines(keepends=True)
-    start = next((i for i, line in enumerate(lines) if line.rstrip() == SECTION), None)
+    start = next((i for i, line in enumerate(lines) if line.rstrip() == header), None)
     if start is None:
         new = old.rstrip("\n") + "\n\n" + body
     else:
