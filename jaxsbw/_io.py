@@ -261,13 +261,17 @@ def verify_output_dir(directory) -> dict:
 
     **Returns:** the manifest.
 
-    **Raises:** `ValueError` if the manifest is missing or unreadable, or a listed file is
-    missing or differs (size or SHA-256).
+    **Raises:** `ValueError` if the manifest is missing or unreadable, a listed file is
+    missing or differs (size or SHA-256), or the directory holds anything the manifest does
+    not list.
     """
     directory = Path(directory)
     manifest = _read_manifest(directory)
     if manifest is None:
         raise ValueError(f"{directory} has no {MANIFEST_NAME}; it is not a complete jaxsbw output set")
+    extra = _foreign_entries(directory)
+    if extra:
+        raise ValueError(f"{directory} holds {', '.join(extra)}, which {MANIFEST_NAME} does not list")
     for name, expected in manifest["files"].items():
         path = directory / name
         if not path.is_file():

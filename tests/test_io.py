@@ -59,6 +59,10 @@ def test_verify_finds_a_changed_or_missing_file(tmp_path):
         verify_output_dir(out)
     (out / "a.csv").write_text("1\n")
     verify_output_dir(out)
+    (out / "extra.csv").write_text("")
+    with pytest.raises(ValueError, match="holds extra.csv, which .* does not list"):
+        verify_output_dir(out)
+    (out / "extra.csv").unlink()
     (out / "b.csv").unlink()
     with pytest.raises(ValueError, match="b.csv is listed .* but missing"):
         verify_output_dir(out)

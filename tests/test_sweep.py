@@ -145,6 +145,16 @@ def test_save_npz_and_csv(mixed, tmp_path):
     assert lines[0].startswith("# jaxsbw ")
     others = next(line for line in lines if line.startswith("# other parameters:"))
     assert " k2=" in others and " V=" not in others and "tire=linear" in others
+    # One set with its manifest; the directory is the set's, so a user's file there is refused.
+    from jaxsbw._io import verify_output_dir
+
+    assert set(verify_output_dir(tmp_path)["files"]) == {"sweep.npz", "sweep.csv"}
+    (tmp_path / "mine.txt").write_text("")
+    with pytest.raises(ValueError, match=r"directory .* holds mine.txt, which no jaxsbw run wrote"):
+        result.save(tmp_path)
+    assert (tmp_path / "mine.txt").exists() and files["npz"].exists()
+    with pytest.raises(ValueError, match=r"name='../x' is not allowed"):
+        result.save(tmp_path / "other", name="../x")
 
 
 @pytest.mark.parametrize(
@@ -301,10 +311,45 @@ def test_cli_sweep_writes_metrics_and_heatmaps(tmp_path, capsys):
     names = sorted(p.name for p in out.iterdir())
     assert "sweep.csv" in names and "sweep.npz" in names
     assert "heatmap_peak_feedback_torque.png" in names and "heatmap_tracking_rms_error.png" in names
+    from jaxsbw._io import MANIFEST_NAME, verify_output_dir
+
+    assert set(verify_output_dir(out)["files"]) == set(names) - {MANIFEST_NAME}
     data = np.load(out / "sweep.npz")
     np.testing.assert_allclose(data["param_V"], [5, 5, 17.5, 17.5, 30, 30])
     assert data["ok"].all()
     assert "6/6 scenarios ok" in capsys.readouterr().out
+
+
+def test_heatmap_cells_are_equal_and_ticks_are_the_swept_values():
+    import matplotlib.pyplot as plt
+
+    from jaxsbw._plots import MAX_TICK_LABELS, heatmap_figure
+
+    rows = np.array([5.0, 17.5, 30.0])
+    columns = np.array([2000.0, 4000.0, 6000.0, 8000.0, 10000.0, 15000.0, 30000.0])  # unevenly spaced
+    data = np.arange(21.0).reshape(3, 7)
+    data[1, 2] = np.nan
+    fig = heatmap_figure(data, rows, columns, row_label="V [m/s]", column_label="k2 [N/m]", value_label="x")
+    ax = fig.axes[0]
+    # Tick i sits at the centre of cell i and names the value swept there.
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["2000", "4000", "6000", "8000", "10000", "15000", "30000"]
+    assert [t.get_text() for t in ax.get_yticklabels()] == ["5", "17.5", "30"]
+    np.testing.assert_array_equal(ax.get_xticks(), np.arange(7))
+    np.testing.assert_array_equal(ax.get_yticks(), np.arange(3))
+    # One unit-wide cell per grid point, rows upwards: cell (i, j) holds data[i, j].
+    (image,) = ax.get_images()
+    assert tuple(image.get_extent()) == (-0.5, 6.5, -0.5, 2.5) and image.origin == "lower"
+    shown = image.get_array()
+    assert shown.mask[1, 2] and np.array_equal(shown.filled(-1.0)[~shown.mask], data[~np.isnan(data)])
+    plt.close(fig)
+
+    many = np.geomspace(1e3, 1e5, 30)
+    fig = heatmap_figure(np.ones((2, 30)), [1.0, 2.0], many, row_label="a", column_label="b", value_label="c")
+    ax = fig.axes[0]
+    positions = ax.get_xticks().astype(int)
+    assert 1 < len(positions) <= MAX_TICK_LABELS and positions[0] == 0
+    assert [t.get_text() for t in ax.get_xticklabels()] == [f"{many[i]:g}" for i in positions]
+    plt.close(fig)
 
 
 @pytest.mark.parametrize(
