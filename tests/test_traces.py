@@ -183,3 +183,55 @@ def test_a_sweep_refuses_traces_of_the_wrong_number_of_rows():
     with pytest.raises(ValueError, match=r"steering has 3 rows; give one trace for all or one per scenario \(2\)"):
         jaxsbw.sweep(jaxsbw.paper_params("dry"), grid={"V": [10.0, 20.0]}, t1=0.1, steering=np.zeros((3, 101)),
                      progress=False)
+
+
+# --- The command line: jaxsbw simulate --steer FILE.csv --road FILE.csv | iso8608:CLASS[:SEED] ---
+
+
+def _read_csv(path):
+    lines = [ln for ln in path.read_text().splitlines() if not ln.startswith("#")]
+    header = [h.split("[")[0].strip() for h in lines[0].split(",")]
+    data = np.array([[float(v) for v in ln.split(",")] for ln in lines[1:]])
+    return {h: data[:, i] for i, h in enumerate(header)}
+
+
+def test_cli_reads_a_trace_at_another_rate_and_an_iso8608_road(tmp_path, capsys):
+    from jaxsbw._cli import main
+
+    t = np.arange(0, 0.5 + 1e-9, 0.002)  # 500 Hz: interpolated onto the 1 kHz grid
+    steer = tmp_path / "steer.csv"
+    steer.write_text("# a measured trace\nt [s],delta_sw [rad]\n" + "\n".join(f"{a},{0.05 * np.sin(4 * a)}" for a in t))
+    out = tmp_path / "out"
+    assert main(["simulate", "--surface", "dry", "--t1", "0.5", "--steer", str(steer), "--road", "iso8608:C:3",
+                 "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "interpolated linearly onto the controller's grid" in printed and "ISO 8608 class C road, seed 3" in printed
+    written = _read_csv(out / "trajectory_dry.csv")
+    grid = np.arange(501) * 1e-3
+    # (The CSV keeps ten significant digits.)
+    np.testing.assert_allclose(written["delta_sw"], np.interp(grid, t, 0.05 * np.sin(4 * t)), rtol=1e-9, atol=1e-15)
+    V = float(jaxsbw.paper_params("dry").V)
+    np.testing.assert_allclose(written["w"], jaxsbw.iso8608_road("C", V=V, t1=0.5, seed=3), rtol=1e-9, atol=1e-15)
+
+
+@pytest.mark.parametrize(
+    "content, problem",
+    [
+        ("t,w\n0,0\n1,0\n", "line 1: no column delta_sw in the header"),
+        ("t,delta_sw\n0,0\n0.5,nan\n1,0\n", "line 3: delta_sw=nan is not finite"),
+        ("t,delta_sw\n0,0\n0.5,x\n1,0\n", "line 3: delta_sw='x' is not a number"),
+        ("t,delta_sw\n0,0\n0.6,0\n0.5,0\n1,0\n", "line 4: t=0.5 s does not increase"),
+        ("t,delta_sw\n0,0\n0.2,0\n", "line 3: the trace covers 0-0.2 s; --t1 0.5 needs 0-0.5 s"),
+        ("t,delta_sw\n0,0\n0.5\n", "line 3: 1 values, the header has 2"),
+    ],
+)
+def test_cli_refuses_a_malformed_trace_in_one_line_and_writes_nothing(tmp_path, capsys, content, problem):
+    from jaxsbw._cli import main
+
+    trace = tmp_path / "trace.csv"
+    trace.write_text(content)
+    out = tmp_path / "out"
+    assert main(["simulate", "--surface", "dry", "--t1", "0.5", "--steer", str(trace), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and str(trace) in err and problem in err, err
+    assert not out.exists()

@@ -1,6 +1,7 @@
 """`jaxsbw simulate`: the coupled loop on one or all surfaces, to CSVs and plots."""
 
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -14,7 +15,21 @@ def add_simulate_parser(sub):
     p.add_argument("--surface", default="all", choices=list(SURFACES) + ["all"])
     p.add_argument("--t1", type=float, default=10.0, help="final time [s]")
     p.add_argument("--dt", type=float, default=None, help="output interval [s] (default: the controller's period)")
-    p.add_argument("--steer", default="sine", choices=STEER_INPUTS, help="driver input")
+    p.add_argument(
+        "--steer",
+        default="sine",
+        metavar="INPUT|FILE.csv",
+        help=f"driver input: one of {', '.join(STEER_INPUTS)}, or a CSV file of a measured handwheel trace "
+        "with columns t [s] and delta_sw [rad] (another sampling is interpolated linearly onto the "
+        "controller's grid)",
+    )
+    p.add_argument(
+        "--road",
+        default="sine",
+        metavar="INPUT|FILE.csv|iso8608:CLASS[:SEED]",
+        help="road input: sine or flat, a CSV file with columns t [s] and w [m], or a random ISO 8608 "
+        "road of class A-H (e.g. iso8608:C or iso8608:C:7) at the vehicle's speed",
+    )
     p.add_argument(
         "--set",
         action="append",
@@ -32,16 +47,36 @@ def _run_simulate(args) -> int:
 
     from .._io import check_output_dir, output_set, write_csv
     from .._model.loop import SIGNAL_UNITS
-    from .._model.params import SURFACES, paper_params, stack_params
+    from .._model.params import ROAD_INPUTS, STEER_INPUTS, SURFACES, paper_params, stack_params
     from .._plots import write_paper_figures
     from .._simulate import simulate, simulate_surfaces
+    from .inputs import read_trace, road_input
 
     overrides = parse_overrides(args.set)
-    overrides["steer_input"] = args.steer
     surfaces = list(SURFACES) if args.surface == "all" else [args.surface]
+    if args.steer in STEER_INPUTS:
+        overrides["steer_input"] = args.steer
+    if args.road in ROAD_INPUTS:
+        overrides["road_input"] = args.road
     # Validate everything before any work or any file.
     for s in surfaces:
         paper_params(s, **overrides)
+    base = paper_params(surfaces[0], **overrides)
+    steering = road = None
+    if args.steer not in STEER_INPUTS:
+        if not args.steer.lower().endswith(".csv") and not Path(args.steer).exists():
+            raise ValueError(f"--steer {args.steer!r} is not allowed; give one of {', '.join(STEER_INPUTS)} or a CSV file")
+        steering, note = read_trace(args.steer, "delta_sw", t1=args.t1, ctrl_period=base.ctrl_period)
+        print(f"jaxsbw simulate: {note or f'handwheel trace from {args.steer}'}", flush=True)
+    if args.road not in ROAD_INPUTS:
+        if (not args.road.lower().startswith("iso8608:") and not args.road.lower().endswith(".csv")
+                and not Path(args.road).exists()):
+            raise ValueError(f"--road {args.road!r} is not allowed; give one of {', '.join(ROAD_INPUTS)}, a CSV file "
+                             "or iso8608:CLASS[:SEED]")
+        roads = [road_input(args.road, V=float(paper_params(s, **overrides).V), t1=args.t1,
+                            ctrl_period=base.ctrl_period) for s in surfaces]
+        print(f"jaxsbw simulate: {roads[0][1]}", flush=True)
+        road = roads[0][0] if len(surfaces) == 1 else np.stack([r for r, _ in roads])
     road_feel = None
     if args.model is not None:
         from .._serialise import load_model
@@ -51,7 +86,7 @@ def _run_simulate(args) -> int:
     dt = paper_params(surfaces[0], **overrides).ctrl_period if args.dt is None else args.dt
     print(f"jaxsbw simulate: {', '.join(surfaces)}; t1={args.t1} s, dt={dt} s", flush=True)
     start = time.perf_counter()
-    options = dict(t1=args.t1, dt=args.dt, road_feel=road_feel, progress=True)
+    options = dict(t1=args.t1, dt=args.dt, steering=steering, road=road, road_feel=road_feel, progress=True)
     if len(surfaces) == 1:
         traj = simulate(paper_params(surfaces[0], **overrides), **options)
     else:
@@ -68,17 +103,21 @@ def _run_simulate(args) -> int:
                 out / f"trajectory_{s}.csv",
                 columns,
                 SIGNAL_UNITS,
-                comment=_provenance(s, params, i),
+                comment=_provenance(s, params, i, args.steer, args.road),
             )
         figures = write_paper_figures(traj, surfaces, out)
     print(f"  wrote {len(surfaces)} CSV files and {len(figures)} plots to {args.out}", flush=True)
     return 0
 
 
-def _provenance(surface, params, i):
+def _provenance(surface, params, i, steer, road):
     from .. import __version__
     from .._model.params import numeric_names
 
     values = {n: float(np.asarray(getattr(params, n))[i]) for n in numeric_names()}
     pairs = " ".join(f"{k}={v:g}" for k, v in values.items())
-    return f"jaxsbw {__version__}; surface={surface}; steer_input={params.steer_input}\nparams: {pairs}"
+    from .._model.params import ROAD_INPUTS, STEER_INPUTS
+
+    driver = f"steer_input={steer}" if steer in STEER_INPUTS else f"steering={steer}"
+    ground = f"road_input={road}" if road in ROAD_INPUTS else f"road={road}"
+    return f"jaxsbw {__version__}; surface={surface}; {driver}; {ground}\nparams: {pairs}"
