@@ -44,9 +44,9 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 import jaxsbw
-from jaxsbw._fit import minimise
 from jaxsbw._io import write_text
 from jaxsbw._model.params import stack_params
+from jaxsbw._optimise import make_solver, optimise
 
 DEFAULT_OUT = Path("results/end_to_end")
 
@@ -91,15 +91,7 @@ class EndToEnd(eqx.Module):
         torque = _loop_torque(model, factors, self.base, self.t1, self.dt)
         n = torque.shape[-1]
         # Each surface's sum of squares is its relative mean squared error.
-        return ((torque - self.target) / (self.scale[:, None] * math.sqrt(n))).ravel(), None
-
-
-class _SumOfSquares(eqx.Module):
-    # Adam minimises a scalar.
-    problem: EndToEnd
-
-    def __call__(self, y, args):
-        return jnp.sum(self.problem(y, args)[0] ** 2), None
+        return ((torque - self.target) / (self.scale[:, None] * math.sqrt(n))).ravel()
 
 
 def relative_rms(torque, target):
@@ -184,12 +176,13 @@ def train_end_to_end(problem, y0, *, adam_steps, lm_steps, learning_rate=1e-2):
     **Returns:** `(model, factors, info)` with the loss history of each stage."""
     y, info = y0, {}
     if adam_steps:
-        y, hist, reason = minimise(_SumOfSquares(problem), y, method="adam", max_steps=adam_steps, rtol=0.0,
-                                   atol=0.0, learning_rate=learning_rate)
-        info["adam"] = dict(loss_history=hist.tolist(), stop_reason=reason)
-    y, hist, reason = minimise(problem, y, method="lm", max_steps=lm_steps, rtol=1e-12, atol=1e-14)
-    info["lm"] = dict(loss_history=hist.tolist(), iterations=len(hist) - 1, stop_reason=reason)
-    model, factors = problem.unpack(y)
+        adam = make_solver("adam", rtol=0.0, atol=0.0, learning_rate=learning_rate)
+        run = optimise(problem, adam, y, max_steps=adam_steps)
+        y = run.y
+        info["adam"] = dict(loss_history=run.loss.tolist(), stop_reason=run.stop_reason)
+    run = optimise(problem, make_solver("lm", rtol=1e-12, atol=1e-14), y, max_steps=lm_steps)
+    info["lm"] = dict(loss_history=run.loss.tolist(), iterations=run.n_iterations, stop_reason=run.stop_reason)
+    model, factors = problem.unpack(run.y)
     return model, np.asarray(factors), info
 
 

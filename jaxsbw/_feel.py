@@ -222,7 +222,7 @@ class _FeelProblem(eqx.Module):
     def __call__(self, y, args):
         m = self.metrics(y * self.scale)
         values = jnp.stack([m[k] for k in self.names])
-        return (values - self.targets) / jnp.abs(self.targets), None
+        return (values - self.targets) / jnp.abs(self.targets)
 
 
 def check_feel_targets(targets) -> None:
@@ -253,7 +253,7 @@ def tune_feel(
     The loss is the sum of squared relative errors of the metrics of [`jaxsbw.feel_metrics`][]
     on the weave of [`jaxsbw.weave_params`][] (brush tire by default), each evaluation a
     simulation; derivatives go through the simulation and the metrics (`jax.jacfwd`), and
-    the optimiser is `jaxsbw._fit.minimise`, shared with [`jaxsbw.fit_scale_factors`][]. The
+    the optimiser driver (`jaxsbw/_optimise.py`) is shared with [`jaxsbw.fit_scale_factors`][]. The
     weave's road is flat, so `X2 = 0` and `a` has no effect: it is kept.
 
     **Arguments:**
@@ -261,7 +261,8 @@ def tune_feel(
     - `targets`: metric name -> target value, in `FEEL_METRIC_UNITS`; for example
       `{"torque_at_0p1g": 2.0, "torque_gradient_0g": 2.5}` (two metrics for two factors).
     - `surface`, `ay_peak`, `**overrides`: the weave, as in `weave_params`.
-    - `t1`, `dt`, `t_start`: simulation length, sampling interval and transient cut (s).
+    - `t1`, `dt`, `t_start`: simulation length, sampling interval (a whole multiple of
+      `ctrl_period`, default the period) and transient cut (s).
     - `method`, `max_steps`: as for `fit_scale_factors` (`"gauss_newton"`, `"lm"`, ...).
 
     **Returns:** a dict with `b` (A/rad), `c` (A/(N m)), `a` (A/cm, unchanged), the metrics
@@ -269,11 +270,16 @@ def tune_feel(
 
     **Raises:** `ValueError` for an unknown metric or a non-finite or zero target.
     """
-    from ._fit import minimise
+    from ._fit import FIT_METHODS
     from ._model.params import stack_params
+    from ._optimise import make_solver, optimise
+    from ._validation import output_grid
 
     check_feel_targets(targets)
+    if method not in FIT_METHODS:
+        raise ValueError(f"method={method!r} is not allowed; choose one of {FIT_METHODS}")
     p = weave_params(surface, ay_peak=ay_peak, **overrides)
+    _, dt, _ = output_grid(t1, dt, p.ctrl_period)
     names = tuple(targets)
     scale = jnp.stack([p.b, p.c])
     problem = _FeelProblem(
@@ -287,8 +293,9 @@ def tune_feel(
         t_start=float(t_start),
     )
     before = _as_floats(eqx.filter_jit(problem.metrics)(scale))
-    y, history, reason = minimise(problem, jnp.ones(2), method=method, max_steps=max_steps, rtol=1e-10, atol=1e-12)
-    bc = y * scale
+    run = optimise(problem, make_solver(method, rtol=1e-10, atol=1e-12), jnp.ones(2), max_steps=max_steps)
+    history, reason = run.loss, run.stop_reason
+    bc = run.y * scale
     after = _as_floats(eqx.filter_jit(problem.metrics)(bc))
     return dict(
         surface=surface,

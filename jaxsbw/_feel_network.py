@@ -7,7 +7,7 @@ hit their targets. The residuals are the metrics' relative errors, as in `tune_f
 small Tikhonov term on the weights' change (the network has more weights than there are
 targets; the term picks the smallest change that reaches them and keeps the problem well
 posed for Gauss-Newton / Levenberg-Marquardt). Derivatives go through the simulation and the
-metrics by `jax.jacfwd`, and the optimiser is `jaxsbw._fit.minimise`, shared with the
+metrics by `jax.jacfwd`, and the optimiser driver (`jaxsbw/_optimise.py`) is the one of the
 scale-factor fit and end-to-end training.
 
 The starting network is fitted to Eq. (48) with the surface's tuned factors (the two-stage path
@@ -60,15 +60,7 @@ class _NetworkFeelProblem(eqx.Module):
         m = self.metrics(y)
         values = jnp.stack([m[k] for k in self.names])
         errors = (values - self.targets) / jnp.abs(self.targets)
-        return jnp.concatenate([errors, self.regularisation * (y - self.y0)]), None
-
-
-class _SumOfSquares(eqx.Module):
-    # BFGS and Adam minimise a scalar.
-    problem: _NetworkFeelProblem
-
-    def __call__(self, y, args):
-        return jnp.sum(self.problem(y, args)[0] ** 2), None
+        return jnp.concatenate([errors, self.regularisation * (y - self.y0)])
 
 
 def initial_network(
@@ -121,7 +113,8 @@ def tune_network_feel(
     with `m_k` the metrics of [`jaxsbw.feel_metrics`][] on
     `jaxsbw.simulate(weave_params(surface, tire=tire), t1=t1, dt=dt, road_feel=network)`.
     Derivatives go through the simulation and the metrics (`jax.jacfwd`); the optimiser is
-    `jaxsbw._fit.minimise` (optimistix Levenberg-Marquardt by default).
+    optimistix Levenberg-Marquardt by default, stepped by the project's optimiser driver
+    (`jaxsbw/_optimise.py`).
 
     **Arguments:**
 
@@ -152,10 +145,13 @@ def tune_network_feel(
     """
     import time
 
-    from ._fit import minimise
+    from ._fit import FIT_METHODS
+    from ._optimise import make_solver, optimise
 
     start = time.perf_counter()
     check_feel_targets(targets)
+    if method not in FIT_METHODS:
+        raise ValueError(f"method={method!r} is not allowed; choose one of {FIT_METHODS}")
     if not (isinstance(regularisation, (int, float)) and math.isfinite(regularisation) and regularisation >= 0):
         raise ValueError(f"regularisation={regularisation!r} is not allowed; it must be a finite number >= 0")
     if model is None:
@@ -185,10 +181,10 @@ def tune_network_feel(
             f"the starting network's {bad} are not finite on this weave (too few samples or no reach); "
             "lower min_samples or dt, or choose other metrics"
         )
-    fn = _SumOfSquares(problem) if method in ("bfgs", "adam") else problem
-    y, loss, reason = minimise(fn, y0, method=method, max_steps=max_steps, rtol=1e-10, atol=1e-12)
-    tuned = problem.unpack(y)
-    after = _as_floats(metrics(y))
+    run = optimise(problem, make_solver(method, rtol=1e-10, atol=1e-12), y0, max_steps=max_steps)
+    loss, reason = run.loss, run.stop_reason
+    tuned = problem.unpack(run.y)
+    after = _as_floats(metrics(run.y))
     return tuned, dict(
         surface=surface,
         targets={k: float(v) for k, v in targets.items()},

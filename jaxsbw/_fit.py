@@ -15,12 +15,11 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
-import optimistix as optx
 
 from ._config import require_x64
 from ._model.loop import CM_PER_M
 from ._model.params import SURFACES, Params, paper_params, stack_params
+from ._optimise import make_solver, optimise
 from ._validation import check_int
 
 FIT_METHODS: tuple[str, ...] = ("gauss_newton", "lm", "bfgs", "adam")
@@ -194,97 +193,8 @@ class _Problem(eqx.Module):
         return jnp.sum(self.residuals(factors) ** 2)
 
     def __call__(self, y, args):
-        # optimistix's `fn(y, args) -> (out, aux)`.
-        return self.residuals(y * self.scale), None
-
-
-class _ScalarLoss(eqx.Module):
-    problem: _Problem
-
-    def __call__(self, y, args):
-        return self.problem.loss(y * self.problem.scale), None
-
-
-# --------------------------------------------------------------------------------------------
-# Optimisation: one jit-compiled step, a Python loop that records the loss
-# --------------------------------------------------------------------------------------------
-
-
-@eqx.filter_jit
-def _opt_init(solver, fn, y, f_struct):
-    return solver.init(fn, y, None, {}, f_struct, None, frozenset())
-
-
-@eqx.filter_jit
-def _opt_step(solver, fn, y, state):
-    y, state, _ = solver.step(fn, y, None, {}, state, frozenset())
-    done, result = solver.terminate(fn, y, None, {}, state, frozenset())
-    return y, state, done, result
-
-
-@eqx.filter_jit
-def _adam_step(opt, fn, y, state):
-    grad = jax.grad(lambda z: fn(z, None)[0])(y)
-    updates, state = opt.update(grad, state, y)
-    return optax.apply_updates(y, updates), state
-
-
-@eqx.filter_jit
-def _scalar(fn, y):
-    out = fn(y, None)[0]
-    return jnp.sum(out**2) if jnp.ndim(out) else out
-
-
-def minimise(fn, y0, *, method: str, max_steps: int, rtol: float, atol: float, learning_rate: float = 1e-2):
-    """Minimise `sum(fn(y, None)[0] ** 2)` (least-squares methods) or `fn(y, None)[0]`
-    (a scalar `fn`, for `"bfgs"` and `"adam"`) from `y0`.
-
-    Shared by the scale-factor fit, system identification and end-to-end training.
-
-    **Returns:** `(y, history, stop_reason)`: the best `y` seen, the loss at `y0` and after
-    each iteration (`np.ndarray`), and why the loop stopped.
-    """
-    if method not in FIT_METHODS:
-        raise ValueError(f"method={method!r} is not allowed; choose one of {FIT_METHODS}")
-    check_int("max_steps", max_steps, 1)
-    # optax mixes Python floats with int32 step counts, which strict promotion rejects.
-    with jax.numpy_dtype_promotion("standard"):
-        y = y0
-        history = [float(_scalar(fn, y))]
-        best_y, best = y, history[0]
-        reason = "max_steps"
-        if method == "adam":
-            opt = optax.adam(learning_rate)
-            state = opt.init(y)
-            for _ in range(max_steps):
-                y, state = _adam_step(opt, fn, y, state)
-                history.append(float(_scalar(fn, y)))
-                if history[-1] < best:
-                    best_y, best = y, history[-1]
-                if not math.isfinite(history[-1]):
-                    reason = "non-finite loss"
-                    break
-            return best_y, np.asarray(history), reason
-        if method == "gauss_newton":
-            solver = optx.GaussNewton(rtol=rtol, atol=atol)
-        elif method == "lm":
-            solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
-        else:
-            solver = optx.BFGS(rtol=rtol, atol=atol)
-        out_struct = jax.eval_shape(lambda z: fn(z, None)[0], y)
-        state = _opt_init(solver, fn, y, out_struct)
-        for _ in range(max_steps):
-            y, state, done, result = _opt_step(solver, fn, y, state)
-            history.append(float(_scalar(fn, y)))
-            if history[-1] < best:
-                best_y, best = y, history[-1]
-            if not math.isfinite(history[-1]):
-                reason = "non-finite loss"
-                break
-            if bool(done):
-                reason = "converged" if result == optx.RESULTS.successful else "solver failed"
-                break
-        return best_y, np.asarray(history), reason
+        # The residuals in the scaled factors, for `jaxsbw._optimise.optimise`.
+        return self.residuals(y * self.scale)
 
 
 # --------------------------------------------------------------------------------------------
@@ -470,7 +380,9 @@ def fit_scale_factors(
     - `init`: `(len(surfaces), 3)` starting factors (default Table 1's).
     - `method`: `"gauss_newton"` (`optimistix.GaussNewton`, default: the torque is linear in
       the factors, so one step solves a torque target), `"lm"` (`optimistix.LevenbergMarquardt`),
-      `"bfgs"` (`optimistix.BFGS`) or `"adam"` (`optax.adam` at `learning_rate`).
+      `"bfgs"` (`optimistix.BFGS`) or `"adam"` (`optax.adam` at `learning_rate` through
+      `optimistix.OptaxMinimiser`); the last two minimise the loss, the sum of squared
+      residuals, all four stepped by the project's optimiser driver (`jaxsbw/_optimise.py`).
     - `max_steps`: iteration limit; `rtol`, `atol`: optimistix's termination tolerances.
     - `**overrides`: [`jaxsbw.paper_params`][] overrides applied to every surface (the
       manoeuvre, the vehicle); `a`, `b`, `c` given here are starting values only if `init`
@@ -484,12 +396,12 @@ def fit_scale_factors(
     start = time.perf_counter()
     if method not in FIT_METHODS:
         raise ValueError(f"method={method!r} is not allowed; choose one of {FIT_METHODS}")
+    solver = make_solver(method, rtol=rtol, atol=atol, learning_rate=learning_rate)
+    max_steps = check_int("max_steps", max_steps, 1)
     problem, surfaces, init, _ = _build(target, surfaces, t1, dt, init, overrides)
-    fn = problem if method in ("gauss_newton", "lm") else _ScalarLoss(problem)
-    y, history, reason = minimise(
-        fn, init / problem.scale, method=method, max_steps=max_steps, rtol=rtol, atol=atol, learning_rate=learning_rate
-    )
-    factors = y * problem.scale
+    run = optimise(problem, solver, init / problem.scale, max_steps=max_steps)
+    history, reason = run.loss, run.stop_reason
+    factors = run.y * problem.scale
     se, rms = _standard_errors(problem, factors)
     return FitResult(
         surfaces=surfaces,

@@ -18,8 +18,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._config import require_x64
-from ._fit import FIT_METHODS, minimise
+from ._fit import FIT_METHODS
 from ._model.params import Params
+from ._optimise import make_solver, optimise
 
 # Identifiable parameter -> the signal it is identified from by default.
 IDENTIFIABLE: dict[str, str] = dict(k2="x2", Caf="tau_e", Cf="tau_e")
@@ -74,8 +75,9 @@ class _SysIdProblem(eqx.Module):
         return self.init * jnp.exp(y[0])
 
     def __call__(self, y, args):
+        # Relative residuals: their sum of squares is the relative mean squared error.
         r = self.simulated(self.theta(y)) - self.measured
-        return r / (self.scale * math.sqrt(r.shape[0])), None
+        return r / (self.scale * math.sqrt(r.shape[0]))
 
 
 @eqx.filter_jit
@@ -150,9 +152,9 @@ def identify_parameter(
         t1=float(t1),
         dt=dt,
     )
-    fn = problem if method in ("gauss_newton", "lm") else _Scalar(problem)
-    best, history, reason = minimise(fn, jnp.zeros(1), method=method, max_steps=max_steps, rtol=rtol, atol=atol)
-    theta = problem.theta(best)
+    run = optimise(problem, make_solver(method, rtol=rtol, atol=atol), jnp.zeros(1), max_steps=max_steps)
+    history, reason = run.loss, run.stop_reason
+    theta = problem.theta(run.y)
     # Standard error from the forward-mode Jacobian (one tangent), whatever the method.
     sim, jac = (np.asarray(v) for v in _signal_and_jacobian(problem, theta))
     res = y - sim
@@ -170,10 +172,3 @@ def identify_parameter(
         wall_time=time.perf_counter() - start,
     )
 
-
-class _Scalar(eqx.Module):
-    problem: _SysIdProblem
-
-    def __call__(self, y, args):
-        r, _ = self.problem(y, args)
-        return jnp.sum(r**2), None

@@ -2,25 +2,24 @@
 
 The paper trains with MATLAB's `trainlm` (Levenberg-Marquardt back-propagation) on the mean
 squared error, with `learngdm` (gradient descent with momentum) as the adaptation function
-(docs/model.md section 6). Here `"lm"` is `optimistix.LevenbergMarquardt` driven one step at a
-time through its `init`/`step` API, so that every iteration's loss is recorded and training
-can stop early on a validation set; `"adam"` and `"sgd"` (with momentum) are full-batch optax.
+(docs/model.md section 6). Here `"lm"` is `optimistix.LevenbergMarquardt`, `"adam"` and `"sgd"`
+(with momentum) full-batch optax through `optimistix.OptaxMinimiser`, all stepped by the
+project's one optimiser driver (`jaxsbw/_optimise.py`), so that every iteration's loss is
+recorded and training can stop early on a validation set.
 """
 
 import math
-import time
 from typing import Any
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
-import optimistix as optx
 from jax.flatten_util import ravel_pytree
 
 from ._config import require_x64
 from ._mlp import RoadFeelMLP, fit_normalisation
+from ._optimise import make_solver, optimise
 from ._validation import check_int
 
 METHODS: tuple[str, ...] = ("lm", "adam", "sgd")
@@ -34,16 +33,24 @@ class TrainHistory(eqx.Module):
     - `iteration`: 0, 1, 2, ...
     - `train_mse` (A^2): mean squared error on the training set, in amperes squared.
     - `val_mse` (A^2): the same on the validation set (NaN when none was given).
+    - `train_normalised_mse`, `val_normalised_mse` (-): the same divided by the variance of
+      that set's targets (the MSE of always answering their mean), so 1 is no skill and the
+      figure does not depend on the size of the currents.
     - `wall_time` (s): time since the start of the (already compiled) loop.
     - `compile_time` (s): the time of the first, compiling call, kept out of `wall_time`.
     - `best_iteration`: the iteration whose network was returned (lowest validation MSE,
       or lowest training MSE without a validation set).
-    - `method`, `stop_reason`: the method and why the loop ended.
+    - `method`; `stop_reason`, why the loop ended: `"max_steps"`, `"target"` (the training
+      MSE reached `target_mse`), `"patience"`, `"converged"` (Levenberg-Marquardt's Cauchy
+      termination, or a first-order step below `rtol`/`atol`), `"solver failed"` or
+      `"non-finite loss"`.
     """
 
     iteration: Any
     train_mse: Any
     val_mse: Any
+    train_normalised_mse: Any
+    val_normalised_mse: Any
     wall_time: Any
     compile_time: float
     best_iteration: int
@@ -51,10 +58,12 @@ class TrainHistory(eqx.Module):
     stop_reason: str
 
     def csv_text(self) -> str:
-        """`iteration, train_mse_A2, val_mse_A2, wall_time_s` as CSV text, one row per iteration."""
+        """`iteration, train_mse_A2, val_mse_A2, train_normalised_mse, val_normalised_mse,
+        wall_time_s` as CSV text, one row per iteration."""
         import io
 
-        data = np.column_stack([self.iteration, self.train_mse, self.val_mse, self.wall_time])
+        data = np.column_stack([self.iteration, self.train_mse, self.val_mse, self.train_normalised_mse,
+                                self.val_normalised_mse, self.wall_time])
         buf = io.StringIO()
         np.savetxt(
             buf,
@@ -62,8 +71,8 @@ class TrainHistory(eqx.Module):
             delimiter=",",
             header=f"method={self.method} compile_time_s={self.compile_time:.6g} "
             f"best_iteration={self.best_iteration} stop_reason={self.stop_reason}\n"
-            "iteration,train_mse_A2,val_mse_A2,wall_time_s",
-            fmt=["%d", "%.17g", "%.17g", "%.9g"],
+            "iteration,train_mse_A2,val_mse_A2,train_normalised_mse,val_normalised_mse,wall_time_s",
+            fmt=["%d", "%.17g", "%.17g", "%.17g", "%.17g", "%.9g"],
         )
         return buf.getvalue()
 
@@ -125,6 +134,11 @@ def _residuals(flat, args):
     z = (x - m.in_mean) / m.in_std
     # Standardised residuals: every problem has the same O(1) scale whatever the units.
     return jax.vmap(m.standardised)(z) - (y - m.out_mean) / m.out_std
+
+
+def _scaled_residuals(flat, args):
+    model, x, y, scale = args
+    return scale * _residuals(flat, (model, x, y))
 
 
 def train_mlp(
@@ -206,126 +220,60 @@ def train_mlp(
             x.shape[1], hidden, key=jax.random.PRNGKey(seed), skip=bool(skip), **fit_normalisation(x, y)
         )
     flat0, unravel = ravel_pytree(model.trainable())
-    args = (model, x, y)
-
-    def losses(flat):
-        m = model.with_trainable(unravel(flat))
-        tr = _mse(m, x, y)
-        va = jnp.nan if xv is None else _mse(m, xv, yv)
-        return tr, va
-
-    if method == "lm":
-        solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
-        fn = _NoAux(_residuals)
-        f_struct = jax.ShapeDtypeStruct(y.shape, jnp.float64)
-        tags = frozenset()
-        # Forward-mode Jacobian: P = 51 JVPs rather than N VJPs. Its operator holds a
-        # jaxpr, so the whole loop runs inside one jit (as optimistix's own loop does).
-        options = dict(jac="fwd")
-
-        def init():
-            return solver.init(fn, flat0, args, options, f_struct, None, tags)
-
-        def step(flat, state):
-            flat, state, _ = solver.step(fn, flat, args, options, state, tags)
-            done, _ = solver.terminate(fn, flat, args, options, state, tags)
-            return flat, state, done
-
-    else:
-        if learning_rate is None:
-            learning_rate = 1e-2 if method == "adam" else 1e-1
-        if not (isinstance(learning_rate, (int, float)) and math.isfinite(learning_rate) and learning_rate > 0):
-            raise ValueError(f"learning_rate={learning_rate!r} is not allowed; it must be a finite number > 0")
-        opt = optax.adam(learning_rate) if method == "adam" else optax.sgd(learning_rate, momentum=momentum)
-
-        def init():
-            return opt.init(flat0)
-
-        def loss_fn(flat):
-            return jnp.mean(_residuals(flat, args) ** 2)
-
-        def step(flat, opt_state):
-            grad = jax.grad(loss_fn)(flat)
-            updates, opt_state = opt.update(grad, opt_state, flat)
-            return optax.apply_updates(flat, updates), opt_state, jnp.array(False)
-
-    clock: list[float] = []
-
-    def tick(it, tr, va):
-        clock.append(time.perf_counter())
-        if callback is not None and int(it) > 0:
-            callback(int(it), float(tr), float(va))
-
-    has_val = xv is not None
-    goal = -1.0 if target_mse is None else float(target_mse)
-
-    @jax.jit
-    def run():
-        tr0, va0 = losses(flat0)
-        jax.debug.callback(tick, 0, tr0, va0, ordered=True)
-        state0 = init()
-        dyn0, static = eqx.partition(state0, eqx.is_array)
-        hist = jnp.full((2, max_steps + 1), jnp.nan).at[:, 0].set(jnp.stack([tr0, va0]))
-        mon0 = va0 if has_val else tr0
-        carry0 = (jnp.array(0), flat0, dyn0, flat0, mon0, jnp.array(0), hist, jnp.array(_RUNNING))
-
-        def cond(c):
-            return c[-1] == _RUNNING
-
-        def body(c):
-            it, flat, dyn, best_flat, best_mon, best_it, hist, _ = c
-            flat, state, done = step(flat, eqx.combine(dyn, static))
-            dyn, _ = eqx.partition(state, eqx.is_array)
-            it = it + 1
-            tr, va = losses(flat)
-            jax.debug.callback(tick, it, tr, va, ordered=True)
-            hist = hist.at[:, it].set(jnp.stack([tr, va]))
-            mon = va if has_val else tr
-            better = mon < best_mon
-            best_flat = jnp.where(better, flat, best_flat)
-            best_mon = jnp.where(better, mon, best_mon)
-            best_it = jnp.where(better, it, best_it)
-            reason = jnp.select(
-                [~jnp.isfinite(tr), tr <= goal, it - best_it >= patience, done, it >= max_steps],
-                [_NONFINITE, _TARGET, _PATIENCE, _CONVERGED, _MAX_STEPS],
-                _RUNNING,
-            )
-            return it, flat, dyn, best_flat, best_mon, best_it, hist, reason
-
-        it, _, _, best_flat, _, best_it, hist, reason = jax.lax.while_loop(cond, body, carry0)
-        return it, best_flat, best_it, hist, reason
-
-    t_call = time.perf_counter()
-    # optax mixes Python floats with int32 step counts (Adam's bias correction), which
-    # fails under a caller's `jax_numpy_dtype_promotion="strict"`.
-    with jax.numpy_dtype_promotion("standard"):
-        it, best_flat, best_it, hist, reason = jax.block_until_ready(run())
-    n = int(it) + 1
-    clock = np.asarray(clock[:n])
-    history = TrainHistory(
-        iteration=np.arange(n),
-        train_mse=np.asarray(hist[0, :n]),
-        val_mse=np.asarray(hist[1, :n]),
-        wall_time=clock - clock[0],
-        # Tracing and XLA compilation happen before the first callback fires.
-        compile_time=float(clock[0] - t_call),
-        best_iteration=int(best_it),
-        method=method,
-        stop_reason=_REASONS[int(reason)],
+    if learning_rate is not None and method == "lm":
+        learning_rate = None  # unused by LM
+    solver = make_solver(method, rtol=rtol, atol=atol, learning_rate=learning_rate, momentum=momentum)
+    # The first-order methods minimise the mean squared standardised residual (their step
+    # size is set for it); Levenberg-Marquardt gets the residuals themselves (its damping
+    # and tolerances are set for those). `to_mse` turns the driver's loss into A^2.
+    residual_scale = 1.0 if method == "lm" else 1.0 / math.sqrt(x.shape[0])
+    to_mse = float(model.out_std) ** 2 / (x.shape[0] * residual_scale**2)
+    progress = None if callback is None else (lambda it, loss, val: callback(it, loss * to_mse, val))
+    run = optimise(
+        _scaled_residuals,
+        solver,
+        flat0,
+        (model, x, y, residual_scale),
+        max_steps=max_steps,
+        validation=None if xv is None else _ValidationMSE(xv, yv),
+        patience=patience,
+        target_loss=None if target_mse is None else float(target_mse) / to_mse,
+        # Forward-mode Jacobian: P = 51 JVPs rather than N VJPs.
+        options=dict(jac="fwd") if method == "lm" else None,
+        callback=progress,
     )
-    return model.with_trainable(unravel(best_flat)), history
+    train_mse = run.loss * to_mse
+    history = TrainHistory(
+        iteration=np.arange(run.n_iterations + 1),
+        train_mse=train_mse,
+        val_mse=run.validation_loss,
+        train_normalised_mse=train_mse / _variance(y),
+        val_normalised_mse=run.validation_loss / (np.nan if yv is None else _variance(yv)),
+        wall_time=run.wall_time,
+        compile_time=run.compile_time,
+        best_iteration=run.best_iteration,
+        method=method,
+        stop_reason=run.stop_reason,
+    )
+    return model.with_trainable(unravel(run.y)), history
 
 
-_RUNNING, _MAX_STEPS, _TARGET, _PATIENCE, _CONVERGED, _NONFINITE = range(6)
-_REASONS = ("running", "max_steps", "target_mse", "patience", "converged", "non-finite loss")
+def _variance(targets) -> float:
+    """The targets' variance (A^2), the MSE of predicting their mean; 1 A^2 for a constant target."""
+    var = float(np.var(np.asarray(targets)))
+    return var if var > 0 else 1.0
 
 
-class _NoAux(eqx.Module):
-    # optimistix's solver API takes `fn(y, args) -> (residual, aux)`.
-    fn: Any
+class _ValidationMSE(eqx.Module):
+    """The validation MSE (A^2) of the network with flat weights `flat`."""
 
-    def __call__(self, y, args):
-        return self.fn(y, args), None
+    inputs: Any
+    targets: Any
+
+    def __call__(self, flat, args):
+        model = args[0]
+        _, unravel = ravel_pytree(model.trainable())
+        return _mse(model.with_trainable(unravel(flat)), self.inputs, self.targets)
 
 
 def mse(model, inputs, targets) -> float:
