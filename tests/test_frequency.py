@@ -114,17 +114,17 @@ def test_matches_python_control_on_independently_built_matrices():
         expected = (H[:, 0] + 1j * omega * H[:, 1]) / float(p.steering_ratio)
         for k, name in enumerate(RESPONSE_OUTPUTS):
             got = np.asarray(steer[name][i])
-            np.testing.assert_allclose(got, expected[k], rtol=1e-8, atol=1e-12 * np.max(np.abs(expected[k])))
+            np.testing.assert_allclose(got, expected[k], rtol=1e-10, atol=1e-12 * np.max(np.abs(expected[k])))
         # The road drives the quarter car alone, continuously and outside the controller: at
         # the samples its steady state is the continuous response to (w, dw/dt = j w w).
         Aq, Bq, _, _ = (np.asarray(m) for m in jaxsbw.quarter_car_state_space(p))
         x2 = control.ss(Aq, Bq, np.eye(4)[2:3], np.zeros((1, 2)))
         Hq = control.frequency_response(x2, omega).complex[0]
         expected_x2 = Hq[0] + 1j * omega * Hq[1]
-        np.testing.assert_allclose(np.asarray(road["x2"][i]), expected_x2, rtol=1e-8)
+        np.testing.assert_allclose(np.asarray(road["x2"][i]), expected_x2, rtol=1e-10)
         current = 100.0 * float(p.a) * expected_x2  # Eq. (48) with X2 in cm
-        np.testing.assert_allclose(np.asarray(road["road_feel_current"][i]), current, rtol=1e-8)
-        np.testing.assert_allclose(np.asarray(road["feedback_torque"][i]), float(p.Kwm) * current, rtol=1e-8)
+        np.testing.assert_allclose(np.asarray(road["road_feel_current"][i]), current, rtol=1e-10)
+        np.testing.assert_allclose(np.asarray(road["feedback_torque"][i]), float(p.Kwm) * current, rtol=1e-10)
 
 
 def test_batch_equals_a_loop_over_single_params():
