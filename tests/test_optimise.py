@@ -1,0 +1,132 @@
+"""The optimiser driver (jaxsbw/_optimise.py) on problems with closed-form answers: linear least
+squares against numpy's lstsq, SGD's iterates against the momentum recursion done by hand,
+every stop reason, the best-so-far iterate and the progress callback."""
+
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+import pytest
+
+from jaxsbw._optimise import METHODS, STOP_REASONS, make_solver, optimise
+
+RNG = np.random.default_rng(0)
+A = RNG.standard_normal((20, 3))
+B = RNG.standard_normal(20)
+Y_LSTSQ, *_ = np.linalg.lstsq(A, B, rcond=None)
+LOSS_MIN = float(np.sum((A @ Y_LSTSQ - B) ** 2))
+
+
+def linear_residuals(y, args):
+    return jnp.asarray(A) @ y - jnp.asarray(B)
+
+
+def sum_of_squares(y):
+    return float(np.sum((A @ np.asarray(y) - B) ** 2))
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_every_method_on_linear_least_squares(method):
+    steps = dict(gauss_newton=5, lm=50, bfgs=100, adam=300, sgd=300)[method]
+    rate = dict(adam=0.05, sgd=0.01).get(method)
+    run = optimise(linear_residuals, make_solver(method, rtol=1e-12, atol=1e-12, learning_rate=rate), jnp.zeros(3),
+                   max_steps=steps)
+    # Entry k is the sum of squares at iterate k: the first is at y0 = 0, the best at the answer.
+    assert run.loss[0] == pytest.approx(float(B @ B), rel=1e-14)
+    assert sum_of_squares(run.y) == pytest.approx(run.loss[run.best_iteration], rel=1e-12)
+    assert len(run.loss) == run.n_iterations + 1 == len(run.wall_time)
+    assert np.all(np.diff(run.wall_time) >= 0) and run.compile_time > 0
+    if method in ("gauss_newton", "lm", "bfgs"):
+        assert run.stop_reason == "converged"
+        # BFGS stops on the loss's flatness, a few 1e-9 from the answer here.
+        np.testing.assert_allclose(run.y, Y_LSTSQ, rtol=0, atol=1e-8 if method == "bfgs" else 1e-12)
+    else:
+        # First-order methods get close in a few hundred steps on this well-posed problem.
+        assert run.stop_reason == "max_steps" and run.n_iterations == steps
+        assert run.loss[run.best_iteration] - LOSS_MIN < 1e-4 * (run.loss[0] - LOSS_MIN)
+
+
+def test_sgd_iterates_follow_the_momentum_recursion():
+    # optax.sgd with momentum m: v <- g + m v, y <- y - lr v, g = grad of sum(r^2) = 2 A^T r.
+    lr, m, steps = 0.005, 0.9, 25
+    run = optimise(linear_residuals, make_solver("sgd", rtol=0.0, atol=0.0, learning_rate=lr, momentum=m),
+                   jnp.zeros(3), max_steps=steps)
+    y, v, expected = np.zeros(3), np.zeros(3), []
+    for _ in range(steps + 1):
+        expected.append(sum_of_squares(y))
+        v = 2 * A.T @ (A @ y - B) + m * v
+        y = y - lr * v
+    np.testing.assert_allclose(run.loss, expected, rtol=1e-12)
+
+
+def test_scalar_objective_goes_to_minimisers_only():
+    def rosenbrock(y, args):
+        return (1 - y[0]) ** 2 + 100 * (y[1] - y[0] ** 2) ** 2
+
+    run = optimise(rosenbrock, optx.BFGS(rtol=1e-12, atol=1e-12), jnp.array([-1.2, 1.0]), max_steps=200)
+    assert run.stop_reason == "converged"
+    np.testing.assert_allclose(run.y, [1.0, 1.0], rtol=1e-7)
+    with pytest.raises(ValueError, match="least-squares solver and needs residuals"):
+        optimise(rosenbrock, optx.LevenbergMarquardt(rtol=1e-8, atol=1e-8), jnp.zeros(2), max_steps=5)
+    with pytest.raises(ValueError, match="solver=str is not allowed"):
+        optimise(rosenbrock, "bfgs", jnp.zeros(2), max_steps=5)
+
+
+def test_target_stops_at_the_first_iterate_below_it():
+    sgd = make_solver("sgd", rtol=0.0, atol=0.0, learning_rate=0.005)
+    full = optimise(linear_residuals, sgd, jnp.zeros(3), max_steps=60)
+    target = 0.5 * (full.loss[0] + LOSS_MIN)
+    first = int(np.argmax(full.loss <= target))
+    run = optimise(linear_residuals, sgd, jnp.zeros(3), max_steps=60, target_loss=target)
+    assert run.stop_reason == "target" and run.n_iterations == first > 0
+    np.testing.assert_array_equal(run.loss, full.loss[: first + 1])
+
+
+def test_patience_and_best_so_far_follow_the_validation():
+    # The validation loss grows with y[0] while the loss falls from y0: the best iterate for the
+    # validation is y0, and patience runs out three iterations later.
+    def validation(y, args):
+        return (y[0] - 0.0) ** 2 + 1.0
+
+    y0 = jnp.zeros(3)
+    run = optimise(linear_residuals, make_solver("adam", rtol=0.0, atol=0.0), y0, max_steps=50,
+                   validation=validation, patience=3)
+    assert run.stop_reason == "patience" and run.n_iterations == 3 and run.best_iteration == 0
+    np.testing.assert_array_equal(run.y, y0)
+    assert run.validation_loss[0] == 1.0 and np.all(run.validation_loss[1:] > 1.0)
+    assert np.all(np.diff(run.loss) < 0)
+
+
+def test_non_finite_loss_stops_and_keeps_the_best_finite_iterate():
+    # Minimising (y - 10)^2 from 0 walks y up; past y = 2 the residual is NaN.
+    def residual(y, args):
+        return jnp.where(y > 2.0, jnp.nan, y - 10.0)
+
+    run = optimise(residual, make_solver("sgd", rtol=0.0, atol=0.0, learning_rate=0.05, momentum=0.0),
+                   jnp.zeros(1), max_steps=100)
+    assert run.stop_reason == "non-finite loss"
+    assert np.isnan(run.loss[-1]) and np.all(np.isfinite(run.loss[:-1]))
+    assert run.best_iteration == run.n_iterations - 1
+    assert 0 < float(run.y[0]) <= 2.0
+    assert run.loss[run.best_iteration] == pytest.approx((float(run.y[0]) - 10.0) ** 2, rel=1e-14)
+
+
+def test_callback_sees_every_iterate_after_the_first():
+    seen = []
+    run = optimise(linear_residuals, make_solver("lm", rtol=1e-12, atol=1e-12), jnp.zeros(3), max_steps=50,
+                   callback=lambda k, loss, val: seen.append((k, loss, val)))
+    assert [k for k, _, _ in seen] == list(range(1, run.n_iterations + 1))
+    np.testing.assert_array_equal([loss for _, loss, _ in seen], run.loss[1:])
+    assert all(np.isnan(val) for _, _, val in seen)
+
+
+def test_bad_options():
+    with pytest.raises(ValueError, match=r"method='newton' is not allowed"):
+        make_solver("newton", rtol=1e-8, atol=1e-8)
+    with pytest.raises(ValueError, match=r"learning_rate=-1.0 is not allowed"):
+        make_solver("adam", rtol=1e-8, atol=1e-8, learning_rate=-1.0)
+    with pytest.raises(ValueError, match="max_steps"):
+        optimise(linear_residuals, make_solver("lm", rtol=1e-8, atol=1e-8), jnp.zeros(3), max_steps=0)
+    with pytest.raises(ValueError, match="target_loss"):
+        optimise(linear_residuals, make_solver("lm", rtol=1e-8, atol=1e-8), jnp.zeros(3), max_steps=3,
+                 target_loss=float("nan"))
+    assert STOP_REASONS[0] == "running" and len(set(STOP_REASONS)) == len(STOP_REASONS)
