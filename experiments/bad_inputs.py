@@ -6,9 +6,9 @@ Each row is run here, not written by hand: the message is the exception's (API) 
 CLI's one stderr line and exit status.
 """
 
-import contextlib
-import io
 import math
+import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
@@ -18,7 +18,6 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxsbw
-from jaxsbw._cli import main as cli
 
 
 def _api(call):
@@ -33,11 +32,10 @@ def _api(call):
 
 
 def _cli(argv):
-    err = io.StringIO()
-    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
-        code = cli(argv)
-    lines = err.getvalue().strip().splitlines()
-    return f"exit {code}: {lines[0] if lines else ''}" + ("" if len(lines) <= 1 else f" (+{len(lines) - 1} lines)")
+    # The installed command, as a user runs it: its exit status and its stderr.
+    proc = subprocess.run([sys.executable, "-m", "jaxsbw", *argv], capture_output=True, text=True)
+    lines = proc.stderr.strip().splitlines()
+    return f"exit {proc.returncode}: {lines[0] if lines else ''}" + ("" if len(lines) <= 1 else f" (+{len(lines) - 1} lines)")
 
 
 def main():

@@ -33,7 +33,6 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 import jaxsbw
-from jaxsbw._io import write_text
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = Path("results/bench_simulate")
@@ -208,10 +207,10 @@ def main(*, smoke=False, out=DEFAULT_OUT, t1=None, repeats=None):
         accuracy=accuracy, numpy_loop_max_peak_difference=numpy_diff,
     )
     out.mkdir(parents=True, exist_ok=True)
-    write_text(out / "bench_simulate.json", json.dumps(results, indent=2, default=float) + "\n")
+    (out / "bench_simulate.json").write_text(json.dumps(results, indent=2, default=float) + "\n")
     table = markdown(results)
     print(table)
-    write_text(out / "bench_simulate.md", table)
+    (out / "bench_simulate.md").write_text(table)
     return results
 
 

@@ -35,7 +35,6 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 import jaxsbw
-from jaxsbw._io import write_text
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = Path("results/bench_sweep")
@@ -200,10 +199,10 @@ def main(*, smoke=False, out=DEFAULT_OUT, n=None, t1=None, chunk_size=128, repea
                     brush_scipy_over_jaxsbw=brush_row["scipy_per_scenario_s"] / brush_row["per_scenario_s"]),
     )
     out.mkdir(parents=True, exist_ok=True)
-    write_text(out / "bench_sweep.json", json.dumps(results, indent=2, default=float) + "\n")
+    (out / "bench_sweep.json").write_text(json.dumps(results, indent=2, default=float) + "\n")
     table = markdown(results)
     print(table)
-    write_text(out / "bench_sweep.md", table)
+    (out / "bench_sweep.md").write_text(table)
     return results
 
 

@@ -23,7 +23,6 @@ import jax
 import numpy as np
 
 import jaxsbw
-from jaxsbw._io import write_text
 
 MODEL = Path(__file__).resolve().parent.parent / "results" / "train_mlp" / "dry.mlp"
 
@@ -90,7 +89,7 @@ def main(out="results/controller_latency", smoke: bool = False):
         row["latency"]["scan_per_sample_us"] = (time.perf_counter() - t0) / len(stream) * 1e6
         result["laws"][name] = row
     result["config"]["load_average_end"] = list(os.getloadavg())
-    write_text(out / "results.json", json.dumps(result, indent=2))
+    (out / "results.json").write_text(json.dumps(result, indent=2))
     lines = ["# Road-feel controller at 1 kHz: latency and agreement", "",
              f"CPU: {result['config']['cpu_count']} cores, load average {result['config']['load_average_start'][0]:.1f} "
              f"at start, {result['config']['load_average_end'][0]:.1f} at end; {n_steps} timed steps per row.", "",
@@ -106,7 +105,7 @@ def main(out="results/controller_latency", smoke: bool = False):
     for name, row in result["laws"].items():
         for label, a in row["agreement"].items():
             lines.append(f"| {name} | {label} | {a['max_abs_A']:.3g} | {a['max_rel']:.3g} | {a['rms_rel']:.3g} |")
-    write_text(out / "results.md", "\n".join(lines) + "\n")
+    (out / "results.md").write_text("\n".join(lines) + "\n")
     return result
 
 

@@ -31,7 +31,6 @@ import numpy as np
 
 import jaxsbw
 from jaxsbw import _autodiff, _engine
-from jaxsbw._io import write_text
 from jaxsbw._observers import MetricsObserver, TrajectoryObserver
 
 DEFAULT_OUT = Path("results/engine_choices")
@@ -266,10 +265,10 @@ def main(*, smoke=False, only=SECTIONS, out=DEFAULT_OUT):
         results["config"]["loadavg"].append(list(os.getloadavg()))
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    write_text(out / "engine_choices.json", json.dumps(results, indent=2, default=float) + "\n")
+    (out / "engine_choices.json").write_text(json.dumps(results, indent=2, default=float) + "\n")
     table = markdown(results)
     print(table)
-    write_text(out / "engine_choices.md", table)
+    (out / "engine_choices.md").write_text(table)
     return results
 
 

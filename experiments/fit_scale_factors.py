@@ -19,8 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxsbw
-from jaxsbw._fit import make_fit_loss
-from jaxsbw._io import save_figure, write_text
+from jaxsbw._fit import make_fit_loss  # private: jaxsbw.fit_loss cannot be jit-compiled
 
 DEFAULT_OUT = Path("results/fit_scale_factors")
 TABLE_1 = np.array([[5.0, 2.0, 10.0], [3.5, 4.0, 7.0], [2.5, 5.5, 5.0]])
@@ -155,7 +154,7 @@ def plot(before, after, path):
         ax.set_xlabel("lateral acceleration [m/s^2]")
         ax.set_ylabel("handwheel torque [N m]")
     fig.tight_layout()
-    save_figure(fig, path, dpi=80)
+    fig.savefig(path, dpi=80)
     plt.close(fig)
 
 
@@ -164,6 +163,7 @@ def main(*, smoke: bool = False, out=DEFAULT_OUT, figure=None, repeats: int | No
     dt = 10 ms throughout, one repeat; `figure`: where to put the plot
     (default `out/tuning_before_after.png`)."""
     out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
     small = (1.0, 0.01)
     t_fit = small if smoke else (2.0, 0.01)
     t_feel = small if smoke else (10.0, 0.001)
@@ -179,8 +179,8 @@ def main(*, smoke: bool = False, out=DEFAULT_OUT, figure=None, repeats: int | No
     figure = out / "tuning_before_after.png" if figure is None else Path(figure)
     plot(before, after, figure)
     results["figure"] = str(figure)
-    write_text(out / "results.json", json.dumps(results, indent=2))
-    write_text(out / "results.md", _markdown(results))
+    (out / "results.json").write_text(json.dumps(results, indent=2))
+    (out / "results.md").write_text(_markdown(results))
     print(_markdown(results))
     if not smoke:
         print("TUNED_SCALE_FACTORS: dict[str, dict[str, float]] = {")

@@ -33,7 +33,6 @@ import numpy as np  # noqa: E402
 import scipy.signal  # noqa: E402
 
 import jaxsbw  # noqa: E402
-from jaxsbw._io import save_figure, write_text  # noqa: E402
 
 DOCS = Path(__file__).resolve().parent.parent / "docs"
 V = 20.0  # m/s
@@ -127,8 +126,8 @@ def main(out="results/iso8608_psd", smoke: bool = False, docs: bool = False):
                               smoke=smoke),
                   classes=classes, methods=dict(config=dict(dt=dt_cmp, t1=t1_cmp), rows=methods),
                   long_road=dict(V=30.0, t1=600.0, dt=1e-3, samples=int(long_road.size), seconds=long_s))
-    write_text(out / "results.json", json.dumps(result, indent=2))
-    write_text(out / "results.md", _md(result))
+    (out / "results.json").write_text(json.dumps(result, indent=2))
+    (out / "results.md").write_text(_md(result))
     if docs:
         _sibling("step_steer").write_section(DOCS / "inputs.md", section(result))
     print(_md(result))
@@ -189,7 +188,7 @@ def figure(path, spectrum, dx, dpi):
     axt.set_ylabel("road height (mm)")
     axt.set_title("The first 200 m", fontsize=10)
     fig.tight_layout()
-    save_figure(fig, path, dpi=dpi)
+    fig.savefig(path, dpi=dpi)
     plt.close(fig)
 
 

@@ -2,16 +2,17 @@
 
     .venv/bin/python experiments/reproduction_doc.py [--smoke] [--out results/reproduce]
 
-Runs the reproduction into `--out`, copies its PNGs to docs/reproduction/, and writes
+Runs `jaxsbw reproduce` (the command line, in a subprocess) into `--out`, copies its PNGs to
+docs/reproduction/, and writes
 docs/reproduction.md: the report, preceded by the choices made where the paper is silent and
 why our numbers differ from the paper's.
 """
 
 import argparse
+import json
+import subprocess
+import sys
 from pathlib import Path
-
-from jaxsbw._io import write_bytes, write_text
-from jaxsbw._reproduce import reproduce
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -57,15 +58,18 @@ docs/choices.md gives each in full. In short:
 
 def main(out="results/reproduce", smoke=False):
     out = Path(out)
-    summary = reproduce(out, smoke=smoke)
+    command = [sys.executable, "-m", "jaxsbw", "reproduce", "--out", str(out)] + (["--smoke"] if smoke else [])
+    subprocess.run(command, check=True)
+    summary = json.loads((out / "summary.json").read_text())
     figures = ROOT / "docs" / "reproduction"
+    figures.mkdir(parents=True, exist_ok=True)
     for name in summary["figures"]:
-        write_bytes(figures / name, (out / name).read_bytes())
+        (figures / name).write_bytes((out / name).read_bytes())
     report = (out / "report.md").read_text()
     body = report.split("\n", 1)[1]  # drop the report's own title
     for name in summary["figures"]:
         body = body.replace(f"]({name})", f"](reproduction/{name})")
-    write_text(ROOT / "docs" / "reproduction.md", PREAMBLE + body)
+    (ROOT / "docs" / "reproduction.md").write_text(PREAMBLE + body)
     print(f"wrote docs/reproduction.md and {len(summary['figures'])} figures in docs/reproduction/")
     return summary
 

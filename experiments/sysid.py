@@ -19,17 +19,15 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxsbw
-from jaxsbw._io import write_text
-from jaxsbw._sysid import IDENTIFIABLE
 
 DEFAULT_OUT = Path("results/sysid")
 TRUTH = dict(k2=12000.0, Caf=120000.0, Cf=120000.0)
 
 
 def measure(name, noise, seed, t1, dt):
-    """The true trace of `IDENTIFIABLE[name]` plus noise of `noise` times its RMS."""
+    """The true trace of `jaxsbw.IDENTIFIABLE[name]` plus noise of `noise` times its RMS."""
     truth = jaxsbw.paper_params("dry", **{name: TRUTH[name]})
-    clean = np.asarray(getattr(jaxsbw.simulate(truth, t1=t1, dt=dt), IDENTIFIABLE[name]))
+    clean = np.asarray(getattr(jaxsbw.simulate(truth, t1=t1, dt=dt), jaxsbw.IDENTIFIABLE[name]))
     rng = np.random.default_rng(seed)
     sigma = noise * float(np.sqrt(np.mean(clean**2)))
     return clean + sigma * rng.standard_normal(clean.shape), sigma
@@ -40,7 +38,7 @@ def gradient_check(name, t1, dt, rel_step=1e-4):
     against central differences, at the table value (away from the optimum)."""
     measured, _ = measure(name, 0.0, 0, t1, dt)
     base = jaxsbw.paper_params("dry")
-    signal = IDENTIFIABLE[name]
+    signal = jaxsbw.IDENTIFIABLE[name]
 
     def loss(theta):
         tr = jaxsbw.simulate(base.replace(**{name: theta}), t1=t1, dt=dt)
@@ -76,6 +74,7 @@ def main(
     noise levels, two seeds. `names`: the parameters to identify (default all three);
     `gradients`: also run the gradient check."""
     out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
     unknown = [n for n in names if n not in TRUTH]
     if unknown:
         raise ValueError(f"names={names!r} is not allowed; choose from {tuple(TRUTH)}")
@@ -112,11 +111,11 @@ def main(
                     truth=TRUTH[name],
                 )
             )
-        results[name] = dict(signal=IDENTIFIABLE[name], fits=rows,
+        results[name] = dict(signal=jaxsbw.IDENTIFIABLE[name], fits=rows,
                              gradient_check=gradient_check(name, t1, dt) if gradients else None)
-    write_text(out / "results.json", json.dumps(results, indent=2))
+    (out / "results.json").write_text(json.dumps(results, indent=2))
     md = _markdown(results)
-    write_text(out / "results.md", md)
+    (out / "results.md").write_text(md)
     print(md)
     return results
 

@@ -30,10 +30,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxsbw  # noqa: E402
-from jaxsbw._feel import G, _as_floats  # noqa: E402
-from jaxsbw._io import save_figure, write_text  # noqa: E402
 
 COLORS = dict(dry="tab:brown", wet="tab:blue", icy="tab:cyan")
+G = float(jaxsbw.paper_params("dry").g)  # m/s^2 per g
 DOCS = Path(__file__).resolve().parent.parent / "docs"
 
 # Project targets for the tuning (docs/tires.md): a heavier wheel on dry than on wet, and on
@@ -43,6 +42,10 @@ TUNE_TARGETS = dict(
     wet=(0.2 * G, dict(torque_at_0p1g=1.5, torque_gradient_0g=1.6)),
     icy=(0.05 * G, dict(torque_gradient_0g=1.0, torque_peak=0.5)),
 )
+
+
+def _as_floats(metrics: dict) -> dict:
+    return {k: float(v) for k, v in metrics.items()}
 
 
 def aligning_moment_plot(path, dpi):
@@ -79,7 +82,7 @@ def aligning_moment_plot(path, dpi):
     axf.set_xlabel("front slip angle alpha (deg); dashed: full sliding (theta = 1)")
     axf.legend(fontsize=8)
     fig.tight_layout()
-    save_figure(fig, path, dpi=dpi)
+    fig.savefig(path, dpi=dpi)
     plt.close(fig)
     return peaks
 
@@ -120,7 +123,7 @@ def feel_loop_plot(path, runs, t_start, dpi):
     axes[0].set_ylabel("handwheel torque Kwm I_E (N m)")
     fig.suptitle("Weave, 0.2 Hz at 100 km/h, same handwheel input on every surface (tuned Eq. 48)")
     fig.tight_layout()
-    save_figure(fig, path, dpi=dpi)
+    fig.savefig(path, dpi=dpi)
     plt.close(fig)
 
 
@@ -173,8 +176,8 @@ def main(out="results/tires_and_feel", smoke: bool = False, docs: bool = False, 
     result = dict(config=dict(smoke=smoke, t1=t1, t_start=t_start), aligning_moment_peaks=peaks,
                   feel_metrics=metrics, tuning=tuning, wall_time_s=wall)
     text = json.dumps(result, indent=2, default=lambda x: None if x != x else x)
-    write_text(out / "results.json", text.replace("NaN", "null"))
-    write_text(out / "results.md", _md(metrics, tuning, peaks, wall))
+    (out / "results.json").write_text(text.replace("NaN", "null"))
+    (out / "results.md").write_text(_md(metrics, tuning, peaks, wall))
     return result
 
 

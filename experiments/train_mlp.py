@@ -8,12 +8,11 @@ import argparse
 import json
 import os
 import time
+from pathlib import Path
 
 import numpy as np
 
 import jaxsbw
-from jaxsbw._plots import plot_currents, plot_losses
-from jaxsbw._io import write_text
 
 TARGET_MSE = 1e-8  # A^2: the validation MSE whose time to reach is measured
 
@@ -53,16 +52,16 @@ def simulated(out, *, n_scenarios, t1, subsample, max_steps, adam_steps, seed):
                                  compile_time_s=h.compile_time, train_time_s=float(h.wall_time[-1]))
         hists["adam_plain"] = h
         h.to_csv(os.path.join(out, f"{surface}_adam_plain_history.csv"))
-        plot_losses(hists, os.path.join(out, f"{surface}_lm_vs_adam.png"),
-                    title=f"{surface}: LM (with / without skip term) against Adam")
+        jaxsbw.plot_losses(hists, os.path.join(out, f"{surface}_lm_vs_adam.png"),
+                           title=f"{surface}: LM (with / without skip term) against Adam")
         # Fig. 10 kind: the network in the loop on the default manoeuvre.
         params = jaxsbw.paper_params(surface)
         ref = jaxsbw.simulate(params, t1=t1)
         net = jaxsbw.simulate(params, t1=t1, road_feel=best)
         err = np.asarray(net.road_feel_current - ref.road_feel_current)
         row["in_loop_rms_error_A"] = float(np.sqrt(np.mean(err**2)))
-        plot_currents(np.asarray(ref.t), np.asarray(ref.road_feel_current), np.asarray(net.road_feel_current),
-                      os.path.join(out, f"{surface}_current.png"), title=f"{surface}: Eq. (48) and network")
+        jaxsbw.plot_currents(np.asarray(ref.t), np.asarray(ref.road_feel_current), np.asarray(net.road_feel_current),
+                             os.path.join(out, f"{surface}_current.png"), title=f"{surface}: Eq. (48) and network")
         rows[surface] = row
         print(f"{surface}: test MSE {row['lm_skip']['test_mse_A2']:.3e} A^2 (LM, skip term), "
               f"{row['lm_plain']['test_mse_A2']:.3e} A^2 (LM, paper's plain MLP), "
@@ -87,7 +86,7 @@ def tables(out, *, max_steps, seed):
     for i in range(len(x)):
         lines.append(",".join(f"{v:.6g}" for v in x[i]) + "," + ",".join(
             f"{t[f'target_{s}'][i]:.6f},{t[f'nn_{s}'][i]:.6f},{ours[s][i]:.6f}" for s in jaxsbw.SURFACES))
-    write_text(os.path.join(out, "table6.csv"), "\n".join(lines) + "\n")
+    Path(os.path.join(out, "table6.csv")).write_text("\n".join(lines) + "\n")
     print("\nTables 2 and 6: target (Table 2), paper's network (Table 6), ours")
     print("\n".join(line.replace(",", "  ") for line in lines))
     for s in jaxsbw.SURFACES:
@@ -117,7 +116,7 @@ def main(*, out="results/train_mlp", smoke=False, seed=0, **options):
     result = dict(options=dict(smoke=smoke, seed=seed, **size), target_mse_A2=TARGET_MSE)
     result["simulated"] = simulated(out, seed=seed, **size)
     result["tables_2_and_6"] = tables(out, max_steps=size["max_steps"] * (1 if smoke else 2), seed=seed)
-    write_text(os.path.join(out, "results.json"), json.dumps(result, indent=2))
+    Path(os.path.join(out, "results.json")).write_text(json.dumps(result, indent=2))
     print(f"\nwrote {out}/results.json")
     return result
 

@@ -71,6 +71,7 @@ from ._model.params import (
     TIRES as TIRES,
     Params as Params,
     paper_params as paper_params,
+    stack_params as stack_params,
 )
 from ._model.presets import PRESETS as PRESETS, TUNED_SCALE_FACTORS as TUNED_SCALE_FACTORS
 from ._model.quarter_car import (
@@ -88,6 +89,7 @@ from ._model.tire import (
     magic_aligning_moment as magic_aligning_moment,
     magic_lateral_force as magic_lateral_force,
 )
+from ._plots import plot_currents as plot_currents, plot_losses as plot_losses
 from ._road import (
     ISO8608_GD_N0 as ISO8608_GD_N0,
     ROAD_CLASSES as ROAD_CLASSES,
@@ -112,7 +114,11 @@ from ._step import (
 )
 from ._sweep import sweep as sweep
 from ._sweep_result import SweepResult as SweepResult
-from ._sysid import SysIdResult as SysIdResult, identify_parameter as identify_parameter
+from ._sysid import (
+    IDENTIFIABLE as IDENTIFIABLE,
+    SysIdResult as SysIdResult,
+    identify_parameter as identify_parameter,
+)
 from ._train import (
     TrainHistory as TrainHistory,
     mse as mse,

@@ -79,8 +79,15 @@ def write_paper_figures(traj, labels, out_dir) -> list:
 
 
 def plot_losses(histories: dict, path, *, title: str = "") -> None:
-    """MSE (A^2) against iteration and against wall time (s) for each `TrainHistory` of
-    `histories` (label -> history), train and validation, as a PNG at `path`."""
+    """Plot training curves: MSE (A^2, log scale) against iteration and against wall time.
+
+    **Arguments:**
+
+    - `histories`: label -> [`jaxsbw.TrainHistory`][] (from [`jaxsbw.train_mlp`][]); each
+      gives a train curve and, where it has one, a dashed validation curve.
+    - `path`: the PNG file to write (atomically; its folder is created).
+    - `title`: the figure's title.
+    """
     plt = _pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for label, h in histories.items():
@@ -101,8 +108,17 @@ def plot_losses(histories: dict, path, *, title: str = "") -> None:
 
 
 def plot_currents(t, target, network, path, *, title: str = "") -> None:
-    """Fig. 10 kind: the Eq. (48) target and the network's current (A) over time `t` (s), and
-    their difference, as a PNG at `path`."""
+    """Plot a road-feel network against its target, as the paper's Fig. 10: the Eq. (48)
+    current and the network's over time, and their difference below.
+
+    **Arguments:**
+
+    - `t`: `(n,)` sample times (s), e.g. `Trajectory.t`.
+    - `target`, `network`: `(n,)` currents (A): Eq. (48)'s and the network's, e.g. the
+      `road_feel_current` of a simulation without and with `road_feel=`.
+    - `path`: the PNG file to write (atomically; its folder is created).
+    - `title`: the figure's title.
+    """
     plt = _pyplot()
     fig, (ax, ax_err) = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
     ax.plot(t, target, label="target, Eq. (48)")
