@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxsbw
-from jaxsbw import _autodiff, _engine
+from jaxsbw import _autodiff, _engine  # private: this benchmark compares the engine's internals
 from jaxsbw._observers import MetricsObserver, TrajectoryObserver
 
 DEFAULT_OUT = Path("results/engine_choices")
