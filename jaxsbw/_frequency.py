@@ -139,7 +139,9 @@ def frequency_response(params: Params, freqs, *, input: str = "delta_sw", output
     **Arguments:**
 
     - `params`: a [`jaxsbw.Params`][]; scalar leaves, or leaves of one shape `(batch,)`
-      (`stack_params`). Its inputs, tire and `v_max` are not used.
+      (several `Params` stacked, `jax.tree.map(lambda *x: jnp.stack(x), *params_list)`).
+      Its inputs (their kinds, amplitudes and frequencies), tire, `mu`, `g` and `v_max` are
+      not used.
     - `freqs`: frequencies (Hz), a number or a 1-D array, each > 0 and below the Nyquist
       frequency `1 / (2 ctrl_period)`.
     - `input`: `"delta_sw"`, the handwheel angle (rad), or `"w"`, the road height (m).
