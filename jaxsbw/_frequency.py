@@ -139,7 +139,7 @@ def frequency_response(params: Params, freqs, *, input: str = "delta_sw", output
     **Arguments:**
 
     - `params`: a [`jaxsbw.Params`][]; scalar leaves, or leaves of one shape `(batch,)`
-      (several `Params` stacked, `jax.tree.map(lambda *x: jnp.stack(x), *params_list)`).
+      (several `Params` stacked by [`jaxsbw.stack_params`][]).
       Its inputs (their kinds, amplitudes and frequencies), tire, `mu`, `g` and `v_max` are
       not used.
     - `freqs`: frequencies (Hz), a number or a 1-D array, each > 0 and below the Nyquist
