@@ -98,7 +98,10 @@ def test_train_writes_model_history_and_plots(trained):
     assert names == [MANIFEST_NAME, "wet.mlp", "wet_current.png", "wet_history.csv", "wet_loss.png"]
     verify_output_dir(trained)
     history = np.loadtxt(trained / "wet_history.csv", delimiter=",")
-    assert history.shape[1] == 4 and history[-1, 1] < history[0, 1]  # training lowered the MSE
+    names = next(line for line in (trained / "wet_history.csv").read_text().splitlines()
+                 if line.startswith("# iteration"))[2:].split(",")
+    assert names[:3] == ["iteration", "train_mse_A2", "val_mse_A2"] and history.shape[1] == len(names)
+    assert history[-1, 1] < history[0, 1]  # training lowered the MSE
 
 
 def test_simulate_with_saved_model(trained, tmp_path):
