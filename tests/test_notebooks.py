@@ -51,19 +51,19 @@ def test_feel_explorer_redraws_for_new_values(monkeypatch):
 values = {name: w.value for name, w in controls.items()}
 slow = update(**{**values, "V": 10.0})
 torque_slow, image_slow = np.abs(torque_line.get_ydata()).max(), canvas.value
-fast = update(**{**values, "V": 30.0, "c": 1.5})
+fast = update(**{**values, "V": 30.0, "c": 0.004})
 torque_fast = np.abs(torque_line.get_ydata()).max()
 assert torque_fast != torque_slow
 assert canvas.value != image_slow and canvas.value[:4] == b"\\x89PNG"
 assert set(fast) == {"compute", "draw", "total"} and 0 < fast["compute"] < fast["total"]
-p = jaxsbw.paper_params("dry", V=30.0, c=1.5, k2=values["k2"], mu=values["mu"], a=values["a"], b=values["b"])
+p = jaxsbw.paper_params("dry", V=30.0, c=0.004, k2=values["k2"], mu=values["mu"], a=values["a"], b=values["b"])
 traj = jaxsbw.simulate(p, t1=T1, dt=DT)
 np.testing.assert_allclose(torque_line.get_ydata(), traj.feedback_torque, rtol=1e-12)
 gain = jaxsbw.frequency_response(p, FREQS, outputs=["feedback_torque"])["feedback_torque"]
 np.testing.assert_allclose(gain_line.get_ydata(), 20 * np.log10(np.abs(gain)), rtol=1e-12)
 controls["surface"].value = "icy"
-icy = jaxsbw.paper_params("icy")
-assert abs(controls["c"].value - float(icy.c)) < 0.01 and abs(controls["k2"].value - float(icy.k2)) <= 250
+icy = jaxsbw.paper_params("icy", preset="tuned")
+assert abs(controls["c"].value - float(icy.c)) < 1e-4 and abs(controls["k2"].value - float(icy.k2)) <= 250
 assert status.value.startswith("update: ")
 """))
     NotebookClient(nb, timeout=250, kernel_name="python3", resources={"metadata": {"path": str(path.parent)}}).execute()

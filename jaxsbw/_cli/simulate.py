@@ -37,6 +37,12 @@ def add_simulate_parser(sub):
         metavar="NAME=VALUE",
         help="override a parameter, e.g. --set V=20 (repeatable)",
     )
+    p.add_argument(
+        "--preset",
+        default="paper",
+        choices=["paper", "tuned"],
+        help="scale factors a, b, c of Eq. (48): the paper's Table 1, or tuned to a handwheel torque (docs/tuning.md)",
+    )
     p.add_argument("--model", default=None, help="a saved road-feel network to use in place of Eq. (48)")
     p.add_argument("--out", required=True, help=OUT_HELP)
     p.set_defaults(run=_run_simulate)
@@ -53,6 +59,7 @@ def _run_simulate(args) -> int:
     from .inputs import read_trace, road_input
 
     overrides = parse_overrides(args.set)
+    overrides["preset"] = args.preset
     surfaces = list(SURFACES) if args.surface == "all" else [args.surface]
     if args.steer in STEER_INPUTS:
         overrides["steer_input"] = args.steer
