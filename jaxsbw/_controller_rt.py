@@ -16,12 +16,14 @@ simulation's law on the sampled signals.
 """
 
 import math
-from typing import Any
+from collections.abc import Callable
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+from jaxtyping import Array, Float
 
+from ._custom_types import ParamValue
 from ._model.loop import eq48_current
 from ._model.params import Params
 
@@ -42,9 +44,9 @@ class RoadFeelController(eqx.Module):
     `dt` and `cutoff_hz` (static).
     """
 
-    law: Any
-    factors: Any
-    gain: Any
+    law: Callable | None
+    factors: Float[Array, " 3"]
+    gain: Float[Array, ""]
     dt: float = eqx.field(static=True)
     cutoff_hz: float | None = eqx.field(static=True)
 
@@ -122,6 +124,6 @@ class RoadFeelController(eqx.Module):
 
 class _Factors(eqx.Module):
     # The three fields of Params that Eq. (48) reads.
-    a: Any
-    b: Any
-    c: Any
+    a: ParamValue
+    b: ParamValue
+    c: ParamValue

@@ -5,12 +5,12 @@ input and output standardisation are fields of the model, fitted from the traini
 saved with it, so a trained model is a self-contained map from physical inputs to amperes.
 """
 
-from typing import Any
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, Float
 
 from ._validation import check_int
 
@@ -47,15 +47,15 @@ class RoadFeelMLP(eqx.Module):
       width, and whether the linear term is present.
     """
 
-    w1: Any
-    b1: Any
-    w2: Any
-    b2: Any
-    in_mean: Any
-    in_std: Any
-    out_mean: Any
-    out_std: Any
-    w_skip: Any
+    w1: Float[Array, "hidden n_inputs"]
+    b1: Float[Array, " hidden"]
+    w2: Float[Array, " hidden"]
+    b2: Float[Array, ""]
+    in_mean: Float[Array, " n_inputs"]
+    in_std: Float[Array, " n_inputs"]
+    out_mean: Float[Array, ""]
+    out_std: Float[Array, ""]
+    w_skip: Float[Array, " n_skip"]
     n_inputs: int = eqx.field(static=True)
     hidden: int = eqx.field(static=True)
     skip: bool = eqx.field(static=True)
@@ -214,7 +214,7 @@ class SurfaceRoadFeel(eqx.Module):
     """
 
     model: RoadFeelMLP
-    factors: Any
+    factors: Float[Array, "*batch 3"]
 
     def __init__(self, model: RoadFeelMLP, factors):
         if model.n_inputs != 6:

@@ -1,13 +1,12 @@
 """Simulations of the coupled loop on a uniform grid: one scenario, or every surface at once."""
 
-from typing import Any
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ._config import require_x64
+from ._custom_types import InputTrace, Signal, StateSignal, Status
 from ._engine import PerScenario, Traces, run
 from ._errors import STATUS_MESSAGES, STATUS_OK
 from ._model.loop import SIGNAL_UNITS
@@ -50,25 +49,25 @@ class Trajectory(eqx.Module):
     After a divergence every later sample is `nan`.
     """
 
-    t: Any
-    delta_sw: Any
-    delta_ref: Any
-    delta_fw: Any
-    beta: Any
-    yaw_rate: Any
-    alpha_f: Any
-    lateral_acceleration: Any
-    tau_e: Any
-    x1: Any
-    x2: Any
-    w: Any
-    motor_voltage: Any
-    motor_current: Any
-    road_feel_current: Any
-    feedback_torque: Any
-    state: Any
-    status: Any
-    num_steps: Any
+    t: Signal
+    delta_sw: Signal
+    delta_ref: Signal
+    delta_fw: Signal
+    beta: Signal
+    yaw_rate: Signal
+    alpha_f: Signal
+    lateral_acceleration: Signal
+    tau_e: Signal
+    x1: Signal
+    x2: Signal
+    w: Signal
+    motor_voltage: Signal
+    motor_current: Signal
+    road_feel_current: Signal
+    feedback_torque: Signal
+    state: StateSignal
+    status: Status
+    num_steps: Status
 
     @property
     def ok(self):
@@ -143,8 +142,8 @@ def simulate(
     *,
     t1: float,
     dt: float | None = None,
-    steering=None,
-    road=None,
+    steering: InputTrace | None = None,
+    road: InputTrace | None = None,
     road_feel=None,
     integrator: str = "exponential",
     solver=None,
@@ -216,8 +215,8 @@ def simulate_surfaces(
     *,
     t1: float,
     dt: float | None = None,
-    steering=None,
-    road=None,
+    steering: InputTrace | None = None,
+    road: InputTrace | None = None,
     road_feel=None,
     integrator: str = "exponential",
     solver=None,

@@ -7,7 +7,7 @@ and source live once, in its metadata, and drive validation, documentation and C
 
 import dataclasses
 import math
-from typing import Any, Literal
+from typing import Literal
 
 import equinox as eqx
 import jax
@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._config import require_x64
+from .._custom_types import ParamValue
 from .tire import TIRE_MODELS, AbstractTire, tire_model
 
 SURFACES: tuple[str, ...] = ("dry", "wet", "icy")
@@ -71,61 +72,61 @@ class Params(eqx.Module):
     """
 
     # --- Front-wheel actuator, Table 4, Eqs. (3)-(14) -------------------------------------
-    Gmr: Any = _param("m", "positive", "Table 4", "pinion radius (transformer motor shaft -> rack)")
-    Mr: Any = _param("kg", "positive", "Table 4", "rack mass")
-    Ctr: Any = _param("rad/(N m)", "positive", "Table 4", "tie-rod compliance")
-    Btr: Any = _param("N m s/rad", "nonnegative", "Table 4", "tie-rod damping (listed; unused by Eqs. 3-9)")
-    Jwm: Any = _param("kg m^2", "positive", "Table 4", "front-wheel motor rotor inertia")
-    Bwm: Any = _param("N m s/rad", "nonnegative", "Table 4", "motor rotor damping")
-    Cwm: Any = _param("rad/(N m)", "positive", "Table 4", "motor shaft compliance")
-    Gr: Any = _param("rad/m", "positive", "Table 4", "steering-arm ratio (wheel angle per rack travel)")
-    Kwm: Any = _param("N m/A", "positive", "Table 4", "motor torque constant (= back-EMF constant, V s/rad)")
-    Rwa: Any = _param("ohm", "positive", "Table 4", "motor armature resistance")
-    Lwa: Any = _param("H", "positive", "Table 4", "motor armature inductance")
-    Br: Any = _param("N s/m", "nonnegative", "Table 4", "rack damping")
-    Bt: Any = _param("N m s/rad", "nonnegative", "Table 4", "wheel damping about the steering axis")
-    Ktr: Any = _param("A/(N m)", "real", "Table 4", "listed; unused by the printed equations")
-    Jt: Any = _param("kg m^2", "positive", "Table 4", "wheel inertia about the steering axis")
+    Gmr: ParamValue = _param("m", "positive", "Table 4", "pinion radius (transformer motor shaft -> rack)")
+    Mr: ParamValue = _param("kg", "positive", "Table 4", "rack mass")
+    Ctr: ParamValue = _param("rad/(N m)", "positive", "Table 4", "tie-rod compliance")
+    Btr: ParamValue = _param("N m s/rad", "nonnegative", "Table 4", "tie-rod damping (listed; unused by Eqs. 3-9)")
+    Jwm: ParamValue = _param("kg m^2", "positive", "Table 4", "front-wheel motor rotor inertia")
+    Bwm: ParamValue = _param("N m s/rad", "nonnegative", "Table 4", "motor rotor damping")
+    Cwm: ParamValue = _param("rad/(N m)", "positive", "Table 4", "motor shaft compliance")
+    Gr: ParamValue = _param("rad/m", "positive", "Table 4", "steering-arm ratio (wheel angle per rack travel)")
+    Kwm: ParamValue = _param("N m/A", "positive", "Table 4", "motor torque constant (= back-EMF constant, V s/rad)")
+    Rwa: ParamValue = _param("ohm", "positive", "Table 4", "motor armature resistance")
+    Lwa: ParamValue = _param("H", "positive", "Table 4", "motor armature inductance")
+    Br: ParamValue = _param("N s/m", "nonnegative", "Table 4", "rack damping")
+    Bt: ParamValue = _param("N m s/rad", "nonnegative", "Table 4", "wheel damping about the steering axis")
+    Ktr: ParamValue = _param("A/(N m)", "real", "Table 4", "listed; unused by the printed equations")
+    Jt: ParamValue = _param("kg m^2", "positive", "Table 4", "wheel inertia about the steering axis")
     # --- Bicycle model, Table 4, Eqs. (15)-(31) --------------------------------------------
-    Caf: Any = _param("N/rad", "positive", "Table 4", "front axle cornering stiffness")
-    Car: Any = _param("N/rad", "positive", "Table 4", "rear axle cornering stiffness")
-    Cf: Any = _param("N/rad", "positive", "Table 4", "cornering stiffness in the aligning moment, Eq. (31)")
-    Iz: Any = _param("kg m^2", "positive", "Table 4", "yaw moment of inertia")
-    m: Any = _param("kg", "positive", "Table 4", "vehicle mass")
-    lf: Any = _param("m", "positive", "Table 4", "distance from centre of gravity to front axle")
-    lr: Any = _param("m", "positive", "Table 4", "distance from centre of gravity to rear axle")
-    V: Any = _param("m/s", "positive", "Table 4", "vehicle speed")
-    tp: Any = _param("m", "nonnegative", "Table 4", "pneumatic trail")
-    tm: Any = _param("m", "nonnegative", "Table 4", "mechanical trail")
+    Caf: ParamValue = _param("N/rad", "positive", "Table 4", "front axle cornering stiffness")
+    Car: ParamValue = _param("N/rad", "positive", "Table 4", "rear axle cornering stiffness")
+    Cf: ParamValue = _param("N/rad", "positive", "Table 4", "cornering stiffness in the aligning moment, Eq. (31)")
+    Iz: ParamValue = _param("kg m^2", "positive", "Table 4", "yaw moment of inertia")
+    m: ParamValue = _param("kg", "positive", "Table 4", "vehicle mass")
+    lf: ParamValue = _param("m", "positive", "Table 4", "distance from centre of gravity to front axle")
+    lr: ParamValue = _param("m", "positive", "Table 4", "distance from centre of gravity to rear axle")
+    V: ParamValue = _param("m/s", "positive", "Table 4", "vehicle speed")
+    tp: ParamValue = _param("m", "nonnegative", "Table 4", "pneumatic trail")
+    tm: ParamValue = _param("m", "nonnegative", "Table 4", "mechanical trail")
     # --- Quarter car, Table 4, Eqs. (32)-(45) ----------------------------------------------
-    m1: Any = _param("kg", "positive", "Table 4", "sprung mass")
-    m2: Any = _param("kg", "positive", "Table 4", "unsprung mass")
-    k1: Any = _param("N/m", "positive", "Table 4", "suspension stiffness")
-    k2: Any = _param("N/m", "positive", "Table 5", "tire vertical stiffness (per surface)")
-    b1: Any = _param("N s/m", "nonnegative", "Table 4", "suspension damping")
-    b2: Any = _param("N s/m", "nonnegative", "Table 4", "tire damping")
+    m1: ParamValue = _param("kg", "positive", "Table 4", "sprung mass")
+    m2: ParamValue = _param("kg", "positive", "Table 4", "unsprung mass")
+    k1: ParamValue = _param("N/m", "positive", "Table 4", "suspension stiffness")
+    k2: ParamValue = _param("N/m", "positive", "Table 5", "tire vertical stiffness (per surface)")
+    b1: ParamValue = _param("N s/m", "nonnegative", "Table 4", "suspension damping")
+    b2: ParamValue = _param("N s/m", "nonnegative", "Table 4", "tire damping")
     # --- Road-feel law, Table 1, Eqs. (48)-(49) --------------------------------------------
-    a: Any = _param("A/cm", "real", "Table 1", "scale factor of X2 (in cm, as the paper's tables) in Eq. (48)")
-    b: Any = _param("A/rad", "real", "Table 1", "scale factor of delta_fw in Eq. (48)")
-    c: Any = _param("A/(N m)", "real", "Table 1", "scale factor of tau_e in Eq. (48)")
+    a: ParamValue = _param("A/cm", "real", "Table 1", "scale factor of X2 (in cm, as the paper's tables) in Eq. (48)")
+    b: ParamValue = _param("A/rad", "real", "Table 1", "scale factor of delta_fw in Eq. (48)")
+    c: ParamValue = _param("A/(N m)", "real", "Table 1", "scale factor of tau_e in Eq. (48)")
     # --- Road input, Table 5 and project ---------------------------------------------------
-    w_amp: Any = _param("m", "nonnegative", "Table 5", "amplitude of the sinusoidal road (per surface)")
-    road_freq: Any = _param("Hz", "nonnegative", "project", "frequency of the sinusoidal road")
+    w_amp: ParamValue = _param("m", "nonnegative", "Table 5", "amplitude of the sinusoidal road (per surface)")
+    road_freq: ParamValue = _param("Hz", "nonnegative", "project", "frequency of the sinusoidal road")
     # --- Driver input, project -------------------------------------------------------------
-    steer_amp: Any = _param("rad", "real", "project", "handwheel angle amplitude (sine) or final value (step, ramp)")
-    steer_freq: Any = _param("Hz", "nonnegative", "project", "handwheel sine frequency")
-    steer_t0: Any = _param("s", "nonnegative", "project", "start time of the step or ramp")
-    steer_ramp_time: Any = _param("s", "positive", "project", "duration of the ramp of the ramp-and-hold input")
-    steering_ratio: Any = _param("-", "positive", "project", "handwheel angle / front-wheel reference angle")
+    steer_amp: ParamValue = _param("rad", "real", "project", "handwheel angle amplitude (sine) or final value (step, ramp)")
+    steer_freq: ParamValue = _param("Hz", "nonnegative", "project", "handwheel sine frequency")
+    steer_t0: ParamValue = _param("s", "nonnegative", "project", "start time of the step or ramp")
+    steer_ramp_time: ParamValue = _param("s", "positive", "project", "duration of the ramp of the ramp-and-hold input")
+    steering_ratio: ParamValue = _param("-", "positive", "project", "handwheel angle / front-wheel reference angle")
     # --- Front-wheel position controller, project ------------------------------------------
-    ctrl_kp: Any = _param("V/rad", "real", "project", "proportional gain on the front-wheel angle error")
-    ctrl_ki: Any = _param("V/(rad s)", "real", "project", "integral gain on the front-wheel angle error")
-    ctrl_kd: Any = _param("V s/rad", "real", "project", "derivative gain on the front-wheel rate error")
-    ctrl_ff: Any = _param("-", "real", "project", "fraction of back-EMF feed-forward (1 = full)")
-    v_max: Any = _param("V", "positive", "project", "motor voltage limit (symmetric clip)")
+    ctrl_kp: ParamValue = _param("V/rad", "real", "project", "proportional gain on the front-wheel angle error")
+    ctrl_ki: ParamValue = _param("V/(rad s)", "real", "project", "integral gain on the front-wheel angle error")
+    ctrl_kd: ParamValue = _param("V s/rad", "real", "project", "derivative gain on the front-wheel rate error")
+    ctrl_ff: ParamValue = _param("-", "real", "project", "fraction of back-EMF feed-forward (1 = full)")
+    v_max: ParamValue = _param("V", "positive", "project", "motor voltage limit (symmetric clip)")
     # --- Tire friction, project (docs/tires.md) --------------------------------------------
-    mu: Any = _param("-", "positive", "project", "tire-road friction coefficient (per surface; brush and magic tires)")
-    g: Any = _param("m/s^2", "positive", "project", "gravitational acceleration (static axle loads)")
+    mu: ParamValue = _param("-", "positive", "project", "tire-road friction coefficient (per surface; brush and magic tires)")
+    g: ParamValue = _param("m/s^2", "positive", "project", "gravitational acceleration (static axle loads)")
     # --- Structure ------------------------------------------------------------------------
     steer_input: Literal["sine", "step", "ramp_hold"] = eqx.field(static=True, default="sine")
     road_input: Literal["sine", "flat"] = eqx.field(static=True, default="sine")
