@@ -41,6 +41,25 @@ def test_tuned_network_meets_feel_targets_it_missed_at_the_start():
         model(jnp.ones(4))
 
 
+@pytest.mark.parametrize("method", ["gauss_newton", "bfgs", "adam"])
+def test_every_other_method_goes_downhill(method):
+    # Levenberg-Marquardt is the test above (brush tire). Here the linear tire keeps it cheap;
+    # two targets, each about 70 % off at the start.
+    targets = {"torque_at_0p1g": 2.0, "torque_gradient_0g": 2.1}
+    _, history = jaxsbw.tune_network_feel(targets, "dry", model=_eq48_network(), method=method, max_steps=4,
+                                          tire="linear")
+    loss = np.asarray(history["loss"])
+    errors = {k: abs(history["metrics_after"][k] / v - 1) for k, v in targets.items()}
+    assert all(abs(history["metrics_before"][k] / v - 1) > 0.6 for k, v in targets.items())
+    if method == "gauss_newton":
+        # Undamped steps overshoot after the first; the best iterate is the one returned.
+        assert loss.min() < 1e-5 * loss[0] and all(e < 1e-3 for e in errors.values()), (loss, errors)
+    elif method == "bfgs":
+        assert loss.min() < 0.1 * loss[0] and all(e < 0.3 for e in errors.values()), (loss, errors)
+    else:
+        assert np.all(np.diff(loss) < 0) and all(e < 0.7 for e in errors.values()), (loss, errors)
+
+
 def test_default_start_is_eq48_with_the_tuned_factors():
     model = initial_network("dry")
     p = jaxsbw.paper_params("dry", preset="tuned")

@@ -50,6 +50,21 @@ def test_noisy_fit_equals_ols_and_its_standard_errors(table_1_torque):
     np.testing.assert_allclose(fit.residual_rms, noise[:, 0], rtol=0.3)
 
 
+@pytest.mark.parametrize("method, steps", [("bfgs", 10), ("adam", 10)])
+def test_minimisers_lower_the_loss_through_the_simulation(table_1_torque, method, steps):
+    # Gauss-Newton and LM solve this linear problem (the tests above); BFGS and Adam minimise
+    # the sum of squares through jax.grad. From 20 % off, both must go downhill, BFGS far.
+    fit = jaxsbw.fit_scale_factors(table_1_torque, t1=T1, dt=DT, init=1.2 * TABLE_1, method=method, max_steps=steps)
+    assert fit.method == method and len(fit.history) == steps + 1 and fit.stop_reason == "max_steps"
+    assert fit.history[0] == pytest.approx(0.12, rel=1e-6)  # 3 surfaces x (0.2)^2: the torque is linear
+    assert fit.loss == fit.history.min() < fit.history[0] * (0.1 if method == "bfgs" else 1.0)
+    if method == "adam":
+        assert np.all(np.diff(fit.history) < 0)  # small steps on a convex quadratic: every one downhill
+    # The returned factors are the best iterate's: their own loss is the reported one.
+    loss, _ = make_fit_loss(table_1_torque, t1=T1, dt=DT)
+    assert float(loss(jnp.asarray(fit.scale_factors))) == pytest.approx(fit.loss, rel=1e-9)
+
+
 def _central_difference(f, x, rel_step=1e-4):
     g = np.zeros_like(x)
     for idx in np.ndindex(x.shape):

@@ -28,6 +28,19 @@ def test_recovers_the_truth_without_noise(name):
     assert r.stop_reason == "converged"
 
 
+@pytest.mark.parametrize("method", ["lm", "bfgs", "adam"])
+def test_every_method_identifies_k2(method):
+    measured, _ = _measured("k2")
+    r = jaxsbw.identify_parameter("k2", measured, params=jaxsbw.paper_params("dry"), t1=T1, dt=DT, method=method,
+                                  max_steps=20)
+    assert r.history[-1] < r.history[0]
+    if method == "adam":
+        # Steps of 0.01 in log k2 from 25 % off: downhill, most of the way, not there.
+        assert abs(r.estimate - TRUTH["k2"]) < 0.2 * abs(r.initial - TRUTH["k2"])
+    else:
+        assert r.stop_reason == "converged" and abs(r.estimate / TRUTH["k2"] - 1) < 1e-8
+
+
 def test_noisy_k2_error_is_within_its_standard_error():
     measured, sigma = _measured("k2", noise=0.05, seed=1)
     r = jaxsbw.identify_parameter("k2", measured, params=jaxsbw.paper_params("dry"), t1=T1, dt=DT)
