@@ -1,7 +1,9 @@
-"""The road-feel network's figures: held-out MSE per surface, LM time, LM against Adam, Tables 2 and 6.
+"""The road-feel network's figures: what `train_mlp`'s defaults reach on a linear law, held-out
+MSE per surface, LM time, LM against Adam, Tables 2 and 6.
 
-Run `python experiments/train_mlp.py [--smoke] [--out DIR]`. Writes `results.json`,
-`table6.csv`, loss histories and PNG plots to `--out` (default `results/train_mlp`).
+Run `python experiments/train_mlp.py [--smoke] [--defaults-only] [--out DIR]`. Writes
+`results.json` (or `defaults.json`), `table6.csv`, loss histories and PNG plots to `--out`
+(default `results/train_mlp`).
 """
 
 import argparse
@@ -107,13 +109,57 @@ def tables(out, *, max_steps, seed):
     return res
 
 
-def main(*, out="results/train_mlp", smoke=False, seed=0, **options):
-    """Measure the network's figures; `smoke=True` runs in seconds (tiny data, few steps)."""
+# The law of the defaults check: Table 1's dry factors (A/cm, A/rad, A/(N m)), Eq. (48).
+LINEAR_LAW = np.array([5.0, 2.0, 10.0])
+
+
+def defaults_on_linear_law(*, n_train=3000, n_test=1000, seeds=(0, 1, 2, 3, 4), data_seed=0, **train_options):
+    """What `train_mlp`'s defaults reach: the paper's plain 3-10-1 network (no skip term, no
+    validation set) trained on Eq. (48) with `LINEAR_LAW` at `n_train` points drawn uniformly
+    from the box of the paper's Table 2 inputs, scored on `n_test` other points of the box.
+
+    **Returns:** per seed of the initial weights, the held-out MSE (A^2) and normalised MSE
+    (the MSE over the held-out targets' variance, -), the iterations, stop reason and times (s).
+    """
+    box = jaxsbw.paper_table()["inputs"]
+    lo, hi = box.min(axis=0), box.max(axis=0)
+    rng = np.random.default_rng(data_seed)
+    x, x_test = (lo + (hi - lo) * rng.random((n, 3)) for n in (n_train, n_test))
+    y, y_test = x @ LINEAR_LAW, x_test @ LINEAR_LAW
+    rows = {}
+    for seed in seeds:
+        start = time.perf_counter()
+        model, h = jaxsbw.train_mlp(x, y, seed=seed, **train_options)
+        total = time.perf_counter() - start
+        held_out = jaxsbw.mse(model, x_test, y_test)
+        rows[seed] = dict(held_out_mse_A2=held_out, held_out_normalised_mse=held_out / float(np.var(y_test)),
+                          train_normalised_mse=float(h.train_normalised_mse[h.best_iteration]),
+                          iterations=len(h.iteration) - 1, stop_reason=h.stop_reason,
+                          compile_time_s=h.compile_time, train_time_s=float(h.wall_time[-1]), total_time_s=total)
+        print(f"defaults, seed {seed}: held-out normalised MSE {rows[seed]['held_out_normalised_mse']:.3e} "
+              f"(MSE {held_out:.3e} A^2) after {rows[seed]['iterations']} iterations ({h.stop_reason}); "
+              f"{total:.1f} s with compilation", flush=True)
+    worst = max(r["held_out_normalised_mse"] for r in rows.values())
+    print(f"defaults: worst held-out normalised MSE over seeds {list(seeds)}: {worst:.3e}")
+    return dict(law=LINEAR_LAW.tolist(), box_low=lo.tolist(), box_high=hi.tolist(), n_train=n_train, n_test=n_test,
+                options=train_options, seeds={str(k): v for k, v in rows.items()}, worst_normalised_mse=worst)
+
+
+def main(*, out="results/train_mlp", smoke=False, seed=0, defaults_only=False, **options):
+    """Measure the network's figures; `smoke=True` runs in seconds (tiny data, few steps).
+    `defaults_only`: only `defaults_on_linear_law` (five seeds; one, with 60 steps, in a smoke run)."""
+    os.makedirs(out, exist_ok=True)
+    defaults = dict(n_train=200, n_test=100, seeds=(seed,), max_steps=60) if smoke else dict(seeds=range(5))
+    if defaults_only:
+        result = dict(defaults_linear_law=defaults_on_linear_law(**defaults))
+        Path(os.path.join(out, "defaults.json")).write_text(json.dumps(result, indent=2))
+        print(f"\nwrote {out}/defaults.json")
+        return result
     size = dict(n_scenarios=5, t1=1.0, subsample=20, max_steps=60, adam_steps=200) if smoke else dict(
         n_scenarios=30, t1=3.0, subsample=10, max_steps=1500, adam_steps=15000)
     size.update(options)
-    os.makedirs(out, exist_ok=True)
     result = dict(options=dict(smoke=smoke, seed=seed, **size), target_mse_A2=TARGET_MSE)
+    result["defaults_linear_law"] = defaults_on_linear_law(**defaults)
     result["simulated"] = simulated(out, seed=seed, **size)
     result["tables_2_and_6"] = tables(out, max_steps=size["max_steps"] * (1 if smoke else 2), seed=seed)
     Path(os.path.join(out, "results.json")).write_text(json.dumps(result, indent=2))
@@ -126,4 +172,6 @@ if __name__ == "__main__":
     ap.add_argument("--out", default="results/train_mlp")
     ap.add_argument("--smoke", action="store_true")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--defaults-only", action="store_true",
+                    help="only the train_mlp defaults on a linear law (held-out normalised MSE)")
     main(**vars(ap.parse_args()))

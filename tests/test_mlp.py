@@ -1,5 +1,6 @@
 """Tests of the road-feel network (docs/model.md section 6): model, training, data, save/load, loop."""
 
+import re
 
 import equinox as eqx
 import jax
@@ -70,6 +71,38 @@ def test_lm_reaches_target_on_held_out_scenarios(sim_data, trained):
     assert hist.train_mse[-1] < 1e-10 * hist.train_mse[0]
     assert hist.compile_time > 0 and np.all(np.diff(hist.wall_time) >= 0)
     assert hist.val_mse[hist.best_iteration] == np.nanmin(hist.val_mse)
+
+
+def test_history_reports_normalised_mse(sim_data, trained):
+    (_, y), (xv, yv), _ = sim_data
+    model, hist = trained
+    # The normalised MSE is the MSE over the variance of that set's targets; at the best
+    # iteration it is the returned network's, computed here independently.
+    np.testing.assert_allclose(hist.train_normalised_mse, hist.train_mse / np.var(y), rtol=1e-14)
+    np.testing.assert_allclose(hist.val_normalised_mse, hist.val_mse / np.var(yv), rtol=1e-14)
+    assert _mse(model, xv, yv) / np.var(yv) == pytest.approx(hist.val_normalised_mse[hist.best_iteration], rel=1e-8)
+    assert hist.train_normalised_mse[0] > 1e-3 and hist.train_normalised_mse[-1] < 1e-12  # -: no units
+    lines = hist.csv_text().splitlines()
+    columns = lines[1].lstrip("# ").split(",")
+    assert columns == ["iteration", "train_mse_A2", "val_mse_A2", "train_normalised_mse", "val_normalised_mse",
+                       "wall_time_s"]
+    table = np.loadtxt(lines, delimiter=",")
+    np.testing.assert_array_equal(table[:, 3], hist.train_normalised_mse)
+    _, no_val = jaxsbw.train_mlp(*sim_data[0], max_steps=2)
+    assert np.all(np.isnan(no_val.val_normalised_mse)) and np.all(np.isfinite(no_val.train_normalised_mse))
+
+
+def test_cli_train_prints_normalised_mse(tmp_path, capsys):
+    from jaxsbw._cli import main
+
+    rc = main(["train", "--surface", "icy", "--n-scenarios", "3", "--t1", "0.3", "--subsample", "20",
+               "--max-steps", "4", "--out", str(tmp_path / "out")])
+    out = capsys.readouterr().out
+    assert rc == 0
+    done = next(line for line in out.splitlines() if line.startswith("done:"))
+    mse, normalised = (float(v) for v in re.search(r"test MSE (\S+) A\^2 \(normalised (\S+)\)", done).groups())
+    assert 0 < normalised < 1 and mse > normalised  # currents of tens of A: variance > 1 A^2
+    assert re.search(r"iteration +4 +train MSE \S+ A\^2 \(normalised \S+\)", out)
 
 
 def test_lm_beats_first_order_in_iterations(sim_data):

@@ -73,10 +73,13 @@ def _train_one(name, surfaces, args, with_factors):
 
     data = _datasets(surfaces, args, with_factors)
     every = max(1, args.max_steps // 20)
+    # Normalised MSE (-): the MSE over the variance of that set's targets.
+    variance = {k: float(np.var(v[1])) or 1.0 for k, v in data.items()}
 
     def progress(it, tr, va):
         if it % every == 0:
-            print(f"  iteration {it:6d}  train MSE {tr:.3e} A^2  validation MSE {va:.3e} A^2", flush=True)
+            print(f"  iteration {it:6d}  train MSE {tr:.3e} A^2 (normalised {tr / variance['train']:.3e})  "
+                  f"validation MSE {va:.3e} A^2 (normalised {va / variance['val']:.3e})", flush=True)
 
     print(f"training {name} ({args.method}, {len(data['train'][1])} samples) ...", flush=True)
     model, hist = train_mlp(*data["train"], method=args.method, validation=data["val"], hidden=args.hidden,
@@ -84,7 +87,8 @@ def _train_one(name, surfaces, args, with_factors):
                             callback=progress)
     test_mse = mse(model, *data["test"])
     print(f"done: {hist.stop_reason} after {len(hist.iteration) - 1} iterations, best {hist.best_iteration}; "
-          f"compile {hist.compile_time:.2f} s, train {hist.wall_time[-1]:.2f} s; test MSE {test_mse:.3e} A^2")
+          f"compile {hist.compile_time:.2f} s, train {hist.wall_time[-1]:.2f} s; test MSE {test_mse:.3e} A^2 "
+          f"(normalised {test_mse / variance['test']:.3e})")
     # Fig. 10 kind: target and network current over time, on the surface's default manoeuvre.
     params = paper_params(surfaces[0])
     net = SurfaceRoadFeel(model, scale_factors(params)) if with_factors else model
