@@ -22,10 +22,17 @@ from pathlib import Path
 import numpy as np
 
 import jaxsbw
-from jaxsbw._cli.response import INPUT_LABELS, PAIRS
-from jaxsbw._frequency import RESPONSE_OUTPUTS, gain_unit
-from jaxsbw._io import write_text
-from jaxsbw._plots import plot_bode
+from jaxsbw import RESPONSE_OUTPUTS, gain_unit, plot_bode
+
+# The pairs `jaxsbw response` plots.
+PAIRS = (
+    ("delta_sw", "feedback_torque"),
+    ("delta_sw", "yaw_rate"),
+    ("delta_sw", "lateral_acceleration"),
+    ("w", "x2"),
+    ("w", "feedback_torque"),
+)
+INPUT_LABELS = {"delta_sw": "handwheel angle delta_sw", "w": "road height w"}
 
 DOCS = Path(__file__).resolve().parent.parent / "docs"
 AMPLITUDES = {"delta_sw": 0.01, "w": 1e-3}  # rad, m: far below the voltage limit (checked)
@@ -220,7 +227,8 @@ def main(out="results/frequency_response", points=200, fmin=0.05, fmax=50.0, che
         for pair, r in row["resonances"].items():
             print(f"  {pair}: |G| {r['low_freq_gain']:.4g} at {freqs[0]:g} Hz, peak {r['peak_gain']:.4g} "
                   f"{r['unit']} at {r['peak_hz']:.3g} Hz")
-    write_text(Path(out) / "results.json", json.dumps(dict(check_freqs=list(check_freqs), t1=t1, t0=t0,
+    Path(out).mkdir(parents=True, exist_ok=True)
+    Path(out).joinpath("results.json").write_text(json.dumps(dict(check_freqs=list(check_freqs), t1=t1, t0=t0,
                                                            points=points, report=report), indent=1))
     if docs:
         _sibling("step_steer").write_section(DOCS / "inputs.md", section(report, freqs, check_freqs, t1, t0))

@@ -22,13 +22,13 @@ leaving its other sections as they are).
 import argparse
 import json
 import math
+import os
 import time
 from pathlib import Path
 
 import numpy as np
 
 import jaxsbw
-from jaxsbw._io import write_text
 
 DOCS = Path(__file__).resolve().parent.parent / "docs"
 SECTION = "## Step steer (ISO 7401 style)"
@@ -158,7 +158,10 @@ def write_section(path, body):
         end = next((i for i in range(start + 1, len(lines)) if lines[i].startswith("## ")), len(lines))
         tail = "".join(lines[end:])
         new = "".join(lines[:start]) + body + ("\n" + tail if tail else "")
-    write_text(path, new)
+    # Whole or not at all: a reader of docs/inputs.md never sees half a file.
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(new)
+    os.replace(tmp, path)
 
 
 def main(out="results/step_steer", smoke: bool = False, docs: bool = False):
@@ -174,8 +177,8 @@ def main(out="results/step_steer", smoke: bool = False, docs: bool = False):
                               t1=t1, smoke=smoke),
                   rows={f"{t}/{s}": r for (t, s), r in rows.items()}, wall_time_s=time.perf_counter() - start)
     text = json.dumps(result, indent=2, default=float).replace("NaN", "null")
-    write_text(out / "results.json", text)
-    write_text(out / "results.md", body)
+    (out / "results.json").write_text(text)
+    (out / "results.md").write_text(body)
     if docs:
         write_section(DOCS / "inputs.md", body)
     print(body)

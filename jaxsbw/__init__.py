@@ -31,7 +31,11 @@ from ._fit import (
     fit_scale_factors as fit_scale_factors,
     simulate_factors as simulate_factors,
 )
-from ._frequency import frequency_response as frequency_response
+from ._frequency import (
+    RESPONSE_OUTPUTS as RESPONSE_OUTPUTS,
+    frequency_response as frequency_response,
+    gain_unit as gain_unit,
+)
 from ._metrics import (
     METRIC_SIGNAL_UNITS as METRIC_SIGNAL_UNITS,
     METRICS as METRICS,
@@ -89,7 +93,7 @@ from ._model.tire import (
     magic_aligning_moment as magic_aligning_moment,
     magic_lateral_force as magic_lateral_force,
 )
-from ._plots import plot_currents as plot_currents, plot_losses as plot_losses
+from ._plots import plot_bode as plot_bode, plot_currents as plot_currents, plot_losses as plot_losses
 from ._road import (
     ISO8608_GD_N0 as ISO8608_GD_N0,
     ROAD_CLASSES as ROAD_CLASSES,

@@ -240,7 +240,8 @@ def write_heatmaps(result, grid: dict, out) -> list:
 def plot_bode(freqs, panels: dict, title: str, path) -> None:
     """Bode plot: magnitude (dB of the gain in its unit) and phase (deg) over frequency (Hz, log
     axis), one column per panel. `panels`: panel title -> {curve label (with the gain's unit)
-    -> complex gains `(len(freqs),)`}, e.g. from `jaxsbw.frequency_response`."""
+    -> complex gains `(len(freqs),)`}, e.g. from `jaxsbw.frequency_response`; writes a PNG to
+    `path` (what `jaxsbw response` draws per surface)."""
     plt = _pyplot()
     fig, axes = plt.subplots(2, len(panels), figsize=(5.5 * len(panels), 6), sharex=True, squeeze=False)
     for column, (panel, curves) in enumerate(panels.items()):

@@ -113,3 +113,24 @@ def test_end_to_end_smoke(tmp_path):
     # explains the bounds).
     assert results["end_to_end_reaches_two_stage"] and max(e2e["relative_rms_torque_error"]) < 1e-2
     assert max(two["relative_rms_torque_error"]) < 0.1
+
+
+# --- Inputs and analyses (docs/inputs.md) ---
+
+
+@pytest.mark.slow  # tests/test_frequency.py checks the same agreement in the default run
+def test_frequency_response_smoke(tmp_path):
+    experiment = _load("frequency_response")
+    experiment.main(str(tmp_path), smoke=True)
+    report = json.loads((tmp_path / "results.json").read_text())["report"]
+    for surface, row in report.items():
+        for input, errors in row["max_relative_error"].items():
+            assert max(errors.values()) < 1e-6, (surface, input, errors)
+
+
+@pytest.mark.slow  # tests/test_traces.py checks the command line on traces in the default run
+def test_measured_trace_smoke(tmp_path):
+    experiment = _load("measured_trace")
+    result = experiment.main(str(tmp_path), smoke=True)
+    assert result["worst"] < 1e-8  # the command's CSV equals the API's run to its digits
+    assert (tmp_path / "measured_trace.png").is_file()
