@@ -181,6 +181,11 @@ def train_mlp(
     - `skip`: add the linear input-to-output term of [`jaxsbw.RoadFeelMLP`][] (not in the
       paper; it lets the network represent the linear Eq. (48) exactly).
     - `seed`: seed of the initial weights; the result is deterministic for a given seed.
+      With `"lm"` and without the skip term, on more rows than weights whose targets an affine law explains
+      (normalised misfit below `LINEAR_TOLERANCE` = 1e-6, Eq. (48) data for example), the
+      network starts in tanh's linear regime: the random first layer scaled by 0.01 and the
+      output layer fitted by least squares (normalised held-out MSE about 1e-19 after the
+      default 500 steps, against 3e-11 to 8e-11 from the random start; `_linear_regime_start`).
     - `max_steps`: maximum number of iterations (LM steps, accepted or rejected, or
       optimiser updates).
     - `patience`: iterations without improvement of the monitored MSE before stopping.
@@ -219,6 +224,10 @@ def train_mlp(
         model = RoadFeelMLP(
             x.shape[1], hidden, key=jax.random.PRNGKey(seed), skip=bool(skip), **fit_normalisation(x, y)
         )
+        if not model.skip and method == "lm":
+            # Not for Adam and SGD: their default steps (1e-2, 1e-1) are larger than the
+            # start's first-layer weights and throw it away in the first update.
+            model = _linear_regime_start(model, np.asarray(x), np.asarray(y))
     flat0, unravel = ravel_pytree(model.trainable())
     if learning_rate is not None and method == "lm":
         learning_rate = None  # unused by LM
@@ -256,6 +265,43 @@ def train_mlp(
         stop_reason=run.stop_reason,
     )
     return model.with_trainable(unravel(run.y)), history
+
+
+# A plain tanh network (no skip term) can only approach a linear law: it gets closer the smaller
+# its first-layer weights, where tanh(u) = u - u^3/3 + ..., with output weights to match, and
+# Levenberg-Marquardt walks that valley slowly from a random start (Eq. (48) over the box of
+# the paper's Table 2 inputs, 3,000 points: normalised held-out MSE 3e-11 to 8e-11 after 500
+# steps, still 1.9e-12 after 2,000 for one seed). Starting there instead reaches 1e-19 in 50
+# steps. Targets with a real nonlinearity train far worse from that start (a sine and a tanh
+# term on the same box: 2e-3 against 5e-7 after 500 steps), so it is taken only where an
+# affine fit explains the targets, and only where there are more targets than weights (with
+# fewer the network interpolates them from the random start: the 17 rows of Table 2's wet
+# column, linear to 5e-7, to an MSE of 1e-31 A^2 against 1e-16 from the linear-regime start).
+# `experiments/train_mlp.py --defaults-only` measures the defaults.
+LINEAR_START_SCALE = 0.01  # factor on the random first-layer weights and biases
+LINEAR_TOLERANCE = 1e-6  # normalised MSE of the affine fit below which the targets count as linear
+
+
+def _linear_regime_start(model: RoadFeelMLP, x, y) -> RoadFeelMLP:
+    """`model` started in tanh's linear regime, if the targets are affine in the inputs: the
+    first layer scaled by `LINEAR_START_SCALE`, the output layer the least-squares fit of the
+    standardised targets on the hidden units. Otherwise `model` unchanged."""
+    n_weights = sum(np.size(w) for w in model.trainable() if w is not None)
+    if len(x) <= n_weights:
+        return model
+    z = (x - np.asarray(model.in_mean)) / np.asarray(model.in_std)
+    target = (y - float(model.out_mean)) / float(model.out_std)
+    ones = np.ones((len(z), 1))
+    affine, *_ = np.linalg.lstsq(np.hstack([z, ones]), target, rcond=None)
+    misfit = float(np.mean((np.hstack([z, ones]) @ affine - target) ** 2))
+    if misfit > LINEAR_TOLERANCE * max(float(np.mean(target**2)), np.finfo(float).tiny):
+        return model
+    w1, b1 = LINEAR_START_SCALE * np.asarray(model.w1), LINEAR_START_SCALE * np.asarray(model.b1)
+    hidden = np.hstack([np.tanh(z @ w1.T + b1), ones])
+    out, *_ = np.linalg.lstsq(hidden, target, rcond=None)
+    return model.with_trainable(
+        (jnp.asarray(w1), jnp.asarray(b1), jnp.asarray(out[:-1]), jnp.asarray(out[-1]), model.w_skip)
+    )
 
 
 def _variance(targets) -> float:

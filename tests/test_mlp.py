@@ -92,6 +92,22 @@ def test_history_reports_normalised_mse(sim_data, trained):
     assert np.all(np.isnan(no_val.val_normalised_mse)) and np.all(np.isfinite(no_val.train_normalised_mse))
 
 
+def test_defaults_reach_1e_12_normalised_held_out_mse_on_a_linear_law():
+    # The paper's plain 3-10-1 network with every default (no skip term, no validation set),
+    # Eq. (48) with Table 1's dry factors at 3,000 points drawn over the box of Table 2's
+    # inputs, scored on 1,000 others. About 5 s on 2 cores.
+    box = jaxsbw.paper_table()["inputs"]
+    lo, hi = box.min(axis=0), box.max(axis=0)
+    rng = np.random.default_rng(1)
+    x, x_test = (lo + (hi - lo) * rng.random((n, 3)) for n in (3000, 1000))
+    law = np.array([5.0, 2.0, 10.0])
+    model, hist = jaxsbw.train_mlp(x, x @ law)
+    assert (model.hidden, model.skip, len(hist.iteration) - 1) == (10, False, 500)
+    held_out = _mse(model, x_test, x_test @ law) / np.var(x_test @ law)
+    assert held_out <= 1e-12, held_out
+    assert hist.train_normalised_mse[hist.best_iteration] <= 1e-12
+
+
 def test_cli_train_prints_normalised_mse(tmp_path, capsys):
     from jaxsbw._cli import main
 
