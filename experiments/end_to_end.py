@@ -44,9 +44,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 import jaxsbw
-from jaxsbw._io import write_text
-from jaxsbw._model.params import stack_params
-from jaxsbw._optimise import make_solver, optimise
+from jaxsbw import make_solver, optimise, stack_params
 
 DEFAULT_OUT = Path("results/end_to_end")
 
@@ -206,6 +204,7 @@ def main(
     least-squares linear fit. `smoke`: t1 = 0.5 s, 6 hidden units, 3 scenarios per surface,
     60 LM steps."""
     out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
     t1 = (0.5 if smoke else 2.0) if t1 is None else float(t1)
     hidden = (6 if smoke else 10) if hidden is None else hidden
     steps = (60 if smoke else 200) if steps is None else steps
@@ -252,7 +251,7 @@ def main(
         max(results["end_to_end"]["relative_rms_torque_error"])
         <= max(results["two_stage"]["relative_rms_torque_error"]) * 1.0001
     )
-    write_text(out / "results.json", json.dumps(results, indent=2))
+    (out / "results.json").write_text(json.dumps(results, indent=2))
     e = results["end_to_end"]
     lines = [f"# End-to-end training (t1 = {t1} s, dt = {dt} s, hidden = {hidden}, smoke = {smoke})", "",
              "| surface | two-stage rel. RMS torque error | end-to-end, start | end-to-end rel. RMS torque error |",
@@ -265,7 +264,7 @@ def main(
               f"{e['lm']['iterations']} LM iterations ({e['lm']['stop_reason']}); reaches the two-stage fit: "
               f"{results['end_to_end_reaches_two_stage']}"]
     md = "\n".join(lines) + "\n"
-    write_text(out / "results.md", md)
+    (out / "results.md").write_text(md)
     print(md)
     return results
 

@@ -19,7 +19,6 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxsbw
-from jaxsbw._fit import make_fit_loss  # private: jaxsbw.fit_loss cannot be jit-compiled
 
 DEFAULT_OUT = Path("results/fit_scale_factors")
 TABLE_1 = np.array([[5.0, 2.0, 10.0], [3.5, 4.0, 7.0], [2.5, 5.5, 5.0]])
@@ -62,7 +61,7 @@ def gradient_check(t1, dt):
         ("torque_target", target, 1.3 * TABLE_1),
         ("feel", "feel", np.array([[0.3, 20.0, 0.01], [0.2, 15.0, 0.004], [0.1, 10.0, 0.002]])),
     ):
-        loss, _ = make_fit_loss(tgt, t1=t1, dt=dt)
+        loss, _ = jaxsbw.make_fit_loss(tgt, t1=t1, dt=dt)
         f = eqx.filter_jit(loss)
         g = np.asarray(_grad(loss, jnp.asarray(point)))
         fd = central_difference(f, point, 1e-4)
@@ -102,7 +101,7 @@ def gradient_cost(t1, dt, repeats):
         return jnp.mean((tr.x2 - x2_meas) ** 2)
 
     target = np.asarray(jaxsbw.simulate_factors(TABLE_1, t1=t1, dt=dt).feedback_torque)
-    factor_loss, _ = make_fit_loss(target, t1=t1, dt=dt)
+    factor_loss, _ = jaxsbw.make_fit_loss(target, t1=t1, dt=dt)
     results = {}
     for loss_name, f, x in (("scale_factors", factor_loss, jnp.asarray(1.3 * TABLE_1)),
                             ("k2", k2_loss, jnp.asarray(15000.0))):

@@ -29,6 +29,7 @@ from ._fit import (
     default_feel as default_feel,
     fit_loss as fit_loss,
     fit_scale_factors as fit_scale_factors,
+    make_fit_loss as make_fit_loss,
     simulate_factors as simulate_factors,
 )
 from ._frequency import (
@@ -93,6 +94,7 @@ from ._model.tire import (
     magic_aligning_moment as magic_aligning_moment,
     magic_lateral_force as magic_lateral_force,
 )
+from ._optimise import Optimisation as Optimisation, make_solver as make_solver, optimise as optimise
 from ._plots import plot_bode as plot_bode, plot_currents as plot_currents, plot_losses as plot_losses
 from ._road import (
     ISO8608_GD_N0 as ISO8608_GD_N0,

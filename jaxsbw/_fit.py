@@ -456,8 +456,13 @@ def fit_loss(factors, target, *, surfaces=SURFACES, t1: float, dt: float | None 
 
 
 def make_fit_loss(target, *, surfaces=SURFACES, t1: float, dt: float | None = None, **overrides):
-    """`(loss, init)`: the fit loss as a function of the factors `(S, 3)` alone (an
-    `eqx.Module`, so `jax.jit(jax.grad(loss))` compiles once) and Table 1's factors."""
+    """`(loss, init)`: the loss of [`jaxsbw.fit_scale_factors`][] as a function of the factors
+    `(len(surfaces), 3)` (A/cm, A/rad, A/(N m)) alone, and Table 1's factors as a start.
+
+    Unlike [`jaxsbw.fit_loss`][], which builds the problem from concrete values at every call,
+    `loss` is an `eqx.Module` holding the built problem: `jax.jit(jax.grad(loss))` compiles
+    once and runs under any transformation (custom optimisers, gradient checks).
+    """
     problem, _, init, _ = _build(target, surfaces, t1, dt, None, overrides)
     return _Loss(problem), np.asarray(init)
 

@@ -68,7 +68,7 @@ def test_end_to_end_jacobian_matches_finite_differences(e2e, setup):
     y = y0 + 0.3 * jax.random.normal(jax.random.PRNGKey(1), y0.shape)
 
     def residuals(z):
-        return problem(z, None)[0]
+        return problem(z, None)
 
     f = jax.jit(residuals)
     jvp = jax.jit(lambda z, v: jax.jvp(residuals, (z,), (v,))[1])
