@@ -1,7 +1,12 @@
+import os
+import shutil
+import tempfile
+
 import jax
 import pytest
 
 import jaxsbw  # noqa: F401  (enables float64)
+from jaxsbw._process import enable_compilation_cache
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
@@ -11,3 +16,22 @@ jax.config.update("jax_numpy_dtype_promotion", "strict")
 def getkey():
     keys = iter(jax.random.split(jax.random.key(5678), 1000))
     return lambda: next(keys)
+
+
+def pytest_configure(config):
+    # One persistent compilation cache per test session, fresh every time (so a run measures what
+    # CI sees), shared by the xdist workers and the `jaxsbw` subprocesses the CLI tests start: a
+    # program compiled by one process is loaded by the others instead of compiled again. The
+    # controller creates it; workers inherit the variable.
+    if "JAXSBW_TEST_CACHE_DIR" not in os.environ:
+        directory = tempfile.mkdtemp(prefix="jaxsbw-test-xla-")
+        os.environ["JAXSBW_TEST_CACHE_DIR"] = os.environ["JAXSBW_CACHE_DIR"] = directory
+        config._jaxsbw_cache_owner = directory
+    enable_compilation_cache(os.environ["JAXSBW_TEST_CACHE_DIR"])
+
+
+def pytest_unconfigure(config):
+    directory = getattr(config, "_jaxsbw_cache_owner", None)
+    if directory is not None:
+        shutil.rmtree(directory, ignore_errors=True)
+        os.environ.pop("JAXSBW_TEST_CACHE_DIR", None)

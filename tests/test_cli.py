@@ -102,6 +102,10 @@ def test_train_writes_model_history_and_plots(trained):
                  if line.startswith("# iteration"))[2:].split(",")
     assert names[:3] == ["iteration", "train_mse_A2", "val_mse_A2"] and history.shape[1] == len(names)
     assert history[-1, 1] < history[0, 1]  # training lowered the MSE
+    # The normalised MSE is the MSE over one fixed variance: a constant ratio, below 1 at the end.
+    train, normalised = history[:, names.index("train_mse_A2")], history[:, names.index("train_normalised_mse")]
+    np.testing.assert_allclose(normalised / train, normalised[0] / train[0], rtol=1e-12)
+    assert normalised[-1] < 1
 
 
 def test_simulate_with_saved_model(trained, tmp_path):

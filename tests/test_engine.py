@@ -172,14 +172,16 @@ def test_gradients_match_central_differences(tire, names, steps):
 
     x = jnp.asarray([float(getattr(base, n)) for n in names])
     reverse = jax.grad(loss)(x)
-    forward = jax.jacfwd(loss)(x)
-    np.testing.assert_allclose(forward, reverse, rtol=1e-10)
+    if tire == "linear":  # both modes share the engine's derivative rule: once is enough
+        forward = jax.jacfwd(loss)(x)
+        np.testing.assert_allclose(forward, reverse, rtol=1e-10)
     for i, h in enumerate(steps):
         fd = (loss(x.at[i].add(h)) - loss(x.at[i].add(-h))) / (2 * h)
         np.testing.assert_allclose(reverse[i], fd, rtol=1e-5, err_msg=names[i])
         assert abs(float(fd)) > 0
 
 
+@pytest.mark.slow  # 17 s; the dense fallback is also taken (and checked) by trace gradients, tests/test_traces.py
 def test_gradient_of_the_scale_factors_and_of_many_parameters_at_once():
     base = jaxsbw.paper_params("wet")
 
@@ -213,6 +215,7 @@ def test_a_failed_adaptive_period_masks_every_later_sample():
     assert np.all(~np.isfinite(np.asarray(traj.delta_fw)[failed]))
 
 
+@pytest.mark.slow  # 8 s of compiling ForwardMode through diffrax
 def test_forward_mode_through_the_adaptive_reference():
     base = jaxsbw.paper_params("dry", V=28.0)
 

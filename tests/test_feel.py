@@ -81,7 +81,8 @@ def test_weave_reaches_about_0p2g_and_feel_metrics_on_dry():
 CHEAP_WEAVE = dict(tire="linear", t1=7.5, dt=0.01, t_start=2.5)
 
 
-@pytest.mark.parametrize("method", ["gauss_newton", "lm", "bfgs", "adam"])
+# bfgs and adam were the broken ones; lm is the default method's trust-region sibling (slow).
+@pytest.mark.parametrize("method", ["gauss_newton", pytest.param("lm", marks=pytest.mark.slow), "bfgs", "adam"])
 def test_tune_feel_every_method(method):
     # One metric, two factors: with the linear tire the torque at 0.1 g is linear in (b, c),
     # so Gauss-Newton (minimum-norm step) and BFGS hit the target exactly; LM (damped) and

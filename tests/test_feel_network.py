@@ -25,6 +25,7 @@ def _errors(metrics):
     return {k: abs(metrics[k] - v) / abs(v) for k, v in TARGETS.items()}
 
 
+@pytest.mark.slow  # 17 s; the default run tunes with adam below and checks the default start
 def test_tuned_network_meets_feel_targets_it_missed_at_the_start():
     start = _eq48_network()
     model, history = jaxsbw.tune_network_feel(TARGETS, "dry", model=start, max_steps=6)
@@ -41,7 +42,10 @@ def test_tuned_network_meets_feel_targets_it_missed_at_the_start():
         model(jnp.ones(4))
 
 
-@pytest.mark.parametrize("method", ["gauss_newton", "bfgs", "adam"])
+# The default run keeps one method besides the default (each compiles the tuning loop anew,
+# 6-9 s); `-m slow` runs the others.
+@pytest.mark.parametrize("method", [pytest.param("gauss_newton", marks=pytest.mark.slow),
+                                    pytest.param("bfgs", marks=pytest.mark.slow), "adam"])
 def test_every_other_method_goes_downhill(method):
     # Levenberg-Marquardt is the test above (brush tire). Here the linear tire keeps it cheap;
     # two targets, each about 70 % off at the start.

@@ -134,6 +134,7 @@ def test_step_limit_of_the_adaptive_integrator_is_reported():
     assert not bool(traj.ok) and "max_steps" in traj.message
 
 
+@pytest.mark.slow  # 8 s: compiles an implicit diffrax solver
 def test_implicit_adaptive_solver_agrees_with_the_engine():
     params = jaxsbw.paper_params("icy")
     a = jaxsbw.simulate(params, t1=0.2)

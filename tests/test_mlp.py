@@ -92,6 +92,7 @@ def test_history_reports_normalised_mse(sim_data, trained):
     assert np.all(np.isnan(no_val.val_normalised_mse)) and np.all(np.isfinite(no_val.train_normalised_mse))
 
 
+@pytest.mark.slow  # 9-14 s; test_normalised_mse_is_reported covers the reporting in the default run
 def test_defaults_reach_1e_12_normalised_held_out_mse_on_a_linear_law():
     # The paper's plain 3-10-1 network with every default (no skip term, no validation set),
     # Eq. (48) with Table 1's dry factors at 3,000 points drawn over the box of Table 2's
@@ -108,6 +109,7 @@ def test_defaults_reach_1e_12_normalised_held_out_mse_on_a_linear_law():
     assert hist.train_normalised_mse[hist.best_iteration] <= 1e-12
 
 
+@pytest.mark.slow  # trains through the CLI again; tests/test_cli.py's training run checks the same lines
 def test_cli_train_prints_normalised_mse(tmp_path, capsys):
     from jaxsbw._cli import main
 

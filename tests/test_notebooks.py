@@ -25,10 +25,14 @@ def test_committed_without_outputs(path):
 # The two that train through the simulator take 25-40 s each even at smoke size: they run
 # with `-m slow` (their APIs are tested in test_end_to_end.py, test_fit.py, test_mlp.py).
 HEAVY = {"02_training.ipynb", "03_gradient_tuning.ipynb"}
+# The explorer runs whole (and then some) in test_feel_explorer_redraws_for_new_values.
+RUN_ELSEWHERE = {"05_feel_explorer.ipynb"}
 
 
 @pytest.mark.parametrize(
-    "path", [pytest.param(p, marks=pytest.mark.slow) if p.name in HEAVY else p for p in NOTEBOOKS], ids=lambda p: p.name
+    "path",
+    [pytest.param(p, marks=pytest.mark.slow) if p.name in HEAVY else p for p in NOTEBOOKS if p.name not in RUN_ELSEWHERE],
+    ids=lambda p: p.name,
 )
 def test_notebook_runs(path, monkeypatch):
     monkeypatch.setenv("JAXSBW_NOTEBOOK_SMOKE", "1")

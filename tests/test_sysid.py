@@ -28,7 +28,9 @@ def test_recovers_the_truth_without_noise(name):
     assert r.stop_reason == "converged"
 
 
-@pytest.mark.parametrize("method", ["lm", "bfgs", "adam"])
+# Each compiles the fit loop anew (6-7 s): `-m slow` runs them; the default method is
+# test_recovers_the_truth_without_noise, in the default run.
+@pytest.mark.parametrize("method", [pytest.param(m, marks=pytest.mark.slow) for m in ("lm", "bfgs", "adam")])
 def test_every_method_identifies_k2(method):
     measured, _ = _measured("k2")
     r = jaxsbw.identify_parameter("k2", measured, params=jaxsbw.paper_params("dry"), t1=T1, dt=DT, method=method,

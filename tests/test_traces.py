@@ -94,7 +94,8 @@ def test_a_road_trace_of_a_sine_approaches_the_analytic_sine_road():
     assert 1e-8 < error < 1e-4  # close, and not identical: the hold is not the sine
 
 
-@pytest.mark.parametrize("tire", ["brush", pytest.param("magic", marks=pytest.mark.slow)])
+@pytest.mark.slow  # 6 s each; the engine's nonlinear step and the adaptive reference are tested in test_engine.py
+@pytest.mark.parametrize("tire", ["brush", "magic"])
 def test_nonlinear_tires_with_traces_match_the_adaptive_reference(tire):
     params = jaxsbw.paper_params("icy", tire=tire, V=20.0)
     n = _n(params, 0.5)
