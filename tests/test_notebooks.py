@@ -59,12 +59,15 @@ fast = update(**{**values, "V": 30.0, "c": 0.004})
 torque_fast = np.abs(torque_line.get_ydata()).max()
 assert torque_fast != torque_slow
 assert canvas.value != image_slow and canvas.value[:4] == b"\\x89PNG"
-assert set(fast) == {"compute", "draw", "total"} and 0 < fast["compute"] < fast["total"]
+assert set(fast) == {"compute", "draw", "total", "full_redraw"} and 0 < fast["compute"] < fast["total"]
 p = jaxsbw.paper_params("dry", V=30.0, c=0.004, k2=values["k2"], mu=values["mu"], a=values["a"], b=values["b"])
 traj = jaxsbw.simulate(p, t1=T1, dt=DT)
 np.testing.assert_allclose(torque_line.get_ydata(), traj.feedback_torque, rtol=1e-12)
 gain = jaxsbw.frequency_response(p, FREQS, outputs=["feedback_torque"])["feedback_torque"]
 np.testing.assert_allclose(gain_line.get_ydata(), 20 * np.log10(np.abs(gain)), rtol=1e-12)
+# Curves far outside the drawn limits redraw the axes; the same curves again only blit.
+assert update(**{**values, "V": 35.0, "c": 0.02})["full_redraw"]
+assert not update(**{**values, "V": 35.0, "c": 0.02})["full_redraw"]
 controls["surface"].value = "icy"
 icy = jaxsbw.paper_params("icy", preset="tuned")
 assert abs(controls["c"].value - float(icy.c)) < 1e-4 and abs(controls["k2"].value - float(icy.k2)) <= 250
