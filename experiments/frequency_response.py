@@ -133,7 +133,10 @@ def section(report, freqs, check_freqs, t1, t0):
         "",
         "- The handwheel enters only through the controller's samples: the reference `delta_sw / "
         "steering_ratio` and its exact rate, `j 2 pi f` times the angle, in the feed-forward and the "
-        "derivative term (docs/model.md, the sampled controller).",
+        "derivative term (docs/model.md, the sampled controller). A measured trace (`simulate(..., "
+        "steering=)`) is differentiated by the backward difference instead, so a sine given as a trace "
+        "has the rate `(1 - z^-1) / Ts` times the angle, not `j 2 pi f`; the two agree for `2 pi f Ts` "
+        "small (at 20 Hz the same magnitude to 0.07% and 3.6 degrees of phase lag: half a period of delay).",
         "- The road acts on the quarter car continuously between the samples; the discrete input map is "
         "`integral_0^Ts e^{A_q (Ts - s)} B_w e^{j omega s} ds` (with `B_w` taking `w` and `dw/dt = j omega w`, "
         "Eqs. (32)-(33)), which the engine's exponential of the quarter car with its road oscillator "

@@ -74,9 +74,12 @@ def main(out, smoke=False, docs=False):
     traj = jaxsbw.simulate_surfaces(t1=t1, steering=steering, road=roads, V=V, preset="tuned")
 
     with tempfile.TemporaryDirectory() as tmp:
-        cmd = [sys.executable, "-m", "jaxsbw", "simulate", "--surface", "all", "--t1", str(t1), "--set", f"V={V}", "--preset", "tuned",
-               "--steer", str(trace_path), "--road", "iso8608:C:1", "--out", str(Path(tmp) / "run")]
-        printed = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+        # Run from the repository's root with the trace's path relative to it, as a user would.
+        root = HERE.parent
+        shown = trace_path.relative_to(root) if trace_path.is_relative_to(root) else trace_path
+        cmd = [sys.executable, "-m", "jaxsbw", "simulate", "--surface", "all", "--t1", str(t1), "--set", f"V={V}",
+               "--preset", "tuned", "--steer", str(shown), "--road", "iso8608:C:1", "--out", str(Path(tmp) / "run")]
+        printed = subprocess.run(cmd, check=True, capture_output=True, text=True, cwd=root).stdout
         note = next(ln for ln in printed.splitlines() if "interpolated" in ln)
         worst = 0.0
         for i, s in enumerate(jaxsbw.SURFACES):

@@ -355,8 +355,9 @@ def initial_state(p: Params):
 
 
 class Traces(NamedTuple):
-    """Sampled inputs on the controller's grid `t_k = k Ts`, `(K + 1, B)` (samples first,
-    scenarios last), or `None` for the analytic input of `Params`.
+    """Sampled inputs on the controller's grid `t_k = k Ts`, or `None` for the analytic input
+    of `Params`: `(B, K + 1)` as `run` takes them, `(K + 1, B)` (samples first, scenarios last)
+    inside the time loop.
 
     - `steering`: handwheel angles (rad); the controller's rate is the backward difference
       `(delta_k - delta_{k-1}) / Ts`, zero at `k = 0`, as an ECU computes it.
@@ -561,7 +562,7 @@ class PerScenario(eqx.Module):
 
 
 def _signals_fn(p: Params, road_feel):
-    """`signals(sample) -> dict` of every recorded signal (`_loop.loop_signals`)."""
+    """`signals(sample) -> dict` of every recorded signal (`loop_signals`, `jaxsbw/_model/loop.py`)."""
     if isinstance(road_feel, PerScenario):
         stacked = road_feel.networks
 

@@ -215,9 +215,10 @@ class FitResult(eqx.Module):
       $\\sigma^2 = \\mathrm{RSS}/(m - 3)$ per surface ($m$ residuals). For a torque target they
       are in the factors' units; for a feel objective they describe the flatness of the feel
       loss and are no statistical statement.
-    - `history` `(iterations + 1,)`: the loss at the start and after each iteration
-      (dimensionless: the sum over surfaces of the relative mean squared error of the torque).
-    - `loss`: the final loss; `residual_rms` `(S,)`: RMS torque error (N m) against a torque
+    - `history` `(iterations + 1,)`: the loss at the start and at each iterate the solver
+      takes (dimensionless: the sum over surfaces of the relative mean squared error of the
+      torque); an iterate repeats where a trust-region step was rejected.
+    - `loss`: the loss at `scale_factors`, the best finite iterate; `residual_rms` `(S,)`: RMS torque error (N m) against a torque
       target (NaN for a feel objective).
     - `method`, `stop_reason`, `wall_time` (s, compilation included), `t1`, `dt` (s).
     """
@@ -408,7 +409,7 @@ def fit_scale_factors(
         scale_factors=np.asarray(factors),
         standard_errors=se,
         history=history,
-        loss=float(history.min()),
+        loss=float(np.nanmin(history)) if np.any(np.isfinite(history)) else float("nan"),
         residual_rms=rms,
         method=method,
         stop_reason=reason,

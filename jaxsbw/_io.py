@@ -174,11 +174,32 @@ def _read_manifest(directory: Path) -> dict | None:
     return manifest
 
 
+def _signed_by_jaxsbw(directory: Path) -> bool:
+    """Whether a file of `directory` carries jaxsbw's mark: a saved network, or a CSV or report
+    whose first line names jaxsbw (every CSV the commands write starts `# jaxsbw <version>`)."""
+    for entry in os.scandir(directory):
+        if not entry.is_file(follow_symlinks=False):
+            continue
+        if entry.name.endswith(".mlp"):
+            return True
+        if entry.name.endswith((".csv", ".md")):
+            try:
+                with open(entry.path, encoding="utf-8", errors="replace") as f:
+                    if "jaxsbw" in f.readline():
+                        return True
+            except OSError:
+                continue
+    return False
+
+
 def _foreign_entries(directory: Path) -> list[str]:
     """The entries of `directory` that no jaxsbw run wrote, sorted."""
     manifest = _read_manifest(directory)
     owned = set(manifest["files"]) if manifest is not None else set()
     patterns = tuple(owned) if manifest is not None else _UNMANIFESTED_OUTPUT_NAMES
+    # Without a manifest, names alone could be a user's own `report.md` and `history.csv`: one
+    # of the files must also say that jaxsbw wrote it.
+    signed = manifest is not None or _signed_by_jaxsbw(directory)
     foreign = []
     for entry in os.scandir(directory):
         name = entry.name
@@ -187,7 +208,7 @@ def _foreign_entries(directory: Path) -> list[str]:
         is_file = entry.is_file(follow_symlinks=False)
         if manifest is not None and name in owned and is_file:
             continue
-        if manifest is None and is_file and any(fnmatch.fnmatchcase(name, p) for p in patterns):
+        if manifest is None and signed and is_file and any(fnmatch.fnmatchcase(name, p) for p in patterns):
             continue
         foreign.append(name + ("" if is_file else "/"))
     return sorted(foreign)

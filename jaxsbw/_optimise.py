@@ -223,7 +223,8 @@ def optimise(
                     validation,
                     max_steps,
                     jnp.asarray(patience),
-                    jnp.asarray(-1.0 if target_loss is None else float(target_loss)),
+                    # No target: -inf, which no loss (a scalar objective may be negative) reaches.
+                    jnp.asarray(-jnp.inf if target_loss is None else float(target_loss)),
                     jnp.asarray(run_id),
                 )
             )

@@ -50,7 +50,11 @@ def iso8608_psd(n, road_class: str, *, waviness: float = 2.0):
     geometric mean (`jaxsbw.ISO8608_GD_N0`, m^3)."""
     _check_class(road_class)
     _check_waviness(waviness)
-    return ISO8608_GD_N0[road_class] * (np.asarray(n, dtype=np.float64) / N0) ** (-waviness)
+    n = np.asarray(n, dtype=np.float64)
+    if not np.all(np.isfinite(n) & (n > 0)):
+        raise ValueError(f"n holds {float(n[~(np.isfinite(n) & (n > 0))].flat[0])!r}, which is not allowed; spatial "
+                         "frequencies must be finite and > 0 (cycles/m)")
+    return ISO8608_GD_N0[road_class] * (n / N0) ** (-waviness)
 
 
 def iso8608_variance(road_class: str, *, waviness: float = 2.0, band=BAND) -> float:
@@ -58,7 +62,12 @@ def iso8608_variance(road_class: str, *, waviness: float = 2.0, band=BAND) -> fl
     spatial `band` (cycles/m; default 0.011-2.83, the band `jaxsbw.iso8608_road` generates)."""
     _check_class(road_class)
     _check_waviness(waviness)
-    lo, hi = band
+    try:
+        lo, hi = (float(b) for b in band)
+    except (TypeError, ValueError):
+        raise ValueError(f"band={band!r} is not allowed; give (low, high) in cycles/m") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
+        raise ValueError(f"band={band!r} is not allowed; it must be finite with 0 < low < high (cycles/m)")
     return float(_psd_integral(np.float64(lo), np.float64(hi), road_class, waviness))
 
 
@@ -68,8 +77,9 @@ def iso8608_road(road_class: str, *, V: float, t1: float, dt: float = 1e-3, seed
 
     The profile has the displacement PSD $G_d(n) = G_d(n_0) (n / n_0)^{-w}$ (m^3),
     $n_0 = 0.1$ cycles/m, over the spatial band 0.011-2.83 cycles/m, and is sampled at
-    $x = V t$ on the time grid $t = 0, dt, \\dots, t_1$ (the grid of `jaxsbw.simulate` with
-    `dt` its output interval). ISO 8608:2016 gives the classes; the generator is the harmonic
+    $x = V t$ on the time grid $t = 0, dt, \\dots, t_1$. As `simulate(..., road=)` takes it,
+    `dt` is the controller's period `params.ctrl_period` (not the output interval: a trace
+    is read at every controller sample, and a longer one is cut). ISO 8608:2016 gives the classes; the generator is the harmonic
     superposition of Tyan et al. (2009) and Múčka (2018),
 
     $$h(x) = \\sum_i A_i \\cos(2 \\pi n_i x + \\varphi_i),$$
@@ -98,7 +108,7 @@ def iso8608_road(road_class: str, *, V: float, t1: float, dt: float = 1e-3, seed
     - `V`: vehicle speed (m/s), finite and > 0.
     - `t1`: duration (s), finite, > 0 and a whole multiple of `dt` (to within 1e-9 relative),
       so that the grid ends exactly at `t1` as `jaxsbw.simulate`'s does.
-    - `dt`: sample interval (s), finite and > 0; default the controller's 1 ms.
+    - `dt`: sample interval (s), finite and > 0; default 1 ms, the default `ctrl_period`.
     - `seed`: integer >= 0 selecting the phases.
     - `waviness`: the PSD's slope `w` (-), finite and > 0; ISO 8608 uses 2.
 

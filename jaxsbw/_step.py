@@ -111,8 +111,10 @@ def _one(t, steer, y, signal, where) -> dict:
     if t50 >= t[window][0]:
         raise ValueError(f"traj{where} is not allowed: the handwheel passes 50% of its step at {t50:g} s, "
                          f"inside the last {STEADY_WINDOW:g} s")
-    response = _first_crossing(t, relative, 0.9) - t50
-    peak = int(np.argmax(relative))
+    # From the step on: what the signal did before it (a road, a transient) is not the response.
+    after = max(int(np.searchsorted(t, t50)) - 1, 0)
+    response = _first_crossing(t[after:], relative[after:], 0.9, not_before=t50) - t50
+    peak = after + int(np.argmax(relative[after:]))
     if window[peak]:
         peak_time, overshoot = math.nan, 0.0
     else:
@@ -121,11 +123,12 @@ def _one(t, steer, y, signal, where) -> dict:
                 overshoot=overshoot)
 
 
-def _first_crossing(t, y, level) -> float:
-    """The first instant `y` reaches `level`, linearly interpolated between samples."""
+def _first_crossing(t, y, level, not_before=-math.inf) -> float:
+    """The first instant (not before `not_before`) `y` reaches `level`, linearly interpolated
+    between samples."""
     above = np.flatnonzero(y >= level)
     i = int(above[0])  # exists: the callers' signals end near 1 > level
     if i == 0:
-        return float(t[0])
+        return max(float(t[0]), not_before)
     frac = (level - y[i - 1]) / (y[i] - y[i - 1])
-    return float(t[i - 1] + frac * (t[i] - t[i - 1]))
+    return max(float(t[i - 1] + frac * (t[i] - t[i - 1])), not_before)

@@ -58,12 +58,13 @@ class TrainHistory(eqx.Module):
     stop_reason: str
 
     def csv_text(self) -> str:
-        """`iteration, train_mse_A2, val_mse_A2, train_normalised_mse, val_normalised_mse,
-        wall_time_s` as CSV text, one row per iteration."""
+        """`iteration, train_mse_A2, val_mse_A2, wall_time_s, train_normalised_mse,
+        val_normalised_mse` as CSV text, one row per iteration (the normalised columns last, so
+        the first four stay where they were)."""
         import io
 
-        data = np.column_stack([self.iteration, self.train_mse, self.val_mse, self.train_normalised_mse,
-                                self.val_normalised_mse, self.wall_time])
+        data = np.column_stack([self.iteration, self.train_mse, self.val_mse, self.wall_time,
+                                self.train_normalised_mse, self.val_normalised_mse])
         buf = io.StringIO()
         np.savetxt(
             buf,
@@ -71,8 +72,8 @@ class TrainHistory(eqx.Module):
             delimiter=",",
             header=f"method={self.method} compile_time_s={self.compile_time:.6g} "
             f"best_iteration={self.best_iteration} stop_reason={self.stop_reason}\n"
-            "iteration,train_mse_A2,val_mse_A2,train_normalised_mse,val_normalised_mse,wall_time_s",
-            fmt=["%d", "%.17g", "%.17g", "%.17g", "%.17g", "%.9g"],
+            "iteration,train_mse_A2,val_mse_A2,wall_time_s,train_normalised_mse,val_normalised_mse",
+            fmt=["%d", "%.17g", "%.17g", "%.9g", "%.17g", "%.17g"],
         )
         return buf.getvalue()
 

@@ -124,6 +124,10 @@ def test_an_output_directory_from_before_manifests_is_recognised(tmp_path):
     out.mkdir()
     for name in ("sweep.csv", "sweep.npz", "heatmap_peak_x2.png", ".sweep.npz.abcd1234.tmp"):
         (out / name).write_text("")
+    # The names alone could be a user's: refused until a file says jaxsbw wrote it.
+    with pytest.raises(ValueError, match="which no jaxsbw run wrote"):
+        check_output_dir(out)
+    (out / "sweep.csv").write_text("# jaxsbw 0.1.0; sweep of V\nV [m/s],peak_x2 [m]\n")
     assert check_output_dir(out) == out.resolve()
     (out / "sweep_notes.txt").write_text("")
     with pytest.raises(ValueError, match="sweep_notes.txt"):

@@ -84,19 +84,19 @@ def test_history_reports_normalised_mse(sim_data, trained):
     assert hist.train_normalised_mse[0] > 1e-3 and hist.train_normalised_mse[-1] < 1e-12  # -: no units
     lines = hist.csv_text().splitlines()
     columns = lines[1].lstrip("# ").split(",")
-    assert columns == ["iteration", "train_mse_A2", "val_mse_A2", "train_normalised_mse", "val_normalised_mse",
-                       "wall_time_s"]
+    assert columns == ["iteration", "train_mse_A2", "val_mse_A2", "wall_time_s", "train_normalised_mse",
+                       "val_normalised_mse"]
     table = np.loadtxt(lines, delimiter=",")
-    np.testing.assert_array_equal(table[:, 3], hist.train_normalised_mse)
+    np.testing.assert_array_equal(table[:, 4], hist.train_normalised_mse)
     _, no_val = jaxsbw.train_mlp(*sim_data[0], max_steps=2)
     assert np.all(np.isnan(no_val.val_normalised_mse)) and np.all(np.isfinite(no_val.train_normalised_mse))
 
 
-@pytest.mark.slow  # 9-14 s; test_normalised_mse_is_reported covers the reporting in the default run
+@pytest.mark.slow  # 9-14 s; test_history_reports_normalised_mse covers the reporting in the default run
 def test_defaults_reach_1e_12_normalised_held_out_mse_on_a_linear_law():
     # The paper's plain 3-10-1 network with every default (no skip term, no validation set),
     # Eq. (48) with Table 1's dry factors at 3,000 points drawn over the box of Table 2's
-    # inputs, scored on 1,000 others. About 5 s on 2 cores.
+    # inputs, scored on 1,000 others. 5-14 s on 2 cores.
     box = jaxsbw.paper_table()["inputs"]
     lo, hi = box.min(axis=0), box.max(axis=0)
     rng = np.random.default_rng(1)

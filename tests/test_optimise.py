@@ -130,3 +130,11 @@ def test_bad_options():
         optimise(linear_residuals, make_solver("lm", rtol=1e-8, atol=1e-8), jnp.zeros(3), max_steps=3,
                  target_loss=float("nan"))
     assert STOP_REASONS[0] == "running" and len(set(STOP_REASONS)) == len(STOP_REASONS)
+
+
+def test_a_negative_objective_without_a_target_runs_to_its_minimum():
+    # No target_loss means no target: an objective below any stand-in value must not stop early.
+    run = optimise(lambda y, args: jnp.sum((y - 3.0) ** 2) - 100.0, make_solver("bfgs", rtol=1e-10, atol=1e-12),
+                   jnp.zeros(2), max_steps=50)
+    assert run.stop_reason == "converged"
+    np.testing.assert_allclose(run.y, [3.0, 3.0], rtol=1e-8)

@@ -181,3 +181,15 @@ def test_experiment_smoke(tmp_path):
     np.testing.assert_allclose(rows["linear/dry"]["lateral_acceleration"]["steady_state"], 0.4 * 9.81, rtol=1e-3)
     assert rows["brush/icy"]["lateral_acceleration"]["steady_state"] < 0.1 * 9.81 * 1.001
     assert (tmp_path / "results.md").read_text().startswith(experiment.SECTION)
+
+
+def test_what_the_signal_did_before_the_step_is_not_the_response():
+    # A first-order lag after the step, and before it a bump above 90% of the steady state (a
+    # road, a transient): the response time is still measured from the step, tau ln 10.
+    tau, K, t_step = 0.4, 2.5, 0.5 - DT / 2
+    traj = _ideal_step(t_step, 8.0, lambda s: K * (1 - np.exp(-s / tau)))
+    before = traj.t < t_step - 0.1
+    traj.yaw_rate = np.where(before, 2.0 * K * np.sin(np.pi * traj.t / 0.4) ** 2, traj.yaw_rate)
+    m = jaxsbw.step_response_metrics(traj)
+    np.testing.assert_allclose(m["response_time"], tau * math.log(10), atol=DT**2 / (8 * tau) + 1e-12)
+    assert m["overshoot"] == 0.0  # the bump (2 K) came before the step

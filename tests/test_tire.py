@@ -161,3 +161,27 @@ def test_brush_simulation_reduces_to_linear_for_small_slip():
     # Mz = tp C alpha (1 - 3 theta + ...), the mechanical-trail part tm C alpha (1 - theta):
     # the moment's relative deficit is between theta and 3 theta.
     assert thetas[0] < diffs[0] < 3 * thetas[0], (diffs, thetas)
+
+
+def test_a_user_tire_is_checked_and_runs_through_the_engine():
+    class Halved(jaxsbw.AbstractTire):  # no `name`: labelled "custom"
+        def lateral_force(self, alpha, *, mu, Fz, C_alpha):
+            return jaxsbw.BrushTire().lateral_force(alpha, mu=mu, Fz=Fz, C_alpha=C_alpha)
+
+        def aligning_moment(self, alpha, *, mu, Fz, C_alpha, trail):
+            return 0.5 * C_alpha * trail * alpha  # half the linear tire's slope: refused
+
+    with pytest.raises(ValueError, match=r"aligning_moment has slope 0.5 at zero slip"):
+        jaxsbw.paper_params("icy", tire=Halved())
+
+    class Brushlike(jaxsbw.AbstractTire):
+        def lateral_force(self, alpha, *, mu, Fz, C_alpha):
+            return jaxsbw.BrushTire().lateral_force(alpha, mu=mu, Fz=Fz, C_alpha=C_alpha)
+
+        def aligning_moment(self, alpha, *, mu, Fz, C_alpha, trail):
+            return jaxsbw.BrushTire().aligning_moment(alpha, mu=mu, Fz=Fz, C_alpha=C_alpha, trail=trail)
+
+    mine = jaxsbw.paper_params("icy", tire=Brushlike(), V=20.0)
+    assert mine.tire.name == "custom" and jaxsbw.paper_params("icy", tire=jaxsbw.BrushTire()).tire == "brush"
+    ours = jaxsbw.simulate(jaxsbw.paper_params("icy", tire="brush", V=20.0), t1=0.3)
+    np.testing.assert_allclose(jaxsbw.simulate(mine, t1=0.3).feedback_torque, ours.feedback_torque, rtol=0, atol=0)

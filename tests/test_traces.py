@@ -236,3 +236,20 @@ def test_cli_refuses_a_malformed_trace_in_one_line_and_writes_nothing(tmp_path, 
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and str(trace) in err and problem in err, err
     assert not out.exists()
+
+
+def test_cli_checks_t1_before_reading_a_trace_and_draws_the_road_for_the_grid(tmp_path, capsys):
+    from jaxsbw._cli import main
+
+    trace = tmp_path / "trace.csv"
+    trace.write_text("t,delta_sw\n0,0\n1,0\n")
+    for t1, problem in (("inf", "t1=inf is not allowed"), ("-1", "t1=-1.0 is not allowed"),
+                        ("nan", "t1=nan is not allowed")):
+        assert main(["simulate", "--surface", "dry", "--t1", t1, "--steer", str(trace),
+                     "--out", str(tmp_path / "x")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and problem in err, err
+    # t1 off the grid: rounded down to it, as simulate does, and the road drawn for that grid.
+    out = tmp_path / "road"
+    assert main(["simulate", "--surface", "dry", "--t1", "0.2005", "--road", "iso8608:B", "--out", str(out)]) == 0
+    assert len((out / "trajectory_dry.csv").read_text().splitlines()) == 3 + 201

@@ -34,7 +34,7 @@ def main(argv=None) -> int:
         return int(e.code or 0)
     try:
         return int(args.run(args) or 0)
-    except (ValueError, OSError, RuntimeError, ImportError) as e:
+    except (ValueError, OSError, RuntimeError, ImportError, ArithmeticError, MemoryError) as e:
         message = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         print(f"jaxsbw {args.command}: error: {message}", file=sys.stderr)
         return 2

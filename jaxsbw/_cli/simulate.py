@@ -69,18 +69,23 @@ def _run_simulate(args) -> int:
     for s in surfaces:
         paper_params(s, **overrides)
     base = paper_params(surfaces[0], **overrides)
+    from .._validation import output_grid
+
+    # t1 and dt first: a trace is read, or a road drawn, for the grid they give.
+    n, dt_out, decimation = output_grid(args.t1, args.dt, base.ctrl_period)
+    t_end = (n - 1) * dt_out  # the grid's last sample (t1 rounded down to it)
     steering = road = None
     if args.steer not in STEER_INPUTS:
         if not args.steer.lower().endswith(".csv") and not Path(args.steer).exists():
             raise ValueError(f"--steer {args.steer!r} is not allowed; give one of {', '.join(STEER_INPUTS)} or a CSV file")
-        steering, note = read_trace(args.steer, "delta_sw", t1=args.t1, ctrl_period=base.ctrl_period)
+        steering, note = read_trace(args.steer, "delta_sw", t1=t_end, ctrl_period=base.ctrl_period)
         print(f"jaxsbw simulate: {note or f'handwheel trace from {args.steer}'}", flush=True)
     if args.road not in ROAD_INPUTS:
         if (not args.road.lower().startswith("iso8608:") and not args.road.lower().endswith(".csv")
                 and not Path(args.road).exists()):
             raise ValueError(f"--road {args.road!r} is not allowed; give one of {', '.join(ROAD_INPUTS)}, a CSV file "
                              "or iso8608:CLASS[:SEED]")
-        roads = [road_input(args.road, V=float(paper_params(s, **overrides).V), t1=args.t1,
+        roads = [road_input(args.road, V=float(paper_params(s, **overrides).V), t1=t_end,
                             ctrl_period=base.ctrl_period) for s in surfaces]
         print(f"jaxsbw simulate: {roads[0][1]}", flush=True)
         road = roads[0][0] if len(surfaces) == 1 else np.stack([r for r, _ in roads])

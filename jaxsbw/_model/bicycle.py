@@ -59,7 +59,8 @@ def slip_forces(alpha_f, alpha_r, params: Params):
 
 
 def axle_forces(state, delta_fw, params: Params):
-    """Lateral axle forces `(Fy_f, Fy_r)` (N) of the tire `params.tire` ([`jaxsbw.slip_forces`][])."""
+    """Lateral axle forces `(Fy_f, Fy_r)` (N) of the tire `params.tire` at the state `(beta, r)`
+    and front-wheel angle `delta_fw` (rad), as `slip_forces` in `jaxsbw/_model/bicycle.py`."""
     alpha_f = front_slip_angle(state, delta_fw, params)
     alpha_r = rear_slip_angle(state, params)
     Fyf, Fyr, _ = slip_forces(alpha_f, alpha_r, params)
@@ -69,7 +70,7 @@ def axle_forces(state, delta_fw, params: Params):
 def aligning_moment(state, delta_fw, params: Params):
     """Self-aligning moment `tau_e` (N m) about the steering axis: Eq. (31) for the linear
     tire, the tire's own moment plus `tm Fy` for the brush and magic tires
-    ([`jaxsbw.slip_forces`][])."""
+    (`slip_forces` in `jaxsbw/_model/bicycle.py`)."""
     p = params
     alpha_f = front_slip_angle(state, delta_fw, p)
     if tire_model(p.tire).linear:

@@ -16,7 +16,7 @@ import numpy as np
 
 from .._config import require_x64
 from .._custom_types import ParamValue
-from .tire import TIRE_MODELS, AbstractTire, tire_model
+from .tire import TIRE_MODELS, AbstractTire, check_zero_slip_slope, tire_model
 
 SURFACES: tuple[str, ...] = ("dry", "wet", "icy")
 STEER_INPUTS: tuple[str, ...] = ("sine", "step", "ramp_hold")
@@ -132,7 +132,7 @@ class Params(eqx.Module):
     road_input: Literal["sine", "flat"] = eqx.field(static=True, default="sine")
     # A built-in tire is kept as its name (so `params.tire == "brush"` reads as it always has);
     # any other `AbstractTire` is kept as the object.
-    tire: "str | AbstractTire" = eqx.field(static=True, default="linear", converter=lambda t: _tire_name(t))
+    tire: "str | AbstractTire" = eqx.field(static=True, default="linear", converter=_tire_name)
     # The controller's sample period fixes how many steps a simulation takes, so it is part of
     # the structure (static), not a traced leaf: it is known inside `jit`, `vmap` and `grad`.
     ctrl_period: float = eqx.field(
@@ -208,7 +208,9 @@ def _check_structure(steer_input, road_input, tire="linear") -> None:
         raise ValueError(
             f"road_input={road_input!r} is not allowed; choose one of {ROAD_INPUTS}"
         )
-    tire_model(tire)  # a built-in tire's name or an AbstractTire, else ValueError
+    model = tire_model(tire)  # a built-in tire's name or an AbstractTire, else ValueError
+    if not isinstance(tire, str):
+        check_zero_slip_slope(model)
 
 
 def _check_value(name: str, value) -> None:
@@ -347,7 +349,8 @@ def paper_params(surface: str = "dry", *, preset: str = "paper", **overrides) ->
     - `**overrides`: any field of [`jaxsbw.Params`][] by its name (docs/model.md section 10), for example
       `paper_params("wet", V=25.0, lf=1.1, Caf=90000.0, k2=9000.0)`; also
       `steer_input="sine" | "step" | "ramp_hold"`, `road_input="sine" | "flat"` and
-      `tire="linear" | "brush" | "magic"` (the paper's linear tire by default; docs/tires.md).
+      `tire="linear" | "brush" | "magic"` or a `jaxsbw.AbstractTire` (the paper's linear tire by
+      default; docs/tires.md).
 
     **Returns:** a [`jaxsbw.Params`][] of float64 scalars.
 

@@ -152,9 +152,13 @@ class AbstractTire(eqx.Module):
     A tire must have the slope of the linear tire at zero slip (lateral force `C_alpha alpha`,
     aligning moment `C_alpha trail alpha`): the engine uses the linear tire as the linear part
     of its exponential integrator and the frequency response as the linearisation.
+    `Params(tire=...)` checks it for a tire it does not know. A tire is part of the model's
+    structure (a static field of `Params`), so its own fields are not differentiated; give it
+    Python numbers, not JAX arrays. `name` labels it in files and messages.
     """
 
-    name: ClassVar[str]
+    name: ClassVar[str] = "custom"
+    # The paper's tire: the bicycle model then uses Eqs. (19)-(23), (31) as printed.
     linear: ClassVar[bool] = False
 
     @abc.abstractmethod
@@ -210,6 +214,22 @@ class MagicFormulaTire(AbstractTire):
 
 
 TIRE_MODELS: dict[str, AbstractTire] = {t.name: t for t in (LinearTire(), BrushTire(), MagicFormulaTire())}
+
+
+def check_zero_slip_slope(tire: AbstractTire) -> None:
+    """`ValueError` unless `tire` has the linear tire's slopes at zero slip (see `AbstractTire`)."""
+    import jax
+
+    one = jnp.float64(1.0)
+    _, force = jax.jvp(lambda a: tire.lateral_force(a, mu=one, Fz=one, C_alpha=one), (jnp.float64(0.0),), (one,))
+    _, moment = jax.jvp(lambda a: tire.aligning_moment(a, mu=one, Fz=one, C_alpha=one, trail=one),
+                        (jnp.float64(0.0),), (one,))
+    for what, slope in (("lateral_force", force), ("aligning_moment", moment)):
+        if not abs(float(slope) - 1.0) <= 1e-6:
+            raise ValueError(
+                f"tire={tire!r} is not allowed: its {what} has slope {float(slope):g} at zero slip for unit "
+                "C_alpha (and trail); it must be 1, the linear tire's (jaxsbw.AbstractTire)"
+            )
 
 
 def tire_model(tire) -> AbstractTire:
