@@ -3,10 +3,9 @@
 
 from typing import TypeAlias
 
-from jaxtyping import Array, ArrayLike, Bool, Float, Int
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float, Int, PyTree
 
-# A Python number or a 0-d array: a time, a tolerance, a target value.
-RealScalarLike: TypeAlias = float | int | Float[ArrayLike, ""]
 # A numeric field of `Params`: one float64 value, or one per scenario of a batch.
 ParamValue: TypeAlias = Float[Array, "*batch"]
 # A recorded signal on the output grid: `(n,)` for one simulation, `(batch, n)` for a batch.
@@ -17,11 +16,9 @@ StateSignal: TypeAlias = Float[Array, "*batch n 14"]
 Status: TypeAlias = Int[Array, "*batch"]
 # A sampled input on the controller's grid: one trace, or one per scenario.
 InputTrace: TypeAlias = Float[ArrayLike, "*rows samples"]
-# Frequencies (Hz) and the complex gains at them.
-Frequencies: TypeAlias = Float[ArrayLike, " *freqs"]
-Gains: TypeAlias = Array  # complex128, `(*batch, *freqs)`
-# Which scenarios succeeded.
-Mask: TypeAlias = Bool[Array, "*batch"]
-# The road-feel network's weights and normalisation.
-Matrix: TypeAlias = Float[Array, "rows cols"]
-Vector: TypeAlias = Float[Array, " size"]
+# A loss (or MSE) per iteration of an optimiser, and the wall-clock time (s) at each.
+History: TypeAlias = Float[np.ndarray, " iterations"]
+# Any array-like of floats (a scalar, a vector, a batch), for fields converted on the way in.
+FloatArray: TypeAlias = Float[Array, "..."]
+# A pytree of arrays: an optimiser's iterate, a solver's state.
+PyTreeOfArrays: TypeAlias = PyTree[Array]

@@ -12,12 +12,12 @@ of the traces: `jax.grad` goes through them, to scale factors or network weights
 """
 
 import math
-from typing import Any
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, Float
 
 from ._model.params import Params, paper_params
 
@@ -203,9 +203,9 @@ class _FeelProblem(eqx.Module):
     """Relative errors of the chosen feel metrics as a function of the scaled `(b, c)`."""
 
     base: Params  # stacked over one surface, leading axis 1 (for `_fit._simulate_factors`)
-    a: Any
-    scale: Any  # (2,) starting (b, c)
-    targets: Any  # (k,)
+    a: Float[Array, ""]
+    scale: Float[Array, " 2"]  # (2,) starting (b, c)
+    targets: Float[Array, " k"]  # (k,)
     names: tuple = eqx.field(static=True)
     t1: float = eqx.field(static=True)
     dt: float = eqx.field(static=True)

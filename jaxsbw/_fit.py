@@ -9,14 +9,15 @@ answer ([`jaxsbw.closed_form_factors`][]) is the oracle of the gradient-based fi
 
 import math
 import time
-from typing import Any
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, Float
 
 from ._config import require_x64
+from ._custom_types import FloatArray, History
 from ._model.loop import CM_PER_M
 from ._model.params import SURFACES, Params, paper_params, stack_params
 from ._optimise import make_solver, optimise
@@ -51,11 +52,11 @@ class FeelObjective(eqx.Module):
     - `penalty_weight` (-): weight of the band and order penalties against the trace error.
     """
 
-    torque_gradient: Any = eqx.field(converter=lambda x: jnp.asarray(x, dtype=jnp.float64))
-    road_torque: Any = eqx.field(converter=lambda x: jnp.asarray(x, dtype=jnp.float64))
-    peak_band: Any = eqx.field(converter=lambda x: jnp.asarray(x, dtype=jnp.float64))
-    order_margin: Any = eqx.field(converter=lambda x: jnp.asarray(x, dtype=jnp.float64))
-    penalty_weight: Any = eqx.field(converter=lambda x: jnp.asarray(x, dtype=jnp.float64))
+    torque_gradient: FloatArray = eqx.field(converter=lambda x: jnp.asarray(x, dtype=jnp.float64))
+    road_torque: FloatArray = eqx.field(converter=lambda x: jnp.asarray(x, dtype=jnp.float64))
+    peak_band: FloatArray = eqx.field(converter=lambda x: jnp.asarray(x, dtype=jnp.float64))
+    order_margin: FloatArray = eqx.field(converter=lambda x: jnp.asarray(x, dtype=jnp.float64))
+    penalty_weight: FloatArray = eqx.field(converter=lambda x: jnp.asarray(x, dtype=jnp.float64))
 
     def __check_init__(self):
         n = len(SURFACES)
@@ -163,9 +164,9 @@ class _Problem(eqx.Module):
     """Residuals of a fit as a function of the scaled factors `y = factors / scale`."""
 
     base: Params
-    target: Any  # (S, n) torque (N m), or a FeelObjective
-    target_scale: Any  # (S,) RMS of each surface's target torque (N m)
-    scale: Any  # (S, 3) typical size of each factor (its column's inverse RMS)
+    target: "Float[Array, 'S n'] | FeelObjective"  # (S, n) torque (N m), or a FeelObjective
+    target_scale: Float[Array, " S"]  # (S,) RMS of each surface's target torque (N m)
+    scale: Float[Array, "S 3"]  # (S, 3) typical size of each factor (its column's inverse RMS)
     indices: tuple = eqx.field(static=True)
     t1: float = eqx.field(static=True)
     dt: float = eqx.field(static=True)
@@ -224,11 +225,11 @@ class FitResult(eqx.Module):
     """
 
     surfaces: tuple
-    scale_factors: Any
-    standard_errors: Any
-    history: Any
+    scale_factors: Float[np.ndarray, "S 3"]
+    standard_errors: Float[np.ndarray, "S 3"]
+    history: History
     loss: float
-    residual_rms: Any
+    residual_rms: Float[np.ndarray, " S"]
     method: str
     stop_reason: str
     wall_time: float

@@ -21,7 +21,6 @@ import itertools
 import math
 import time
 from collections.abc import Callable
-from typing import Any
 
 import equinox as eqx
 import jax
@@ -29,7 +28,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import optimistix as optx
+from jaxtyping import Array, Float, Int
 
+from ._custom_types import History, PyTreeOfArrays
 from ._validation import check_int
 
 # Why a loop ended; `Optimisation.stop_reason` is one of these (the first is internal).
@@ -100,10 +101,10 @@ class Optimisation(eqx.Module):
     - `best_iteration`, `stop_reason` (one of `STOP_REASONS`).
     """
 
-    y: Any
-    loss: Any
-    validation_loss: Any
-    wall_time: Any
+    y: PyTreeOfArrays
+    loss: History
+    validation_loss: History
+    wall_time: History
     compile_time: float
     best_iteration: int
     stop_reason: str
@@ -139,21 +140,21 @@ class _LoopState(eqx.Module):
     """The while loop's state: the solver's own (its array leaves), the current iterate, the
     best one so far and the record. `history` rows: loss, validation loss."""
 
-    iteration: Any  # the number of steps taken; the loss of `y` is not yet known
-    y: Any
-    solver_state: Any
-    best_y: Any
-    best_monitor: Any
-    best_iteration: Any
-    history: Any  # (2, max_steps + 1)
-    reason: Any
+    iteration: Int[Array, ""]  # the number of steps taken; the loss of `y` is not yet known
+    y: PyTreeOfArrays
+    solver_state: PyTreeOfArrays
+    best_y: PyTreeOfArrays
+    best_monitor: Float[Array, ""]
+    best_iteration: Int[Array, ""]
+    history: Float[Array, "2 steps"]  # (2, max_steps + 1)
+    reason: Int[Array, ""]
 
 
 def optimise(
     fn: Callable,
     solver,
     y0,
-    args: Any = None,
+    args: object = None,
     *,
     max_steps: int,
     validation: Callable | None = None,

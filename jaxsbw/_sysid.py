@@ -10,14 +10,15 @@ one tangent, the cheapest derivative measured, docs/tuning.md).
 
 import math
 import time
-from typing import Any
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, Float
 
 from ._config import require_x64
+from ._custom_types import History
 from ._fit import FIT_METHODS
 from ._model.params import Params
 from ._optimise import make_solver, optimise
@@ -49,16 +50,16 @@ class SysIdResult(eqx.Module):
     initial: float
     standard_error: float
     residual_rms: float
-    history: Any
+    history: History
     stop_reason: str
     wall_time: float
 
 
 class _SysIdProblem(eqx.Module):
     params: Params
-    measured: Any
-    init: Any
-    scale: Any
+    measured: Float[Array, " n"]
+    init: Float[Array, ""]
+    scale: Float[Array, ""]
     name: str = eqx.field(static=True)
     signal: str = eqx.field(static=True)
     t1: float = eqx.field(static=True)

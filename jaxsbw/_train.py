@@ -9,15 +9,16 @@ recorded and training can stop early on a validation set.
 """
 
 import math
-from typing import Any
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
+from jaxtyping import Array, Float, Int
 
 from ._config import require_x64
+from ._custom_types import History
 from ._mlp import RoadFeelMLP, fit_normalisation
 from ._optimise import make_solver, optimise
 from ._validation import check_int
@@ -46,12 +47,12 @@ class TrainHistory(eqx.Module):
       `"non-finite loss"`.
     """
 
-    iteration: Any
-    train_mse: Any
-    val_mse: Any
-    train_normalised_mse: Any
-    val_normalised_mse: Any
-    wall_time: Any
+    iteration: Int[np.ndarray, " iterations"]
+    train_mse: History
+    val_mse: History
+    train_normalised_mse: History
+    val_normalised_mse: History
+    wall_time: History
     compile_time: float
     best_iteration: int
     method: str
@@ -314,8 +315,8 @@ def _variance(targets) -> float:
 class _ValidationMSE(eqx.Module):
     """The validation MSE (A^2) of the network with flat weights `flat`."""
 
-    inputs: Any
-    targets: Any
+    inputs: Float[Array, "rows n_inputs"]
+    targets: Float[Array, " rows"]
 
     def __call__(self, flat, args):
         model = args[0]
