@@ -159,7 +159,9 @@ def test_engine_matrices_are_the_plant():
         np.testing.assert_allclose((Q @ np.concatenate([x[9:], osc]))[:4], f[9:], rtol=1e-10, atol=1e-14)
 
 
-@pytest.mark.parametrize("tire, names, steps", [("linear", ("k2", "ctrl_kp"), (1.0, 1.0)), ("brush", ("Caf",), (10.0,))])
+# The brush tire's case compiles the exponential Runge-Kutta step's reverse pass (13-20 s): slow.
+@pytest.mark.parametrize("tire, names, steps", [("linear", ("k2", "ctrl_kp"), (1.0, 1.0)),
+                                                pytest.param("brush", ("Caf",), (10.0,), marks=pytest.mark.slow)])
 def test_gradients_match_central_differences(tire, names, steps):
     """A vehicle parameter (of the quarter car, of the tire) and a controller gain, through the
     exact linear step and through ETDRK4, both with the voltage at its limit part of the time:
