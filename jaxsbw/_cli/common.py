@@ -27,3 +27,13 @@ class OneLineParser(argparse.ArgumentParser):
 
     def error(self, message):
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def add_set_option(parser, help: str = "override a parameter, e.g. --set V=20 (repeatable)") -> None:
+    """`--set NAME=VALUE` (repeatable), read by `parse_overrides`."""
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help=help)
+
+
+def strip_unit(name: str) -> str:
+    """A CSV header's column name without its unit: `"t [s]"` -> `"t"`."""
+    return name.split("[", 1)[0].strip()

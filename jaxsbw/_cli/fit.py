@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import OUT_HELP, parse_overrides
+from .common import OUT_HELP, add_set_option, parse_overrides, strip_unit
 
 
 def add_fit_parser(subparsers) -> None:
@@ -30,13 +30,9 @@ def add_fit_parser(subparsers) -> None:
     p.add_argument("--method", default="gauss_newton", choices=FIT_METHODS)
     p.add_argument("--init", default="paper", choices=PRESETS, help="starting factors (default Table 1)")
     p.add_argument("--max-steps", type=int, default=50, help="iteration limit")
-    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="override a parameter")
+    add_set_option(p)
     p.add_argument("--out", required=True, help=OUT_HELP)
     p.set_defaults(run=_run_fit)
-
-
-def _strip_unit(name: str) -> str:
-    return name.split("[", 1)[0].strip()
 
 
 def read_target(path, surfaces, t1: float, dt: float | None, ctrl_period: float) -> np.ndarray:
@@ -56,7 +52,7 @@ def read_target(path, surfaces, t1: float, dt: float | None, ctrl_period: float)
     lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
     if not lines:
         raise ValueError(f"target file {path} has no header and no data")
-    header = [_strip_unit(h) for h in lines[0].split(",")]
+    header = [strip_unit(h) for h in lines[0].split(",")]
     wanted = {s: f"feedback_torque_{s}" for s in surfaces}
     if len(surfaces) == 1 and wanted[surfaces[0]] not in header and "feedback_torque" in header:
         wanted[surfaces[0]] = "feedback_torque"

@@ -10,9 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-
-def _strip_unit(name: str) -> str:
-    return name.split("[")[0].strip()
+from .common import strip_unit
 
 
 def read_trace(path, column: str, *, t1: float, ctrl_period: float) -> tuple[np.ndarray, str | None]:
@@ -35,7 +33,7 @@ def read_trace(path, column: str, *, t1: float, ctrl_period: float) -> tuple[np.
     if not rows:
         raise ValueError(f"{path}: no header and no data")
     header_line, header_text = rows[0]
-    header = [_strip_unit(h) for h in header_text.split(",")]
+    header = [strip_unit(h) for h in header_text.split(",")]
     missing = [c for c in ("t", column) if c not in header]
     if missing:
         raise ValueError(f"{path}, line {header_line}: no column {' or '.join(missing)} in the header "

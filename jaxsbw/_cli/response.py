@@ -5,7 +5,7 @@ import time
 
 import numpy as np
 
-from .common import OUT_HELP, parse_overrides
+from .common import OUT_HELP, add_set_option, parse_overrides
 
 # (input, output) pairs written and plotted: what the driver feels and how the car answers
 # the handwheel, and what the road sends to the wheel and to the driver.
@@ -32,13 +32,7 @@ def add_response_parser(sub):
     p.add_argument("--fmin", type=float, default=0.05, help="lowest frequency [Hz] (default 0.05)")
     p.add_argument("--fmax", type=float, default=50.0, help="highest frequency [Hz], below 1/(2 ctrl_period) (default 50)")
     p.add_argument("--points", type=int, default=200, help="number of log-spaced frequencies (default 200)")
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="NAME=VALUE",
-        help="override a parameter, e.g. --set V=20 (repeatable)",
-    )
+    add_set_option(p)
     p.add_argument("--out", required=True, help=OUT_HELP)
     p.set_defaults(run=_run_response)
 

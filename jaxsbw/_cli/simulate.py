@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import OUT_HELP, parse_overrides
+from .common import OUT_HELP, add_set_option, parse_overrides
 
 
 def add_simulate_parser(sub):
@@ -30,13 +30,7 @@ def add_simulate_parser(sub):
         help="road input: sine or flat, a CSV file with columns t [s] and w [m], or a random ISO 8608 "
         "road of class A-H (e.g. iso8608:C or iso8608:C:7) at the vehicle's speed",
     )
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="NAME=VALUE",
-        help="override a parameter, e.g. --set V=20 (repeatable)",
-    )
+    add_set_option(p)
     p.add_argument(
         "--preset",
         default="paper",

@@ -5,7 +5,7 @@ import time
 
 import numpy as np
 
-from .common import OUT_HELP, parse_overrides
+from .common import OUT_HELP, add_set_option, parse_overrides
 
 
 def add_sweep_parser(subparsers):
@@ -27,9 +27,7 @@ def add_sweep_parser(subparsers):
         help="a swept parameter, e.g. --param V=5:30:26 or --param k2=3000,8000,15000 (repeatable)",
     )
     p.add_argument("--surface", default="dry", choices=list(SURFACES), help="base parameters (default dry)")
-    p.add_argument(
-        "--set", action="append", default=[], metavar="NAME=VALUE", help="fix a parameter, e.g. --set w_amp=0.01"
-    )
+    add_set_option(p, help="fix a parameter, e.g. --set w_amp=0.01 (repeatable)")
     p.add_argument("--t1", type=float, default=10.0, help="simulated time [s]")
     p.add_argument("--dt", type=float, default=None, help="output interval [s] (default: the controller's period)")
     p.add_argument("--chunk-size", type=int, default=128, help="scenarios per compiled call")
