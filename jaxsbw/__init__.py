@@ -68,6 +68,7 @@ from ._model.loop import (
     eq48_current as eq48_current,
     loop_signals as loop_signals,
     plant_vector_field as plant_vector_field,
+    state_names as state_names,
 )
 from ._model.params import (
     ROAD_INPUTS as ROAD_INPUTS,

@@ -3,7 +3,7 @@ period (for stability), and the block-start path of large sweeps of the sine inp
 
 While no sample's voltage reaches `v_max` the controller's law is linear, and with the sine
 steering and road carried by their oscillators the sampled-data loop is an autonomous linear
-recursion on the engine's 18 rows, `zeta_{k+1} = Psi zeta_k`, whose signals are rows
+recursion on the engine's 18 rows (20 with the tires' relaxation), `zeta_{k+1} = Psi zeta_k`, whose signals are rows
 `s_k = C zeta_k`. `Psi` and `C` are taken from the engine itself (its step and its signals,
 evaluated on the unit vectors: both are linear there), so this module repeats no model.
 
@@ -26,16 +26,15 @@ import jax.numpy as jnp
 
 from . import _metrics
 from ._engine import (
-    N_ENGINE,
     Sample,
     _exponential_advance,
     _signals_fn,
     discretise,
+    engine_rows,
     initial_state,
     sampled_controller,
 )
 from ._model.controller import next_error_integral
-from ._model.loop import N_STATES
 from ._model.params import Params
 from ._model.tire import tire_model
 
@@ -52,23 +51,25 @@ def applies(params: Params, road_feel) -> bool:
 
 def loop_matrices(params: Params, names=()):
     """`Psi` `(B, 18, 18)` of one controller period with the clip removed, and `C` `(B, K, 18)`
-    of the signals `names` (`tracking_error` among them), from the engine's own step and signals.
-    Needs the sine steering (and a sine or flat road), whose inputs live in the state."""
+    of the signals `names` (`tracking_error` among them), from the engine's own step and signals
+    (20 rows with relaxation, `engine_rows`). Needs the sine steering (and a sine or flat road),
+    whose inputs live in the state."""
     p = eqx.tree_at(lambda q: q.v_max, params, jnp.full_like(params.v_max, jnp.inf))  # no clip
     advance = _exponential_advance(discretise(p), p, 1)
     signals = _signals_fn(p, None)
+    layout = engine_rows(p)
 
     def step(z):
         u, ref, _, _ = sampled_controller(z, 0.0, p, "exponential")
-        return advance(z, u, next_error_integral(z[13], ref, z[6], p))
+        return advance(z, u, next_error_integral(z[layout["error_integral"]], ref, z[layout["delta_fw"]], p))
 
     def rows(z):
         u, _, delta_sw, w = sampled_controller(z, 0.0, p, "exponential")
-        s = _metrics.with_tracking_error(signals(Sample(z[:N_STATES], u, delta_sw, w)))
+        s = _metrics.with_tracking_error(signals(Sample(z[layout.loop], u, delta_sw, w)))
         return jnp.stack([s[name] for name in names]) if names else jnp.zeros((0,) + z.shape[1:])
 
-    batch = jnp.shape(p.V)[0]
-    basis = jnp.broadcast_to(jnp.eye(N_ENGINE)[:, :, None], (N_ENGINE, N_ENGINE, batch))  # column j: e_j
+    batch, n = jnp.shape(p.V)[0], layout.size
+    basis = jnp.broadcast_to(jnp.eye(n)[:, :, None], (n, n, batch))  # column j: e_j
     Psi = jax.vmap(step, in_axes=1, out_axes=1)(basis)  # (18 out, 18 in, B)
     C = jax.vmap(rows, in_axes=1, out_axes=1)(basis)  # (K, 18, B)
     return jnp.moveaxis(Psi, -1, 0), jnp.moveaxis(C, -1, 0)
@@ -77,8 +78,9 @@ def loop_matrices(params: Params, names=()):
 @eqx.filter_jit
 def closed_loop_transition(params: Params):
     """The sampled-data loop from one controller sample to the next, below the voltage limit:
-    `x_{k+1} = T x_k` for the 14 loop states (`jaxsbw.STATE_NAMES`) with the driver and road
-    inputs at zero and the linear tire.
+    `x_{k+1} = T x_k` for the 14 loop states (`jaxsbw.STATE_NAMES`; 16 with
+    `params.relaxation`, the tires' lag states after `r`) with the driver and road inputs at
+    zero and the linear tire.
 
     The loop is stable when every eigenvalue of `T` lies inside the unit circle; its spectral
     radius tells how fast the slowest mode decays per period (docs/choices.md).
@@ -86,12 +88,13 @@ def closed_loop_transition(params: Params):
     **Arguments:** `params`, a [`jaxsbw.Params`][] (one scenario; its inputs and tire are not
     used).
 
-    **Returns:** `T`, `(14, 14)`, float64.
+    **Returns:** `T`, `(14, 14)` (`(16, 16)` with relaxation), float64.
     """
     linear = jax.tree.map(lambda x: jnp.asarray(x)[None], params.replace(tire="linear", steer_input="sine"))
     Psi, _ = loop_matrices(linear)
     # With the inputs at zero the oscillator rows stay zero: the loop's states are the block.
-    return Psi[0, :N_STATES, :N_STATES]
+    loop = engine_rows(linear).loop
+    return Psi[0, loop, loop]
 
 
 def _bmm(x, y):

@@ -11,19 +11,21 @@ recursion over the samples `t_k = k Ts`:
 Only step 3 depends on the integrator (docs/engine.md):
 
 - `"exponential"` (default). With the voltage held, the steering plant (actuator and bicycle,
-  9 states) and the quarter car with its sinusoidal road are linear ODEs with constant input,
+  9 states; 11 with the tires' relaxation) and the quarter car with its sinusoidal road are linear ODEs with constant input,
   so for the linear tire one matrix exponential per scenario gives the next sample exactly,
   saturation included (the clip acts on a number computed once per sample). For the brush and
   Magic Formula tires the same linear-tire plant is the stiff linear part of an exponential
   Runge-Kutta step (ETDRK4, Cox and Matthews 2002), and the difference between the tire's
   forces and the linear tire's is the forcing: it acts on three states (the wheel's momentum
   through tau_e, beta and r through the axle forces) and depends on two numbers (the slip
-  angles), so the four stages cost a few small products.
+  angles the tires act on: the kinematic ones, or with relaxation the lag states), so the
+  four stages cost a few small products.
 - `"adaptive"`: diffrax's adaptive solvers integrate the same plant over each period, with the
   same held voltage: the reference the engine is tested against.
 
 Layout, chosen by measurement (docs/engine.md): the scenarios of a batch sit on the last axis.
-The state is one array of rows `(18, B)`; each transition matrix is `(rows, cols, B)` and a
+The state is one array of rows `(18, B)` (`(20, B)` with relaxation), addressed by name
+through `engine_rows` (`StateLayout`, `jaxsbw/_model/loop.py`); each transition matrix is `(rows, cols, B)` and a
 matrix-vector product is a sum over columns of rows times a broadcast state entry, which XLA
 fuses into one vectorised loop (a batched `einsum` of such small matrices ran 2-4x slower).
 """
@@ -48,22 +50,29 @@ from ._expm import balanced_expm
 from ._model.actuator import actuator_state_space
 from ._model.bicycle import bicycle_state_space, slip_forces
 from ._model.controller import motor_voltage, next_error_integral
+from ._model.actuator import ACTUATOR_STATES
 from ._model.inputs import handwheel_angle, road_height
-from ._model.loop import N_STATES, loop_signals, plant_vector_field
+from ._model.loop import StateLayout, loop_signals, plant_vector_field, state_layout
 from ._model.params import Params
 from ._model.quarter_car import quarter_car_state_space
 from ._model.tire import tire_model
 
 INTEGRATORS = ("exponential", "adaptive")
 
-# Rows of the engine's state: the 14 loop states, then the two oscillators that carry the
-# sinusoidal road (w_amp sin, w_amp cos of w_r t) and steering (steer_amp sin, cos of w_s t)
-# exactly from sample to sample.
-N_ENGINE = N_STATES + 4
-ROAD_OSC = slice(14, 16)
-STEER_OSC = slice(16, 18)
-STEER = slice(0, 9)  # actuator and bicycle: the tire's part of the plant
-N_STEER = 9
+# Rows of the engine's state: the loop states (`jaxsbw/_model/loop.py`), then the two
+# oscillators that carry the sinusoidal road (w_amp sin, w_amp cos of w_r t) and steering
+# (steer_amp sin, cos of w_s t) exactly from sample to sample. With a road trace the road's
+# rows hold the trace's height and slope over the period instead.
+ROAD_ROWS = ("road_sin", "road_cos")
+STEER_ROWS = ("steer_sin", "steer_cos")
+# The steering matrix puts the bicycle's input column at the actuator's last state.
+assert ACTUATOR_STATES[-1] == "delta_fw"
+
+
+def engine_rows(params: Params) -> StateLayout:
+    """The rows of the engine's state for the structure of `params` (with or without the
+    tires' lag states), oscillators included."""
+    return state_layout(params.relaxation, ROAD_ROWS + STEER_ROWS)
 
 # Bounds no physical run of this model reaches; a state beyond them means the loop diverged
 # (for instance a destabilising controller). With the voltage clipped a destabilised loop runs
@@ -89,17 +98,20 @@ def within_bounds(delta_fw, beta, x2):
 
 def steering_matrix(p: Params):
     """`L` `(10, 10)` with `dy/dt = L y` for `y = (actuator (7), beta, r, held voltage)`:
-    Eqs. (3)-(9), (13), (17)-(23) and (31) with the linear tire; the voltage row is zero."""
+    Eqs. (3)-(9), (13), (17)-(23) and (31) with the linear tire; the voltage row is zero.
+    With relaxation `(12, 12)`: `y = (actuator, beta, r, alpha_f_eff, alpha_r_eff, voltage)`."""
     A_act, B_act, _, _ = actuator_state_space(p)
     A_bic, B_bic, C_bic, D_bic = bicycle_state_space(p)
-    # The aligning moment (Eq. 31) over (actuator, beta, r) is the road torque of Eq. (13).
-    tau = jnp.concatenate([jnp.zeros(6), D_bic[0], C_bic[0]])
-    actuator = jnp.concatenate([A_act, jnp.zeros((7, 2))], axis=1) + jnp.outer(B_act[:, 1], tau)
-    bicycle = jnp.concatenate([jnp.zeros((2, 6)), B_bic, A_bic], axis=1)
+    n_act, n_bic = A_act.shape[0], A_bic.shape[0]
+    n_steer = engine_rows(p).steering.stop
+    # The aligning moment (Eq. 31) over (actuator, bicycle) is the road torque of Eq. (13).
+    tau = jnp.concatenate([jnp.zeros(n_act - 1), D_bic[0], C_bic[0]])
+    actuator = jnp.concatenate([A_act, jnp.zeros((n_act, n_bic))], axis=1) + jnp.outer(B_act[:, 1], tau)
+    bicycle = jnp.concatenate([jnp.zeros((n_bic, n_act - 1)), B_bic, A_bic], axis=1)
     # Assembled from blocks rather than by indexed updates: a third less compile time.
     rows = jnp.concatenate([jnp.concatenate([actuator, B_act[:, :1]], axis=1),
-                            jnp.concatenate([bicycle, jnp.zeros((2, 1))], axis=1)])
-    return jnp.concatenate([rows, jnp.zeros((1, N_STEER + 1))])
+                            jnp.concatenate([bicycle, jnp.zeros((n_bic, 1))], axis=1)])
+    return jnp.concatenate([rows, jnp.zeros((1, n_steer + 1))])
 
 
 def quarter_car_matrix(p: Params, road_trace: bool = False):
@@ -124,17 +136,24 @@ def quarter_car_matrix(p: Params, road_trace: bool = False):
 
 
 def _forcing_maps(p: Params):
-    """`W` `(10, 3)`: how the tire's excess `(d tau_e, d Fy_f, d Fy_r)` over the linear tire
-    enters `dy/dt`; `P` `(2, 10)`: the slip angles `(alpha_f, alpha_r)` from `y`, Eqs. (17)-(18)."""
+    """`W` `(n, 3)`: how the tire's excess `(d tau_e, d Fy_f, d Fy_r)` over the linear tire
+    enters `dy/dt`; `P` `(2, n)`: the slip angles the tires act on from `y`, the kinematic
+    `(alpha_f, alpha_r)` of Eqs. (17)-(18), or with relaxation the lag states (whose own rows
+    are linear in the kinematic slip, so the forcing does not reach them); `n = 10` (12)."""
+    rows = engine_rows(p)
     one = jnp.ones_like(p.m)
     mV = p.m * p.V
-    W = jnp.zeros((N_STEER + 1, 3))
-    W = W.at[5, 0].set(-one)  # Eq. (8): the aligning moment opposes the wheel
-    W = W.at[7, 1].set(1 / mV).at[7, 2].set(1 / mV)  # Eqs. (19), (21)
-    W = W.at[8, 1].set(p.lf / p.Iz).at[8, 2].set(-p.lr / p.Iz)  # Eqs. (20), (23)
-    P = jnp.zeros((2, N_STEER + 1))
-    P = P.at[0, 6].set(one).at[0, 7].set(-one).at[0, 8].set(-p.lf / p.V)
-    P = P.at[1, 7].set(-one).at[1, 8].set(p.lr / p.V)
+    n = rows.steering.stop + 1
+    p18, beta, r = rows["p18"], rows["beta"], rows["r"]
+    W = jnp.zeros((n, 3))
+    W = W.at[p18, 0].set(-one)  # Eq. (8): the aligning moment opposes the wheel
+    W = W.at[beta, 1].set(1 / mV).at[beta, 2].set(1 / mV)  # Eqs. (19), (21)
+    W = W.at[r, 1].set(p.lf / p.Iz).at[r, 2].set(-p.lr / p.Iz)  # Eqs. (20), (23)
+    P = jnp.zeros((2, n))
+    if p.relaxation:
+        return W, P.at[0, rows["alpha_f_eff"]].set(one).at[1, rows["alpha_r_eff"]].set(one)
+    P = P.at[0, rows["delta_fw"]].set(one).at[0, beta].set(-one).at[0, r].set(-p.lf / p.V)
+    P = P.at[1, beta].set(-one).at[1, r].set(p.lr / p.V)
     return W, P
 
 
@@ -153,13 +172,14 @@ def tire_excess(alpha_f, alpha_r, p: Params):
 class Discretisation(eqx.Module):
     """Everything the exponential integrator needs for one period, for a batch (last axis).
 
-    - `steer` `(9, 10, B)`: `e^{hL}` on `(actuator, beta, r | voltage)`, `h = Ts / substeps`.
+    - `steer` `(9, 10, B)`: `e^{hL}` on `(actuator, beta, r | voltage)`, `h = Ts / substeps`
+      (`(11, 12, B)` with the lag states after `r`); below, `n = 10` (12).
     - `quarter` `(4, 6, B)`: the exact quarter-car step from `(quarter car | road oscillator)`.
     - `road_rot`, `steer_rot` `(2, B)`: `(cos, sin)` of the oscillators' phase advance per period.
     - `valid` `(B,)`: `False` where the exponential could not be computed (`_expm.py`).
     - `etd`: the exponential integrator's constants (nonlinear tires), else `None`. ETDRK4:
-      `P E^{1/2}`, `P E` `(2, 10, B)`; `P Q`, `P E^{1/2} Q` `(2, 3, B)`; `F1`, `F2`, `F3`
-      `(9, 3, B)`, with `Q = (h/2) phi_1(hL/2) W` and `F_i` ETDRK4's combinations of
+      `P E^{1/2}`, `P E` `(2, n, B)`; `P Q`, `P E^{1/2} Q` `(2, 3, B)`; `F1`, `F2`, `F3`
+      `(n - 1, 3, B)`, with `Q = (h/2) phi_1(hL/2) W` and `F_i` ETDRK4's combinations of
       `h phi_j(hL) W`. ETD2RK: `P E`, `P h phi_1 W`, `h phi_1 W`, `h phi_2 W`. Both: `P`.
     """
 
@@ -190,7 +210,8 @@ def discretise(params: Params, substeps: int = 1, order: int = NONLINEAR_ORDER,
     Ls = jax.vmap(steering_matrix)(params)  # (B, 10, 10)
     Qs = jax.vmap(lambda q: quarter_car_matrix(q, road_trace))(params)  # (B, 6, 6)
     B = Ls.shape[0]
-    n_s = N_STEER + 1
+    n_steer = engine_rows(params).steering.stop
+    n_s = n_steer + 1
     if nonlinear:
         W, P = jax.vmap(_forcing_maps)(params)  # (B, 10, 3), (B, 2, 10)
         # expm([[A, hW, 0, 0], [0, 0, I, 0], [0, 0, 0, I], [0, 0, 0, 0]]) has top row
@@ -213,7 +234,7 @@ def discretise(params: Params, substeps: int = 1, order: int = NONLINEAR_ORDER,
     road_rot = jnp.stack([jnp.cos(wr * params.ctrl_period), jnp.sin(wr * params.ctrl_period)])
     steer_rot = jnp.stack([jnp.cos(ws * params.ctrl_period), jnp.sin(ws * params.ctrl_period)])
     if not nonlinear:
-        return Discretisation(_last(E[:, :N_STEER, :n_s]), quarter, road_rot, steer_rot, None, valid)
+        return Discretisation(_last(E[:, :n_steer, :n_s]), quarter, road_rot, steer_rot, None, valid)
     half = E[:, :size_s, :size_s]
     full = jnp.einsum("bij,bjk->bik", half, half)
     E_half, Q = half[:, :n_s, :n_s], half[:, :n_s, n_s : n_s + 3]  # Q = phi_1(hL/2) hW/2
@@ -221,20 +242,20 @@ def discretise(params: Params, substeps: int = 1, order: int = NONLINEAR_ORDER,
     phi1, phi2, phi3 = (full[:, :n_s, n_s + 3 * i : n_s + 3 * i + 3] for i in range(3))  # h phi_i(hL) W
     mm = lambda a, b: jnp.einsum("bij,bjk->bik", a, b)  # noqa: E731
     if order == 2:  # ETD2RK: y+ = E y + h phi_1 g(y) + h phi_2 (g(a) - g(y)), a = E y + h phi_1 g(y)
-        etd = dict(PE=_last(mm(P, E_full)), PPhi1=_last(mm(P, phi1)), Phi1=_last(phi1[:, :N_STEER]),
-                   Phi2=_last(phi2[:, :N_STEER]), P=_last(P))
-        return Discretisation(_last(E_full[:, :N_STEER]), quarter, road_rot, steer_rot, etd, valid)
+        etd = dict(PE=_last(mm(P, E_full)), PPhi1=_last(mm(P, phi1)), Phi1=_last(phi1[:, :n_steer]),
+                   Phi2=_last(phi2[:, :n_steer]), P=_last(P))
+        return Discretisation(_last(E_full[:, :n_steer]), quarter, road_rot, steer_rot, etd, valid)
     etd = dict(
         PEh=_last(mm(P, E_half)),
         PE=_last(mm(P, E_full)),
         PQ=_last(mm(P, Q)),
         PEhQ=_last(mm(mm(P, E_half), Q)),
-        F1=_last((phi1 - 3 * phi2 + 4 * phi3)[:, :N_STEER]),
-        F2=_last((2 * phi2 - 4 * phi3)[:, :N_STEER]),
-        F3=_last((4 * phi3 - phi2)[:, :N_STEER]),
+        F1=_last((phi1 - 3 * phi2 + 4 * phi3)[:, :n_steer]),
+        F2=_last((2 * phi2 - 4 * phi3)[:, :n_steer]),
+        F3=_last((4 * phi3 - phi2)[:, :n_steer]),
         P=_last(P),
     )
-    return Discretisation(_last(E_full[:, :N_STEER]), quarter, road_rot, steer_rot, etd, valid)
+    return Discretisation(_last(E_full[:, :n_steer]), quarter, road_rot, steer_rot, etd, valid)
 
 
 def _matvec(A, rows):
@@ -275,14 +296,20 @@ def _exponential_advance(d: Discretisation, p: Params, substeps: int):
         g_c = g(_matvec(e["PE"], y) + _matvec(e["PEhQ"], g_u) + _matvec(e["PQ"], 2 * g_b - g_u))
         return _matvec(d.steer, y) + _matvec(e["F1"], g_u) + _matvec(e["F2"], g_a + g_b) + _matvec(e["F3"], g_c)
 
+    rows = engine_rows(p)
+    road, steer = rows.span(*ROAD_ROWS), rows.span(*STEER_ROWS)
+    # The rows as concatenated below, in the layout's order.
+    assert rows.steering.stop == rows.quarter_car.start and rows.quarter_car.stop == rows["error_integral"]
+    assert rows["error_integral"] + 1 == road.start and road.stop == steer.start and steer.stop == rows.size
+
     def advance(z, u, error_integral_next):
-        y = jnp.concatenate([z[STEER], u[None]])
+        y = jnp.concatenate([z[rows.steering], u[None]])
         for _ in range(substeps):
             y = jnp.concatenate([steer_step(y), u[None]])
-        quarter = _matvec(d.quarter, jnp.concatenate([z[9:13], z[ROAD_OSC]]))
+        quarter = _matvec(d.quarter, jnp.concatenate([z[rows.quarter_car], z[road]]))
         return jnp.concatenate(
-            [y[:N_STEER], quarter, error_integral_next[None], _rotate(d.road_rot, z[ROAD_OSC]),
-             _rotate(d.steer_rot, z[STEER_OSC])]
+            [y[:-1], quarter, error_integral_next[None], _rotate(d.road_rot, z[road]),
+             _rotate(d.steer_rot, z[steer])]
         )
 
     return advance
@@ -331,10 +358,13 @@ def _adaptive_advance(p: Params, options: AdaptiveOptions):
         )
         return sol.ys[-1], code.astype(jnp.int32), sol.stats["num_accepted_steps"]
 
+    rows = engine_rows(p)
+    integral = rows["error_integral"]
+
     def advance(z, u, error_integral_next, t0, segment=None):
-        x, code, steps = jax.vmap(one, in_axes=(-1, -1, None, 0, -1), out_axes=-1)(z[:13], u, t0, p, segment)
+        x, code, steps = jax.vmap(one, in_axes=(-1, -1, None, 0, -1), out_axes=-1)(z[rows.plant], u, t0, p, segment)
         # The oscillator rows stay as they are: the adaptive path reads the inputs at t.
-        return jnp.concatenate([x, error_integral_next[None], z[14:]]), code, steps
+        return jnp.concatenate([x, error_integral_next[None], z[integral + 1 :]]), code, steps
 
     return advance
 
@@ -345,12 +375,14 @@ def _adaptive_advance(p: Params, options: AdaptiveOptions):
 
 
 def initial_state(p: Params):
-    """The engine's state at rest, `(18, B)`: zero but the oscillators' `(sin, cos)` rows."""
-    z = jnp.zeros((N_ENGINE,) + jnp.shape(p.V))
+    """The engine's state at rest, `(18, B)` (`(20, B)` with relaxation): zero but the
+    oscillators' `(sin, cos)` rows."""
+    rows = engine_rows(p)
+    z = jnp.zeros((rows.size,) + jnp.shape(p.V))
     if p.road_input == "sine":
-        z = z.at[15].set(p.w_amp)
+        z = z.at[rows["road_cos"]].set(p.w_amp)
     if p.steer_input == "sine":
-        z = z.at[17].set(p.steer_amp)
+        z = z.at[rows["steer_cos"]].set(p.steer_amp)
     return z
 
 
@@ -380,19 +412,20 @@ def _inputs_at(z, k, p: Params, integrator: str, traces: Traces):
     the adaptive one evaluates them at `t`: the two paths agree without sharing this code.
     A trace is read at its sample.
     """
+    rows = engine_rows(p)
     t = k * p.ctrl_period
     i = k.astype(jnp.int32)
     if traces.steering is not None:
         delta_sw = _at(traces.steering, i)
         rate = (delta_sw - _at(traces.steering, jnp.maximum(i - 1, 0))) / p.ctrl_period
     elif p.steer_input == "sine" and integrator == "exponential":
-        delta_sw, rate = z[16], 2 * jnp.pi * p.steer_freq * z[17]
+        delta_sw, rate = z[rows["steer_sin"]], 2 * jnp.pi * p.steer_freq * z[rows["steer_cos"]]
     else:
         delta_sw, rate = handwheel_angle(t, p)
     if traces.road is not None:
         w = _at(traces.road, i)
     elif p.road_input == "sine" and integrator == "exponential":
-        w = z[14]
+        w = z[rows["road_sin"]]
     else:
         w, _ = road_height(t, p)
     return delta_sw, rate, w
@@ -403,9 +436,11 @@ def sampled_controller(z, k, p: Params, integrator: str, traces: Traces = Traces
     delta_sw, w)`, the clipped voltage it holds (V), the front-wheel reference (rad), the
     handwheel angle (rad) and the road height (m) there (`motor_voltage` of
     `jaxsbw/_model/controller.py`, docs/model.md)."""
+    rows = engine_rows(p)
     delta_sw, rate, w = _inputs_at(z, jnp.asarray(k, jnp.float64), p, integrator, traces)
     delta_ref, rate_ref = delta_sw / p.steering_ratio, rate / p.steering_ratio
-    return motor_voltage(delta_ref, rate_ref, z[6], z[5] / p.Jt, z[13], p), delta_ref, delta_sw, w
+    u = motor_voltage(delta_ref, rate_ref, z[rows["delta_fw"]], z[rows["p18"]] / p.Jt, z[rows["error_integral"]], p)
+    return u, delta_ref, delta_sw, w
 
 
 def run(
@@ -484,6 +519,8 @@ def _rollout(p: Params, signals, traces: Traces, *, n, decimation, integrator, o
     the adaptive solver could not do, a sample beyond the physical bounds) stays, and every
     sample from then on is masked (`alive` is `code == STATUS_OK`)."""
     Ts = p.ctrl_period
+    rows = engine_rows(p)
+    road_rows = rows.span(*ROAD_ROWS)
     batch = jnp.shape(p.V)
     code0 = jnp.full(batch, STATUS_OK, jnp.int32)
     if integrator == "exponential":
@@ -497,13 +534,13 @@ def _rollout(p: Params, signals, traces: Traces, *, n, decimation, integrator, o
     def period(z, u, code, steps, k):
         """From sample k (state z, its held voltage u) to sample k + 1 and its voltage."""
         _, delta_ref, _, _ = sampled_controller(z, k, p, integrator, traces)
-        integral = next_error_integral(z[13], delta_ref, z[6], p)
+        integral = next_error_integral(z[rows["error_integral"]], delta_ref, z[rows["delta_fw"]], p)
         segment = None
         if traces.road is not None:  # the trace's straight line over [t_k, t_k+1]: (w_k, slope)
             i = k.astype(jnp.int32)
             w0 = _at(traces.road, i)
             segment = jnp.stack([w0, (_at(traces.road, i + 1) - w0) / Ts])
-            z = jnp.concatenate([z[:14], segment, z[16:]])
+            z = jnp.concatenate([z[: road_rows.start], segment, z[road_rows.stop :]])
         if integrator == "exponential":
             z, steps = exp_advance(z, u, integral), steps + 1
         else:
@@ -514,8 +551,9 @@ def _rollout(p: Params, signals, traces: Traces, *, n, decimation, integrator, o
     def observe(partial, code, z, u, k):
         """Record output sample k (state z, voltage u): the observer's partial results."""
         _, _, delta_sw, w = sampled_controller(z, k, p, integrator, traces)
-        code = jnp.where((code == STATUS_OK) & ~within_bounds(z[6], z[7], z[11]), STATUS_DIVERGED, code)
-        partial, out = observer.update(partial, Sample(z[:N_STATES], u, delta_sw, w), code == STATUS_OK, signals)
+        inside = within_bounds(z[rows["delta_fw"]], z[rows["beta"]], z[rows["x2"]])
+        code = jnp.where((code == STATUS_OK) & ~inside, STATUS_DIVERGED, code)
+        partial, out = observer.update(partial, Sample(z[rows.loop], u, delta_sw, w), code == STATUS_OK, signals)
         return partial, code, out
 
     def interval(carry, i):
@@ -546,7 +584,8 @@ def _rollout(p: Params, signals, traces: Traces, *, n, decimation, integrator, o
 
 
 class Sample(NamedTuple):
-    """What the loop is at one output sample: the 14 states `(14, ...)`, the held voltage (V),
+    """What the loop is at one output sample: the loop's states `(14, ...)` (16 with
+    relaxation), the held voltage (V),
     the handwheel angle (rad) and the road height (m) (rows over the scenarios)."""
 
     state: jax.Array

@@ -31,12 +31,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._blocks import loop_matrices
-from ._engine import ROAD_OSC, STEER_OSC
-from ._model.loop import N_STATES, SIGNAL_UNITS
+from ._engine import ROAD_ROWS, STEER_ROWS, engine_rows
+from ._model.loop import SIGNAL_UNITS
 from ._model.params import Params, numeric_names
 
-# The inputs a response is taken from: name -> (unit, the engine's oscillator rows).
-RESPONSE_INPUTS = {"delta_sw": ("rad", STEER_OSC), "w": ("m", ROAD_OSC)}
+# The inputs a response is taken from: name -> (unit, the names of the engine's oscillator rows).
+RESPONSE_INPUTS = {"delta_sw": ("rad", STEER_ROWS), "w": ("m", ROAD_ROWS)}
 RESPONSE_OUTPUTS = ("delta_fw", "yaw_rate", "lateral_acceleration", "tau_e", "x2", "road_feel_current",
                     "feedback_torque")
 
@@ -104,15 +104,18 @@ def _gains(params: Params, freqs):
     Psi, C = loop_matrices(scenarios, RESPONSE_OUTPUTS)  # (B F, 18, 18), (B F, K, 18)
     phase = 2 * jnp.pi * f * params.ctrl_period  # omega Ts (rad)
     z = jax.lax.complex(jnp.cos(phase), jnp.sin(phase))
-    A = Psi[:, :N_STATES, :N_STATES].astype(jnp.complex128)
-    shifted = z[:, None, None] * jnp.eye(N_STATES, dtype=jnp.complex128) - A
+    layout = engine_rows(params)
+    loop = layout.loop
+    A = Psi[:, loop, loop].astype(jnp.complex128)
+    shifted = z[:, None, None] * jnp.eye(A.shape[-1], dtype=jnp.complex128) - A
     phasor = jnp.array([1.0, 1.0j])  # the oscillator (sin, cos rows) of the input e^{j omega t}
     gains = {}
-    for name, (_, rows) in RESPONSE_INPUTS.items():
-        b = Psi[:, :N_STATES, rows].astype(jnp.complex128) @ phasor
+    for name, (_, oscillator) in RESPONSE_INPUTS.items():
+        rows = layout.span(*oscillator)
+        b = Psi[:, loop, rows].astype(jnp.complex128) @ phasor
         d = C[:, :, rows].astype(jnp.complex128) @ phasor
         x = jnp.linalg.solve(shifted, b[:, :, None])[:, :, 0]
-        g = jnp.einsum("nkj,nj->nk", C[:, :, :N_STATES].astype(jnp.complex128), x) + d
+        g = jnp.einsum("nkj,nj->nk", C[:, :, loop].astype(jnp.complex128), x) + d
         gains[name] = g.reshape(B, F, len(RESPONSE_OUTPUTS))
     return gains
 

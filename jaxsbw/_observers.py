@@ -13,7 +13,7 @@ import equinox as eqx
 import jax.numpy as jnp
 
 from . import _metrics
-from ._model.loop import N_STATES, SIGNAL_UNITS
+from ._model.loop import SIGNAL_UNITS
 
 _RECORDED = tuple(k for k in SIGNAL_UNITS if k != "t")
 
@@ -23,7 +23,7 @@ class TrajectoryObserver(eqx.Module):
 
     The time loop keeps only the sample (17 rows); the signals are evaluated afterwards on
     all samples at once, one vectorised pass instead of a dozen small operations a step.
-    `finish` gives `(signals: name -> (B, n), state: (B, n, 14))`.
+    `finish` gives `(signals: name -> (B, n), state: (B, n, 14))` (16 states with relaxation).
     """
 
     signals_in_loop = False
@@ -41,9 +41,10 @@ class TrajectoryObserver(eqx.Module):
 
         stacked = out_last[None] if outs is None else jnp.concatenate([outs, out_last[None]])  # (n, 17, B)
         rows = jnp.moveaxis(stacked, 1, 0)  # (17, n, B)
-        values = signals(Sample(rows[:N_STATES], rows[N_STATES], rows[N_STATES + 1], rows[N_STATES + 2]))
+        states = rows.shape[0] - 3  # the loop's states, then the three rows `update` adds
+        values = signals(Sample(rows[:states], rows[states], rows[states + 1], rows[states + 2]))
         out = {k: jnp.moveaxis(values[k], -1, 0) for k in _RECORDED}  # (B, n)
-        return out, jnp.transpose(rows[:N_STATES], (2, 1, 0))
+        return out, jnp.transpose(rows[:states], (2, 1, 0))
 
 
 class MetricsObserver(eqx.Module):

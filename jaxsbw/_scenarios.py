@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._model.params import Params, numeric_names
+from ._model.params import Params, _relaxes, numeric_names
 
 
 def _as_values(name, values):
@@ -61,6 +61,8 @@ def batched_params(base: Params, swept: dict, n: int) -> Params:
     fields = {f.name: getattr(base, f.name) for f in dataclasses.fields(base)}
     for name in numeric_names():
         fields[name] = swept[name] if name in swept else jnp.broadcast_to(jnp.asarray(fields[name]), (n,))
+    if _relaxes(swept):  # swept relaxation lengths > 0 need the lag states, as in `paper_params`
+        fields["relaxation"] = True
     return Params(**fields)  # __check_init__ checks every concrete value, naming the bad one
 
 

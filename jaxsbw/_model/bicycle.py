@@ -1,7 +1,11 @@
 """Lateral dynamics: the 2-DOF bicycle model of Eqs. (15)-(31).
 
 State `(beta, r)` = (side-slip angle rad, yaw rate rad/s); input `delta_fw` (rad);
-output the self-aligning moment `tau_e` (N m).
+output the self-aligning moment `tau_e` (N m). With `params.relaxation` the tires relax: the
+state gains `(alpha_f_eff, alpha_r_eff)` (rad), the slip angles the tires act on, which lag the
+kinematic ones of Eqs. (17)-(18) over the relaxation lengths (docs/model.md section 9):
+
+    (relax_f / V) d(alpha_f_eff)/dt + alpha_f_eff = alpha_f,   likewise at the rear.
 
 The axle forces and the aligning moment come from the tire chosen by `params.tire`: the
 paper's linear tire (default, Eqs. 19-23 and 31 exactly), or the brush model or Magic Formula
@@ -16,14 +20,15 @@ from .tire import tire_model
 
 
 def front_slip_angle(state, delta_fw, params: Params):
-    """Front axle slip angle `alpha_f = delta_fw - beta - lf r / V` (rad), Eq. (17)."""
-    beta, r = state
+    """Front axle slip angle `alpha_f = delta_fw - beta - lf r / V` (rad), Eq. (17): the
+    kinematic one (without relaxation also the one the tire acts on)."""
+    beta, r = state[0], state[1]
     return delta_fw - beta - params.lf * r / params.V
 
 
 def rear_slip_angle(state, params: Params):
-    """Rear axle slip angle `alpha_r = -beta + lr r / V` (rad), Eq. (18)."""
-    beta, r = state
+    """Rear axle slip angle `alpha_r = -beta + lr r / V` (rad), Eq. (18), kinematic."""
+    beta, r = state[0], state[1]
     return -beta + params.lr * r / params.V
 
 
@@ -58,45 +63,59 @@ def slip_forces(alpha_f, alpha_r, params: Params):
     return Fyf, Fyr, tau_e
 
 
+def tire_slip_angles(state, delta_fw, params: Params):
+    """The slip angles `(alpha_f, alpha_r)` (rad) the tires act on: the kinematic ones of
+    Eqs. (17)-(18), or with `params.relaxation` the lag states `(alpha_f_eff, alpha_r_eff)`."""
+    if params.relaxation:
+        return state[2], state[3]
+    return front_slip_angle(state, delta_fw, params), rear_slip_angle(state, params)
+
+
 def axle_forces(state, delta_fw, params: Params):
-    """Lateral axle forces `(Fy_f, Fy_r)` (N) of the tire `params.tire` at the state `(beta, r)`
-    and front-wheel angle `delta_fw` (rad), as `slip_forces` in `jaxsbw/_model/bicycle.py`."""
-    alpha_f = front_slip_angle(state, delta_fw, params)
-    alpha_r = rear_slip_angle(state, params)
-    Fyf, Fyr, _ = slip_forces(alpha_f, alpha_r, params)
+    """Lateral axle forces `(Fy_f, Fy_r)` (N) of the tire `params.tire` at the bicycle state
+    (`(beta, r)`, with relaxation `(beta, r, alpha_f_eff, alpha_r_eff)`) and front-wheel angle
+    `delta_fw` (rad), as `slip_forces` in `jaxsbw/_model/bicycle.py`."""
+    Fyf, Fyr, _ = slip_forces(*tire_slip_angles(state, delta_fw, params), params)
     return Fyf, Fyr
 
 
 def aligning_moment(state, delta_fw, params: Params):
     """Self-aligning moment `tau_e` (N m) about the steering axis: Eq. (31) for the linear
     tire, the tire's own moment plus `tm Fy` for the brush and magic tires
-    (`slip_forces` in `jaxsbw/_model/bicycle.py`)."""
+    (`slip_forces` in `jaxsbw/_model/bicycle.py`), at the slip angle the front tire acts on
+    (`tire_slip_angles`)."""
     p = params
-    alpha_f = front_slip_angle(state, delta_fw, p)
+    alpha_f, alpha_r = tire_slip_angles(state, delta_fw, p)
     if tire_model(p.tire).linear:
         return p.Cf * (p.tp + p.tm) * alpha_f
-    return slip_forces(alpha_f, rear_slip_angle(state, p), p)[2]
+    return slip_forces(alpha_f, alpha_r, p)[2]
 
 
 def bicycle_vector_field(
-    state: Float[Array, " 2"], delta_fw, params: Params
-) -> Float[Array, " 2"]:
-    """Time derivative of `(beta, r)`, Eqs. (19)-(23).
+    state: Float[Array, " n"], delta_fw, params: Params
+) -> Float[Array, " n"]:
+    """Time derivative of the bicycle state, Eqs. (19)-(23), and of the tires' lag.
 
     **Arguments:**
 
-    - `state`: `(beta, r)` (rad, rad/s).
+    - `state`: `(beta, r)` (rad, rad/s); with `params.relaxation`, `(beta, r, alpha_f_eff,
+      alpha_r_eff)` (rad, rad/s, rad, rad).
     - `delta_fw`: front-wheel angle (rad).
     - `params`: a [`jaxsbw.Params`][].
 
-    **Returns:** `(dbeta/dt, dr/dt)` (rad/s, rad/s^2).
+    **Returns:** `(dbeta/dt, dr/dt)` (rad/s, rad/s^2), then with relaxation
+    `d(alpha_eff)/dt = (V / relax) (alpha - alpha_eff)` per axle (rad/s).
     """
     p = params
-    beta, r = state
+    r = state[1]
     Fyf, Fyr = axle_forces(state, delta_fw, p)
     dbeta = (Fyf + Fyr) / (p.m * p.V) - r  # Eqs. (19), (21)
     dr = (p.lf * Fyf - p.lr * Fyr) / p.Iz  # Eqs. (20), (23)
-    return jnp.stack([dbeta, dr])
+    if not p.relaxation:
+        return jnp.stack([dbeta, dr])
+    lag_f = p.V / p.relax_f * (front_slip_angle(state, delta_fw, p) - state[2])
+    lag_r = p.V / p.relax_r * (rear_slip_angle(state, p) - state[3])
+    return jnp.stack([dbeta, dr, lag_f, lag_r])
 
 
 def bicycle_state_space(params: Params):
@@ -105,11 +124,29 @@ def bicycle_state_space(params: Params):
     This is the linear tire whatever `params.tire` says: the brush and magic tires have the
     same slopes at zero slip, so it is also their linearisation about straight running.
 
-    **Returns:** `A` `(2, 2)`, `B` `(2, 1)`, `C` `(1, 2)`, `D` `(1, 1)`, float64 arrays;
-    state `(beta, r)` (rad, rad/s), input `delta_fw` (rad), output `tau_e` (N m).
+    **Returns:** `A` `(n, n)`, `B` `(n, 1)`, `C` `(1, n)`, `D` `(1, 1)`, float64 arrays;
+    state `(beta, r)` (rad, rad/s), `n = 2`, or with `params.relaxation` `(beta, r,
+    alpha_f_eff, alpha_r_eff)` (rad, rad/s, rad, rad), `n = 4`; input `delta_fw` (rad),
+    output `tau_e` (N m) (then `D = 0`: the moment acts on the lagged slip).
     """
     p = params
     mV = p.m * p.V
+    k = p.Cf * (p.tp + p.tm)
+    if p.relaxation:
+        # The forces act on the lag states; each lag is driven by its kinematic slip angle.
+        z = jnp.zeros_like(p.V)
+        gf, gr = p.V / p.relax_f, p.V / p.relax_r
+        A = jnp.array(
+            [
+                [z, -1.0 + z, p.Caf / mV, p.Car / mV],  # Eqs. (19), (21)
+                [z, z, p.lf * p.Caf / p.Iz, -p.lr * p.Car / p.Iz],  # Eqs. (20), (23)
+                [-gf, -gf * p.lf / p.V, -gf, z],  # Eq. (17) through the front lag
+                [-gr, gr * p.lr / p.V, z, -gr],  # Eq. (18) through the rear lag
+            ]
+        )
+        B = jnp.array([[z], [z], [gf], [z]])
+        C = jnp.array([[z, z, k, z]])
+        return A, B, C, jnp.zeros((1, 1))
     A = jnp.array(
         [
             [-(p.Caf + p.Car) / mV, (p.lr * p.Car - p.lf * p.Caf) / (mV * p.V) - 1.0],
@@ -117,7 +154,6 @@ def bicycle_state_space(params: Params):
         ]
     )
     B = jnp.array([[p.Caf / mV], [p.lf * p.Caf / p.Iz]])
-    k = p.Cf * (p.tp + p.tm)
     C = jnp.array([[-k, -k * p.lf / p.V]])
     D = jnp.array([[k]])
     return A, B, C, D

@@ -12,6 +12,10 @@ the front-wheel angle error. A simulation records all 14 (docs/engine.md):
 | 9-12 | quarter car `(x1, dx1/dt, x2, dx2/dt)` |
 | 13 | controller: the error integral `I_k` (rad s), advanced once per sample |
 
+With `Params.relaxation` the tires' two lag states `(alpha_f_eff, alpha_r_eff)` follow `(beta,
+r)` (16 states, 15 of the plant). Every row is addressed by its name through `StateLayout`,
+which derives the rows from the names (`state_layout`).
+
 The aligning moment tau_e of the bicycle model (Eq. 31) is the actuator's road torque
 (Eq. 13): the only two-way coupling. The quarter car runs beside them and meets the rest only
 in the road-feel law, Eq. (48). Between two controller samples the motor voltage is held, so
@@ -21,6 +25,9 @@ Every function here is elementwise in the scenario: a state given as rows `(14, 
 parameter leaves of shape `(B,)` evaluates `B` scenarios at once (the engine's layout).
 """
 
+import dataclasses
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -29,9 +36,80 @@ from .bicycle import aligning_moment, bicycle_vector_field, front_slip_angle
 from .params import Params
 from .quarter_car import quarter_car_vector_field
 
-STATE_NAMES = ACTUATOR_STATES + ("beta", "r", "x1", "dx1", "x2", "dx2", "error_integral")
+BICYCLE_STATES = ("beta", "r")
+LAG_STATES = ("alpha_f_eff", "alpha_r_eff")  # the tires' relaxation (docs/model.md section 9)
+QUARTER_CAR_STATES = ("x1", "dx1", "x2", "dx2")
+
+
+def state_names(relaxation: bool = False) -> tuple[str, ...]:
+    """The loop's states in order: actuator, bicycle (with relaxation its two lag states),
+    quarter car, the controller's error integral."""
+    bicycle = BICYCLE_STATES + (LAG_STATES if relaxation else ())
+    return ACTUATOR_STATES + bicycle + QUARTER_CAR_STATES + ("error_integral",)
+
+
+STATE_NAMES = state_names(False)  # the paper's model
 N_STATES = len(STATE_NAMES)
-ACT, BIC, QC = slice(0, 7), slice(7, 9), slice(9, 13)
+
+
+@dataclasses.dataclass(frozen=True)
+class StateLayout:
+    """The rows of a state vector, by name: the loop's states (`state_names`), optionally
+    followed by rows of the engine's own (its oscillators, `jaxsbw/_engine.py`).
+
+    Every index and slice is derived from `names`, so a state added to `state_names` moves
+    every row that follows it, everywhere."""
+
+    names: tuple[str, ...]
+
+    def __getitem__(self, name: str) -> int:
+        return self.names.index(name)
+
+    def span(self, first: str, last: str) -> slice:
+        """The rows from `first` to `last`, both included."""
+        return slice(self[first], self[last] + 1)
+
+    @property
+    def size(self) -> int:
+        return len(self.names)
+
+    @property
+    def relaxation(self) -> bool:
+        return LAG_STATES[0] in self.names
+
+    @property
+    def actuator(self) -> slice:
+        return self.span(ACTUATOR_STATES[0], ACTUATOR_STATES[-1])
+
+    @property
+    def bicycle(self) -> slice:
+        """`(beta, r)`, with relaxation `(beta, r, alpha_f_eff, alpha_r_eff)`."""
+        return self.span("beta", LAG_STATES[-1] if self.relaxation else "r")
+
+    @property
+    def steering(self) -> slice:
+        """Actuator and bicycle: the part of the plant the tire acts in."""
+        return slice(0, self.bicycle.stop)
+
+    @property
+    def quarter_car(self) -> slice:
+        return self.span(QUARTER_CAR_STATES[0], QUARTER_CAR_STATES[-1])
+
+    @property
+    def plant(self) -> slice:
+        """The continuous states: everything before the error integral."""
+        return slice(0, self["error_integral"])
+
+    @property
+    def loop(self) -> slice:
+        """The loop's states (what a simulation records)."""
+        return slice(0, self["error_integral"] + 1)
+
+
+@functools.cache
+def state_layout(relaxation: bool = False, extra: tuple[str, ...] = ()) -> StateLayout:
+    """The `StateLayout` of the loop's states (`state_names(relaxation)`) and `extra` rows."""
+    return StateLayout(state_names(relaxation) + tuple(extra))
 
 CM_PER_M = 100.0
 
@@ -70,21 +148,23 @@ def plant_vector_field(x, voltage, road, params: Params):
     **Arguments:**
 
     - `x`: the plant state `(13,)`, the first 13 entries of `jaxsbw.STATE_NAMES` (SI units:
-      Wb, N m s, rad, N s, rad, N m s, rad; rad, rad/s; m, m/s, m, m/s).
+      Wb, N m s, rad, N s, rad, N m s, rad; rad, rad/s; m, m/s, m, m/s); with
+      `params.relaxation` `(15,)`, the lag states `alpha_f_eff, alpha_r_eff` (rad) after `r`.
     - `voltage`: the motor voltage `Vw` (V) the controller holds over the current sample.
     - `road`: `(w, dw/dt)`, road height (m) and its rate (m/s) under the front wheel.
     - `params`: a [`jaxsbw.Params`][].
 
-    **Returns:** `dx/dt` `(13,)`, each entry in its state's unit per second.
+    **Returns:** `dx/dt` `(13,)` (`(15,)`), each entry in its state's unit per second.
     """
     p = params
-    delta_fw = x[6]
-    tau_e = aligning_moment(x[BIC], delta_fw, p)
+    rows = state_layout(p.relaxation)
+    delta_fw = x[rows["delta_fw"]]
+    tau_e = aligning_moment(x[rows.bicycle], delta_fw, p)
     return jnp.concatenate(
         [
-            actuator_vector_field(x[ACT], jnp.stack([voltage, tau_e]), p),
-            bicycle_vector_field(x[BIC], delta_fw, p),
-            quarter_car_vector_field(x[QC], road, p),
+            actuator_vector_field(x[rows.actuator], jnp.stack([voltage, tau_e]), p),
+            bicycle_vector_field(x[rows.bicycle], delta_fw, p),
+            quarter_car_vector_field(x[rows.quarter_car], road, p),
         ]
     )
 
@@ -94,7 +174,8 @@ def loop_signals(state, voltage, delta_sw, w, params: Params, road_feel=None) ->
 
     **Arguments:**
 
-    - `state`: the 14 loop states at the sample (`jaxsbw.STATE_NAMES`).
+    - `state`: the 14 loop states at the sample (`jaxsbw.STATE_NAMES`; 16 with relaxation,
+      `state_names`).
     - `voltage`: the voltage `u_k` (V) the controller computed at this sample and holds.
     - `delta_sw`: the handwheel angle (rad) at the sample; `w`: the road height (m).
     - `params`: a [`jaxsbw.Params`][]; `road_feel`: `None` for Eq. (48), or a callable on
@@ -103,10 +184,11 @@ def loop_signals(state, voltage, delta_sw, w, params: Params, road_feel=None) ->
     **Returns:** a dict with the signals of `jaxsbw.SIGNAL_UNITS` (but `t`).
     """
     p = params
-    delta_fw = state[6]
-    bic = state[BIC]
+    rows = state_layout(p.relaxation)
+    delta_fw = state[rows["delta_fw"]]
+    bic = state[rows.bicycle]
     tau_e = aligning_moment(bic, delta_fw, p)
-    x2 = state[11]
+    x2 = state[rows["x2"]]
     x2_cm = CM_PER_M * x2
     if road_feel is None:
         current = eq48_current(x2_cm, delta_fw, tau_e, p)
@@ -129,11 +211,11 @@ def loop_signals(state, voltage, delta_sw, w, params: Params, road_feel=None) ->
         alpha_f=front_slip_angle(bic, delta_fw, p),
         lateral_acceleration=p.V * (dbeta + bic[1]),
         tau_e=tau_e,
-        x1=state[9],
+        x1=state[rows["x1"]],
         x2=x2,
         w=w,
         motor_voltage=voltage,
-        motor_current=state[0] / p.Lwa,
+        motor_current=state[rows["p2"]] / p.Lwa,
         road_feel_current=current,
         feedback_torque=p.Kwm * current,  # Eq. (49)
     )

@@ -31,10 +31,11 @@ _RANGES = {
 }
 
 
-def _param(unit: str, kind: str, source: str, doc: str):
+def _param(unit: str, kind: str, source: str, doc: str, **default):
     return eqx.field(
         converter=_to_float64,
         metadata=dict(unit=unit, kind=kind, source=source, doc=doc),
+        **default,
     )
 
 
@@ -127,12 +128,23 @@ class Params(eqx.Module):
     # --- Tire friction, project (docs/tires.md) --------------------------------------------
     mu: ParamValue = _param("-", "positive", "project", "tire-road friction coefficient (per surface; brush and magic tires)")
     g: ParamValue = _param("m/s^2", "positive", "project", "gravitational acceleration (static axle loads)")
+    # --- Tire relaxation, project (docs/model.md section 9) -------------------------------
+    relax_f: ParamValue = _param("m", "nonnegative", "project",
+                                 "front tire relaxation length (0: no lag, the paper's tire; > 0 with relaxation)",
+                                 default=0.0)
+    relax_r: ParamValue = _param("m", "nonnegative", "project",
+                                 "rear tire relaxation length (0: no lag, the paper's tire; > 0 with relaxation)",
+                                 default=0.0)
     # --- Structure ------------------------------------------------------------------------
     steer_input: Literal["sine", "step", "ramp_hold"] = eqx.field(static=True, default="sine")
     road_input: Literal["sine", "flat"] = eqx.field(static=True, default="sine")
     # A built-in tire is kept as its name (so `params.tire == "brush"` reads as it always has);
     # any other `AbstractTire` is kept as the object.
     tire: "str | AbstractTire" = eqx.field(static=True, default="linear", converter=_tire_name)
+    # Whether the tires relax: two lag states `(alpha_f_eff, alpha_r_eff)` join the loop. It
+    # changes the shape of the state, so it is structure (static), not a leaf; `paper_params`
+    # and `replace` switch it on when given nonzero relaxation lengths (docs/choices.md).
+    relaxation: bool = eqx.field(static=True, default=False)
     # The controller's sample period fixes how many steps a simulation takes, so it is part of
     # the structure (static), not a traced leaf: it is known inside `jit`, `vmap` and `grad`.
     ctrl_period: float = eqx.field(
@@ -153,12 +165,15 @@ class Params(eqx.Module):
                              "number > 0 (s)")
         for name in numeric_names() + ("ctrl_period",):
             _check_value(name, getattr(self, name))
+        _check_relaxation(self)
 
     def replace(self, **overrides) -> "Params":
         """Return a copy with the named fields replaced (validated as in `paper_params`)."""
         _check_names(overrides)
         values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         values.update(overrides)
+        if "relaxation" not in overrides and _relaxes(overrides):
+            values["relaxation"] = True
         return Params(**values)
 
     @staticmethod
@@ -211,6 +226,38 @@ def _check_structure(steer_input, road_input, tire="linear") -> None:
     model = tire_model(tire)  # a built-in tire's name or an AbstractTire, else ValueError
     if not isinstance(tire, str):
         check_zero_slip_slope(model)
+
+
+def _relaxes(values: dict) -> bool:
+    """Whether `values` give a concrete nonzero relaxation length (which needs the lag states)."""
+    for name in ("relax_f", "relax_r"):
+        value = values.get(name)
+        if value is not None and not isinstance(value, jax.core.Tracer) and np.any(np.asarray(value) != 0):
+            return True
+    return False
+
+
+def _check_relaxation(p: "Params") -> None:
+    if not isinstance(p.relaxation, bool):
+        raise ValueError(f"relaxation={p.relaxation!r} is not allowed; it must be True or False")
+    for name in ("relax_f", "relax_r"):
+        value = getattr(p, name)
+        if isinstance(value, jax.core.Tracer):
+            continue
+        arr = np.asarray(value)
+        if p.relaxation and np.any(arr <= 0):
+            shown = arr[arr <= 0].flat[0].item() if arr.ndim else arr.item()
+            raise ValueError(
+                f"parameter {name}={shown!r} is not allowed with relaxation=True; it must be > 0 (m): the lag "
+                "(relax / V) d(alpha_eff)/dt + alpha_eff = alpha has no state at 0. Run zero lengths with "
+                "relaxation=False (the paper's tire), or give a length well below V ctrl_period"
+            )
+        if not p.relaxation and np.any(arr != 0):
+            shown = arr[arr != 0].flat[0].item() if arr.ndim else arr.item()
+            raise ValueError(
+                f"parameter {name}={shown!r} is not allowed with relaxation=False; it must be 0 (m), or pass "
+                "relaxation=True to add the two lag states"
+            )
 
 
 def _check_value(name: str, value) -> None:
@@ -327,6 +374,8 @@ _PROJECT = dict(
     steer_t0=0.5,
     steer_ramp_time=1.0,
     steering_ratio=15.0,
+    relax_f=0.0,
+    relax_r=0.0,
     ctrl_kp=1.2e4,
     ctrl_ki=2.0e5,
     ctrl_kd=300.0,
@@ -350,7 +399,8 @@ def paper_params(surface: str = "dry", *, preset: str = "paper", **overrides) ->
       `paper_params("wet", V=25.0, lf=1.1, Caf=90000.0, k2=9000.0)`; also
       `steer_input="sine" | "step" | "ramp_hold"`, `road_input="sine" | "flat"` and
       `tire="linear" | "brush" | "magic"` or a `jaxsbw.AbstractTire` (the paper's linear tire by
-      default; docs/tires.md).
+      default; docs/tires.md); `relax_f`, `relax_r` (m) > 0 switch `relaxation` on (the
+      tires' lag, docs/model.md section 9).
 
     **Returns:** a [`jaxsbw.Params`][] of float64 scalars.
 
@@ -367,6 +417,8 @@ def paper_params(surface: str = "dry", *, preset: str = "paper", **overrides) ->
     _check_names(overrides)
     tuned = TUNED_SCALE_FACTORS[surface] if preset == "tuned" else {}
     values = {**_TABLE_4, **_SURFACE_VALUES[surface], **_SURFACE_FRICTION[surface], **tuned, **_PROJECT, **overrides}
+    if "relaxation" not in overrides and _relaxes(overrides):
+        values["relaxation"] = True
     return Params(**values)
 
 
