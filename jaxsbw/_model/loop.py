@@ -43,7 +43,13 @@ QUARTER_CAR_STATES = ("x1", "dx1", "x2", "dx2")
 
 def state_names(relaxation: bool = False) -> tuple[str, ...]:
     """The loop's states in order: actuator, bicycle (with relaxation its two lag states),
-    quarter car, the controller's error integral."""
+    quarter car, the controller's error integral.
+
+    **Arguments:** `relaxation`, as `Params.relaxation`: whether the tires' lag states
+    `alpha_f_eff`, `alpha_r_eff` (rad) follow `(beta, r)`.
+
+    **Returns:** the names, `jaxsbw.STATE_NAMES` (14) without relaxation, 16 with it.
+    """
     bicycle = BICYCLE_STATES + (LAG_STATES if relaxation else ())
     return ACTUATOR_STATES + bicycle + QUARTER_CAR_STATES + ("error_integral",)
 
