@@ -45,7 +45,7 @@ def _lateral_gain(p: Params, freq):
 
     A, B, _, _ = (np.asarray(x) for x in bicycle_state_space(p))
     s = 2j * np.pi * freq
-    x = np.linalg.solve(s * np.eye(2) - A, B[:, 0])  # (beta, r) per rad of steer
+    x = np.linalg.solve(s * np.eye(A.shape[0]) - A, B[:, 0])  # (beta, r[, lags]) per rad of steer
     return float(abs(float(p.V) * (s * x[0] + x[1])))
 
 
