@@ -32,7 +32,8 @@ def tracking_figures(params, t1, settle=2.0):
     )
 
 
-STEERING = [0, 1, 2, 3, 4, 5, 6, 7, 8, 13]  # actuator, bicycle and the controller's integral
+# Actuator, bicycle and the controller's integral: every loop state but the quarter car's.
+STEERING = [i for i, name in enumerate(jaxsbw.STATE_NAMES) if name not in ("x1", "dx1", "x2", "dx2")]
 
 
 def spectral_radius(params):

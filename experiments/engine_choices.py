@@ -105,13 +105,16 @@ class _SampledStep(diffrax.AbstractSolver):
         p = self.params
         delta_sw, rate, _ = _engine._inputs_at(z, t, p, "exponential")
         ref = delta_sw / p.steering_ratio
-        return jaxsbw._model.controller.motor_voltage(ref, rate / p.steering_ratio, z[6], z[5] / p.Jt, z[13], p), ref
+        rows = _engine.engine_rows(p)
+        wheel, momentum, integral = z[rows["delta_fw"]], z[rows["p18"]], z[rows["error_integral"]]
+        return jaxsbw._model.controller.motor_voltage(ref, rate / p.steering_ratio, wheel, momentum / p.Jt, integral, p), ref
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         z, u = y0
         p = self.params
         _, ref = self._voltage(z, t0)
-        integral = jaxsbw._model.controller.next_error_integral(z[13], ref, z[6], p)
+        rows = _engine.engine_rows(p)
+        integral = jaxsbw._model.controller.next_error_integral(z[rows["error_integral"]], ref, z[rows["delta_fw"]], p)
         z1 = _engine._exponential_advance(self.disc, p, 1)(z, u, integral)
         y1 = (z1, self._voltage(z1, t1)[0])
         return y1, None, dict(y0=y0, y1=y1), None, diffrax.RESULTS.successful

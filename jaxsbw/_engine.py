@@ -47,10 +47,9 @@ from ._errors import (
     STATUS_SOLVER_FAILED,
 )
 from ._expm import balanced_expm
-from ._model.actuator import actuator_state_space
+from ._model.actuator import ACTUATOR_STATES, actuator_state_space
 from ._model.bicycle import bicycle_state_space, slip_forces
 from ._model.controller import motor_voltage, next_error_integral
-from ._model.actuator import ACTUATOR_STATES
 from ._model.inputs import handwheel_angle, road_height
 from ._model.loop import StateLayout, loop_signals, plant_vector_field, state_layout
 from ._model.params import Params
