@@ -125,7 +125,8 @@ def frequency_response(params: Params, freqs, *, input: str = "delta_sw", output
 
     The loop is linearised as the engine runs it without the clip: the controller samples
     every `params.ctrl_period` Ts, the linear tire (the linearisation of the brush and Magic
-    Formula tires about straight running) and Eq. (48). For the input `e^{j 2 pi f t}` each
+    Formula tires about straight running), with `params.relaxation` the tires' lag
+    (docs/model.md section 9), and Eq. (48). For the input `e^{j 2 pi f t}` each
     output at the controller's samples `t_k` is, once the transients have died out,
     `G(f) e^{j 2 pi f t_k}`, with
 
