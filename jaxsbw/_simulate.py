@@ -41,7 +41,8 @@ class Trajectory(eqx.Module):
       `motor_current` (A) of the front-wheel motor.
     - `road_feel_current` (A): feedback-motor current, Eq. (48) or the network.
     - `feedback_torque` (N m): `Kwm * road_feel_current`, Eq. (49).
-    - `state`: the 14 loop states (see `jaxsbw.STATE_NAMES`) at each sample, `(n, 14)`.
+    - `state`: the 14 loop states (see `jaxsbw.STATE_NAMES`) at each sample, `(n, 14)`;
+      with `Params.relaxation` 16 (`jaxsbw.state_names(True)`), `(n, 16)`.
     - `status` (int): 0 when the simulation succeeded; see `message`.
     - `num_steps` (int): controller periods simulated (`integrator="exponential"`) or
       accepted diffrax steps (`"adaptive"`).
