@@ -151,7 +151,7 @@ def brush_discretise(params_list, d=None):
 # ---------------------------------------------------------------------------------------------
 
 
-@numba.njit(inline="always")
+@numba.njit
 def _reference(inp, osc_s, osc_c, t):
     """Front-wheel reference and its rate (rad, rad/s) at time t."""
     if inp[4] == 0.0:  # sine, carried by the rotation: osc = (sin, cos) of w_s t
@@ -159,20 +159,20 @@ def _reference(inp, osc_s, osc_c, t):
     return (inp[0] if t >= inp[2] - _STEP_EDGE else 0.0), 0.0
 
 
-@numba.njit(inline="always")
+@numba.njit
 def _voltage(g, ref, rate, z6, z5, integral):
     v = g[0] * ref + g[1] * rate + g[2] * z6 + g[3] * z5 + g[4] * integral
     return v, min(max(v, -g[5]), g[5])
 
 
-@numba.njit(inline="always")
+@numba.njit
 def _integral(g, integral, err, v, clamp):
     if clamp and abs(v) > g[5] and g[6] * err * v > 0.0:  # winding further into the limit: hold
         return integral
     return integral + g[7] * err
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(parallel=True)
 def _linear_loop(steer, quarter, gains, rows, rot, inputs, n, clamp, out):
     for b in numba.prange(steer.shape[0]):
         S, Qm, g, r, inp = steer[b], quarter[b], gains[b], rows[b], inputs[b]
@@ -218,7 +218,7 @@ def _linear_loop(steer, quarter, gains, rows, rot, inputs, n, clamp, out):
         out[b, 4], out[b, 5], out[b, 6] = math.sqrt(sq_err / n), pk_u, pk_i
 
 
-@numba.njit(inline="always")
+@numba.njit
 def _brush_force(alpha, muFz, C):
     theta = C * math.tan(alpha) / (3.0 * muFz)
     if abs(theta) < 1.0:
@@ -226,7 +226,7 @@ def _brush_force(alpha, muFz, C):
     return muFz * (1.0 if alpha > 0 else (-1.0 if alpha < 0 else 0.0))
 
 
-@numba.njit(inline="always")
+@numba.njit
 def _brush_moment(alpha, muFz, C, a):
     theta = C * math.tan(alpha) / (3.0 * muFz)
     if abs(theta) < 1.0:
@@ -234,12 +234,12 @@ def _brush_moment(alpha, muFz, C, a):
     return 0.0
 
 
-@numba.njit(inline="always")
+@numba.njit
 def _tau_e(af, tr):
     return _brush_moment(af, tr[0], tr[4], tr[5]) + tr[6] * _brush_force(af, tr[0], tr[4])
 
 
-@numba.njit(inline="always")
+@numba.njit
 def _excess(af, ar, tr, g):
     """The brush tire's (tau_e, Fy_f, Fy_r) minus the linear tire's, into g."""
     g[0] = _tau_e(af, tr) - tr[7] * af
@@ -247,7 +247,7 @@ def _excess(af, ar, tr, g):
     g[2] = _brush_force(ar, tr[1], tr[3]) - tr[3] * ar
 
 
-@numba.njit(inline="always")
+@numba.njit
 def _rows2(A, off, y, n):
     """The two rows `A[off : off + 2n]` (row-major 2 x n) times y."""
     a = 0.0
@@ -258,7 +258,7 @@ def _rows2(A, off, y, n):
     return a, c
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(parallel=True)
 def _brush_loop(steer, quarter, gains, rows, rot, inputs, etd, tire, n, clamp, out):
     for b in numba.prange(steer.shape[0]):
         S, Qm, g, r, inp, e, tr = steer[b], quarter[b], gains[b], rows[b], inputs[b], etd[b], tire[b]
