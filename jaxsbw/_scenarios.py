@@ -28,11 +28,9 @@ def _as_values(name, values):
 def check_names(names) -> None:
     allowed = numeric_names()
     for name in names:
-        if name == "ctrl_period":
-            raise ValueError("ctrl_period cannot be swept (it fixes the number of controller steps); "
-                             "run one sweep per period")
-        if name not in allowed:
-            raise ValueError(f"unknown or non-numeric parameter {name!r}; sweepable names: {', '.join(allowed)}")
+        # ctrl_period is static (it fixes the number of steps): `sweep` runs one program per value.
+        if name not in allowed and name != "ctrl_period":
+            raise ValueError(f"unknown or non-numeric parameter {name!r}; sweepable names: {', '.join(allowed)}, ctrl_period")
 
 
 def scenarios(grid, samples) -> dict:

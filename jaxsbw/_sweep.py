@@ -26,6 +26,7 @@ from ._config import require_x64
 from ._engine import AdaptiveOptions, Traces, run, within_bounds
 from ._errors import STATUS_DIVERGED, STATUS_OK
 from ._model.params import Params
+from ._model.tire import tire_model
 from ._observers import MetricsObserver, TrajectoryObserver
 from ._process import enable_compilation_cache
 from ._scenarios import batched_params, describe_base, scenarios, take
@@ -86,6 +87,20 @@ def _run_block_chunk(params, options, mesh):
     return sharded(lambda p: _block_chunk(p, options), mesh)(params)
 
 
+# The most scenarios one compiled call takes by default (chunk_size=None), by tire: measured over
+# tire x sweep size x chunk (experiments/bench_chunks.py, docs/sweeps.md).
+CHUNK_CAP = dict(linear=128, nonlinear=32)
+
+
+def default_chunk(n: int, params: Params, workers: int) -> int:
+    """The chunk of a sweep of `n` scenarios when `chunk_size` is not given: at most
+    `CHUNK_CAP` for the tire, and small enough that every worker gets a chunk (each compiled
+    call keeps one core busy). A power of two, so sweeps of nearby sizes share one compilation."""
+    cap = CHUNK_CAP["linear" if tire_model(params.tire).linear else "nonlinear"]
+    per_worker = max(1, n // max(1, workers))
+    return min(cap, 1 << (per_worker.bit_length() - 1))
+
+
 def _default_workers(mesh) -> int:
     # One engine call keeps one core busy; CPU threads beside it use the others. A mesh of
     # several devices already runs its shards side by side.
@@ -104,7 +119,7 @@ def sweep(
     steering=None,
     road=None,
     metrics=None,
-    chunk_size: int = 128,
+    chunk_size: int | None = None,
     keep_trajectories: bool = False,
     integrator: str = "exponential",
     road_feel=None,
@@ -125,9 +140,12 @@ def sweep(
     - `base_params`: a [`jaxsbw.Params`][]; every field not swept keeps its value.
     - `grid`: `{name: values}`, every combination (row-major: the last name varies fastest).
     - `samples`: `{name: (n,) array}`, the given rows. Names are numeric `Params` fields;
-      values are validated as `paper_params` validates them.
+      values are validated as `paper_params` validates them. The controller's period
+      `ctrl_period` (s) may be swept too: the scenarios of each distinct period run as one
+      sweep of their own (one compilation per period), concrete values only.
     - `t1`, `dt`: simulated time and output interval (s), `dt` a whole multiple of
-      `ctrl_period` (default: the period); metrics reduce the samples of this grid.
+      `ctrl_period` (of every swept period; default: each scenario's period); metrics reduce
+      the samples of this grid.
     - `steering`, `road`: sampled inputs as in [`jaxsbw.simulate`][] (handwheel angles in rad,
       road heights in m, on the controller's grid): one trace for every scenario
       `(samples,)`, or one per scenario `(n_scenarios, samples)` in the order of the rows.
@@ -135,7 +153,9 @@ def sweep(
       `name -> (signal, reduction)` with a signal of `METRIC_SIGNAL_UNITS` and a reduction of
       `REDUCTIONS` (`"peak"` = max |x|, `"rms"`, `"mean"`, `"max"`, `"min"`, `"final"`).
     - `chunk_size`: scenarios per compiled call (rounded up to a multiple of the device count);
-      the last chunk is padded, so any sweep size reuses one compilation.
+      the last chunk is padded, so any sweep size reuses one compilation. Default: at most 128
+      (linear tire) or 32 (brush, Magic Formula), a power of two, and small enough that every
+      worker gets a chunk (docs/sweeps.md gives the measurements).
     - `keep_trajectories`: also return every signal on the grid, `(n, samples)` per signal.
     - `integrator`, `road_feel`, `solver`, `rtol`, `atol`, `max_steps`, `adjoint`: as
       [`jaxsbw.simulate`][].
@@ -158,9 +178,18 @@ def sweep(
     require_x64()
     if not isinstance(base_params, Params):
         raise ValueError(f"base_params must be a jaxsbw.Params (from paper_params), not {type(base_params).__name__}")
-    chunk_size = check_int("chunk_size", chunk_size, 1)
+    chunk_size = None if chunk_size is None else check_int("chunk_size", chunk_size, 1)
     workers = None if workers is None else check_int("workers", workers, 1)
     check_road_feel(road_feel)
+    spec = grid if grid is not None else samples
+    if isinstance(spec, Mapping) and "ctrl_period" in spec:
+        swept = scenarios(grid, samples)
+        n = next(iter(swept.values())).shape[0]
+        return _sweep_periods(base_params, swept, n, dict(
+            t1=t1, dt=dt, steering=steering, road=road, metrics=metrics, chunk_size=chunk_size,
+            keep_trajectories=keep_trajectories, integrator=integrator, road_feel=road_feel, solver=solver, rtol=rtol,
+            atol=atol, max_steps=max_steps, adjoint=adjoint, devices=devices, workers=workers, progress=progress,
+            compilation_cache=compilation_cache))
     n_t, dt, decimation = output_grid(t1, dt, base_params.ctrl_period)
     adaptive = adaptive_options(integrator, solver, rtol, atol, max_steps, adjoint)
     specs = _metrics.metric_specs(metrics)
@@ -174,6 +203,9 @@ def sweep(
         enable_compilation_cache(compilation_cache)
     mesh = mesh_of(devices)
     n_dev = size_of(mesh)
+    workers = _default_workers(mesh) if workers is None else workers
+    if chunk_size is None:
+        chunk_size = default_chunk(n, base_params, workers)
     chunk = -(-chunk_size // n_dev) * n_dev
     periods = (n_t - 1) * decimation
     traces = Traces(*(None if x is None else check_trace(name, x, periods=periods, ctrl_period=base_params.ctrl_period,
@@ -187,7 +219,6 @@ def sweep(
     options = SweepOptions(n=n_t, decimation=decimation, specs=specs, keep=bool(keep_trajectories),
                            integrator=integrator, adaptive=adaptive)
     progress = progress and jax.process_index() == 0
-    workers = _default_workers(mesh) if workers is None else workers
     start_time = time.perf_counter()
 
     def run_rows(rows, count, chunk_fn, label):
@@ -247,3 +278,48 @@ def sweep(
         dt=dt,
         base_description=describe_base(base_params, swept),
     )
+
+
+def _sweep_periods(base_params: Params, swept: dict, n: int, kwargs: dict) -> SweepResult:
+    """`sweep` with `ctrl_period` among the swept names: one sweep per distinct period (the
+    period fixes the number of controller steps, so each is its own compiled program), the
+    rows put back in the caller's order."""
+    if is_traced((base_params, swept)):
+        raise ValueError("ctrl_period cannot be swept under a JAX transformation (it fixes the number of "
+                         "controller steps); sweep it with concrete values")
+    if kwargs["steering"] is not None or kwargs["road"] is not None:
+        raise ValueError("ctrl_period cannot be swept with steering= or road= traces (they are sampled on one "
+                         "controller grid); run one sweep per period")
+    periods = np.asarray(swept["ctrl_period"])
+    rest = {k: np.asarray(v) for k, v in swept.items() if k != "ctrl_period"}
+    # Validate every row (and every period against t1 and dt) before any computation.
+    batched_params(base_params, rest, n)
+    groups = []
+    for period in np.unique(periods):
+        base_params.replace(ctrl_period=float(period))
+        n_t, _, _ = output_grid(kwargs["t1"], kwargs["dt"], float(period))
+        groups.append((float(period), np.flatnonzero(periods == period), n_t))
+    if kwargs["keep_trajectories"] and len({g[2] for g in groups}) > 1:
+        raise ValueError("keep_trajectories=True with several ctrl_period values needs one output grid: give dt= "
+                         "as a common multiple of the periods")
+    metrics_out, status, traj, dt_out = None, np.zeros(n, np.int32), None, None
+    for period, rows, _ in groups:
+        base = base_params.replace(ctrl_period=float(period))
+        # With the period swept alone, its rows are one scenario each: run it once.
+        part = sweep(base, samples={k: v[rows] for k, v in rest.items()}, **kwargs) if rest else sweep(base, **kwargs)
+        if metrics_out is None:
+            metrics_out = {k: np.full(n, np.nan) for k in part.metrics}
+            specs = part.metric_specs
+            if part.trajectories is not None:
+                traj = {k: np.zeros((n,) + np.shape(v)[1:]) for k, v in part.trajectories.items()}
+        for k, v in part.metrics.items():
+            metrics_out[k][rows] = np.asarray(v)
+        status[rows] = np.asarray(part.status)
+        if traj is not None:
+            for k, v in part.trajectories.items():
+                traj[k][rows] = np.asarray(v)
+        # Without dt= each period is its own output interval: then the result's dt is nan.
+        dt_out = part.dt if dt_out is None or dt_out == part.dt else float("nan")
+    return SweepResult(params={k: np.asarray(v) for k, v in swept.items()}, metrics=metrics_out, status=status,
+                       metric_specs=specs, trajectories=traj, t1=float(kwargs["t1"]), dt=dt_out,
+                       base_description=describe_base(base_params, swept))

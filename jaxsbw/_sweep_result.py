@@ -21,7 +21,8 @@ class SweepResult(eqx.Module):
     - `status`: `(n,)` int32 status code (0 = ok; see `reasons`).
     - `metric_specs`: metric name -> `(signal, reduction)`.
     - `trajectories`: `None`, or signal name -> `(n, samples)` array with `keep_trajectories=True`.
-    - `t1`, `dt`: the simulated time and the output interval (s).
+    - `t1`, `dt`: the simulated time and the output interval (s); `dt` is `nan` when
+      `ctrl_period` was swept without `dt=` (each period is then its own interval).
     """
 
     params: dict

@@ -173,7 +173,10 @@ def test_save_npz_and_csv(mixed, tmp_path):
         (dict(grid={"V": [10.0]}, workers=0), "workers=0"),
         (dict(grid={"V": [10.0]}, t1=-1.0), "t1=-1.0"),
         (dict(grid={"V": [10.0]}, dt=0.0025), r"dt=0.0025 is not allowed with ctrl_period=0.001"),
-        (dict(grid={"ctrl_period": [1e-3, 2e-3]}), "ctrl_period cannot be swept"),
+        (dict(grid={"ctrl_period": [1e-3, 2e-3]}, dt=0.003), r"dt=0.003 is not allowed with ctrl_period=0.002"),
+        (dict(grid={"ctrl_period": [1e-3, 2e-3]}, keep_trajectories=True), "needs one output grid"),
+        (dict(grid={"ctrl_period": [1e-3, -2e-3]}), "ctrl_period"),
+        (dict(grid={"ctrl_period": [1e-3]}, steering=np.zeros(1001)), "ctrl_period cannot be swept with steering"),
     ],
 )
 def test_bad_arguments_raise_before_any_work(kwargs, pattern):
@@ -451,3 +454,51 @@ def test_block_start_path_is_not_taken_between_output_samples(monkeypatch):
     traj = jaxsbw.simulate(base, t1=1.0)
     assert np.max(np.abs(traj.motor_voltage)) == pytest.approx(95.0)  # clipped between output samples
     np.testing.assert_allclose(r.metrics["peak_motor_voltage"], np.max(np.abs(traj.motor_voltage[::50])), rtol=1e-12)
+
+
+def test_ctrl_period_sweeps_one_program_per_period_and_equals_simulate():
+    base = jaxsbw.paper_params("dry")
+    rows = dict(ctrl_period=[1e-3, 2e-3, 1e-3, 5e-4], V=[10.0, 12.0, 30.0, 30.0])  # row 2 at the voltage limit
+    result = jaxsbw.sweep(base, samples=rows, t1=0.3, progress=False)
+    assert result.ok.all() and np.isnan(result.dt)
+    np.testing.assert_array_equal(result.params["ctrl_period"], rows["ctrl_period"])
+    for i in range(4):
+        traj = jaxsbw.simulate(base.replace(**{k: v[i] for k, v in rows.items()}), t1=0.3)
+        for name, value in metrics_of(traj).items():
+            np.testing.assert_allclose(result.metrics[name][i], value, rtol=1e-10, err_msg=f"row {i} {name}")
+    assert result.metrics["peak_motor_voltage"][2] == pytest.approx(base.v_max)
+    # The period changes the answer (else the test could not tell the rows apart).
+    assert abs(result.metrics["tracking_rms_error"][1] / result.metrics["tracking_rms_error"][0] - 1) > 1e-3
+    # On a common output grid the trajectories stack.
+    kept = jaxsbw.sweep(base, grid={"ctrl_period": [1e-3, 2e-3]}, t1=0.3, dt=2e-3, keep_trajectories=True,
+                        progress=False, metrics=["peak_x2"])
+    assert kept.trajectories["x2"].shape == (2, 151) and kept.dt == pytest.approx(2e-3)
+    traj = jaxsbw.simulate(base.replace(ctrl_period=2e-3), t1=0.3)
+    np.testing.assert_allclose(kept.trajectories["x2"][1], traj.x2, rtol=1e-10, atol=1e-15)
+
+
+def test_ctrl_period_cannot_be_swept_under_a_transformation():
+    with pytest.raises(ValueError, match="under a JAX transformation"):
+        jax.grad(lambda T: jnp.sum(jaxsbw.sweep(jaxsbw.paper_params("dry"), samples={"ctrl_period": T[None]}, t1=0.1,
+                                                progress=False).metrics["peak_x2"]))(1e-3)
+
+
+@pytest.mark.parametrize("tire", ["linear", "brush"])
+def test_default_chunks_give_every_worker_a_chunk_from_16_scenarios(tire):
+    from jaxsbw._sweep import CHUNK_CAP, default_chunk
+
+    base = jaxsbw.paper_params("dry", tire=tire)
+    cap = CHUNK_CAP["linear" if tire == "linear" else "nonlinear"]
+    for workers in (1, 2, 4, 16):
+        for n in range(1, 3000, 7):
+            chunk = default_chunk(n, base, workers)
+            assert 1 <= chunk <= cap and chunk & (chunk - 1) == 0  # a power of two
+            assert -(-n // chunk) >= min(workers, n), (n, workers, chunk)  # a chunk for every worker
+            assert chunk == cap or 2 * chunk * workers > n  # and no smaller than that needs
+
+
+def test_a_sweep_of_16_scenarios_runs_in_one_chunk_per_core(capsys):
+    jaxsbw.sweep(jaxsbw.paper_params("dry"), samples={"V": np.linspace(6, 34, 16)}, t1=0.05, workers=2,
+                 metrics=["peak_x2"])
+    lines = [x for x in capsys.readouterr().err.splitlines() if "chunk" in x]
+    assert len(lines) == 2 and "chunk 2/2 (16/16 scenarios)" in lines[-1]
