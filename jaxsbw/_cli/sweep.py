@@ -30,7 +30,8 @@ def add_sweep_parser(subparsers):
     add_set_option(p, help="fix a parameter, e.g. --set w_amp=0.01 (repeatable)")
     p.add_argument("--t1", type=float, default=10.0, help="simulated time [s]")
     p.add_argument("--dt", type=float, default=None, help="output interval [s] (default: the controller's period)")
-    p.add_argument("--chunk-size", type=int, default=128, help="scenarios per compiled call")
+    p.add_argument("--chunk-size", type=int, default=None,
+                   help="scenarios per compiled call (default: chosen so that every core gets a chunk)")
     p.add_argument("--integrator", default="exponential", choices=["exponential", "adaptive"])
     p.add_argument(
         "--cache-dir", default=None, help="persistent compilation cache (default ~/.cache/jaxsbw/xla; 'none' to disable)"
@@ -89,7 +90,7 @@ def _run_sweep(args) -> int:
     base = paper_params(args.surface, **overrides)
     swept = scenarios(grid, None)  # checks the names
     batched_params(base, swept, len(next(iter(swept.values()))))  # checks every value's range
-    if args.chunk_size < 1:
+    if args.chunk_size is not None and args.chunk_size < 1:
         raise ValueError(f"--chunk-size {args.chunk_size} is not allowed; it must be >= 1")
     output_grid(args.t1, args.dt, base.ctrl_period)  # checks t1, dt and their fit to the controller's period
     check_output_dir(args.out)
