@@ -134,3 +134,17 @@ def test_measured_trace_smoke(tmp_path):
     result = experiment.main(str(tmp_path), smoke=True)
     assert result["worst"] < 1e-8  # the command's CSV equals the API's run to its digits
     assert (tmp_path / "measured_trace.png").is_file()
+
+
+@pytest.mark.slow  # tests/test_fast_peers.py checks the peers' agreement in the default run
+def test_bench_peers_smoke(tmp_path):
+    bench = _load("bench_peers")
+    r = bench.main(smoke=True, out=tmp_path)
+    assert (tmp_path / "bench_peers.md").is_file() and json.loads((tmp_path / "bench_peers.json").read_text())
+    assert r["sine"]["jaxsbw"]["at_limit"] >= 2  # the sweep saturates
+    for row in (r["sine"]["numba"], r["sine"]["numpy"], r["sine"]["numpy_peers"]):
+        assert row["max_rel_diff_to_jaxsbw"] < 1e-9
+    assert r["brush"]["numba_rel_diff_to_jaxsbw"] < 1e-9 and r["brush"]["numba_rel_to_adaptive"] < 1e-6
+    assert r["gradient"]["max_diff_over_largest_log_derivative"] < 1e-5 and r["gradient"]["leaves"] == 48
+    assert r["sine"]["rhs_us"]["max_rel_diff"] < 1e-12
+    assert 0 < r["flops"]["numba_gflops"] < r["flops"]["peak_gflops"]
