@@ -305,7 +305,7 @@ def markdown(r) -> str:
         f"| {pct(f['numba_gflops'])} |",
         f"| same, with its scipy discretisation | {ms(s['numba']['with_discretisation_per_scenario_s'])} "
         f"| {s['numba']['with_discretisation_per_scenario_s'] / j:.2f}x | | |",
-        f"| NumPy loop at its best (`matmul` on the blocks, gain rows) | {ms(s['numpy']['per_scenario_s'])} "
+        f"| NumPy loop at its best (scenarios last, one `einsum` a block, gain rows) | {ms(s['numpy']['per_scenario_s'])} "
         f"| {s['numpy']['per_scenario_s'] / j:.1f}x | {s['numpy']['max_rel_diff_to_jaxsbw']:.1e} | |",
         f"| NumPy, `peers.NumpySampledSweep` (one einsum a step) | {ms(s['numpy_peers']['per_scenario_s'])} "
         f"| {s['numpy_peers']['per_scenario_s'] / j:.1f}x | {s['numpy_peers']['max_rel_diff_to_jaxsbw']:.1e} | |",

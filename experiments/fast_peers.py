@@ -10,17 +10,19 @@ written from the equations, sharing no code with the package; its matrices come 
   rest plain `math` (the reference a user starts from).
 - `NumpyLoop`: the exact discretisation batched over scenarios at its best in NumPy: the
   transition's blocks (steering 9 rows over the 9 states and the held voltage; quarter car 4
-  rows over its 4 states and the road oscillator), one `matmul` each a step, the controller
-  and the metrics' signals as precomputed gain rows, the sines by rotation.
+  rows over its 4 states and the road oscillator), one product each a step over all
+  scenarios, the controller and the metrics' signals as precomputed gain rows, the inputs'
+  table computed up front.
 - `numba_linear`: the same discretisation as one `numba.njit(parallel=True)` function,
   `prange` over scenarios, every product written out over the blocks.
 - `numba_brush`: the brush tire's loop by Cox and Matthews' ETDRK4 with the linear-tire
   plant as its linear part (docs/engine.md): the phi functions from one scipy `expm` of the
   augmented matrix per scenario, then one Numba function, `prange` over scenarios.
 
-`antiwindup` (`"none"`, today's loop; `"clamp"`, conditional integration: the error integral
-is held while the unclipped voltage `v_k` is beyond `v_max` and `ki e_k v_k > 0`) selects the
-integral's update in the NumPy and Numba loops.
+`antiwindup` (`"none"`: the rectangle rule always; `"clamp"`, conditional integration: the
+error integral is held while the unclipped voltage `v_k` is beyond `v_max` and `ki e_k v_k > 0`)
+selects the integral's update in the NumPy and Numba loops; by default the scenarios'
+`Params.ctrl_antiwindup` where `Params` has that field, else `"none"`.
 
 Inputs covered: sine or step steering, sine or flat road. Metrics: those of `jaxsbw.METRICS`,
 over the samples `0, Ts, ..., t1` (`METRIC_NAMES`, in that order).
@@ -55,6 +57,11 @@ BRUSH_FLOPS_PER_STEP = (3 * 2 * 2 * 10 + 4 * 2 * 2 * 3 + 2 * 9 * 10 + 3 * 2 * 9 
                         + 2 * 4 * 6 + 2 * 6 + 2 * 6 + 4 + 36 + 2 + 7 * 2)
 
 
+def antiwindup_of(params):
+    """The controller's anti-windup law of `params` (`"none"` where `Params` has no such field)."""
+    return getattr(params, "ctrl_antiwindup", "none")
+
+
 def check_antiwindup(antiwindup):
     if antiwindup not in ANTIWINDUP:
         raise ValueError(f"antiwindup={antiwindup!r} is not allowed; choose one of {ANTIWINDUP}")
@@ -76,7 +83,12 @@ def discretise(params_list):
     Ts = P[0]["ctrl_period"]
     if any(q["ctrl_period"] != Ts for q in P):
         raise ValueError("every scenario of one batch must share ctrl_period")
+    laws = {antiwindup_of(p) for p in params_list}
+    if len(laws) != 1 or not laws <= set(ANTIWINDUP):
+        raise ValueError(f"ctrl_antiwindup {sorted(laws)}: the fast peers take one of {ANTIWINDUP} per batch")
     for p in params_list:
+        if getattr(p, "steer_fade_time", 0.0) != 0.0:
+            raise ValueError("steer_fade_time must be 0 for the fast peers (the sine from its full rate at t = 0)")
         if p.steer_input not in _STEER_CODES or p.road_input not in ("sine", "flat"):
             raise ValueError(f"steer_input={p.steer_input!r}, road_input={p.road_input!r}: the fast peers "
                              f"take sine or step steering and a sine or flat road")
@@ -103,7 +115,8 @@ def discretise(params_list):
         road_amp = q["w_amp"] if p.road_input == "sine" else 0.0
         inputs[b] = [q["steer_amp"] / q["steering_ratio"], ws, q["steer_t0"], road_amp,
                      _STEER_CODES[p.steer_input], 1 / q["steering_ratio"]]
-    return dict(steer=steer, quarter=quarter, gains=gains, rows=rows, rot=rot, inputs=inputs, Ts=Ts, P=P)
+    return dict(steer=steer, quarter=quarter, gains=gains, rows=rows, rot=rot, inputs=inputs, Ts=Ts, P=P,
+                antiwindup=laws.pop())
 
 
 def brush_discretise(params_list, d=None):
@@ -329,19 +342,20 @@ def _metrics(out):
     return {name: out[:, i].copy() for i, name in enumerate(METRIC_NAMES)}
 
 
-def numba_linear(d, t1, antiwindup="none"):
-    """Metrics (name -> `(B,)`) of the linear-tire loop over `[0, t1]`; `d` from `discretise`."""
-    clamp = check_antiwindup(antiwindup) == 1
+def numba_linear(d, t1, antiwindup=None):
+    """Metrics (name -> `(B,)`) of the linear-tire loop over `[0, t1]`; `d` from `discretise`;
+    `antiwindup`: that of the scenarios' `Params` unless given."""
+    clamp = check_antiwindup(d["antiwindup"] if antiwindup is None else antiwindup) == 1
     out = np.zeros((d["steer"].shape[0], len(METRIC_NAMES)))
     _linear_loop(d["steer"], d["quarter"], d["gains"], d["rows"], d["rot"], d["inputs"], n_samples(t1, d["Ts"]),
                  clamp, out)
     return _metrics(out)
 
 
-def numba_brush(bd, t1, antiwindup="none"):
+def numba_brush(bd, t1, antiwindup=None):
     """Metrics of the brush tire's loop by ETDRK4; `bd` from `brush_discretise`."""
-    clamp = check_antiwindup(antiwindup) == 1
     d, etd, tire = bd
+    clamp = check_antiwindup(d["antiwindup"] if antiwindup is None else antiwindup) == 1
     out = np.zeros((d["steer"].shape[0], len(METRIC_NAMES)))
     _brush_loop(d["steer"], d["quarter"], d["gains"], d["rows"], d["rot"], d["inputs"], etd, tire,
                 n_samples(t1, d["Ts"]), clamp, out)
@@ -354,70 +368,77 @@ def numba_brush(bd, t1, antiwindup="none"):
 
 
 class NumpyLoop:
-    """The linear-tire loop batched over scenarios in NumPy: per step one `matmul` of the
-    steering block `(B, 9, 10)` and one of the quarter car's `(B, 4, 6)`, the voltage and the
-    signals from precomputed gain rows, the sines by rotation."""
+    """The linear-tire loop batched over scenarios in NumPy, at its best by measurement: the
+    scenarios on the last axis, per step one `einsum` of the steering block `(9, 10, B)`, one of
+    the quarter car's `(4, 6, B)` and one of the signals' and voltage's gain rows `(3, 9, B)`
+    (over `matmul` of `(B, 9, 10)` blocks: 10 against 19 us a product at 256 scenarios, measured
+    in `experiments/bench_peers.py`'s run); the inputs' table precomputed, in-place updates."""
 
     def __init__(self, d):
         self.d = d
-        self.S = d["steer"]
-        self.Q = d["quarter"]
-        g, r, inp = d["gains"].T, d["rows"].T, d["inputs"].T
-        self.g, self.r, self.inp = g, r, inp
-        # Signals' and voltage's gain rows over (y_0..y_8): tau_e, the feedback torque without x2,
-        # the voltage without the input and the integral.
-        B = self.S.shape[0]
-        self.rows = np.zeros((B, 9, 3))
-        self.rows[:, [6, 7, 8], 0] = d["rows"][:, :3]
-        self.rows[:, :, 1] = d["rows"][:, 4:5] * self.rows[:, :, 0]
-        self.rows[:, 6, 1] += d["rows"][:, 3]
-        self.rows[:, 5, 2], self.rows[:, 6, 2] = d["gains"][:, 3], d["gains"][:, 2]
+        self.S = np.ascontiguousarray(d["steer"].transpose(1, 2, 0))  # (9, 10, B)
+        self.Q = np.ascontiguousarray(d["quarter"].transpose(1, 2, 0))  # (4, 6, B)
+        B = d["steer"].shape[0]
+        rows = np.zeros((3, 9, B))  # tau_e, the feedback torque but its x2 term, the voltage's state terms
+        rows[0, [6, 7, 8]] = d["rows"][:, :3].T
+        rows[1] = d["rows"][:, 4] * rows[0]
+        rows[1, 6] += d["rows"][:, 3]
+        rows[2, 5], rows[2, 6] = d["gains"][:, 3], d["gains"][:, 2]
+        self.rows = rows
 
-    def run(self, t1, antiwindup="none"):
-        clamp = check_antiwindup(antiwindup) == 1
-        d, g, r, inp = self.d, self.g, self.r, self.inp
-        n = n_samples(t1, d["Ts"])
-        B = self.S.shape[0]
-        y = np.zeros((B, 10, 1))
-        q = np.zeros((B, 6, 1))
-        q[:, 5, 0] = inp[3]
-        osc = np.zeros((2, B))
-        osc[1] = 1.0
-        cs, ss, cr, sr = d["rot"].T
+    def inputs(self, n):
+        """The front-wheel reference and its rate at every sample, `(n, B)` each."""
+        inp = self.d["inputs"].T
+        t = np.arange(n)[:, None] * self.d["Ts"]
         sine = inp[4] == 0
+        ref = np.where(sine, inp[0] * np.sin(inp[1] * t), np.where(t >= inp[2] - _STEP_EDGE, inp[0], 0.0))
+        rate = np.where(sine, inp[0] * inp[1] * np.cos(inp[1] * t), 0.0)
+        return ref, rate
+
+    def run(self, t1, antiwindup=None):
+        clamp = check_antiwindup(self.d["antiwindup"] if antiwindup is None else antiwindup) == 1
+        d = self.d
+        g, r = d["gains"].T, d["rows"].T
+        n = n_samples(t1, d["Ts"])
+        B = self.S.shape[2]
+        ref_all, rate_all = self.inputs(n)
+        y = np.zeros((10, B))
+        q = np.zeros((6, B))
+        q[5] = d["inputs"][:, 3]
+        cr, sr = d["rot"][:, 2], d["rot"][:, 3]
         integral = np.zeros(B)
-        pk = np.zeros((4, B))  # |fb|, |tau|, |x2|, |current|
-        sq_fb, sq_err, pk_u = np.zeros(B), np.zeros(B), np.zeros(B)
-        vmax, Ts = g[5], d["Ts"]
-        rows = self.rows
+        pk_fb, pk_tau, pk_x2, pk_i, pk_u = (np.zeros(B) for _ in range(5))
+        sq_fb, sq_err = np.zeros(B), np.zeros(B)
+        vmax, Ts, ki_sign = g[5], d["Ts"], g[6]
+        g0, g1, g4, r5, r6 = g[0], g[1], g[4], r[5], r[6]
+        S, Q, rows = self.S, self.Q, self.rows
         for k in range(n):
-            t = k * Ts
-            ref = np.where(sine, inp[0] * osc[0], np.where(t >= inp[2] - _STEP_EDGE, inp[0], 0.0))
-            rate = np.where(sine, inp[0] * inp[1] * osc[1], 0.0)
-            s = np.matmul(y[:, :9, 0][:, None, :], rows)[:, 0, :]  # (B, 3): tau, fb - x2 part, v part
-            x2 = q[:, 2, 0]
-            fb = s[:, 1] + r[5] * x2
-            v = g[0] * ref + g[1] * rate + s[:, 2] + g[4] * integral
-            u = np.clip(v, -vmax, vmax)
-            err = ref - y[:, 6, 0]
-            np.maximum(pk, np.abs([fb, s[:, 0], x2, y[:, 0, 0] * r[6]]), out=pk)
+            ref, rate = ref_all[k], rate_all[k]
+            sig = np.einsum("ijb,jb->ib", rows, y[:9])
+            fb = sig[1] + r5 * q[2]
+            v = g0 * ref + g1 * rate + sig[2] + g4 * integral
+            u = np.minimum(np.maximum(v, -vmax), vmax)
+            err = ref - y[6]
+            np.maximum(pk_fb, np.abs(fb), out=pk_fb)
+            np.maximum(pk_tau, np.abs(sig[0]), out=pk_tau)
+            np.maximum(pk_x2, np.abs(q[2]), out=pk_x2)
+            np.maximum(pk_i, np.abs(r6 * y[0]), out=pk_i)
+            np.maximum(pk_u, np.abs(u), out=pk_u)
             sq_fb += fb * fb
             sq_err += err * err
-            np.maximum(pk_u, np.abs(u), out=pk_u)
             if k == n - 1:
                 break
             if clamp:
-                integral = integral + np.where((np.abs(v) > vmax) & (g[6] * err * v > 0), 0.0, Ts * err)
+                integral += np.where((np.abs(v) > vmax) & (ki_sign * err * v > 0), 0.0, Ts * err)
             else:
-                integral = integral + Ts * err
-            y[:, 9, 0] = u
-            y[:, :9] = np.matmul(self.S, y)
-            q[:, :4] = np.matmul(self.Q, q)
-            osc = np.stack([osc[0] * cs + osc[1] * ss, osc[1] * cs - osc[0] * ss])
-            q[:, 4, 0], q[:, 5, 0] = q[:, 4, 0] * cr + q[:, 5, 0] * sr, q[:, 5, 0] * cr - q[:, 4, 0] * sr
-        return dict(peak_feedback_torque=pk[0], rms_feedback_torque=np.sqrt(sq_fb / n), peak_tau_e=pk[1],
-                    peak_x2=pk[2], tracking_rms_error=np.sqrt(sq_err / n), peak_motor_voltage=pk_u,
-                    peak_motor_current=pk[3])
+                integral += Ts * err
+            y[9] = u
+            y[:9] = np.einsum("ijb,jb->ib", S, y)
+            q[:4] = np.einsum("ijb,jb->ib", Q, q)
+            q[4], q[5] = q[4] * cr + q[5] * sr, q[5] * cr - q[4] * sr
+        return dict(peak_feedback_torque=pk_fb, rms_feedback_torque=np.sqrt(sq_fb / n), peak_tau_e=pk_tau,
+                    peak_x2=pk_x2, tracking_rms_error=np.sqrt(sq_err / n), peak_motor_voltage=pk_u,
+                    peak_motor_current=pk_i)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -95,6 +95,12 @@ def test_clamp_antiwindup_holds_the_integral_at_the_limit_as_a_plain_loop_does()
     assert abs(numba_none["tracking_rms_error"][0] - expected) > 1e-3 * expected  # and it changed the run
     for name in fp.METRIC_NAMES:  # below the limit the rule never acts
         assert numba_clamp[name][1] == numba_none[name][1]
+    if hasattr(base, "ctrl_antiwindup"):  # the engine's own anti-windup, where it has one
+        for law, peer in (("clamp", numba_clamp), ("none", numba_none)):
+            engine = jaxsbw.sweep(base.replace(ctrl_antiwindup=law), samples={"V": np.array([30.0, 8.0])}, t1=t1,
+                                  progress=False)
+            for name in fp.METRIC_NAMES:
+                assert _rel(peer[name], engine.metrics[name]) < 1e-9, (law, name)
 
 
 def _brush_set():
