@@ -371,8 +371,8 @@ class NumpyLoop:
     """The linear-tire loop batched over scenarios in NumPy, at its best by measurement: the
     scenarios on the last axis, per step one `einsum` of the steering block `(9, 10, B)`, one of
     the quarter car's `(4, 6, B)` and one of the signals' and voltage's gain rows `(3, 9, B)`
-    (over `matmul` of `(B, 9, 10)` blocks: 10 against 19 us a product at 256 scenarios, measured
-    in `experiments/bench_peers.py`'s run); the inputs' table precomputed, in-place updates."""
+    (a batched `matmul` of `(B, 9, 10)` blocks ran at about half the rate in a micro-benchmark
+    on this machine); the inputs' table precomputed, in-place updates."""
 
     def __init__(self, d):
         self.d = d
