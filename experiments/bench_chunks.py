@@ -1,7 +1,7 @@
 """How `jaxsbw.sweep` should cut a sweep into chunks: time per scenario over tire x sweep size
 x chunk size, with the default workers (one thread per core), on this machine.
 
-    .venv/bin/python experiments/bench_chunks.py [--smoke] [--repeats 3]
+    .venv/bin/python experiments/bench_chunks.py [--smoke] [--repeats 3] [--tire brush] [--sizes 64 128]
 
 Prints a Markdown table (ms per scenario, best of `repeats` after a first, compiling call) and
 the chunk the default rule (`jaxsbw._sweep.default_chunk`) picks for each row.
@@ -34,14 +34,16 @@ def per_scenario(base, n, t1, chunk, repeats):
     return best / n
 
 
-def main(smoke=False, repeats=2):
+def main(smoke=False, repeats=2, tires=tuple(CASES), sizes=None):
     print(f"load average {os.getloadavg()[0]:.2f}, {len(os.sched_getaffinity(0))} cores")
     print("| tire | scenarios | chunk | ms per scenario | default rule picks |")
     print("|---|---|---|---|---|")
-    for tire, (base, t1, sizes) in CASES.items():
+    for tire in tires:
+        base, t1, default_sizes = CASES[tire]
+        ns = default_sizes if sizes is None else sizes
         if smoke:
-            t1, sizes = 0.2, sizes[:1]
-        for n in sizes:
+            t1, ns = 0.2, ns[:1]
+        for n in ns:
             chunks = [c for c in (8, 16, 32, 64, 128, 256) if c <= n]
             for c in chunks:
                 ms = per_scenario(base, n, t1, c, repeats) * 1e3
@@ -55,5 +57,7 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--smoke", action="store_true")
     parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--tire", choices=tuple(CASES), action="append", help="default: every tire")
+    parser.add_argument("--sizes", type=int, nargs="+", help="sweep sizes (default: per tire)")
     a = parser.parse_args()
-    main(a.smoke, a.repeats)
+    main(a.smoke, a.repeats, tuple(a.tire or CASES), a.sizes)
