@@ -89,7 +89,7 @@ def _run_block_chunk(params, options, mesh):
 
 # The most scenarios one compiled call takes by default (chunk_size=None), by tire: measured over
 # tire x sweep size x chunk (experiments/bench_chunks.py, docs/sweeps.md).
-CHUNK_CAP = dict(linear=128, nonlinear=32)
+CHUNK_CAP = dict(linear=128, nonlinear=64)
 
 
 def default_chunk(n: int, params: Params, workers: int) -> int:
@@ -154,7 +154,7 @@ def sweep(
       `REDUCTIONS` (`"peak"` = max |x|, `"rms"`, `"mean"`, `"max"`, `"min"`, `"final"`).
     - `chunk_size`: scenarios per compiled call (rounded up to a multiple of the device count);
       the last chunk is padded, so any sweep size reuses one compilation. Default: at most 128
-      (linear tire) or 32 (brush, Magic Formula), a power of two, and small enough that every
+      (linear tire) or 64 (brush, Magic Formula), a power of two, and small enough that every
       worker gets a chunk (docs/sweeps.md gives the measurements).
     - `keep_trajectories`: also return every signal on the grid, `(n, samples)` per signal.
     - `integrator`, `road_feel`, `solver`, `rtol`, `atol`, `max_steps`, `adjoint`: as
