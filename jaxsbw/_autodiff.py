@@ -44,17 +44,52 @@ def per_scenario_jvp(fn, leaves, extra=()):
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
 def _jvp_rule_call(fn, n_leaves, *leaves):
-    return fn(*leaves)
+    return batch_first(fn(*leaves))
+
+
+# Under `jax.vmap`, JAX batches a `custom_jvp` function twice, its primal function and its rule,
+# and gives the outputs the batch axes of the first while the rule's come where its own
+# operations put them (the forward-mode pass inside the rule moves them). Both pass their
+# outputs through `batch_first`, which puts the batch axis of every output first, so the two
+# agree whatever mix of batched and shared leaves, tangents and traces comes in.
+
+
+@jax.custom_batching.custom_vmap
+def _batch_first(outs):
+    return outs
+
+
+@_batch_first.def_vmap
+def _batch_first_rule(axis_size, in_batched, outs):
+    # custom_vmap has moved every batched axis to the front already; broadcast the others.
+    (batched,) = in_batched
+    outs = jax.tree.map(lambda x, b: x if b else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x)), outs, batched)
+    return outs, jax.tree.map(lambda _: True, outs)
+
+
+@jax.custom_jvp
+def batch_first(outs):
+    """The identity; under `jax.vmap` every output leaf is batched along its first axis."""
+    return _batch_first(outs)
+
+
+@batch_first.defjvp
+def _batch_first_jvp(primals, tangents):
+    # The identity's tangent is the tangent: no custom_vmap on the tangent path, so that it
+    # stays linear and `jax.grad` can transpose it.
+    (outs,), (dots,) = primals, tangents
+    return batch_first(outs), dots
 
 
 def _jvp_rule(fn, n_leaves, primals, tangents):
     perturbed = [i for i, t in enumerate(tangents) if not isinstance(t, SymbolicZero)]
     if not perturbed:
         out = fn(*primals)
-        return out, jax.tree.map(jnp.zeros_like, out)
+        return batch_first(out), jax.tree.map(jnp.zeros_like, out)
     if len(perturbed) > MAX_JACOBIAN_COLUMNS or max(perturbed) >= n_leaves:
         dense = tuple(jnp.zeros_like(p) if isinstance(t, SymbolicZero) else t for p, t in zip(primals, tangents))
-        return jax.jvp(fn, primals, dense)
+        out, dots = jax.jvp(fn, primals, dense)
+        return batch_first(out), dots
     # One tangent per perturbed leaf, equal to one in every scenario: scenario b's outputs then
     # carry d(output_b)/d(leaf_b), the Jacobian column of that leaf for every scenario at once.
     basis = [
@@ -66,7 +101,7 @@ def _jvp_rule(fn, n_leaves, primals, tangents):
     def contract(column):  # column (P, ..., B): the sum over leaves of column * tangent (B,)
         return sum(column[k] * tangents[i] for k, i in enumerate(perturbed))
 
-    return out, jax.tree.map(contract, columns)
+    return batch_first(out), jax.tree.map(contract, columns)
 
 
 _jvp_rule_call.defjvp(_jvp_rule, symbolic_zeros=True)
