@@ -8,9 +8,17 @@ import numpy as np
 from ._config import require_x64
 from ._custom_types import InputTrace, Signal, StateSignal, Status
 from ._engine import PerScenario, Traces, run
-from ._errors import STATUS_MESSAGES, STATUS_OK
+from ._errors import STATUS_MESSAGES, STATUS_OK, SimulationError
 from ._model.loop import SIGNAL_UNITS
-from ._model.params import SURFACES, Params, check_traced_params, paper_params, stack_params
+from ._model.params import (
+    SURFACES,
+    Params,
+    check_params_in_graph,
+    concrete_leaves_checked,
+    numeric_names,
+    paper_params,
+    stack_params,
+)
 from ._observers import TrajectoryObserver
 from ._validation import (
     adaptive_options,
@@ -18,6 +26,7 @@ from ._validation import (
     check_trace,
     is_traced,
     output_grid,
+    refuse_tracers,
     raise_on_failure,
 )
 
@@ -71,12 +80,16 @@ class Trajectory(eqx.Module):
 
     @property
     def ok(self):
-        """`True` where the simulation succeeded (boolean array for a batch)."""
+        """`True` where the simulation succeeded (boolean array for a batch; a JAX array when
+        the trajectory is traced, inside `jit` or `vmap`)."""
+        if is_traced(self.status):
+            return self.status == STATUS_OK
         return np.asarray(self.status) == STATUS_OK
 
     @property
     def message(self):
-        """Human-readable status of each scenario."""
+        """Human-readable status of each scenario (concrete trajectories only)."""
+        refuse_tracers("Trajectory.message", self.status, "use Trajectory.ok or Trajectory.status inside jit/vmap")
         status = np.asarray(self.status)
         if status.ndim == 0:
             return STATUS_MESSAGES[int(status)]
@@ -94,10 +107,17 @@ class Trajectory(eqx.Module):
 
 @eqx.filter_jit
 def _simulate_batch(params: Params, road_feel, n: int, dt: float, decimation: int, integrator: str,
-                    adaptive, progress: bool, single: bool = False, traces: Traces = Traces()) -> Trajectory:
+                    adaptive, progress: bool, single: bool = False, traces: Traces = Traces(),
+                    check: tuple[str, ...] = (), throw: bool = False) -> Trajectory:
     if single:  # one scenario: a batch of one inside the compiled function (no dispatch per leaf)
         params = jax.tree.map(lambda x: jnp.asarray(x)[None], params)
         traces = Traces(*(None if x is None else jnp.asarray(x)[None] for x in traces))
+    # Traced parameters and traces are checked here, inside the compiled computation: eager,
+    # jitted and vmapped calls run the same check at the cost of one fused reduction.
+    checked_traces = tuple((name, x) for name, x in zip(Traces._fields, traces) if name in check)
+    params, checked_traces = check_params_in_graph(params, tuple(c for c in check if c not in Traces._fields),
+                                                   checked_traces, single)
+    traces = traces._replace(**dict(checked_traces))
     (signals, state), status, steps = run(
         params,
         n=n,
@@ -112,29 +132,107 @@ def _simulate_batch(params: Params, road_feel, n: int, dt: float, decimation: in
     batch = status.shape[0]
     t = jnp.broadcast_to(jnp.arange(n, dtype=jnp.float64) * dt, (batch, n))
     traj = Trajectory(t=t, **signals, state=state, status=status, num_steps=steps)
+    if throw:  # inside a user's jit or vmap: fail at run time, naming the reason and the scenario
+        traj = fail_if_status(traj, status, single)
     return jax.tree.map(lambda x: x[0], traj) if single else traj
 
 
 def simulate_batch(params: Params, *, t1, dt=None, steering=None, road=None, road_feel=None, integrator="exponential",
                    solver=None, rtol=None, atol=None, max_steps=None, adjoint=None, progress=False,
-                   single=False) -> Trajectory:
+                   single=False, throw=False) -> Trajectory:
     """[`jaxsbw.simulate`][] for `params` whose leaves are `(B,)`: a `Trajectory` with a leading
     axis `B`, without raising for failed scenarios. `road_feel` may be a `PerScenario`;
     `steering` and `road` one trace `(samples,)` or one per scenario `(B, samples)`.
     `single=True` takes one scenario's `params` (scalar leaves) and returns no batch axis."""
     require_x64()
+    if not isinstance(params, Params):
+        raise ValueError(f"params must be a jaxsbw.Params (from paper_params), not {type(params).__name__}")
+    rows = check_batch_shape(params, single)
     if not isinstance(road_feel, PerScenario):
         check_road_feel(road_feel)
     n, dt, decimation = output_grid(t1, dt, params.ctrl_period)
     adaptive = adaptive_options(integrator, solver, rtol, atol, max_steps, adjoint)
-    rows = None if single else int(np.shape(params.V)[0])
     traces = Traces(*(None if x is None else check_trace(name, x, periods=(n - 1) * decimation,
                                                          ctrl_period=params.ctrl_period, rows=rows)
                       for name, x in (("steering", steering), ("road", road))))
-    if is_traced(params):
-        params = check_traced_params(params)
-    return _simulate_batch(params, road_feel, n, dt, decimation, integrator, adaptive, bool(progress), single,
-                           traces)
+    # Concrete values are checked here (ValueError), whatever built the Params; traced ones
+    # inside the compiled function.
+    check = concrete_leaves_checked(params) + tuple(name for name, x in zip(Traces._fields, traces) if is_traced(x))
+    traced = is_traced((params, traces, road_feel))
+    try:
+        return _simulate_batch(params, road_feel, n, dt, decimation, integrator, adaptive, bool(progress), single,
+                               traces, check, bool(throw) and traced)
+    except eqx.EquinoxRuntimeError as e:
+        reraise_readable(e)
+        raise
+
+
+def check_batch_shape(params: Params, single: bool) -> int | None:
+    """The number of scenarios of `params` (`None` for one scenario), or `ValueError` in the
+    user's terms when its leaves do not have the shape the entry point takes."""
+    shapes = {name: jnp.shape(getattr(params, name)) for name in numeric_names()}
+    if single:
+        stacked = {k: v for k, v in shapes.items() if v != ()}
+        if stacked:
+            name, shape = next(iter(stacked.items()))
+            raise ValueError(
+                f"params holds several scenarios (parameter {name} has shape {shape}); jaxsbw.simulate takes "
+                "one scenario: use jaxsbw.simulate_batch for a stacked Params, or jax.vmap over simulate"
+            )
+        return None
+    bad = {k: v for k, v in shapes.items() if len(v) != 1}
+    if bad or len(set(shapes.values())) != 1:
+        name, shape = next(iter(bad.items())) if bad else next(iter(shapes.items()))
+        raise ValueError(
+            f"params must hold one value per scenario in every field, all of one length (B,) (parameter {name} has "
+            f"shape {shape}); build it with jaxsbw.stack_params([...]), or pass one scenario to jaxsbw.simulate"
+        )
+    return int(shapes["V"][0])
+
+
+def fail_if_status(traj, status, single: bool):
+    """`traj`, raising at run time where a scenario's `status` is not ok: the reason and, for a
+    batch (or under vmap), the first failing scenario's index."""
+    from ._model.params import _batch_position
+
+    rows = status.shape[0]
+    position = _batch_position(status)
+    flat = jnp.broadcast_to(position, (rows,)) if single else jnp.where(position >= 0, position * rows, 0) + jnp.arange(rows)
+    failed = status != STATUS_OK
+    code = jnp.where(failed, (2**24 - 1 - flat).astype(jnp.int64) << 8 | status.astype(jnp.int64), 0)
+    return eqx.branched_error_if(traj, jnp.any(failed), jnp.max(code), _StatusMessages())
+
+
+class _StatusMessages:
+    def __getitem__(self, code: int) -> str:
+        flat = 2**24 - 1 - (code >> 8)
+        where = "" if flat < 0 else f" for batch index [{flat}]"
+        status = code & 255
+        return (f"jaxsbw.simulate: simulation failed{where}: {STATUS_MESSAGES[status]} (status {status}); pass "
+                "throw=False to get the trajectory with its status")
+
+    def __len__(self) -> int:
+        return 2**63 - 1
+
+    def __hash__(self) -> int:
+        return 0
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, _StatusMessages)
+
+
+def reraise_readable(error: Exception) -> None:
+    """Equinox's runtime error of a call that ran now (not inside the user's jit), raised again
+    as the documented error: `ValueError` for a bad input, `SimulationError` for a failure."""
+    from ._model.params import _InputMessages
+
+    text = str(error)
+    message = _InputMessages.last
+    if message is not None and message in text:
+        raise ValueError(message) from None
+    for line in text.splitlines():
+        if line.startswith("equinox.EquinoxRuntimeError: jaxsbw.simulate: "):
+            raise SimulationError(line.removeprefix("equinox.EquinoxRuntimeError: jaxsbw.simulate: ")) from None
 
 
 def simulate(
@@ -195,19 +293,11 @@ def simulate(
 
     **Raises:** `ValueError` for a bad argument; `SimulationError` for a failed simulation.
     """
-    if not isinstance(params, Params):
-        raise ValueError(f"params must be a jaxsbw.Params (from paper_params), not {type(params).__name__}")
     traj = simulate_batch(params, t1=t1, dt=dt, steering=steering, road=road, road_feel=road_feel,
                           integrator=integrator, solver=solver, rtol=rtol, atol=atol, max_steps=max_steps,
-                          adjoint=adjoint, progress=progress, single=True)
-    if throw:
-        if is_traced(traj.status):
-            # Inside a user's jit/grad: fail at run time rather than return garbage.
-            traj = eqx.error_if(
-                traj, traj.status != STATUS_OK, "jaxsbw.simulate: the simulation failed (see Trajectory.status)"
-            )
-        else:
-            raise_on_failure(traj)
+                          adjoint=adjoint, progress=progress, single=True, throw=throw)
+    if throw and not is_traced(traj.status):
+        raise_on_failure(traj)
     return traj
 
 
@@ -250,7 +340,7 @@ def simulate_surfaces(
             raise ValueError(f"the per-surface road_feel networks must share one architecture ({e})") from None
     params = stack_params([paper_params(s, **overrides) for s in SURFACES])
     traj = simulate_batch(params, t1=t1, dt=dt, steering=steering, road=road, road_feel=road_feel, integrator=integrator, solver=solver,
-                          rtol=rtol, atol=atol, max_steps=max_steps, adjoint=adjoint, progress=progress)
-    if throw:
+                          rtol=rtol, atol=atol, max_steps=max_steps, adjoint=adjoint, progress=progress, throw=throw)
+    if throw and not is_traced(traj.status):
         raise_on_failure(traj, labels=[f"surface {s!r}" for s in SURFACES])
     return traj

@@ -180,7 +180,7 @@ def sweep(
                                                          rows=n)
                       for name, x in (("steering", steering), ("road", road))))
     rows = (params, traces)
-    traced = is_traced((base_params, swept, traces))
+    traced = is_traced((base_params, swept, traces, road_feel))
     if traced and spans_processes(mesh):
         raise ValueError("gradients through a sweep over several processes are not supported; "
                          "pass devices=jax.local_devices()")

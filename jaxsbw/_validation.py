@@ -26,6 +26,13 @@ def is_traced(tree) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(tree))
 
 
+def refuse_tracers(what: str, tree, instead: str) -> None:
+    """`ValueError` if `tree` is traced: `what` needs concrete values (NumPy, files, Python
+    numbers); `instead` says what to do inside `jit`, `vmap` or `grad`."""
+    if is_traced(tree):
+        raise ValueError(f"{what} cannot be traced (inside jax.jit, jax.vmap or jax.grad); {instead}")
+
+
 
 
 def output_grid(t1, dt, ctrl_period: float) -> tuple[int, float, int]:
@@ -35,7 +42,15 @@ def output_grid(t1, dt, ctrl_period: float) -> tuple[int, float, int]:
         dt = ctrl_period
     for name, value in (("t1", t1), ("dt", dt)):
         if isinstance(value, jax.core.Tracer):
-            raise ValueError(f"{name} must be a Python number (it fixes the output grid), not a traced value")
+            raise ValueError(f"{name} cannot be traced (inside jax.jit, jax.vmap or jax.grad): it fixes the number of "
+                             "output samples, so it must be a Python number; pass it as a static argument "
+                             "(closed over, or static_argnums)")
+        if isinstance(value, (jax.Array, np.ndarray)) and np.ndim(value) == 0 and value.dtype != bool:
+            value = value.item()  # a concrete scalar array: its number
+        if name == "t1":
+            t1 = value
+        else:
+            dt = value
         if not isinstance(value, (int, float, np.floating, np.integer)) or isinstance(value, bool):
             raise ValueError(f"{name}={value!r} is not allowed; it must be a positive number of seconds")
         if not math.isfinite(value) or value <= 0:

@@ -118,28 +118,31 @@ def test_traced_parameter_out_of_range_raises_under_jit_and_vmap():
         return jnp.max(jnp.abs(jaxsbw.simulate(jaxsbw.paper_params("dry").replace(V=V), t1=0.05).tau_e))
 
     assert float(jax.jit(peak)(12.0)) > 0
-    with pytest.raises(Exception, match=r"parameter V is not allowed; it must be finite and > 0"):
+    with pytest.raises(Exception, match=r"parameter V=-1 is not allowed; it must be finite and > 0"):
         jax.block_until_ready(jax.jit(peak)(-1.0))
-    # Under vmap the message names the first failing element of the batch.
-    with pytest.raises(Exception, match=r"parameter V is not allowed; .* \(m/s\) \(at batch index \[1\]\)"):
-        jax.block_until_ready(jax.vmap(peak)(jnp.array([10.0, 0.0, 20.0, -3.0])))
+    # Under vmap the message names the first failing element of the batch; run eagerly (the
+    # check runs inside the compiled function) it is the documented ValueError.
+    with pytest.raises(ValueError, match=r"^parameter V=0 \(at batch index \[1\]\) is not allowed; .* \(m/s\)$"):
+        jax.vmap(peak)(jnp.array([10.0, 0.0, 20.0, -3.0]))
 
 
 def test_traced_check_batch_index_under_nested_vmap_jit_and_grad():
     # The check itself, on a cheap function: nested vmaps count the flattened batch row-major.
-    from jaxsbw._model.params import check_traced_params
+    from jaxsbw._model.params import check_params_in_graph
 
     def k2(value):
-        return check_traced_params(jaxsbw.paper_params("dry").replace(k2=value)).k2 ** 2
+        p = jaxsbw.paper_params("dry").replace(k2=value)
+        p = jax.tree.map(lambda x: jnp.asarray(x)[None], p)
+        return check_params_in_graph(p, ("k2",), single=True)[0].k2[0] ** 2
 
     assert float(jax.jit(k2)(3.0)) == 9.0
     np.testing.assert_array_equal(jax.vmap(jax.grad(k2))(jnp.array([1.0, 2.0])), [2.0, 4.0])
-    with pytest.raises(Exception, match=r"parameter k2 is not allowed; it must be finite and > 0 \(N/m\)\n") as info:
+    with pytest.raises(Exception, match=r"parameter k2=-1 is not allowed; it must be finite and > 0 \(N/m\)\n") as info:
         jax.block_until_ready(jax.jit(k2)(-1.0))
     assert "batch index" not in str(info.value)  # not batched: no index to give
-    with pytest.raises(Exception, match=r"\(at batch index \[4\]\)"):
+    with pytest.raises(Exception, match=r"k2=-5 \(at batch index \[4\]\)"):
         jax.block_until_ready(jax.vmap(jax.vmap(k2))(jnp.array([[1.0, 2.0, 3.0], [4.0, -5.0, np.nan]])))
-    with pytest.raises(Exception, match=r"\(at batch index \[0\]\)"):
+    with pytest.raises(Exception, match=r"k2=0 \(at batch index \[0\]\)"):
         jax.block_until_ready(jax.jit(jax.vmap(jax.grad(k2)))(jnp.array([0.0, 1.0])))
 
 

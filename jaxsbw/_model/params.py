@@ -59,7 +59,17 @@ def _to_float64(x):
     # Leave tracers and existing float64 arrays alone (vmap, grad, tree_at); convert the rest.
     if isinstance(x, jax.Array) and x.dtype == jnp.float64:
         return x
+    if _not_a_number(x):  # left as it is, for `__check_init__` to refuse by name
+        return x
     return jnp.asarray(x, dtype=jnp.float64)
+
+
+def _not_a_number(x) -> bool:
+    """Booleans and strings: NumPy would read `True` as 1.0 and `"12"` as 12.0."""
+    if isinstance(x, (bool, np.bool_, str, bytes)):
+        return True
+    dtype = getattr(x, "dtype", None)
+    return dtype is not None and (dtype == bool or np.dtype(dtype).kind in "USO")
 
 
 class Params(eqx.Module):
@@ -157,6 +167,8 @@ class Params(eqx.Module):
     def replace(self, **overrides) -> "Params":
         """Return a copy with the named fields replaced (validated as in `paper_params`)."""
         _check_names(overrides)
+        for name, value in overrides.items():
+            _check_one_scenario(name, value, getattr(self, name))
         values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         values.update(overrides)
         return Params(**values)
@@ -219,6 +231,10 @@ def _check_value(name: str, value) -> None:
     if isinstance(value, jax.core.Tracer):
         return
     kind = Params.__dataclass_fields__[name].metadata["kind"]
+    if _not_a_number(value):
+        unit = Params.__dataclass_fields__[name].metadata["unit"]
+        raise ValueError(f"parameter {name}={value!r} is not allowed; it must be a number ({unit}), not "
+                         f"{'a boolean' if np.asarray(value).dtype == bool else 'text'}")
     allowed, ok = _RANGES[kind]
     arr = np.asarray(value)
     bad = ~(np.isfinite(arr) & ok(arr))
@@ -230,28 +246,120 @@ def _check_value(name: str, value) -> None:
         raise ValueError(f"parameter {name}={shown!r}{where} is not allowed; it must be {rule} ({unit})")
 
 
-def check_traced_params(params: "Params") -> "Params":
-    """Range checks for traced parameters (inside the user's `jit`, `vmap` or `grad`).
+def _check_one_scenario(name: str, value, current) -> None:
+    """`replace` of a one-scenario `Params` takes one value per field."""
+    if name in numeric_names() and not isinstance(value, jax.core.Tracer) and not _not_a_number(value):
+        shape, have = np.shape(value), np.shape(current)
+        if shape != have and shape != ():
+            raise ValueError(
+                f"parameter {name} has shape {shape}; this Params holds {'one scenario' if have == () else have} "
+                "(scalars). For a batch of scenarios use jaxsbw.simulate_batch on jaxsbw.stack_params([...]), "
+                "jaxsbw.sweep, or jax.vmap over a function of one scenario"
+            )
 
-    Concrete values were checked when their `Params` was built; a traced one can only be
-    checked at run time, with `eqx.branched_error_if`, which raises there with a message
-    naming the parameter, its allowed range and, under `vmap`, the first failing batch index
-    (row-major over the flattened batch when vmaps are nested).
+
+def concrete_leaves_checked(params: "Params") -> tuple[str, ...]:
+    """Check every concrete numeric leaf of `params` now (`ValueError` naming it), whatever
+    built the `Params` (`eqx.tree_at`, `eqx.apply_updates` and `jax.tree.map` skip
+    `__check_init__`); return the names of the traced leaves, for `check_params_in_graph`."""
+    traced = []
+    for name in numeric_names():
+        value = getattr(params, name)
+        if isinstance(value, jax.core.Tracer):
+            traced.append(name)
+        else:
+            _check_value(name, value)
+    return tuple(traced)
+
+
+# The error code of `check_params_in_graph`: the failing scenario's flat batch position (the
+# smallest has the largest code, which is the one `eqx.branched_error_if` reports under vmap),
+# the failing input and what to show of it, packed into one int64.
+_POSITION_BITS, _INPUT_SHIFT, _POSITION_SHIFT = 24, 32, 38
+
+
+def check_params_in_graph(params: "Params", names: tuple[str, ...], traces=(), single: bool = False):
+    """Range checks of the traced leaves `names` of `params` `(B,)` and of traced input traces
+    `(name, (B, samples))`, inside the compiled computation (eager, jitted and vmapped alike).
+
+    One `eqx.branched_error_if` for all of them: it raises at run time with the first failing
+    input's name, value, allowed range and batch index (row-major over nested vmaps, then
+    the rows of a batched call), the message `Params` gives for a concrete value.
     """
-    values = {}
-    for f in dataclasses.fields(params):
-        value = getattr(params, f.name)
-        if "unit" in f.metadata and isinstance(value, jax.core.Tracer):
-            kind, unit = f.metadata["kind"], f.metadata["unit"]
+    inputs = [(name, getattr(params, name)) for name in names] + list(traces)
+    if not inputs:
+        return params, traces
+    bads, payloads = [], []
+    for name, value in inputs:
+        value = jax.lax.stop_gradient(value)
+        if name in Params.__dataclass_fields__:
+            kind = Params.__dataclass_fields__[name].metadata["kind"]
             ok = jnp.isfinite(value)
             if kind == "positive":
                 ok = ok & (value > 0)
             elif kind == "nonnegative":
                 ok = ok & (value >= 0)
-            rule = "finite" if kind == "real" else f"finite and {_RANGES[kind][0]}"
-            value = _error_if_with_index(value, ~ok, f"parameter {f.name} is not allowed; it must be {rule} ({unit})")
-        values[f.name] = value
-    return Params(**values)
+            shown = jax.lax.bitcast_convert_type(value.astype(jnp.float32), jnp.uint32).astype(jnp.int64)
+            bads.append(~ok)
+        else:  # a trace (B, samples): the first non-finite sample and what it is
+            bad = ~jnp.isfinite(value)
+            k = jnp.argmax(bad, axis=-1)
+            at = jnp.take_along_axis(value, k[:, None], axis=-1)[:, 0]
+            sort = jnp.where(jnp.isnan(at), 0, jnp.where(at > 0, 1, 2))
+            shown = (sort << 30 | k).astype(jnp.int64)
+            bads.append(jnp.any(bad, axis=-1))
+        payloads.append(shown)
+    bad = jnp.stack(bads)  # (inputs, B)
+    first = jnp.argmax(bad, axis=0)  # the first failing input of each scenario
+    payload = jnp.take_along_axis(jnp.stack(payloads), first[None], axis=0)[0]
+    failed = jnp.any(bad, axis=0)  # (B,)
+    rows = bad.shape[1]
+    position = _batch_position(bad.astype(jnp.int32))  # -1 outside vmap; `bad` is batched if any input is
+    if single:
+        flat = jnp.broadcast_to(position, (rows,))
+    else:
+        flat = jnp.where(position >= 0, position * rows, 0) + jnp.arange(rows)
+    field = (2**_POSITION_BITS - 1 - flat).astype(jnp.int64)  # flat = -1 (no index): the largest
+    code = jnp.where(failed, field << _POSITION_SHIFT | first.astype(jnp.int64) << _INPUT_SHIFT | payload, 0)
+    messages = _InputMessages(tuple(name for name, _ in inputs))
+    params, traces = eqx.branched_error_if((params, traces), jnp.any(failed), jnp.max(code), messages)
+    return params, traces
+
+
+class _InputMessages:
+    """`eqx.branched_error_if`'s messages, made from the code when one is raised."""
+
+    last = None  # the last message made, for the entry point that turns it into a ValueError
+
+    def __init__(self, names: tuple[str, ...]):
+        self.names = names
+
+    def __getitem__(self, code: int) -> str:
+        flat = 2**_POSITION_BITS - 1 - (code >> _POSITION_SHIFT)
+        name = self.names[(code >> _INPUT_SHIFT) & 63]
+        payload = code & (2**_INPUT_SHIFT - 1)
+        where = "" if flat < 0 else f" (at batch index [{flat}])"
+        if name in Params.__dataclass_fields__:
+            meta = Params.__dataclass_fields__[name].metadata
+            value = float(np.array(payload, np.uint32).view(np.float32))
+            allowed = _RANGES[meta["kind"]][0]
+            rule = "finite" if allowed == "finite" else f"finite and {allowed}"
+            message = (f"parameter {name}={value:.7g}{where} is not allowed; it must be {rule} ({meta['unit']})")
+        else:
+            shown = ("nan", "inf", "-inf")[payload >> 30]
+            message = (f"{name}[{payload & (2**30 - 1)}]={shown}{where} is not allowed; every sample of the {name} "
+                       "trace must be finite")
+        _InputMessages.last = message
+        return message
+
+    def __len__(self) -> int:
+        return 2**63 - 1
+
+    def __hash__(self) -> int:
+        return hash(self.names)
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, _InputMessages) and other.names == self.names
 
 
 @jax.custom_batching.custom_vmap
@@ -268,35 +376,6 @@ def _batch_position_rule(axis_size, in_batched, x):
         return _batch_position(x), False
     outer = _batch_position(x[0])  # the position among enclosing vmaps, if any
     return jnp.where(outer >= 0, outer * axis_size, 0) + jnp.arange(axis_size, dtype=jnp.int32), True
-
-
-_INDEX_CODE = 2**30  # codes: 0 = not batched; _INDEX_CODE - i = batch index i
-
-
-class _IndexedMessages:
-    """`eqx.branched_error_if`'s messages, made on demand: the code of the first failing
-    batch index is the largest, which is the one equinox reports under vmap."""
-
-    def __init__(self, message: str):
-        self.message = message
-
-    def __getitem__(self, code: int) -> str:
-        return self.message if code <= 0 else f"{self.message} (at batch index [{_INDEX_CODE - code}])"
-
-    def __len__(self) -> int:
-        return _INDEX_CODE + 1
-
-    def __hash__(self) -> int:
-        return hash(self.message)
-
-    def __eq__(self, other) -> bool:
-        return isinstance(other, _IndexedMessages) and other.message == self.message
-
-
-def _error_if_with_index(value, bad, message: str):
-    position = _batch_position(jax.lax.stop_gradient(value))
-    code = jnp.where(bad, jnp.where(position >= 0, _INDEX_CODE - position, 0), 0)
-    return eqx.branched_error_if(value, bad, code, _IndexedMessages(message))
 
 
 # Table 4 (vehicle), with Table 5's dry k2 replaced per surface below.
