@@ -6,7 +6,9 @@ and source live once, in its metadata, and drive validation, documentation and C
 """
 
 import dataclasses
+import functools
 import math
+import weakref
 from typing import Literal
 
 import equinox as eqx
@@ -188,6 +190,7 @@ class Params(eqx.Module):
         }
 
 
+@functools.cache
 def numeric_names() -> tuple[str, ...]:
     """The float64 array leaves of `Params` (what `jax.grad`, `jax.vmap` and sweeps reach)."""
     return tuple(f.name for f in dataclasses.fields(Params) if "unit" in f.metadata and not f.metadata.get("static"))
@@ -225,11 +228,26 @@ def _check_structure(steer_input, road_input, tire="linear") -> None:
         check_zero_slip_slope(model)
 
 
+# Concrete arrays already checked, by id and range (with the array itself, so that a reused
+# id is not taken for a checked one): `replace` and every entry point check each Params again, and
+# reading 48 device arrays back to NumPy each time cost about as much as a short simulation.
+_CHECKED: "weakref.WeakValueDictionary[tuple[int, str], jax.Array]" = weakref.WeakValueDictionary()
+
+
 def _check_value(name: str, value) -> None:
-    # Only concrete values can be checked in Python; traced values (inside jit, vmap or
-    # grad) were checked when the concrete Params they came from was built.
+    # Only concrete values can be checked in Python; traced values are checked inside the
+    # compiled computation (`check_params_in_graph`).
     if isinstance(value, jax.core.Tracer):
         return
+    key = (id(value), Params.__dataclass_fields__[name].metadata["kind"])  # checked for this range
+    if isinstance(value, jax.Array) and _CHECKED.get(key) is value:
+        return
+    _check_value_now(name, value)
+    if isinstance(value, jax.Array):
+        _CHECKED[key] = value
+
+
+def _check_value_now(name: str, value) -> None:
     kind = Params.__dataclass_fields__[name].metadata["kind"]
     if _not_a_number(value):
         unit = Params.__dataclass_fields__[name].metadata["unit"]

@@ -1,0 +1,36 @@
+"""Cost of eager `jax.vmap(simulate)` against `jax.jit(jax.vmap(simulate))`: 16 scenarios.
+
+    PYTHONPATH=. python experiments/eager_vmap_cost.py
+
+Prints, for t1 = 0.01 s and 10 s, the first call (compilation included) and the median of
+repeated calls of each, in milliseconds.
+"""
+
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+
+import jaxsbw
+
+
+def main():
+    p = jaxsbw.paper_params("dry")
+    V = jnp.linspace(8.0, 30.0, 16)
+    for t1, reps in ((0.01, 20), (10.0, 5)):
+        f = lambda v, t1=t1: jaxsbw.simulate(p.replace(V=v), t1=t1).feedback_torque  # noqa: E731
+        for label, g in (("eager vmap", jax.vmap(f)), ("jit(vmap)", jax.jit(jax.vmap(f)))):
+            t0 = time.perf_counter()
+            jax.block_until_ready(g(V))
+            first = time.perf_counter() - t0
+            times = []
+            for _ in range(reps):
+                t0 = time.perf_counter()
+                jax.block_until_ready(g(V))
+                times.append(time.perf_counter() - t0)
+            print(f"t1={t1:5} s  {label:10}  first {1e3 * first:8.1f} ms   median {1e3 * statistics.median(times):8.2f} ms")
+
+
+if __name__ == "__main__":
+    main()
