@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._blocks import loop_matrices
+from ._config import require_x64
 from ._engine import ROAD_OSC, STEER_OSC
 from ._model.loop import N_STATES, SIGNAL_UNITS
 from ._model.params import Params, numeric_names
@@ -157,6 +158,7 @@ def frequency_response(params: Params, freqs, *, input: str = "delta_sw", output
     **Raises:** `ValueError` for a bad `freqs` (the message names the value and the allowed
     range), `input` or `outputs` name, or `params` of mixed shapes.
     """
+    require_x64()
     if not isinstance(params, Params):
         raise ValueError(f"params must be a jaxsbw.Params (from paper_params), not {type(params).__name__}")
     outputs = _check_names(input, outputs)

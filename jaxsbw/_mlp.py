@@ -12,7 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._validation import check_int
+from ._config import require_x64
+from ._validation import check_int, refuse_tracers
 
 # Inputs of the 3-input network, in order, with their units (X2 in cm as the paper's tables).
 INPUT_NAMES: tuple[str, ...] = ("x2_cm", "delta_fw", "tau_e")
@@ -86,6 +87,7 @@ class RoadFeelMLP(eqx.Module):
         **Raises:** `ValueError` for a non-positive size or a standardisation of the wrong
         shape or with a non-positive `std`.
         """
+        require_x64()
         self.n_inputs = check_int("n_inputs", n_inputs, 1)
         self.hidden = check_int("hidden", hidden, 1)
         self.skip = bool(skip)
@@ -202,6 +204,8 @@ def scale_factors(surface_or_params) -> np.ndarray:
         raise ValueError(
             f"surface_or_params={surface_or_params!r} is not allowed; give a surface name or a jaxsbw.Params"
         )
+    refuse_tracers("scale_factors(params)", (p.a, p.b, p.c),
+                   "use jnp.stack([params.a, params.b, params.c]) inside jit/vmap/grad")
     return np.array([float(p.a), float(p.b), float(p.c)])
 
 

@@ -26,7 +26,7 @@ import math
 
 import numpy as np
 
-from ._validation import check_int
+from ._validation import check_int, refuse_tracers
 
 ROAD_CLASSES: tuple[str, ...] = ("A", "B", "C", "D", "E", "F", "G", "H")
 
@@ -117,6 +117,10 @@ def iso8608_road(road_class: str, *, V: float, t1: float, dt: float = 1e-3, seed
     **Raises:** `ValueError` naming the argument, its value and what is allowed.
     """
     _check_class(road_class)
+    for name, value in (("V", V), ("t1", t1), ("dt", dt), ("waviness", waviness)):
+        refuse_tracers(f"iso8608_road's {name}", value, "the road is drawn by NumPy before the simulation: "
+                       "generate it with concrete numbers and pass it to simulate(..., road=) (its heights "
+                       "may then be traced)")
     V = _positive("V", V, "m/s")
     t1 = _positive("t1", t1, "s")
     dt = _positive("dt", dt, "s")

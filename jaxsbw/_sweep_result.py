@@ -9,6 +9,7 @@ from ._errors import STATUS_MESSAGES, STATUS_OK
 from ._io import atomic_path, write_csv
 from ._metrics import METRIC_SIGNAL_UNITS
 from ._model.params import Params
+from ._validation import is_traced, refuse_tracers
 
 
 class SweepResult(eqx.Module):
@@ -40,16 +41,21 @@ class SweepResult(eqx.Module):
 
     @property
     def ok(self):
-        """Boolean `(n,)`: `True` where the scenario's simulation succeeded."""
+        """Boolean `(n,)`: `True` where the scenario's simulation succeeded (a JAX array when
+        the result is traced, inside `jit` or `grad`)."""
+        if is_traced(self.status):
+            return self.status == STATUS_OK
         return np.asarray(self.status) == STATUS_OK
 
     @property
     def reasons(self) -> list[str]:
-        """Per scenario: `"ok"`, or why it failed."""
+        """Per scenario: `"ok"`, or why it failed (concrete results only)."""
+        refuse_tracers("SweepResult.reasons", self.status, "use SweepResult.ok or SweepResult.status inside jit/grad")
         return [STATUS_MESSAGES[int(s)] for s in np.asarray(self.status)]
 
     def failures(self) -> dict[int, str]:
-        """Index -> reason, for the failed scenarios only."""
+        """Index -> reason, for the failed scenarios only (concrete results only)."""
+        refuse_tracers("SweepResult.failures", self.status, "use SweepResult.ok or SweepResult.status inside jit/grad")
         status = np.asarray(self.status)
         return {int(i): STATUS_MESSAGES[int(status[i])] for i in np.flatnonzero(status != STATUS_OK)}
 
@@ -73,12 +79,53 @@ class SweepResult(eqx.Module):
         """
         from ._io import output_set
 
+        refuse_tracers("SweepResult.save", self, "save the result outside jit/grad")
         if not isinstance(name, str) or not name or name != Path(name).name or name.startswith("."):
             raise ValueError(f"name={name!r} is not allowed; it must be a plain file name such as 'sweep'")
         with output_set(directory, "sweep", argument="directory") as staging:
             self._write_files(staging, name)
         directory = Path(directory)
         return dict(npz=directory / f"{name}.npz", csv=directory / f"{name}.csv")
+
+    @classmethod
+    def load(cls, path) -> "SweepResult":
+        """The `SweepResult` that [`jaxsbw.SweepResult.save`][] wrote: `path` is its `.npz`
+        file, or the directory it wrote (holding one `.npz`). Every field comes back as it was
+        saved, the arrays as NumPy arrays.
+
+        **Raises:** `ValueError` if `path` is not such a file or directory.
+        """
+        path = Path(path)
+        if path.is_dir():
+            found = sorted(path.glob("*.npz"))
+            if len(found) != 1:
+                raise ValueError(f"path={str(path)!r} is not allowed; give the .npz file that SweepResult.save wrote "
+                                 f"(the directory holds {len(found)} .npz files)")
+            path = found[0]
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                arrays = {k: data[k] for k in data.files}
+        except (OSError, ValueError) as e:
+            raise ValueError(f"path={str(path)!r} is not allowed; it must be a .npz file that SweepResult.save "
+                             f"wrote ({e})") from None
+        if not {"status", "t1", "dt", "metric_specs"} <= set(arrays):
+            raise ValueError(f"path={str(path)!r} is not allowed; it is not a file that SweepResult.save wrote")
+        specs = {}
+        for entry in arrays["metric_specs"].tolist():  # "name=signal:reduction"
+            name, spec = entry.split("=", 1)
+            specs[name] = tuple(spec.split(":", 1))
+        metrics = {k.removeprefix("metric_"): v for k, v in arrays.items() if k.startswith("metric_")}
+        trajectories = {k.removeprefix("trajectory_"): v for k, v in arrays.items() if k.startswith("trajectory_")}
+        return cls(
+            params={k.removeprefix("param_"): v for k, v in arrays.items() if k.startswith("param_")},
+            metrics=metrics,
+            status=arrays["status"],
+            metric_specs=specs,
+            trajectories=trajectories or None,
+            t1=float(arrays["t1"]),
+            dt=float(arrays["dt"]),
+            base_description=str(arrays["base_description"]) if "base_description" in arrays else "",
+        )
 
     def _write_files(self, directory, name: str = "sweep") -> dict[str, Path]:
         """Write `name.npz` and `name.csv` into `directory`, each file atomically but not as a
@@ -91,6 +138,8 @@ class SweepResult(eqx.Module):
         arrays["reasons"] = np.asarray(self.reasons)
         arrays["units"] = np.asarray([f"{k}={u}" for k, u in units.items()])
         arrays["t1"], arrays["dt"] = np.float64(self.t1), np.float64(self.dt)
+        arrays["metric_specs"] = np.asarray([f"{k}={s}:{r}" for k, (s, r) in self.metric_specs.items()], dtype=str)
+        arrays["base_description"] = np.asarray(self.base_description)
         if self.trajectories is not None:
             arrays.update({f"trajectory_{k}": np.asarray(v) for k, v in self.trajectories.items()})
         npz = directory / f"{name}.npz"

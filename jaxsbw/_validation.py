@@ -98,10 +98,25 @@ def adaptive_options(integrator, solver, rtol, atol, max_steps, adjoint) -> Adap
 
 
 def check_road_feel(road_feel):
-    if road_feel is not None and not callable(road_feel):
+    if road_feel is None:
+        return
+    if not callable(road_feel):
         raise ValueError(
             f"road_feel={road_feel!r} is not allowed; it must be None (Eq. 48) or a callable "
             "mapping (X2 [cm], delta_fw [rad], tau_e [N m]) to a current [A]"
+        )
+    if getattr(road_feel, "mapped", False):
+        return
+    try:  # its output for one input, without computing it
+        out = jax.eval_shape(road_feel, jax.ShapeDtypeStruct((3,), np.float64))
+    except Exception:  # noqa: BLE001 - a law that cannot be traced alone fails in the simulation with its own error
+        return
+    shapes = [getattr(x, "shape", None) for x in jax.tree.leaves(out)]
+    if len(shapes) != 1 or shapes[0] != ():
+        shown = shapes[0] if len(shapes) == 1 else f"a pytree of {len(shapes)} arrays"
+        raise ValueError(
+            f"road_feel returns {shown} for one input of shape (3,); it must return one current (A), a scalar: "
+            "the input is (X2 [cm], delta_fw [rad], tau_e [N m]) of one sample"
         )
 
 

@@ -13,6 +13,7 @@ Inputs `(Vw, tau_e)` = (motor voltage V, road torque N m); output `delta_fw` (ra
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from .._config import require_x64
 from .params import Params
 
 ACTUATOR_STATES = ("p2", "p6", "q9", "p13", "q16", "p18", "delta_fw")
@@ -55,6 +56,7 @@ def actuator_state_space(params: Params):
 
     **Returns:** `A` `(7, 7)`, `B` `(7, 2)`, `C` `(1, 7)`, `D` `(1, 2)`, float64 arrays.
     """
+    require_x64()
     p = params
     z = jnp.zeros_like(p.Rwa)
     one = jnp.ones_like(p.Rwa)
