@@ -196,8 +196,9 @@ def fail_if_status(traj, status, single: bool):
     from ._model.params import _batch_position
 
     rows = status.shape[0]
-    position = _batch_position(status)
-    flat = jnp.broadcast_to(position, (rows,)) if single else jnp.where(position >= 0, position * rows, 0) + jnp.arange(rows)
+    position = _batch_position(status).astype(jnp.int64)
+    flat = (jnp.broadcast_to(position, (rows,)) if single
+            else jnp.where(position >= 0, position * rows, 0) + jnp.arange(rows, dtype=jnp.int64))
     failed = status != STATUS_OK
     code = jnp.where(failed, (2**24 - 1 - flat).astype(jnp.int64) << 8 | status.astype(jnp.int64), 0)
     return eqx.branched_error_if(traj, jnp.any(failed), jnp.max(code), _StatusMessages())

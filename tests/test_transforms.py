@@ -7,6 +7,7 @@ central differences of the loss, computed without any transformation.
 """
 
 import functools
+import tempfile
 
 import equinox as eqx
 import jax
@@ -75,13 +76,10 @@ def _reference(kind):
     return _central(f, thetas)
 
 
-# Every transform, every vmap placement and every kind of input at least once by default; the
-# rest of the 3 x 3 x 5 matrix is `-m slow` (each case is one compilation of a few seconds).
-_DEFAULT = {
-    ("grad", "inside", "V"), ("grad", "inside", "k2"), ("jacfwd", "inside", "a"), ("jacrev", "inside", "V"),
-    ("grad", "outside", "weight"), ("jacrev", "outside", "trace"), ("jacfwd", "none", "trace"),
-    ("grad", "inside", "weight"), ("grad", "inside", "trace"), ("jacrev", "none", "k2"),
-}
+# The case users hit first (a vmapped batch loss under jax.grad) by default; the rest of the
+# 3 x 3 x 5 matrix is `-m slow` (each case compiles a derivative of the loop: 10-50 s each on
+# the shared 2-core machine).
+_DEFAULT = {("grad", "inside", "V")}
 _CASES = [
     pytest.param(t, w, k, marks=() if (t, w, k) in _DEFAULT else pytest.mark.slow, id=f"{t}-{w}-{k}")
     for t in ("grad", "jacfwd", "jacrev")
@@ -99,6 +97,7 @@ def test_derivative_matrix(transform, where, kind):
     np.testing.assert_allclose(got, ref, rtol=2e-5)
 
 
+@pytest.mark.slow
 def test_grad_of_vmapped_batch_loss_with_a_shared_leaf_broadcast():
     """A Params stacked from scenarios, one leaf (V) batched and the others shared."""
     base = jax.tree.map(lambda x: jnp.broadcast_to(x, (2,)), P)
@@ -126,3 +125,150 @@ def test_hessian_of_a_loop_parameter():
     ref = (float(g(thetas[0] + h)) - float(g(thetas[0] - h))) / (2 * h)
     np.testing.assert_allclose(float(jax.hessian(f)(thetas[0])), ref, rtol=1e-4)
     np.testing.assert_allclose(np.asarray(jax.vmap(jax.hessian(f))(jnp.asarray(thetas)))[0], ref, rtol=1e-4)
+
+
+# --- One validation, eager, jitted and vmapped -------------------------------------------------
+
+NEGATED = jax.tree.map(lambda x: -x, P)  # every mass, stiffness and inertia negative, no __check_init__
+FIRST_BAD = r"parameter Gmr=-0.007367 is not allowed; it must be finite and > 0 \(m\)"
+
+
+def test_params_built_without_init_are_checked_eager_and_jitted_alike():
+    with pytest.raises(ValueError, match="^" + FIRST_BAD):
+        jaxsbw.simulate(NEGATED, t1=0.01, throw=False)
+    with pytest.raises(ValueError, match=r"^parameter V=-3.0 is not allowed; it must be finite and > 0 \(m/s\)"):
+        jaxsbw.simulate(eqx.tree_at(lambda q: q.V, P, -3.0), t1=0.01)
+    # Inside the user's jit the same check runs when the program runs; eqx.filter_jit reports it
+    # briefly, plain jax.jit inside a longer runtime error.
+    with pytest.raises(eqx.EquinoxRuntimeError, match=FIRST_BAD):
+        eqx.filter_jit(lambda q: jaxsbw.simulate(q, t1=0.01, throw=False).status)(NEGATED)
+    with pytest.raises(Exception, match=FIRST_BAD):
+        jax.block_until_ready(jax.jit(lambda q: jaxsbw.simulate(q, t1=0.01, throw=False).status)(NEGATED))
+
+
+@pytest.mark.slow
+def test_eager_vmap_raises_the_documented_error_with_the_batch_index():
+    f = jax.vmap(lambda V: jaxsbw.simulate(P.replace(V=V), t1=0.01).status)
+    np.testing.assert_array_equal(f(jnp.array([10.0, 20.0])), [0, 0])
+    with pytest.raises(ValueError, match=r"^parameter V=-3 \(at batch index \[2\]\) is not allowed; it must be "
+                                         r"finite and > 0 \(m/s\)"):
+        f(jnp.array([10.0, 20.0, -3.0]))
+    with pytest.raises(eqx.EquinoxRuntimeError, match=r"parameter V=0 \(at batch index \[1\]\)"):
+        eqx.filter_jit(f)(jnp.array([10.0, 0.0, -3.0]))
+
+
+@pytest.mark.slow
+def test_a_nan_in_a_traced_trace_names_the_input_sample_and_batch_index():
+    good = np.asarray(STEER)
+    bad = good.copy()
+    bad[7] = np.inf
+    f = jax.vmap(lambda s: jaxsbw.simulate(P, t1=T1, steering=s).status)
+    with pytest.raises(ValueError, match=r"^steering\[7\]=inf \(at batch index \[1\]\) is not allowed; every "
+                                         "sample of the steering trace must be finite"):
+        f(jnp.stack([good, bad]))
+    bad[3] = np.nan
+    with pytest.raises(eqx.EquinoxRuntimeError, match=r"steering\[3\]=nan is not allowed"):
+        eqx.filter_jit(lambda s: jaxsbw.simulate(P, t1=T1, steering=s).status)(bad)
+
+
+@pytest.mark.slow
+def test_a_failed_simulation_under_jit_names_the_reason_and_the_scenario():
+    p = jaxsbw.paper_params("dry", ctrl_ki=0.0, ctrl_kd=-300.0)
+    f = jax.vmap(lambda kp: jaxsbw.simulate(p.replace(ctrl_kp=kp), t1=30.0, dt=0.01).status)
+    with pytest.raises(jaxsbw.SimulationError, match=r"^simulation failed for batch index \[1\]: the loop diverged"):
+        f(jnp.array([1.2e4, -2.5e4]))
+    with pytest.raises(eqx.EquinoxRuntimeError, match=r"simulation failed for batch index \[1\]: the loop diverged"):
+        eqx.filter_jit(f)(jnp.array([1.2e4, -2.5e4]))
+    # throw=False reports it in the status, jitted or not.
+    g = jax.jit(jax.vmap(lambda kp: jaxsbw.simulate(p.replace(ctrl_kp=kp), t1=30.0, dt=0.01, throw=False).ok))
+    np.testing.assert_array_equal(g(jnp.array([1.2e4, -2.5e4])), [True, False])
+
+
+# --- Shapes and types at the door --------------------------------------------------------------
+
+
+def test_shapes_and_types_are_checked_in_the_users_terms():
+    with pytest.raises(ValueError, match=r"params holds several scenarios .*use jaxsbw.simulate_batch .* or jax.vmap"):
+        jaxsbw.simulate(jaxsbw.stack_params([P, P]), t1=0.01)
+    with pytest.raises(ValueError, match=r"parameter V has shape \(2,\); this Params holds one scenario .*"
+                                         r"simulate_batch.*jax.vmap"):
+        P.replace(V=jnp.array([10.0, 20.0]))
+    with pytest.raises(ValueError, match=r"parameter V='12' is not allowed; it must be a number \(m/s\), not text"):
+        P.replace(V="12")
+    with pytest.raises(ValueError, match=r"parameter V=True is not allowed; it must be a number \(m/s\), not a bool"):
+        P.replace(V=True)
+    with pytest.raises(ValueError, match=r"parameter k2=.*not a boolean"):
+        jaxsbw.paper_params("dry", k2=np.array(False))
+    with pytest.raises(ValueError, match=r"road_feel returns \(3,\) for one input of shape \(3,\); it must return "
+                                         r"one current \(A\), a scalar"):
+        jaxsbw.simulate(P, t1=0.01, road_feel=lambda x: 2.0 * x)
+    # A concrete scalar array is its number; a traced t1 is refused with the reason.
+    assert jaxsbw.simulate(P, t1=jnp.array(0.01)).t.shape == (11,)
+    with pytest.raises(ValueError, match=r"t1 cannot be traced .*it fixes the number of output samples"):
+        jax.jit(lambda t: jaxsbw.simulate(P, t1=t).t)(0.01)
+
+
+# --- Every public function jit-safe or refusing tracers -----------------------------------------
+
+
+def test_public_functions_under_jit_work_or_say_what_to_use():
+    status = jax.jit(lambda V: jaxsbw.simulate_surfaces(t1=0.01, V=V).status)(12.0)  # throw=True by default
+    np.testing.assert_array_equal(status, [0, 0, 0])
+    assert bool(jax.jit(lambda V: jaxsbw.simulate(P.replace(V=V), t1=0.01).ok)(12.0))
+    with pytest.raises(ValueError, match=r"scale_factors\(params\) cannot be traced .*; use jnp.stack"):
+        jax.jit(lambda q: jnp.asarray(jaxsbw.scale_factors(q)))(P)
+    with pytest.raises(ValueError, match=r"iso8608_road's V cannot be traced .*pass it to simulate\(..., road=\)"):
+        jax.jit(lambda V: jnp.asarray(jaxsbw.iso8608_road("C", V=V, t1=0.1)))(10.0)
+    with pytest.raises(ValueError, match=r"Trajectory.message cannot be traced .*use Trajectory.ok"):
+        jax.jit(lambda V: jnp.asarray(len(jaxsbw.simulate(P.replace(V=V), t1=0.01).message)))(12.0)
+
+
+@pytest.mark.slow
+def test_gradient_through_a_sweep_with_respect_to_a_network():
+    def loss(b2):
+        net = eqx.tree_at(lambda n: n.b2, NET, b2)
+        r = jaxsbw.sweep(P, t1=T1, grid={"V": [10.0, 20.0]}, metrics=["rms_feedback_torque"], road_feel=net)
+        return jnp.sum(r.metrics["rms_feedback_torque"] ** 2)
+
+    h = 1e-4
+    np.testing.assert_allclose(float(jax.grad(loss)(0.3)), (float(loss(0.3 + h)) - float(loss(0.3 - h))) / (2 * h),
+                               rtol=1e-5)
+    # SweepResult.ok is a JAX array when traced.
+    ok = jax.jit(lambda b2: jaxsbw.sweep(P, t1=T1, grid={"V": [10.0, 20.0]}, metrics=["rms_feedback_torque"],
+                                         road_feel=eqx.tree_at(lambda n: n.b2, NET, b2)).ok)
+    np.testing.assert_array_equal(ok(0.3), [True, True])
+
+
+@pytest.mark.parametrize("call", ["frequency_response", "actuator_state_space", "RoadFeelMLP"])
+def test_float32_after_import_is_refused(call):
+    fns = dict(frequency_response=lambda: jaxsbw.frequency_response(P, 1.0),
+               actuator_state_space=lambda: jaxsbw.actuator_state_space(P),
+               RoadFeelMLP=lambda: jaxsbw.RoadFeelMLP(key=jax.random.PRNGKey(0)))
+    jax.config.update("jax_enable_x64", False)
+    try:
+        with pytest.raises(RuntimeError, match="jax_enable_x64"):
+            fns[call]()
+    finally:
+        jax.config.update("jax_enable_x64", True)
+
+
+def test_sweep_result_load_is_the_inverse_of_save():
+    r = jaxsbw.sweep(P, t1=0.05, grid={"V": [10.0, 20.0], "w_amp": [0.009, 0.02]}, metrics=["peak_tau_e", "peak_x2"],
+                     keep_trajectories=True)
+    r = eqx.tree_at(lambda r: r.status, r, np.array([0, 3, 0, 0], np.int32))  # a failed row goes through too
+    with tempfile.TemporaryDirectory() as d:
+        r.save(f"{d}/out")
+        back = jaxsbw.SweepResult.load(f"{d}/out")
+        assert jaxsbw.SweepResult.load(f"{d}/out/sweep.npz").metric_specs == r.metric_specs
+        with pytest.raises(ValueError, match="path=.* is not allowed"):
+            jaxsbw.SweepResult.load(f"{d}/out/sweep.csv")
+    assert back.metric_specs == r.metric_specs and back.t1 == r.t1 and back.dt == r.dt
+    assert back.base_description == r.base_description
+    for k in r.params:
+        np.testing.assert_array_equal(back.params[k], r.params[k])
+    for k in r.metrics:
+        np.testing.assert_array_equal(back.metrics[k], r.metrics[k])
+    for k in r.trajectories:
+        np.testing.assert_array_equal(back.trajectories[k], r.trajectories[k])
+    np.testing.assert_array_equal(back.status, r.status)
+    assert back.reasons == r.reasons and back.units() == r.units()

@@ -332,11 +332,11 @@ def check_params_in_graph(params: "Params", names: tuple[str, ...], traces=(), s
     payload = jnp.take_along_axis(jnp.stack(payloads), first[None], axis=0)[0]
     failed = jnp.any(bad, axis=0)  # (B,)
     rows = bad.shape[1]
-    position = _batch_position(bad.astype(jnp.int32))  # -1 outside vmap; `bad` is batched if any input is
+    position = _batch_position(bad.astype(jnp.int32)).astype(jnp.int64)  # -1 outside vmap; `bad` is batched if any input is
     if single:
         flat = jnp.broadcast_to(position, (rows,))
     else:
-        flat = jnp.where(position >= 0, position * rows, 0) + jnp.arange(rows)
+        flat = jnp.where(position >= 0, position * rows, 0) + jnp.arange(rows, dtype=jnp.int64)
     field = (2**_POSITION_BITS - 1 - flat).astype(jnp.int64)  # flat = -1 (no index): the largest
     code = jnp.where(failed, field << _POSITION_SHIFT | first.astype(jnp.int64) << _INPUT_SHIFT | payload, 0)
     messages = _InputMessages(tuple(name for name, _ in inputs))
