@@ -22,9 +22,11 @@ def test_committed_without_outputs(path):
             assert not cell.outputs and cell.execution_count is None, f"{path.name} has stale outputs"
 
 
-# The two that train through the simulator take 25-40 s each even at smoke size: they run
-# with `-m slow` (their APIs are tested in test_end_to_end.py, test_fit.py, test_mlp.py).
-HEAVY = {"02_training.ipynb", "03_gradient_tuning.ipynb"}
+# The three that train through the simulator take 25-40 s each even at smoke size (06: its
+# three compilations of a derivative, 100 s or more on a loaded 2-core machine): they run
+# with `-m slow` (their APIs are tested in test_end_to_end.py, test_fit.py, test_mlp.py,
+# test_transforms.py).
+HEAVY = {"02_training.ipynb", "03_gradient_tuning.ipynb", "06_jax_patterns.ipynb"}
 # The explorer runs whole (and then some) in test_feel_explorer_redraws_for_new_values.
 RUN_ELSEWHERE = {"05_feel_explorer.ipynb"}
 
