@@ -1,6 +1,7 @@
 """jaxsbw.frequency_response against simulated sines, python-control, loops, finite differences."""
 
 import control
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -183,7 +184,9 @@ def test_bad_input_raises_naming_it(kwargs, pattern):
 def test_bad_params_raise():
     with pytest.raises(ValueError, match="params must be a jaxsbw.Params"):
         jaxsbw.frequency_response({"V": 10.0}, [1.0])
-    mixed = jaxsbw.paper_params("dry").replace(V=jnp.array([10.0, 20.0]))
+    with pytest.raises(ValueError, match=r"parameter V has shape \(2,\); this Params holds one scenario"):
+        jaxsbw.paper_params("dry").replace(V=jnp.array([10.0, 20.0]))
+    mixed = eqx.tree_at(lambda q: q.V, jaxsbw.paper_params("dry"), jnp.array([10.0, 20.0]))
     with pytest.raises(ValueError, match=r"leaves of shapes .* are not allowed"):
         jaxsbw.frequency_response(mixed, [1.0])
     with pytest.raises(ValueError, match="Nyquist frequency 1/\\(2 ctrl_period\\) = 250 Hz"):
