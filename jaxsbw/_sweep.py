@@ -284,7 +284,7 @@ def _sweep_periods(base_params: Params, swept: dict, n: int, kwargs: dict) -> Sw
     """`sweep` with `ctrl_period` among the swept names: one sweep per distinct period (the
     period fixes the number of controller steps, so each is its own compiled program), the
     rows put back in the caller's order."""
-    if is_traced((base_params, swept)):
+    if is_traced((base_params, swept, kwargs["road_feel"])):
         raise ValueError("ctrl_period cannot be swept under a JAX transformation (it fixes the number of "
                          "controller steps); sweep it with concrete values")
     if kwargs["steering"] is not None or kwargs["road"] is not None:
