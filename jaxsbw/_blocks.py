@@ -23,6 +23,7 @@ import math
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import _metrics
 from ._engine import (
@@ -45,22 +46,26 @@ SEGMENT = 256  # blocks per segment at most: bounds memory to chunk x 18 x segme
 
 
 def applies(params: Params, road_feel) -> bool:
-    """Whether the loop is autonomous and linear below the limit: sine steering, linear tire,
-    Eq. (48) (a network would make the current nonlinear)."""
-    return params.steer_input == "sine" and tire_model(params.tire).linear and road_feel is None
+    """Whether the loop is autonomous and linear below the limit: sine steering without a
+    fade-in, linear tire, Eq. (48) (a network would make the current nonlinear)."""
+    # The fade-in makes the loop time-varying over its first `steer_fade_time` seconds.
+    no_fade = not isinstance(params.steer_fade_time, jax.core.Tracer) and bool(np.all(np.asarray(params.steer_fade_time) == 0))
+    return params.steer_input == "sine" and tire_model(params.tire).linear and road_feel is None and no_fade
 
 
 def loop_matrices(params: Params, names=()):
     """`Psi` `(B, 18, 18)` of one controller period with the clip removed, and `C` `(B, K, 18)`
     of the signals `names` (`tracking_error` among them), from the engine's own step and signals.
     Needs the sine steering (and a sine or flat road), whose inputs live in the state."""
-    p = eqx.tree_at(lambda q: q.v_max, params, jnp.full_like(params.v_max, jnp.inf))  # no clip
+    # No clip (so no anti-windup either), and the sine without its fade-in: the autonomous loop.
+    p = eqx.tree_at(lambda q: (q.v_max, q.steer_fade_time), params,
+                    (jnp.full_like(params.v_max, jnp.inf), jnp.zeros_like(params.steer_fade_time)))
     advance = _exponential_advance(discretise(p), p, 1)
     signals = _signals_fn(p, None)
 
     def step(z):
-        u, ref, _, _ = sampled_controller(z, 0.0, p, "exponential")
-        return advance(z, u, next_error_integral(z[13], ref, z[6], p))
+        u, ref, _, _, v = sampled_controller(z, 0.0, p, "exponential", unclipped=True)
+        return advance(z, u, next_error_integral(z[13], ref, z[6], p, v))
 
     def rows(z):
         u, _, delta_sw, w = sampled_controller(z, 0.0, p, "exponential")
@@ -160,7 +165,11 @@ def block_metrics(params: Params, n: int, specs: dict):
     divergence bounds), all `(B,)`."""
     checks = {"_voltage": ("motor_voltage", "peak"), "_delta_fw": ("delta_fw", "peak"), "_beta": ("beta", "peak"),
               "_x2": ("x2", "peak")}
-    every = {**specs, **checks}
+    # Below the limit (the only case this path returns) no sample is saturated: that indicator,
+    # the one signal here that is not linear in the state, is zero at every sample.
+    zero = {k: spec for k, spec in specs.items() if spec[0] == "voltage_saturated"}
+    specs_in = {k: spec for k, spec in specs.items() if k not in zero}
+    every = {**specs_in, **checks}
     names = tuple(sorted({sig for sig, _ in every.values()}))
     col = {name: i for i, name in enumerate(names)}
     Phi, C = loop_matrices(params, names)
@@ -223,4 +232,5 @@ def block_metrics(params: Params, n: int, specs: dict):
     last = jnp.einsum("bkj,bj->bk", C, _bmv(phi(n - 1), z0))
     out = {key: (last[:, col[sig]] if red == "final" else _metrics.finish(red, acc[(sig, red)], n))
            for key, (sig, red) in every.items()}
+    out.update({k: jnp.zeros(B) for k in zero})
     return {k: out[k] for k in specs}, out["_voltage"], (out["_delta_fw"], out["_beta"], out["_x2"])

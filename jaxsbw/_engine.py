@@ -47,8 +47,8 @@ from ._errors import (
 from ._expm import balanced_expm
 from ._model.actuator import actuator_state_space
 from ._model.bicycle import bicycle_state_space, slip_forces
-from ._model.controller import motor_voltage, next_error_integral
-from ._model.inputs import handwheel_angle, road_height
+from ._model.controller import next_error_integral, unclipped_voltage
+from ._model.inputs import fade_in, handwheel_angle, road_height
 from ._model.loop import N_STATES, loop_signals, plant_vector_field
 from ._model.params import Params
 from ._model.quarter_car import quarter_car_state_space
@@ -386,7 +386,10 @@ def _inputs_at(z, k, p: Params, integrator: str, traces: Traces):
         delta_sw = _at(traces.steering, i)
         rate = (delta_sw - _at(traces.steering, jnp.maximum(i - 1, 0))) / p.ctrl_period
     elif p.steer_input == "sine" and integrator == "exponential":
-        delta_sw, rate = z[16], 2 * jnp.pi * p.steer_freq * z[17]
+        # The oscillator carries the sine exactly; the fade-in window multiplies at the sample.
+        window, window_rate = fade_in(t, p)
+        delta_sw = window * z[16]
+        rate = window * 2 * jnp.pi * p.steer_freq * z[17] + window_rate * z[16]
     else:
         delta_sw, rate = handwheel_angle(t, p)
     if traces.road is not None:
@@ -398,14 +401,17 @@ def _inputs_at(z, k, p: Params, integrator: str, traces: Traces):
     return delta_sw, rate, w
 
 
-def sampled_controller(z, k, p: Params, integrator: str, traces: Traces = Traces()):
+def sampled_controller(z, k, p: Params, integrator: str, traces: Traces = Traces(), unclipped: bool = False):
     """The controller at sample `k` (a float, `t_k = k Ts`) of state `z`: `(u, delta_ref,
     delta_sw, w)`, the clipped voltage it holds (V), the front-wheel reference (rad), the
     handwheel angle (rad) and the road height (m) there (`motor_voltage` of
-    `jaxsbw/_model/controller.py`, docs/model.md)."""
+    `jaxsbw/_model/controller.py`, docs/model.md); with `unclipped`, the voltage before the
+    limit `v_k` (V) as a fifth entry (the anti-windup reads it)."""
     delta_sw, rate, w = _inputs_at(z, jnp.asarray(k, jnp.float64), p, integrator, traces)
     delta_ref, rate_ref = delta_sw / p.steering_ratio, rate / p.steering_ratio
-    return motor_voltage(delta_ref, rate_ref, z[6], z[5] / p.Jt, z[13], p), delta_ref, delta_sw, w
+    v = unclipped_voltage(delta_ref, rate_ref, z[6], z[5] / p.Jt, z[13], p)
+    out = (jnp.clip(v, -p.v_max, p.v_max), delta_ref, delta_sw, w)
+    return out + (v,) if unclipped else out
 
 
 def run(
@@ -496,8 +502,8 @@ def _rollout(p: Params, signals, traces: Traces, *, n, decimation, integrator, o
 
     def period(z, u, code, steps, k):
         """From sample k (state z, its held voltage u) to sample k + 1 and its voltage."""
-        _, delta_ref, _, _ = sampled_controller(z, k, p, integrator, traces)
-        integral = next_error_integral(z[13], delta_ref, z[6], p)
+        _, delta_ref, _, _, v = sampled_controller(z, k, p, integrator, traces, unclipped=True)
+        integral = next_error_integral(z[13], delta_ref, z[6], p, v)
         segment = None
         if traces.road is not None:  # the trace's straight line over [t_k, t_k+1]: (w_k, slope)
             i = k.astype(jnp.int32)
@@ -574,7 +580,13 @@ def _signals_fn(p: Params, road_feel):
             return jnp.moveaxis(jax.vmap(one, in_axes=(0, -1))(stacked, x), 0, -1)
 
         road_feel = _MappedLaw(law)
-    return lambda sample: loop_signals(sample.state, sample.voltage, sample.delta_sw, sample.w, p, road_feel)
+    def signals(sample):
+        out = loop_signals(sample.state, sample.voltage, sample.delta_sw, sample.w, p, road_feel)
+        # 1 where the held voltage sits at the limit (for the `saturated_fraction` metric).
+        out["voltage_saturated"] = jnp.where(jnp.abs(sample.voltage) >= p.v_max, 1.0, 0.0)
+        return out
+
+    return signals
 
 
 class _MappedLaw:

@@ -77,7 +77,9 @@ def _block_chunk(params: Params, options: SweepOptions):
     metrics, voltage, (delta_fw, beta, x2) = _blocks.block_metrics(params, options.n, options.specs)
     finite = jnp.all(jnp.stack([jnp.isfinite(v) for v in metrics.values()]), axis=0)
     status = jnp.where(within_bounds(delta_fw, beta, x2) & finite, STATUS_OK, STATUS_DIVERGED)
-    status = jnp.where(voltage < params.v_max, status, _NEEDS_ENGINE).astype(jnp.int32)
+    # A row that reaches the limit, or whose sine fades in (a time-varying start), is the engine's.
+    autonomous = (voltage < params.v_max) & (params.steer_fade_time == 0)
+    status = jnp.where(autonomous, status, _NEEDS_ENGINE).astype(jnp.int32)
     return metrics, status, None
 
 

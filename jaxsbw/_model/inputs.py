@@ -14,10 +14,27 @@ from .params import Params
 _EDGE = 1e-12  # s
 
 
+def fade_in(t, params: Params):
+    """The sine input's fade-in window `h(t)` (-) and its rate (1/s): a raised cosine
+    `h = (1 - cos(pi t / T)) / 2` for `0 <= t < T` and 1 after, `T` = `steer_fade_time` (s);
+    `T = 0` gives `h = 1`, the sine from its full rate at t = 0. `h` and its derivative are
+    continuous (zero slope at both ends), so the faded sine starts from rest and the
+    feed-forward rate `d(h sin)/dt` has no step (docs/choices.md)."""
+    T = params.steer_fade_time
+    on = T > 0
+    T_safe = jnp.where(on, T, 1.0)
+    inside = on & (t < T)
+    phase = jnp.pi * jnp.clip(t / T_safe, 0.0, 1.0)
+    window = jnp.where(inside, 0.5 * (1 - jnp.cos(phase)), 1.0)
+    rate = jnp.where(inside, 0.5 * jnp.pi / T_safe * jnp.sin(phase), 0.0)
+    return window, rate
+
+
 def handwheel_angle(t, params: Params):
     """Driver's handwheel angle `delta_sw(t)` (rad) and its rate (rad/s).
 
-    - `"sine"`: `steer_amp sin(2 pi steer_freq t)`;
+    - `"sine"`: `h(t) steer_amp sin(2 pi steer_freq t)`, `h` the fade-in window of `fade_in`
+      (1 with `steer_fade_time` = 0);
     - `"step"`: `steer_amp` from `t = steer_t0` on;
     - `"ramp_hold"`: a linear ramp from 0 at `steer_t0` to `steer_amp` over
       `steer_ramp_time`, held afterwards.
@@ -28,7 +45,9 @@ def handwheel_angle(t, params: Params):
     p = params
     if p.steer_input == "sine":
         omega = 2 * jnp.pi * p.steer_freq
-        return p.steer_amp * jnp.sin(omega * t), p.steer_amp * omega * jnp.cos(omega * t)
+        window, window_rate = fade_in(t, p)
+        angle = p.steer_amp * jnp.sin(omega * t)
+        return window * angle, window * p.steer_amp * omega * jnp.cos(omega * t) + window_rate * angle
     if p.steer_input == "step":
         on = t >= p.steer_t0 - _EDGE
         return jnp.where(on, p.steer_amp, 0.0), jnp.zeros_like(t * p.steer_amp)

@@ -22,6 +22,7 @@ SURFACES: tuple[str, ...] = ("dry", "wet", "icy")
 STEER_INPUTS: tuple[str, ...] = ("sine", "step", "ramp_hold")
 ROAD_INPUTS: tuple[str, ...] = ("sine", "flat")
 TIRES: tuple[str, ...] = tuple(TIRE_MODELS)
+ANTIWINDUP: tuple[str, ...] = ("clamp", "back_calculation", "none")
 
 # Admissible ranges, by kind of quantity.
 _RANGES = {
@@ -118,18 +119,24 @@ class Params(eqx.Module):
     steer_t0: ParamValue = _param("s", "nonnegative", "project", "start time of the step or ramp")
     steer_ramp_time: ParamValue = _param("s", "positive", "project", "duration of the ramp of the ramp-and-hold input")
     steering_ratio: ParamValue = _param("-", "positive", "project", "handwheel angle / front-wheel reference angle")
+    steer_fade_time: ParamValue = _param("s", "nonnegative", "project",
+                                         "raised-cosine fade-in of the sine input from t = 0 (0: none)")
     # --- Front-wheel position controller, project ------------------------------------------
     ctrl_kp: ParamValue = _param("V/rad", "real", "project", "proportional gain on the front-wheel angle error")
     ctrl_ki: ParamValue = _param("V/(rad s)", "real", "project", "integral gain on the front-wheel angle error")
     ctrl_kd: ParamValue = _param("V s/rad", "real", "project", "derivative gain on the front-wheel rate error")
     ctrl_ff: ParamValue = _param("-", "real", "project", "fraction of back-EMF feed-forward (1 = full)")
     v_max: ParamValue = _param("V", "positive", "project", "motor voltage limit (symmetric clip)")
+    ctrl_tracking_time: ParamValue = _param("s", "positive", "project",
+                                            "tracking time T_t of the back-calculation anti-windup")
     # --- Tire friction, project (docs/tires.md) --------------------------------------------
     mu: ParamValue = _param("-", "positive", "project", "tire-road friction coefficient (per surface; brush and magic tires)")
     g: ParamValue = _param("m/s^2", "positive", "project", "gravitational acceleration (static axle loads)")
     # --- Structure ------------------------------------------------------------------------
     steer_input: Literal["sine", "step", "ramp_hold"] = eqx.field(static=True, default="sine")
     road_input: Literal["sine", "flat"] = eqx.field(static=True, default="sine")
+    # How the error integral stops winding up at the voltage limit (docs/choices.md).
+    ctrl_antiwindup: Literal["clamp", "back_calculation", "none"] = eqx.field(static=True, default="clamp")
     # A built-in tire is kept as its name (so `params.tire == "brush"` reads as it always has);
     # any other `AbstractTire` is kept as the object.
     tire: "str | AbstractTire" = eqx.field(static=True, default="linear", converter=_tire_name)
@@ -145,6 +152,8 @@ class Params(eqx.Module):
 
     def __check_init__(self):
         _check_structure(self.steer_input, self.road_input, self.tire)
+        if self.ctrl_antiwindup not in ANTIWINDUP:
+            raise ValueError(f"ctrl_antiwindup={self.ctrl_antiwindup!r} is not allowed; choose one of {ANTIWINDUP}")
         if isinstance(self.ctrl_period, jax.core.Tracer):
             raise ValueError("ctrl_period must be a Python number (it fixes the number of controller steps), "
                              "not a traced value")
@@ -327,11 +336,13 @@ _PROJECT = dict(
     steer_t0=0.5,
     steer_ramp_time=1.0,
     steering_ratio=15.0,
+    steer_fade_time=0.0,
     ctrl_kp=1.2e4,
     ctrl_ki=2.0e5,
     ctrl_kd=300.0,
     ctrl_ff=1.0,
     v_max=100.0,
+    ctrl_tracking_time=0.01,
     g=9.81,
 )
 
