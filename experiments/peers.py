@@ -78,7 +78,13 @@ def handwheel(params, t, P=None):
     a, t0, T = P["steer_amp"], P["steer_t0"], P["steer_ramp_time"]
     if params.steer_input == "sine":
         w = 2 * np.pi * P["steer_freq"]
-        return a * np.sin(w * t), a * w * np.cos(w * t)
+        # The raised-cosine fade-in over steer_fade_time (none when it is 0).
+        T = P["steer_fade_time"]
+        t = np.asarray(t, dtype=float)
+        inside = (t < T) if T > 0 else np.zeros(t.shape, bool)
+        h = np.where(inside, 0.5 * (1 - np.cos(np.pi * t / (T if T > 0 else 1.0))), 1.0)
+        dh = np.where(inside, 0.5 * np.pi / (T if T > 0 else 1.0) * np.sin(np.pi * t / (T if T > 0 else 1.0)), 0.0)
+        return h * a * np.sin(w * t), h * a * w * np.cos(w * t) + dh * a * np.sin(w * t)
     if params.steer_input == "step":
         return np.where(t >= t0, a, 0.0), np.zeros_like(t)
     s = (t - t0) / T
@@ -87,8 +93,25 @@ def handwheel(params, t, P=None):
 
 def _voltage(P, ref, rref, z, integral):
     u = (P["ctrl_ff"] * P["Kwm"] / (P["Gr"] * P["Gmr"]) * rref + P["ctrl_kp"] * (ref - z[..., 6])
-         + P["ctrl_ki"] * integral + P["ctrl_kd"] * (rref - z[..., 5] / P["Jt"]))
-    return np.clip(u, -P["v_max"], P["v_max"])
+         + P["ctrl_ki"] * integral + P["ctrl_kd"] * (rref - z[..., 5] / P["Jt"])
+         - P["ctrl_kt"] * z[..., 4] - P["ctrl_kc"] * z[..., 0] / P["Lwa"])
+    return u
+
+
+def _clip(P, v):
+    return np.clip(v, -P["v_max"], P["v_max"])
+
+
+def _next_integral(params, P, integral, err, v):
+    """The error integral's update by the anti-windup law (docs/choices.md)."""
+    law = params.ctrl_antiwindup
+    if law == "none":
+        return integral + P["ctrl_period"] * err
+    if law == "clamp":
+        hold = (np.abs(v) > P["v_max"]) & (P["ctrl_ki"] * err * v > 0)
+        return integral + P["ctrl_period"] * np.where(hold, 0.0, err)
+    # back-calculation: the clipped part fed back through the tracking time
+    return integral + P["ctrl_period"] * (err + (_clip(P, v) - v) / (P["ctrl_ki"] * P["ctrl_tracking_time"]))
 
 
 def sampled_loop(params, t1, steering=None, road=None):
@@ -118,7 +141,8 @@ def sampled_loop(params, t1, steering=None, road=None):
     integral = 0.0
     out = {k: np.zeros(n) for k in SIGNALS}
     for k in range(n):
-        z[13] = _voltage(P, ref[k], rref[k], z, integral)  # clipped, held over the period
+        v = _voltage(P, ref[k], rref[k], z, integral)
+        z[13] = _clip(P, v)  # clipped, held over the period
         te = tau @ z
         current = P["a"] * 100 * z[11] + P["b"] * z[6] + P["c"] * te  # Eq. (48), X2 in cm
         sample = dict(delta_sw=dsw[k], delta_fw=z[6], beta=z[7], yaw_rate=z[8], tau_e=te, x1=z[9], x2=z[11],
@@ -126,7 +150,7 @@ def sampled_loop(params, t1, steering=None, road=None):
                       feedback_torque=P["Kwm"] * current)
         for name, value in sample.items():
             out[name][k] = value
-        integral += Ts * (ref[k] - z[6])  # the forward rectangle rule
+        integral = _next_integral(params, P, integral, ref[k] - z[6], v)  # the forward rectangle rule
         if road is not None and k + 1 < n:
             z[14], z[15] = road[k], (road[k + 1] - road[k]) / Ts
         z = Phi @ z
@@ -141,6 +165,7 @@ class NumpySampledSweep:
 
     def __init__(self, params_list):
         self.P = [values(p) for p in params_list]
+        self.params0 = params_list[0]
         mats = [plant_matrix(p) for p in params_list]
         self.Ts = self.P[0]["ctrl_period"]
         self.Phi = np.stack([expm(M * self.Ts) for M, _ in mats])  # (B, 16, 16)
@@ -170,14 +195,15 @@ class NumpySampledSweep:
         for k in range(n):
             t = k * self.Ts
             ref, rref = amp * np.sin(self.ws * t), amp * self.ws * np.cos(self.ws * t)
-            z[:, 13] = u = _voltage(P, ref, rref, z, integral)
+            v = _voltage(P, ref, rref, z, integral)
+            z[:, 13] = u = _clip(P, v)
             s = np.einsum("bkj,bj->bk", self.C, z)
             np.maximum(peak, np.abs(s), out=peak)
             sq_fb += s[:, 0] ** 2
             err = ref - z[:, 6]
             sq_err += err**2
             np.maximum(peak_u, np.abs(u), out=peak_u)
-            integral += self.Ts * err
+            integral = _next_integral(self.params0, P, integral, err, v)
             z = np.einsum("bij,bj->bi", self.Phi, z)
         return dict(peak_feedback_torque=peak[:, 0], rms_feedback_torque=np.sqrt(sq_fb / n), peak_tau_e=peak[:, 1],
                     peak_x2=peak[:, 2], tracking_rms_error=np.sqrt(sq_err / n), peak_motor_voltage=peak_u,
@@ -226,7 +252,7 @@ class ContinuousLoop:
         ref, rref = dsw / P["steering_ratio"], rate / P["steering_ratio"]
         z = np.zeros(PLANT)
         z[:13] = y[:13]
-        z[13] = _voltage(P, ref, rref, y, y[13])
+        z[13] = _clip(P, _voltage(P, ref, rref, y, y[13]))
         if self.params.road_input == "sine":
             wr = 2 * np.pi * P["road_freq"]
             z[14], z[15] = P["w_amp"] * np.sin(wr * t), P["w_amp"] * np.cos(wr * t)

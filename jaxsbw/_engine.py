@@ -409,7 +409,7 @@ def sampled_controller(z, k, p: Params, integrator: str, traces: Traces = Traces
     limit `v_k` (V) as a fifth entry (the anti-windup reads it)."""
     delta_sw, rate, w = _inputs_at(z, jnp.asarray(k, jnp.float64), p, integrator, traces)
     delta_ref, rate_ref = delta_sw / p.steering_ratio, rate / p.steering_ratio
-    v = unclipped_voltage(delta_ref, rate_ref, z[6], z[5] / p.Jt, z[13], p)
+    v = unclipped_voltage(delta_ref, rate_ref, z[6], z[5] / p.Jt, z[13], p, z[4], z[0] / p.Lwa)
     out = (jnp.clip(v, -p.v_max, p.v_max), delta_ref, delta_sw, w)
     return out + (v,) if unclipped else out
 

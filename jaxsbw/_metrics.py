@@ -16,7 +16,9 @@ import jax.numpy as jnp
 from ._model.loop import SIGNAL_UNITS
 
 # Signals a metric can reduce: everything a simulation records, plus the tracking error.
-METRIC_SIGNAL_UNITS = {**{k: v for k, v in SIGNAL_UNITS.items() if k != "t"}, "tracking_error": "rad"}
+# `voltage_saturated` is 1 at a sample whose held voltage sits at the limit `v_max`, else 0.
+METRIC_SIGNAL_UNITS = {**{k: v for k, v in SIGNAL_UNITS.items() if k != "t"}, "tracking_error": "rad",
+                       "voltage_saturated": "-"}
 
 def _later(a, b):
     return b
@@ -54,6 +56,8 @@ METRICS = dict(
     peak_tau_e=("tau_e", "peak"),
     peak_x2=("x2", "peak"),
     tracking_rms_error=("tracking_error", "rms"),
+    rms_tracking_error=("tracking_error", "rms"),
+    saturated_fraction=("voltage_saturated", "mean"),
     peak_motor_voltage=("motor_voltage", "peak"),
     peak_motor_current=("motor_current", "peak"),
 )
@@ -100,9 +104,13 @@ def reduce_samples(reduction: str, xs, axis: int = -1):
     return finish(reduction, partial, xs.shape[0])
 
 
-def with_tracking_error(signals: dict) -> dict:
-    """The recorded signals plus `tracking_error = delta_ref - delta_fw` (rad)."""
-    return {**signals, "tracking_error": signals["delta_ref"] - signals["delta_fw"]}
+def with_tracking_error(signals: dict, v_max=None) -> dict:
+    """The recorded signals plus `tracking_error = delta_ref - delta_fw` (rad) and, given the
+    limit `v_max` (V, broadcast against the signals), `voltage_saturated` (-)."""
+    out = {**signals, "tracking_error": signals["delta_ref"] - signals["delta_fw"]}
+    if v_max is not None:
+        out["voltage_saturated"] = jnp.where(jnp.abs(signals["motor_voltage"]) >= v_max, 1.0, 0.0)
+    return out
 
 
 def metric_specs(metrics) -> dict:

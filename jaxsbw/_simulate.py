@@ -1,5 +1,7 @@
 """Simulations of the coupled loop on a uniform grid: one scenario, or every surface at once."""
 
+import math
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -11,6 +13,7 @@ from ._engine import PerScenario, Traces, run
 from ._errors import STATUS_MESSAGES, STATUS_OK
 from ._model.loop import SIGNAL_UNITS
 from ._model.params import SURFACES, Params, check_traced_params, paper_params, stack_params
+from ._model.tire import tire_model
 from ._observers import TrajectoryObserver
 from ._validation import (
     adaptive_options,
@@ -45,6 +48,9 @@ class Trajectory(eqx.Module):
     - `status` (int): 0 when the simulation succeeded; see `message`.
     - `num_steps` (int): controller periods simulated (`integrator="exponential"`) or
       accepted diffrax steps (`"adaptive"`).
+    - `limits`: the bounds [`Trajectory.warnings`][] checks against, per scenario:
+      `v_max` (V), `lateral_limit` (m/s^2; `mu g` for the linear tire, `inf` for the others).
+    - `warnings` (property): one line for each way the run left the model, with its time.
 
     After a divergence every later sample is `nan`.
     """
@@ -68,6 +74,24 @@ class Trajectory(eqx.Module):
     state: StateSignal
     status: Status
     num_steps: Status
+    limits: dict
+
+    @property
+    def warnings(self) -> tuple:
+        """Where the result leaves the model, as one-line strings (empty when it does not):
+
+        - the voltage at the limit in more than `SATURATION_WARNING_FRACTION` of the samples
+          (the controller cannot hold the wheel: the tracking error is the actuator's, not
+          the controller's);
+        - the linear tire beyond `mu g` of lateral acceleration (a real tire would slide);
+        - the side slip `beta` or a slip angle beyond `SMALL_ANGLE_LIMIT` (rad), where the
+          bicycle model's small-angle forms (Eqs. 17-23) stop holding.
+
+        Each line gives the sample time at which it starts. The status stays `ok` (the
+        numbers are right for the model); a batched trajectory gives one tuple per scenario.
+        Computed from the concrete arrays: not available inside `jit` (a `ValueError` there).
+        """
+        return trajectory_warnings(self)
 
     @property
     def ok(self):
@@ -85,6 +109,50 @@ class Trajectory(eqx.Module):
     def signals(self) -> dict:
         """The recorded signals (not `state`, `status`, `num_steps`) as a dict of arrays."""
         return {name: getattr(self, name) for name in SIGNAL_UNITS}
+
+
+# Where a result leaves the model (docs/choices.md, "Results that say when they leave the model").
+SATURATION_WARNING_FRACTION = 0.05  # of the samples at the voltage limit
+SMALL_ANGLE_LIMIT = math.radians(10.0)  # rad: tan(x) differs from x by 1% there
+
+
+def trajectory_warnings(traj: "Trajectory"):
+    """[`Trajectory.warnings`][]: a tuple of strings, or a list of them for a batch."""
+    leaves = [traj.t, traj.motor_voltage, *traj.limits.values()]
+    if any(isinstance(x, jax.core.Tracer) for x in leaves):
+        raise ValueError("Trajectory.warnings needs concrete arrays; it is not available inside jit, vmap or grad "
+                         "(read it from the trajectory the call returns)")
+    t = np.asarray(traj.t)
+    if t.ndim == 2:
+        return [trajectory_warnings(jax.tree.map(lambda x: x[i], traj)) for i in range(t.shape[0])]
+    lim = {k: float(np.asarray(v)) for k, v in traj.limits.items()}
+    out = []
+
+    def first(mask):
+        return float(t[np.argmax(mask)])
+
+    u = np.asarray(traj.motor_voltage)
+    finite = np.isfinite(u)
+    at_limit = finite & (np.abs(u) >= lim["v_max"])
+    fraction = at_limit.sum() / max(int(finite.sum()), 1)
+    if fraction > SATURATION_WARNING_FRACTION:
+        out.append(f"t = {first(at_limit):.3f} s: motor voltage at the limit v_max = {lim['v_max']:g} V in "
+                   f"{100 * fraction:.1f}% of the samples (more than {100 * SATURATION_WARNING_FRACTION:g}%): "
+                   "the actuator cannot hold the wheel")
+    ay = np.abs(np.asarray(traj.lateral_acceleration))
+    over = ay > lim["lateral_limit"]
+    if over.any():
+        out.append(f"t = {first(over):.3f} s: lateral acceleration {np.nanmax(ay):.3g} m/s^2 beyond mu g = "
+                   f"{lim['lateral_limit']:.3g} m/s^2 with the linear tire (a real tire would slide)")
+    beta = np.asarray(traj.beta)
+    alpha_r = -beta + lim["lr_over_V"] * np.asarray(traj.yaw_rate)  # Eq. (18)
+    for name, x in (("side slip beta", beta), ("front slip angle alpha_f", np.asarray(traj.alpha_f)),
+                    ("rear slip angle alpha_r", alpha_r)):
+        big = np.abs(x) > SMALL_ANGLE_LIMIT
+        if big.any():
+            out.append(f"t = {first(big):.3f} s: {name} reaches {math.degrees(np.nanmax(np.abs(x))):.1f} deg, beyond "
+                       f"the small-angle model's {math.degrees(SMALL_ANGLE_LIMIT):g} deg")
+    return tuple(out)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -111,7 +179,11 @@ def _simulate_batch(params: Params, road_feel, n: int, dt: float, decimation: in
     )
     batch = status.shape[0]
     t = jnp.broadcast_to(jnp.arange(n, dtype=jnp.float64) * dt, (batch, n))
-    traj = Trajectory(t=t, **signals, state=state, status=status, num_steps=steps)
+    linear = tire_model(params.tire).linear
+    limits = dict(v_max=params.v_max,
+                  lateral_limit=params.mu * params.g if linear else jnp.full_like(params.mu, jnp.inf),
+                  lr_over_V=params.lr / params.V)
+    traj = Trajectory(t=t, **signals, state=state, status=status, num_steps=steps, limits=limits)
     return jax.tree.map(lambda x: x[0], traj) if single else traj
 
 

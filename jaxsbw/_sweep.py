@@ -54,7 +54,7 @@ def _chunk(rows, road_feel, options: SweepOptions):
                               road_feel=road_feel, observer=observer, adaptive=options.adaptive, traces=traces)
     if not options.keep:
         return observed, status, None
-    signals = _metrics.with_tracking_error(observed[0])  # name -> (B, n)
+    signals = _metrics.with_tracking_error(observed[0], params.v_max[:, None])  # name -> (B, n)
     metrics = {k: _metrics.reduce_samples(red, signals[sig], axis=-1) for k, (sig, red) in options.specs.items()}
     return metrics, status, signals
 

@@ -99,6 +99,11 @@ def _run_simulate(args) -> int:
         traj = simulate_surfaces(**options, **overrides)
     jax.block_until_ready(traj)
     print(f"  simulated in {time.perf_counter() - start:.1f} s (compilation included)", flush=True)
+    # Where a result leaves the model (Trajectory.warnings): one line each, the status stays ok.
+    warnings = traj.warnings
+    for i, lines in enumerate([warnings] if np.ndim(traj.t) == 1 else warnings):
+        for line in lines:
+            print(f"  warning ({surfaces[i]}): {line}", flush=True)
 
     batched = np.ndim(traj.t) == 2
     params = stack_params([paper_params(s, **overrides) for s in surfaces])

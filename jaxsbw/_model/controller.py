@@ -18,9 +18,12 @@ import jax.numpy as jnp
 from .params import Params
 
 
-def unclipped_voltage(delta_ref, delta_ref_rate, delta_fw, wheel_rate, error_integral, params: Params):
-    """The controller's law before the limit, `v_k` (V): feed-forward plus PID (see
-    `motor_voltage`, which clips it)."""
+def unclipped_voltage(delta_ref, delta_ref_rate, delta_fw, wheel_rate, error_integral, params: Params,
+                      tie_rod_windup=0.0, motor_current=0.0):
+    """The controller's law before the limit, `v_k` (V): feed-forward, PID on the wheel angle,
+    and the two inner feedbacks that damp the wheel's mode (see `motor_voltage`, which clips
+    it; docs/choices.md): `tie_rod_windup` (rad), the rack's steering angle minus the wheel's
+    (the tie-rod deflection, state `q16`), and `motor_current` (A)."""
     p = params
     velocity_gain = p.Kwm / (p.Gr * p.Gmr)  # V per rad/s of wheel rate, back-EMF only
     error = delta_ref - delta_fw
@@ -29,14 +32,17 @@ def unclipped_voltage(delta_ref, delta_ref_rate, delta_fw, wheel_rate, error_int
         + p.ctrl_kp * error
         + p.ctrl_ki * error_integral
         + p.ctrl_kd * (delta_ref_rate - wheel_rate)
+        - p.ctrl_kt * tie_rod_windup
+        - p.ctrl_kc * motor_current
     )
 
 
-def motor_voltage(delta_ref, delta_ref_rate, delta_fw, wheel_rate, error_integral, params: Params):
+def motor_voltage(delta_ref, delta_ref_rate, delta_fw, wheel_rate, error_integral, params: Params,
+                  tie_rod_windup=0.0, motor_current=0.0):
     """The voltage `u_k` (V) the controller computes at sample `t_k` and holds until `t_{k+1}`.
 
     $$u_k = \\mathrm{clip}(v_k, -v_{max}, v_{max}),\\quad v_k = f \\tfrac{K_{wm}}{G_r G_{mr}} \\dot\\delta_{ref,k} + k_p e_k + k_i I_k
-    + k_d (\\dot\\delta_{ref,k} - \\omega_k),\\quad e_k = \\delta_{ref,k} - \\delta_{fw,k}.$$
+    + k_d (\\dot\\delta_{ref,k} - \\omega_k) - k_t q_{16,k} - k_c i_k,\\quad e_k = \\delta_{ref,k} - \\delta_{fw,k}.$$
 
     **Arguments:**
 
@@ -45,8 +51,10 @@ def motor_voltage(delta_ref, delta_ref_rate, delta_fw, wheel_rate, error_integra
     - `delta_fw`, `wheel_rate`: measured front-wheel angle (rad) and rate (rad/s).
     - `error_integral`: the error integral `I_k` (rad s) before this sample's update.
     - `params`: a [`jaxsbw.Params`][] (gains `ctrl_*`, limit `v_max`).
+    - `tie_rod_windup`: rack angle minus wheel angle `q16` (rad); `motor_current`: `i_k` (A).
     """
-    v = unclipped_voltage(delta_ref, delta_ref_rate, delta_fw, wheel_rate, error_integral, params)
+    v = unclipped_voltage(delta_ref, delta_ref_rate, delta_fw, wheel_rate, error_integral, params,
+                          tie_rod_windup, motor_current)
     return jnp.clip(v, -params.v_max, params.v_max)
 
 

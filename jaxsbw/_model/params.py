@@ -126,6 +126,9 @@ class Params(eqx.Module):
     ctrl_ki: ParamValue = _param("V/(rad s)", "real", "project", "integral gain on the front-wheel angle error")
     ctrl_kd: ParamValue = _param("V s/rad", "real", "project", "derivative gain on the front-wheel rate error")
     ctrl_ff: ParamValue = _param("-", "real", "project", "fraction of back-EMF feed-forward (1 = full)")
+    ctrl_kt: ParamValue = _param("V/rad", "real", "project",
+                                 "gain on the tie-rod wind-up (rack steering angle minus wheel angle)")
+    ctrl_kc: ParamValue = _param("V/A", "real", "project", "gain on the motor current (a virtual resistance)")
     v_max: ParamValue = _param("V", "positive", "project", "motor voltage limit (symmetric clip)")
     ctrl_tracking_time: ParamValue = _param("s", "positive", "project",
                                             "tracking time T_t of the back-calculation anti-windup")
@@ -341,6 +344,8 @@ _PROJECT = dict(
     ctrl_ki=2.0e5,
     ctrl_kd=300.0,
     ctrl_ff=1.0,
+    ctrl_kt=0.0,
+    ctrl_kc=0.0,
     v_max=100.0,
     ctrl_tracking_time=0.01,
     g=9.81,
