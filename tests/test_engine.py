@@ -20,6 +20,12 @@ LINEAR_CASES = {
     "ramp and hold, flat road": dict(steer_input="ramp_hold", road_input="flat", steer_t0=0.2,
                                      steer_ramp_time=0.5),
     "period 2 ms": dict(ctrl_period=2e-3, V=15.0),
+    "sine at 34 m/s, no anti-windup": dict(V=34.0, ctrl_antiwindup="none"),
+    "sine at 34 m/s, back-calculation": dict(V=34.0, ctrl_antiwindup="back_calculation"),
+    "step, back-calculation, tie-rod and current feedback": dict(steer_input="step", V=20.0, steer_t0=0.25,
+                                                                  ctrl_antiwindup="back_calculation",
+                                                                  ctrl_kt=3e4, ctrl_kc=0.5),
+    "sine faded in over 0.3 s": dict(steer_fade_time=0.3),
 }
 
 
@@ -46,7 +52,7 @@ def test_linear_tire_equals_an_independent_sampled_data_loop(case):
 
 
 def test_the_recorded_voltage_is_the_held_clipped_sample():
-    params = jaxsbw.paper_params("dry", V=30.0)
+    params = jaxsbw.paper_params("dry", V=30.0, ctrl_antiwindup="none")
     traj = jaxsbw.simulate(params, t1=1.0)
     s = np.asarray(traj.state)
     rate = params.steer_amp * 2 * np.pi * params.steer_freq * np.cos(2 * np.pi * params.steer_freq * traj.t)
@@ -128,12 +134,13 @@ def test_closed_loop_transition_equals_an_independent_construction():
     from scipy.linalg import expm
 
     peers = load_experiment("peers")
-    params = jaxsbw.paper_params("dry", V=23.0, ctrl_period=2e-3)
+    params = jaxsbw.paper_params("dry", V=23.0, ctrl_period=2e-3, ctrl_kt=5e4, ctrl_kc=0.6)
     M, _ = peers.plant_matrix(params)
     Ts = params.ctrl_period
     Phi = expm(M * Ts)[:13]  # over (plant 13, held voltage, road oscillator)
     gain = np.zeros(14)
     gain[6], gain[5], gain[13] = -params.ctrl_kp, -params.ctrl_kd / params.Jt, params.ctrl_ki
+    gain[4], gain[0] = -params.ctrl_kt, -params.ctrl_kc / params.Lwa  # tie-rod wind-up, motor current
     T = np.zeros((14, 14))
     T[:13, :13] = Phi[:, :13]
     T[:13] += np.outer(Phi[:, 13], gain)

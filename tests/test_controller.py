@@ -1,0 +1,160 @@
+"""The road-wheel controller's anti-windup, the sine's fade-in and the warnings of results that
+leave the model, against loops and closed forms written here."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.linalg import expm
+
+import jaxsbw
+
+
+def _loop_here(params, t1, law):
+    """The sampled-data loop of the linear tire written once more, as small as it goes: the
+    plant matrix from the independent peer, the controller and its anti-windup law here."""
+    from helpers import load_experiment
+
+    peers = load_experiment("peers")
+    P = peers.values(params)
+    Ts = P["ctrl_period"]
+    M, _ = peers.plant_matrix(params)
+    Phi = expm(M * Ts)
+    n = int(round(t1 / Ts)) + 1
+    t = np.arange(n) * Ts
+    w = 2 * math.pi * P["steer_freq"]
+    ref = P["steer_amp"] * np.sin(w * t) / P["steering_ratio"]
+    rate = P["steer_amp"] * w * np.cos(w * t) / P["steering_ratio"]
+    z = np.zeros(M.shape[0])
+    z[15] = P["w_amp"]
+    integral, out_u, out_d = 0.0, [], []
+    for k in range(n):
+        e = ref[k] - z[6]
+        v = (P["ctrl_ff"] * P["Kwm"] / (P["Gr"] * P["Gmr"]) * rate[k] + P["ctrl_kp"] * e + P["ctrl_ki"] * integral
+             + P["ctrl_kd"] * (rate[k] - z[5] / P["Jt"]) - P["ctrl_kt"] * z[4] - P["ctrl_kc"] * z[0] / P["Lwa"])
+        u = min(max(v, -P["v_max"]), P["v_max"])
+        out_u.append(u)
+        out_d.append(z[6])
+        if law == "none":
+            integral += Ts * e
+        elif law == "clamp":  # hold while clipped and the error pushes further into the limit
+            if not (abs(v) > P["v_max"] and P["ctrl_ki"] * e * v > 0):
+                integral += Ts * e
+        else:
+            integral += Ts * (e + (u - v) / (P["ctrl_ki"] * P["ctrl_tracking_time"]))
+        z[13] = u
+        z = Phi @ z
+    return t, np.array(out_u), np.array(out_d), ref
+
+
+@pytest.mark.parametrize("law", ["clamp", "back_calculation", "none"])
+def test_anti_windup_laws_equal_a_loop_written_here(law):
+    params = jaxsbw.paper_params("dry", V=34.0, ctrl_antiwindup=law)
+    traj = jaxsbw.simulate(params, t1=1.5)
+    _, u, delta, _ = _loop_here(params, 1.5, law)
+    assert np.sum(np.abs(u) >= params.v_max) > 20  # the limit is exercised
+    np.testing.assert_allclose(traj.motor_voltage, u, rtol=0, atol=1e-9 * params.v_max)
+    np.testing.assert_allclose(traj.delta_fw, delta, rtol=0, atol=1e-9 * np.max(np.abs(delta)))
+
+
+def test_without_the_limit_every_law_is_the_same_loop():
+    """Below the limit the anti-windup never acts: the three laws give one trajectory."""
+    runs = [jaxsbw.simulate(jaxsbw.paper_params("dry", ctrl_antiwindup=law), t1=1.0)
+            for law in ("clamp", "back_calculation", "none")]
+    assert np.max(np.abs(runs[0].motor_voltage)) < 100.0
+    for other in runs[1:]:
+        np.testing.assert_allclose(other.state, runs[0].state, rtol=1e-12, atol=1e-15)
+
+
+def test_anti_windup_removes_the_windup_at_34_m_s():
+    """The measured artefact: without anti-windup the integral winds up to many times v_max and
+    the wheel lags the reference by about its amplitude; clamping keeps ki I within reach."""
+    amp = None
+    errors, integrals = {}, {}
+    for law in ("none", "clamp"):
+        params = jaxsbw.paper_params("dry", preset="tuned", V=34.0, ctrl_antiwindup=law)
+        amp = float(params.steer_amp / params.steering_ratio)
+        traj = jaxsbw.simulate(params, t1=6.0)
+        late = np.asarray(traj.t) >= 2.0
+        e = np.asarray(traj.delta_ref - traj.delta_fw)[late]
+        errors[law] = np.sqrt(np.mean(e**2)) / amp
+        integrals[law] = float(np.max(np.abs(params.ctrl_ki * np.asarray(traj.state)[:, 13])))
+    assert errors["none"] > 1.0  # the wound-up loop: RMS error beyond the reference amplitude
+    assert integrals["none"] > 20 * 100.0
+    assert errors["clamp"] < 0.15
+    assert integrals["clamp"] < 3 * 100.0
+
+
+def test_fade_in_window_and_its_rate():
+    from jaxsbw._model.inputs import fade_in, handwheel_angle
+
+    T = 0.2
+    params = jaxsbw.paper_params("dry", steer_fade_time=T)
+    t = np.linspace(0.0, 0.4, 4001)
+    h, dh = (np.asarray(x) for x in fade_in(t, params))
+    np.testing.assert_allclose(h, np.where(t < T, 0.5 * (1 - np.cos(np.pi * t / T)), 1.0), atol=1e-15)
+    # The rate is the derivative of the window (central differences), zero at both ends.
+    np.testing.assert_allclose(np.gradient(h, t)[1:-1], dh[1:-1], atol=2e-3 * np.max(dh))
+    angle, rate = (np.asarray(x) for x in handwheel_angle(t, params))
+    np.testing.assert_allclose(np.gradient(angle, t)[1:-1], rate[1:-1], atol=1e-3 * np.max(np.abs(rate)))
+    assert angle[0] == 0.0 and rate[0] == 0.0
+    # 0 gives the old input exactly.
+    old = jaxsbw.paper_params("dry")
+    a0, r0 = handwheel_angle(t, old)
+    np.testing.assert_array_equal(a0, old.steer_amp * np.sin(2 * np.pi * old.steer_freq * t))
+
+
+def test_fade_in_removes_the_start_transient():
+    """The sine from its full rate rings the actuator's structural modes (tens of amperes in the
+    first 100 ms); faded in over 0.2 s the motor current stays at its steady size."""
+    first = {}
+    for T in (0.0, 0.2):
+        traj = jaxsbw.simulate(jaxsbw.paper_params("dry", steer_fade_time=T), t1=0.1)
+        first[T] = float(np.max(np.abs(traj.motor_current)))
+    assert first[0.0] > 20.0
+    assert first[0.2] < 0.5
+
+
+def test_warnings_flag_saturation_linear_tire_and_slip():
+    traj = jaxsbw.simulate(jaxsbw.paper_params("dry", preset="tuned", V=34.0, ctrl_antiwindup="none"), t1=2.0)
+    assert traj.status == 0
+    saturation = [w for w in traj.warnings if "motor voltage at the limit" in w]
+    assert len(saturation) == 1
+    u = np.asarray(traj.motor_voltage)
+    fraction = np.mean(np.abs(u) >= 100.0)
+    assert f"{100 * fraction:.1f}%" in saturation[0]
+    assert saturation[0].startswith(f"t = {float(traj.t[np.argmax(np.abs(u) >= 100.0)]):.3f} s")
+    ay = np.abs(np.asarray(traj.lateral_acceleration))
+    assert (any("beyond mu g" in w for w in traj.warnings)) == bool(np.any(ay > 9.81))
+    # The brush tire at 40 m/s slides far beyond the small-angle model, status ok.
+    brush = jaxsbw.simulate(jaxsbw.paper_params("dry", V=40.0, tire="brush"), t1=2.0)
+    assert brush.status == 0
+    beta = np.abs(np.asarray(brush.beta))
+    assert any("side slip beta" in w for w in brush.warnings) == bool(np.any(beta > math.radians(10)))
+    assert not any("beyond mu g" in w for w in brush.warnings)  # the brush tire saturates itself
+    # The paper's operating point leaves nothing to report.
+    assert jaxsbw.simulate(jaxsbw.paper_params("dry"), t1=1.0).warnings == ()
+
+
+def test_warnings_refuse_tracers():
+    import jax
+
+    params = jaxsbw.paper_params("dry")
+
+    def f(V):
+        return jaxsbw.simulate(params.replace(V=V), t1=0.01).warnings
+
+    with pytest.raises(ValueError, match="Trajectory.warnings"):
+        jax.jit(f)(10.0)
+
+
+def test_sweep_saturation_and_tracking_metrics():
+    base = jaxsbw.paper_params("dry")
+    result = jaxsbw.sweep(base, grid=dict(V=[10.0, 34.0]), t1=1.0, metrics=["saturated_fraction", "rms_tracking_error"])
+    for i, V in enumerate((10.0, 34.0)):
+        traj = jaxsbw.simulate(base.replace(V=V), t1=1.0)
+        u = np.asarray(traj.motor_voltage)
+        np.testing.assert_allclose(result.metrics["saturated_fraction"][i], np.mean(np.abs(u) >= base.v_max), atol=1e-15)
+        e = np.asarray(traj.delta_ref - traj.delta_fw)
+        np.testing.assert_allclose(result.metrics["rms_tracking_error"][i], np.sqrt(np.mean(e**2)), rtol=1e-10)
+    assert result.metrics["saturated_fraction"][0] == 0.0 and result.metrics["saturated_fraction"][1] > 0.1
