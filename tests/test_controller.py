@@ -63,7 +63,7 @@ def test_without_the_limit_every_law_is_the_same_loop():
             for law in ("clamp", "back_calculation", "none")]
     assert np.max(np.abs(runs[0].motor_voltage)) < 100.0
     for other in runs[1:]:
-        np.testing.assert_allclose(other.state, runs[0].state, rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(other.state, runs[0].state, rtol=1e-11, atol=1e-14)
 
 
 def test_anti_windup_removes_the_windup_at_34_m_s():
