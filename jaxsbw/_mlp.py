@@ -56,6 +56,8 @@ class RoadFeelMLP(eqx.Module):
     out_mean: Float[Array, ""]
     out_std: Float[Array, ""]
     w_skip: Float[Array, " n_skip"]
+    # The box of the training inputs, rows (min, max), in the inputs' units; None if unknown.
+    input_box: Float[Array, "2 n_inputs"] | None
     n_inputs: int = eqx.field(static=True)
     hidden: int = eqx.field(static=True)
     skip: bool = eqx.field(static=True)
@@ -71,6 +73,7 @@ class RoadFeelMLP(eqx.Module):
         out_mean=0.0,
         out_std=1.0,
         skip: bool = False,
+        input_box=None,
     ):
         """**Arguments:**
 
@@ -82,6 +85,9 @@ class RoadFeelMLP(eqx.Module):
         - `skip`: add a linear input-to-output term `w_skip . z` (not in the paper). Eq. (48)
           is linear, which a tanh layer only approximates; with the skip term the network
           represents it exactly, and the hidden layer fits what is not linear.
+        - `input_box`: `(2, n_inputs)`, the smallest and largest training input of each
+          column (their units), or `None`; `jaxsbw.Trajectory.warnings` reports a run that
+          drives the network outside it. `fit_normalisation` gives it.
 
         **Raises:** `ValueError` for a non-positive size or a standardisation of the wrong
         shape or with a non-positive `std`.
@@ -111,8 +117,11 @@ class RoadFeelMLP(eqx.Module):
         self.in_std = jnp.ones(self.n_inputs) if in_std is None else _as_f64(in_std)
         self.out_mean = _as_f64(out_mean)
         self.out_std = _as_f64(out_std)
+        self.input_box = None if input_box is None else _as_f64(input_box)
 
     def __check_init__(self):
+        if self.input_box is not None and jnp.shape(self.input_box) != (2, self.n_inputs):
+            raise ValueError(f"input_box has shape {jnp.shape(self.input_box)}; it must have shape (2, {self.n_inputs})")
         for name, shape in (
             ("in_mean", (self.n_inputs,)),
             ("in_std", (self.n_inputs,)),
@@ -159,8 +168,8 @@ def fit_normalisation(inputs, targets) -> dict:
     A constant column (for example a single surface's scale factor) gets `std = 1`, so it
     maps to zero rather than to a division by zero.
 
-    **Returns:** a dict with `in_mean`, `in_std`, `out_mean`, `out_std`, the keyword
-    arguments of [`jaxsbw.RoadFeelMLP`][].
+    **Returns:** a dict with `in_mean`, `in_std`, `out_mean`, `out_std` and `input_box`
+    (the inputs' smallest and largest values), the keyword arguments of [`jaxsbw.RoadFeelMLP`][].
     """
     x = np.asarray(inputs, dtype=np.float64)
     y = np.asarray(targets, dtype=np.float64)
@@ -169,7 +178,8 @@ def fit_normalisation(inputs, targets) -> dict:
     in_std = np.where(in_std > 1e-12 * scale, in_std, 1.0)
     out_std = float(y.std())
     out_std = out_std if out_std > 1e-12 * max(float(np.abs(y).max()), 1.0) else 1.0
-    return dict(in_mean=x.mean(axis=0), in_std=in_std, out_mean=float(y.mean()), out_std=out_std)
+    return dict(in_mean=x.mean(axis=0), in_std=in_std, out_mean=float(y.mean()), out_std=out_std,
+                input_box=np.stack([x.min(axis=0), x.max(axis=0)]))
 
 
 def add_scale_factors(inputs, surface_or_params):

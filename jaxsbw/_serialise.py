@@ -13,6 +13,7 @@ import tempfile
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 
 from ._mlp import RoadFeelMLP
 
@@ -47,6 +48,7 @@ def save_model(path, model: RoadFeelMLP) -> None:
         n_inputs=model.n_inputs,
         hidden=model.hidden,
         skip=model.skip,
+        input_box=model.input_box is not None,
         payload_bytes=len(payload),
         sha256=hashlib.sha256(payload).hexdigest(),
     )
@@ -106,8 +108,11 @@ def load_model(path) -> RoadFeelMLP:
     if hashlib.sha256(payload).hexdigest() != header.get("sha256"):
         raise ModelFileError(f"model file {path!r} is corrupt (checksum mismatch)")
     try:
+        n_inputs = int(header["n_inputs"])
+        # Files written before the training box was stored have none.
+        box = jnp.zeros((2, n_inputs)) if header.get("input_box", False) else None
         skeleton = RoadFeelMLP(
-            int(header["n_inputs"]), int(header["hidden"]), key=jax.random.PRNGKey(0), skip=bool(header["skip"])
+            n_inputs, int(header["hidden"]), key=jax.random.PRNGKey(0), skip=bool(header["skip"]), input_box=box
         )
         return eqx.tree_deserialise_leaves(io.BytesIO(payload), skeleton)
     except Exception as e:  # a header that does not match its payload

@@ -49,7 +49,8 @@ class Trajectory(eqx.Module):
     - `num_steps` (int): controller periods simulated (`integrator="exponential"`) or
       accepted diffrax steps (`"adaptive"`).
     - `limits`: the bounds [`Trajectory.warnings`][] checks against, per scenario:
-      `v_max` (V), `lateral_limit` (m/s^2; `mu g` for the linear tire, `inf` for the others).
+      `v_max` (V), `lateral_limit` (m/s^2; `mu g` for the linear tire, `inf` for the others),
+      `lr_over_V` (s), `feel_box` (the network's training box, `nan` if none), `abc`.
     - `warnings` (property): one line for each way the run left the model, with its time.
 
     After a divergence every later sample is `nan`.
@@ -85,7 +86,9 @@ class Trajectory(eqx.Module):
           the controller's);
         - the linear tire beyond `mu g` of lateral acceleration (a real tire would slide);
         - the side slip `beta` or a slip angle beyond `SMALL_ANGLE_LIMIT` (rad), where the
-          bicycle model's small-angle forms (Eqs. 17-23) stop holding.
+          bicycle model's small-angle forms (Eqs. 17-23) stop holding;
+        - a road-feel network driven outside the box of its training inputs
+          ([`jaxsbw.RoadFeelMLP`][] `input_box`).
 
         Each line gives the sample time at which it starts. The status stays `ok` (the
         numbers are right for the model); a batched trajectory gives one tuple per scenario.
@@ -125,7 +128,7 @@ def trajectory_warnings(traj: "Trajectory"):
     t = np.asarray(traj.t)
     if t.ndim == 2:
         return [trajectory_warnings(jax.tree.map(lambda x: x[i], traj)) for i in range(t.shape[0])]
-    lim = {k: float(np.asarray(v)) for k, v in traj.limits.items()}
+    lim = {k: float(np.asarray(v)) for k, v in traj.limits.items() if np.ndim(v) == 0}
     out = []
 
     def first(mask):
@@ -144,6 +147,18 @@ def trajectory_warnings(traj: "Trajectory"):
     if over.any():
         out.append(f"t = {first(over):.3f} s: lateral acceleration {np.nanmax(ay):.3g} m/s^2 beyond mu g = "
                    f"{lim['lateral_limit']:.3g} m/s^2 with the linear tire (a real tire would slide)")
+    box = np.asarray(traj.limits["feel_box"])
+    abc = np.asarray(traj.limits["abc"])
+    inputs = (("X2", 100 * np.asarray(traj.x2), "cm"), ("delta_fw", np.asarray(traj.delta_fw), "rad"),
+              ("tau_e", np.asarray(traj.tau_e), "N m"), ("a", np.full_like(t, abc[0]), "A/cm"),
+              ("b", np.full_like(t, abc[1]), "A/rad"), ("c", np.full_like(t, abc[2]), "A/(N m)"))
+    for j, (name, x, unit) in enumerate(inputs):
+        lo, hi = box[0, j], box[1, j]
+        outside = (x < lo) | (x > hi)  # False where there is no box (nan)
+        if outside.any():
+            out.append(f"t = {first(outside):.3f} s: road-feel network input {name} = {x[np.argmax(outside)]:.4g} "
+                       f"{unit} outside its training box [{lo:.4g}, {hi:.4g}] {unit} ({100 * outside.mean():.1f}% of "
+                       "the samples)")
     beta = np.asarray(traj.beta)
     alpha_r = -beta + lim["lr_over_V"] * np.asarray(traj.yaw_rate)  # Eq. (18)
     for name, x in (("side slip beta", beta), ("front slip angle alpha_f", np.asarray(traj.alpha_f)),
@@ -158,6 +173,21 @@ def trajectory_warnings(traj: "Trajectory"):
 # ---------------------------------------------------------------------------------------------
 # The batched simulation every entry point calls
 # ---------------------------------------------------------------------------------------------
+
+
+def _feel_box(road_feel, batch):
+    """`(B, 2, 6)`: the training box of the road-feel network's inputs `(X2 [cm], delta_fw
+    [rad], tau_e [N m], a, b, c)`, `nan` where there is none (Eq. 48, a network without a
+    stored box, an input it does not take)."""
+    box = None
+    if isinstance(road_feel, PerScenario):
+        box = getattr(road_feel.networks, "input_box", None)  # (B, 2, n)
+    elif road_feel is not None and getattr(road_feel, "input_box", None) is not None:
+        box = jnp.broadcast_to(road_feel.input_box, (batch,) + road_feel.input_box.shape)
+    out = jnp.full((batch, 2, 6), jnp.nan)
+    if box is None:
+        return out
+    return out.at[:, :, : box.shape[-1]].set(jax.lax.stop_gradient(box))
 
 
 @eqx.filter_jit
@@ -182,7 +212,8 @@ def _simulate_batch(params: Params, road_feel, n: int, dt: float, decimation: in
     linear = tire_model(params.tire).linear
     limits = dict(v_max=params.v_max,
                   lateral_limit=params.mu * params.g if linear else jnp.full_like(params.mu, jnp.inf),
-                  lr_over_V=params.lr / params.V)
+                  lr_over_V=params.lr / params.V,
+                  feel_box=_feel_box(road_feel, batch), abc=jnp.stack([params.a, params.b, params.c], axis=-1))
     traj = Trajectory(t=t, **signals, state=state, status=status, num_steps=steps, limits=limits)
     return jax.tree.map(lambda x: x[0], traj) if single else traj
 

@@ -158,3 +158,27 @@ def test_sweep_saturation_and_tracking_metrics():
         e = np.asarray(traj.delta_ref - traj.delta_fw)
         np.testing.assert_allclose(result.metrics["rms_tracking_error"][i], np.sqrt(np.mean(e**2)), rtol=1e-10)
     assert result.metrics["saturated_fraction"][0] == 0.0 and result.metrics["saturated_fraction"][1] > 0.1
+
+
+def test_warning_for_a_network_outside_its_training_box(tmp_path):
+    import jax
+
+    base = jaxsbw.paper_params("dry")
+    train = jaxsbw.simulate(base, t1=1.0)
+    x = np.stack([100 * np.asarray(train.x2), np.asarray(train.delta_fw), np.asarray(train.tau_e)], axis=1)
+    net = jaxsbw.RoadFeelMLP(3, 4, key=jax.random.PRNGKey(0), **jaxsbw.fit_normalisation(x, x @ [5.0, 2.0, 10.0]))
+    np.testing.assert_array_equal(net.input_box, [x.min(axis=0), x.max(axis=0)])
+    # The box survives a save and load.
+    jaxsbw.save_model(tmp_path / "net.mlp", net)
+    np.testing.assert_array_equal(jaxsbw.load_model(tmp_path / "net.mlp").input_box, net.input_box)
+    inside = jaxsbw.simulate(base, t1=1.0, road_feel=net)
+    assert not any("training box" in w for w in inside.warnings)
+    fast = jaxsbw.simulate(base.replace(V=25.0), t1=1.0, road_feel=net)
+    lines = [w for w in fast.warnings if "training box" in w]
+    tau = np.asarray(fast.tau_e)
+    outside = (tau < x[:, 2].min()) | (tau > x[:, 2].max())
+    assert outside.any()
+    assert any(w.startswith(f"t = {float(fast.t[np.argmax(outside)]):.3f} s: road-feel network input tau_e")
+               for w in lines)
+    # Eq. (48) has no box: nothing to report.
+    assert not any("training box" in w for w in jaxsbw.simulate(base.replace(V=25.0), t1=1.0).warnings)
