@@ -20,23 +20,26 @@ import jaxsbw
 STEERING = [0, 1, 2, 3, 4, 5, 6, 7, 8, 13]
 SPEEDS = (3.0, 5.0, 10.0, 20.0, 30.0, 40.0)
 LOADS = (165000.0, 1e-6)
-GAINS = ("ctrl_kp", "ctrl_ki", "ctrl_kd", "ctrl_kt", "ctrl_kc")
+GAINS = ("ctrl_kp", "ctrl_ki", "ctrl_kd", "ctrl_kt", "ctrl_kc", "ctrl_ff")  # ff: tracking only
+# The gain set the search (Nelder-Mead over kp, ki, kd, kt, kc, ff from the grid's best, the
+# objective below) found, rounded: docs/choices.md explains why it is not the default.
+DAMPED = (3.1e4, 1.1e6, 530.0, 6.75e4, 0.62, 2.26)
 DESIGNS = {
-    "old defaults (PID + feed-forward)": (1.2e4, 2e5, 300.0, 0.0, 0.0),
-    "best PID within 2% tracking (grid search)": (2159.0, 5.623e4, 0.0, 0.0, 0.0),
-    "PI + tie-rod wind-up + current feedback": (3.558e4, 8.489e5, 0.0, 9.82e4, 0.6107),
+    "old defaults (PID + feed-forward)": (1.2e4, 2e5, 300.0, 0.0, 0.0, 1.0),
+    "best PID within 2% tracking (grid search)": (2159.0, 5.623e4, 0.0, 0.0, 0.0, 1.0),
+    "damped set (PID + tie-rod wind-up + current feedback)": DAMPED,
 }
 
 
 def basis(V, Cf):
-    zero = dict.fromkeys(GAINS, 0.0)
+    zero = dict.fromkeys(GAINS[:5], 0.0)
 
     def T(**g):
         p = jaxsbw.paper_params("dry", V=V, Cf=Cf, **{**zero, **g})
         return np.asarray(jaxsbw.closed_loop_transition(p))[np.ix_(STEERING, STEERING)]
 
     T0 = T()
-    return T0, [T(**{name: 1.0}) - T0 for name in GAINS]
+    return T0, [T(**{name: 1.0}) - T0 for name in GAINS[:5]]
 
 
 def modes(T, Ts=1e-3):
@@ -46,11 +49,37 @@ def modes(T, Ts=1e-3):
     return np.abs(s[keep]) / (2 * np.pi), -s[keep].real / np.abs(s[keep]), np.max(np.abs(z))
 
 
-def tracking(gains, V=10.0):
-    p = jaxsbw.paper_params("dry", V=V, **dict(zip(GAINS, gains)))
+def tracking(gains, V=10.0, **overrides):
+    """RMS of `delta_ref - delta_fw` over 10 s of the default sine, in % of its amplitude."""
+    p = jaxsbw.paper_params("dry", V=V, **dict(zip(GAINS, gains)), **overrides)
     traj = jaxsbw.simulate(p, t1=10.0)
     e = np.asarray(traj.delta_ref - traj.delta_fw)
     return 100 * np.sqrt(np.mean(e**2)) / float(p.steer_amp / p.steering_ratio)
+
+
+def requirements(gains, bases):
+    """`(smallest damping ratio in 1-100 Hz, smallest margin of a structural mode's damping over
+    its open-loop value (modes above 300 Hz in frequency order), largest spectral radius)`."""
+    worst, margin, radius = 1.0, 1.0, 0.0
+    for T0, Ts in bases.values():
+        f0, z0, _ = modes(T0)
+        f, zeta, r = modes(T0 + sum(g * Tg for g, Tg in zip(gains, Ts)))
+        radius = max(radius, r)
+        band = (f >= 1) & (f <= 100)
+        if band.any():
+            worst = min(worst, zeta[band].min())
+        hi, hi0 = zeta[np.argsort(f)][np.sort(f) > 300], z0[np.argsort(f0)][np.sort(f0) > 300]
+        margin = min(margin, np.min(hi - hi0)) if len(hi) == len(hi0) else -1.0
+    return worst, margin, radius
+
+
+def search_objective(gains, bases):
+    """What the search minimised: minus the smallest damping ratio, plus penalties for a
+    structural mode less damped than open loop and for tracking beyond 1.9% at 10 m/s."""
+    worst, margin, radius = requirements(gains, bases)
+    if radius >= 0.99999:
+        return 10.0 + radius
+    return -worst + 50 * max(0.0, -margin) + 0.2 * max(0.0, tracking(gains) - 1.9)
 
 
 def main(smoke=False):
@@ -69,8 +98,14 @@ def main(smoke=False):
             worst = min(worst, zeta[band].min()) if band.any() else worst
             print(f"  V={V:4.0f} Cf={Cf:8.3g}: " + ", ".join(f"{a:.1f} Hz/{b:.3f}" for a, b in zip(f, zeta))
                   + f"  (spectral radius {r:.5f})")
+        _, margin, _ = requirements(gains, bases)
+        print(f"  structural modes' damping over open loop, smallest margin: {margin:+.2e}")
         print(f"  smallest damping ratio 1-100 Hz: {worst:.3f}; RMS tracking error at 10 m/s dry: "
               f"{tracking(gains):.2f}% of the amplitude")
+        if not smoke:
+            for V in (20.0, 34.0):
+                print(f"  RMS tracking error at {V:g} m/s dry without the voltage limit: "
+                      f"{tracking(gains, V, v_max=1e5):.2f}%")
 
 
 if __name__ == "__main__":

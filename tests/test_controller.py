@@ -182,3 +182,41 @@ def test_warning_for_a_network_outside_its_training_box(tmp_path):
                for w in lines)
     # Eq. (48) has no box: nothing to report.
     assert not any("training box" in w for w in jaxsbw.simulate(base.replace(V=25.0), t1=1.0).warnings)
+
+
+def test_the_damped_gain_set_meets_the_small_signal_requirements():
+    """The gain set of experiments/controller_design.py (docs/choices.md): every oscillatory mode
+    of the sampled loop between 1 and 100 Hz at damping >= 0.3, the structural modes (above
+    300 Hz) no less damped than open loop, with and without the road load, at three speeds;
+    eigenvalues of `closed_loop_transition` read here as s = ln(z) / Ts."""
+    from helpers import load_experiment
+
+    design = load_experiment("controller_design")
+    gains = dict(zip(design.GAINS, design.DAMPED))
+    steering = [0, 1, 2, 3, 4, 5, 6, 7, 8, 13]
+
+    def oscillatory(params, stable=True):
+        z = np.linalg.eigvals(np.asarray(jaxsbw.closed_loop_transition(params))[np.ix_(steering, steering)])
+        assert not stable or np.max(np.abs(z)) < 1.0
+        s = np.log(z[z.imag > 1e-12].astype(complex)) / params.ctrl_period
+        order = np.argsort(np.abs(s))
+        return (np.abs(s) / (2 * np.pi))[order], (-s.real / np.abs(s))[order]
+
+    for V in (3.0, 10.0, 40.0):
+        for Cf in (165000.0, 1e-6):
+            f, zeta = oscillatory(jaxsbw.paper_params("dry", V=V, Cf=Cf, **gains))
+            f0, zeta0 = oscillatory(jaxsbw.paper_params("dry", V=V, Cf=Cf, ctrl_kp=0.0, ctrl_ki=0.0, ctrl_kd=0.0),
+                                    stable=False)  # open loop: the angle and the integral are free
+            band = (f >= 1) & (f <= 100)
+            assert band.any() and np.all(zeta[band] >= 0.3), (V, Cf, f[band], zeta[band])
+            assert np.all(zeta[f > 300] >= zeta0[f0 > 300]), (V, Cf)
+
+
+@pytest.mark.slow
+def test_the_damped_gain_set_tracks_within_2_percent_at_10_m_s():
+    from helpers import load_experiment
+
+    design = load_experiment("controller_design")
+    traj = jaxsbw.simulate(jaxsbw.paper_params("dry", **dict(zip(design.GAINS, design.DAMPED))), t1=10.0)
+    e = np.asarray(traj.delta_ref - traj.delta_fw)
+    assert np.sqrt(np.mean(e**2)) < 0.02 * float(traj.delta_ref.max())
