@@ -48,9 +48,10 @@ class Trajectory(eqx.Module):
     - `status` (int): 0 when the simulation succeeded; see `message`.
     - `num_steps` (int): controller periods simulated (`integrator="exponential"`) or
       accepted diffrax steps (`"adaptive"`).
-    - `limits`: the bounds [`Trajectory.warnings`][] checks against, per scenario:
-      `v_max` (V), `lateral_limit` (m/s^2; `mu g` for the linear tire, `inf` for the others),
-      `lr_over_V` (s), `feel_box` (the network's training box, `nan` if none), `abc`.
+    - `limits`: the bounds [`Trajectory.warnings`][] checks against, per scenario (a
+      `ModelLimits`: `v_max` (V), `lateral_limit` (m/s^2; `mu g` for the linear tire, `inf`
+      for the others), `lr_over_V` (s), `feel_box` (the network's training box, `nan` if
+      none), `abc` (Eq. 48's factors)).
     - `warnings` (property): one line for each way the run left the model, with its time.
 
     After a divergence every later sample is `nan`.
@@ -75,7 +76,7 @@ class Trajectory(eqx.Module):
     state: StateSignal
     status: Status
     num_steps: Status
-    limits: dict
+    limits: "ModelLimits"
 
     @property
     def warnings(self) -> tuple:
@@ -119,16 +120,33 @@ SATURATION_WARNING_FRACTION = 0.05  # of the samples at the voltage limit
 SMALL_ANGLE_LIMIT = math.radians(10.0)  # rad: tan(x) differs from x by 1% there
 
 
+class ModelLimits(eqx.Module):
+    """The bounds `Trajectory.warnings` checks against, one entry per scenario: `v_max` (V),
+    `lateral_limit` (m/s^2: `mu g` for the linear tire, `inf` otherwise), `lr_over_V` (s),
+    `feel_box` `(2, 6)` (the road-feel network's training box over `(X2 [cm], delta_fw [rad],
+    tau_e [N m], a, b, c)`, `nan` where there is none) and `abc` `(3,)` (Eq. 48's factors).
+    Indexing (`limits[i]`) indexes every field, as a `Trajectory`'s arrays are indexed."""
+
+    v_max: jax.Array
+    lateral_limit: jax.Array
+    lr_over_V: jax.Array
+    feel_box: jax.Array
+    abc: jax.Array
+
+    def __getitem__(self, index):
+        return jax.tree.map(lambda x: x[index], self)
+
+
 def trajectory_warnings(traj: "Trajectory"):
     """[`Trajectory.warnings`][]: a tuple of strings, or a list of them for a batch."""
-    leaves = [traj.t, traj.motor_voltage, *traj.limits.values()]
+    leaves = [traj.t, traj.motor_voltage, *jax.tree.leaves(traj.limits)]
     if any(isinstance(x, jax.core.Tracer) for x in leaves):
         raise ValueError("Trajectory.warnings needs concrete arrays; it is not available inside jit, vmap or grad "
                          "(read it from the trajectory the call returns)")
     t = np.asarray(traj.t)
     if t.ndim == 2:
         return [trajectory_warnings(jax.tree.map(lambda x: x[i], traj)) for i in range(t.shape[0])]
-    lim = {k: float(np.asarray(v)) for k, v in traj.limits.items() if np.ndim(v) == 0}
+    lim = {k: float(np.asarray(getattr(traj.limits, k))) for k in ("v_max", "lateral_limit", "lr_over_V")}
     out = []
 
     def first(mask):
@@ -147,8 +165,8 @@ def trajectory_warnings(traj: "Trajectory"):
     if over.any():
         out.append(f"t = {first(over):.3f} s: lateral acceleration {np.nanmax(ay):.3g} m/s^2 beyond mu g = "
                    f"{lim['lateral_limit']:.3g} m/s^2 with the linear tire (a real tire would slide)")
-    box = np.asarray(traj.limits["feel_box"])
-    abc = np.asarray(traj.limits["abc"])
+    box = np.asarray(traj.limits.feel_box)
+    abc = np.asarray(traj.limits.abc)
     inputs = (("X2", 100 * np.asarray(traj.x2), "cm"), ("delta_fw", np.asarray(traj.delta_fw), "rad"),
               ("tau_e", np.asarray(traj.tau_e), "N m"), ("a", np.full_like(t, abc[0]), "A/cm"),
               ("b", np.full_like(t, abc[1]), "A/rad"), ("c", np.full_like(t, abc[2]), "A/(N m)"))
@@ -210,10 +228,10 @@ def _simulate_batch(params: Params, road_feel, n: int, dt: float, decimation: in
     batch = status.shape[0]
     t = jnp.broadcast_to(jnp.arange(n, dtype=jnp.float64) * dt, (batch, n))
     linear = tire_model(params.tire).linear
-    limits = dict(v_max=params.v_max,
-                  lateral_limit=params.mu * params.g if linear else jnp.full_like(params.mu, jnp.inf),
-                  lr_over_V=params.lr / params.V,
-                  feel_box=_feel_box(road_feel, batch), abc=jnp.stack([params.a, params.b, params.c], axis=-1))
+    limits = ModelLimits(v_max=params.v_max,
+                         lateral_limit=params.mu * params.g if linear else jnp.full_like(params.mu, jnp.inf),
+                         lr_over_V=params.lr / params.V,
+                         feel_box=_feel_box(road_feel, batch), abc=jnp.stack([params.a, params.b, params.c], axis=-1))
     traj = Trajectory(t=t, **signals, state=state, status=status, num_steps=steps, limits=limits)
     return jax.tree.map(lambda x: x[0], traj) if single else traj
 
