@@ -34,6 +34,8 @@ docs/choices.md gives each in full. In short:
 - **Road input.** Table 5's amplitudes at 1 Hz (the paper gives no frequency).
 - **Front-wheel controller.** Back-EMF feed-forward plus PID on the wheel angle with a 100 V
   limit (the paper has none, yet its wheel follows the driver); it tracks the sine to 0.4% RMS.
+  Its anti-windup (the clamp) never acts here: at 10 m/s the voltage peaks at 96.0 V, below
+  the limit, so the figures are those of the loop without it.
 - **Network.** The paper's 3-10-1 tanh network trained by Levenberg-Marquardt
   (`optimistix.LevenbergMarquardt`) on standardised data, with early stopping on whole held-out
   scenarios.
