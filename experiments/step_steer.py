@@ -49,6 +49,20 @@ def handwheel_amplitude(ay=AY_TARGET):
     return float(ay / (V * yaw_gain) * float(p.steering_ratio))
 
 
+def windup_comparison(t1, amplitude):
+    """Overshoot (%) of the yaw rate and the feedback torque, linear tire on dry, for the voltage
+    limit with the default anti-windup, with none (the loop before it existed) and without the
+    limit: how much of the step's overshoot is the controller's."""
+    out = {}
+    for label, overrides in (("clamp", {}), ("none", dict(ctrl_antiwindup="none")), ("no limit", dict(v_max=1e5))):
+        p = jaxsbw.paper_params("dry", preset="tuned", V=V, road_input="flat", steer_input="ramp_hold", steer_t0=T0,
+                                steer_ramp_time=jaxsbw.STEP_STEER_RAMP_TIME, steer_amp=amplitude, **overrides)
+        traj = jaxsbw.simulate(p, t1=t1)
+        out[label] = {sig: jaxsbw.step_response_metrics(traj, sig)["overshoot"] for sig in ("yaw_rate", "feedback_torque")}
+        out[label]["saturated_percent"] = 100 * float(np.mean(np.abs(np.asarray(traj.motor_voltage)) >= p.v_max))
+    return out
+
+
 def run(t1, amplitude):
     rows = {}
     for tire in TIRES:
@@ -102,7 +116,7 @@ def table(rows):
     return "\n".join(lines)
 
 
-def section(rows, amplitude, t1):
+def section(rows, amplitude, t1, compare=None):
     peaks = ", ".join(f"{t}/{s} {r['peak_front_slip_deg']:.1f} deg" for (t, s), r in rows.items() if s == "icy")
     errors = [f"{t}/{s} {sig}: {r[sig]['error']}" for (t, s), r in rows.items() for sig in SIGNALS if "error" in r[sig]]
     text = [
@@ -139,6 +153,19 @@ def section(rows, amplitude, t1):
         "",
         "Measured by `.venv/bin/python experiments/step_steer.py --docs`.",
     ]
+    if compare is not None:
+        c = compare
+        pct = lambda x: f"{100 * x:.2f}%"  # noqa: E731
+        text[-1:-1] = [
+            "The controller's part (linear tire, dry): the ramp asks more voltage than the 100 V limit "
+            f"(at the limit in {c['clamp']['saturated_percent']:.1f}% of the samples). Without anti-windup "
+            "(`ctrl_antiwindup=\"none\"`, the loop of earlier releases) the integral winds up during the ramp and "
+            f"the yaw rate overshoots by {pct(c['none']['yaw_rate'])}, the feedback torque by "
+            f"{pct(c['none']['feedback_torque'])}; with the default clamp {pct(c['clamp']['yaw_rate'])} and "
+            f"{pct(c['clamp']['feedback_torque'])} (the table); without the limit {pct(c['no limit']['yaw_rate'])} and "
+            f"{pct(c['no limit']['feedback_torque'])}.",
+            "",
+        ]
     if errors:
         text += ["", "Not computed: " + "; ".join(errors) + "."]
     return "\n".join(text) + "\n"
@@ -172,7 +199,7 @@ def main(out="results/step_steer", smoke: bool = False, docs: bool = False):
     t1 = 2.5 if smoke else 5.0
     amplitude = handwheel_amplitude()
     rows = run(t1, amplitude)
-    body = section(rows, amplitude, t1)
+    body = section(rows, amplitude, t1, windup_comparison(t1, amplitude))
     result = dict(config=dict(V=V, t0=T0, ramp_time=jaxsbw.STEP_STEER_RAMP_TIME, handwheel_rad=amplitude,
                               t1=t1, smoke=smoke),
                   rows={f"{t}/{s}": r for (t, s), r in rows.items()}, wall_time_s=time.perf_counter() - start)
