@@ -148,3 +148,13 @@ def test_train_bad_input(argv, pattern, tmp_path, capsys):
     err = capsys.readouterr().err
     assert pattern in err and len(err.strip().splitlines()) == 1
     assert not out.exists()
+
+
+def test_simulate_prints_where_the_result_leaves_the_model(tmp_path, capsys):
+    out = tmp_path / "fast"
+    assert main(["simulate", "--surface", "icy", "--t1", "0.5", "--set", "V=34", "--out", str(out)]) == 0
+    lines = [line for line in capsys.readouterr().out.splitlines() if "warning" in line]
+    # 34 m/s on ice with the linear tire: the voltage at the limit and far beyond mu g.
+    assert any("motor voltage at the limit" in line for line in lines)
+    assert any("beyond mu g" in line for line in lines)
+    assert all(line.startswith("  warning (icy): t = ") for line in lines)
