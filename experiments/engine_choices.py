@@ -105,13 +105,15 @@ class _SampledStep(diffrax.AbstractSolver):
         p = self.params
         delta_sw, rate, _ = _engine._inputs_at(z, t, p, "exponential")
         ref = delta_sw / p.steering_ratio
-        return jaxsbw._model.controller.motor_voltage(ref, rate / p.steering_ratio, z[6], z[5] / p.Jt, z[13], p), ref
+        v = jaxsbw._model.controller.unclipped_voltage(ref, rate / p.steering_ratio, z[6], z[5] / p.Jt, z[13], p,
+                                                       z[4], z[0] / p.Lwa)
+        return jnp.clip(v, -p.v_max, p.v_max), ref, v
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         z, u = y0
         p = self.params
-        _, ref = self._voltage(z, t0)
-        integral = jaxsbw._model.controller.next_error_integral(z[13], ref, z[6], p)
+        _, ref, v = self._voltage(z, t0)
+        integral = jaxsbw._model.controller.next_error_integral(z[13], ref, z[6], p, v)
         z1 = _engine._exponential_advance(self.disc, p, 1)(z, u, integral)
         y1 = (z1, self._voltage(z1, t1)[0])
         return y1, None, dict(y0=y0, y1=y1), None, diffrax.RESULTS.successful
