@@ -70,6 +70,7 @@ from ._model.loop import (
     plant_vector_field as plant_vector_field,
 )
 from ._model.params import (
+    ANTIWINDUP as ANTIWINDUP,
     ROAD_INPUTS as ROAD_INPUTS,
     STEER_INPUTS as STEER_INPUTS,
     SURFACES as SURFACES,
@@ -109,6 +110,9 @@ from ._serialise import (
     save_model as save_model,
 )
 from ._simulate import (
+    SATURATION_WARNING_FRACTION as SATURATION_WARNING_FRACTION,
+    SMALL_ANGLE_LIMIT as SMALL_ANGLE_LIMIT,
+    ModelLimits as ModelLimits,
     Trajectory as Trajectory,
     simulate as simulate,
     simulate_surfaces as simulate_surfaces,
