@@ -134,3 +134,10 @@ def test_measured_trace_smoke(tmp_path):
     result = experiment.main(str(tmp_path), smoke=True)
     assert result["worst"] < 1e-8  # the command's CSV equals the API's run to its digits
     assert (tmp_path / "measured_trace.png").is_file()
+
+
+@pytest.mark.slow
+def test_controller_design_smoke(capsys):
+    load_experiment("controller_design").main(smoke=True)
+    out = capsys.readouterr().out
+    assert "damped set" in out and "smallest damping ratio 1-100 Hz: 0.3" in out
