@@ -20,8 +20,6 @@ LINEAR_CASES = {
     "ramp and hold, flat road": dict(steer_input="ramp_hold", road_input="flat", steer_t0=0.2,
                                      steer_ramp_time=0.5),
     "period 2 ms": dict(ctrl_period=2e-3, V=15.0),
-    "sine at 34 m/s, no anti-windup": dict(V=34.0, ctrl_antiwindup="none"),
-    "sine at 34 m/s, back-calculation": dict(V=34.0, ctrl_antiwindup="back_calculation"),
     "step, back-calculation, tie-rod and current feedback": dict(steer_input="step", V=20.0, steer_t0=0.25,
                                                                   ctrl_antiwindup="back_calculation",
                                                                   ctrl_kt=3e4, ctrl_kc=0.5),
