@@ -57,6 +57,7 @@ def test_anti_windup_laws_equal_a_loop_written_here(law):
     np.testing.assert_allclose(traj.delta_fw, delta, rtol=0, atol=1e-9 * np.max(np.abs(delta)))
 
 
+@pytest.mark.slow
 def test_without_the_limit_every_law_is_the_same_loop():
     """Below the limit the anti-windup never acts: the three laws give one trajectory."""
     runs = [jaxsbw.simulate(jaxsbw.paper_params("dry", ctrl_antiwindup=law), t1=1.0)
@@ -66,6 +67,7 @@ def test_without_the_limit_every_law_is_the_same_loop():
         np.testing.assert_allclose(other.state, runs[0].state, rtol=1e-11, atol=1e-14)
 
 
+@pytest.mark.slow
 def test_anti_windup_removes_the_windup_at_34_m_s():
     """The measured artefact: without anti-windup the integral winds up to many times v_max and
     the wheel lags the reference by about its amplitude; clamping keeps ki I within reach."""
@@ -104,6 +106,7 @@ def test_fade_in_window_and_its_rate():
     np.testing.assert_array_equal(a0, old.steer_amp * np.sin(2 * np.pi * old.steer_freq * t))
 
 
+@pytest.mark.slow
 def test_fade_in_removes_the_start_transient():
     """The sine from its full rate rings the actuator's structural modes (tens of amperes in the
     first 100 ms); faded in over 0.2 s the motor current stays at its steady size."""
