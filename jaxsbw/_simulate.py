@@ -1,5 +1,7 @@
 """Simulations of the coupled loop on a uniform grid: one scenario, or every surface at once."""
 
+import math
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -19,6 +21,7 @@ from ._model.params import (
     paper_params,
     stack_params,
 )
+from ._model.tire import tire_model
 from ._observers import TrajectoryObserver
 from ._validation import (
     adaptive_options,
@@ -54,6 +57,11 @@ class Trajectory(eqx.Module):
     - `status` (int): 0 when the simulation succeeded; see `message`.
     - `num_steps` (int): controller periods simulated (`integrator="exponential"`) or
       accepted diffrax steps (`"adaptive"`).
+    - `limits`: the bounds [`Trajectory.warnings`][] checks against, per scenario (a
+      `ModelLimits`: `v_max` (V), `lateral_limit` (m/s^2; `mu g` for the linear tire, `inf`
+      for the others), `lr_over_V` (s), `feel_box` (the network's training box, `nan` if
+      none), `abc` (Eq. 48's factors)).
+    - `warnings` (property): one line for each way the run left the model, with its time.
 
     After a divergence every later sample is `nan`.
     """
@@ -77,6 +85,26 @@ class Trajectory(eqx.Module):
     state: StateSignal
     status: Status
     num_steps: Status
+    limits: "ModelLimits"
+
+    @property
+    def warnings(self) -> tuple:
+        """Where the result leaves the model, as one-line strings (empty when it does not):
+
+        - the voltage at the limit in more than `SATURATION_WARNING_FRACTION` of the samples
+          (the controller cannot hold the wheel: the tracking error is the actuator's, not
+          the controller's);
+        - the linear tire beyond `mu g` of lateral acceleration (a real tire would slide);
+        - the side slip `beta` or a slip angle beyond `SMALL_ANGLE_LIMIT` (rad), where the
+          bicycle model's small-angle forms (Eqs. 17-23) stop holding;
+        - a road-feel network driven outside the box of its training inputs
+          ([`jaxsbw.RoadFeelMLP`][] `input_box`).
+
+        Each line gives the sample time at which it starts. The status stays `ok` (the
+        numbers are right for the model); a batched trajectory gives one tuple per scenario.
+        Computed from the concrete arrays: not available inside `jit` (a `ValueError` there).
+        """
+        return trajectory_warnings(self)
 
     @property
     def ok(self):
@@ -100,9 +128,97 @@ class Trajectory(eqx.Module):
         return {name: getattr(self, name) for name in SIGNAL_UNITS}
 
 
+# Where a result leaves the model (docs/choices.md, "Results that say when they leave the model").
+SATURATION_WARNING_FRACTION = 0.05  # of the samples at the voltage limit
+SMALL_ANGLE_LIMIT = math.radians(10.0)  # rad: tan(x) differs from x by 1% there
+
+
+class ModelLimits(eqx.Module):
+    """The bounds `Trajectory.warnings` checks against, one entry per scenario: `v_max` (V),
+    `lateral_limit` (m/s^2: `mu g` for the linear tire, `inf` otherwise), `lr_over_V` (s),
+    `feel_box` `(2, 6)` (the road-feel network's training box over `(X2 [cm], delta_fw [rad],
+    tau_e [N m], a, b, c)`, `nan` where there is none) and `abc` `(3,)` (Eq. 48's factors).
+    Indexing (`limits[i]`) indexes every field, as a `Trajectory`'s arrays are indexed."""
+
+    v_max: jax.Array
+    lateral_limit: jax.Array
+    lr_over_V: jax.Array
+    feel_box: jax.Array
+    abc: jax.Array
+
+    def __getitem__(self, index):
+        return jax.tree.map(lambda x: x[index], self)
+
+
+def trajectory_warnings(traj: "Trajectory"):
+    """[`Trajectory.warnings`][]: a tuple of strings, or a list of them for a batch."""
+    leaves = [traj.t, traj.motor_voltage, *jax.tree.leaves(traj.limits)]
+    if any(isinstance(x, jax.core.Tracer) for x in leaves):
+        raise ValueError("Trajectory.warnings needs concrete arrays; it is not available inside jit, vmap or grad "
+                         "(read it from the trajectory the call returns)")
+    t = np.asarray(traj.t)
+    if t.ndim == 2:
+        return [trajectory_warnings(jax.tree.map(lambda x: x[i], traj)) for i in range(t.shape[0])]
+    lim = {k: float(np.asarray(getattr(traj.limits, k))) for k in ("v_max", "lateral_limit", "lr_over_V")}
+    out = []
+
+    def first(mask):
+        return float(t[np.argmax(mask)])
+
+    u = np.asarray(traj.motor_voltage)
+    finite = np.isfinite(u)
+    at_limit = finite & (np.abs(u) >= lim["v_max"])
+    fraction = at_limit.sum() / max(int(finite.sum()), 1)
+    if fraction > SATURATION_WARNING_FRACTION:
+        out.append(f"t = {first(at_limit):.3f} s: motor voltage at the limit v_max = {lim['v_max']:g} V in "
+                   f"{100 * fraction:.1f}% of the samples (more than {100 * SATURATION_WARNING_FRACTION:g}%): "
+                   "the actuator cannot hold the wheel")
+    ay = np.abs(np.asarray(traj.lateral_acceleration))
+    over = ay > lim["lateral_limit"]
+    if over.any():
+        out.append(f"t = {first(over):.3f} s: lateral acceleration {np.nanmax(ay):.3g} m/s^2 beyond mu g = "
+                   f"{lim['lateral_limit']:.3g} m/s^2 with the linear tire (a real tire would slide)")
+    box = np.asarray(traj.limits.feel_box)
+    abc = np.asarray(traj.limits.abc)
+    inputs = (("X2", 100 * np.asarray(traj.x2), "cm"), ("delta_fw", np.asarray(traj.delta_fw), "rad"),
+              ("tau_e", np.asarray(traj.tau_e), "N m"), ("a", np.full_like(t, abc[0]), "A/cm"),
+              ("b", np.full_like(t, abc[1]), "A/rad"), ("c", np.full_like(t, abc[2]), "A/(N m)"))
+    for j, (name, x, unit) in enumerate(inputs):
+        lo, hi = box[0, j], box[1, j]
+        outside = (x < lo) | (x > hi)  # False where there is no box (nan)
+        if outside.any():
+            out.append(f"t = {first(outside):.3f} s: road-feel network input {name} = {x[np.argmax(outside)]:.4g} "
+                       f"{unit} outside its training box [{lo:.4g}, {hi:.4g}] {unit} ({100 * outside.mean():.1f}% of "
+                       "the samples)")
+    beta = np.asarray(traj.beta)
+    alpha_r = -beta + lim["lr_over_V"] * np.asarray(traj.yaw_rate)  # Eq. (18)
+    for name, x in (("side slip beta", beta), ("front slip angle alpha_f", np.asarray(traj.alpha_f)),
+                    ("rear slip angle alpha_r", alpha_r)):
+        big = np.abs(x) > SMALL_ANGLE_LIMIT
+        if big.any():
+            out.append(f"t = {first(big):.3f} s: {name} reaches {math.degrees(np.nanmax(np.abs(x))):.1f} deg, beyond "
+                       f"the small-angle model's {math.degrees(SMALL_ANGLE_LIMIT):g} deg")
+    return tuple(out)
+
+
 # ---------------------------------------------------------------------------------------------
 # The batched simulation every entry point calls
 # ---------------------------------------------------------------------------------------------
+
+
+def _feel_box(road_feel, batch):
+    """`(B, 2, 6)`: the training box of the road-feel network's inputs `(X2 [cm], delta_fw
+    [rad], tau_e [N m], a, b, c)`, `nan` where there is none (Eq. 48, a network without a
+    stored box, an input it does not take)."""
+    box = None
+    if isinstance(road_feel, PerScenario):
+        box = getattr(road_feel.networks, "input_box", None)  # (B, 2, n)
+    elif road_feel is not None and getattr(road_feel, "input_box", None) is not None:
+        box = jnp.broadcast_to(road_feel.input_box, (batch,) + road_feel.input_box.shape)
+    out = jnp.full((batch, 2, 6), jnp.nan)
+    if box is None:
+        return out
+    return out.at[:, :, : box.shape[-1]].set(jax.lax.stop_gradient(box))
 
 
 @eqx.filter_jit
@@ -131,7 +247,12 @@ def _simulate_batch(params: Params, road_feel, n: int, dt: float, decimation: in
     )
     batch = status.shape[0]
     t = jnp.broadcast_to(jnp.arange(n, dtype=jnp.float64) * dt, (batch, n))
-    traj = Trajectory(t=t, **signals, state=state, status=status, num_steps=steps)
+    linear = tire_model(params.tire).linear
+    limits = ModelLimits(v_max=params.v_max,
+                         lateral_limit=params.mu * params.g if linear else jnp.full_like(params.mu, jnp.inf),
+                         lr_over_V=params.lr / params.V,
+                         feel_box=_feel_box(road_feel, batch), abc=jnp.stack([params.a, params.b, params.c], axis=-1))
+    traj = Trajectory(t=t, **signals, state=state, status=status, num_steps=steps, limits=limits)
     if throw:  # inside a user's jit or vmap: fail at run time, naming the reason and the scenario
         traj = fail_if_status(traj, status, single)
     return jax.tree.map(lambda x: x[0], traj) if single else traj

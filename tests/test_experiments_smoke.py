@@ -148,3 +148,10 @@ def test_bench_peers_smoke(tmp_path):
     assert r["gradient"]["max_diff_over_largest_log_derivative"] < 1e-5 and r["gradient"]["leaves"] == 48
     assert r["sine"]["rhs_us"]["max_rel_diff"] < 1e-12
     assert 0 < r["flops"]["numba_gflops"] < r["flops"]["peak_gflops"]
+
+
+@pytest.mark.slow
+def test_controller_design_smoke(capsys):
+    load_experiment("controller_design").main(smoke=True)
+    out = capsys.readouterr().out
+    assert "damped set" in out and "smallest damping ratio 1-100 Hz: 0.3" in out
