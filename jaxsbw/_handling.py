@@ -1,0 +1,371 @@
+"""Steady-state handling: the figures steering engineers quote (SAE J266, ISO 4138, ISO 13674-1).
+
+In a steady turn every derivative of the loop is zero. What that leaves (docs/handling.md):
+
+- The controller's integral (docs/model.md section 7) drives the error to zero, so the front-wheel
+  angle equals the reference, `delta_fw = delta_sw / steering_ratio`, as long as the voltage the
+  actuator needs stays inside `v_max` (it is tiny: the motor holds the aligning moment through
+  the gear with `Vw = Rwa Gmr Gr tau_e / Kwm`, reported as `motor_voltage`).
+- The quarter car rests at `x2 = 0` on a flat road, so `a X2` drops out of Eq. (48) and the
+  feedback torque of Eq. (49) is `T_fb = Kwm (b delta_fw + c tau_e)`.
+- The bicycle model, Eqs. (17)-(23), in a steady turn of lateral acceleration `a_y` carries
+  `Fy_f = m lr a_y / L`, `Fy_r = m lf a_y / L` (`L = lf + lr`) with yaw rate `r = a_y / V`;
+  the slip angles are the tire's inverse at those forces, and
+  `delta_fw = L a_y / V^2 + alpha_f - alpha_r`, `beta = lr a_y / V^2 - alpha_r`.
+
+For the linear tire everything is in closed form; for the brush and Magic Formula tires (or any
+`AbstractTire`) the slip angles come from `optimistix.Newton` on the tire's lateral force, which
+converges from the linear guess (the force curves are concave up to their peak) and is
+differentiated by the implicit function theorem. The curves are computed as functions of the
+lateral acceleration, up to the tire's limit `mu g` (both axles saturate together, since the
+static loads are shared in the ratio of the forces).
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+from jaxtyping import Array, Bool, Float
+
+from ._model.bicycle import axle_loads, slip_forces
+from ._model.loop import eq48_current
+from ._model.params import Params, check_traced_params
+from ._model.tire import tire_model
+
+DEFAULT_POINTS = 41
+DEFAULT_LIMIT_FRACTION = 0.95
+_NEWTON_STEPS = 200
+
+# Curves over the lateral acceleration (per speed) and their units.
+CURVE_UNITS = dict(
+    lateral_acceleration="m/s^2",
+    handwheel_angle="rad",
+    front_wheel_angle="rad",
+    sideslip="rad",
+    yaw_rate="rad/s",
+    alpha_f="rad",
+    alpha_r="rad",
+    tau_e="N m",
+    road_feel_current="A",
+    torque="N m",
+    torque_gradient="N m/(m/s^2)",
+    understeer="rad/(m/s^2)",
+    motor_voltage="V",
+)
+# Figures per speed and their units.
+FIGURE_UNITS = dict(
+    speed="m/s",
+    understeer_gradient="rad/(m/s^2)",
+    yaw_rate_gain="1/s",
+    lateral_acceleration_gain="m/s^2/rad",
+    sideslip_gradient="rad/(m/s^2)",
+    characteristic_speed="m/s",
+    critical_speed="m/s",
+    torque_gradient_at_0g="N m/(m/s^2)",
+    torque_at_0p1g="N m",
+    torque_gradient_at_0p1g="N m/(m/s^2)",
+    handwheel_angle_at_0p1g="rad",
+    lateral_acceleration_at_zero_torque="m/s^2",
+    lateral_acceleration_limit="m/s^2",
+)
+
+
+class SteadyStateHandling(eqx.Module):
+    """Steady-state handling of the loop at each speed: what [`jaxsbw.steady_state_handling`][] returns.
+
+    Every field has a trailing speed axis `S` (and, for the curves, a lateral-acceleration axis
+    `N` after it); a batch of parameters adds its leading axes. Angles are in rad, as everywhere
+    in jaxsbw (multiply the understeer gradient by `g 180/pi` for deg/g).
+
+    **Figures per speed** (`(S,)`):
+
+    - `speed`: V (m/s).
+    - `understeer_gradient`: `K = d delta_fw/d a_y - L/V^2` on centre (rad of front-wheel angle
+      per m/s^2), SAE J266's; `(m/L)(lr/Caf - lf/Car)` for the bicycle model. > 0 understeer.
+    - `yaw_rate_gain`: `r / delta_sw` on centre (1/s per rad of handwheel),
+      `V / ((L + K V^2) steering_ratio)`.
+    - `lateral_acceleration_gain`: `a_y / delta_sw` on centre (m/s^2 per rad of handwheel).
+    - `sideslip_gradient`: `d beta / d a_y` on centre (rad per m/s^2).
+    - `characteristic_speed`: `sqrt(L / K)` (m/s) for an understeering car, where the yaw-rate
+      gain per front-wheel angle peaks; `inf` otherwise. `critical_speed`: `sqrt(-L / K)` (m/s)
+      for an oversteering car, where the gain becomes infinite; `inf` otherwise.
+    - `torque_gradient_at_0g`: `d T_fb / d a_y` on centre (N m per m/s^2), ISO 13674-1's
+      on-centre torque gradient for this model's feedback torque (Eq. 49); the torque itself is
+      zero on centre, by symmetry.
+    - `torque_at_0p1g`, `torque_gradient_at_0p1g`: the feedback torque (N m) and its gradient
+      (N m per m/s^2) at `a_y = 0.1 g` (`0.1 params.g`, 0.981 m/s^2 by default); `handwheel_angle_at_0p1g` (rad).
+      `nan` where the tire cannot reach 0.1 g (`lateral_acceleration_limit` below it).
+    - `lateral_acceleration_at_zero_torque`: the smallest `a_y > 0` (m/s^2) at which the steady
+      torque returns to zero, the point where the wheel goes light as the front tire's aligning
+      moment falls; `inf` where the torque keeps its sign up to the end of the curves.
+    - `lateral_acceleration_limit`: the largest steady lateral acceleration, `mu g` (m/s^2) for a
+      tire with friction, `inf` for the linear tire.
+
+    **Curves** (`(S, N)`) over `lateral_acceleration` (m/s^2): `handwheel_angle`,
+    `front_wheel_angle`, `sideslip`, `alpha_f`, `alpha_r` (rad), `yaw_rate` (rad/s), `tau_e`
+    (N m), `road_feel_current` (A), `torque` (N m), `torque_gradient` (N m per m/s^2),
+    `understeer` (the local `d delta_fw/d a_y - L/V^2`, rad per m/s^2) and `motor_voltage`, the
+    voltage (V) the actuator holds. `nan` beyond the limit.
+
+    `converged` (`(S, N)` bool): the tire's inverse converged and the voltage stays inside
+    `v_max` (so the integral controller holds `delta_fw` on its reference) at every point.
+    """
+
+    speed: Float[Array, "*batch S"]
+    understeer_gradient: Float[Array, "*batch S"]
+    yaw_rate_gain: Float[Array, "*batch S"]
+    lateral_acceleration_gain: Float[Array, "*batch S"]
+    sideslip_gradient: Float[Array, "*batch S"]
+    characteristic_speed: Float[Array, "*batch S"]
+    critical_speed: Float[Array, "*batch S"]
+    torque_gradient_at_0g: Float[Array, "*batch S"]
+    torque_at_0p1g: Float[Array, "*batch S"]
+    torque_gradient_at_0p1g: Float[Array, "*batch S"]
+    handwheel_angle_at_0p1g: Float[Array, "*batch S"]
+    lateral_acceleration_at_zero_torque: Float[Array, "*batch S"]
+    lateral_acceleration_limit: Float[Array, "*batch S"]
+    lateral_acceleration: Float[Array, "*batch S N"]
+    handwheel_angle: Float[Array, "*batch S N"]
+    front_wheel_angle: Float[Array, "*batch S N"]
+    sideslip: Float[Array, "*batch S N"]
+    yaw_rate: Float[Array, "*batch S N"]
+    alpha_f: Float[Array, "*batch S N"]
+    alpha_r: Float[Array, "*batch S N"]
+    tau_e: Float[Array, "*batch S N"]
+    road_feel_current: Float[Array, "*batch S N"]
+    torque: Float[Array, "*batch S N"]
+    torque_gradient: Float[Array, "*batch S N"]
+    understeer: Float[Array, "*batch S N"]
+    motor_voltage: Float[Array, "*batch S N"]
+    converged: Bool[Array, "*batch S N"]
+
+
+def _invert_force(force_fn, target, stiffness):
+    """The slip angle (rad) at which `force_fn` gives `target` (N), by Newton from the linear
+    guess `target / stiffness`; for a force curve concave up to its peak the iterates rise
+    monotonically to the root. Returns `(alpha, converged)`."""
+    guess = target / stiffness
+    # The residual in rad (force over stiffness), so that one absolute tolerance fits every load.
+    solver = optx.Newton(rtol=1e-10, atol=1e-13)
+    sol = optx.root_find(lambda a, _: (force_fn(a) - target) / stiffness, solver, guess, max_steps=_NEWTON_STEPS,
+                         throw=False)
+    residual = (force_fn(sol.value) - target) / stiffness
+    ok = (sol.result == optx.RESULTS.successful) & (jnp.abs(residual) <= 1e-10)
+    return sol.value, ok
+
+
+def lateral_acceleration_limit(params: Params):
+    """The largest steady lateral acceleration (m/s^2): `mu g` for a tire with friction (both axles
+    saturate at once, their loads being in the ratio of their steady forces), `inf` for the linear tire."""
+    if tire_model(params.tire).linear:
+        return jnp.full_like(params.mu, jnp.inf)
+    return params.mu * params.g
+
+
+def _slip_angles(p: Params, ay):
+    L = p.lf + p.lr
+    Fyf = p.m * p.lr * ay / L
+    Fyr = p.m * p.lf * ay / L
+    tire = tire_model(p.tire)
+    if tire.linear:
+        return Fyf / p.Caf, Fyr / p.Car, jnp.asarray(True)
+    Fzf, Fzr = axle_loads(p)
+    # Beyond the limit there is no steady state; solve at a reachable force and mask it out later.
+    reachable = ay < lateral_acceleration_limit(p)
+    scale = jnp.where(reachable, 1.0, 0.0)
+    alpha_f, ok_f = _invert_force(lambda a: tire.lateral_force(a, mu=p.mu, Fz=Fzf, C_alpha=p.Caf), scale * Fyf,
+                                  p.Caf)
+    alpha_r, ok_r = _invert_force(lambda a: tire.lateral_force(a, mu=p.mu, Fz=Fzr, C_alpha=p.Car), scale * Fyr,
+                                  p.Car)
+    return alpha_f, alpha_r, ok_f & ok_r & reachable
+
+
+def _turn(p: Params, ay):
+    """The loop's steady turn at lateral acceleration `ay` (m/s^2): a dict of scalars."""
+    alpha_f, alpha_r, ok = _slip_angles(p, ay)
+    L = p.lf + p.lr
+    r = ay / p.V
+    delta_fw = L * r / p.V + alpha_f - alpha_r  # Eqs. (17)-(18) with beta eliminated
+    beta = p.lr * r / p.V - alpha_r  # Eq. (18)
+    _, _, tau_e = slip_forces(alpha_f, alpha_r, p)  # Eq. (31), or the tire's moment
+    current = eq48_current(0.0, delta_fw, tau_e, p)  # Eq. (48) with X2 = 0 at rest on a flat road
+    torque = p.Kwm * current  # Eq. (49)
+    voltage = p.Rwa * p.Gmr * p.Gr * tau_e / p.Kwm  # the actuator at rest holding tau_e
+    ok = ok & (jnp.abs(voltage) < p.v_max)
+    return dict(
+        handwheel_angle=p.steering_ratio * delta_fw,
+        front_wheel_angle=delta_fw,
+        sideslip=beta,
+        yaw_rate=r,
+        alpha_f=alpha_f,
+        alpha_r=alpha_r,
+        tau_e=tau_e,
+        road_feel_current=current,
+        torque=torque,
+        motor_voltage=voltage,
+        converged=ok,
+    )
+
+
+def _point(p: Params, ay):
+    """`_turn` and the derivatives in `ay` of the wheel angle and the torque (forward mode)."""
+    def f(a):
+        out = _turn(p, a)
+        return (out["front_wheel_angle"], out["torque"]), out
+
+    (_, (d_delta, d_torque)), out = _jvp_with_aux(f, ay)
+    L = p.lf + p.lr
+    reachable = ay < lateral_acceleration_limit(p)
+    nan = jnp.nan
+    result = {k: (v if k == "converged" else jnp.where(reachable, v, nan)) for k, v in out.items()}
+    result["torque_gradient"] = jnp.where(reachable, d_torque, nan)
+    result["understeer"] = jnp.where(reachable, d_delta - L / p.V**2, nan)
+    result["front_wheel_rate"] = jnp.where(reachable, d_delta, nan)
+    return result
+
+
+def _jvp_with_aux(f, x):
+    primal, tangent, aux = jax.jvp(lambda a: f(a), (x,), (jnp.ones_like(x),), has_aux=True)
+    return (primal, tangent), aux
+
+
+def _zero_torque(p: Params, grid, torque):
+    """The smallest `a_y > 0` on `grid` where the torque's sign differs from its sign just off centre,
+    refined by bisection between the two grid points that bracket it; `inf` if none."""
+    sign = jnp.sign(torque[1])
+    flipped = (jnp.sign(torque) != sign) & (jnp.arange(grid.shape[0]) > 1) & jnp.isfinite(torque)
+    any_flip = jnp.any(flipped)
+    i = jnp.argmax(flipped)
+    lower, upper = grid[jnp.maximum(i - 1, 0)], grid[i]
+    upper = jnp.where(any_flip, upper, lower + 1.0)
+    solver = optx.Bisection(rtol=1e-12, atol=1e-12)
+    mid = 0.5 * (lower + upper)
+    # Bisection insists on a bracket even when there is nothing to find: then a dummy root.
+    sol = optx.root_find(lambda a, _: jnp.where(any_flip, _turn(p, a)["torque"], a - mid), solver, mid,
+                         options=dict(lower=lower, upper=upper), max_steps=200, throw=False)
+    return jnp.where(any_flip, sol.value, jnp.inf)
+
+
+def _figures(p: Params, grid):
+    L = p.lf + p.lr
+    limit = lateral_acceleration_limit(p)
+    curves = jax.vmap(lambda a: _point(p, a))(grid)
+    on_centre = _point(p, jnp.zeros_like(p.V))
+    at_0p1g = _point(p, 0.1 * p.g)
+    K = on_centre["understeer"]
+    delta_rate = on_centre["front_wheel_rate"]  # d delta_fw / d a_y on centre = L/V^2 + K
+    positive = K > 0
+    negative = K < 0
+    safe_pos = jnp.where(positive, K, 1.0)
+    safe_neg = jnp.where(negative, -K, 1.0)
+    zero_torque = _zero_torque(p, grid, curves["torque"])
+    return dict(
+        speed=p.V,
+        understeer_gradient=K,
+        yaw_rate_gain=1.0 / (p.V * delta_rate * p.steering_ratio),
+        lateral_acceleration_gain=1.0 / (delta_rate * p.steering_ratio),
+        sideslip_gradient=jax.jvp(lambda a: _turn(p, a)["sideslip"], (jnp.zeros_like(p.V),),
+                                  (jnp.ones_like(p.V),))[1],
+        characteristic_speed=jnp.where(positive, jnp.sqrt(L / safe_pos), jnp.inf),
+        critical_speed=jnp.where(negative, jnp.sqrt(L / safe_neg), jnp.inf),
+        torque_gradient_at_0g=on_centre["torque_gradient"],
+        torque_at_0p1g=at_0p1g["torque"],
+        torque_gradient_at_0p1g=at_0p1g["torque_gradient"],
+        handwheel_angle_at_0p1g=at_0p1g["handwheel_angle"],
+        lateral_acceleration_at_zero_torque=zero_torque,
+        lateral_acceleration_limit=limit,
+        lateral_acceleration=grid,
+        **{k: curves[k] for k in CURVE_UNITS if k != "lateral_acceleration"},
+        converged=curves["converged"] & on_centre["converged"],
+    )
+
+
+def _check_speeds(speeds):
+    if isinstance(speeds, jax.core.Tracer):
+        return jnp.atleast_1d(speeds)
+    arr = np.atleast_1d(np.asarray(speeds, dtype=np.float64))
+    if arr.ndim != 1 or arr.size == 0 or not np.all(np.isfinite(arr)) or not np.all(arr > 0):
+        raise ValueError(f"speeds={speeds!r} is not allowed; give one or more finite speeds > 0 (m/s)")
+    return jnp.asarray(arr)
+
+
+def _check_grid(lateral_accelerations):
+    if lateral_accelerations is None or isinstance(lateral_accelerations, jax.core.Tracer):
+        return lateral_accelerations
+    arr = np.asarray(lateral_accelerations, dtype=np.float64)
+    if (arr.ndim != 1 or arr.size < 2 or not np.all(np.isfinite(arr)) or arr[0] != 0.0
+            or not np.all(np.diff(arr) > 0)):
+        raise ValueError(
+            f"lateral_accelerations={lateral_accelerations!r} is not allowed; give an increasing 1-D array of "
+            "at least 2 lateral accelerations (m/s^2) starting at 0"
+        )
+    return jnp.asarray(arr)
+
+
+def steady_state_handling(params: Params, speeds=None, *, lateral_accelerations=None,
+                          points: int = DEFAULT_POINTS) -> SteadyStateHandling:
+    """Steady-state handling and steering feel of the loop at each speed (SAE J266, ISO 4138,
+    ISO 13674-1), from the loop's equilibrium (docs/handling.md).
+
+    In a steady turn the controller's integral holds the front-wheel angle on its reference and
+    the quarter car rests (`X2 = 0` on the flat road), so the feedback torque of Eq. (49) is
+    `Kwm (b delta_fw + c tau_e)`; the bicycle model gives `delta_fw`, `beta` and `tau_e` at each
+    lateral acceleration, in closed form for the linear tire and through `optimistix.Newton` on
+    the tire's force for the brush and Magic Formula tires. Differentiable in every numeric
+    parameter (and in `speeds`); `jax.vmap`-able.
+
+    **Arguments:**
+
+    - `params`: a [`jaxsbw.Params`][] (its `V` is replaced by each speed; its inputs are not
+      used), or a batch of them (leaves `(B,)`, e.g. from [`jaxsbw.stack_params`][]).
+    - `speeds`: vehicle speeds (m/s), > 0, shape `(S,)`; default `params.V`.
+    - `lateral_accelerations`: the grid of the curves (m/s^2), increasing from 0, `(N,)`;
+      default `points` values from 0 to 0.95 of the tire's limit `mu g` (0.95 g for the linear
+      tire, which has no limit).
+    - `points`: the default grid's size, >= 2.
+
+    **Returns:** a [`jaxsbw.SteadyStateHandling`][]: figures `(S,)` and curves `(S, N)` (with the
+    batch's axes in front).
+
+    **Raises:** `ValueError` for a speed that is not finite and positive, or a grid that is not
+    increasing from 0.
+    """
+    if not isinstance(params, Params):
+        raise ValueError(f"params={type(params).__name__} is not allowed; pass a jaxsbw.Params")
+    if points < 2:
+        raise ValueError(f"points={points!r} is not allowed; it must be an integer >= 2")
+    params = check_traced_params(params)
+    grid = _check_grid(lateral_accelerations)
+    batch_shape = jnp.shape(params.V)
+    if speeds is None:
+        if batch_shape:
+            speeds = params.V[(0,) * len(batch_shape)][None]
+        else:
+            speeds = params.V
+    speeds = _check_speeds(speeds)
+
+    def one(p, v):
+        p = eqx.tree_at(lambda q: q.V, p, v)
+        if grid is None:
+            top = p.g if tire_model(p.tire).linear else p.mu * p.g
+            g = DEFAULT_LIMIT_FRACTION * top * jnp.linspace(0.0, 1.0, points)
+        else:
+            g = grid
+        return _figures(p, g)
+
+    fn = jax.vmap(one, in_axes=(None, 0))
+    for _ in batch_shape:
+        fn = jax.vmap(fn, in_axes=(0, None))
+    return SteadyStateHandling(**_jit_call(fn, params, speeds))
+
+
+@eqx.filter_jit
+def _jit_call(fn, params, speeds):
+    return fn(params, speeds)
+
+
+def handling_columns(result: SteadyStateHandling, index=()) -> tuple[dict, dict]:
+    """The figures per speed of one parameter set as CSV columns and units."""
+    cols = {k: np.asarray(getattr(result, k))[index] for k in FIGURE_UNITS}
+    return cols, dict(FIGURE_UNITS)
