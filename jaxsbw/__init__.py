@@ -42,6 +42,10 @@ from ._metrics import (
     METRICS as METRICS,
     REDUCTIONS as REDUCTIONS,
 )
+from ._handling import (
+    SteadyStateHandling as SteadyStateHandling,
+    steady_state_handling as steady_state_handling,
+)
 from ._mlp import (
     RoadFeelMLP as RoadFeelMLP,
     SurfaceRoadFeel as SurfaceRoadFeel,

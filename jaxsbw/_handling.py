@@ -25,6 +25,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import lineax as lx
 import optimistix as optx
 from jaxtyping import Array, Bool, Float
 
@@ -109,7 +110,8 @@ class SteadyStateHandling(eqx.Module):
     voltage (V) the actuator holds. `nan` beyond the limit.
 
     `converged` (`(S, N)` bool): the tire's inverse converged and the voltage stays inside
-    `v_max` (so the integral controller holds `delta_fw` on its reference) at every point.
+    `v_max` (so the integral controller holds `delta_fw` on its reference), at every point the
+    tire can reach (a point beyond the limit is `nan` by definition and counts as converged).
     """
 
     speed: Float[Array, "*batch S"]
@@ -142,14 +144,15 @@ class SteadyStateHandling(eqx.Module):
 
 
 def _invert_force(force_fn, target, stiffness):
-    """The slip angle (rad) at which `force_fn` gives `target` (N), by Newton from the linear
-    guess `target / stiffness`; for a force curve concave up to its peak the iterates rise
-    monotonically to the root. Returns `(alpha, converged)`."""
+    """The slip angles (rad) at which the elementwise `force_fn` gives `target` (N), every element
+    at once, by Newton from the linear guess `target / stiffness`: for a force curve concave up to
+    its peak the iterates rise monotonically to the root. The Jacobian is diagonal (the elements
+    are independent), so one forward pass gives it. Returns `(alpha, converged)`."""
     guess = target / stiffness
     # The residual in rad (force over stiffness), so that one absolute tolerance fits every load.
-    solver = optx.Newton(rtol=1e-10, atol=1e-13)
+    solver = optx.Newton(rtol=1e-10, atol=1e-13, linear_solver=lx.Diagonal())
     sol = optx.root_find(lambda a, _: (force_fn(a) - target) / stiffness, solver, guess, max_steps=_NEWTON_STEPS,
-                         throw=False)
+                         throw=False, tags=frozenset({lx.diagonal_tag}))
     residual = (force_fn(sol.value) - target) / stiffness
     ok = (sol.result == optx.RESULTS.successful) & (jnp.abs(residual) <= 1e-10)
     return sol.value, ok
@@ -164,25 +167,27 @@ def lateral_acceleration_limit(params: Params):
 
 
 def _slip_angles(p: Params, ay):
+    """Front and rear slip angles (rad) of the steady turns at the lateral accelerations `ay` `(M,)`."""
     L = p.lf + p.lr
     Fyf = p.m * p.lr * ay / L
     Fyr = p.m * p.lf * ay / L
     tire = tire_model(p.tire)
     if tire.linear:
-        return Fyf / p.Caf, Fyr / p.Car, jnp.asarray(True)
+        return Fyf / p.Caf, Fyr / p.Car, jnp.ones(ay.shape, bool)
     Fzf, Fzr = axle_loads(p)
-    # Beyond the limit there is no steady state; solve at a reachable force and mask it out later.
+    # Beyond the limit there is no steady state; solve at zero force and mask it out later.
     reachable = ay < lateral_acceleration_limit(p)
-    scale = jnp.where(reachable, 1.0, 0.0)
-    alpha_f, ok_f = _invert_force(lambda a: tire.lateral_force(a, mu=p.mu, Fz=Fzf, C_alpha=p.Caf), scale * Fyf,
-                                  p.Caf)
-    alpha_r, ok_r = _invert_force(lambda a: tire.lateral_force(a, mu=p.mu, Fz=Fzr, C_alpha=p.Car), scale * Fyr,
-                                  p.Car)
-    return alpha_f, alpha_r, ok_f & ok_r & reachable
+    n = ay.shape[0]
+    target = jnp.where(jnp.concatenate([reachable, reachable]), jnp.concatenate([Fyf, Fyr]), 0.0)
+    Fz = jnp.concatenate([jnp.full(n, Fzf), jnp.full(n, Fzr)])
+    C = jnp.concatenate([jnp.full(n, p.Caf), jnp.full(n, p.Car)])
+    alpha, ok = _invert_force(lambda a: tire.lateral_force(a, mu=p.mu, Fz=Fz, C_alpha=C), target, C)
+    # Beyond the limit the figures are nan by definition (documented), not a solver failure.
+    return alpha[:n], alpha[n:], jnp.broadcast_to(ok, (2 * n,))[:n] & jnp.broadcast_to(ok, (2 * n,))[n:] | ~reachable
 
 
-def _turn(p: Params, ay):
-    """The loop's steady turn at lateral acceleration `ay` (m/s^2): a dict of scalars."""
+def _turns(p: Params, ay):
+    """The loop's steady turns at the lateral accelerations `ay` `(M,)` (m/s^2): a dict of `(M,)`."""
     alpha_f, alpha_r, ok = _slip_angles(p, ay)
     L = p.lf + p.lr
     r = ay / p.V
@@ -208,65 +213,76 @@ def _turn(p: Params, ay):
     )
 
 
-def _point(p: Params, ay):
-    """`_turn` and the derivatives in `ay` of the wheel angle and the torque (forward mode)."""
+def _points(p: Params, ay):
+    """`_turns` and the slopes in `a_y` (forward mode; the turns are independent, so one tangent
+    of ones gives every point's own slope)."""
     def f(a):
-        out = _turn(p, a)
-        return (out["front_wheel_angle"], out["torque"]), out
+        out = _turns(p, a)
+        # The understeer as the slope of alpha_f - alpha_r: free of the cancellation in
+        # d delta_fw/d a_y - L/V^2 for a neutral car.
+        return (out["alpha_f"] - out["alpha_r"], out["torque"], out["sideslip"]), out
 
-    (_, (d_delta, d_torque)), out = _jvp_with_aux(f, ay)
-    L = p.lf + p.lr
+    _, (d_slip, d_torque, d_beta), out = jax.jvp(f, (ay,), (jnp.ones_like(ay),), has_aux=True)
     reachable = ay < lateral_acceleration_limit(p)
-    nan = jnp.nan
-    result = {k: (v if k == "converged" else jnp.where(reachable, v, nan)) for k, v in out.items()}
-    result["torque_gradient"] = jnp.where(reachable, d_torque, nan)
-    result["understeer"] = jnp.where(reachable, d_delta - L / p.V**2, nan)
-    result["front_wheel_rate"] = jnp.where(reachable, d_delta, nan)
+    result = {k: (v if k == "converged" else jnp.where(reachable, v, jnp.nan)) for k, v in out.items()}
+    result["torque_gradient"] = jnp.where(reachable, d_torque, jnp.nan)
+    result["understeer"] = jnp.where(reachable, d_slip, jnp.nan)
+    result["sideslip_gradient"] = jnp.where(reachable, d_beta, jnp.nan)
     return result
 
 
-def _jvp_with_aux(f, x):
-    primal, tangent, aux = jax.jvp(lambda a: f(a), (x,), (jnp.ones_like(x),), has_aux=True)
-    return (primal, tangent), aux
-
-
-def _zero_torque(p: Params, grid, torque):
-    """The smallest `a_y > 0` on `grid` where the torque's sign differs from its sign just off centre,
-    refined by bisection between the two grid points that bracket it; `inf` if none."""
+def _zero_torque(grid, torque, slope):
+    """The smallest `a_y > 0` where the torque's sign differs from its sign just off centre: the
+    grid interval that brackets the change, then the root of the cubic Hermite interpolant of the
+    torque and its exact slope at both ends (Newton on the cubic); `inf` if there is none."""
     sign = jnp.sign(torque[1])
     flipped = (jnp.sign(torque) != sign) & (jnp.arange(grid.shape[0]) > 1) & jnp.isfinite(torque)
     any_flip = jnp.any(flipped)
-    i = jnp.argmax(flipped)
-    lower, upper = grid[jnp.maximum(i - 1, 0)], grid[i]
-    upper = jnp.where(any_flip, upper, lower + 1.0)
-    solver = optx.Bisection(rtol=1e-12, atol=1e-12)
-    mid = 0.5 * (lower + upper)
-    # Bisection insists on a bracket even when there is nothing to find: then a dummy root.
-    sol = optx.root_find(lambda a, _: jnp.where(any_flip, _turn(p, a)["torque"], a - mid), solver, mid,
-                         options=dict(lower=lower, upper=upper), max_steps=200, throw=False)
-    return jnp.where(any_flip, sol.value, jnp.inf)
+    i = jnp.maximum(jnp.argmax(flipped), 1)
+    a0, a1 = grid[i - 1], grid[i]
+    h = a1 - a0
+    t0, t1, d0, d1 = torque[i - 1], torque[i], h * slope[i - 1], h * slope[i]
+
+    def cubic(s):
+        s2, s3 = s * s, s * s * s
+        value = (2 * s3 - 3 * s2 + 1) * t0 + (s3 - 2 * s2 + s) * d0 + (-2 * s3 + 3 * s2) * t1 + (s3 - s2) * d1
+        deriv = (6 * s2 - 6 * s) * t0 + (3 * s2 - 4 * s + 1) * d0 + (-6 * s2 + 6 * s) * t1 + (3 * s2 - 2 * s) * d1
+        return value, deriv
+
+    def newton(_, s):
+        value, deriv = cubic(s)
+        safe = jnp.where(deriv == 0, 1.0, deriv)
+        return jnp.clip(s - value / safe, 0.0, 1.0)
+
+    start = jnp.clip(t0 / jnp.where(t0 == t1, 1.0, t0 - t1), 0.0, 1.0)
+    s = jax.lax.fori_loop(0, 30, newton, start)
+    return jnp.where(any_flip, a0 + h * s, jnp.inf)
 
 
 def _figures(p: Params, grid):
     L = p.lf + p.lr
-    limit = lateral_acceleration_limit(p)
-    curves = jax.vmap(lambda a: _point(p, a))(grid)
-    on_centre = _point(p, jnp.zeros_like(p.V))
-    at_0p1g = _point(p, 0.1 * p.g)
+    n = grid.shape[0]
+    # The curve, on centre and at 0.1 g, in one solve.
+    pts = _points(p, jnp.concatenate([grid, jnp.stack([jnp.zeros_like(p.V), 0.1 * p.g])]))
+    curves = {k: v[:n] for k, v in pts.items()}
+    on_centre = {k: v[n] for k, v in pts.items()}
+    at_0p1g = {k: v[n + 1] for k, v in pts.items()}
     K = on_centre["understeer"]
-    delta_rate = on_centre["front_wheel_rate"]  # d delta_fw / d a_y on centre = L/V^2 + K
+    delta_rate = L / p.V**2 + K  # d delta_fw / d a_y on centre
     positive = K > 0
     negative = K < 0
     safe_pos = jnp.where(positive, K, 1.0)
     safe_neg = jnp.where(negative, -K, 1.0)
-    zero_torque = _zero_torque(p, grid, curves["torque"])
+    if tire_model(p.tire).linear:  # the torque is linear through the origin
+        zero_torque = jnp.full_like(p.V, jnp.inf)
+    else:
+        zero_torque = _zero_torque(grid, curves["torque"], curves["torque_gradient"])
     return dict(
         speed=p.V,
         understeer_gradient=K,
         yaw_rate_gain=1.0 / (p.V * delta_rate * p.steering_ratio),
         lateral_acceleration_gain=1.0 / (delta_rate * p.steering_ratio),
-        sideslip_gradient=jax.jvp(lambda a: _turn(p, a)["sideslip"], (jnp.zeros_like(p.V),),
-                                  (jnp.ones_like(p.V),))[1],
+        sideslip_gradient=on_centre["sideslip_gradient"],
         characteristic_speed=jnp.where(positive, jnp.sqrt(L / safe_pos), jnp.inf),
         critical_speed=jnp.where(negative, jnp.sqrt(L / safe_neg), jnp.inf),
         torque_gradient_at_0g=on_centre["torque_gradient"],
@@ -274,10 +290,10 @@ def _figures(p: Params, grid):
         torque_gradient_at_0p1g=at_0p1g["torque_gradient"],
         handwheel_angle_at_0p1g=at_0p1g["handwheel_angle"],
         lateral_acceleration_at_zero_torque=zero_torque,
-        lateral_acceleration_limit=limit,
+        lateral_acceleration_limit=lateral_acceleration_limit(p),
         lateral_acceleration=grid,
         **{k: curves[k] for k in CURVE_UNITS if k != "lateral_acceleration"},
-        converged=curves["converged"] & on_centre["converged"],
+        converged=curves["converged"] & on_centre["converged"] & at_0p1g["converged"],
     )
 
 
@@ -345,6 +361,12 @@ def steady_state_handling(params: Params, speeds=None, *, lateral_accelerations=
             speeds = params.V
     speeds = _check_speeds(speeds)
 
+    return SteadyStateHandling(**_compute(params, speeds, grid, points, len(batch_shape)))
+
+
+@eqx.filter_jit
+def _compute(params, speeds, grid, points, batch_dims):
+    # Module level, so that a second call with the same shapes reuses the compiled code.
     def one(p, v):
         p = eqx.tree_at(lambda q: q.V, p, v)
         if grid is None:
@@ -355,13 +377,8 @@ def steady_state_handling(params: Params, speeds=None, *, lateral_accelerations=
         return _figures(p, g)
 
     fn = jax.vmap(one, in_axes=(None, 0))
-    for _ in batch_shape:
+    for _ in range(batch_dims):
         fn = jax.vmap(fn, in_axes=(0, None))
-    return SteadyStateHandling(**_jit_call(fn, params, speeds))
-
-
-@eqx.filter_jit
-def _jit_call(fn, params, speeds):
     return fn(params, speeds)
 
 

@@ -7,6 +7,7 @@ import sys
 
 from .common import OneLineParser
 from .fit import add_fit_parser
+from .handling import add_handling_parser
 from .reproduce import add_reproduce_parser
 from .response import add_response_parser
 from .simulate import add_simulate_parser
@@ -21,7 +22,7 @@ def build_parser():
     parser.add_argument("--version", action="version", version=f"jaxsbw {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     for add in (add_simulate_parser, add_train_parser, add_fit_parser, add_sweep_parser, add_reproduce_parser,
-                add_response_parser):
+                add_response_parser, add_handling_parser):
         add(sub)
     return parser
 
