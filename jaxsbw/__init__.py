@@ -98,7 +98,12 @@ from ._model.tire import (
     magic_aligning_moment as magic_aligning_moment,
     magic_lateral_force as magic_lateral_force,
 )
-from ._optimise import Optimisation as Optimisation, make_solver as make_solver, optimise as optimise
+from ._optimise import (
+    ConvergenceWarning as ConvergenceWarning,
+    Optimisation as Optimisation,
+    make_solver as make_solver,
+    optimise as optimise,
+)
 from ._plots import plot_bode as plot_bode, plot_currents as plot_currents, plot_losses as plot_losses
 from ._road import (
     ISO8608_GD_N0 as ISO8608_GD_N0,

@@ -266,13 +266,14 @@ def tune_feel(
     - `method`, `max_steps`: as for `fit_scale_factors` (`"gauss_newton"`, `"lm"`, ...).
 
     **Returns:** a dict with `b` (A/rad), `c` (A/(N m)), `a` (A/cm, unchanged), the metrics
-    before and after, the loss history and the stop reason.
+    before and after, the loss history, the stop reason and `converged` (bool; a tuning that did
+    not converge issues a `jaxsbw.ConvergenceWarning`).
 
     **Raises:** `ValueError` for an unknown metric or a non-finite or zero target.
     """
     from ._fit import FIT_METHODS
     from ._model.params import stack_params
-    from ._optimise import make_solver, optimise
+    from ._optimise import make_solver, optimise, warn_unless_converged
     from ._validation import output_grid
 
     check_feel_targets(targets)
@@ -297,6 +298,7 @@ def tune_feel(
     history, reason = run.loss, run.stop_reason
     bc = run.y * scale
     after = _as_floats(eqx.filter_jit(problem.metrics)(bc))
+    converged = warn_unless_converged("jaxsbw.tune_feel", reason, history)
     return dict(
         surface=surface,
         a=float(p.a),
@@ -308,4 +310,5 @@ def tune_feel(
         metrics_after=after,
         history=[float(h) for h in history],
         stop_reason=reason,
+        converged=converged,
     )

@@ -138,7 +138,8 @@ def tune_network_feel(
     **Returns:** `(model, history)`: the tuned network (a map from `(3,)` inputs to a scalar
     current in A), and a dict with `targets`, `metrics_before` and `metrics_after` (all
     metrics, `FEEL_METRIC_UNITS`), `loss` (the objective at the start and after each
-    iteration, dimensionless), `stop_reason` and `wall_time` (s).
+    iteration, dimensionless), `stop_reason`, `converged` (bool; a tuning that did not converge
+    issues a `jaxsbw.ConvergenceWarning`) and `wall_time` (s).
 
     **Raises:** `ValueError` for an unknown metric, a non-finite or zero target, a model that
     is not a 3-input `RoadFeelMLP`, or a start whose targeted metrics are not finite.
@@ -146,7 +147,7 @@ def tune_network_feel(
     import time
 
     from ._fit import FIT_METHODS
-    from ._optimise import make_solver, optimise
+    from ._optimise import make_solver, optimise, warn_unless_converged
 
     start = time.perf_counter()
     check_feel_targets(targets)
@@ -185,6 +186,7 @@ def tune_network_feel(
     loss, reason = run.loss, run.stop_reason
     tuned = problem.unpack(run.y)
     after = _as_floats(metrics(run.y))
+    converged = warn_unless_converged("jaxsbw.tune_network_feel", reason, loss)
     return tuned, dict(
         surface=surface,
         targets={k: float(v) for k, v in targets.items()},
@@ -192,5 +194,6 @@ def tune_network_feel(
         metrics_after=after,
         loss=[float(v) for v in loss],
         stop_reason=reason,
+        converged=converged,
         wall_time=time.perf_counter() - start,
     )

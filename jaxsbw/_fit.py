@@ -20,10 +20,12 @@ from ._config import require_x64
 from ._custom_types import FloatArray, History
 from ._model.loop import CM_PER_M
 from ._model.params import SURFACES, Params, paper_params, stack_params
-from ._optimise import make_solver, optimise
+from ._optimise import is_converged, make_solver, optimise, warn_unless_converged
 from ._validation import check_int
 
 FIT_METHODS: tuple[str, ...] = ("gauss_newton", "lm", "bfgs", "adam")
+# The smooth peak's temperature, as a fraction of the band's upper edge (FeelObjective.residuals).
+PEAK_TEMPERATURE = 0.01
 
 
 # --------------------------------------------------------------------------------------------
@@ -89,14 +91,24 @@ class FeelObjective(eqx.Module):
         surface's sum of squares is its relative mean squared error), then the penalties."""
         n = torque.shape[-1]
         out = []
-        peaks = jnp.max(jnp.abs(torque), axis=-1)
+        # The lower edge and the order compare peaks, which have no per-sample form: a smooth
+        # peak, the log-mean-exp of |T| at a temperature of 1 % of the band's upper edge, whose
+        # derivative spreads over the near-equal peaks instead of jumping between them. It
+        # sits within a few temperatures below the maximum, and does not depend on dt.
+        temperature = PEAK_TEMPERATURE * self.peak_band[jnp.asarray(indices), 1][:, None]
+        peaks = temperature[:, 0] * (jax.nn.logsumexp(jnp.abs(torque) / temperature, axis=-1) - math.log(n))
         w = self.penalty_weight
         for row, i in enumerate(indices):
             ref = self.reference(_row(traj, row), i)
             scale = jnp.sqrt(jnp.mean(ref**2))
             out.append((torque[row] - ref) / (scale * math.sqrt(n)))
             lo, hi = self.peak_band[i, 0], self.peak_band[i, 1]
-            out.append(w * jnp.stack([jax.nn.relu(lo - peaks[row]) / lo, jax.nn.relu(peaks[row] - hi) / hi]))
+            out.append(w * jnp.stack([jax.nn.relu(lo - peaks[row]) / lo]))
+            # The upper edge as a bound on every sample, not on the maximum: "peak <= hi" is the
+            # same statement, but a trace with several near-equal peaks (a sine over several
+            # periods) then gives one smooth penalty instead of a maximum that jumps from peak
+            # to peak between iterates, which made Gauss-Newton alternate (docs/tuning.md).
+            out.append(w * jax.nn.relu(jnp.abs(torque[row]) - hi) / (hi * math.sqrt(n)))
         for row in range(1, len(indices)):
             # "less on wet and less still on icy": each surface below the previous one.
             excess = peaks[row] - (peaks[row - 1] - self.order_margin)
@@ -222,6 +234,8 @@ class FitResult(eqx.Module):
     - `loss`: the loss at `scale_factors`, the best finite iterate; `residual_rms` `(S,)`: RMS torque error (N m) against a torque
       target (NaN for a feel objective).
     - `method`, `stop_reason`, `wall_time` (s, compilation included), `t1`, `dt` (s).
+    - `converged` (property): whether the fit converged (`stop_reason` is `"converged"` or
+      `"target"`); a fit that did not issues a `jaxsbw.ConvergenceWarning`.
     """
 
     surfaces: tuple
@@ -235,6 +249,10 @@ class FitResult(eqx.Module):
     wall_time: float
     t1: float
     dt: float
+
+    @property
+    def converged(self) -> bool:
+        return is_converged(self.stop_reason)
 
     def as_dict(self) -> dict:
         """JSON-ready summary: factors and standard errors per surface, loss, iterations."""
@@ -252,6 +270,7 @@ class FitResult(eqx.Module):
             iterations=len(self.history) - 1,
             method=self.method,
             stop_reason=self.stop_reason,
+            converged=self.converged,
             wall_time_s=float(self.wall_time),
             t1=self.t1,
             dt=self.dt,
@@ -405,6 +424,7 @@ def fit_scale_factors(
     history, reason = run.loss, run.stop_reason
     factors = run.y * problem.scale
     se, rms = _standard_errors(problem, factors)
+    warn_unless_converged("jaxsbw.fit_scale_factors", reason, history)
     return FitResult(
         surfaces=surfaces,
         scale_factors=np.asarray(factors),

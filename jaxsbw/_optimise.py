@@ -45,7 +45,86 @@ STOP_REASONS: tuple[str, ...] = (
 )
 _RUNNING, _MAX_STEPS, _TARGET, _PATIENCE, _CONVERGED, _FAILED, _NONFINITE = range(len(STOP_REASONS))
 
+# The stop reasons of a finished fit: the solver's own termination test, the target loss, or
+# early stopping (the monitored loss stopped improving, by design for a training with a
+# validation set). Every other reason leaves a result that is not a solution.
+CONVERGED_REASONS: tuple[str, ...] = ("converged", "target", "patience")
+
+_ADVICE = {
+    "max_steps": "raise max_steps if the loss is still falling; if it oscillates, take smaller or controlled "
+    "steps (method='lm', a trust region, or a lower learning_rate) or start elsewhere",
+    "solver failed": "try another method (method='lm' or 'bfgs') or a different start",
+    "non-finite loss": "take smaller steps (method='lm' or a lower learning_rate) or start elsewhere; the "
+    "simulation may have left its physical bounds",
+}
+
+
+class ConvergenceWarning(UserWarning):
+    """A fit, tuning, identification or training stopped without converging (its result's
+    `converged` is `False`); the message names the entry point, the stop reason, the last two
+    losses and what to try."""
+
+
+def is_converged(stop_reason: str) -> bool:
+    """Whether a run that stopped for `stop_reason` (one of `STOP_REASONS`) converged."""
+    return stop_reason in CONVERGED_REASONS
+
+
+def convergence_message(entry_point: str, stop_reason: str, losses, advice: str | None = None) -> str:
+    """One line: the entry point, why it stopped, the last two losses and what to try."""
+    losses = np.asarray(losses, dtype=np.float64).ravel()
+    last = ", ".join(f"{v:.6g}" for v in losses[-2:]) if losses.size else "none"
+    hint = advice or _ADVICE.get(stop_reason, "try another method or a different start")
+    return (f"{entry_point} did not converge: it stopped on {stop_reason!r} after {max(losses.size - 1, 0)} "
+            f"iterations, last two losses {last}; {hint}")
+
+
+def warn_unless_converged(entry_point: str, stop_reason: str, losses, advice: str | None = None,
+                          stacklevel: int = 3) -> bool:
+    """Issue a [`jaxsbw.ConvergenceWarning`][] unless `stop_reason` counts as converged;
+    return whether it does."""
+    import warnings
+
+    if is_converged(stop_reason):
+        return True
+    warnings.warn(convergence_message(entry_point, stop_reason, losses, advice), ConvergenceWarning,
+                  stacklevel=stacklevel)
+    return False
+
 METHODS: tuple[str, ...] = ("gauss_newton", "lm", "bfgs", "adam", "sgd")
+
+
+class _Armijo(optx.BacktrackingArmijo):
+    """`optimistix.BacktrackingArmijo`, but a step whose loss is within rounding of the current
+    one (1e-13 relative) passes: at the answer the Gauss-Newton step is zero to rounding, and
+    the strict test would reject it, and every halving of it, for ever, so that the solver's
+    termination test (run on accepted steps only) never fired."""
+
+    def step(self, first_step, y, y_eval, f_info, f_eval_info, state):
+        y_diff = jax.tree.map(lambda a, b: a - b, y_eval, y)
+        predicted = f_info.compute_grad_dot(y_diff)
+        f_now = f_info.as_min()
+        change = f_eval_info.as_min() - f_now
+        rounding = 1e-13 * jnp.abs(f_now)
+        accept = first_step | ((change <= self.slope * predicted + rounding) & (predicted <= rounding))
+        step_size = jnp.where(accept, self.step_init, self.decrease_factor * state.step_size)
+        return step_size, accept, optx.RESULTS.successful, type(state)(step_size=step_size)
+
+
+class DampedGaussNewton(optx.AbstractGaussNewton):
+    """Gauss-Newton with step control: the Newton (normal-equations) descent of
+    `optimistix.GaussNewton`, but with `optimistix.BacktrackingArmijo` in place of its fixed unit
+    step, so that no step raises the loss. Undamped Gauss-Newton on a loss with a kink (a peak
+    over samples, a one-sided band) can alternate between two iterates for ever; this one
+    cannot (docs/tuning.md). A rejected step repeats the previous iterate in the driver's record.
+    """
+
+    rtol: float
+    atol: float
+    norm: Callable = optx.max_norm
+    descent: optx.NewtonDescent = optx.NewtonDescent()
+    search: optx.BacktrackingArmijo = _Armijo(decrease_factor=0.5, slope=0.1)
+    verbose: Callable = eqx.field(static=True, default=lambda **kwargs: None)
 
 
 def make_solver(
@@ -58,8 +137,10 @@ def make_solver(
 ):
     """The optimistix solver a method name stands for.
 
-    - `"gauss_newton"`: `optimistix.GaussNewton`; `"lm"`: `optimistix.LevenbergMarquardt`
-      (least squares, forward-mode Jacobian).
+    - `"gauss_newton"`: Gauss-Newton steps with a backtracking Armijo line search
+      (`DampedGaussNewton`): the full step where it lowers the loss enough, which on a problem
+      linear in `y` is the exact answer in one step, and a halved one until it does otherwise;
+      `"lm"`: `optimistix.LevenbergMarquardt` (least squares, forward-mode Jacobian).
     - `"bfgs"`: `optimistix.BFGS` on the sum of squares.
     - `"adam"`: `optax.adam(learning_rate)` (default 1e-2), `"sgd"`: `optax.sgd(learning_rate,
       momentum=momentum)` (default 1e-1, momentum 0.9), each through `optimistix.OptaxMinimiser`.
@@ -73,7 +154,7 @@ def make_solver(
     if method not in METHODS:
         raise ValueError(f"method={method!r} is not allowed; choose one of {METHODS}")
     if method == "gauss_newton":
-        return optx.GaussNewton(rtol=rtol, atol=atol)
+        return DampedGaussNewton(rtol=rtol, atol=atol)
     if method == "lm":
         return optx.LevenbergMarquardt(rtol=rtol, atol=atol)
     if method == "bfgs":
@@ -98,7 +179,8 @@ class Optimisation(eqx.Module):
     - `wall_time` (s): time from the start of the compiled loop to the step that produced
       each iterate.
     - `compile_time` (s): tracing and compilation, before the loop starts.
-    - `best_iteration`, `stop_reason` (one of `STOP_REASONS`).
+    - `best_iteration`, `stop_reason` (one of `STOP_REASONS`); `converged` (property): whether
+      the stop reason is one of `CONVERGED_REASONS` (`converged`, `target`, `patience`).
     """
 
     y: PyTreeOfArrays
@@ -112,6 +194,11 @@ class Optimisation(eqx.Module):
     @property
     def n_iterations(self) -> int:
         return len(self.loss) - 1
+
+    @property
+    def converged(self) -> bool:
+        """Whether `stop_reason` is one of `CONVERGED_REASONS`."""
+        return is_converged(self.stop_reason)
 
 
 class _SumOfSquares(eqx.Module):

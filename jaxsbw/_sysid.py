@@ -21,7 +21,7 @@ from ._config import require_x64
 from ._custom_types import History
 from ._fit import FIT_METHODS
 from ._model.params import Params
-from ._optimise import make_solver, optimise
+from ._optimise import is_converged, make_solver, optimise, warn_unless_converged
 
 # Identifiable parameter -> the signal it is identified from by default.
 IDENTIFIABLE: dict[str, str] = dict(k2="x2", Caf="tau_e", Cf="tau_e")
@@ -42,6 +42,8 @@ class SysIdResult(eqx.Module):
       unit); with a right model it estimates the measurement noise.
     - `history`: loss (relative mean squared error) at the start and after each iteration.
     - `stop_reason`, `wall_time` (s, compilation included).
+    - `converged` (property): whether the identification converged (`stop_reason` is
+      `"converged"` or `"target"`); one that did not issues a `jaxsbw.ConvergenceWarning`.
     """
 
     name: str
@@ -53,6 +55,10 @@ class SysIdResult(eqx.Module):
     history: History
     stop_reason: str
     wall_time: float
+
+    @property
+    def converged(self) -> bool:
+        return is_converged(self.stop_reason)
 
 
 class _SysIdProblem(eqx.Module):
@@ -161,6 +167,7 @@ def identify_parameter(
     res = y - sim
     sigma2 = float(res @ res) / max(n - 1, 1)
     se = math.sqrt(sigma2 / float(jac @ jac)) if float(jac @ jac) > 0 else math.inf
+    warn_unless_converged("jaxsbw.identify_parameter", reason, history)
     return SysIdResult(
         name=name,
         signal=signal,

@@ -20,7 +20,7 @@ from jaxtyping import Array, Float, Int
 from ._config import require_x64
 from ._custom_types import History
 from ._mlp import RoadFeelMLP, fit_normalisation
-from ._optimise import make_solver, optimise
+from ._optimise import is_converged, make_solver, optimise, warn_unless_converged
 from ._validation import check_int
 
 METHODS: tuple[str, ...] = ("lm", "adam", "sgd")
@@ -57,6 +57,12 @@ class TrainHistory(eqx.Module):
     best_iteration: int
     method: str
     stop_reason: str
+
+    @property
+    def converged(self) -> bool:
+        """Whether the training converged: `stop_reason` is `"converged"`, `"target"` or
+        `"patience"` (early stopping); one that did not issues a `jaxsbw.ConvergenceWarning`."""
+        return is_converged(self.stop_reason)
 
     def csv_text(self) -> str:
         """`iteration, train_mse_A2, val_mse_A2, wall_time_s, train_normalised_mse,
@@ -266,6 +272,8 @@ def train_mlp(
         method=method,
         stop_reason=run.stop_reason,
     )
+    warn_unless_converged("jaxsbw.train_mlp", run.stop_reason, train_mse,
+                          advice="raise max_steps if the MSE is still falling, or try method='lm' or another seed")
     return model.with_trainable(unravel(run.y)), history
 
 

@@ -2,12 +2,24 @@
 squares against numpy's lstsq, SGD's iterates against the momentum recursion done by hand,
 every stop reason, the best-so-far iterate and the progress callback."""
 
+import math
+import warnings
+
+import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 import pytest
 
-from jaxsbw._optimise import METHODS, STOP_REASONS, make_solver, optimise
+from jaxsbw._optimise import (
+    CONVERGED_REASONS,
+    METHODS,
+    STOP_REASONS,
+    ConvergenceWarning,
+    make_solver,
+    optimise,
+    warn_unless_converged,
+)
 
 RNG = np.random.default_rng(0)
 A = RNG.standard_normal((20, 3))
@@ -138,3 +150,55 @@ def test_a_negative_objective_without_a_target_runs_to_its_minimum():
                    jnp.zeros(2), max_steps=50)
     assert run.stop_reason == "converged"
     np.testing.assert_allclose(run.y, [3.0, 3.0], rtol=1e-8)
+
+
+# A torque-like trace with several near-equal peaks (a sine over five periods) whose target peaks
+# at 16 while a penalty holds the largest sample below 5: the maximum jumps from peak to peak
+# between iterates, and undamped Gauss-Newton alternates between two points for ever.
+T_GRID = np.linspace(0.0, 10.0, 400)
+BASIS = np.stack([np.sin(np.pi * T_GRID), np.sin(np.pi * T_GRID - 0.3)], axis=1)
+REFERENCE = 16.0 * np.sin(np.pi * T_GRID - 0.1)
+
+
+def peak_penalty(y, args):
+    torque = jnp.asarray(BASIS) @ y
+    trace = (torque - REFERENCE) / (math.sqrt(400.0) * 11.3)
+    band = 10.0 * jnp.atleast_1d(jax.nn.relu(jnp.max(jnp.abs(torque)) - 5.0)) / 5.0
+    return jnp.concatenate([trace, band])
+
+
+def sample_penalty(y, args):
+    torque = jnp.asarray(BASIS) @ y
+    trace = (torque - REFERENCE) / (math.sqrt(400.0) * 11.3)
+    return jnp.concatenate([trace, 10.0 * jax.nn.relu(jnp.abs(torque) - 5.0) / (5.0 * math.sqrt(400.0))])
+
+
+def test_damped_gauss_newton_descends_where_plain_gauss_newton_alternates():
+    y0 = jnp.array([10.0, 10.0])
+    plain = optimise(peak_penalty, optx.GaussNewton(rtol=1e-12, atol=1e-14), y0, max_steps=40)
+    tail = plain.loss[-6:]
+    assert plain.stop_reason == "max_steps" and not plain.converged
+    np.testing.assert_allclose(tail[::2], tail[0], rtol=1e-12)  # a 2-cycle ...
+    np.testing.assert_allclose(tail[1::2], tail[1], rtol=1e-12)
+    assert abs(tail[0] - tail[1]) > 1.0  # ... between two different losses, far above the minimum
+    damped = optimise(peak_penalty, make_solver("gauss_newton", rtol=1e-12, atol=1e-14), y0, max_steps=40)
+    assert np.all(np.diff(damped.loss[1:]) <= 0.0)  # no step raises the loss
+    lm = optimise(peak_penalty, make_solver("lm", rtol=1e-12, atol=1e-14), y0, max_steps=200)
+    assert damped.loss.min() < 0.01 * tail.min()
+    assert damped.loss.min() == pytest.approx(lm.loss.min(), rel=1e-3)
+    # The same bound on every sample instead of on the maximum: a smooth penalty, converged.
+    smooth = optimise(sample_penalty, make_solver("gauss_newton", rtol=1e-12, atol=1e-14), y0, max_steps=40)
+    assert smooth.stop_reason == "converged" and smooth.converged and smooth.n_iterations < 20
+
+
+def test_a_run_that_did_not_converge_warns_with_its_losses():
+    with pytest.warns(ConvergenceWarning, match=r"jaxsbw\.demo did not converge: it stopped on 'max_steps' after "
+                                                r"2 iterations, last two losses 2, 1\.5; raise max_steps"):
+        assert warn_unless_converged("jaxsbw.demo", "max_steps", [3.0, 2.0, 1.5]) is False
+    with pytest.warns(ConvergenceWarning, match="non-finite loss.*smaller steps"):
+        warn_unless_converged("jaxsbw.demo", "non-finite loss", [3.0, np.nan])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for reason in CONVERGED_REASONS:
+            assert warn_unless_converged("jaxsbw.demo", reason, [1.0]) is True
+    assert set(CONVERGED_REASONS) < set(STOP_REASONS) and "max_steps" not in CONVERGED_REASONS

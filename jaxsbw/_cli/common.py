@@ -37,3 +37,23 @@ def add_set_option(parser, help: str = "override a parameter, e.g. --set V=20 (r
 def strip_unit(name: str) -> str:
     """A CSV header's column name without its unit: `"t [s]"` -> `"t"`."""
     return name.split("[", 1)[0].strip()
+
+
+ACCEPT_HELP = ("exit 0 even when the fit did not converge (the files are written either way; without this "
+               "flag a fit that did not converge exits 1)")
+
+
+def add_accept_option(parser) -> None:
+    """`--accept-unconverged`: a fit that did not converge still exits 0."""
+    parser.add_argument("--accept-unconverged", action="store_true", help=ACCEPT_HELP)
+
+
+def convergence_status(command: str, message: str | None, accept: bool) -> int:
+    """Print a fit's convergence message (one line, stderr) and return the exit status:
+    0 when it converged or `accept` is set, 1 otherwise."""
+    import sys
+
+    if message is None:
+        return 0
+    print(f"jaxsbw {command}: {'warning' if accept else 'error'}: {message}", file=sys.stderr, flush=True)
+    return 0 if accept else 1

@@ -6,15 +6,24 @@ A target FILE is a CSV (lines starting with `#` are comments) with a column `t` 
 column `feedback_torque_<surface>` (N m) per fitted surface, on the grid 0, dt, ..., t1;
 a one-surface fit also takes a plain `feedback_torque` column, so the `trajectory_<surface>.csv`
 of `jaxsbw simulate` is a valid target. Header names may carry a unit, `name [unit]`.
-Writes `factors.json`, `history.csv` and `fit_torque.png` to DIR.
+Writes `factors.json`, `history.csv` and `fit_torque.png` to DIR; exits 1 (after writing) when the
+fit did not converge, unless `--accept-unconverged` is given.
 """
 
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
 
-from .common import OUT_HELP, add_set_option, parse_overrides, strip_unit
+from .common import (
+    OUT_HELP,
+    add_accept_option,
+    add_set_option,
+    convergence_status,
+    parse_overrides,
+    strip_unit,
+)
 
 
 def add_fit_parser(subparsers) -> None:
@@ -31,6 +40,7 @@ def add_fit_parser(subparsers) -> None:
     p.add_argument("--init", default="paper", choices=PRESETS, help="starting factors (default Table 1)")
     p.add_argument("--max-steps", type=int, default=50, help="iteration limit")
     add_set_option(p)
+    add_accept_option(p)
     p.add_argument("--out", required=True, help=OUT_HELP)
     p.set_defaults(run=_run_fit)
 
@@ -91,6 +101,7 @@ def read_target(path, surfaces, t1: float, dt: float | None, ctrl_period: float)
 
 def _run_fit(args) -> int:
     from .._fit import fit_scale_factors, simulate_factors
+    from .._optimise import ConvergenceWarning, convergence_message
     from .._io import check_output_dir, output_set, write_csv, write_text
     from .._model.params import SURFACES, paper_params
     from .._plots import plot_fit_torque
@@ -112,10 +123,13 @@ def _run_fit(args) -> int:
     check_output_dir(args.out)
     print(f"jaxsbw fit: {', '.join(surfaces)} to {args.target}; t1={args.t1} s, "
           f"dt={init_params[0].ctrl_period if args.dt is None else args.dt} s", flush=True)
-    fit = fit_scale_factors(
-        target, surfaces=surfaces, t1=args.t1, dt=args.dt, init=init, method=args.method,
-        max_steps=args.max_steps, **overrides,
-    )
+    with warnings.catch_warnings():
+        # The CLI reports a fit that did not converge itself, as one line and an exit status.
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        fit = fit_scale_factors(
+            target, surfaces=surfaces, t1=args.t1, dt=args.dt, init=init, method=args.method,
+            max_steps=args.max_steps, **overrides,
+        )
     before = simulate_factors(init, surfaces=surfaces, t1=args.t1, dt=args.dt, **overrides)
     after = simulate_factors(fit.scale_factors, surfaces=surfaces, t1=args.t1, dt=args.dt, **overrides)
     summary = fit.as_dict()
@@ -143,5 +157,7 @@ def _run_fit(args) -> int:
         print(f"  {s}: a={a:.6g} A/cm, b={b:.6g} A/rad, c={c:.6g} A/(N m)", flush=True)
     print(f"  {fit.stop_reason} after {len(fit.history) - 1} iterations; wrote factors.json, "
           f"history.csv, fit_torque.png to {args.out}", flush=True)
-    return 0
+    message = None if fit.converged else convergence_message("jaxsbw.fit_scale_factors", fit.stop_reason,
+                                                             fit.history)
+    return convergence_status("fit", message, args.accept_unconverged)
 

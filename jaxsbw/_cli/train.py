@@ -2,11 +2,12 @@
 
 import argparse
 import os
+import warnings
 
 import numpy as np
 
 from .._model.params import SURFACES
-from .common import OUT_HELP
+from .common import OUT_HELP, add_accept_option, convergence_status
 
 CLI_SURFACES = SURFACES + ("all",)
 CLI_METHODS = ("lm", "adam", "sgd")
@@ -34,6 +35,7 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=1000, help="maximum training iterations")
     p.add_argument("--patience", type=int, default=200, help="early-stopping patience (iterations)")
     p.add_argument("--seed", type=int, default=0, help="seed of data draws and initial weights")
+    add_accept_option(p)
     p.set_defaults(run=run_train)
     return p
 
@@ -69,6 +71,7 @@ def _train_one(name, surfaces, args, with_factors):
     from .._mlp import SurfaceRoadFeel, scale_factors
     from .._model.params import paper_params
     from .._simulate import simulate
+    from .._optimise import ConvergenceWarning
     from .._train import mse, train_mlp
 
     data = _datasets(surfaces, args, with_factors)
@@ -82,9 +85,12 @@ def _train_one(name, surfaces, args, with_factors):
                   f"validation MSE {va:.3e} A^2 (normalised {va / variance['val']:.3e})", flush=True)
 
     print(f"training {name} ({args.method}, {len(data['train'][1])} samples) ...", flush=True)
-    model, hist = train_mlp(*data["train"], method=args.method, validation=data["val"], hidden=args.hidden,
-                            skip=args.skip, seed=args.seed, max_steps=args.max_steps, patience=args.patience,
-                            callback=progress)
+    with warnings.catch_warnings():
+        # run_train reports a training that did not converge itself, as one line and an exit status.
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        model, hist = train_mlp(*data["train"], method=args.method, validation=data["val"], hidden=args.hidden,
+                                skip=args.skip, seed=args.seed, max_steps=args.max_steps, patience=args.patience,
+                                callback=progress)
     test_mse = mse(model, *data["test"])
     print(f"done: {hist.stop_reason} after {len(hist.iteration) - 1} iterations, best {hist.best_iteration}; "
           f"compile {hist.compile_time:.2f} s, train {hist.wall_time[-1]:.2f} s; test MSE {test_mse:.3e} A^2 "
@@ -131,5 +137,12 @@ def run_train(args) -> int:
     for name, *_ in results:
         stem = os.path.join(args.out, name)
         print(f"wrote {stem}.mlp, {stem}_history.csv, {stem}_loss.png, {stem}_current.png")
-    return 0
+    from .._optimise import convergence_message
+
+    status = 0
+    for name, model, hist, _ in results:
+        if not hist.converged:
+            message = convergence_message(f"jaxsbw.train_mlp ({name})", hist.stop_reason, hist.train_mse)
+            status = max(status, convergence_status("train", message, args.accept_unconverged))
+    return status
 

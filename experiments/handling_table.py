@@ -1,0 +1,62 @@
+"""The steady-state handling table of docs/handling.md, checked against slow-ramp simulations.
+
+    .venv/bin/python experiments/handling_table.py [--preset tuned] [--tires linear,brush]
+
+For each speed, `jaxsbw.steady_state_handling` gives the feedback-torque gradient at 0 g and at
+0.1 g; a ramp-and-hold simulation in the style of ISO 4138 (handwheel ramped over 10 s to the
+angle of 0.2 g, then held 3 s, flat road) gives the same gradient as the least-squares slope of
+the feedback torque against the lateral acceleration between 0.05 g and 0.15 g of the ramp,
+and the torque at the end of the hold against the steady torque at that lateral acceleration.
+Prints a Markdown table.
+"""
+
+import argparse
+import time
+
+import numpy as np
+
+import jaxsbw
+
+SPEEDS = (5.0, 10.0, 20.0, 30.0, 40.0)
+
+
+def ramp_check(params, V, handwheel_per_ay):
+    g = float(params.g)
+    amp = 0.2 * g * handwheel_per_ay
+    p = params.replace(V=V, steer_input="ramp_hold", road_input="flat", steer_amp=amp, steer_t0=0.5,
+                       steer_ramp_time=10.0)
+    traj = jaxsbw.simulate(p, t1=13.5, dt=0.01)
+    ay = np.asarray(traj.lateral_acceleration)
+    T = np.asarray(traj.feedback_torque)
+    t = np.asarray(traj.t)
+    window = (t < 10.5) & (ay > 0.05 * g) & (ay < 0.15 * g)
+    slope = np.polyfit(ay[window], T[window], 1)[0]
+    steady = jaxsbw.steady_state_handling(p, [V], lateral_accelerations=np.array([0.0, ay[-1]]))
+    return slope, T[-1], float(steady.torque[0, 1]), ay[-1]
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--preset", default="tuned")
+    parser.add_argument("--surface", default="dry")
+    parser.add_argument("--tires", default="linear,brush")
+    args = parser.parse_args()
+    print(f"| tire | V (m/s) | dT/da_y at 0 g | dT/da_y at 0.1 g | slow ramp, 0.05-0.15 g | T at 0.1 g (N m) | "
+          f"end of hold: simulated / steady (N m) |")
+    print("|---|---|---|---|---|---|---|")
+    for tire in args.tires.split(","):
+        params = jaxsbw.paper_params(args.surface, preset=args.preset, tire=tire)
+        start = time.perf_counter()
+        r = jaxsbw.steady_state_handling(params, SPEEDS)
+        elapsed = time.perf_counter() - start
+        for i, V in enumerate(SPEEDS):
+            handwheel_per_ay = float(r.handwheel_angle_at_0p1g[i]) / (0.1 * float(params.g))
+            slope, T_end, T_steady, ay_end = ramp_check(params, V, handwheel_per_ay)
+            print(f"| {tire} | {V:g} | {float(r.torque_gradient_at_0g[i]):.4f} | "
+                  f"{float(r.torque_gradient_at_0p1g[i]):.4f} | {slope:.4f} | {float(r.torque_at_0p1g[i]):.4f} | "
+                  f"{T_end:.6f} / {T_steady:.6f} at {ay_end:.3f} m/s^2 |", flush=True)
+        print(f"<!-- {tire}: steady_state_handling {elapsed:.1f} s (compilation included) -->")
+
+
+if __name__ == "__main__":
+    main()
