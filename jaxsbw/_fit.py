@@ -424,7 +424,8 @@ def fit_scale_factors(
     history, reason = run.loss, run.stop_reason
     factors = run.y * problem.scale
     se, rms = _standard_errors(problem, factors)
-    warn_unless_converged("jaxsbw.fit_scale_factors", reason, history)
+    if not is_converged(reason):
+        warn_unless_converged("jaxsbw.fit_scale_factors", reason, history, advice=_advice(problem, factors, surfaces))
     return FitResult(
         surfaces=surfaces,
         scale_factors=np.asarray(factors),
@@ -438,6 +439,25 @@ def fit_scale_factors(
         t1=problem.t1,
         dt=problem.dt,
     )
+
+
+def _advice(problem: _Problem, factors, surfaces) -> str | None:
+    """What to try after a feel fit that did not converge: where the feel's bounds bind at the
+    result, the loss has a floor and a kink there, which is the usual reason."""
+    if not isinstance(problem.target, FeelObjective):
+        return None
+    traj = _simulate_jit(problem.base, factors, problem.t1, problem.dt)
+    report = problem.target.report(traj.feedback_torque, traj, surfaces)
+    out = [f"{s} peak {r['peak_torque']:.3g} N m outside {r['peak_band']}" for s, r in report.items()
+           if not r["in_band"]]
+    out += [f"{s} not {float(problem.target.order_margin):g} N m below the previous surface" for s, r in report.items()
+            if r["below_previous"] is False]
+    if not out:
+        return None
+    return ("the feel's bounds bind at the result (" + "; ".join(out) + "), so its loss has a floor and a kink "
+            "there: the target asks for more than the bounds allow at this manoeuvre. Loosen peak_band or "
+            "order_margin, lower the manoeuvre's lateral acceleration (steer_amp, V), or take the result as the "
+            "best compromise (its loss falls monotonically); more steps help only slowly")
 
 
 @eqx.filter_jit

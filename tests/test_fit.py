@@ -26,6 +26,7 @@ def table_1_torque():
 
 def test_recovery_from_factors_off_by_two(table_1_torque):
     fit = jaxsbw.fit_scale_factors(table_1_torque, t1=T1, dt=DT, init=2.0 * TABLE_1)
+    assert fit.converged and fit.stop_reason == "converged"
     assert fit.scale_factors.shape == (3, 3) and fit.surfaces == jaxsbw.SURFACES
     # The torque is linear in (a, b, c): Gauss-Newton solves it in one step; what is left
     # is rounding, far below the 1e-6 relative this test allows.
@@ -54,8 +55,12 @@ def test_noisy_fit_equals_ols_and_its_standard_errors(table_1_torque):
 def test_minimisers_lower_the_loss_through_the_simulation(table_1_torque, method, steps):
     # Gauss-Newton and LM solve this linear problem (the tests above); BFGS and Adam minimise
     # the sum of squares through jax.grad. From 20 % off, both must go downhill, BFGS far.
-    fit = jaxsbw.fit_scale_factors(table_1_torque, t1=T1, dt=DT, init=1.2 * TABLE_1, method=method, max_steps=steps)
+    with pytest.warns(jaxsbw.ConvergenceWarning, match=rf"jaxsbw\.fit_scale_factors did not converge: it stopped "
+                                                       rf"on 'max_steps' after {steps} iterations, last two losses"):
+        fit = jaxsbw.fit_scale_factors(table_1_torque, t1=T1, dt=DT, init=1.2 * TABLE_1, method=method,
+                                       max_steps=steps)
     assert fit.method == method and len(fit.history) == steps + 1 and fit.stop_reason == "max_steps"
+    assert not fit.converged and fit.as_dict()["converged"] is False
     assert fit.history[0] == pytest.approx(0.12, rel=1e-6)  # 3 surfaces x (0.2)^2: the torque is linear
     assert fit.loss == fit.history.min() < fit.history[0] * (0.1 if method == "bfgs" else 1.0)
     if method == "adam":
@@ -157,6 +162,26 @@ def test_cli_fit_writes_factors_history_and_plot(tmp_path, table_1_torque):
     got = [[summary["scale_factors"][s][k] for k in "abc"] for s in jaxsbw.SURFACES]
     np.testing.assert_allclose(got, TABLE_1, rtol=1e-6)
     assert (out / "history.csv").is_file() and (out / "fit_torque.png").stat().st_size > 1000
+    assert summary["converged"] is True
+
+
+def test_cli_fit_exits_1_unless_it_converged(tmp_path, capsys, table_1_torque):
+    # BFGS for 10 steps from the tuned factors (the shapes of test_minimisers_...): not converged.
+    t = np.arange(table_1_torque.shape[-1]) * DT
+    columns = {"t": t, **{f"feedback_torque_{s}": table_1_torque[i] for i, s in enumerate(jaxsbw.SURFACES)}}
+    target = tmp_path / "target.csv"
+    write_csv(target, columns, {c: "s" if c == "t" else "N m" for c in columns})
+    args = ["fit", "--target", str(target), "--surface", "all", "--t1", str(T1), "--dt", str(DT), "--method", "bfgs",
+            "--max-steps", "10", "--init", "tuned"]
+    rc = cli_main(args + ["--out", str(tmp_path / "a")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 1 and len(err.splitlines()) == 1
+    assert err.startswith("jaxsbw fit: error: jaxsbw.fit_scale_factors did not converge: it stopped on 'max_steps'")
+    summary = json.loads((tmp_path / "a" / "factors.json").read_text())  # written all the same
+    assert summary["converged"] is False and summary["stop_reason"] == "max_steps"
+    rc = cli_main(args + ["--accept-unconverged", "--out", str(tmp_path / "b")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 0 and err.startswith("jaxsbw fit: warning: jaxsbw.fit_scale_factors did not converge")
 
 
 @pytest.mark.parametrize(
