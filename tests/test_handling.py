@@ -282,3 +282,38 @@ def test_slow_ramp_simulation_ends_in_the_steady_turn_saturating(tire):
     p, traj = _ramp(_car(tire=tire), 25.0, t1=16.0, ramp=12.0, amp=1.0)
     assert 6.0 < float(np.max(traj.lateral_acceleration)) < 9.5
     _check_ramp(p, traj, 25.0, hold_rtol=1e-5, ramp_tol=0.02)
+
+
+def test_cli_handling_writes_csvs_and_plots(tmp_path, capsys):
+    from jaxsbw._cli import main as cli_main
+
+    out = tmp_path / "out"
+    # The fixture's shapes (4 speeds, 41 points, linear tire): no new compilation.
+    rc = cli_main(["handling", "--surface", "dry", "--preset", "tuned", "--speeds", "5,12,25,40", "--out", str(out)])
+    assert rc == 0
+    text = (out / "handling_dry.csv").read_text().splitlines()
+    header = [h for h in text if not h.startswith("#")][0]
+    assert header.startswith("speed [m/s],understeer_gradient [rad/(m/s^2)]")
+    rows = np.loadtxt(out / "handling_dry.csv", delimiter=",", comments="#", skiprows=3)
+    p = jaxsbw.paper_params("dry", preset="tuned")
+    names = header.split(",")
+    col = [n.split(" [")[0] for n in names].index("torque_gradient_at_0p1g")
+    for row, V in zip(rows, [5.0, 12.0, 25.0, 40.0]):
+        np.testing.assert_allclose(row[col], _closed_form(p, V)["torque_gradient"], rtol=1e-9)
+    curves = np.loadtxt(out / "curves_dry.csv", delimiter=",", comments="#", skiprows=3)
+    assert curves.shape[0] == 4 * 41
+    for name in ("torque_and_angle_dry.png", "gradients_dry.png"):
+        assert (out / name).stat().st_size > 10000
+    assert "feedback-torque gradient at 0.1 g" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("speeds, message", [("5:40", "START:STOP:COUNT"), ("10,-5", "finite and > 0"),
+                                             ("a,b", "numbers")])
+def test_cli_handling_rejects_bad_speeds(tmp_path, capsys, speeds, message):
+    from jaxsbw._cli import main as cli_main
+
+    out = tmp_path / "out"
+    rc = cli_main(["handling", "--speeds", speeds, "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and message in err and len(err.splitlines()) == 1 and "--speeds" in err
+    assert not out.exists()
