@@ -89,7 +89,8 @@ def trained(tmp_path_factory):
     out = tmp_path_factory.mktemp("train")
     argv = ["train", "--surface", "wet", "--method", "lm", "--n-scenarios", "4", "--t1", "0.5",
             "--subsample", "5", "--max-steps", "40", "--skip", "--out", str(out)]
-    assert main(argv) == 0
+    # 40 steps do not converge: accepted here (tests/test_fit.py checks the exit status 1 without it).
+    assert main(argv + ["--accept-unconverged"]) == 0
     return out
 
 

@@ -114,7 +114,7 @@ def test_cli_train_prints_normalised_mse(tmp_path, capsys):
     from jaxsbw._cli import main
 
     rc = main(["train", "--surface", "icy", "--n-scenarios", "3", "--t1", "0.3", "--subsample", "20",
-               "--max-steps", "4", "--out", str(tmp_path / "out")])
+               "--max-steps", "4", "--accept-unconverged", "--out", str(tmp_path / "out")])
     out = capsys.readouterr().out
     assert rc == 0
     done = next(line for line in out.splitlines() if line.startswith("done:"))
