@@ -94,27 +94,26 @@ def warn_unless_converged(entry_point: str, stop_reason: str, losses, advice: st
 METHODS: tuple[str, ...] = ("gauss_newton", "lm", "bfgs", "adam", "sgd")
 
 
-class _Armijo(optx.BacktrackingArmijo):
-    """`optimistix.BacktrackingArmijo`, but a step whose loss is within rounding of the current
-    one (1e-13 relative) passes: at the answer the Gauss-Newton step is zero to rounding, and
-    the strict test would reject it, and every halving of it, for ever, so that the solver's
+class _Backtracking(optx.BacktrackingArmijo):
+    """Backtracking on the loss alone: a step passes if it does not raise the loss beyond
+    rounding (1e-13 relative), else the next try halves it. Unlike `optimistix.BacktrackingArmijo`
+    it needs no gradient (whose `J^T r` through a simulation would compile a transposed pass),
+    and a step within rounding passes: at the answer the Gauss-Newton step is zero to rounding,
+    and a strict test would reject it, and every halving of it, for ever, so that the solver's
     termination test (run on accepted steps only) never fired."""
 
     def step(self, first_step, y, y_eval, f_info, f_eval_info, state):
-        y_diff = jax.tree.map(lambda a, b: a - b, y_eval, y)
-        predicted = f_info.compute_grad_dot(y_diff)
         f_now = f_info.as_min()
         change = f_eval_info.as_min() - f_now
-        rounding = 1e-13 * jnp.abs(f_now)
-        accept = first_step | ((change <= self.slope * predicted + rounding) & (predicted <= rounding))
+        accept = first_step | (change <= 1e-13 * jnp.abs(f_now))
         step_size = jnp.where(accept, self.step_init, self.decrease_factor * state.step_size)
         return step_size, accept, optx.RESULTS.successful, type(state)(step_size=step_size)
 
 
 class DampedGaussNewton(optx.AbstractGaussNewton):
     """Gauss-Newton with step control: the Newton (normal-equations) descent of
-    `optimistix.GaussNewton`, but with `optimistix.BacktrackingArmijo` in place of its fixed unit
-    step, so that no step raises the loss. Undamped Gauss-Newton on a loss with a kink (a peak
+    `optimistix.GaussNewton`, but with a backtracking search in place of its fixed unit step
+    (halve the step until the loss does not rise), so that no step raises the loss. Undamped Gauss-Newton on a loss with a kink (a peak
     over samples, a one-sided band) can alternate between two iterates for ever; this one
     cannot (docs/tuning.md). A rejected step repeats the previous iterate in the driver's record.
     """
@@ -123,7 +122,7 @@ class DampedGaussNewton(optx.AbstractGaussNewton):
     atol: float
     norm: Callable = optx.max_norm
     descent: optx.NewtonDescent = optx.NewtonDescent()
-    search: optx.BacktrackingArmijo = _Armijo(decrease_factor=0.5, slope=0.1)
+    search: optx.BacktrackingArmijo = _Backtracking(decrease_factor=0.5)
     verbose: Callable = eqx.field(static=True, default=lambda **kwargs: None)
 
 
@@ -137,8 +136,8 @@ def make_solver(
 ):
     """The optimistix solver a method name stands for.
 
-    - `"gauss_newton"`: Gauss-Newton steps with a backtracking Armijo line search
-      (`DampedGaussNewton`): the full step where it lowers the loss enough, which on a problem
+    - `"gauss_newton"`: Gauss-Newton steps with a backtracking line search
+      (`DampedGaussNewton`): the full step where it does not raise the loss, which on a problem
       linear in `y` is the exact answer in one step, and a halved one until it does otherwise;
       `"lm"`: `optimistix.LevenbergMarquardt` (least squares, forward-mode Jacobian).
     - `"bfgs"`: `optimistix.BFGS` on the sum of squares.
