@@ -26,6 +26,13 @@ def is_traced(tree) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(tree))
 
 
+def refuse_tracers(what: str, tree, instead: str) -> None:
+    """`ValueError` if `tree` is traced: `what` needs concrete values (NumPy, files, Python
+    numbers); `instead` says what to do inside `jit`, `vmap` or `grad`."""
+    if is_traced(tree):
+        raise ValueError(f"{what} cannot be traced (inside jax.jit, jax.vmap or jax.grad); {instead}")
+
+
 
 
 def output_grid(t1, dt, ctrl_period: float) -> tuple[int, float, int]:
@@ -35,7 +42,15 @@ def output_grid(t1, dt, ctrl_period: float) -> tuple[int, float, int]:
         dt = ctrl_period
     for name, value in (("t1", t1), ("dt", dt)):
         if isinstance(value, jax.core.Tracer):
-            raise ValueError(f"{name} must be a Python number (it fixes the output grid), not a traced value")
+            raise ValueError(f"{name} cannot be traced (inside jax.jit, jax.vmap or jax.grad): it fixes the number of "
+                             "output samples, so it must be a Python number; pass it as a static argument "
+                             "(closed over, or static_argnums)")
+        if isinstance(value, (jax.Array, np.ndarray)) and np.ndim(value) == 0 and value.dtype != bool:
+            value = value.item()  # a concrete scalar array: its number
+        if name == "t1":
+            t1 = value
+        else:
+            dt = value
         if not isinstance(value, (int, float, np.floating, np.integer)) or isinstance(value, bool):
             raise ValueError(f"{name}={value!r} is not allowed; it must be a positive number of seconds")
         if not math.isfinite(value) or value <= 0:
@@ -83,10 +98,25 @@ def adaptive_options(integrator, solver, rtol, atol, max_steps, adjoint) -> Adap
 
 
 def check_road_feel(road_feel):
-    if road_feel is not None and not callable(road_feel):
+    if road_feel is None:
+        return
+    if not callable(road_feel):
         raise ValueError(
             f"road_feel={road_feel!r} is not allowed; it must be None (Eq. 48) or a callable "
             "mapping (X2 [cm], delta_fw [rad], tau_e [N m]) to a current [A]"
+        )
+    if getattr(road_feel, "mapped", False):
+        return
+    try:  # its output for one input, without computing it
+        out = jax.eval_shape(road_feel, jax.ShapeDtypeStruct((3,), np.float64))
+    except Exception:  # noqa: BLE001 - a law that cannot be traced alone fails in the simulation with its own error
+        return
+    shapes = [getattr(x, "shape", None) for x in jax.tree.leaves(out)]
+    if len(shapes) != 1 or shapes[0] != ():
+        shown = shapes[0] if len(shapes) == 1 else f"a pytree of {len(shapes)} arrays"
+        raise ValueError(
+            f"road_feel returns {shown} for one input of shape (3,); it must return one current (A), a scalar: "
+            "the input is (X2 [cm], delta_fw [rad], tau_e [N m]) of one sample"
         )
 
 
