@@ -31,7 +31,7 @@ from jaxtyping import Array, Bool, Float
 
 from ._model.bicycle import axle_loads, slip_forces
 from ._model.loop import eq48_current
-from ._model.params import Params, check_traced_params
+from ._model.params import Params
 from ._model.tire import tire_model
 
 DEFAULT_POINTS = 41
@@ -351,7 +351,6 @@ def steady_state_handling(params: Params, speeds=None, *, lateral_accelerations=
         raise ValueError(f"params={type(params).__name__} is not allowed; pass a jaxsbw.Params")
     if points < 2:
         raise ValueError(f"points={points!r} is not allowed; it must be an integer >= 2")
-    params = check_traced_params(params)
     grid = _check_grid(lateral_accelerations)
     batch_shape = jnp.shape(params.V)
     if speeds is None:
