@@ -1,25 +1,43 @@
-"""What every subcommand shares: `--set NAME=VALUE` overrides and one-line usage errors."""
+"""What every subcommand shares: `--set NAME=VALUE` overrides, the model options (`--tire`,
+`--preset`, `--steer`, `--road`, `--throw`), one-line usage errors and "did you mean"."""
 
 import argparse
+import difflib
 
 OUT_HELP = (
     "output directory, replaced as a whole when the run succeeds (a failed or killed run "
     "leaves it as it was): new, empty, or an earlier jaxsbw run's output; see docs/choices.md"
 )
 
+# Parameters whose value is a name, not a number (`--set tire=brush`).
+STRING_FIELDS = ("steer_input", "road_input", "tire")
+
+
+def did_you_mean(name: str, choices) -> str:
+    """`"; did you mean 'V'?"` for the closest of `choices`, or `""`."""
+    close = difflib.get_close_matches(str(name), [str(c) for c in choices], n=1, cutoff=0.6)
+    if not close and isinstance(name, str):
+        # Case slips (`vv`, `K2`) are the commonest typo of a one- or two-letter name.
+        lower = [c for c in choices if str(c).lower() == name.lower()]
+        close = lower[:1]
+    return f"; did you mean {close[0]!r}?" if close else ""
+
 
 def parse_overrides(items):
     overrides = {}
     for item in items:
         name, sep, value = item.partition("=")
+        name = name.strip()
         if not sep or not name:
             raise ValueError(f"--set {item!r} is not allowed; use NAME=VALUE, e.g. --set V=20")
+        if name in STRING_FIELDS:
+            overrides[name] = value.strip()
+            continue
         try:
-            overrides[name.strip()] = float(value)
+            overrides[name] = float(value)
         except ValueError:
-            raise ValueError(f"--set {item!r}: value {value!r} is not a number") from None
+            raise ValueError(f"--set {item!r}: value {value!r} of {name} is not a number") from None
     return overrides
-
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -29,9 +47,60 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
-def add_set_option(parser, help: str = "override a parameter, e.g. --set V=20 (repeatable)") -> None:
+def add_set_option(parser, help: str = "override a parameter, e.g. --set V=20 or --set tire=brush (repeatable)") -> None:
     """`--set NAME=VALUE` (repeatable), read by `parse_overrides`."""
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help=help)
+
+
+def add_model_options(p, *, preset: bool = True, throw: bool = True) -> None:
+    """`--tire`, `--preset`, `--steer`, `--road`, `--throw/--no-throw` and the trace options,
+    the same on every command that simulates."""
+    from .._model.params import STEER_INPUTS, TIRES
+    from .._model.presets import PRESETS
+    from .inputs import add_trace_options
+
+    p.add_argument("--tire", default=None, choices=list(TIRES),
+                   help="tire model (docs/tires.md; default the paper's linear tire)")
+    if preset:
+        p.add_argument("--preset", default="paper", choices=list(PRESETS),
+                       help="scale factors a, b, c of Eq. (48): the paper's Table 1, or tuned to a handwheel "
+                       "torque (docs/tuning.md)")
+    p.add_argument(
+        "--steer",
+        default="sine",
+        metavar="INPUT|FILE.csv",
+        help=f"driver input: one of {', '.join(STEER_INPUTS)}, or a CSV file of a measured handwheel trace "
+        "with columns t and delta_sw, units in the header (e.g. t [s],delta_sw [deg]); converted to SI "
+        "and put on the controller's grid (docs/inputs.md)",
+    )
+    p.add_argument(
+        "--road",
+        default="sine",
+        metavar="INPUT|FILE.csv|iso8608:CLASS[:SEED]",
+        help="road input: sine or flat, a CSV file with columns t and w (e.g. t [s],w [mm]), or a random "
+        "ISO 8608 road of class A-H (e.g. iso8608:C or iso8608:C:7) at the vehicle's speed",
+    )
+    add_trace_options(p)
+    if throw:
+        p.add_argument("--throw", action=argparse.BooleanOptionalAction, default=True,
+                       help="stop with an error when a simulation fails (default); --no-throw writes the "
+                       "outputs with the failure recorded (NaN after the failure)")
+
+
+def model_overrides(args, overrides: dict) -> dict:
+    """`overrides` with `--tire`, `--preset` and the analytic `--steer`/`--road` added."""
+    from .._model.params import ROAD_INPUTS, STEER_INPUTS
+
+    out = dict(overrides)
+    if getattr(args, "tire", None) is not None:
+        if "tire" in out and out["tire"] != args.tire:
+            raise ValueError(f"--tire {args.tire} and --set tire={out['tire']} disagree; give one")
+        out["tire"] = args.tire
+    if args.steer in STEER_INPUTS:
+        out.setdefault("steer_input", args.steer)
+    if args.road in ROAD_INPUTS:
+        out.setdefault("road_input", args.road)
+    return out
 
 
 def strip_unit(name: str) -> str:

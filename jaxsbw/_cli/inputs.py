@@ -1,79 +1,57 @@
-"""Measured inputs for `jaxsbw simulate`: handwheel and road traces from CSV files, ISO 8608 roads.
+"""Measured inputs for the commands: handwheel and road traces from files, ISO 8608 roads.
 
-A trace file is a CSV (lines starting with `#` are comments) with a header row naming a time
-column `t` (s) and the signal's column (`delta_sw` in rad, or `w` in m); a header may carry a
-unit, `name [unit]`. Samples on the controller's grid `t_k = k ctrl_period` are used as they
-are; any other sampling is interpolated linearly onto that grid, and the command says so.
+Files are read by [`jaxsbw.read_trace`][] (units in the header converted to SI, separators and
+decimal commas detected, gaps refused) and put on the controller's grid by
+[`jaxsbw.resample`][]; every conversion is printed, so that the user sees what was done.
 """
 
 from pathlib import Path
 
 import numpy as np
 
-from .common import strip_unit
+
+def add_trace_options(p) -> None:
+    """`--assume-si` and `--time-offset`, for every command that reads trace files."""
+    p.add_argument("--assume-si", action="store_true",
+                   help="read a trace column whose header has no [unit] in SI units (rad, m, s, N m); "
+                   "without it such a column is refused")
+    p.add_argument("--time-offset", default=None, metavar="SECONDS|start",
+                   help="subtract this from a trace file's times (s), or 'start' to begin at its first sample")
 
 
-def read_trace(path, column: str, *, t1: float, ctrl_period: float) -> tuple[np.ndarray, str | None]:
-    """`(samples, note)`: the column `column` of the CSV file `path` on the controller's grid
-    `0, ctrl_period, ..., t1` (s), and a note saying how it was resampled (`None` if it was
-    already on the grid).
-
-    **Raises:** `ValueError` naming the file, the line and the problem: a missing column, a
-    value that is not a finite number, times that do not increase, a trace that does not
-    cover `[0, t1]`, or a file that cannot be read.
-    """
-    path = Path(path)
+def _offset(args):
+    value = getattr(args, "time_offset", None)
+    if value is None or value == "start":
+        return value
     try:
-        text = path.read_text()
-    except UnicodeDecodeError:
-        raise ValueError(f"{path}: not a text CSV file") from None
-    except OSError as e:
-        raise ValueError(f"{path}: cannot be read ({e.strerror or e})") from None
-    rows = [(i + 1, ln) for i, ln in enumerate(text.splitlines()) if ln.strip() and not ln.lstrip().startswith("#")]
-    if not rows:
-        raise ValueError(f"{path}: no header and no data")
-    header_line, header_text = rows[0]
-    header = [strip_unit(h) for h in header_text.split(",")]
-    missing = [c for c in ("t", column) if c not in header]
-    if missing:
-        raise ValueError(f"{path}, line {header_line}: no column {' or '.join(missing)} in the header "
-                         f"({', '.join(header)}); need t [s] and {column}")
-    it, ic = header.index("t"), header.index(column)
-    t, x = [], []
-    for line, text_row in rows[1:]:
-        cells = text_row.split(",")
-        if len(cells) != len(header):
-            raise ValueError(f"{path}, line {line}: {len(cells)} values, the header has {len(header)}")
-        for name, cell in (("t", cells[it]), (column, cells[ic])):
-            try:
-                value = float(cell)
-            except ValueError:
-                raise ValueError(f"{path}, line {line}: {name}={cell.strip()!r} is not a number") from None
-            if not np.isfinite(value):
-                raise ValueError(f"{path}, line {line}: {name}={cell.strip()} is not finite")
-        t.append(float(cells[it]))
-        x.append(float(cells[ic]))
-        if len(t) > 1 and not t[-1] > t[-2]:
-            raise ValueError(f"{path}, line {line}: t={t[-1]:g} s does not increase (the previous is {t[-2]:g} s)")
-    if len(t) < 2:
-        raise ValueError(f"{path}: {len(t)} data row(s); a trace needs at least two")
-    t, x = np.asarray(t), np.asarray(x)
-    tol = 1e-9 * max(ctrl_period, t1)
-    if t[0] > tol or t[-1] < t1 - tol:
-        last = rows[-1][0]
-        raise ValueError(f"{path}, line {last}: the trace covers {t[0]:g}-{t[-1]:g} s; --t1 {t1:g} needs 0-{t1:g} s")
-    n = int(np.floor(t1 / ctrl_period * (1 + 1e-12))) + 1
-    grid = np.arange(n) * ctrl_period
-    start = int(np.searchsorted(t, -tol))
-    if t.size - start >= n and np.max(np.abs(t[start:start + n] - grid)) <= 1e-6 * ctrl_period:
-        return x[start:start + n], None
-    note = (f"{path}: {t.size} samples at {np.mean(np.diff(t)):g} s on average, interpolated linearly onto "
-            f"the controller's grid of {ctrl_period:g} s ({n} samples)")
-    return np.interp(grid, t, x), note
+        return float(value)
+    except ValueError:
+        raise ValueError(f"--time-offset {value!r} is not allowed; give a number of seconds or 'start'") from None
 
 
-def road_input(spec: str, *, V: float, t1: float, ctrl_period: float) -> tuple[np.ndarray, str]:
-    """`(heights, description)` of `--road`: a CSV file (`t`, `w` [m]) or `iso8608:CLASS[:SEED]`,
+def trace_on_grid(path, column: str, *, t1: float, ctrl_period: float, args=None, label: str = "") -> tuple:
+    """`(samples, notes)`: the column `column` of the trace file `path` in SI units on the
+    controller's grid `0, ctrl_period, ..., t1` (s), and what was converted, one line each."""
+    from .._trace import read_trace, resample, resample_note
+
+    trace = read_trace(path, column=column, time_offset=_offset(args),
+                       assume_si=bool(getattr(args, "assume_si", False)))
+    try:
+        samples = resample(trace.t, trace.x, t1, ctrl_period)
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
+    notes = [f"{path}: {n}" for n in trace.notes]
+    how = resample_note(trace.t, t1, ctrl_period)
+    notes.append(f"{path}: {how}" if how else f"{label or column} from {path}")
+    return samples, notes
+
+
+def looks_like_file(spec: str) -> bool:
+    return spec.lower().endswith((".csv", ".txt", ".tsv", ".dat")) or Path(spec).exists()
+
+
+def road_input(spec: str, *, V: float, t1: float, ctrl_period: float, args=None) -> tuple[np.ndarray, list]:
+    """`(heights, notes)` of `--road`: a trace file (`t`, `w`) or `iso8608:CLASS[:SEED]`,
     on the controller's grid at speed `V` (m/s)."""
     from .._road import iso8608_road
 
@@ -88,6 +66,16 @@ def road_input(spec: str, *, V: float, t1: float, ctrl_period: float) -> tuple[n
             except ValueError:
                 raise ValueError(f"--road {spec!r}: SEED={parts[2]!r} is not an integer") from None
         road = iso8608_road(parts[1].upper(), V=V, t1=t1, dt=ctrl_period, seed=seed)
-        return road, f"ISO 8608 class {parts[1].upper()} road, seed {seed}, at V={V:g} m/s"
-    road, note = read_trace(spec, "w", t1=t1, ctrl_period=ctrl_period)
-    return road, note or f"road heights from {spec}"
+        return road, [f"ISO 8608 class {parts[1].upper()} road, seed {seed}, at V={V:g} m/s"]
+    return trace_on_grid(spec, "w", t1=t1, ctrl_period=ctrl_period, args=args, label="road heights")
+
+
+def check_input_spec(option: str, spec: str, analytic, *, road: bool = False) -> None:
+    """Refuse a `--steer`/`--road` value that is neither an analytic input nor a file."""
+    from .common import did_you_mean
+
+    if spec in analytic or looks_like_file(spec) or (road and spec.lower().startswith("iso8608:")):
+        return
+    extra = ", a trace file or iso8608:CLASS[:SEED]" if road else " or a trace file"
+    raise ValueError(f"{option} {spec!r} is not allowed; give one of {', '.join(analytic)}{extra}"
+                     f"{did_you_mean(spec, analytic)}")

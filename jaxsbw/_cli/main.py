@@ -27,6 +27,8 @@ def build_parser():
 
 
 def main(argv=None) -> int:
+    from .._errors import SimulationError
+
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
@@ -36,6 +38,11 @@ def main(argv=None) -> int:
         return int(args.run(args) or 0)
     except (ValueError, OSError, RuntimeError, ImportError, ArithmeticError, MemoryError) as e:
         message = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        if isinstance(e, SimulationError):
+            # The API's advice, in the command's words (or none where the command has no such option).
+            advice = "; pass throw=False to get the trajectory with its status"
+            message = message.replace(advice, "; pass --no-throw to write the outputs with the failure recorded"
+                                      if hasattr(args, "throw") else "")
         print(f"jaxsbw {args.command}: error: {message}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

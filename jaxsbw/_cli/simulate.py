@@ -1,42 +1,21 @@
 """`jaxsbw simulate`: the coupled loop on one or all surfaces, to CSVs and plots."""
 
 import time
-from pathlib import Path
 
 import numpy as np
 
-from .common import OUT_HELP, add_set_option, parse_overrides
+from .common import OUT_HELP, add_model_options, add_set_option, model_overrides, parse_overrides
 
 
 def add_simulate_parser(sub):
-    from .._model.params import STEER_INPUTS, SURFACES
+    from .._model.params import SURFACES
 
     p = sub.add_parser("simulate", help="simulate the coupled loop; write CSVs and plots")
     p.add_argument("--surface", default="all", choices=list(SURFACES) + ["all"])
     p.add_argument("--t1", type=float, default=10.0, help="final time [s]")
     p.add_argument("--dt", type=float, default=None, help="output interval [s] (default: the controller's period)")
-    p.add_argument(
-        "--steer",
-        default="sine",
-        metavar="INPUT|FILE.csv",
-        help=f"driver input: one of {', '.join(STEER_INPUTS)}, or a CSV file of a measured handwheel trace "
-        "with columns t [s] and delta_sw [rad] (another sampling is interpolated linearly onto the "
-        "controller's grid)",
-    )
-    p.add_argument(
-        "--road",
-        default="sine",
-        metavar="INPUT|FILE.csv|iso8608:CLASS[:SEED]",
-        help="road input: sine or flat, a CSV file with columns t [s] and w [m], or a random ISO 8608 "
-        "road of class A-H (e.g. iso8608:C or iso8608:C:7) at the vehicle's speed",
-    )
     add_set_option(p)
-    p.add_argument(
-        "--preset",
-        default="paper",
-        choices=["paper", "tuned"],
-        help="scale factors a, b, c of Eq. (48): the paper's Table 1, or tuned to a handwheel torque (docs/tuning.md)",
-    )
+    add_model_options(p)
     p.add_argument("--model", default=None, help="a saved road-feel network to use in place of Eq. (48)")
     p.add_argument("--out", required=True, help=OUT_HELP)
     p.set_defaults(run=_run_simulate)
@@ -50,15 +29,13 @@ def _run_simulate(args) -> int:
     from .._model.params import ROAD_INPUTS, STEER_INPUTS, SURFACES, paper_params, stack_params
     from .._plots import write_paper_figures
     from .._simulate import simulate, simulate_surfaces
-    from .inputs import read_trace, road_input
+    from .inputs import check_input_spec, road_input, trace_on_grid
 
-    overrides = parse_overrides(args.set)
+    overrides = model_overrides(args, parse_overrides(args.set))
     overrides["preset"] = args.preset
     surfaces = list(SURFACES) if args.surface == "all" else [args.surface]
-    if args.steer in STEER_INPUTS:
-        overrides["steer_input"] = args.steer
-    if args.road in ROAD_INPUTS:
-        overrides["road_input"] = args.road
+    check_input_spec("--steer", args.steer, STEER_INPUTS)
+    check_input_spec("--road", args.road, ROAD_INPUTS, road=True)
     # Validate everything before any work or any file.
     for s in surfaces:
         paper_params(s, **overrides)
@@ -67,21 +44,18 @@ def _run_simulate(args) -> int:
 
     # t1 and dt first: a trace is read, or a road drawn, for the grid they give.
     n, dt_out, decimation = output_grid(args.t1, args.dt, base.ctrl_period)
-    t_end = (n - 1) * dt_out  # the grid's last sample (t1 rounded down to it)
+    t_end = (n - 1) * dt_out
     steering = road = None
     if args.steer not in STEER_INPUTS:
-        if not args.steer.lower().endswith(".csv") and not Path(args.steer).exists():
-            raise ValueError(f"--steer {args.steer!r} is not allowed; give one of {', '.join(STEER_INPUTS)} or a CSV file")
-        steering, note = read_trace(args.steer, "delta_sw", t1=t_end, ctrl_period=base.ctrl_period)
-        print(f"jaxsbw simulate: {note or f'handwheel trace from {args.steer}'}", flush=True)
+        steering, notes = trace_on_grid(args.steer, "delta_sw", t1=t_end, ctrl_period=base.ctrl_period, args=args,
+                                        label="handwheel trace")
+        for note in notes:
+            print(f"jaxsbw simulate: {note}", flush=True)
     if args.road not in ROAD_INPUTS:
-        if (not args.road.lower().startswith("iso8608:") and not args.road.lower().endswith(".csv")
-                and not Path(args.road).exists()):
-            raise ValueError(f"--road {args.road!r} is not allowed; give one of {', '.join(ROAD_INPUTS)}, a CSV file "
-                             "or iso8608:CLASS[:SEED]")
         roads = [road_input(args.road, V=float(paper_params(s, **overrides).V), t1=t_end,
-                            ctrl_period=base.ctrl_period) for s in surfaces]
-        print(f"jaxsbw simulate: {roads[0][1]}", flush=True)
+                            ctrl_period=base.ctrl_period, args=args) for s in surfaces]
+        for note in roads[0][1]:
+            print(f"jaxsbw simulate: {note}", flush=True)
         road = roads[0][0] if len(surfaces) == 1 else np.stack([r for r, _ in roads])
     road_feel = None
     if args.model is not None:
@@ -92,13 +66,17 @@ def _run_simulate(args) -> int:
     dt = paper_params(surfaces[0], **overrides).ctrl_period if args.dt is None else args.dt
     print(f"jaxsbw simulate: {', '.join(surfaces)}; t1={args.t1} s, dt={dt} s", flush=True)
     start = time.perf_counter()
-    options = dict(t1=args.t1, dt=args.dt, steering=steering, road=road, road_feel=road_feel, progress=True)
+    options = dict(t1=args.t1, dt=args.dt, steering=steering, road=road, road_feel=road_feel, progress=True,
+                   throw=args.throw)
     if len(surfaces) == 1:
         traj = simulate(paper_params(surfaces[0], **overrides), **options)
     else:
         traj = simulate_surfaces(**options, **overrides)
     jax.block_until_ready(traj)
     print(f"  simulated in {time.perf_counter() - start:.1f} s (compilation included)", flush=True)
+    for s, ok, message in zip(surfaces, np.atleast_1d(traj.ok), np.atleast_1d(traj.message)):
+        if not ok:
+            print(f"  failed: {s}: {message} (written with --no-throw: NaN from the failure on)", flush=True)
 
     batched = np.ndim(traj.t) == 2
     params = stack_params([paper_params(s, **overrides) for s in surfaces])
@@ -126,4 +104,4 @@ def _provenance(surface, params, i, steer, road):
 
     driver = f"steer_input={steer}" if steer in STEER_INPUTS else f"steering={steer}"
     ground = f"road_input={road}" if road in ROAD_INPUTS else f"road={road}"
-    return f"jaxsbw {__version__}; surface={surface}; {driver}; {ground}\nparams: {pairs}"
+    return f"jaxsbw {__version__}; surface={surface}; {driver}; {ground}; tire={params.tire}\nparams: {pairs}"
