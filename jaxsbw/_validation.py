@@ -50,8 +50,17 @@ def output_grid(t1, dt, ctrl_period: float) -> tuple[int, float, int]:
             f"dt={dt!r} is not allowed with ctrl_period={ctrl_period!r}; the output interval must be a "
             "whole multiple of the controller's sample period (s)"
         )
-    # The grid is 0, dt, ..., (n - 1) dt <= t1 (t1 rounded down to a multiple of dt).
-    n = int(math.floor(t1 / dt * (1 + 1e-12))) + 1
+    # The grid is 0, dt, ..., t1: t1 must be on it. Rounding it would simulate another
+    # manoeuvre than the one asked for (t1=1.005 with dt=0.01 would end at 1.0 s).
+    steps = t1 / dt
+    if abs(steps - round(steps)) > 1e-9 * max(1.0, steps):
+        lower, upper = math.floor(steps) * dt, math.ceil(steps) * dt
+        what = "the controller's period ctrl_period" if decimation == 1 and dt == ctrl_period else "dt"
+        raise ValueError(
+            f"t1={t1!r} is not allowed with {what}={dt!r}; the grid 0, dt, ..., t1 needs t1 a whole multiple of "
+            f"{what} (s), e.g. {lower:.10g} or {upper:.10g}"
+        )
+    n = int(round(steps)) + 1
     return n, decimation * ctrl_period, decimation
 
 

@@ -28,6 +28,11 @@ _RANGES = {
     "positive": ("> 0", lambda v: v > 0),
     "nonnegative": (">= 0", lambda v: v >= 0),
     "real": ("finite", lambda v: np.isfinite(v)),
+    # Where the model holds (docs/model.md, "Where the model holds"): a tire-road friction
+    # coefficient of ice to racing slicks, and a speed at which the bicycle model's slip
+    # angles (lf r / V, growing as 1/V) stay small.
+    "friction": (f"in [{0.05}, {2.0}]", lambda v: (v >= 0.05) & (v <= 2.0)),
+    "speed": (">= 1", lambda v: v >= 1.0),
 }
 
 
@@ -36,6 +41,20 @@ def _param(unit: str, kind: str, source: str, doc: str):
         converter=_to_float64,
         metadata=dict(unit=unit, kind=kind, source=source, doc=doc),
     )
+
+
+def _check_convertible(values: dict) -> None:
+    """Refuse a numeric field that is no number with a message naming it (`k2='abc'`), before
+    the field's converter (which does not know the field's name) sees it."""
+    for name, value in values.items():
+        field = Params.__dataclass_fields__.get(name)
+        if field is None or "unit" not in field.metadata or isinstance(value, jax.core.Tracer):
+            continue
+        try:
+            np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            unit = field.metadata["unit"]
+            raise ValueError(f"parameter {name}={value!r} is not allowed; it must be a number ({unit})") from None
 
 
 def _to_period(x):
@@ -95,7 +114,7 @@ class Params(eqx.Module):
     m: ParamValue = _param("kg", "positive", "Table 4", "vehicle mass")
     lf: ParamValue = _param("m", "positive", "Table 4", "distance from centre of gravity to front axle")
     lr: ParamValue = _param("m", "positive", "Table 4", "distance from centre of gravity to rear axle")
-    V: ParamValue = _param("m/s", "positive", "Table 4", "vehicle speed")
+    V: ParamValue = _param("m/s", "speed", "Table 4", "vehicle speed (the bicycle model needs V >= 1 m/s)")
     tp: ParamValue = _param("m", "nonnegative", "Table 4", "pneumatic trail")
     tm: ParamValue = _param("m", "nonnegative", "Table 4", "mechanical trail")
     # --- Quarter car, Table 4, Eqs. (32)-(45) ----------------------------------------------
@@ -125,7 +144,8 @@ class Params(eqx.Module):
     ctrl_ff: ParamValue = _param("-", "real", "project", "fraction of back-EMF feed-forward (1 = full)")
     v_max: ParamValue = _param("V", "positive", "project", "motor voltage limit (symmetric clip)")
     # --- Tire friction, project (docs/tires.md) --------------------------------------------
-    mu: ParamValue = _param("-", "positive", "project", "tire-road friction coefficient (per surface; brush and magic tires)")
+    mu: ParamValue = _param("-", "friction", "project",
+                            "tire-road friction coefficient, 0.05-2 (per surface; brush and magic tires)")
     g: ParamValue = _param("m/s^2", "positive", "project", "gravitational acceleration (static axle loads)")
     # --- Structure ------------------------------------------------------------------------
     steer_input: Literal["sine", "step", "ramp_hold"] = eqx.field(static=True, default="sine")
@@ -159,6 +179,7 @@ class Params(eqx.Module):
         _check_names(overrides)
         values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         values.update(overrides)
+        _check_convertible(overrides)
         return Params(**values)
 
     @staticmethod
@@ -194,8 +215,13 @@ def _check_names(overrides: dict) -> None:
     allowed = _all_names()
     for name in overrides:
         if name not in allowed:
+            import difflib
+
+            close = difflib.get_close_matches(str(name), allowed, n=1, cutoff=0.6)
+            close = close or [a for a in allowed if a.lower() == str(name).lower()][:1]
+            hint = f"did you mean {close[0]!r}? " if close else ""
             raise ValueError(
-                f"unknown parameter {name!r}; allowed names: {', '.join(allowed)}"
+                f"unknown parameter {name!r}; {hint}allowed names: {', '.join(allowed)}"
             )
 
 
@@ -248,6 +274,8 @@ def check_traced_params(params: "Params") -> "Params":
                 ok = ok & (value > 0)
             elif kind == "nonnegative":
                 ok = ok & (value >= 0)
+            elif kind in ("friction", "speed"):
+                ok = ok & _RANGES[kind][1](value)
             rule = "finite" if kind == "real" else f"finite and {_RANGES[kind][0]}"
             value = _error_if_with_index(value, ~ok, f"parameter {f.name} is not allowed; it must be {rule} ({unit})")
         values[f.name] = value
@@ -367,6 +395,7 @@ def paper_params(surface: str = "dry", *, preset: str = "paper", **overrides) ->
     _check_names(overrides)
     tuned = TUNED_SCALE_FACTORS[surface] if preset == "tuned" else {}
     values = {**_TABLE_4, **_SURFACE_VALUES[surface], **_SURFACE_FRICTION[surface], **tuned, **_PROJECT, **overrides}
+    _check_convertible(overrides)
     return Params(**values)
 
 
