@@ -37,7 +37,7 @@ def test_unknown_override():
     ],
 )
 def test_non_positive_physical_parameter(name, value):
-    with pytest.raises(ValueError, match=rf"parameter {name}={value!r} .*> 0"):
+    with pytest.raises(ValueError, match=rf"parameter {name}={value!r} .*>=? [01]"):
         jaxsbw.paper_params("dry", **{name: value})
 
 
@@ -118,7 +118,7 @@ def test_traced_parameter_out_of_range_raises_under_jit_and_vmap():
         return jnp.max(jnp.abs(jaxsbw.simulate(jaxsbw.paper_params("dry").replace(V=V), t1=0.05).tau_e))
 
     assert float(jax.jit(peak)(12.0)) > 0
-    with pytest.raises(Exception, match=r"parameter V is not allowed; it must be finite and > 0"):
+    with pytest.raises(Exception, match=r"parameter V is not allowed; it must be finite and >= 1 \(m/s\)"):
         jax.block_until_ready(jax.jit(peak)(-1.0))
     # Under vmap the message names the first failing element of the batch.
     with pytest.raises(Exception, match=r"parameter V is not allowed; .* \(m/s\) \(at batch index \[1\]\)"):
@@ -155,3 +155,40 @@ def test_controller_period_is_static_and_known_under_jit():
     # Under jit the leaves are traced and the period is not: the grid still follows it.
     n = jax.jit(lambda q: jaxsbw.simulate(q, t1=0.1).t)(p).shape[0]
     assert n == 51
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(mu=3.0), r"parameter mu=3.0 is not allowed; it must be finite and in \[0.05, 2.0\] \(-\)"),
+        (dict(mu=0.01), r"parameter mu=0.01 is not allowed; it must be finite and in \[0.05, 2.0\]"),
+        (dict(V=0.01), r"parameter V=0.01 is not allowed; it must be finite and >= 1 \(m/s\)"),
+        (dict(k2="abc"), r"parameter k2='abc' is not allowed; it must be a number \(N/m\)"),
+        (dict(VV=20.0), r"unknown parameter 'VV'; did you mean 'V'\?"),
+        (dict(k_2=1.0), r"unknown parameter 'k_2'; did you mean 'k2'\?"),
+    ],
+)
+def test_values_outside_the_model_are_refused_naming_the_parameter(kwargs, message):
+    with pytest.raises(ValueError, match=message) as info:
+        jaxsbw.paper_params("dry", **kwargs)
+    assert "\n" not in str(info.value)
+    # replace() refuses them the same way.
+    with pytest.raises(ValueError, match=message):
+        jaxsbw.paper_params("dry").replace(**kwargs)
+    # The bounds themselves are allowed.
+    jaxsbw.paper_params("icy", mu=0.05, V=1.0)
+    jaxsbw.paper_params("dry", mu=2.0)
+
+
+@pytest.mark.parametrize(
+    "t1, dt, ctrl_period, message",
+    [
+        (1.0005, None, 1e-3, r"t1=1.0005 is not allowed with the controller's period ctrl_period=0.001; .* e.g. 1 or 1.001"),
+        (1.005, 0.01, 1e-3, r"t1=1.005 is not allowed with dt=0.01; .* e.g. 1 or 1.01"),
+        (1.0, None, 0.0015, r"t1=1.0 is not allowed with the controller's period ctrl_period=0.0015; .* 0.999 or 1.0005"),
+    ],
+)
+def test_t1_off_the_grid_is_refused_not_rounded(t1, dt, ctrl_period, message):
+    params = jaxsbw.paper_params("dry", ctrl_period=ctrl_period)
+    with pytest.raises(ValueError, match=message):
+        jaxsbw.simulate(params, t1=t1, dt=dt)
