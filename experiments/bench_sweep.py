@@ -41,7 +41,7 @@ DEFAULT_OUT = Path("results/bench_sweep")
 RTOL, ATOL = 1e-6, 1e-9  # scipy's tolerances
 REF = dict(integrator="adaptive", solver=diffrax.Dopri8(), rtol=1e-10, atol=1e-12)
 COMPARED = ("peak_feedback_torque", "rms_feedback_torque", "peak_tau_e", "peak_x2", "tracking_rms_error",
-            "peak_motor_voltage", "peak_motor_current")
+            "peak_motor_voltage", "peak_motor_current_incl_start")
 # Flops per controller step of the discretised model, as the earlier benchmarks defined the
 # roofline: a dense update of the 18 states the linear loop needs (the 14 loop states and the
 # two oscillators of each sine), and 8 signals read off them.

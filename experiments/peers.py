@@ -181,7 +181,7 @@ class NumpySampledSweep:
             z = np.einsum("bij,bj->bi", self.Phi, z)
         return dict(peak_feedback_torque=peak[:, 0], rms_feedback_torque=np.sqrt(sq_fb / n), peak_tau_e=peak[:, 1],
                     peak_x2=peak[:, 2], tracking_rms_error=np.sqrt(sq_err / n), peak_motor_voltage=peak_u,
-                    peak_motor_current=peak[:, 3])
+                    peak_motor_current_incl_start=peak[:, 3])
 
 
 def brush(alpha, mu, Fz, C, half_length=None):

@@ -14,6 +14,7 @@ STATUS_MAX_STEPS = 1
 STATUS_SOLVER_FAILED = 2
 STATUS_DIVERGED = 3
 STATUS_NOT_DISCRETISED = 4
+STATUS_NONFINITE_SIGNAL = 5
 
 STATUS_MESSAGES = {
     STATUS_OK: "ok",
@@ -29,5 +30,9 @@ STATUS_MESSAGES = {
     STATUS_NOT_DISCRETISED: (
         "the loop's transition over one controller period could not be computed (the plant's matrix times "
         "ctrl_period is too large or not finite; a shorter ctrl_period helps)"
+    ),
+    STATUS_NONFINITE_SIGNAL: (
+        "a recorded signal became non-finite (NaN or inf) while the state stayed within bounds "
+        "(a road-feel network or tire model returned NaN?)"
     ),
 }

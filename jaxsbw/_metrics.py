@@ -24,12 +24,13 @@ def _later(a, b):
 
 # Written as selects: their derivative is one select too (jnp.maximum's splits ties in half,
 # several more operations a sample in the engine's loop).
+# A NaN sample wins and stays: a running peak of [1, nan, 0.5] is nan, never a plausible 1.
 def _larger(a, b):
-    return jnp.where(b > a, b, a)
+    return jnp.where((b > a) | jnp.isnan(b), b, a)
 
 
 def _smaller(a, b):
-    return jnp.where(b < a, b, a)
+    return jnp.where((b < a) | jnp.isnan(b), b, a)
 
 
 def _identity(x):
@@ -55,7 +56,7 @@ METRICS = dict(
     peak_x2=("x2", "peak"),
     tracking_rms_error=("tracking_error", "rms"),
     peak_motor_voltage=("motor_voltage", "peak"),
-    peak_motor_current=("motor_current", "peak"),
+    peak_motor_current_incl_start=("motor_current", "peak"),
 )
 
 

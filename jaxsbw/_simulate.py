@@ -8,7 +8,7 @@ import numpy as np
 from ._config import require_x64
 from ._custom_types import InputTrace, Signal, StateSignal, Status
 from ._engine import PerScenario, Traces, run
-from ._errors import STATUS_MESSAGES, STATUS_OK
+from ._errors import STATUS_MESSAGES, STATUS_NONFINITE_SIGNAL, STATUS_OK
 from ._model.loop import SIGNAL_UNITS
 from ._model.params import SURFACES, Params, check_traced_params, paper_params, stack_params
 from ._observers import TrajectoryObserver
@@ -109,6 +109,9 @@ def _simulate_batch(params: Params, road_feel, n: int, dt: float, decimation: in
         progress=progress,
         traces=traces,
     )
+    # A NaN signal with the state in bounds (a network's NaN output, say) is a failure too.
+    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v), axis=-1) for v in signals.values()]), axis=0)
+    status = jnp.where((status == STATUS_OK) & ~finite, STATUS_NONFINITE_SIGNAL, status).astype(status.dtype)
     batch = status.shape[0]
     t = jnp.broadcast_to(jnp.arange(n, dtype=jnp.float64) * dt, (batch, n))
     traj = Trajectory(t=t, **signals, state=state, status=status, num_steps=steps)

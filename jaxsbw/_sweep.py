@@ -24,7 +24,7 @@ import numpy as np
 from . import _blocks, _metrics
 from ._config import require_x64
 from ._engine import AdaptiveOptions, Traces, run, within_bounds
-from ._errors import STATUS_DIVERGED, STATUS_OK
+from ._errors import STATUS_DIVERGED, STATUS_NONFINITE_SIGNAL, STATUS_OK
 from ._model.params import Params
 from ._observers import MetricsObserver, TrajectoryObserver
 from ._process import enable_compilation_cache
@@ -233,9 +233,13 @@ def sweep(
             status[redo] = st
     else:
         metrics_out, status, traj = run_rows(rows, n, engine_fn, "")
+    where = jnp.where if traced else np.where
+    # A NaN metric with the state in bounds: a signal became NaN, which is a failure too.
+    finite = np.all(np.stack([np.isfinite(np.asarray(v)) for v in metrics_out.values()]), axis=0) if not traced \
+        else jnp.all(jnp.stack([jnp.isfinite(v) for v in metrics_out.values()]), axis=0)
+    status = where((status == STATUS_OK) & ~finite, STATUS_NONFINITE_SIGNAL, status).astype(status.dtype)
     good = status == STATUS_OK
     # Never a number that looks like a result for a failed scenario.
-    where = jnp.where if traced else np.where
     metrics_out = {k: where(good, v, np.nan) for k, v in metrics_out.items()}
     return SweepResult(
         params=dict(swept) if traced else {k: np.asarray(v) for k, v in swept.items()},

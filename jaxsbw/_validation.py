@@ -149,8 +149,31 @@ def check_trace(name: str, trace, *, periods: int, ctrl_period: float, rows: int
             index = tuple(int(i) for i in np.argwhere(bad)[0])
             raise ValueError(f"{name}[{', '.join(map(str, index))}]={float(trace[index])!r} is not allowed; "
                              "every sample must be finite")
+        _check_plausible(name, trace[..., :needed])
     trace = trace[..., :needed]
     xp = jax.numpy if traced else np
     if rows is not None and len(shape) == 1:
         trace = xp.broadcast_to(trace, (rows, needed))
     return xp.asarray(trace, dtype=np.float64)
+
+
+# Beyond these a sampled input is no car's (docs/inputs.md, "Plausibility"): a handwheel turns
+# about 1.5 turns each way from centre to lock, a road's height varies by centimetres.
+MAX_HANDWHEEL_ANGLE = 4 * math.pi  # rad: two turns each way
+MAX_ROAD_HEIGHT = 1.0  # m
+
+
+def _check_plausible(name: str, trace) -> None:
+    """Refuse a concrete trace no car's input could be, naming the likely unit mistake."""
+    peak = float(np.max(np.abs(trace))) if np.size(trace) else 0.0
+    if name == "steering" and peak > MAX_HANDWHEEL_ANGLE:
+        raise ValueError(
+            f"steering reaches {peak:.4g} rad ({peak / (2 * math.pi):.3g} turns) of handwheel angle; more than "
+            f"{MAX_HANDWHEEL_ANGLE / (2 * math.pi):g} turns is no car's handwheel: is the trace in degrees? "
+            "(steering is in rad: np.deg2rad(trace))"
+        )
+    if name == "road" and peak > MAX_ROAD_HEIGHT:
+        raise ValueError(
+            f"road reaches {peak:.4g} m of height; more than {MAX_ROAD_HEIGHT:g} m is no road: is the trace in mm "
+            "or cm? (road is in m: trace / 1000 from mm)"
+        )

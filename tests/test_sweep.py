@@ -29,7 +29,7 @@ def metrics_of(traj):
         peak_x2=np.max(np.abs(traj.x2)),
         tracking_rms_error=np.sqrt(np.mean(tracking**2)),
         peak_motor_voltage=np.max(np.abs(traj.motor_voltage)),
-        peak_motor_current=np.max(np.abs(traj.motor_current)),
+        peak_motor_current_incl_start=np.max(np.abs(traj.motor_current)),
     )
 
 
