@@ -125,6 +125,7 @@ from ._sysid import (
     SysIdResult as SysIdResult,
     identify_parameter as identify_parameter,
 )
+from ._trace import Trace as Trace, read_trace as read_trace, resample as resample
 from ._train import (
     TrainHistory as TrainHistory,
     mse as mse,

@@ -152,12 +152,13 @@ def _row(traj, row):
 # --------------------------------------------------------------------------------------------
 
 
-def _simulate_factors(base: Params, factors, t1, dt):
-    """Trajectories of the stacked `base` parameters with `(a, b, c) = factors` `(S, 3)`, traced."""
+def _simulate_factors(base: Params, factors, t1, dt, steering=None, road=None):
+    """Trajectories of the stacked `base` parameters with `(a, b, c) = factors` `(S, 3)`, traced;
+    `steering`, `road`: sampled inputs as in `simulate` (rad, m; `None` for the analytic ones)."""
     from ._simulate import simulate_batch
 
     params = eqx.tree_at(lambda p: (p.a, p.b, p.c), base, (factors[:, 0], factors[:, 1], factors[:, 2]))
-    return simulate_batch(params, t1=t1, dt=dt)
+    return simulate_batch(params, t1=t1, dt=dt, steering=steering, road=road)
 
 
 class _Problem(eqx.Module):
@@ -170,9 +171,11 @@ class _Problem(eqx.Module):
     indices: tuple = eqx.field(static=True)
     t1: float = eqx.field(static=True)
     dt: float = eqx.field(static=True)
+    steering: "Float[Array, '...'] | None" = None  # a measured handwheel trace (rad), or None
+    road: "Float[Array, '...'] | None" = None  # a measured road trace (m), or None
 
     def torque(self, factors):
-        traj = _simulate_factors(self.base, factors, self.t1, self.dt)
+        traj = _simulate_factors(self.base, factors, self.t1, self.dt, self.steering, self.road)
         return traj.feedback_torque, traj
 
     def raw_residuals(self, factors):
@@ -304,7 +307,7 @@ def _check_target(target, surfaces, n):
     return jnp.asarray(arr, dtype=jnp.float64)
 
 
-def _build(target, surfaces, t1, dt, init, overrides):
+def _build(target, surfaces, t1, dt, init, overrides, steering=None, road=None):
     from ._validation import output_grid, raise_on_failure
 
     require_x64()
@@ -317,7 +320,8 @@ def _build(target, surfaces, t1, dt, init, overrides):
     init = _check_factors("init", init, len(surfaces))
     if init is None:
         init = np.array([[float(p.a), float(p.b), float(p.c)] for p in params])
-    traj = jax.block_until_ready(_simulate_jit(base, jnp.asarray(init), t1, dt))
+    steering, road = _check_inputs(steering, road, base, n, dt)
+    traj = jax.block_until_ready(_simulate_jit(base, jnp.asarray(init), t1, dt, steering, road))
     raise_on_failure(traj, labels=[f"surface {s!r}" for s in surfaces])
     basis = _basis(traj, base)
     rms = np.sqrt(np.mean(basis**2, axis=1))  # (S, 3) N m per unit factor
@@ -335,13 +339,26 @@ def _build(target, surfaces, t1, dt, init, overrides):
         indices=tuple(SURFACES.index(s) for s in surfaces),
         t1=t1,
         dt=dt,
+        steering=steering,
+        road=road,
     )
     return problem, surfaces, jnp.asarray(init), traj
 
 
+def _check_inputs(steering, road, base, n, dt):
+    """The sampled inputs, checked as `simulate` checks them (`None` stays `None`)."""
+    from ._validation import check_trace
+
+    periods = (n - 1) * round(dt / base.ctrl_period)
+    rows = int(np.shape(base.V)[0])
+    return tuple(None if x is None else jnp.asarray(check_trace(name, x, periods=periods, ctrl_period=base.ctrl_period,
+                                                                rows=rows))
+                 for name, x in (("steering", steering), ("road", road)))
+
+
 @eqx.filter_jit
-def _simulate_jit(base, factors, t1, dt):
-    return _simulate_factors(base, factors, t1, dt)
+def _simulate_jit(base, factors, t1, dt, steering=None, road=None):
+    return _simulate_factors(base, factors, t1, dt, steering, road)
 
 
 def _basis(traj, base) -> np.ndarray:
@@ -363,6 +380,8 @@ def fit_scale_factors(
     rtol: float = 1e-12,
     atol: float = 1e-14,
     learning_rate: float = 1e-2,
+    steering=None,
+    road=None,
     **overrides,
 ) -> FitResult:
     """Fit per-surface Eq. (48) scale factors `(a, b, c)` by gradient through the simulation.
@@ -386,6 +405,10 @@ def fit_scale_factors(
       `optimistix.OptaxMinimiser`); the last two minimise the loss, the sum of squared
       residuals, all four stepped by the project's optimiser driver (`jaxsbw/_optimise.py`).
     - `max_steps`: iteration limit; `rtol`, `atol`: optimistix's termination tolerances.
+    - `steering`, `road`: the manoeuvre's sampled inputs as in [`jaxsbw.simulate`][]
+      (handwheel angles in rad, road heights in m, on the controller's grid; one trace for
+      every surface or one per surface), e.g. from [`jaxsbw.read_trace`][] and
+      [`jaxsbw.resample`][]; `None` for the analytic inputs.
     - `**overrides`: [`jaxsbw.paper_params`][] overrides applied to every surface (the
       manoeuvre, the vehicle); `a`, `b`, `c` given here are starting values only if `init`
       is not.
@@ -400,7 +423,7 @@ def fit_scale_factors(
         raise ValueError(f"method={method!r} is not allowed; choose one of {FIT_METHODS}")
     solver = make_solver(method, rtol=rtol, atol=atol, learning_rate=learning_rate)
     max_steps = check_int("max_steps", max_steps, 1)
-    problem, surfaces, init, _ = _build(target, surfaces, t1, dt, init, overrides)
+    problem, surfaces, init, _ = _build(target, surfaces, t1, dt, init, overrides, steering, road)
     run = optimise(problem, solver, init / problem.scale, max_steps=max_steps)
     history, reason = run.loss, run.stop_reason
     factors = run.y * problem.scale
@@ -498,16 +521,19 @@ def closed_form_factors(target, *, surfaces=SURFACES, t1: float, dt: float | Non
     return np.asarray(factors), np.asarray(ses)
 
 
-def simulate_factors(factors, *, surfaces=SURFACES, t1: float, dt: float | None = None, **overrides):
+def simulate_factors(factors, *, surfaces=SURFACES, t1: float, dt: float | None = None, steering=None, road=None,
+                     **overrides):
     """The stacked trajectories of `surfaces` with scale factors `factors` `(S, 3)`
-    (a leading surface axis on every field, as [`jaxsbw.simulate_surfaces`][])."""
+    (a leading surface axis on every field, as [`jaxsbw.simulate_surfaces`][]); `steering`,
+    `road` as in [`jaxsbw.fit_scale_factors`][]."""
     from ._validation import output_grid, raise_on_failure
 
     surfaces = _check_surfaces(surfaces)
     base = stack_params([paper_params(s, **overrides) for s in surfaces])
-    _, dt, _ = output_grid(t1, dt, base.ctrl_period)
+    n, dt, _ = output_grid(t1, dt, base.ctrl_period)
     factors = _check_factors("factors", factors, len(surfaces))
-    traj = _simulate_jit(base, jnp.asarray(factors), float(t1), dt)
+    steering, road = _check_inputs(steering, road, base, n, dt)
+    traj = _simulate_jit(base, jnp.asarray(factors), float(t1), dt, steering, road)
     raise_on_failure(traj, labels=[f"surface {s!r}" for s in surfaces])
     return traj
 

@@ -146,6 +146,44 @@ def write_csv(path, columns: dict, units: dict | None = None, comment: str | Non
     write_text(path, buf.getvalue())
 
 
+def json_safe(obj, reasons: dict | None = None, _where: str = ""):
+    """`(value, nulls)`: `obj` with every NaN or infinite float as `None`, and
+    `{"key.path": reason}` for each, the reason the first of `reasons` (`{key prefix: why}`)
+    whose prefix starts the key path, else "not a finite number (nan)" or "(inf)"."""
+    nulls = {}
+    if isinstance(obj, dict):
+        out = {}
+        for k, v in obj.items():
+            out[k], more = json_safe(v, reasons, f"{_where}.{k}" if _where else str(k))
+            nulls.update(more)
+        return out, nulls
+    if isinstance(obj, (list, tuple)):
+        out = []
+        for i, v in enumerate(obj):
+            value, more = json_safe(v, reasons, f"{_where}[{i}]")
+            out.append(value)
+            nulls.update(more)
+        return out, nulls
+    if isinstance(obj, (float, np.floating)) and not np.isfinite(obj):
+        why = next((r for prefix, r in (reasons or {}).items() if _where.startswith(prefix)),
+                   f"not a finite number ({float(obj)})")
+        return None, {_where: why}
+    if isinstance(obj, np.integer):
+        return int(obj), nulls
+    if isinstance(obj, np.floating):
+        return float(obj), nulls
+    return obj, nulls
+
+
+def write_json(path, obj: dict, reasons: dict | None = None) -> None:
+    """Write `obj` as strict JSON: NaN and infinities become `null`, and the key `"nulls"`
+    says why for each (`reasons`: `{key prefix: why}`; see `json_safe`)."""
+    value, nulls = json_safe(obj, reasons)
+    if nulls:
+        value["nulls"] = nulls
+    write_text(path, json.dumps(value, indent=2, allow_nan=False) + "\n")
+
+
 def save_figure(fig, path, dpi: int = 120) -> None:
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=dpi, format=Path(path).suffix.lstrip(".") or "png")

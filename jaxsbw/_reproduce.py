@@ -6,13 +6,12 @@ inconsistencies of the paper's own numbers (docs/model.md section 12), each foun
 rather than asserted.
 """
 
-import json
 import time
 from pathlib import Path
 
 import numpy as np
 
-from ._io import write_csv, write_text
+from ._io import write_csv, write_json, write_text
 from ._model.params import SURFACES, Params, paper_params
 
 # The paper's published figures that a reproduction can be compared with.
@@ -255,7 +254,7 @@ def _reproduce_into(out: Path, *, smoke: bool, seed: int, log) -> dict:
     )
     summary["seconds"] = time.perf_counter() - start
     write_text(out / "report.md", _report(summary, params_md, tables))
-    write_text(out / "summary.json", json.dumps(summary, indent=2))
+    write_json(out / "summary.json", summary)
     return summary
 
 

@@ -171,7 +171,10 @@ def read_trace(path, *, column: str | None = None, time_offset=None, assume_si: 
         raise ValueError(f"{path}: no header and no data")
     header_line, header_text = rows[0]
     sep = _separator(header_text)
-    fields = [_split_header(c) for c in _cells(header_text, sep)]
+    # Blank-separated headers: a unit in brackets may hold blanks itself ("tau_e [N m]").
+    header_cells = (_cells(header_text, sep) if sep is not None
+                    else re.findall(r"[^\s\[\]]+(?:\s*\[[^\]]*\])?", header_text))
+    fields = [_split_header(c) for c in header_cells]
     names = [n for n, _ in fields]
     if time_column not in names:
         raise ValueError(f"{path}, line {header_line}: no time column {time_column} in the header "

@@ -218,12 +218,16 @@ def test_cli_reads_a_trace_at_another_rate_and_an_iso8608_road(tmp_path, capsys)
 @pytest.mark.parametrize(
     "content, problem",
     [
-        ("t,w\n0,0\n1,0\n", "line 1: no column delta_sw in the header"),
-        ("t,delta_sw\n0,0\n0.5,nan\n1,0\n", "line 3: delta_sw=nan is not finite"),
-        ("t,delta_sw\n0,0\n0.5,x\n1,0\n", "line 3: delta_sw='x' is not a number"),
-        ("t,delta_sw\n0,0\n0.6,0\n0.5,0\n1,0\n", "line 4: t=0.5 s does not increase"),
-        ("t,delta_sw\n0,0\n0.2,0\n", "line 3: the trace covers 0-0.2 s; --t1 0.5 needs 0-0.5 s"),
-        ("t,delta_sw\n0,0\n0.5\n", "line 3: 1 values, the header has 2"),
+        ("t [s],w [m]\n0,0\n1,0\n", "line 1: no column delta_sw in the header"),
+        ("t [s],delta_sw [rad]\n0,0\n0.5,nan\n1,0\n", "line 3: delta_sw=nan is not finite"),
+        ("t [s],delta_sw [rad]\n0,0\n0.5,x\n1,0\n", "line 3: delta_sw='x' is not a number"),
+        ("t [s],delta_sw [rad]\n0,0\n0.6,0\n0.5,0\n1,0\n", "line 4: t=0.5 does not increase"),
+        ("t [s],delta_sw [rad]\n0,0\n0.2,0\n", "the trace covers 0-0.2 s; t1=0.5 s needs 0-0.5 s"),
+        ("t [s],delta_sw [rad]\n0,0\n0.5\n", "line 3: 1 values, the header has 2"),
+        ("t [s],delta_sw\n0,0\n1,0\n", "line 1: column delta_sw has no unit in the header"),
+        ("t [s],delta_sw [bananas]\n0,0\n1,0\n", "line 1: column delta_sw has the unit [bananas], which is not a unit"),
+        ("t [s],delta_sw [mm]\n0,0\n1,0\n", "line 1: column delta_sw [mm] cannot be converted to rad"),
+        ("t [s],delta_sw [rad]\n0,0\n0.1,0\n0.2,0\n0.3,0\n1,0\n", "line 6: a gap of 0.7 s after t=0.3 s"),
     ],
 )
 def test_cli_refuses_a_malformed_trace_in_one_line_and_writes_nothing(tmp_path, capsys, content, problem):
@@ -242,14 +246,16 @@ def test_cli_checks_t1_before_reading_a_trace_and_draws_the_road_for_the_grid(tm
     from jaxsbw._cli import main
 
     trace = tmp_path / "trace.csv"
-    trace.write_text("t,delta_sw\n0,0\n1,0\n")
+    trace.write_text("t [s],delta_sw [rad]\n0,0\n1,0\n")
     for t1, problem in (("inf", "t1=inf is not allowed"), ("-1", "t1=-1.0 is not allowed"),
                         ("nan", "t1=nan is not allowed")):
         assert main(["simulate", "--surface", "dry", "--t1", t1, "--steer", str(trace),
                      "--out", str(tmp_path / "x")]) == 2
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and problem in err, err
-    # t1 off the grid: rounded down to it, as simulate does, and the road drawn for that grid.
+    # t1 off the grid: refused, not rounded (simulate refuses it the same way).
     out = tmp_path / "road"
-    assert main(["simulate", "--surface", "dry", "--t1", "0.2005", "--road", "iso8608:B", "--out", str(out)]) == 0
-    assert len((out / "trajectory_dry.csv").read_text().splitlines()) == 3 + 201
+    assert main(["simulate", "--surface", "dry", "--t1", "0.2005", "--road", "iso8608:B", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "t1=0.2005 is not allowed" in err and "e.g. 0.2 or 0.201" in err, err
+    assert not out.exists()

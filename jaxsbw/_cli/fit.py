@@ -9,12 +9,9 @@ of `jaxsbw simulate` is a valid target. Header names may carry a unit, `name [un
 Writes `factors.json`, `history.csv` and `fit_torque.png` to DIR.
 """
 
-import json
-from pathlib import Path
-
 import numpy as np
 
-from .common import OUT_HELP, add_set_option, parse_overrides, strip_unit
+from .common import OUT_HELP, add_model_options, add_set_option, model_overrides, parse_overrides
 
 
 def add_fit_parser(subparsers) -> None:
@@ -28,73 +25,59 @@ def add_fit_parser(subparsers) -> None:
     p.add_argument("--t1", type=float, default=10.0, help="final time [s]")
     p.add_argument("--dt", type=float, default=None, help="output interval [s] (default: the controller's period)")
     p.add_argument("--method", default="gauss_newton", choices=FIT_METHODS)
-    p.add_argument("--init", default="paper", choices=PRESETS, help="starting factors (default Table 1)")
+    p.add_argument("--init", "--preset", dest="init", default="paper", choices=PRESETS,
+                   help="starting factors: the paper's Table 1 (default) or the tuned preset (docs/tuning.md)")
     p.add_argument("--max-steps", type=int, default=50, help="iteration limit")
     add_set_option(p)
+    add_model_options(p, preset=False, throw=False)
     p.add_argument("--out", required=True, help=OUT_HELP)
     p.set_defaults(run=_run_fit)
 
 
-def read_target(path, surfaces, t1: float, dt: float | None, ctrl_period: float) -> np.ndarray:
-    """The `(len(surfaces), n)` torque target of a CSV file, validated against the grid.
+def read_target(path, surfaces, t1: float, dt: float | None, ctrl_period: float, *, assume_si: bool = False,
+                time_offset=None) -> tuple[np.ndarray, list]:
+    """`(target, notes)`: the `(len(surfaces), n)` torque target (N m) of a trace file on the grid
+    `0, dt, ..., t1`, read by [`jaxsbw.read_trace`][] (units converted) and put on the grid by
+    [`jaxsbw.resample`][], and what was converted.
 
-    **Raises:** `ValueError` for an unreadable file, missing columns, a wrong number of rows,
-    times off the grid, or non-finite values; `OSError` if the file cannot be opened.
+    **Raises:** `ValueError` starting "target file", for an unreadable file, missing columns,
+    units, gaps, times that do not increase or do not cover the grid, or non-finite values.
     """
+    from .._trace import read_trace, resample, resample_note
     from .._validation import output_grid
 
     n, dt, _ = output_grid(t1, dt, ctrl_period)
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except UnicodeDecodeError:
-        raise ValueError(f"target file {path} is not a text CSV file") from None
-    lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
-    if not lines:
-        raise ValueError(f"target file {path} has no header and no data")
-    header = [strip_unit(h) for h in lines[0].split(",")]
-    wanted = {s: f"feedback_torque_{s}" for s in surfaces}
-    if len(surfaces) == 1 and wanted[surfaces[0]] not in header and "feedback_torque" in header:
-        wanted[surfaces[0]] = "feedback_torque"
-    missing = [c for c in ["t", *wanted.values()] if c not in header]
-    if missing:
-        raise ValueError(
-            f"target file {path} lacks column(s) {', '.join(missing)}; it has {', '.join(header)} "
-            f"(need t and feedback_torque_<surface> for {', '.join(surfaces)})"
-        )
-    try:
-        data = np.array([[float(v) for v in ln.split(",")] for ln in lines[1:]], dtype=np.float64)
-    except ValueError as e:
-        raise ValueError(f"target file {path}: a value is not a number ({e})") from None
-    if data.ndim != 2 or data.shape[0] == 0 or data.shape[1] != len(header):
-        raise ValueError(f"target file {path}: every row must have {len(header)} values")
-    if data.shape[0] != n:
-        raise ValueError(
-            f"target file {path} has {data.shape[0]} rows; the grid 0, {dt:g}, ..., {t1:g} s has {n} "
-            "(check --t1 and --dt)"
-        )
-    columns = ["t", *wanted.values()]
-    for c in columns:
-        col = data[:, header.index(c)]
-        bad = ~np.isfinite(col)
-        if np.any(bad):
-            raise ValueError(
-                f"target file {path}: column {c} has {int(bad.sum())} non-finite value(s) "
-                f"(first in data row {int(np.argmax(bad)) + 1})"
-            )
-    t = data[:, header.index("t")]
-    grid = np.arange(n) * dt
-    if np.max(np.abs(t - grid)) > 1e-6 * max(dt, 1e-300) + 1e-9:
-        raise ValueError(f"target file {path}: column t is not the grid 0, {dt:g}, ..., {t1:g} s")
-    return np.stack([data[:, header.index(wanted[s])] for s in surfaces])
+    t_end = (n - 1) * dt
+    wanted = [f"feedback_torque_{s}" for s in surfaces]
+    rows, notes = [], []
+    for i, column in enumerate(wanted):
+        try:
+            try:
+                trace = read_trace(path, column=column, assume_si=assume_si, time_offset=time_offset)
+            except ValueError as e:
+                # A one-surface fit also takes a plain feedback_torque column (a simulate CSV).
+                if len(surfaces) != 1 or f"no column {column}" not in str(e):
+                    raise
+                trace = read_trace(path, column="feedback_torque", assume_si=assume_si, time_offset=time_offset)
+            rows.append(resample(trace.t, trace.x, t_end, dt))
+        except ValueError as e:
+            raise ValueError(f"target file: {e} (need t and feedback_torque_<surface> [N m] for "
+                             f"{', '.join(surfaces)})") from None
+        if i == 0:
+            notes += [f"{path}: {note}" for note in trace.notes]
+            how = resample_note(trace.t, t_end, dt)
+            if how:
+                notes.append(f"{path}: {how}")
+    return np.stack(rows), notes
 
 
 def _run_fit(args) -> int:
     from .._fit import fit_scale_factors, simulate_factors
-    from .._io import check_output_dir, output_set, write_csv, write_text
-    from .._model.params import SURFACES, paper_params
+    from .._io import check_output_dir, output_set, write_csv, write_json
+    from .._model.params import ROAD_INPUTS, STEER_INPUTS, SURFACES, paper_params
     from .._plots import plot_fit_torque
     from .._validation import output_grid
+    from .inputs import _offset as _time_offset, check_input_spec, road_input, trace_on_grid
 
     surfaces = tuple(SURFACES) if args.surface == "all" else (args.surface,)
     overrides = parse_overrides(args.set)
@@ -103,21 +86,43 @@ def _run_fit(args) -> int:
             raise ValueError(f"--set {bad}=...: the scale factors are what fit fits; use --init to choose the start")
     if args.max_steps < 1:
         raise ValueError(f"--max-steps={args.max_steps} is not allowed; it must be >= 1")
+    overrides = model_overrides(args, overrides)
+    check_input_spec("--steer", args.steer, STEER_INPUTS)
+    check_input_spec("--road", args.road, ROAD_INPUTS, road=True)
     init_params = [paper_params(s, preset=args.init, **overrides) for s in surfaces]
-    output_grid(args.t1, args.dt, init_params[0].ctrl_period)  # t1, dt and their fit to the controller's period
+    ctrl_period = init_params[0].ctrl_period
+    n, dt_out, _ = output_grid(args.t1, args.dt, ctrl_period)  # t1, dt and their fit to the controller's period
+    t_end = (n - 1) * dt_out
     init = np.array([[float(p.a), float(p.b), float(p.c)] for p in init_params])
-    # Validate the target before any simulation or file.
+    # Validate the inputs and the target before any simulation or file.
+    inputs = {}
+    if args.steer not in STEER_INPUTS:
+        inputs["steering"], notes = trace_on_grid(args.steer, "delta_sw", t1=t_end, ctrl_period=ctrl_period,
+                                                  args=args, label="handwheel trace")
+        for note in notes:
+            print(f"jaxsbw fit: {note}", flush=True)
+    if args.road not in ROAD_INPUTS:
+        roads = [road_input(args.road, V=float(p.V), t1=t_end, ctrl_period=ctrl_period, args=args)
+                 for p in init_params]
+        for note in roads[0][1]:
+            print(f"jaxsbw fit: {note}", flush=True)
+        inputs["road"] = np.stack([r for r, _ in roads])
     is_feel = args.target == "feel"
-    target = "feel" if is_feel else read_target(args.target, surfaces, args.t1, args.dt, init_params[0].ctrl_period)
+    target = "feel"
+    if not is_feel:
+        target, notes = read_target(args.target, surfaces, args.t1, args.dt, ctrl_period, assume_si=args.assume_si,
+                                    time_offset=_time_offset(args))
+        for note in notes:
+            print(f"jaxsbw fit: {note}", flush=True)
     check_output_dir(args.out)
     print(f"jaxsbw fit: {', '.join(surfaces)} to {args.target}; t1={args.t1} s, "
           f"dt={init_params[0].ctrl_period if args.dt is None else args.dt} s", flush=True)
     fit = fit_scale_factors(
         target, surfaces=surfaces, t1=args.t1, dt=args.dt, init=init, method=args.method,
-        max_steps=args.max_steps, **overrides,
+        max_steps=args.max_steps, **inputs, **overrides,
     )
-    before = simulate_factors(init, surfaces=surfaces, t1=args.t1, dt=args.dt, **overrides)
-    after = simulate_factors(fit.scale_factors, surfaces=surfaces, t1=args.t1, dt=args.dt, **overrides)
+    before = simulate_factors(init, surfaces=surfaces, t1=args.t1, dt=args.dt, **inputs, **overrides)
+    after = simulate_factors(fit.scale_factors, surfaces=surfaces, t1=args.t1, dt=args.dt, **inputs, **overrides)
     summary = fit.as_dict()
     summary["target"] = str(args.target)
     summary["init"] = args.init
@@ -125,12 +130,17 @@ def _run_fit(args) -> int:
 
     summary["jaxsbw_version"] = __version__
     summary["overrides"] = overrides
+    summary["steer"], summary["road"] = args.steer, args.road
     if is_feel:
         from .._fit import default_feel
 
         summary["feel"] = default_feel().report(after.feedback_torque, after, surfaces)
     with output_set(args.out, "fit") as out:
-        write_text(out / "factors.json", json.dumps(summary, indent=2) + "\n")
+        write_json(out / "factors.json", summary, reasons={
+            "residual_rms_N_m": "no torque target: the feel objective has no torque residual",
+            "standard_errors": "the Jacobian of the residuals is singular or not finite there",
+            "loss": "no finite iterate: every simulation of the fit failed",
+        })
         write_csv(
             out / "history.csv",
             dict(iteration=np.arange(len(fit.history)), loss=fit.history),

@@ -5,7 +5,7 @@ import time
 
 import numpy as np
 
-from .common import OUT_HELP, add_set_option, parse_overrides
+from .common import OUT_HELP, add_model_options, add_set_option, model_overrides, parse_overrides
 
 
 def add_sweep_parser(subparsers):
@@ -27,7 +27,8 @@ def add_sweep_parser(subparsers):
         help="a swept parameter, e.g. --param V=5:30:26 or --param k2=3000,8000,15000 (repeatable)",
     )
     p.add_argument("--surface", default="dry", choices=list(SURFACES), help="base parameters (default dry)")
-    add_set_option(p, help="fix a parameter, e.g. --set w_amp=0.01 (repeatable)")
+    add_set_option(p, help="fix a parameter, e.g. --set w_amp=0.01 or --set tire=brush (repeatable)")
+    add_model_options(p, throw=False)
     p.add_argument("--t1", type=float, default=10.0, help="simulated time [s]")
     p.add_argument("--dt", type=float, default=None, help="output interval [s] (default: the controller's period)")
     p.add_argument("--chunk-size", type=int, default=128, help="scenarios per compiled call")
@@ -68,12 +69,13 @@ def _run_sweep(args) -> int:
     import jax
 
     from .._io import check_output_dir, output_set
-    from .._model.params import paper_params
+    from .._model.params import ROAD_INPUTS, STEER_INPUTS, paper_params
     from .._plots import write_heatmaps
     from .._process import enable_compilation_cache, keep_host_memory
     from .._scenarios import batched_params, scenarios
     from .._sweep import sweep
     from .._validation import output_grid
+    from .inputs import check_input_spec, road_input, trace_on_grid
 
     # Validate everything before any work or any file.
     grid = {}
@@ -86,12 +88,35 @@ def _run_sweep(args) -> int:
     clash = set(grid) & set(overrides)
     if clash:
         raise ValueError(f"{', '.join(sorted(clash))} is both swept (--param) and fixed (--set)")
-    base = paper_params(args.surface, **overrides)
+    overrides = model_overrides(args, overrides)
+    check_input_spec("--steer", args.steer, STEER_INPUTS)
+    check_input_spec("--road", args.road, ROAD_INPUTS, road=True)
+    base = paper_params(args.surface, preset=args.preset, **overrides)
     swept = scenarios(grid, None)  # checks the names
-    batched_params(base, swept, len(next(iter(swept.values()))))  # checks every value's range
+    count = len(next(iter(swept.values())))
+    params = batched_params(base, swept, count)  # checks every value's range
     if args.chunk_size < 1:
         raise ValueError(f"--chunk-size {args.chunk_size} is not allowed; it must be >= 1")
-    output_grid(args.t1, args.dt, base.ctrl_period)  # checks t1, dt and their fit to the controller's period
+    n_t, dt_out, _ = output_grid(args.t1, args.dt, base.ctrl_period)  # t1, dt and the controller's period
+    t_end = (n_t - 1) * dt_out
+    steering = road = None
+    if args.steer not in STEER_INPUTS:
+        steering, notes = trace_on_grid(args.steer, "delta_sw", t1=t_end, ctrl_period=base.ctrl_period, args=args,
+                                        label="handwheel trace")
+        for note in notes:
+            print(f"jaxsbw sweep: {note}", flush=True)
+    if args.road not in ROAD_INPUTS:
+        # An ISO 8608 road in time depends on the speed: one per scenario where V is swept.
+        speeds = np.atleast_1d(np.asarray(params.V, dtype=np.float64))
+        if args.road.lower().startswith("iso8608:") and "V" in grid:
+            roads = [road_input(args.road, V=float(v), t1=t_end, ctrl_period=base.ctrl_period, args=args)
+                     for v in speeds]
+            road = np.stack([r for r, _ in roads])
+            print(f"jaxsbw sweep: {roads[0][1][0].split(', at V=')[0]}, drawn at each scenario's speed", flush=True)
+        else:
+            road, notes = road_input(args.road, V=float(base.V), t1=t_end, ctrl_period=base.ctrl_period, args=args)
+            for note in notes:
+                print(f"jaxsbw sweep: {note}", flush=True)
     check_output_dir(args.out)
 
     if (args.cache_dir or "").lower() != "none":
@@ -99,10 +124,11 @@ def _run_sweep(args) -> int:
     keep_host_memory()  # reuse XLA's freed buffers instead of page-faulting them in again
     n = int(np.prod([len(v) for v in grid.values()]))
     print(f"jaxsbw sweep: {n} scenarios ({' x '.join(f'{k}[{len(v)}]' for k, v in grid.items())}), "
-          f"t1={args.t1} s, surface {args.surface}, on {len(jax.local_devices())} "
+          f"t1={args.t1} s, surface {args.surface}, preset {args.preset}, tire {base.tire}, on {len(jax.local_devices())} "
           f"{jax.local_devices()[0].platform} device(s)", flush=True)
     start = time.perf_counter()
-    result = sweep(base, grid=grid, t1=args.t1, dt=args.dt, chunk_size=args.chunk_size, integrator=args.integrator)
+    result = sweep(base, grid=grid, t1=args.t1, dt=args.dt, chunk_size=args.chunk_size, integrator=args.integrator,
+                   steering=steering, road=road)
     elapsed = time.perf_counter() - start
     ok = result.ok
     print(f"  {int(ok.sum())}/{n} scenarios ok in {elapsed:.1f} s (compilation included)", flush=True)
