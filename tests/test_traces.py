@@ -34,7 +34,7 @@ def _peak_error(actual, expected):
     "case",
     [
         dict(surface="dry", steer=0.02, road=2e-3),
-        dict(surface="icy", steer=0.3, road=0.0),  # saturates the motor voltage
+        dict(surface="icy", steer=0.25, road=0.0),  # saturates the motor voltage (under two turns)
         dict(surface="wet", steer=0.0, road=5e-3),
     ],
     ids=["steer+road", "saturating steer", "road only"],
@@ -53,7 +53,7 @@ def test_traces_equal_an_independent_sampled_data_loop(case):
         assert _peak_error(getattr(traj, name), expected) < 1e-9, name
     np.testing.assert_array_equal(traj.delta_sw, steering[:n])
     np.testing.assert_allclose(traj.w, road, rtol=0, atol=1e-15)
-    if case["steer"] == 0.3:
+    if case["steer"] == 0.25:
         assert np.sum(np.abs(ref["motor_voltage"]) == params.v_max) > 10  # the clip is exercised
 
 
