@@ -451,3 +451,30 @@ def test_block_start_path_is_not_taken_between_output_samples(monkeypatch):
     traj = jaxsbw.simulate(base, t1=1.0)
     assert np.max(np.abs(traj.motor_voltage)) == pytest.approx(95.0)  # clipped between output samples
     np.testing.assert_allclose(r.metrics["peak_motor_voltage"], np.max(np.abs(traj.motor_voltage[::50])), rtol=1e-12)
+
+
+def test_every_reduction_propagates_nan_and_a_nan_signal_fails_the_scenario():
+    from jaxsbw import _metrics
+
+    xs = jnp.array([1.0, jnp.nan, 0.5])
+    for reduction in jaxsbw.REDUCTIONS:
+        if reduction == "final":
+            continue
+        # The running accumulator (the engine's loop) and the stored-samples path agree: nan.
+        partial = _metrics.neutral(reduction, ())
+        for x in xs:
+            partial = _metrics.update(reduction, partial, x)
+        assert np.isnan(_metrics.finish(reduction, partial, 3)), reduction
+        assert np.isnan(_metrics.reduce_samples(reduction, xs)), reduction
+    # A road-feel law that returns nan from t = 20 ms: the state stays in bounds (the feedback
+    # motor does not act on the plant), the scenario is a failure all the same.
+    def law(x):
+        return jnp.where(jnp.abs(x[1]) > 1e-4, jnp.nan, 0.0)
+
+    params = jaxsbw.paper_params("dry")
+    traj = jaxsbw.simulate(params, t1=0.05, road_feel=law, throw=False)
+    assert not traj.ok and "a recorded signal became non-finite" in traj.message
+    assert np.all(np.isfinite(traj.state))
+    result = jaxsbw.sweep(params, grid={"V": [10.0, 20.0]}, t1=0.05, road_feel=law, progress=False)
+    assert not np.any(result.ok) and all("non-finite" in r for r in result.reasons)
+    assert np.all(np.isnan(result.metrics["peak_feedback_torque"]))
