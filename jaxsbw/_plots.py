@@ -42,19 +42,29 @@ def plot_signal(traj, labels, name, ylabel, title, path, scale=1.0):
 
 
 def plot_steering(traj, labels, path):
-    """Fig. 9a: handwheel angle and front-wheel angle (first trajectory of the batch)."""
+    """Fig. 9a: the handwheel angle, the front-wheel angle against its reference on their own
+    scale (1/steering_ratio of the handwheel's), and the tracking error (first trajectory)."""
     plt = _pyplot()
     label, i = _rows(traj, labels)[0]
     t = _get(traj, "t", i)
-    fig, ax = plt.subplots(figsize=(7, 3.5))
-    ax.plot(t, np.degrees(_get(traj, "delta_sw", i)), label="handwheel angle delta_sw")
-    ax.plot(t, np.degrees(_get(traj, "delta_fw", i)), label="front-wheel angle delta_fw")
-    ax.plot(t, np.degrees(_get(traj, "delta_ref", i)), "--", lw=0.8, label="reference delta_sw / ratio")
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel("angle [deg]")
-    ax.set_title(f"Steering wheel and front-wheel angle ({label})")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="lower left", framealpha=0.9)
+    fig, (hand, wheel, error) = plt.subplots(3, 1, figsize=(7, 6), sharex=True,
+                                             gridspec_kw=dict(height_ratios=[1, 1, 0.7]))
+    hand.plot(t, np.degrees(_get(traj, "delta_sw", i)), "C0", label="handwheel angle delta_sw")
+    hand.set_ylabel("handwheel [deg]")
+    fig.suptitle(f"Steering wheel and front-wheel angle ({label})", fontsize=11)
+    wheel.plot(t, np.degrees(_get(traj, "delta_ref", i)), color="0.55", lw=2.6, alpha=0.6,
+               label="reference delta_sw / ratio")
+    wheel.plot(t, np.degrees(_get(traj, "delta_fw", i)), "C3", lw=0.9, label="front-wheel angle delta_fw")
+    wheel.set_ylabel("front wheel [deg]")
+    error.plot(t, np.degrees(_get(traj, "delta_ref", i) - _get(traj, "delta_fw", i)), "C2", lw=0.9,
+               label="tracking error delta_ref - delta_fw")
+    error.set_ylabel("error [deg]")
+    error.set_xlabel("time [s]")
+    for ax in (hand, wheel, error):
+        ax.grid(alpha=0.3)
+        # Above the curves, outside the axes: a legend inside covered the troughs.
+        ax.legend(fontsize=7, loc="lower right", bbox_to_anchor=(1.0, 1.0), ncol=2, frameon=False,
+                  borderaxespad=0.1)
     fig.tight_layout()
     save_figure(fig, path)
     plt.close(fig)
@@ -134,22 +144,33 @@ def plot_currents(t, target, network, path, *, title: str = "") -> None:
     plt.close(fig)
 
 
-def plot_fit_torque(before, after, target, surfaces, path) -> None:
+def plot_fit_torque(before, after, target, surfaces, path, *, target_label: str = "target") -> None:
     """The feedback torque (N m) with the initial and the fitted scale factors of Eq. (48),
-    one row per surface, beside the fitted `target` (`(len(surfaces), n)`, or `None` for the
-    feel objective); `before` and `after` are batched trajectories, one row per surface."""
+    one row per surface, each against the fitted target: `target` is `(len(surfaces), n)` (a
+    torque target, the same for both columns), or a pair `(on_before, on_after)` of such arrays
+    where the target depends on the trajectory (the feel objective's reference torque), or
+    `None`; `before` and `after` are batched trajectories, one row per surface."""
     plt = _pyplot()
+    if target is None:
+        targets = (None, None)
+    elif isinstance(target, tuple):
+        targets = target
+    else:
+        targets = (target, target)
     fig, axes = plt.subplots(len(surfaces), 2, figsize=(9, 2.4 * len(surfaces)), squeeze=False)
     for i, s in enumerate(surfaces):
         t = np.asarray(after.t[i])
-        axes[i, 0].plot(t, np.asarray(before.feedback_torque[i]), "0.5", lw=0.8, label="initial factors")
-        axes[i, 1].plot(t, np.asarray(after.feedback_torque[i]), "C3", lw=0.8, label="fitted factors")
-        if target is not None:
-            for ax in axes[i]:
-                ax.plot(t, target[i], "k--", lw=0.6, label="target")
-        for ax in axes[i]:
+        for j, (traj, colour, label) in enumerate(((before, "0.3", "initial factors"), (after, "C3", "fitted factors"))):
+            ax = axes[i, j]
+            if targets[j] is not None:
+                # Wide and pale under the simulated torque, so both show where they coincide.
+                ax.plot(t, np.asarray(targets[j][i]), color="C0", lw=2.6, alpha=0.45, label=target_label, zorder=1)
+            ax.plot(t, np.asarray(traj.feedback_torque[i]), color=colour, lw=0.9, label=label, zorder=2)
             ax.set_ylabel(f"{s}: torque [N m]")
-            ax.legend(fontsize=7, loc="upper right")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7, loc="upper right", framealpha=0.85)
+    axes[0, 0].set_title("initial factors", fontsize=9)
+    axes[0, 1].set_title("fitted factors", fontsize=9)
     for ax in axes[-1]:
         ax.set_xlabel("t [s]")
     fig.tight_layout()

@@ -131,9 +131,9 @@ def _run_fit(args) -> int:
     summary["jaxsbw_version"] = __version__
     summary["overrides"] = overrides
     summary["steer"], summary["road"] = args.steer, args.road
-    if is_feel:
-        from .._fit import default_feel
+    from .._fit import default_feel
 
+    if is_feel:
         summary["feel"] = default_feel().report(after.feedback_torque, after, surfaces)
     with output_set(args.out, "fit") as out:
         write_json(out / "factors.json", summary, reasons={
@@ -147,7 +147,14 @@ def _run_fit(args) -> int:
             dict(iteration="-", loss="-"),
             comment=f"jaxsbw fit: method={fit.method} stop_reason={fit.stop_reason}",
         )
-        plot_fit_torque(before, after, None if is_feel else target, surfaces, out / "fit_torque.png")
+        if is_feel:
+            feel = default_feel()
+            references = tuple(np.stack([np.asarray(feel.reference(_surface_row(traj, k), SURFACES.index(s)))
+                                         for k, s in enumerate(surfaces)]) for traj in (before, after))
+            plot_fit_torque(before, after, references, surfaces, out / "fit_torque.png",
+                            target_label="feel reference T*")
+        else:
+            plot_fit_torque(before, after, target, surfaces, out / "fit_torque.png", target_label="target")
     for i, s in enumerate(surfaces):
         a, b, c = fit.scale_factors[i]
         print(f"  {s}: a={a:.6g} A/cm, b={b:.6g} A/rad, c={c:.6g} A/(N m)", flush=True)
@@ -155,3 +162,9 @@ def _run_fit(args) -> int:
           f"history.csv, fit_torque.png to {args.out}", flush=True)
     return 0
 
+
+
+def _surface_row(traj, k):
+    import jax
+
+    return jax.tree.map(lambda x: x[k], traj)
