@@ -102,10 +102,10 @@ class _SampledStep(diffrax.AbstractSolver):
         return None
 
     def _voltage(self, z, t):
+        # The engine's own controller at sample t / ctrl_period: the held voltage and the reference.
         p = self.params
-        delta_sw, rate, _ = _engine._inputs_at(z, t, p, "exponential")
-        ref = delta_sw / p.steering_ratio
-        return jaxsbw._model.controller.motor_voltage(ref, rate / p.steering_ratio, z[6], z[5] / p.Jt, z[13], p), ref
+        u, ref, _, _ = _engine.sampled_controller(z, t / p.ctrl_period, p, "exponential")
+        return u, ref
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         z, u = y0
@@ -142,9 +142,9 @@ def diffrax_driven(t1, smoke):
         def with_scan(p):
             # The engine's loop with what it records (states, voltage, inputs: (n - 1, 17, B)),
             # before the signals are evaluated and laid out per scenario.
-            _, outs, _, _, _, _ = _engine._rollout(p, None, n=n, decimation=1, integrator="exponential",
-                                                   observer=TrajectoryObserver(), adaptive=None, substeps=1,
-                                                   order=4, progress=False)
+            _, outs, _, _, _ = _engine._rollout(p, None, _engine.Traces(), n=n, decimation=1,
+                                                integrator="exponential", observer=TrajectoryObserver(),
+                                                adaptive=None, substeps=1, order=4, progress=False)
             return outs
 
         a, b = best_time(lambda: with_diffrax(params)), best_time(lambda: with_scan(params))
