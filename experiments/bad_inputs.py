@@ -31,21 +31,39 @@ def _api(call):
     return "no error"
 
 
-def _cli(argv):
-    # The installed command, as a user runs it: its exit status and its stderr.
-    proc = subprocess.run([sys.executable, "-m", "jaxsbw", *argv], capture_output=True, text=True)
-    lines = proc.stderr.strip().splitlines()
-    return f"exit {proc.returncode}: {lines[0] if lines else ''}" + ("" if len(lines) <= 1 else f" (+{len(lines) - 1} lines)")
+def _cli(argv, in_process=False):
+    # The installed command, as a user runs it: its exit status and its stderr (in this
+    # process with `in_process`, the same code without a new interpreter's start).
+    if in_process:
+        import contextlib
+        import io
+
+        from jaxsbw._cli import main as cli_main
+
+        err = io.StringIO()
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+            code = cli_main(argv)
+        returncode, stderr = code, err.getvalue()
+    else:
+        proc = subprocess.run([sys.executable, "-m", "jaxsbw", *argv], capture_output=True, text=True)
+        returncode, stderr = proc.returncode, proc.stderr
+    lines = stderr.strip().splitlines()
+    return f"exit {returncode}: {lines[0] if lines else ''}" + ("" if len(lines) <= 1 else f" (+{len(lines) - 1} lines)")
 
 
-def main():
+# The rows that take seconds (a 30-s divergence, training, a subprocess each): left out by
+# `--smoke`, which checks the rest in the default test run.
+SLOW_ROWS = ("diverging controller", "training inputs (N, 2)", "training targets with NaN", "unknown training method")
+
+
+def main(smoke=False):
     p = jaxsbw.paper_params("dry")
     tmp = Path(tempfile.mkdtemp())
     (tmp / "bad.mlp").write_bytes(b"JAXSBW-ROADFEEL-MLP\n{broken")
-    (tmp / "short.csv").write_text("t,feedback_torque_dry\n0,1\n0.001,2\n")
+    (tmp / "short.csv").write_text("t [s],feedback_torque_dry [N m]\n0,1\n0.001,2\n")
     rows = "".join(f"{i / 1000},{'nan' if i == 3 else 1}\n" for i in range(1001))
-    (tmp / "nan.csv").write_text("t,feedback_torque_dry\n" + rows)
-    (tmp / "columns.csv").write_text("t,dry\n" + rows)
+    (tmp / "nan.csv").write_text("t [s],feedback_torque_dry [N m]\n" + rows)
+    (tmp / "columns.csv").write_text("t [s],dry [N m]\n" + rows)
     api = [
         ("unknown surface", lambda: jaxsbw.paper_params("snow")),
         ("unknown parameter", lambda: jaxsbw.paper_params("dry", mass=1.0)),
@@ -90,14 +108,25 @@ def main():
         ("fit, target missing a column", ["fit", "--target", str(tmp / "columns.csv"), "--surface", "dry", "--t1", "1", "--out", str(tmp / "o")]),
         ("no subcommand", []),
     ]
+    if smoke:
+        api = [row for row in api if row[0] not in SLOW_ROWS]
+        cli_rows = cli_rows[:1] + cli_rows[-4:-1]  # the parser and the fit targets
+    results = {}
     print("| bad input | what it gives |")
     print("|---|---|")
     for label, call in api:
-        print(f"| API: {label} | {_api(call).replace('|', '/')} |")
+        results[f"API: {label}"] = _api(call)
+        print(f"| API: {label} | {results[f'API: {label}'].replace('|', '/')} |")
     for label, argv in cli_rows:
-        print(f"| CLI: {label} | {_cli(argv).replace('|', '/')} |")
+        results[f"CLI: {label}"] = _cli(argv, in_process=smoke)
+        print(f"| CLI: {label} | {results[f'CLI: {label}'].replace('|', '/')} |")
     print(f"\nnothing written to {tmp / 'o'}: {not (tmp / 'o').exists()}")
+    return results, not (tmp / "o").exists()
 
 
 if __name__ == "__main__":
-    main()
+    import argparse
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--smoke", action="store_true", help="leave out the rows that take seconds")
+    main(smoke=parser.parse_args().smoke)

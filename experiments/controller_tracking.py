@@ -43,10 +43,13 @@ def spectral_radius(params):
 
 
 def main(t1=10.0, smoke=False):
+    # --smoke: 0.2 s of each input on dry, one period and stiffness at the extreme speeds (seconds).
+    surfaces, periods, stiffnesses, speeds = (jaxsbw.SURFACES, (5e-4, 1e-3, 2e-3), (1e-6, 165000.0, 500000.0),
+                                              (3.0, 5.0, 10.0, 20.0, 30.0, 40.0))
     if smoke:
-        t1 = 1.0
+        t1, surfaces, periods, stiffnesses, speeds = 0.2, ("dry",), (1e-3,), (165000.0,), (3.0, 40.0)
     rows = []
-    for surface in jaxsbw.SURFACES:
+    for surface in surfaces:
         for steer in jaxsbw.STEER_INPUTS:
             figures = tracking_figures(jaxsbw.paper_params(surface, steer_input=steer), t1)
             rows.append((surface, steer, figures))
@@ -57,10 +60,9 @@ def main(t1=10.0, smoke=False):
         print(f"| {surface} | {steer} | " + " | ".join(f"{figures[k]:.4g}" for k in keys) + " |")
     print("\nspectral radius of the discrete steering loop over one period, worst (largest) over V in 3..40 m/s:")
     radii = {}
-    for period in (5e-4, 1e-3, 2e-3):
-        for Cf in (1e-6, 165000.0, 500000.0):
-            values = [spectral_radius(jaxsbw.paper_params("dry", Cf=Cf, V=V, ctrl_period=period))
-                      for V in (3.0, 5.0, 10.0, 20.0, 30.0, 40.0)]
+    for period in periods:
+        for Cf in stiffnesses:
+            values = [spectral_radius(jaxsbw.paper_params("dry", Cf=Cf, V=V, ctrl_period=period)) for V in speeds]
             radii[(period, Cf)] = max(values)
             # As a continuous decay rate: ln(radius) / Ts (1/s).
             print(f"  Ts = {period * 1e3:g} ms, Cf = {Cf:g} N/rad: {max(values):.6f} "

@@ -123,7 +123,7 @@ class _SampledStep(diffrax.AbstractSolver):
 def diffrax_driven(t1, smoke):
     rows = {}
     n = int(round(t1 / 1e-3)) + 1
-    for B in (1, 8 if smoke else 256):
+    for B in (1,) if smoke else (1, 256):
         params = batch_of(jaxsbw.paper_params("dry"), V=np.linspace(6.0, 34.0, B))
 
         @jax.jit
@@ -132,7 +132,7 @@ def diffrax_driven(t1, smoke):
             solver = _SampledStep(p, disc)
             z0 = _engine.initial_state(p)
             u0 = solver._voltage(z0, 0.0)[0]
-            ts = jnp.arange(n) * 1e-3
+            ts = jnp.arange(n, dtype=jnp.float64) * 1e-3
             sol = diffrax.diffeqsolve(diffrax.ODETerm(lambda t, y, a: y), solver, t0=0.0, t1=ts[-1], dt0=1e-3,
                                       y0=(z0, u0), saveat=diffrax.SaveAt(ts=ts),
                                       stepsize_controller=diffrax.ConstantStepSize(), max_steps=n + 1)
@@ -147,7 +147,8 @@ def diffrax_driven(t1, smoke):
                                                 adaptive=None, substeps=1, order=4, progress=False)
             return outs
 
-        a, b = best_time(lambda: with_diffrax(params)), best_time(lambda: with_scan(params))
+        repeats = 1 if smoke else 3
+        a, b = best_time(lambda: with_diffrax(params), repeats), best_time(lambda: with_scan(params), repeats)
         za = np.asarray(with_diffrax(params)[0])[: n - 1, :14]  # (n - 1, 14, B)
         zb = np.asarray(with_scan(params))[:, :14]
         rows[B] = dict(diffeqsolve_ms=a * 1e3, scan_ms=b * 1e3, ratio=a / b,

@@ -58,7 +58,10 @@ def read_target(path, surfaces, t1: float, dt: float | None, ctrl_period: float,
                 # A one-surface fit also takes a plain feedback_torque column (a simulate CSV).
                 if len(surfaces) != 1 or f"no column {column}" not in str(e):
                     raise
-                trace = read_trace(path, column="feedback_torque", assume_si=assume_si, time_offset=time_offset)
+                try:
+                    trace = read_trace(path, column="feedback_torque", assume_si=assume_si, time_offset=time_offset)
+                except ValueError:
+                    raise e from None
             rows.append(resample(trace.t, trace.x, t_end, dt))
         except ValueError as e:
             raise ValueError(f"target file: {e} (need t and feedback_torque_<surface> [N m] for "
