@@ -65,11 +65,11 @@ def main(out, smoke=False, docs=False):
     t1 = 2.0 if smoke else 8.0
     trace_path = TRACE if not smoke else Path(out) / "trace.csv"
     write_trace(trace_path, t1)
-    logged = read_csv(trace_path)  # the file's own digits, as the command reads them
-    t_log, angle = logged["t"], logged["delta_sw"]
+    logged = jaxsbw.read_trace(trace_path, column="delta_sw")  # the file's own digits, as the command reads them
+    t_log, angle = logged.t, logged.x
     params = jaxsbw.paper_params("dry", V=V)
     grid = np.arange(int(round(t1 / params.ctrl_period)) + 1) * params.ctrl_period
-    steering = np.interp(grid, t_log, angle)  # what the command does with a 100 Hz trace
+    steering = jaxsbw.resample(t_log, angle, t1, params.ctrl_period)  # what the command does with the trace
     roads = np.stack([jaxsbw.iso8608_road("C", V=V, t1=t1, seed=1) for _ in jaxsbw.SURFACES])
     traj = jaxsbw.simulate_surfaces(t1=t1, steering=steering, road=roads, V=V, preset="tuned")
 
@@ -121,9 +121,9 @@ def _write_section(note, worst, peaks, rms_x2, t1):
     rows = "\n".join(f"| {s} | {peaks[s]:.1f} | {100 * rms_x2[s]:.2f} |" for s in jaxsbw.SURFACES)
     body = f"""## A measured handwheel trace
 
-A trace recorded in a car is a CSV file with a time column `t` (s) and the handwheel angle
-`delta_sw` (rad); lines starting with `#` are comments, and a header may carry units,
-`t [s],delta_sw [rad]`. `experiments/data/double_lane_change_100hz.csv` is such a file: a
+A trace recorded in a car is a CSV file with a time column `t` and the handwheel angle
+`delta_sw`, each with its unit in the header (`t [s],delta_sw [rad]`, or `[ms]`, `[deg]`, ...:
+converted to SI, see "Trace files" below); lines starting with `#` are comments. `experiments/data/double_lane_change_100hz.csv` is such a file: a
 double lane change at {V:g} m/s, synthetic, but written as a 100 Hz data logger with a
 0.1 degree steering-angle sensor would record it (quantised, with sensor noise). Driven over
 an ISO 8608 class C road on every surface, with the scale factors tuned to a handwheel torque
