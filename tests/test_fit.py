@@ -161,7 +161,8 @@ def test_cli_fit_writes_factors_history_and_plot(tmp_path, table_1_torque):
 
 @pytest.mark.parametrize(
     "case, message",
-    [("missing", "lacks column"), ("length", "rows"), ("nan", "non-finite"), ("absent", "No such file")],
+    [("missing", "no column feedback_torque_dry"), ("length", "the trace covers"), ("nan", "feedback_torque_dry=inf is not finite"),
+     ("absent", "No such file")],
 )
 def test_cli_fit_rejects_bad_target_files(tmp_path, capsys, table_1_torque, case, message):
     torque = table_1_torque[0].copy()

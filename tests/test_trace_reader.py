@@ -190,3 +190,31 @@ def test_json_outputs_hold_no_nan():
     assert value == {"a": 1.0, "b": {"dry": None}, "c": [None, 2]}
     assert nulls == {"b.dry": "no torque target", "c[0]": "not a finite number (inf)"}
     json.loads(json.dumps(value, allow_nan=False))
+
+
+def test_sweep_cli_takes_a_trace_file_and_an_iso8608_road_per_speed(tmp_path, capsys):
+    t = np.arange(0, 51) * 1e-3
+    steer = _write(tmp_path, "t [s],delta_sw [deg]\n" + "\n".join(f"{a:g},{float(30 * np.sin(20 * a))!r}" for a in t))
+    out = tmp_path / "sweep"
+    assert main(["sweep", "--param", "V=10,20", "--t1", "0.05", "--steer", str(steer), "--road", "iso8608:C:2",
+                 "--preset", "tuned", "--no-plots", "--out", str(out)]) == 0
+    assert "delta_sw [deg] converted to rad" in capsys.readouterr().out
+    data = np.load(out / "sweep.npz")
+    params = jaxsbw.paper_params("dry", preset="tuned")
+    steering = np.deg2rad(30 * np.sin(20 * t))
+    for i, V in enumerate((10.0, 20.0)):
+        road = jaxsbw.iso8608_road("C", V=V, t1=0.05, seed=2)
+        one = jaxsbw.simulate(params.replace(V=V), t1=0.05, steering=steering, road=road)
+        assert data["metric_peak_feedback_torque"][i] == pytest.approx(float(np.max(np.abs(one.feedback_torque))), rel=1e-12)
+
+
+def test_fit_simulates_the_measured_inputs_it_is_given():
+    t1 = 0.05
+    steering = 0.1 * np.sin(np.arange(51) * 0.06)
+    road = 2e-3 * np.cos(np.arange(51) * 0.1)
+    factors = np.array([[1.0, 2.0, 0.01]])
+    traj = jaxsbw.simulate_factors(factors, surfaces=("wet",), t1=t1, steering=steering, road=road)
+    one = jaxsbw.simulate(jaxsbw.paper_params("wet", a=1.0, b=2.0, c=0.01), t1=t1, steering=steering, road=road)
+    np.testing.assert_allclose(traj.feedback_torque[0], one.feedback_torque, rtol=1e-12, atol=1e-15)
+    with pytest.raises(ValueError, match=r"steering reaches .* is the trace in degrees\?"):
+        jaxsbw.simulate_factors(factors, surfaces=("wet",), t1=t1, steering=np.rad2deg(steering) * 10)
