@@ -154,7 +154,8 @@ def test_cli_says_what_it_converted_and_reads_string_parameters(tmp_path, capsys
     "argv, pattern",
     [
         (["simulate", "--set", "VV=20"], "unknown parameter 'VV'; did you mean 'V'?"),
-        (["simulate", "--set", "tire=brsh"], "tire"),
+        (["simulate", "--set", "tire=brsh"], "tire='brsh' is not allowed; choose one of ('linear', 'brush', 'magic') or pass a jaxsbw.AbstractTire; did you mean 'brush'?"),
+        (["simulate", "--set", "steer_input=stepp"], "steer_input='stepp' is not allowed"),
         (["simulate", "--steer", "stepp"], "did you mean 'step'?"),
         (["simulate", "--set", "mu=50"], "parameter mu=50.0 is not allowed; it must be finite and in [0.05, 2.0]"),
         (["simulate", "--set", "V=0.01"], "parameter V=0.01 is not allowed; it must be finite and >= 1 (m/s)"),

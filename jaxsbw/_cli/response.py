@@ -33,6 +33,11 @@ def add_response_parser(sub):
     p.add_argument("--fmax", type=float, default=50.0, help="highest frequency [Hz], below 1/(2 ctrl_period) (default 50)")
     p.add_argument("--points", type=int, default=200, help="number of log-spaced frequencies (default 200)")
     add_set_option(p)
+    from .._model.presets import PRESETS
+
+    # No --tire: every tire's linearisation about straight running is the linear tire.
+    p.add_argument("--preset", default="paper", choices=list(PRESETS),
+                   help="scale factors a, b, c of Eq. (48): the paper's Table 1, or tuned (docs/tuning.md)")
     p.add_argument("--out", required=True, help=OUT_HELP)
     p.set_defaults(run=_run_response)
 
@@ -59,7 +64,7 @@ def _run_response(args) -> int:
     overrides = parse_overrides(args.set)
     surfaces = list(SURFACES) if args.surface == "all" else [args.surface]
     freqs = _frequencies(args.fmin, args.fmax, args.points)
-    params = stack_params([paper_params(s, **overrides) for s in surfaces])
+    params = stack_params([paper_params(s, preset=args.preset, **overrides) for s in surfaces])
     nyquist = 1.0 / (2.0 * params.ctrl_period)
     if freqs[-1] >= nyquist:
         raise ValueError(f"--fmax={args.fmax!r} is not allowed; it must be below the Nyquist frequency "

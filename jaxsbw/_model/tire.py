@@ -239,6 +239,10 @@ def tire_model(tire) -> AbstractTire:
     try:
         return TIRE_MODELS[tire]
     except (KeyError, TypeError):
+        import difflib
+
+        close = difflib.get_close_matches(str(tire), list(TIRE_MODELS), n=1) if isinstance(tire, str) else []
+        hint = f"; did you mean {close[0]!r}?" if close else ""
         raise ValueError(
-            f"tire={tire!r} is not allowed; choose one of {tuple(TIRE_MODELS)} or pass a jaxsbw.AbstractTire"
+            f"tire={tire!r} is not allowed; choose one of {tuple(TIRE_MODELS)} or pass a jaxsbw.AbstractTire{hint}"
         ) from None
