@@ -37,6 +37,10 @@ from ._frequency import (
     frequency_response as frequency_response,
     gain_unit as gain_unit,
 )
+from ._handling import (
+    SteadyStateHandling as SteadyStateHandling,
+    steady_state_handling as steady_state_handling,
+)
 from ._metrics import (
     METRIC_SIGNAL_UNITS as METRIC_SIGNAL_UNITS,
     METRICS as METRICS,
@@ -70,6 +74,7 @@ from ._model.loop import (
     plant_vector_field as plant_vector_field,
 )
 from ._model.params import (
+    ANTIWINDUP as ANTIWINDUP,
     ROAD_INPUTS as ROAD_INPUTS,
     STEER_INPUTS as STEER_INPUTS,
     SURFACES as SURFACES,
@@ -94,7 +99,12 @@ from ._model.tire import (
     magic_aligning_moment as magic_aligning_moment,
     magic_lateral_force as magic_lateral_force,
 )
-from ._optimise import Optimisation as Optimisation, make_solver as make_solver, optimise as optimise
+from ._optimise import (
+    ConvergenceWarning as ConvergenceWarning,
+    Optimisation as Optimisation,
+    make_solver as make_solver,
+    optimise as optimise,
+)
 from ._plots import plot_bode as plot_bode, plot_currents as plot_currents, plot_losses as plot_losses
 from ._road import (
     ISO8608_GD_N0 as ISO8608_GD_N0,
@@ -109,6 +119,9 @@ from ._serialise import (
     save_model as save_model,
 )
 from ._simulate import (
+    SATURATION_WARNING_FRACTION as SATURATION_WARNING_FRACTION,
+    SMALL_ANGLE_LIMIT as SMALL_ANGLE_LIMIT,
+    ModelLimits as ModelLimits,
     Trajectory as Trajectory,
     simulate as simulate,
     simulate_surfaces as simulate_surfaces,

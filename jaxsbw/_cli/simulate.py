@@ -77,6 +77,11 @@ def _run_simulate(args) -> int:
     for s, ok, message in zip(surfaces, np.atleast_1d(traj.ok), np.atleast_1d(traj.message)):
         if not ok:
             print(f"  failed: {s}: {message} (written with --no-throw: NaN from the failure on)", flush=True)
+    # Where a result leaves the model (Trajectory.warnings): one line each, the status stays ok.
+    warnings = traj.warnings
+    for i, lines in enumerate([warnings] if np.ndim(traj.t) == 1 else warnings):
+        for line in lines:
+            print(f"  warning ({surfaces[i]}): {line}", flush=True)
 
     batched = np.ndim(traj.t) == 2
     params = stack_params([paper_params(s, **overrides) for s in surfaces])

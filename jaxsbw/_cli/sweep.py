@@ -31,7 +31,8 @@ def add_sweep_parser(subparsers):
     add_model_options(p, throw=False)
     p.add_argument("--t1", type=float, default=10.0, help="simulated time [s]")
     p.add_argument("--dt", type=float, default=None, help="output interval [s] (default: the controller's period)")
-    p.add_argument("--chunk-size", type=int, default=128, help="scenarios per compiled call")
+    p.add_argument("--chunk-size", type=int, default=None,
+                   help="scenarios per compiled call (default: chosen so that every core gets a chunk)")
     p.add_argument("--integrator", default="exponential", choices=["exponential", "adaptive"])
     p.add_argument(
         "--cache-dir", default=None, help="persistent compilation cache (default ~/.cache/jaxsbw/xla; 'none' to disable)"
@@ -95,7 +96,7 @@ def _run_sweep(args) -> int:
     swept = scenarios(grid, None)  # checks the names
     count = len(next(iter(swept.values())))
     params = batched_params(base, swept, count)  # checks every value's range
-    if args.chunk_size < 1:
+    if args.chunk_size is not None and args.chunk_size < 1:
         raise ValueError(f"--chunk-size {args.chunk_size} is not allowed; it must be >= 1")
     n_t, dt_out, _ = output_grid(args.t1, args.dt, base.ctrl_period)  # t1, dt and the controller's period
     t_end = (n_t - 1) * dt_out
