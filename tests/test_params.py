@@ -122,7 +122,7 @@ def test_traced_parameter_out_of_range_raises_under_jit_and_vmap():
         jax.block_until_ready(jax.jit(peak)(-1.0))
     # Under vmap the message names the first failing element of the batch; run eagerly (the
     # check runs inside the compiled function) it is the documented ValueError.
-    with pytest.raises(ValueError, match=r"^parameter V=0 \(at batch index \[1\]\) is not allowed; it must be finite and > 0 \(m/s\)\n"):
+    with pytest.raises(ValueError, match=r"^parameter V=0 \(at batch index \[1\]\) is not allowed; it must be finite and >= 1 \(m/s\)\n"):
         jax.vmap(peak)(jnp.array([10.0, 0.0, 20.0, -3.0]))
 
 
