@@ -104,7 +104,8 @@ class _SampledStep(diffrax.AbstractSolver):
     def _voltage(self, z, t):
         # The engine's own controller at sample t / ctrl_period: the held voltage and the reference.
         p = self.params
-        delta_sw, rate, _ = _engine._inputs_at(z, t, p, "exponential")
+        k = jnp.asarray(t / p.ctrl_period, jnp.float64)  # the sample index, as the engine counts
+        delta_sw, rate, _ = _engine._inputs_at(z, k, p, "exponential", _engine.Traces())
         ref = delta_sw / p.steering_ratio
         v = jaxsbw._model.controller.unclipped_voltage(ref, rate / p.steering_ratio, z[6], z[5] / p.Jt, z[13], p,
                                                        z[4], z[0] / p.Lwa)
