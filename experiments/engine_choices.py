@@ -102,8 +102,10 @@ class _SampledStep(diffrax.AbstractSolver):
         return None
 
     def _voltage(self, z, t):
+        # The engine's own controller at sample t / ctrl_period: the held voltage and the reference.
         p = self.params
-        delta_sw, rate, _ = _engine._inputs_at(z, t, p, "exponential")
+        k = jnp.asarray(t / p.ctrl_period, jnp.float64)  # the sample index, as the engine counts
+        delta_sw, rate, _ = _engine._inputs_at(z, k, p, "exponential", _engine.Traces())
         ref = delta_sw / p.steering_ratio
         rows = _engine.engine_rows(p)
         v = jaxsbw._model.controller.unclipped_voltage(
@@ -128,7 +130,7 @@ class _SampledStep(diffrax.AbstractSolver):
 def diffrax_driven(t1, smoke):
     rows = {}
     n = int(round(t1 / 1e-3)) + 1
-    for B in (1, 8 if smoke else 256):
+    for B in (1,) if smoke else (1, 256):
         params = batch_of(jaxsbw.paper_params("dry"), V=np.linspace(6.0, 34.0, B))
 
         @jax.jit
@@ -137,7 +139,7 @@ def diffrax_driven(t1, smoke):
             solver = _SampledStep(p, disc)
             z0 = _engine.initial_state(p)
             u0 = solver._voltage(z0, 0.0)[0]
-            ts = jnp.arange(n) * 1e-3
+            ts = jnp.arange(n, dtype=jnp.float64) * 1e-3
             sol = diffrax.diffeqsolve(diffrax.ODETerm(lambda t, y, a: y), solver, t0=0.0, t1=ts[-1], dt0=1e-3,
                                       y0=(z0, u0), saveat=diffrax.SaveAt(ts=ts),
                                       stepsize_controller=diffrax.ConstantStepSize(), max_steps=n + 1)
@@ -147,12 +149,13 @@ def diffrax_driven(t1, smoke):
         def with_scan(p):
             # The engine's loop with what it records (states, voltage, inputs: (n - 1, 17, B)),
             # before the signals are evaluated and laid out per scenario.
-            _, outs, _, _, _, _ = _engine._rollout(p, None, n=n, decimation=1, integrator="exponential",
-                                                   observer=TrajectoryObserver(), adaptive=None, substeps=1,
-                                                   order=4, progress=False)
+            _, outs, _, _, _ = _engine._rollout(p, None, _engine.Traces(), n=n, decimation=1,
+                                                integrator="exponential", observer=TrajectoryObserver(),
+                                                adaptive=None, substeps=1, order=4, progress=False)
             return outs
 
-        a, b = best_time(lambda: with_diffrax(params)), best_time(lambda: with_scan(params))
+        repeats = 1 if smoke else 3
+        a, b = best_time(lambda: with_diffrax(params), repeats), best_time(lambda: with_scan(params), repeats)
         za = np.asarray(with_diffrax(params)[0])[: n - 1, :14]  # (n - 1, 14, B)
         zb = np.asarray(with_scan(params))[:, :14]
         rows[B] = dict(diffeqsolve_ms=a * 1e3, scan_ms=b * 1e3, ratio=a / b,

@@ -41,8 +41,8 @@ def main():
     parser.add_argument("--surface", default="dry")
     parser.add_argument("--tires", default="linear,brush")
     args = parser.parse_args()
-    print(f"| tire | V (m/s) | dT/da_y at 0 g | dT/da_y at 0.1 g | slow ramp, 0.05-0.15 g | T at 0.1 g (N m) | "
-          f"end of hold: simulated / steady (N m) |")
+    print("| tire | V (m/s) | dT/da_y at 0 g | dT/da_y at 0.1 g | slow ramp, 0.05-0.15 g | T at 0.1 g (N m) | "
+          "end of hold: simulated / steady (N m) |")
     print("|---|---|---|---|---|---|---|")
     for tire in args.tires.split(","):
         params = jaxsbw.paper_params(args.surface, preset=args.preset, tire=tire)

@@ -37,14 +37,14 @@ from ._frequency import (
     frequency_response as frequency_response,
     gain_unit as gain_unit,
 )
+from ._handling import (
+    SteadyStateHandling as SteadyStateHandling,
+    steady_state_handling as steady_state_handling,
+)
 from ._metrics import (
     METRIC_SIGNAL_UNITS as METRIC_SIGNAL_UNITS,
     METRICS as METRICS,
     REDUCTIONS as REDUCTIONS,
-)
-from ._handling import (
-    SteadyStateHandling as SteadyStateHandling,
-    steady_state_handling as steady_state_handling,
 )
 from ._mlp import (
     RoadFeelMLP as RoadFeelMLP,
@@ -139,6 +139,7 @@ from ._sysid import (
     SysIdResult as SysIdResult,
     identify_parameter as identify_parameter,
 )
+from ._trace import Trace as Trace, read_trace as read_trace, resample as resample
 from ._train import (
     TrainHistory as TrainHistory,
     mse as mse,

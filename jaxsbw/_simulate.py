@@ -10,7 +10,7 @@ import numpy as np
 from ._config import require_x64
 from ._custom_types import InputTrace, Signal, StateSignal, Status
 from ._engine import PerScenario, Traces, run
-from ._errors import STATUS_MESSAGES, STATUS_OK, SimulationError
+from ._errors import STATUS_MESSAGES, STATUS_NONFINITE_SIGNAL, STATUS_OK, SimulationError
 from ._model.loop import SIGNAL_UNITS
 from ._model.params import (
     SURFACES,
@@ -29,8 +29,8 @@ from ._validation import (
     check_trace,
     is_traced,
     output_grid,
-    refuse_tracers,
     raise_on_failure,
+    refuse_tracers,
 )
 
 
@@ -246,6 +246,9 @@ def _simulate_batch(params: Params, road_feel, n: int, dt: float, decimation: in
         progress=progress,
         traces=traces,
     )
+    # A NaN signal with the state in bounds (a network's NaN output, say) is a failure too.
+    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v), axis=-1) for v in signals.values()]), axis=0)
+    status = jnp.where((status == STATUS_OK) & ~finite, STATUS_NONFINITE_SIGNAL, status).astype(status.dtype)
     batch = status.shape[0]
     t = jnp.broadcast_to(jnp.arange(n, dtype=jnp.float64) * dt, (batch, n))
     linear = tire_model(params.tire).linear

@@ -65,8 +65,17 @@ def output_grid(t1, dt, ctrl_period: float) -> tuple[int, float, int]:
             f"dt={dt!r} is not allowed with ctrl_period={ctrl_period!r}; the output interval must be a "
             "whole multiple of the controller's sample period (s)"
         )
-    # The grid is 0, dt, ..., (n - 1) dt <= t1 (t1 rounded down to a multiple of dt).
-    n = int(math.floor(t1 / dt * (1 + 1e-12))) + 1
+    # The grid is 0, dt, ..., t1: t1 must be on it. Rounding it would simulate another
+    # manoeuvre than the one asked for (t1=1.005 with dt=0.01 would end at 1.0 s).
+    steps = t1 / dt
+    if abs(steps - round(steps)) > 1e-9 * max(1.0, steps):
+        lower, upper = math.floor(steps) * dt, math.ceil(steps) * dt
+        what = "the controller's period ctrl_period" if decimation == 1 and dt == ctrl_period else "dt"
+        raise ValueError(
+            f"t1={t1!r} is not allowed with {what}={dt!r}; the grid 0, dt, ..., t1 needs t1 a whole multiple of "
+            f"{what} (s), e.g. {lower:.10g} or {upper:.10g}"
+        )
+    n = int(round(steps)) + 1
     return n, decimation * ctrl_period, decimation
 
 
@@ -170,8 +179,31 @@ def check_trace(name: str, trace, *, periods: int, ctrl_period: float, rows: int
             index = tuple(int(i) for i in np.argwhere(bad)[0])
             raise ValueError(f"{name}[{', '.join(map(str, index))}]={float(trace[index])!r} is not allowed; "
                              "every sample must be finite")
+        _check_plausible(name, trace[..., :needed])
     trace = trace[..., :needed]
     xp = jax.numpy if traced else np
     if rows is not None and len(shape) == 1:
         trace = xp.broadcast_to(trace, (rows, needed))
     return xp.asarray(trace, dtype=np.float64)
+
+
+# Beyond these a sampled input is no car's (docs/inputs.md, "Plausibility"): a handwheel turns
+# about 1.5 turns each way from centre to lock, a road's height varies by centimetres.
+MAX_HANDWHEEL_ANGLE = 4 * math.pi  # rad: two turns each way
+MAX_ROAD_HEIGHT = 1.0  # m
+
+
+def _check_plausible(name: str, trace) -> None:
+    """Refuse a concrete trace no car's input could be, naming the likely unit mistake."""
+    peak = float(np.max(np.abs(trace))) if np.size(trace) else 0.0
+    if name == "steering" and peak > MAX_HANDWHEEL_ANGLE:
+        raise ValueError(
+            f"steering reaches {peak:.4g} rad ({peak / (2 * math.pi):.3g} turns) of handwheel angle; more than "
+            f"{MAX_HANDWHEEL_ANGLE / (2 * math.pi):g} turns is no car's handwheel: is the trace in degrees? "
+            "(steering is in rad: np.deg2rad(trace))"
+        )
+    if name == "road" and peak > MAX_ROAD_HEIGHT:
+        raise ValueError(
+            f"road reaches {peak:.4g} m of height; more than {MAX_ROAD_HEIGHT:g} m is no road: is the trace in mm "
+            "or cm? (road is in m: trace / 1000 from mm)"
+        )

@@ -70,8 +70,8 @@ def _datasets(surfaces, args, with_factors):
 def _train_one(name, surfaces, args, with_factors):
     from .._mlp import SurfaceRoadFeel, scale_factors
     from .._model.params import paper_params
-    from .._simulate import simulate
     from .._optimise import ConvergenceWarning
+    from .._simulate import simulate
     from .._train import mse, train_mlp
 
     data = _datasets(surfaces, args, with_factors)
