@@ -4,7 +4,7 @@ x chunk size, with the default workers (one thread per core), on this machine.
     .venv/bin/python experiments/bench_chunks.py [--smoke] [--repeats 3] [--tire brush] [--sizes 64 128]
 
 Prints a Markdown table (ms per scenario, best of `repeats` after a first, compiling call) and
-the chunk the default rule (`jaxsbw._sweep.default_chunk`) picks for each row.
+the chunk the default rule (`jaxsbw._simulation.sweep.default_chunk`) picks for each row.
 """
 
 import argparse
@@ -14,7 +14,7 @@ import time
 import numpy as np
 
 import jaxsbw
-from jaxsbw._sweep import default_chunk
+from jaxsbw._simulation.sweep import default_chunk
 
 CASES = dict(
     linear=(jaxsbw.paper_params("dry"), 10.0, (16, 64, 256)),  # sine, V 6-34 m/s, many at the limit

@@ -20,7 +20,6 @@
 """
 
 import argparse
-import importlib.util
 import json
 import os
 import platform
@@ -31,6 +30,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from _load import sibling
 from scipy.integrate import solve_ivp
 
 import jaxsbw
@@ -41,14 +41,7 @@ DEFAULT_OUT = Path("results/bench_peers")
 ENGINE_FLOPS_PER_STEP = 2 * 9 * 10 + 2 * 4 * 6 + 2 * 6 + 20 + 40  # as experiments/bench_sweep.py counts it
 
 
-def _load(name):
-    spec = importlib.util.spec_from_file_location(name, HERE / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-fp = _load("fast_peers")
+fp = sibling("fast_peers")
 peers = fp.peers
 
 

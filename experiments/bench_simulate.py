@@ -18,7 +18,6 @@ On whatever CPU it is started on:
 """
 
 import argparse
-import importlib.util
 import json
 import os
 import subprocess
@@ -30,6 +29,7 @@ import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
+from _load import sibling
 from scipy.integrate import solve_ivp
 
 import jaxsbw
@@ -38,13 +38,6 @@ HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = Path("results/bench_simulate")
 RTOL, ATOL = 1e-6, 1e-9
 REF = dict(integrator="adaptive", solver=diffrax.Dopri8(), rtol=1e-10, atol=1e-12)
-
-
-def _peers():
-    spec = importlib.util.spec_from_file_location("peers", HERE / "peers.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def timed(fn, repeats):
@@ -142,7 +135,7 @@ def main(*, smoke=False, out=DEFAULT_OUT, t1=None, repeats=None):
     t1 = (0.5 if smoke else 10.0) if t1 is None else float(t1)
     repeats = (1 if smoke else 5) if repeats is None else repeats
     t1_ref = min(2.0, t1)
-    peers = _peers()
+    peers = sibling("peers")
     out = Path(out)
     load = [list(os.getloadavg())]
     fresh = fresh_process(t1)

@@ -21,7 +21,6 @@ On whatever CPU it is started on:
 """
 
 import argparse
-import importlib.util
 import json
 import os
 import platform
@@ -32,6 +31,7 @@ import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
+from _load import sibling
 from scipy.integrate import solve_ivp
 
 import jaxsbw
@@ -49,13 +49,6 @@ MODEL_FLOPS_PER_STEP = 2 * 18 * 18 + 8 * 2 * 18
 # What the engine executes per step for the linear tire (docs/engine.md): the 9 x 10 steering
 # step, the 4 x 6 quarter car, the two rotations, the controller and the metrics' signals.
 ENGINE_FLOPS_PER_STEP = 2 * 9 * 10 + 2 * 4 * 6 + 2 * 6 + 20 + 40
-
-
-def _peers():
-    spec = importlib.util.spec_from_file_location("peers", HERE / "peers.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def gemm_peak(size=1536, repeats=5):
@@ -124,7 +117,7 @@ def main(*, smoke=False, out=DEFAULT_OUT, n=None, t1=None, chunk_size=128, repea
     scipy_n = (1 if smoke else 4) if scipy_n is None else scipy_n
     t1_reference = min(t1_reference, t1)
     out = Path(out)
-    peers = _peers()
+    peers = sibling("peers")
     load = [list(os.getloadavg())]
     jax.block_until_ready(jnp.zeros(1) + 1)  # start the backend before timing anything
     peak_before = gemm_peak(384 if smoke else 1536)

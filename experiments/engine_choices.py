@@ -9,7 +9,7 @@
 3. `layout`: one step of the steering plant (a 9 x 10 matrix per scenario) as a batched
    `einsum` with the scenarios first against a sum over columns with the scenarios last.
 4. `chunks`: the 256-scenario sine sweep for chunk sizes and worker threads.
-5. `block_start`: the sweep's block-start path (`jaxsbw/_blocks.py`) against the engine alone,
+5. `block_start`: the sweep's block-start path (`jaxsbw/_engine/blocks.py`) against the engine alone,
    on 16,384 scenarios below the voltage limit and across it.
 6. `gradient`: `jax.grad` of a 10-s trajectory with respect to one parameter, by the
    engine's forward-mode Jacobian rule and by JAX's own reverse mode through the loop.
@@ -28,10 +28,11 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxsbw._engine.observers import MetricsObserver, TrajectoryObserver
 
 import jaxsbw
-from jaxsbw import _autodiff, _engine  # private: this benchmark compares the engine's internals
-from jaxsbw._observers import MetricsObserver, TrajectoryObserver
+from jaxsbw import _engine
+from jaxsbw._engine import autodiff as _autodiff  # private: this benchmark compares the engine's internals
 
 DEFAULT_OUT = Path("results/engine_choices")
 REF = dict(integrator="adaptive", solver=diffrax.Dopri8(), rtol=1e-10, atol=1e-12)
@@ -105,10 +106,10 @@ class _SampledStep(diffrax.AbstractSolver):
         # The engine's own controller at sample t / ctrl_period: the held voltage and the reference.
         p = self.params
         k = jnp.asarray(t / p.ctrl_period, jnp.float64)  # the sample index, as the engine counts
-        delta_sw, rate, _ = _engine._inputs_at(z, k, p, "exponential", _engine.Traces())
+        delta_sw, rate, _ = _engine.inputs_at(z, k, p, "exponential", _engine.Traces())
         ref = delta_sw / p.steering_ratio
         rows = _engine.engine_rows(p)
-        v = jaxsbw._model.controller.unclipped_voltage(
+        v = jaxsbw._model.position_controller.unclipped_voltage(
             ref, rate / p.steering_ratio, z[rows["delta_fw"]], z[rows["p18"]] / p.Jt, z[rows["error_integral"]], p,
             z[rows["q16"]], z[rows["p2"]] / p.Lwa)
         return jnp.clip(v, -p.v_max, p.v_max), ref, v
@@ -118,8 +119,8 @@ class _SampledStep(diffrax.AbstractSolver):
         p = self.params
         _, ref, v = self._voltage(z, t0)
         rows = _engine.engine_rows(p)
-        integral = jaxsbw._model.controller.next_error_integral(z[rows["error_integral"]], ref, z[rows["delta_fw"]], p, v)
-        z1 = _engine._exponential_advance(self.disc, p, 1)(z, u, integral)
+        integral = jaxsbw._model.position_controller.next_error_integral(z[rows["error_integral"]], ref, z[rows["delta_fw"]], p, v)
+        z1 = _engine.exponential_advance(self.disc, p, 1)(z, u, integral)
         y1 = (z1, self._voltage(z1, t1)[0])
         return y1, None, dict(y0=y0, y1=y1), None, diffrax.RESULTS.successful
 
@@ -149,7 +150,7 @@ def diffrax_driven(t1, smoke):
         def with_scan(p):
             # The engine's loop with what it records (states, voltage, inputs: (n - 1, 17, B)),
             # before the signals are evaluated and laid out per scenario.
-            _, outs, _, _, _ = _engine._rollout(p, None, _engine.Traces(), n=n, decimation=1,
+            _, outs, _, _, _ = _engine.time_loop(p, None, _engine.Traces(), n=n, decimation=1,
                                                 integrator="exponential", observer=TrajectoryObserver(),
                                                 adaptive=None, substeps=1, order=4, progress=False)
             return outs
@@ -173,7 +174,7 @@ def layout(smoke):
             jnp.ones((B, 10)), None, length=steps)[0])
         At = jnp.moveaxis(A, 0, -1)
         last = jax.jit(lambda At: jax.lax.scan(
-            lambda y, _: (jnp.concatenate([_engine._matvec(At, y), y[9:]]), None),
+            lambda y, _: (jnp.concatenate([_engine.matvec(At, y), y[9:]]), None),
             jnp.ones((10, B)), None, length=steps)[0])
         rows[B] = dict(einsum_scenarios_first_us=best_time(lambda: first(A)) / steps * 1e6,
                        columns_scenarios_last_us=best_time(lambda: last(At)) / steps * 1e6)
@@ -196,7 +197,7 @@ def chunks(smoke):
 def block_start(smoke):
     """The sweep's block-start path against the engine alone, below and across the voltage limit:
     first call (compilation included) and the best of two, per scenario."""
-    from jaxsbw import _sweep
+    from jaxsbw._simulation import sweep as _sweep
 
     n, t1 = (512, 1.0) if smoke else (16384, 10.0)
     base = jaxsbw.paper_params("dry")

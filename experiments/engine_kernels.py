@@ -13,12 +13,12 @@ import time
 
 import jax
 import numpy as np
+from jaxsbw._engine.metrics import metric_specs
+from jaxsbw._engine.sampling import Traces
 
 import jaxsbw
-from jaxsbw import _sweep
-from jaxsbw._engine import Traces
-from jaxsbw._metrics import metric_specs
-from jaxsbw._scenarios import batched_params
+from jaxsbw._simulation import sweep as _sweep
+from jaxsbw._simulation.scenarios import batched_params
 
 
 def _computations(text):

@@ -28,17 +28,14 @@ Inputs covered: sine or step steering, sine or flat road. Metrics: those of `jax
 over the samples `0, Ts, ..., t1` (`METRIC_NAMES`, in that order).
 """
 
-import importlib.util
 import math
-from pathlib import Path
 
 import numba
 import numpy as np
+from _load import sibling
 from scipy.linalg import expm
 
-_spec = importlib.util.spec_from_file_location("peers", Path(__file__).resolve().parent / "peers.py")
-peers = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(peers)
+peers = sibling("peers")
 
 METRIC_NAMES = ("peak_feedback_torque", "rms_feedback_torque", "peak_tau_e", "peak_x2", "tracking_rms_error",
                 "peak_motor_voltage", "peak_motor_current")

@@ -15,11 +15,11 @@ section, "## Frequency response", into docs/inputs.md (the other sections are le
 """
 
 import argparse
-import importlib.util
 import json
 from pathlib import Path
 
 import numpy as np
+from _load import sibling
 
 import jaxsbw
 from jaxsbw import RESPONSE_OUTPUTS, gain_unit, plot_bode
@@ -234,16 +234,8 @@ def main(out="results/frequency_response", points=200, fmin=0.05, fmax=50.0, che
     Path(out).joinpath("results.json").write_text(json.dumps(dict(check_freqs=list(check_freqs), t1=t1, t0=t0,
                                                            points=points, report=report), indent=1))
     if docs:
-        _sibling("step_steer").write_section(DOCS / "inputs.md", section(report, freqs, check_freqs, t1, t0))
+        sibling("step_steer").write_section(DOCS / "inputs.md", section(report, freqs, check_freqs, t1, t0))
     return report
-
-
-def _sibling(name):
-    """Another script of experiments/ (a folder of scripts, not a package) as a module."""
-    spec = importlib.util.spec_from_file_location(f"experiments_{name}", Path(__file__).with_name(f"{name}.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 if __name__ == "__main__":

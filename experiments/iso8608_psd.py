@@ -19,7 +19,6 @@ docs/inputs_iso8608_psd.png and the tables into docs/inputs.md under "## Road pr
 """
 
 import argparse
-import importlib.util
 import json
 import math
 import time
@@ -31,6 +30,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import scipy.signal  # noqa: E402
+from _load import sibling
 
 import jaxsbw  # noqa: E402
 
@@ -129,7 +129,7 @@ def main(out="results/iso8608_psd", smoke: bool = False, docs: bool = False):
     (out / "results.json").write_text(json.dumps(result, indent=2))
     (out / "results.md").write_text(_md(result))
     if docs:
-        _sibling("step_steer").write_section(DOCS / "inputs.md", section(result))
+        sibling("step_steer").write_section(DOCS / "inputs.md", section(result))
     print(_md(result))
     return result
 
@@ -157,14 +157,6 @@ def section(result):
         "",
         "Measured by `.venv/bin/python experiments/iso8608_psd.py --docs`.",
     ]) + "\n"
-
-
-def _sibling(name):
-    """Another script of experiments/ (a folder of scripts, not a package) as a module."""
-    spec = importlib.util.spec_from_file_location(f"experiments_{name}", Path(__file__).with_name(f"{name}.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def figure(path, spectrum, dx, dpi):

@@ -23,6 +23,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from _load import sibling
 
 import jaxsbw  # noqa: E402
 
@@ -152,17 +153,8 @@ significant digits).
 
 Produced by `.venv/bin/python experiments/measured_trace.py --docs`.
 """
-    step_steer = _load("step_steer")
+    step_steer = sibling("step_steer")
     step_steer.write_section(DOCS / "inputs.md", body)
-
-
-def _load(name):
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location(name, HERE / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""Numerical configuration shared by every module.
+"""Configuration shared by every module: float64, and the package version.
 
 jaxsbw computes in float64. The actuator's electrical and mechanical time constants span
 four decades (its eigenvalues reach about 3200 rad/s against vehicle modes of 3-30 rad/s),
@@ -8,7 +8,16 @@ and float32 loses the slow signals under the fast ones, so importing jaxsbw enab
 float32 result.
 """
 
+import importlib.metadata
+
 import jax
+
+# The version, from the installed package's metadata (pyproject.toml holds the one number).
+# A source tree that was never installed has no metadata; it reports a local version.
+try:
+    VERSION: str = importlib.metadata.version("jaxsbw")
+except importlib.metadata.PackageNotFoundError:
+    VERSION = "0+unknown"
 
 jax.config.update("jax_enable_x64", True)
 

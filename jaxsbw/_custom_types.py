@@ -13,7 +13,7 @@ Signal: TypeAlias = Float[Array, "*batch n"]
 # The 14 loop states at every output sample.
 StateSignal: TypeAlias = Float[Array, "*batch n 14"]
 # A simulation's status code (0 = success) and its step count, per scenario.
-Status: TypeAlias = Int[Array, "*batch"]
+StatusCodes: TypeAlias = Int[Array, "*batch"]
 # A sampled input on the controller's grid: one trace, or one per scenario.
 InputTrace: TypeAlias = Float[ArrayLike, "*rows samples"]
 # A loss (or MSE) per iteration of an optimiser, and the wall-clock time (s) at each.

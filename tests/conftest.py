@@ -6,7 +6,7 @@ import jax
 import pytest
 
 import jaxsbw  # noqa: F401  (enables float64)
-from jaxsbw._process import enable_compilation_cache
+from jaxsbw._simulation.process import enable_compilation_cache
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")

@@ -1,7 +1,8 @@
 """Shared test utilities: independent integration of sub-models and amplitude fitting."""
 
 import functools
-import importlib.util
+import importlib
+import sys
 from pathlib import Path
 
 import diffrax
@@ -62,13 +63,16 @@ def rel_err(actual, expected):
     return float(np.max(np.abs(actual - expected)) / np.max(np.abs(expected)))
 
 
+EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
+
+
 def load_experiment(name):
-    """Load `experiments/<name>.py` (a folder of scripts, not a package) as a module."""
-    path = Path(__file__).resolve().parent.parent / "experiments" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(f"experiments_{name}", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    """Load `experiments/<name>.py` (a folder of scripts, not a package) as a module, by the
+    folder's own loader (`experiments/_load.py`), with the folder on the path as when a script
+    runs."""
+    if str(EXPERIMENTS) not in sys.path:
+        sys.path.insert(0, str(EXPERIMENTS))
+    return importlib.import_module("_load").sibling(name)
 
 
 def sampled_data_reference(params, t1, steering=None, road=None):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from jaxsbw._cli import main
-from jaxsbw._io import MANIFEST_NAME, verify_output_dir
+from jaxsbw._files import MANIFEST_NAME, verify_output_dir
 
 
 def test_simulate_writes_csv_and_plots(tmp_path, capsys):

@@ -4,24 +4,19 @@ reach the fit of the two-stage path (train on Eq. 48 targets, then simulate).
 
 The machinery lives in experiments/end_to_end.py; these tests run it at a tiny size."""
 
-import importlib.util
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import load_experiment
 
 T1, DT, HIDDEN = 0.3, 0.01, 4
 
 
 @pytest.fixture(scope="module")
 def e2e():
-    path = Path(__file__).resolve().parent.parent / "experiments" / "end_to_end.py"
-    spec = importlib.util.spec_from_file_location("experiments_end_to_end_test", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_experiment("end_to_end")
 
 
 @pytest.fixture(scope="module")

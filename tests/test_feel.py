@@ -7,7 +7,7 @@ import pytest
 from scipy.optimize import brentq
 
 import jaxsbw
-from jaxsbw._feel import G, feel_metrics_from_signals
+from jaxsbw._fitting.feel import G, feel_metrics_from_signals
 
 W = 2 * np.pi * 0.2  # rad/s, the weave's 0.2 Hz
 T = np.arange(0.0, 15.0, 1e-3)

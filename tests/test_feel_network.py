@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import jaxsbw
-from jaxsbw._feel_network import initial_network
+from jaxsbw._fitting.network_feel import initial_network
 
 TARGETS = {"torque_at_0p1g": 2.0, "torque_gradient_0g": 2.1, "hysteresis_ay": 0.1}
 TOL = 0.02  # relative

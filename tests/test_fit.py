@@ -11,8 +11,8 @@ import pytest
 
 import jaxsbw
 from jaxsbw._cli import main as cli_main
-from jaxsbw._fit import make_fit_loss
-from jaxsbw._io import write_csv
+from jaxsbw._files import write_csv
+from jaxsbw._fitting.scale_factors import make_fit_loss
 
 # Small grid: every test shares these shapes, so each jit-compiled function compiles once.
 T1, DT = 0.5, 0.01

@@ -10,8 +10,8 @@ import scipy.linalg
 
 import jaxsbw
 from jaxsbw._cli import main
-from jaxsbw._frequency import RESPONSE_OUTPUTS
 from jaxsbw._model.params import stack_params
+from jaxsbw._simulation.frequency import RESPONSE_OUTPUTS
 
 FREQS = [0.5, 2.0, 10.0]  # Hz: below, near and above the position loop's 2.3 Hz mode
 STEER_AMP = 0.01  # rad: keeps the voltage far below v_max at 10 Hz (checked)

@@ -114,7 +114,7 @@ def test_every_steady_turn_is_an_equilibrium_of_the_plant(tire):
         # Each row against the size of its terms: forces of up to ~1e4 N, moments of ~1e2 N m.
         assert np.max(np.abs(dx) / scale) < 1e-8, (j, dx)
         # The controller holds that voltage with zero error: the integral is Vw / ki.
-        u = jaxsbw._model.controller.motor_voltage(x[6], 0.0, x[6], 0.0, voltage / float(p.ctrl_ki), p)
+        u = jaxsbw._model.position_controller.motor_voltage(x[6], 0.0, x[6], 0.0, voltage / float(p.ctrl_ki), p)
         np.testing.assert_allclose(float(u), voltage, rtol=1e-12, atol=1e-15)
     assert bool(np.all(r.converged))
     # The controller holds delta_fw on delta_sw / steering_ratio.

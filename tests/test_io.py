@@ -12,9 +12,9 @@ import textwrap
 import numpy as np
 import pytest
 
-from jaxsbw import _io
+from jaxsbw import _files as _io
 from jaxsbw._cli import main
-from jaxsbw._io import MANIFEST_NAME, check_output_dir, output_set, verify_output_dir
+from jaxsbw._files import MANIFEST_NAME, check_output_dir, output_set, verify_output_dir
 
 
 def _write_set(out, files: dict, command="test"):

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import jaxsbw
-from jaxsbw._train import train_loss
+from jaxsbw._fitting.training import train_loss
 
 SURFACE = "dry"
 

@@ -1,4 +1,4 @@
-"""The optimiser driver (jaxsbw/_optimise.py) on problems with closed-form answers: linear least
+"""The optimiser driver (jaxsbw/_fitting/optimise.py) on problems with closed-form answers: linear least
 squares against numpy's lstsq, SGD's iterates against the momentum recursion done by hand,
 every stop reason, the best-so-far iterate and the progress callback."""
 
@@ -11,7 +11,7 @@ import numpy as np
 import optimistix as optx
 import pytest
 
-from jaxsbw._optimise import (
+from jaxsbw._fitting.optimise import (
     CONVERGED_REASONS,
     METHODS,
     STOP_REASONS,

@@ -5,7 +5,7 @@ import json
 import numpy as np
 
 from jaxsbw._cli import main
-from jaxsbw._reproduce import eq48_columns, table6_relations
+from jaxsbw._report.reproduction import eq48_columns, table6_relations
 
 
 def test_reproduce_smoke_writes_everything(tmp_path, capsys):

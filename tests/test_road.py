@@ -78,7 +78,7 @@ def test_the_sum_is_the_harmonic_superposition():
     V_, dt, t1, seed = 25.0, 0.02, 4.0, 11  # dx = 0.5 m: lines above the Nyquist 1 cycle/m alias
     road = jaxsbw.iso8608_road("D", V=V_, t1=t1, dt=dt, seed=seed)
     dx = V_ * dt
-    from jaxsbw._road import _fft_length
+    from jaxsbw._simulation.roads import _fft_length
 
     M = _fft_length(max(road.size, math.ceil(8 / (0.011 * dx))))
     spacing = 1 / (M * dx)

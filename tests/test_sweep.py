@@ -146,7 +146,7 @@ def test_save_npz_and_csv(mixed, tmp_path):
     others = next(line for line in lines if line.startswith("# other parameters:"))
     assert " k2=" in others and " V=" not in others and "tire=linear" in others
     # One set with its manifest; the directory is the set's, so a user's file there is refused.
-    from jaxsbw._io import verify_output_dir
+    from jaxsbw._files import verify_output_dir
 
     assert set(verify_output_dir(tmp_path)["files"]) == {"sweep.npz", "sweep.csv"}
     (tmp_path / "mine.txt").write_text("")
@@ -314,7 +314,7 @@ def test_cli_sweep_writes_metrics_and_heatmaps(tmp_path, capsys):
     names = sorted(p.name for p in out.iterdir())
     assert "sweep.csv" in names and "sweep.npz" in names
     assert "heatmap_peak_feedback_torque.png" in names and "heatmap_tracking_rms_error.png" in names
-    from jaxsbw._io import MANIFEST_NAME, verify_output_dir
+    from jaxsbw._files import MANIFEST_NAME, verify_output_dir
 
     assert set(verify_output_dir(out)["files"]) == set(names) - {MANIFEST_NAME}
     data = np.load(out / "sweep.npz")
@@ -326,7 +326,7 @@ def test_cli_sweep_writes_metrics_and_heatmaps(tmp_path, capsys):
 def test_heatmap_cells_are_equal_and_ticks_are_the_swept_values():
     import matplotlib.pyplot as plt
 
-    from jaxsbw._plots import MAX_TICK_LABELS, heatmap_figure
+    from jaxsbw._report.plots import MAX_TICK_LABELS, heatmap_figure
 
     rows = np.array([5.0, 17.5, 30.0])
     columns = np.array([2000.0, 4000.0, 6000.0, 8000.0, 10000.0, 15000.0, 30000.0])  # unevenly spaced
@@ -426,7 +426,7 @@ def test_same_sweep_twice_is_bit_identical():
 def test_block_start_path_equals_the_engine(monkeypatch):
     """Large sweeps of the sine input take the block-start path; the rows whose voltage
     reaches the limit go back to the engine, a diverged row stays diverged."""
-    from jaxsbw import _sweep
+    from jaxsbw._simulation import sweep as _sweep
 
     base = jaxsbw.paper_params("wet")
     rows = dict(V=[8.0, 34.0, 15.0, 10.0, 28.0], w_amp=[0.005, 0.005, 0.005, 5.0, 0.005])
@@ -446,7 +446,7 @@ def test_block_start_path_is_not_taken_between_output_samples(monkeypatch):
     """With dt = 50 periods the voltage can reach the limit between two output samples (here:
     94.2 V at most on the output grid, 96.0 V at the controller's samples): the block-start
     path, which sees only the output samples, must not be taken."""
-    from jaxsbw import _sweep
+    from jaxsbw._simulation import sweep as _sweep
 
     monkeypatch.setattr(_sweep, "BLOCK_MIN_SAMPLES", 0)
     base = jaxsbw.paper_params("wet", V=12.0, v_max=95.0)
@@ -457,7 +457,7 @@ def test_block_start_path_is_not_taken_between_output_samples(monkeypatch):
 
 
 def test_every_reduction_propagates_nan_and_a_nan_signal_fails_the_scenario():
-    from jaxsbw import _metrics
+    from jaxsbw._engine import metrics as _metrics
 
     xs = jnp.array([1.0, jnp.nan, 0.5])
     for reduction in jaxsbw.REDUCTIONS:
@@ -512,7 +512,7 @@ def test_ctrl_period_cannot_be_swept_under_a_transformation():
 
 @pytest.mark.parametrize("tire", ["linear", "brush"])
 def test_default_chunks_give_every_worker_a_chunk_from_16_scenarios(tire):
-    from jaxsbw._sweep import CHUNK_CAP, default_chunk
+    from jaxsbw._simulation.sweep import CHUNK_CAP, default_chunk
 
     base = jaxsbw.paper_params("dry", tire=tire)
     cap = CHUNK_CAP["linear" if tire == "linear" else "nonlinear"]

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import jaxsbw
-from jaxsbw._feel import G
+from jaxsbw._fitting.feel import G
 
 FZ, C_ALPHA, A_HALF = 6000.0, 165000.0, 0.105  # N, N/rad, m
 

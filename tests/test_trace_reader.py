@@ -184,7 +184,7 @@ def test_cli_no_throw_writes_a_diverged_run_and_throw_names_the_option(tmp_path,
 
 
 def test_json_outputs_hold_no_nan():
-    from jaxsbw._io import json_safe
+    from jaxsbw._files import json_safe
 
     value, nulls = json_safe({"a": 1.0, "b": {"dry": float("nan")}, "c": [np.inf, 2]},
                              reasons={"b": "no torque target"})

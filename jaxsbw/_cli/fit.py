@@ -14,6 +14,7 @@ import warnings
 
 import numpy as np
 
+from .._config import VERSION
 from .common import (
     OUT_HELP,
     add_accept_option,
@@ -26,7 +27,7 @@ from .common import (
 
 
 def add_fit_parser(subparsers) -> None:
-    from .._fit import FIT_METHODS
+    from .._fitting.scale_factors import FIT_METHODS
     from .._model.params import SURFACES
     from .._model.presets import PRESETS
 
@@ -55,8 +56,8 @@ def read_target(path, surfaces, t1: float, dt: float | None, ctrl_period: float,
     **Raises:** `ValueError` starting "target file", for an unreadable file, missing columns,
     units, gaps, times that do not increase or do not cover the grid, or non-finite values.
     """
-    from .._trace import read_trace, resample, resample_note
-    from .._validation import output_grid
+    from .._simulation.traces import read_trace, resample, resample_note
+    from .._simulation.validation import output_grid
 
     n, dt, _ = output_grid(t1, dt, ctrl_period)
     t_end = (n - 1) * dt
@@ -87,12 +88,12 @@ def read_target(path, surfaces, t1: float, dt: float | None, ctrl_period: float,
 
 
 def _run_fit(args) -> int:
-    from .._fit import fit_scale_factors, simulate_factors
-    from .._io import check_output_dir, output_set, write_csv, write_json
+    from .._files import check_output_dir, output_set, write_csv, write_json
+    from .._fitting.optimise import ConvergenceWarning, convergence_message
+    from .._fitting.scale_factors import fit_scale_factors, simulate_factors
     from .._model.params import ROAD_INPUTS, STEER_INPUTS, SURFACES, paper_params
-    from .._optimise import ConvergenceWarning, convergence_message
-    from .._plots import plot_fit_torque
-    from .._validation import output_grid
+    from .._report.plots import plot_fit_torque
+    from .._simulation.validation import output_grid
     from .inputs import _offset as _time_offset, check_input_spec, road_input, trace_on_grid
 
     surfaces = tuple(SURFACES) if args.surface == "all" else (args.surface,)
@@ -145,12 +146,11 @@ def _run_fit(args) -> int:
     summary = fit.as_dict()
     summary["target"] = str(args.target)
     summary["init"] = args.init
-    from .. import __version__
 
-    summary["jaxsbw_version"] = __version__
+    summary["jaxsbw_version"] = VERSION
     summary["overrides"] = overrides
     summary["steer"], summary["road"] = args.steer, args.road
-    from .._fit import default_feel
+    from .._fitting.scale_factors import default_feel
 
     if is_feel:
         summary["feel"] = default_feel().report(after.feedback_torque, after, surfaces)

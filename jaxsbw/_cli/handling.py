@@ -5,6 +5,7 @@ import time
 
 import numpy as np
 
+from .._config import VERSION
 from .common import OUT_HELP, add_set_option, parse_overrides
 
 
@@ -58,10 +59,9 @@ def parse_speeds(text: str) -> np.ndarray:
 
 
 def _run_handling(args) -> int:
-    from .. import __version__
-    from .._handling import CURVE_UNITS, FIGURE_UNITS, steady_state_handling
-    from .._io import check_output_dir, output_set, write_csv
+    from .._files import check_output_dir, output_set, write_csv
     from .._model.params import SURFACES, numeric_names, paper_params
+    from .._simulation.handling import CURVE_UNITS, FIGURE_UNITS, steady_state_handling
 
     # Validate everything before any work or any file.
     overrides = parse_overrides(args.set)
@@ -83,7 +83,7 @@ def _run_handling(args) -> int:
         for surface, r in results.items():
             p = params[surface]
             values = " ".join(f"{n}={float(np.asarray(getattr(p, n))):g}" for n in numeric_names() if n != "V")
-            comment = (f"jaxsbw {__version__}; surface={surface}; tire={args.tire}; preset={args.preset}; "
+            comment = (f"jaxsbw {VERSION}; surface={surface}; tire={args.tire}; preset={args.preset}; "
                        "steady turns on a flat road (docs/handling.md)\nparams: " + values)
             columns = {k: np.asarray(getattr(r, k)) for k in FIGURE_UNITS}
             write_csv(out / f"handling_{surface}.csv", columns, FIGURE_UNITS, comment=comment)
@@ -109,10 +109,10 @@ def _run_handling(args) -> int:
 
 
 def _plot_curves(r, surface, args, path):
-    from .._io import save_figure
-    from .._plots import _pyplot
+    from .._files import save_figure
+    from .._report.plots import pyplot
 
-    plt = _pyplot()
+    plt = pyplot()
     fig, (ax_t, ax_a) = plt.subplots(1, 2, figsize=(11, 4))
     colours = plt.cm.viridis(np.linspace(0.0, 0.9, len(np.asarray(r.speed))))
     for i, v in enumerate(np.asarray(r.speed)):
@@ -132,10 +132,10 @@ def _plot_curves(r, surface, args, path):
 
 
 def _plot_gradients(r, surface, args, path, g):
-    from .._io import save_figure
-    from .._plots import _pyplot
+    from .._files import save_figure
+    from .._report.plots import pyplot
 
-    plt = _pyplot()
+    plt = pyplot()
     v = np.asarray(r.speed)
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
     ax = axes[0]

@@ -32,7 +32,7 @@ def _offset(args):
 def trace_on_grid(path, column: str, *, t1: float, ctrl_period: float, args=None, label: str = "") -> tuple:
     """`(samples, notes)`: the column `column` of the trace file `path` in SI units on the
     controller's grid `0, ctrl_period, ..., t1` (s), and what was converted, one line each."""
-    from .._trace import read_trace, resample, resample_note
+    from .._simulation.traces import read_trace, resample, resample_note
 
     trace = read_trace(path, column=column, time_offset=_offset(args),
                        assume_si=bool(getattr(args, "assume_si", False)))
@@ -53,7 +53,7 @@ def looks_like_file(spec: str) -> bool:
 def road_input(spec: str, *, V: float, t1: float, ctrl_period: float, args=None) -> tuple[np.ndarray, list]:
     """`(heights, notes)` of `--road`: a trace file (`t`, `w`) or `iso8608:CLASS[:SEED]`,
     on the controller's grid at speed `V` (m/s)."""
-    from .._road import iso8608_road
+    from .._simulation.roads import iso8608_road
 
     if spec.lower().startswith("iso8608:"):
         parts = spec.split(":")

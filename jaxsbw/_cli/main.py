@@ -5,6 +5,7 @@ Each subcommand lives in its own module of this package; this one only assembles
 
 import sys
 
+from .._config import VERSION
 from .common import OneLineParser
 from .fit import add_fit_parser
 from .handling import add_handling_parser
@@ -16,10 +17,9 @@ from .train import add_train_parser
 
 
 def build_parser():
-    from .. import __version__
 
     parser = OneLineParser(prog="jaxsbw", description="Steer-by-wire road-feel simulator")
-    parser.add_argument("--version", action="version", version=f"jaxsbw {__version__}")
+    parser.add_argument("--version", action="version", version=f"jaxsbw {VERSION}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     for add in (add_simulate_parser, add_train_parser, add_fit_parser, add_sweep_parser, add_reproduce_parser,
                 add_response_parser, add_handling_parser):

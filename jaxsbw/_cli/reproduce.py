@@ -14,7 +14,7 @@ def add_reproduce_parser(subparsers):
 
 
 def _run(args) -> int:
-    from .._reproduce import reproduce
+    from .._report.reproduction import reproduce
 
     reproduce(args.out, smoke=args.smoke, seed=args.seed, log=lambda line: print(line, flush=True), argument="--out")
     return 0

@@ -5,6 +5,7 @@ import time
 
 import numpy as np
 
+from .._config import VERSION
 from .common import OUT_HELP, add_set_option, parse_overrides
 
 # (input, output) pairs written and plotted: what the driver feels and how the car answers
@@ -55,10 +56,10 @@ def _frequencies(fmin, fmax, points):
 def _run_response(args) -> int:
     import jax
 
-    from .._frequency import frequency_response, gain_unit
-    from .._io import check_output_dir, output_set, write_csv
+    from .._files import check_output_dir, output_set, write_csv
     from .._model.params import SURFACES, numeric_names, paper_params, stack_params
-    from .._plots import plot_bode
+    from .._report.plots import plot_bode
+    from .._simulation.frequency import frequency_response, gain_unit
 
     # Validate everything before any work or any file.
     overrides = parse_overrides(args.set)
@@ -80,7 +81,6 @@ def _run_response(args) -> int:
             gains[input, output] = np.asarray(jax.device_get(g))  # (surfaces, freqs)
     print(f"  computed in {time.perf_counter() - start:.1f} s (compilation included)", flush=True)
 
-    from .. import __version__
 
     with output_set(args.out, "response") as out:
         for s_index, surface in enumerate(surfaces):
@@ -91,7 +91,7 @@ def _run_response(args) -> int:
                     name = f"{input}_to_{output}_{part}"
                     columns[name], units[name] = values, gain_unit(output, input)
             values = " ".join(f"{n}={float(np.asarray(getattr(params, n))[s_index]):g}" for n in numeric_names())
-            comment = (f"jaxsbw {__version__}; surface={surface}; frequency response below the voltage limit "
+            comment = (f"jaxsbw {VERSION}; surface={surface}; frequency response below the voltage limit "
                        f"(linear tire), gains at the controller's samples, ctrl_period={params.ctrl_period:g} s\n"
                        f"params: {values}")
             write_csv(out / f"response_{surface}.csv", columns, units, comment=comment)

@@ -4,6 +4,7 @@ import time
 
 import numpy as np
 
+from .._config import VERSION
 from .common import OUT_HELP, add_model_options, add_set_option, model_overrides, parse_overrides
 
 
@@ -24,11 +25,11 @@ def add_simulate_parser(sub):
 def _run_simulate(args) -> int:
     import jax
 
-    from .._io import check_output_dir, output_set, write_csv
+    from .._files import check_output_dir, output_set, write_csv
     from .._model.loop import SIGNAL_UNITS
     from .._model.params import ROAD_INPUTS, STEER_INPUTS, SURFACES, paper_params, stack_params
-    from .._plots import write_paper_figures
-    from .._simulate import simulate, simulate_surfaces
+    from .._report.plots import write_paper_figures
+    from .._simulation.simulate import simulate, simulate_surfaces
     from .inputs import check_input_spec, road_input, trace_on_grid
 
     overrides = model_overrides(args, parse_overrides(args.set))
@@ -40,7 +41,7 @@ def _run_simulate(args) -> int:
     for s in surfaces:
         paper_params(s, **overrides)
     base = paper_params(surfaces[0], **overrides)
-    from .._validation import output_grid
+    from .._simulation.validation import output_grid
 
     # t1 and dt first: a trace is read, or a road drawn, for the grid they give.
     n, dt_out, decimation = output_grid(args.t1, args.dt, base.ctrl_period)
@@ -59,7 +60,7 @@ def _run_simulate(args) -> int:
         road = roads[0][0] if len(surfaces) == 1 else np.stack([r for r, _ in roads])
     road_feel = None
     if args.model is not None:
-        from .._serialise import load_model
+        from .._network.serialise import load_model
 
         road_feel = load_model(args.model)
     check_output_dir(args.out)
@@ -100,7 +101,6 @@ def _run_simulate(args) -> int:
 
 
 def _provenance(surface, params, i, steer, road):
-    from .. import __version__
     from .._model.params import numeric_names
 
     values = {n: float(np.asarray(getattr(params, n))[i]) for n in numeric_names()}
@@ -109,4 +109,4 @@ def _provenance(surface, params, i, steer, road):
 
     driver = f"steer_input={steer}" if steer in STEER_INPUTS else f"steering={steer}"
     ground = f"road_input={road}" if road in ROAD_INPUTS else f"road={road}"
-    return f"jaxsbw {__version__}; surface={surface}; {driver}; {ground}; tire={params.tire}\nparams: {pairs}"
+    return f"jaxsbw {VERSION}; surface={surface}; {driver}; {ground}; tire={params.tire}\nparams: {pairs}"

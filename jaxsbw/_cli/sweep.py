@@ -69,13 +69,13 @@ def _parse_values(item):
 def _run_sweep(args) -> int:
     import jax
 
-    from .._io import check_output_dir, output_set
+    from .._files import check_output_dir, output_set
     from .._model.params import ROAD_INPUTS, STEER_INPUTS, paper_params
-    from .._plots import write_heatmaps
-    from .._process import enable_compilation_cache, keep_host_memory
-    from .._scenarios import batched_params, scenarios
-    from .._sweep import sweep
-    from .._validation import output_grid
+    from .._report.plots import write_heatmaps
+    from .._simulation.process import enable_compilation_cache, keep_host_memory
+    from .._simulation.scenarios import batched_params, scenarios
+    from .._simulation.sweep import sweep
+    from .._simulation.validation import output_grid
     from .inputs import check_input_spec, road_input, trace_on_grid
 
     # Validate everything before any work or any file.

@@ -53,8 +53,8 @@ def _check_args(args):
 
 
 def _datasets(surfaces, args, with_factors):
-    from .._dataset import make_dataset, split_by_scenario
-    from .._mlp import add_scale_factors
+    from .._fitting.dataset import make_dataset, split_by_scenario
+    from .._network.mlp import add_scale_factors
 
     parts = {"train": [], "val": [], "test": []}
     for k, s in enumerate(surfaces):
@@ -68,11 +68,11 @@ def _datasets(surfaces, args, with_factors):
 
 
 def _train_one(name, surfaces, args, with_factors):
-    from .._mlp import SurfaceRoadFeel, scale_factors
+    from .._fitting.optimise import ConvergenceWarning
+    from .._fitting.training import mse, train_mlp
     from .._model.params import paper_params
-    from .._optimise import ConvergenceWarning
-    from .._simulate import simulate
-    from .._train import mse, train_mlp
+    from .._network.mlp import SurfaceRoadFeel, scale_factors
+    from .._simulation.simulate import simulate
 
     data = _datasets(surfaces, args, with_factors)
     every = max(1, args.max_steps // 20)
@@ -113,9 +113,9 @@ def run_train(args) -> int:
     **Raises:** `ValueError` / `OSError` for bad arguments or unwritable output (the CLI
     prints them as one line).
     """
-    from .._io import check_output_dir, output_set, write_text
-    from .._plots import plot_currents, plot_losses
-    from .._serialise import save_model
+    from .._files import check_output_dir, output_set, write_text
+    from .._network.serialise import save_model
+    from .._report.plots import plot_currents, plot_losses
 
     _check_args(args)
     check_output_dir(args.out)
@@ -137,7 +137,7 @@ def run_train(args) -> int:
     for name, *_ in results:
         stem = os.path.join(args.out, name)
         print(f"wrote {stem}.mlp, {stem}_history.csv, {stem}_loss.png, {stem}_current.png")
-    from .._optimise import convergence_message
+    from .._fitting.optimise import convergence_message
 
     status = 0
     for name, model, hist, _ in results:

@@ -61,7 +61,7 @@ N_STATES = len(STATE_NAMES)
 @dataclasses.dataclass(frozen=True)
 class StateLayout:
     """The rows of a state vector, by name: the loop's states (`state_names`), optionally
-    followed by rows of the engine's own (its oscillators, `jaxsbw/_engine.py`).
+    followed by rows of the engine's own (its oscillators, `jaxsbw/_engine/`).
 
     Every index and slice is derived from `names`, so a state added to `state_names` moves
     every row that follows it, everywhere."""

@@ -92,7 +92,7 @@ def _not_a_number(x) -> bool:
     if isinstance(x, (bool, np.bool_, str, bytes)):
         return True
     dtype = getattr(x, "dtype", None)
-    return dtype is not None and (dtype == bool or np.dtype(dtype).kind in "USO")
+    return dtype is not None and np.dtype(dtype).kind in "bUSO"
 
 
 class Params(eqx.Module):
@@ -219,7 +219,7 @@ class Params(eqx.Module):
         values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         values.update(overrides)
         _check_convertible(overrides)
-        if "relaxation" not in overrides and _relaxes(overrides):
+        if "relaxation" not in overrides and implies_relaxation(overrides):
             values["relaxation"] = True
         return Params(**values)
 
@@ -281,7 +281,7 @@ def _check_structure(steer_input, road_input, tire="linear") -> None:
         check_zero_slip_slope(model)
 
 
-def _relaxes(values: dict) -> bool:
+def implies_relaxation(values: dict) -> bool:
     """Whether `values` give a concrete nonzero relaxation length (which needs the lag states)."""
     for name in ("relax_f", "relax_r"):
         value = values.get(name)
@@ -420,19 +420,19 @@ def check_params_in_graph(params: "Params", names: tuple[str, ...], traces=(), s
     payload = jnp.take_along_axis(jnp.stack(payloads), first[None], axis=0)[0]
     failed = jnp.any(bad, axis=0)  # (B,)
     rows = bad.shape[1]
-    position = _batch_position(bad.astype(jnp.int32)).astype(jnp.int64)  # -1 outside vmap; `bad` is batched if any input is
+    position = batch_position(bad.astype(jnp.int32)).astype(jnp.int64)  # -1 outside vmap; `bad` is batched if any input is
     if single:
         flat = jnp.broadcast_to(position, (rows,))
     else:
         flat = jnp.where(position >= 0, position * rows, 0) + jnp.arange(rows, dtype=jnp.int64)
     field = (2**_POSITION_BITS - 1 - flat).astype(jnp.int64)  # flat = -1 (no index): the largest
     code = jnp.where(failed, field << _POSITION_SHIFT | first.astype(jnp.int64) << _INPUT_SHIFT | payload, 0)
-    messages = _InputMessages(tuple(name for name, _ in inputs))
+    messages = InputMessages(tuple(name for name, _ in inputs))
     params, traces = eqx.branched_error_if((params, traces), jnp.any(failed), jnp.max(code), messages)
     return params, traces
 
 
-class _InputMessages:
+class InputMessages:
     """`eqx.branched_error_if`'s messages, made from the code when one is raised."""
 
     last = None  # the last message made, for the entry point that turns it into a ValueError
@@ -455,7 +455,7 @@ class _InputMessages:
             shown = ("nan", "inf", "-inf")[payload >> 30]
             message = (f"{name}[{payload & (2**30 - 1)}]={shown}{where} is not allowed; every sample of the {name} "
                        "trace must be finite")
-        _InputMessages.last = message
+        InputMessages.last = message
         return message
 
     def __len__(self) -> int:
@@ -465,22 +465,22 @@ class _InputMessages:
         return hash(self.names)
 
     def __eq__(self, other) -> bool:
-        return isinstance(other, _InputMessages) and other.names == self.names
+        return isinstance(other, InputMessages) and other.names == self.names
 
 
 @jax.custom_batching.custom_vmap
-def _batch_position(x):
+def batch_position(x):
     """-1 outside `vmap`; under `vmap`, each element's position in the (flattened) batch."""
     del x
     return jnp.asarray(-1, jnp.int32)
 
 
-@_batch_position.def_vmap
-def _batch_position_rule(axis_size, in_batched, x):
+@batch_position.def_vmap
+def batch_position_rule(axis_size, in_batched, x):
     (batched,) = in_batched
     if not batched:
-        return _batch_position(x), False
-    outer = _batch_position(x[0])  # the position among enclosing vmaps, if any
+        return batch_position(x), False
+    outer = batch_position(x[0])  # the position among enclosing vmaps, if any
     return jnp.where(outer >= 0, outer * axis_size, 0) + jnp.arange(axis_size, dtype=jnp.int32), True
 
 
@@ -560,7 +560,7 @@ def paper_params(surface: str = "dry", *, preset: str = "paper", **overrides) ->
     tuned = TUNED_SCALE_FACTORS[surface] if preset == "tuned" else {}
     values = {**_TABLE_4, **_SURFACE_VALUES[surface], **_SURFACE_FRICTION[surface], **tuned, **_PROJECT, **overrides}
     _check_convertible(overrides)
-    if "relaxation" not in overrides and _relaxes(overrides):
+    if "relaxation" not in overrides and implies_relaxation(overrides):
         values["relaxation"] = True
     return Params(**values)
 

@@ -1,0 +1,1 @@
+"""The sampled-data engine (docs/engine.md): the plant's matrices, the discretisation over one controller period, the exact and exponential steps, the adaptive reference, input sampling, the block method, derivative rules, observers and metrics."""

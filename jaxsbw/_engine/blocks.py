@@ -1,0 +1,236 @@
+"""The sampled-data loop below the voltage limit as a linear recursion: its transition over one
+period (for stability), and the block-start path of large sweeps of the sine input.
+
+While no sample's voltage reaches `v_max` the controller's law is linear, and with the sine
+steering and road carried by their oscillators the sampled-data loop is an autonomous linear
+recursion on the engine's 18 rows (20 with the tires' relaxation), `zeta_{k+1} = Psi zeta_k`, whose signals are rows
+`s_k = C zeta_k`. `Psi` and `C` are taken from the engine itself (its step and its signals,
+evaluated on the unit vectors: both are linear there), so this module repeats no model.
+
+Stepping that recursion one sample at a time is what the engine does. Here the state only
+advances to the starts of blocks of `BLOCK` samples (`Psi^L`), and the `L` samples of a signal
+after a start are the rows of `[C Psi; C Psi^2; ...; C Psi^L]` times that start: the signals
+of one reduction are stacked and their product with every block start is reduced at once,
+which XLA's CPU backend fuses into one product-reduction near its matrix-product rate, with no
+sample stored. Measured on 16,384 scenarios of the sine input below the limit this runs at 1.6x
+the engine's rate; a scenario whose voltage reaches the limit is run again by the engine, which
+costs about 10% when half of them do (docs/sweeps.md). It compiles in about 1.7 s against the
+engine's 1.2 s, so `sweep` takes this path only for large sweeps.
+"""
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._model.params import Params
+from .._model.position_controller import next_error_integral
+from .._model.tire import tire_model
+from . import metrics as _metrics
+from .discretisation import discretise
+from .exponential import exponential_advance
+from .loop import Sample
+from .road_feel import signals_function
+from .sampling import sampled_controller
+from .state import engine_rows, initial_state
+
+BLOCK = 64  # samples per block, L
+GROUP = 3  # signals per fused product-reduction
+SEGMENT = 256  # blocks per segment at most: bounds memory to chunk x 18 x segment doubles
+
+
+def applies(params: Params, road_feel) -> bool:
+    """Whether the loop is autonomous and linear below the limit: sine steering without a
+    fade-in, linear tire, Eq. (48) (a network would make the current nonlinear)."""
+    # The fade-in makes the loop time-varying over its first `steer_fade_time` seconds.
+    no_fade = not isinstance(params.steer_fade_time, jax.core.Tracer) and bool(np.all(np.asarray(params.steer_fade_time) == 0))
+    return params.steer_input == "sine" and tire_model(params.tire).linear and road_feel is None and no_fade
+
+
+def loop_matrices(params: Params, names=()):
+    """`Psi` `(B, 18, 18)` of one controller period with the clip removed, and `C` `(B, K, 18)`
+    of the signals `names` (`tracking_error` among them), from the engine's own step and signals
+    (20 rows with relaxation, `engine_rows`). Needs the sine steering (and a sine or flat road),
+    whose inputs live in the state."""
+    # No clip (so no anti-windup either), and the sine without its fade-in: the autonomous loop.
+    p = eqx.tree_at(lambda q: (q.v_max, q.steer_fade_time), params,
+                    (jnp.full_like(params.v_max, jnp.inf), jnp.zeros_like(params.steer_fade_time)))
+    advance = exponential_advance(discretise(p), p, 1)
+    signals = signals_function(p, None)
+    layout = engine_rows(p)
+
+    def step(z):
+        u, ref, _, _, v = sampled_controller(z, 0.0, p, "exponential", unclipped=True)
+        return advance(z, u, next_error_integral(z[layout["error_integral"]], ref, z[layout["delta_fw"]], p, v))
+
+    def rows(z):
+        u, _, delta_sw, w = sampled_controller(z, 0.0, p, "exponential")
+        s = _metrics.with_tracking_error(signals(Sample(z[layout.loop], u, delta_sw, w)))
+        return jnp.stack([s[name] for name in names]) if names else jnp.zeros((0,) + z.shape[1:])
+
+    batch, n = jnp.shape(p.V)[0], layout.size
+    basis = jnp.broadcast_to(jnp.eye(n)[:, :, None], (n, n, batch))  # column j: e_j
+    Psi = jax.vmap(step, in_axes=1, out_axes=1)(basis)  # (18 out, 18 in, B)
+    C = jax.vmap(rows, in_axes=1, out_axes=1)(basis)  # (K, 18, B)
+    return jnp.moveaxis(Psi, -1, 0), jnp.moveaxis(C, -1, 0)
+
+
+@eqx.filter_jit
+def closed_loop_transition(params: Params):
+    """The sampled-data loop from one controller sample to the next, below the voltage limit:
+    `x_{k+1} = T x_k` for the 14 loop states (`jaxsbw.STATE_NAMES`; 16 with
+    `params.relaxation`, the tires' lag states after `r`) with the driver and road inputs at
+    zero and the linear tire.
+
+    The loop is stable when every eigenvalue of `T` lies inside the unit circle; its spectral
+    radius tells how fast the slowest mode decays per period (docs/choices.md).
+
+    **Arguments:** `params`, a [`jaxsbw.Params`][] (one scenario; its inputs and tire are not
+    used).
+
+    **Returns:** `T`, `(14, 14)` (`(16, 16)` with relaxation), float64.
+    """
+    linear = jax.tree.map(lambda x: jnp.asarray(x)[None], params.replace(tire="linear", steer_input="sine"))
+    Psi, _ = loop_matrices(linear)
+    # With the inputs at zero the oscillator rows stay zero: the loop's states are the block.
+    loop = engine_rows(linear).loop
+    return Psi[0, loop, loop]
+
+
+def _bmm(x, y):
+    """`x @ y` per scenario: `x` `(B, m, j)` or `(B, k, m, j)`, `y` `(B, j, i)`."""
+    if x.ndim == 3:
+        return jnp.einsum("bmj,bji->bmi", x, y)
+    return jnp.einsum("bkmj,bji->bkmi", x, y)
+
+
+def _bmv(x, z):
+    return jnp.einsum("bij,bj->bi", x, z)
+
+
+class _Powers:
+    """`base^k` for a batch of matrices, squarings computed once and shared."""
+
+    def __init__(self, base):
+        self.squares = [base]  # base^(2^i)
+
+    def square(self, i):
+        while len(self.squares) <= i:
+            self.squares.append(_bmm(self.squares[-1], self.squares[-1]))
+        return self.squares[i]
+
+    def __call__(self, k):
+        result, i = None, 0
+        while k:
+            if k & 1:
+                result = self.square(i) if result is None else _bmm(result, self.square(i))
+            k >>= 1
+            i += 1
+        return result
+
+
+def _doubling_powers(first, powers: _Powers, count):
+    """`[first, first base, ..., first base^(count-1)]` as `(B, m, count, 18)` for `first`
+    `(B, m, 18)`, by doubling: log2(count) batched products instead of `count` sequential ones."""
+    out, i = first[:, :, None], 0
+    while out.shape[2] < count:
+        take = min(out.shape[2], count - out.shape[2])
+        out = jnp.concatenate([out, _bmm(out[:, :, :take], powers.square(i))], axis=2)
+        i += 1
+    return out
+
+
+def _power_table(first, powers: _Powers, count):
+    """The same stack as `_doubling_powers`, in two levels: `count = n1 n2` is split as
+    `first base^(a n2) base^c`; the `n1 x n2` table is then one elementwise product, with no
+    concatenation of the large result (XLA fuses a product into a concatenation and runs it
+    ~3x slower, measured)."""
+    n2 = 1 << max(math.isqrt(count - 1).bit_length(), 0)  # a power of two near sqrt(count)
+    n1 = -(-count // n2)
+    n = first.shape[-1]
+    eye = jnp.broadcast_to(jnp.eye(n, dtype=first.dtype), first.shape[:1] + (n, n))
+    low = _doubling_powers(eye, powers, n2)  # (B, 18, n2, 18): base^c
+    high = _doubling_powers(first, _Powers(powers(n2)), n1)  # (B, m, n1, 18): first base^(a n2)
+    # Written out as a sum of 18 broadcast products, one elementwise fusion: ~2x faster here
+    # than XLA CPU's batched dot for these shapes (measured).
+    table = sum(high[:, :, :, j, None, None] * low[:, None, None, j] for j in range(n))
+    return table.reshape(first.shape[:2] + (n1 * n2, n))[:, :, :count]
+
+
+def block_metrics(params: Params, n: int, specs: dict):
+    """Metrics `name -> (B,)` over the controller samples `0 .. n - 1` (each an output sample),
+    the peak of the unclipped voltage (V) and the peaks of `delta_fw`, `beta`, `x2` (the
+    divergence bounds), all `(B,)`."""
+    checks = {"_voltage": ("motor_voltage", "peak"), "_delta_fw": ("delta_fw", "peak"), "_beta": ("beta", "peak"),
+              "_x2": ("x2", "peak")}
+    # Below the limit (the only case this path returns) no sample is saturated: that indicator,
+    # the one signal here that is not linear in the state, is zero at every sample.
+    zero = {k: spec for k, spec in specs.items() if spec[0] == "voltage_saturated"}
+    specs_in = {k: spec for k, spec in specs.items() if k not in zero}
+    every = {**specs_in, **checks}
+    names = tuple(sorted({sig for sig, _ in every.values()}))
+    col = {name: i for i, name in enumerate(names)}
+    Phi, C = loop_matrices(params, names)
+    z0 = jnp.moveaxis(initial_state(params), -1, 0)  # (B, 18)
+    B, width = z0.shape
+    s0 = jnp.einsum("bkj,bj->bk", C, z0)
+    L = min(BLOCK, n - 1)
+    q, tail = divmod(n - 1, L)  # full blocks; samples after the last full block
+    n_seg = -(-q // SEGMENT)
+    per_seg = -(-q // n_seg)  # blocks per segment
+    padded = n_seg * per_seg > q
+    phi = _Powers(Phi)
+    Phi_L = phi(L)
+
+    def table(rows):
+        # T[b, k, l] = C[b, rows[k]] Phi^(l+1): signal k, l + 1 samples after a block start.
+        return _power_table(_bmm(C[:, rows], Phi), phi, L)  # (B, len(rows), L, 18)
+
+    # The signals of one reduction are stacked, GROUP at a time, into one product of
+    # (signals x L) rows: measured faster (L = 64) than one fused product-reduction per signal
+    # and than all of a reduction's signals in one.
+    pairs = sorted({(sig, red) for sig, red in every.values() if red != "final"})
+    by_reduction = {}
+    for sig, red in pairs:
+        by_reduction.setdefault(red, []).append(sig)
+    groups = {(red, i): sigs[i : i + GROUP] for red, sigs in by_reduction.items() for i in range(0, len(sigs), GROUP)}
+    tables = {key: table([col[s] for s in sigs]) for key, sigs in groups.items()}
+    acc = {(sig, red): _metrics.partial_over(red, s0[:, col[sig]][:, None], 1) for sig, red in pairs}
+
+    def segment(carry, s_index):
+        z, acc = carry
+        z_next, starts = jax.lax.scan(lambda z, _: (_bmv(Phi_L, z), z), z, None, length=per_seg)
+        starts = jnp.transpose(starts, (1, 2, 0))  # (B, 18, blocks)
+        # Blocks past the last full one are neutralised in the starts, not by masking the
+        # samples: a mask inside the fused product-reduction stops XLA fusing it (2.5x slower,
+        # measured). A zero start gives zero samples, which no peak, sum or mean notices; max
+        # and min see a copy of the segment's first block instead.
+        zeroed = duplicated = starts
+        if padded:
+            valid = (s_index * per_seg + jnp.arange(per_seg) < q)[None, None]
+            zeroed = jnp.where(valid, starts, 0.0)
+            duplicated = jnp.where(valid, starts, starts[:, :, :1])
+        new = dict(acc)
+        for (red, i), sigs in groups.items():
+            rows = tables[red, i].reshape(B, len(sigs) * L, width)
+            x = jnp.einsum("bmj,bjq->bmq", rows, duplicated if red in ("max", "min") else zeroed)
+            lanes = _metrics.partial_over(red, x, 2).reshape(B, len(sigs), L)  # over the blocks
+            part = _metrics.fold(red, lanes, 2)  # over the lanes
+            for k, sig in enumerate(sigs):
+                new[(sig, red)] = _metrics.combine(red, acc[(sig, red)], part[:, k])
+        return (z_next, new), None
+
+    (_, acc), _ = jax.lax.scan(segment, (z0, acc), jnp.arange(n_seg))
+    if tail:
+        z_tail = _bmv(phi(q * L), z0)  # the state at the last full block's end
+        for (red, i), sigs in groups.items():
+            x_tail = jnp.einsum("bklj,bj->bkl", tables[red, i][:, :, :tail], z_tail)
+            for k, sig in enumerate(sigs):
+                acc[(sig, red)] = _metrics.combine(red, acc[(sig, red)], _metrics.partial_over(red, x_tail[:, k], 1))
+    last = jnp.einsum("bkj,bj->bk", C, _bmv(phi(n - 1), z0))
+    out = {key: (last[:, col[sig]] if red == "final" else _metrics.finish(red, acc[(sig, red)], n))
+           for key, (sig, red) in every.items()}
+    out.update({k: jnp.zeros(B) for k in zero})
+    return {k: out[k] for k in specs}, out["_voltage"], (out["_delta_fw"], out["_beta"], out["_x2"])

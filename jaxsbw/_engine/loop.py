@@ -1,0 +1,207 @@
+"""The sampled-data engine: every simulation of the steer-by-wire loop runs here.
+
+The loop is a continuous plant closed by a controller that samples every `ctrl_period` Ts,
+computes one voltage, clips it and holds it (docs/engine.md). So the simulation is a
+recursion over the samples `t_k = k Ts`:
+
+1. read the inputs at `t_k`; compute and clip `u_k` (`_model.controller.motor_voltage`);
+2. record the signals at `t_k` (every `decimation`-th sample is an output sample);
+3. advance the plant over `[t_k, t_{k+1}]` with `Vw = u_k` held, and `I_{k+1} = I_k + Ts e_k`.
+
+Only step 3 depends on the integrator (docs/engine.md):
+
+- `"exponential"` (default). With the voltage held, the steering plant (actuator and bicycle,
+  9 states; 11 with the tires' relaxation) and the quarter car with its sinusoidal road are linear ODEs with constant input,
+  so for the linear tire one matrix exponential per scenario gives the next sample exactly,
+  saturation included (the clip acts on a number computed once per sample). For the brush and
+  Magic Formula tires the same linear-tire plant is the stiff linear part of an exponential
+  Runge-Kutta step (ETDRK4, Cox and Matthews 2002), and the difference between the tire's
+  forces and the linear tire's is the forcing: it acts on three states (the wheel's momentum
+  through tau_e, beta and r through the axle forces) and depends on two numbers (the slip
+  angles the tires act on: the kinematic ones, or with relaxation the lag states), so the
+  four stages cost a few small products.
+- `"adaptive"`: diffrax's adaptive solvers integrate the same plant over each period, with the
+  same held voltage: the reference the engine is tested against.
+
+Layout, chosen by measurement (docs/engine.md): the scenarios of a batch sit on the last axis.
+The state is one array of rows `(18, B)` (`(20, B)` with relaxation), addressed by name
+through `engine_rows` (`StateLayout`, `jaxsbw/_model/loop.py`); each transition matrix is `(rows, cols, B)` and a
+matrix-vector product is a sum over columns of rows times a broadcast state entry, which XLA
+fuses into one vectorised loop (a batched `einsum` of such small matrices ran 2-4x slower).
+"""
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from .._errors import Status
+from .._model.actuator import ACTUATOR_STATES
+from .._model.params import Params
+from .._model.position_controller import next_error_integral
+from .._model.tire import tire_model
+from .adaptive import AdaptiveOptions, adaptive_advance
+from .autodiff import checkpointed_scan, per_scenario_jvp
+from .discretisation import NONLINEAR_ORDER, NONLINEAR_SUBSTEPS, discretise
+from .exponential import exponential_advance
+from .road_feel import signals_function
+from .sampling import Traces, sample_at, sampled_controller
+from .state import ROAD_ROWS, engine_rows, initial_state, within_bounds
+
+INTEGRATORS = ("exponential", "adaptive")
+
+
+# The steering matrix puts the bicycle's input column at the actuator's last state.
+assert ACTUATOR_STATES[-1] == "delta_fw"
+
+
+def run(
+    params: Params,
+    *,
+    n: int,
+    decimation: int,
+    integrator: str,
+    road_feel,
+    observer,
+    adaptive: AdaptiveOptions | None = None,
+    substeps: int = NONLINEAR_SUBSTEPS,
+    order: int = NONLINEAR_ORDER,
+    progress: bool = False,
+    traces: Traces = Traces(),
+):
+    """Simulate a batch of scenarios from rest; return what `observer` keeps and the status.
+
+    **Arguments:**
+
+    - `params`: a `Params` whose leaves are `(B,)` (one scenario per entry).
+    - `n`: output samples `t = 0, dt, ..., (n - 1) dt` with `dt = decimation * ctrl_period`.
+    - `integrator`: `"exponential"` or `"adaptive"` (then `adaptive` holds the diffrax set-up).
+    - `road_feel`: `None` (Eq. 48), a callable on `(3,)`, or `PerScenario(stacked)` for one
+      network per scenario (leading axis `B`).
+    - `observer`: what to keep of the output samples (`_engine/observers.py`): every signal, or
+      running reductions.
+    - `traces`: sampled steering and road inputs `(B, K + 1)`, `K = (n - 1) decimation`, in
+      place of the analytic inputs of `params` ([`Traces`][]); differentiable.
+
+    **Returns:** `(observed, status (B,) int32, steps (B,) int32)`; `steps` counts controller
+    periods (exponential) or accepted diffrax steps (adaptive).
+    """
+    config = dict(n=n, decimation=decimation, integrator=integrator, observer=observer, adaptive=adaptive,
+                  substeps=substeps, order=order, progress=progress)
+    # The signals (and with them the road-feel law) enter the time loop only if the observer
+    # reduces them there; otherwise they are evaluated after it, from the recorded samples.
+    loop_params = params
+    if not observer.signals_in_loop:
+        # Then the factors of Eq. (48) enter only those signals, and the loop's derivative
+        # rule has no Jacobian column to compute for them.
+        loop_params = eqx.tree_at(lambda q: (q.a, q.b, q.c), params, replace_fn=jax.lax.stop_gradient)
+    leaves, treedef = jax.tree.flatten(loop_params)
+    n_params = len(leaves)
+    # Samples first, scenarios last, as every other array of the loop.
+    trace_leaves = [None if x is None else jnp.moveaxis(x, 0, -1) for x in traces]
+    present = [x is not None for x in trace_leaves]
+    network_in_loop = observer.signals_in_loop and road_feel is not None
+
+    def rollout(*leaves):
+        p = jax.tree.unflatten(treedef, leaves[:n_params])
+        extra = iter(leaves[n_params:])
+        tr = Traces(*(next(extra) if here else None for here in present))
+        loop_signals = signals_function(p, road_feel) if observer.signals_in_loop else None
+        partial, outs, last, code, steps = time_loop(p, loop_signals, tr, **config)
+        # Floats only, for the forward-mode rule (the counts are exact in float64).
+        return partial, outs, last, code.astype(jnp.float64), steps.astype(jnp.float64)
+
+    if integrator == "exponential" and not network_in_loop:
+        # Derivatives by forward-mode Jacobians of the perturbed parameters (`_engine/autodiff.py`);
+        # a network inside the loop has weights shared by every scenario, which that rule
+        # does not cover, so it takes JAX's own reverse mode.
+        out = per_scenario_jvp(rollout, leaves, extra=[x for x in trace_leaves if x is not None])
+    else:
+        out = rollout(*leaves, *[x for x in trace_leaves if x is not None])
+    partial, outs, last, status, steps = out
+    status, steps = status.astype(jnp.int32), steps.astype(jnp.int32)
+    return observer.finish(partial, outs, last, n, signals_function(params, road_feel)), status, steps
+
+
+def time_loop(p: Params, signals, traces: Traces, *, n, decimation, integrator, observer, adaptive, substeps, order,
+             progress):
+    """The time loop: `(partial, outs, out_last, status, steps)` of `run`.
+
+    `code` is each scenario's status, carried through the loop: the first failure (a period
+    the adaptive solver could not do, a sample beyond the physical bounds) stays, and every
+    sample from then on is masked (`alive` is `code == Status.OK`)."""
+    Ts = p.ctrl_period
+    rows = engine_rows(p)
+    road_rows = rows.span(*ROAD_ROWS)
+    batch = jnp.shape(p.V)
+    code0 = jnp.full(batch, Status.OK, jnp.int32)
+    if integrator == "exponential":
+        m = 1 if tire_model(p.tire).linear else substeps
+        disc = discretise(p, m, order, road_trace=traces.road is not None)
+        exp_advance = exponential_advance(disc, p, m)
+        code0 = jnp.where(disc.valid, code0, Status.NOT_DISCRETISED)
+    else:
+        ad_advance = adaptive_advance(p, adaptive)
+
+    def period(z, u, code, steps, k):
+        """From sample k (state z, its held voltage u) to sample k + 1 and its voltage."""
+        _, delta_ref, _, _, v = sampled_controller(z, k, p, integrator, traces, unclipped=True)
+        integral = next_error_integral(z[rows["error_integral"]], delta_ref, z[rows["delta_fw"]], p, v)
+        segment = None
+        if traces.road is not None:  # the trace's straight line over [t_k, t_k+1]: (w_k, slope)
+            i = k.astype(jnp.int32)
+            w0 = sample_at(traces.road, i)
+            segment = jnp.stack([w0, (sample_at(traces.road, i + 1) - w0) / Ts])
+            z = jnp.concatenate([z[: road_rows.start], segment, z[road_rows.stop :]])
+        if integrator == "exponential":
+            z, steps = exp_advance(z, u, integral), steps + 1
+        else:
+            z, c, s = ad_advance(z, u, integral, k * Ts, segment)
+            code, steps = jnp.where(code == Status.OK, c, code), steps + s
+        return z, sampled_controller(z, k + 1, p, integrator, traces)[0], code, steps
+
+    def observe(partial, code, z, u, k):
+        """Record output sample k (state z, voltage u): the observer's partial results."""
+        _, _, delta_sw, w = sampled_controller(z, k, p, integrator, traces)
+        inside = within_bounds(z[rows["delta_fw"]], z[rows["beta"]], z[rows["x2"]])
+        code = jnp.where((code == Status.OK) & ~inside, Status.DIVERGED, code)
+        partial, out = observer.update(partial, Sample(z[rows.loop], u, delta_sw, w), code == Status.OK, signals)
+        return partial, code, out
+
+    def interval(carry, i):
+        """Output interval i: record output sample i, then `decimation` periods to i + 1.
+
+        Every signal comes from the state and voltage the iteration starts with, so XLA
+        computes each piece once. Measured alternatives (docs/engine.md): signals of the new
+        state fused a copy of the state update into every reduction; recomputing the voltage
+        where the update needs it copied it into every row of the steering step; one carry
+        array for everything made XLA copy the carry every step."""
+        z, u, partial, code, steps = carry
+        k0 = (i * decimation).astype(jnp.float64)
+        partial, code, out = observe(partial, code, z, u, k0)
+        if decimation == 1:
+            z, u, code, steps = period(z, u, code, steps, k0)
+        else:
+            # A loop, not an unrolled body: compile time would grow with the decimation.
+            (z, u, code, steps), _ = jax.lax.scan(lambda c, k: (period(*c, k), None), (z, u, code, steps),
+                                                  k0 + jnp.arange(decimation, dtype=jnp.float64))
+        return (z, u, partial, code, steps), out
+
+    z0 = initial_state(p)
+    u0 = sampled_controller(z0, jnp.zeros(()), p, integrator, traces)[0]
+    carry = (z0, u0, observer.init(batch), code0, jnp.zeros(batch, jnp.int32))
+    (z, u, partial, code, steps), outs = checkpointed_scan(interval, carry, n - 1, progress=progress)
+    partial, code, last = observe(partial, code, z, u, jnp.asarray((n - 1) * decimation, jnp.float64))
+    return partial, outs, last, code, steps
+
+
+class Sample(NamedTuple):
+    """What the loop is at one output sample: the loop's states `(14, ...)` (16 with
+    relaxation), the held voltage (V),
+    the handwheel angle (rad) and the road height (m) (rows over the scenarios)."""
+
+    state: jax.Array
+    voltage: jax.Array
+    delta_sw: jax.Array
+    w: jax.Array

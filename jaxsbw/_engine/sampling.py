@@ -1,0 +1,77 @@
+"""What the controller reads at a sample: the analytic inputs (from the oscillator rows where the
+step is exponential) or sampled traces, and the voltage it computes and holds there.
+"""
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .._model.inputs import fade_in, handwheel_angle, road_height
+from .._model.params import Params
+from .._model.position_controller import unclipped_voltage
+from .state import engine_rows
+
+
+class Traces(NamedTuple):
+    """Sampled inputs on the controller's grid `t_k = k Ts`, or `None` for the analytic input
+    of `Params`: `(B, K + 1)` as `run` takes them, `(K + 1, B)` (samples first, scenarios last)
+    inside the time loop.
+
+    - `steering`: handwheel angles (rad); the controller's rate is the backward difference
+      `(delta_k - delta_{k-1}) / Ts`, zero at `k = 0`, as an ECU computes it.
+    - `road`: road heights (m), held first-order between samples (`dw/dt` is the slope of
+      each interval), integrated exactly with the quarter car.
+    """
+
+    steering: jax.Array | None = None
+    road: jax.Array | None = None
+
+
+def sample_at(trace, k):
+    return jax.lax.dynamic_index_in_dim(trace, k, axis=0, keepdims=False)
+
+
+def inputs_at(z, k, p: Params, integrator: str, traces: Traces):
+    """Handwheel angle, its rate (rad, rad/s) and road height (m) at sample `k` (float).
+
+    The exponential integrator carries the sines in its oscillator rows (exact rotations);
+    the adaptive one evaluates them at `t`: the two paths agree without sharing this code.
+    A trace is read at its sample.
+    """
+    rows = engine_rows(p)
+    t = k * p.ctrl_period
+    i = k.astype(jnp.int32)
+    if traces.steering is not None:
+        delta_sw = sample_at(traces.steering, i)
+        rate = (delta_sw - sample_at(traces.steering, jnp.maximum(i - 1, 0))) / p.ctrl_period
+    elif p.steer_input == "sine" and integrator == "exponential":
+        # The oscillator carries the sine exactly; the fade-in window multiplies at the sample.
+        window, window_rate = fade_in(t, p)
+        sine, cosine = z[rows["steer_sin"]], z[rows["steer_cos"]]
+        delta_sw = window * sine
+        rate = window * 2 * jnp.pi * p.steer_freq * cosine + window_rate * sine
+    else:
+        delta_sw, rate = handwheel_angle(t, p)
+    if traces.road is not None:
+        w = sample_at(traces.road, i)
+    elif p.road_input == "sine" and integrator == "exponential":
+        w = z[rows["road_sin"]]
+    else:
+        w, _ = road_height(t, p)
+    return delta_sw, rate, w
+
+
+def sampled_controller(z, k, p: Params, integrator: str, traces: Traces = Traces(), unclipped: bool = False):
+    """The controller at sample `k` (a float, `t_k = k Ts`) of state `z`: `(u, delta_ref,
+    delta_sw, w)`, the clipped voltage it holds (V), the front-wheel reference (rad), the
+    handwheel angle (rad) and the road height (m) there (`motor_voltage` of
+    `jaxsbw/_model/position_controller.py`, docs/model.md); with `unclipped`, the voltage before the
+    limit `v_k` (V) as a fifth entry (the anti-windup reads it)."""
+    rows = engine_rows(p)
+    delta_sw, rate, w = inputs_at(z, jnp.asarray(k, jnp.float64), p, integrator, traces)
+    delta_ref, rate_ref = delta_sw / p.steering_ratio, rate / p.steering_ratio
+    v = unclipped_voltage(delta_ref, rate_ref, z[rows["delta_fw"]], z[rows["p18"]] / p.Jt, z[rows["error_integral"]],
+                          p, z[rows["q16"]], z[rows["p2"]] / p.Lwa)
+    out = (jnp.clip(v, -p.v_max, p.v_max), delta_ref, delta_sw, w)
+    return out + (v,) if unclipped else out

@@ -1,0 +1,314 @@
+"""On-centre steering feel: the weave manoeuvre and its metrics (docs/tires.md).
+
+The weave is the classic on-centre test (Norman, SAE 840069, 1984): a sinusoidal handwheel
+input at constant speed, 0.2 Hz at 100 km/h, of an amplitude that gives about +/-0.2 g of
+lateral acceleration. The feel is read off the loop of handwheel torque against lateral
+acceleration (and against handwheel angle): its slopes at 0 g and 0.1 g, the torque at 0.1 g,
+and the lateral acceleration left when the torque crosses zero (the loop's hysteresis).
+
+Every metric is a kernel-weighted local cubic regression on one branch of the loop (handwheel
+turning left, or right), averaged over the two branches, so the metrics are smooth functions
+of the traces: `jax.grad` goes through them, to scale factors or network weights.
+"""
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from .._model.params import Params, paper_params
+
+G = 9.81  # m/s^2 per g, as the default `Params.g`
+WEAVE_SPEED = 100.0 / 3.6  # m/s
+WEAVE_FREQ = 0.2  # Hz
+WEAVE_AY = 0.2 * G  # m/s^2
+WEAVE_T1 = 15.0  # s: three periods; `feel_metrics` drops the first by default
+
+FEEL_METRIC_UNITS = dict(
+    torque_at_0p1g="N m",
+    torque_gradient_0g="N m/(m/s^2)",
+    torque_gradient_0p1g="N m/(m/s^2)",
+    hysteresis_ay="m/s^2",
+    steering_stiffness="N m/rad",
+    steering_sensitivity="(m/s^2)/rad",
+    ay_peak="m/s^2",
+    torque_peak="N m",
+)
+
+
+def _lateral_gain(p: Params, freq):
+    """|a_y / delta_fw| (m/s^2 per rad) of the linear bicycle model at `freq` (Hz)."""
+    from .._model.bicycle import bicycle_state_space
+
+    A, B, _, _ = (np.asarray(x) for x in bicycle_state_space(p))
+    s = 2j * np.pi * freq
+    x = np.linalg.solve(s * np.eye(A.shape[0]) - A, B[:, 0])  # (beta, r[, lags]) per rad of steer
+    return float(abs(float(p.V) * (s * x[0] + x[1])))
+
+
+def weave_params(surface: str = "dry", *, ay_peak: float = WEAVE_AY, **overrides) -> Params:
+    """Parameters of the weave manoeuvre on one surface.
+
+    A handwheel sine at 0.2 Hz at 100 km/h (`V` = 27.78 m/s) on a flat road, with the brush
+    tire and the tuned scale factors. Its amplitude gives `ay_peak` in the *linear* bicycle
+    model at 0.2 Hz, and is the same on every surface: the driver makes the same input, and
+    on ice (mu = 0.1) the car reaches its friction limit of about 0.1 g instead.
+
+    **Arguments:**
+
+    - `surface`: one of `SURFACES`.
+    - `ay_peak`: lateral acceleration amplitude (m/s^2) of the linear model, default 0.2 g.
+    - `**overrides`: [`jaxsbw.paper_params`][] overrides (and `preset=`), applied on top of
+      the weave's `V=27.78, steer_input="sine", steer_freq=0.2, road_input="flat",
+      tire="brush", preset="tuned"`; a `steer_amp` given here replaces the computed one.
+
+    **Returns:** a [`jaxsbw.Params`][]; simulate it for `WEAVE_T1` = 15 s.
+    """
+    if not (isinstance(ay_peak, (int, float)) and math.isfinite(ay_peak) and ay_peak > 0):
+        raise ValueError(f"ay_peak={ay_peak!r} is not allowed; it must be a finite number > 0 (m/s^2)")
+    options = dict(V=WEAVE_SPEED, steer_input="sine", steer_freq=WEAVE_FREQ, road_input="flat", tire="brush",
+                   preset="tuned")
+    options.update(overrides)
+    preset = options.pop("preset")
+    p = paper_params(surface, preset=preset, **options)
+    if "steer_amp" not in overrides:
+        amp = float(p.steering_ratio) * ay_peak / _lateral_gain(p, float(p.steer_freq))
+        p = p.replace(steer_amp=amp)
+    return p
+
+
+def _local_cubic(x, y, weights, x0, h):
+    """Value and slope at `x0` of a cubic fitted to `(x, y)` under the kernel `exp(-d^2/2)`,
+    `d = (x - x0)/h`, times `weights`."""
+    d = (x - x0) / h
+    k = weights * jnp.exp(-0.5 * d**2)
+    X = jnp.stack([jnp.ones_like(d), d, d**2, d**3], axis=-1)
+    XtK = X.T * k
+    coef = jnp.linalg.solve(XtK @ X, XtK @ y)
+    return coef[0], coef[1] / h, jnp.sum(k)
+
+
+def _branches(t, delta_sw, t_start):
+    rate = jnp.gradient(delta_sw, t)
+    used = (t >= t_start).astype(t.dtype)
+    rising = (rate > 0).astype(t.dtype)
+    return used * rising, used * (1.0 - rising), used
+
+
+def feel_metrics_from_signals(
+    t, delta_sw, ay, torque, *, t_start: float = 5.0, bandwidth: float = 0.1, min_samples: float = 20.0
+) -> dict:
+    """[`jaxsbw.feel_metrics`][] on plain arrays `(n,)`: time (s), handwheel angle (rad),
+    lateral acceleration (m/s^2) and handwheel torque (N m)."""
+    t, delta_sw, ay, torque = (jnp.asarray(v, dtype=jnp.float64) for v in (t, delta_sw, ay, torque))
+    if not (t.ndim == 1 and t.shape == delta_sw.shape == ay.shape == torque.shape):
+        raise ValueError(
+            "feel_metrics takes one unbatched trace: t, delta_sw, ay and torque must have the same shape (n,), "
+            f"got {t.shape}, {delta_sw.shape}, {ay.shape}, {torque.shape}; use jax.vmap for a batch"
+        )
+    if not (isinstance(t_start, (int, float)) and math.isfinite(t_start) and t_start >= 0):
+        raise ValueError(f"t_start={t_start!r} is not allowed; it must be a number of seconds >= 0")
+    if not isinstance(t, jax.core.Tracer) and not t_start < float(t[-1]):
+        raise ValueError(f"t_start={t_start!r} is not allowed; it must be below t[-1] = {float(t[-1])} (s)")
+    up, down, used = _branches(t, delta_sw, t_start)
+    ay_peak = jnp.max(jnp.abs(ay) * used)
+    torque_peak = jnp.max(jnp.abs(torque) * used)
+    sw_peak = jnp.max(jnp.abs(delta_sw) * used)
+    h_ay, h_T, h_sw = bandwidth * ay_peak, bandwidth * torque_peak, bandwidth * sw_peak
+
+    nan = jnp.full((), jnp.nan)
+
+    def both(x, y, x0, h):
+        (v1, s1, n1), (v2, s2, n2) = _local_cubic(x, y, up, x0, h), _local_cubic(x, y, down, x0, h)
+        # A branch that passes x0 too fast to leave samples under the kernel (a saturated
+        # tire's lateral acceleration jumps through zero) gives no fit: NaN, not noise.
+        ok = jnp.minimum(n1, n2) >= min_samples
+        v1, s1, v2, s2 = (jnp.where(ok, v, nan) for v in (v1, s1, v2, s2))
+        return 0.5 * (v1 + v2), 0.5 * (s1 + s2), v1, v2
+
+    a = 0.1 * G
+    _, slope0, _, _ = both(ay, torque, 0.0, h_ay)
+    vp, sp, _, _ = both(ay, torque, a, h_ay)
+    vm, sm, _, _ = both(ay, torque, -a, h_ay)
+    # Beyond the reach of the trace (on ice the friction limit is about 0.1 g) the 0.1 g
+    # metrics would be extrapolations: NaN says so.
+    reach = ay_peak >= a + h_ay
+    _, _, ay_up, ay_down = both(torque, ay, 0.0, h_T)
+    _, stiffness, _, _ = both(delta_sw, torque, 0.0, h_sw)
+    _, sensitivity, _, _ = both(delta_sw, ay, 0.0, h_sw)
+    return dict(
+        torque_at_0p1g=jnp.where(reach, 0.5 * (vp - vm), nan),
+        torque_gradient_0g=slope0,
+        torque_gradient_0p1g=jnp.where(reach, 0.5 * (sp + sm), nan),
+        hysteresis_ay=0.5 * jnp.abs(ay_up - ay_down),
+        steering_stiffness=stiffness,
+        steering_sensitivity=sensitivity,
+        ay_peak=ay_peak,
+        torque_peak=torque_peak,
+    )
+
+
+def feel_metrics(trajectory, *, t_start: float = 5.0, bandwidth: float = 0.1, min_samples: float = 20.0) -> dict:
+    """On-centre steering-feel metrics of a weave (or any sinusoidal-steer) trajectory.
+
+    The handwheel torque is `trajectory.feedback_torque` (Eq. 49), the lateral acceleration
+    `trajectory.lateral_acceleration`. Each metric fits a local cubic (Gaussian kernel of
+    width `bandwidth` times the signal's peak) to each branch of the loop (handwheel angle
+    rising, falling) and averages the two branches; "at 0.1 g" averages +0.1 g and -0.1 g
+    (odd part), with 1 g = 9.81 m/s^2.
+
+    **Arguments:**
+
+    - `trajectory`: an unbatched [`jaxsbw.Trajectory`][] (use `jax.vmap` over a batch).
+    - `t_start`: samples before this time (s) are the start transient and are dropped
+      (default 5 s, one weave period).
+    - `bandwidth`: kernel width as a fraction of the peak of the abscissa (-).
+    - `min_samples`: a metric is NaN where a branch has less kernel weight than this many
+      samples (the trace passes the point too fast, or not at all).
+
+    **Returns:** a dict of float64 scalars (units in `FEEL_METRIC_UNITS`):
+
+    - `torque_at_0p1g` (N m): handwheel torque at 0.1 g (NaN if the trace does not reach it).
+    - `torque_gradient_0g`, `torque_gradient_0p1g` (N m per m/s^2): slope of torque against
+      lateral acceleration at 0 g and at 0.1 g.
+    - `hysteresis_ay` (m/s^2): lateral acceleration at zero handwheel torque (half the
+      loop's width at zero torque).
+    - `steering_stiffness` (N m/rad): slope of torque against handwheel angle at zero angle.
+    - `steering_sensitivity` ((m/s^2)/rad), `ay_peak` (m/s^2), `torque_peak` (N m).
+    """
+    return feel_metrics_from_signals(
+        trajectory.t,
+        trajectory.delta_sw,
+        trajectory.lateral_acceleration,
+        trajectory.feedback_torque,
+        t_start=t_start,
+        bandwidth=bandwidth,
+        min_samples=min_samples,
+    )
+
+
+def _as_floats(metrics: dict) -> dict:
+    return {k: float(v) for k, v in jax.device_get(metrics).items()}
+
+
+# --------------------------------------------------------------------------------------------
+# Tuning (b, c) of Eq. (48) to target feel metrics through the nonlinear-tire simulation
+# --------------------------------------------------------------------------------------------
+
+
+class _FeelProblem(eqx.Module):
+    """Relative errors of the chosen feel metrics as a function of the scaled `(b, c)`."""
+
+    base: Params  # stacked over one surface, leading axis 1 (for `_fit._simulate_factors`)
+    a: Float[Array, ""]
+    scale: Float[Array, " 2"]  # (2,) starting (b, c)
+    targets: Float[Array, " k"]  # (k,)
+    names: tuple = eqx.field(static=True)
+    t1: float = eqx.field(static=True)
+    dt: float = eqx.field(static=True)
+    t_start: float = eqx.field(static=True)
+
+    def metrics(self, bc):
+        from .scale_factors import _simulate_factors
+
+        factors = jnp.concatenate([self.a[None], bc])[None, :]
+        traj = _simulate_factors(self.base, factors, self.t1, self.dt)
+        row = jax.tree.map(lambda x: x[0], traj)
+        return feel_metrics(row, t_start=self.t_start)
+
+    def __call__(self, y, args):
+        m = self.metrics(y * self.scale)
+        values = jnp.stack([m[k] for k in self.names])
+        return (values - self.targets) / jnp.abs(self.targets)
+
+
+def check_feel_targets(targets) -> None:
+    """Raise `ValueError` unless `targets` maps names of `FEEL_METRIC_UNITS` to finite, non-zero values."""
+    if not isinstance(targets, dict) or not targets:
+        raise ValueError("targets must be a non-empty dict of metric name -> value")
+    for name, value in targets.items():
+        if name not in FEEL_METRIC_UNITS:
+            raise ValueError(f"unknown feel metric {name!r}; choose from {tuple(FEEL_METRIC_UNITS)}")
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value != 0):
+            raise ValueError(f"target {name}={value!r} is not allowed; it must be finite and non-zero")
+
+
+def tune_feel(
+    targets: dict,
+    surface: str = "dry",
+    *,
+    ay_peak: float = WEAVE_AY,
+    t1: float = WEAVE_T1,
+    dt: float | None = None,
+    t_start: float = 5.0,
+    method: str = "gauss_newton",
+    max_steps: int = 10,
+    **overrides,
+) -> dict:
+    """Tune `(b, c)` of Eq. (48) so that the weave's feel metrics hit `targets`.
+
+    The loss is the sum of squared relative errors of the metrics of [`jaxsbw.feel_metrics`][]
+    on the weave of [`jaxsbw.weave_params`][] (brush tire by default), each evaluation a
+    simulation; derivatives go through the simulation and the metrics (`jax.jacfwd`), and
+    the optimiser driver (`jaxsbw/_fitting/optimise.py`) is shared with [`jaxsbw.fit_scale_factors`][]. The
+    weave's road is flat, so `X2 = 0` and `a` has no effect: it is kept.
+
+    **Arguments:**
+
+    - `targets`: metric name -> target value, in `FEEL_METRIC_UNITS`; for example
+      `{"torque_at_0p1g": 2.0, "torque_gradient_0g": 2.5}` (two metrics for two factors).
+    - `surface`, `ay_peak`, `**overrides`: the weave, as in `weave_params`.
+    - `t1`, `dt`, `t_start`: simulation length, sampling interval (a whole multiple of
+      `ctrl_period`, default the period) and transient cut (s).
+    - `method`, `max_steps`: as for `fit_scale_factors` (`"gauss_newton"`, `"lm"`, ...).
+
+    **Returns:** a dict with `b` (A/rad), `c` (A/(N m)), `a` (A/cm, unchanged), the metrics
+    before and after, the loss history, the stop reason and `converged` (bool; a tuning that did
+    not converge issues a `jaxsbw.ConvergenceWarning`).
+
+    **Raises:** `ValueError` for an unknown metric or a non-finite or zero target.
+    """
+    from .._model.params import stack_params
+    from .._simulation.validation import output_grid
+    from .optimise import make_solver, optimise, warn_unless_converged
+    from .scale_factors import FIT_METHODS
+
+    check_feel_targets(targets)
+    if method not in FIT_METHODS:
+        raise ValueError(f"method={method!r} is not allowed; choose one of {FIT_METHODS}")
+    p = weave_params(surface, ay_peak=ay_peak, **overrides)
+    _, dt, _ = output_grid(t1, dt, p.ctrl_period)
+    names = tuple(targets)
+    scale = jnp.stack([p.b, p.c])
+    problem = _FeelProblem(
+        base=stack_params([p]),
+        a=p.a,
+        scale=scale,
+        targets=jnp.asarray([float(targets[k]) for k in names]),
+        names=names,
+        t1=float(t1),
+        dt=float(dt),
+        t_start=float(t_start),
+    )
+    before = _as_floats(eqx.filter_jit(problem.metrics)(scale))
+    run = optimise(problem, make_solver(method, rtol=1e-10, atol=1e-12), jnp.ones(2), max_steps=max_steps)
+    history, reason = run.loss, run.stop_reason
+    bc = run.y * scale
+    after = _as_floats(eqx.filter_jit(problem.metrics)(bc))
+    converged = warn_unless_converged("jaxsbw.tune_feel", reason, history)
+    return dict(
+        surface=surface,
+        a=float(p.a),
+        b=float(bc[0]),
+        c=float(bc[1]),
+        initial=dict(b=float(p.b), c=float(p.c)),
+        targets={k: float(v) for k, v in targets.items()},
+        metrics_before=before,
+        metrics_after=after,
+        history=[float(h) for h in history],
+        stop_reason=reason,
+        converged=converged,
+    )

@@ -1,0 +1,433 @@
+"""One optimiser driver for every fit and training in jaxsbw.
+
+[`jaxsbw.fit_scale_factors`][], [`jaxsbw.identify_parameter`][], [`jaxsbw.tune_feel`][],
+[`jaxsbw.tune_network_feel`][], [`jaxsbw.train_mlp`][] and `experiments/end_to_end.py` all
+minimise a sum of squared residuals that goes through the simulation (or through the network).
+`optimise` runs any optimistix solver on such a problem: least-squares solvers
+(`optimistix.GaussNewton`, `optimistix.LevenbergMarquardt`) get the residuals, minimisers
+(`optimistix.BFGS`, `optimistix.OptaxMinimiser` around Adam or SGD) get their sum of squares.
+The solver's own `init` / `step` / `terminate` are driven from a `jax.lax.while_loop` here,
+rather than by `optimistix.minimise`, so that the loop can keep the best iterate, a loss per
+iteration, a validation loss for early stopping, progress callbacks and one set of stop reasons.
+
+Every loss is read off the solver's own evaluation. An optimistix `step(fn, y, ...)` returns
+the auxiliary output of `fn` at its input `y` (the convention `optimistix.BestSoFarMinimiser`
+relies on), so the driver passes `fn`'s output as that auxiliary output and learns the loss of
+the current iterate from the step that moves away from it: no extra simulation per iteration.
+The one iterate that no step has evaluated, the last, is evaluated once after the loop.
+"""
+
+import itertools
+import math
+import time
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import optimistix as optx
+from jaxtyping import Array, Float, Int
+
+from .._custom_types import History, PyTreeOfArrays
+from .._simulation.validation import check_int
+
+# Why a loop ended; `Optimisation.stop_reason` is one of these (the first is internal).
+STOP_REASONS: tuple[str, ...] = (
+    "running",
+    "max_steps",  # the step budget is spent
+    "target",  # the loss reached `target_loss`
+    "patience",  # the monitored loss has not improved for `patience` iterations
+    "converged",  # the solver's own termination test (optimistix's Cauchy criterion)
+    "solver failed",  # the solver reported a failure (for example a singular linear solve)
+    "non-finite loss",
+)
+_RUNNING, _MAX_STEPS, _TARGET, _PATIENCE, _CONVERGED, _FAILED, _NONFINITE = range(len(STOP_REASONS))
+
+# The stop reasons of a finished fit: the solver's own termination test, the target loss, or
+# early stopping (the monitored loss stopped improving, by design for a training with a
+# validation set). Every other reason leaves a result that is not a solution.
+CONVERGED_REASONS: tuple[str, ...] = ("converged", "target", "patience")
+
+_ADVICE = {
+    "max_steps": "raise max_steps if the loss is still falling; if it oscillates, take smaller or controlled "
+    "steps (method='lm', a trust region, or a lower learning_rate) or start elsewhere",
+    "solver failed": "try another method (method='lm' or 'bfgs') or a different start",
+    "non-finite loss": "take smaller steps (method='lm' or a lower learning_rate) or start elsewhere; the "
+    "simulation may have left its physical bounds",
+}
+
+
+class ConvergenceWarning(UserWarning):
+    """A fit, tuning, identification or training stopped without converging (its result's
+    `converged` is `False`); the message names the entry point, the stop reason, the last two
+    losses and what to try."""
+
+
+def is_converged(stop_reason: str) -> bool:
+    """Whether a run that stopped for `stop_reason` (one of `STOP_REASONS`) converged."""
+    return stop_reason in CONVERGED_REASONS
+
+
+def convergence_message(entry_point: str, stop_reason: str, losses, advice: str | None = None) -> str:
+    """One line: the entry point, why it stopped, the last two losses and what to try."""
+    losses = np.asarray(losses, dtype=np.float64).ravel()
+    last = ", ".join(f"{v:.6g}" for v in losses[-2:]) if losses.size else "none"
+    hint = advice or _ADVICE.get(stop_reason, "try another method or a different start")
+    return (f"{entry_point} did not converge: it stopped on {stop_reason!r} after {max(losses.size - 1, 0)} "
+            f"iterations, last two losses {last}; {hint}")
+
+
+def warn_unless_converged(entry_point: str, stop_reason: str, losses, advice: str | None = None,
+                          stacklevel: int = 3) -> bool:
+    """Issue a [`jaxsbw.ConvergenceWarning`][] unless `stop_reason` counts as converged;
+    return whether it does."""
+    import warnings
+
+    if is_converged(stop_reason):
+        return True
+    warnings.warn(convergence_message(entry_point, stop_reason, losses, advice), ConvergenceWarning,
+                  stacklevel=stacklevel)
+    return False
+
+METHODS: tuple[str, ...] = ("gauss_newton", "lm", "bfgs", "adam", "sgd")
+
+
+class _Backtracking(optx.BacktrackingArmijo):
+    """Backtracking on the loss alone: a step passes if it does not raise the loss beyond
+    rounding (1e-13 relative), else the next try halves it. Unlike `optimistix.BacktrackingArmijo`
+    it needs no gradient (whose `J^T r` through a simulation would compile a transposed pass),
+    and a step within rounding passes: at the answer the Gauss-Newton step is zero to rounding,
+    and a strict test would reject it, and every halving of it, for ever, so that the solver's
+    termination test (run on accepted steps only) never fired."""
+
+    def step(self, first_step, y, y_eval, f_info, f_eval_info, state):
+        f_now = f_info.as_min()
+        change = f_eval_info.as_min() - f_now
+        accept = first_step | (change <= 1e-13 * jnp.abs(f_now))
+        step_size = jnp.where(accept, self.step_init, self.decrease_factor * state.step_size)
+        return step_size, accept, optx.RESULTS.successful, type(state)(step_size=step_size)
+
+
+class DampedGaussNewton(optx.AbstractGaussNewton):
+    """Gauss-Newton with step control: the Newton (normal-equations) descent of
+    `optimistix.GaussNewton`, but with a backtracking search in place of its fixed unit step
+    (halve the step until the loss does not rise), so that no step raises the loss. Undamped Gauss-Newton on a loss with a kink (a peak
+    over samples, a one-sided band) can alternate between two iterates for ever; this one
+    cannot (docs/tuning.md). A rejected step repeats the previous iterate in the driver's record.
+    """
+
+    rtol: float
+    atol: float
+    norm: Callable = optx.max_norm
+    descent: optx.NewtonDescent = optx.NewtonDescent()
+    search: optx.BacktrackingArmijo = _Backtracking(decrease_factor=0.5)
+    verbose: Callable = eqx.field(static=True, default=lambda **kwargs: None)
+
+
+def make_solver(
+    method: str,
+    *,
+    rtol: float,
+    atol: float,
+    learning_rate: float | None = None,
+    momentum: float = 0.9,
+):
+    """The optimistix solver a method name stands for.
+
+    - `"gauss_newton"`: Gauss-Newton steps with a backtracking line search
+      (`DampedGaussNewton`): the full step where it does not raise the loss, which on a problem
+      linear in `y` is the exact answer in one step, and a halved one until it does otherwise;
+      `"lm"`: `optimistix.LevenbergMarquardt` (least squares, forward-mode Jacobian).
+    - `"bfgs"`: `optimistix.BFGS` on the sum of squares.
+    - `"adam"`: `optax.adam(learning_rate)` (default 1e-2), `"sgd"`: `optax.sgd(learning_rate,
+      momentum=momentum)` (default 1e-1, momentum 0.9), each through `optimistix.OptaxMinimiser`.
+
+    `rtol`, `atol` are optimistix's Cauchy termination tolerances (on the step in `y` and the
+    change of the loss).
+
+    **Raises:** `ValueError` for an unknown method or a learning rate that is not a finite
+    number > 0.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method={method!r} is not allowed; choose one of {METHODS}")
+    if method == "gauss_newton":
+        return DampedGaussNewton(rtol=rtol, atol=atol)
+    if method == "lm":
+        return optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+    if method == "bfgs":
+        return optx.BFGS(rtol=rtol, atol=atol)
+    if learning_rate is None:
+        learning_rate = 1e-2 if method == "adam" else 1e-1
+    if not (isinstance(learning_rate, (int, float)) and math.isfinite(learning_rate) and learning_rate > 0):
+        raise ValueError(f"learning_rate={learning_rate!r} is not allowed; it must be a finite number > 0")
+    optim = optax.adam(learning_rate) if method == "adam" else optax.sgd(learning_rate, momentum=momentum)
+    return optx.OptaxMinimiser(optim, rtol=rtol, atol=atol)
+
+
+class Optimisation(eqx.Module):
+    """The outcome of `optimise`.
+
+    Fields (arrays of length `n_iterations + 1`; entry 0 is `y0`):
+
+    - `y`: the best iterate (lowest validation loss, or lowest loss without a validation).
+    - `loss`: the sum of squared residuals (or the scalar objective) at each iterate, in the
+      square of the residuals' unit.
+    - `validation_loss`: the `validation` function at each iterate (NaN without one).
+    - `wall_time` (s): time from the start of the compiled loop to the step that produced
+      each iterate.
+    - `compile_time` (s): tracing and compilation, before the loop starts.
+    - `best_iteration`, `stop_reason` (one of `STOP_REASONS`); `converged` (property): whether
+      the stop reason is one of `CONVERGED_REASONS` (`converged`, `target`, `patience`).
+    """
+
+    y: PyTreeOfArrays
+    loss: History
+    validation_loss: History
+    wall_time: History
+    compile_time: float
+    best_iteration: int
+    stop_reason: str
+
+    @property
+    def n_iterations(self) -> int:
+        return len(self.loss) - 1
+
+    @property
+    def converged(self) -> bool:
+        """Whether `stop_reason` is one of `CONVERGED_REASONS`."""
+        return is_converged(self.stop_reason)
+
+
+class _SumOfSquares(eqx.Module):
+    """A minimiser's objective: the sum of squares of `fn`'s residuals (a scalar `fn` as it is),
+    with that objective also as the auxiliary output, for the driver's record."""
+
+    fn: Callable
+
+    def __call__(self, y, args):
+        out = self.fn(y, args)
+        loss = jnp.sum(out**2) if jnp.ndim(out) else out
+        return loss, loss
+
+
+class _Residuals(eqx.Module):
+    """A least-squares solver's residuals, with their sum of squares as the auxiliary output."""
+
+    fn: Callable
+
+    def __call__(self, y, args):
+        out = self.fn(y, args)
+        return out, jnp.sum(out**2)
+
+
+class _LoopState(eqx.Module):
+    """The while loop's state: the solver's own (its array leaves), the current iterate, the
+    best one so far and the record. `history` rows: loss, validation loss."""
+
+    iteration: Int[Array, ""]  # the number of steps taken; the loss of `y` is not yet known
+    y: PyTreeOfArrays
+    solver_state: PyTreeOfArrays
+    best_y: PyTreeOfArrays
+    best_monitor: Float[Array, ""]
+    best_iteration: Int[Array, ""]
+    history: Float[Array, "2 steps"]  # (2, max_steps + 1)
+    reason: Int[Array, ""]
+
+
+def optimise(
+    fn: Callable,
+    solver,
+    y0,
+    args: object = None,
+    *,
+    max_steps: int,
+    validation: Callable | None = None,
+    patience: int | None = None,
+    target_loss: float | None = None,
+    options: dict | None = None,
+    callback: Callable | None = None,
+) -> Optimisation:
+    """Minimise the sum of squares of `fn(y, args)` (or `fn` itself if it returns a scalar)
+    from `y0` with an optimistix `solver`, in one jit-compiled loop.
+
+    **Arguments:**
+
+    - `fn`: `fn(y, args) -> residuals` (an array, any unit) or a scalar objective. An
+      `eqx.Module` (or another pytree) keeps the compiled loop's cache across calls.
+    - `solver`: an `optimistix.AbstractLeastSquaresSolver` (it gets the residuals; a scalar
+      `fn` is refused) or an `optimistix.AbstractMinimiser` (it gets the sum of squares);
+      `make_solver` builds the ones jaxsbw names.
+    - `y0`: the starting point (an array or pytree of arrays).
+    - `max_steps`: the most solver steps (each is one iterate; a rejected trust-region step
+      repeats the previous iterate).
+    - `validation`: `validation(y, args) -> scalar`, recorded at every iterate; with it the
+      best iterate and `patience` follow the validation loss instead of the loss.
+    - `patience`: stop after this many iterations without improvement (default: never).
+    - `target_loss`: stop once the loss is at or below this (default: never).
+    - `options`: passed to the solver (for example `{"jac": "fwd"}`).
+    - `callback`: called on the host as `callback(iteration, loss, validation_loss)` for every
+      iterate after the first (progress printing).
+
+    **Returns:** an `Optimisation`.
+
+    **Raises:** `ValueError` for a solver that is not an optimistix least-squares solver or
+    minimiser, or a bad option.
+    """
+    max_steps = check_int("max_steps", max_steps, 1)
+    patience = max_steps + 1 if patience is None else check_int("patience", patience, 1)
+    if target_loss is not None and not (math.isfinite(target_loss) and target_loss >= 0):
+        raise ValueError(f"target_loss={target_loss!r} is not allowed; it must be None or a finite number >= 0")
+    out_struct = jax.eval_shape(fn, y0, args)
+    if isinstance(solver, optx.AbstractMinimiser):
+        wrapped = _SumOfSquares(fn)
+    elif isinstance(solver, optx.AbstractLeastSquaresSolver):
+        if out_struct.shape == ():
+            raise ValueError(
+                f"solver={type(solver).__name__} is a least-squares solver and needs residuals; fn returns a scalar"
+            )
+        wrapped = _Residuals(fn)
+    else:
+        raise ValueError(
+            f"solver={type(solver).__name__} is not allowed; give an optimistix least-squares solver or minimiser"
+        )
+    clock: list[float] = []
+    run_id = next(_RUN_IDS)
+    _ACTIVE_RUNS[run_id] = (clock, callback)
+    start = time.perf_counter()
+    try:
+        # optax mixes Python floats with int32 step counts (Adam's bias correction), which
+        # fails under a caller's `jax_numpy_dtype_promotion="strict"`.
+        with jax.numpy_dtype_promotion("standard"):
+            state = jax.block_until_ready(
+                _run(
+                    wrapped,
+                    solver,
+                    y0,
+                    args,
+                    options or {},
+                    validation,
+                    max_steps,
+                    jnp.asarray(patience),
+                    # No target: -inf, which no loss (a scalar objective may be negative) reaches.
+                    jnp.asarray(-jnp.inf if target_loss is None else float(target_loss)),
+                    jnp.asarray(run_id),
+                )
+            )
+    finally:
+        del _ACTIVE_RUNS[run_id]
+    n = int(state.iteration) + 1
+    history = np.asarray(state.history[:, :n])
+    # Clock entries: the loop's start, then one per step; an iterate is timed by its step.
+    times = np.asarray(clock[:n], dtype=np.float64)
+    return Optimisation(
+        y=state.best_y,
+        loss=history[0],
+        validation_loss=history[1],
+        wall_time=times - times[0],
+        compile_time=float(times[0] - start),
+        best_iteration=int(state.best_iteration),
+        stop_reason=STOP_REASONS[int(state.reason)],
+    )
+
+
+# Host-side records of the runs in progress, by id: the compiled loop takes the id as a traced
+# argument, so that one compilation serves every call of the same problem structure.
+_ACTIVE_RUNS: dict[int, tuple[list, Callable | None]] = {}
+_RUN_IDS = itertools.count()
+
+
+def _tick(run_id, iteration, loss, val, timed):
+    clock, callback = _ACTIVE_RUNS[int(run_id)]
+    if bool(timed):
+        clock.append(time.perf_counter())
+    if callback is not None and int(iteration) > 0 and np.isfinite(loss):
+        callback(int(iteration), float(loss), float(val))
+
+
+@eqx.filter_jit
+def _run(fn, solver, y0, args, options, validation, max_steps, patience, target, run_id):
+    f_struct, aux_struct = jax.eval_shape(fn, y0, args)
+    tags = frozenset()
+    solver_state = solver.init(fn, y0, args, options, f_struct, aux_struct, tags)
+    dynamic, static = eqx.partition(solver_state, eqx.is_array)
+    has_val = validation is not None
+    nan = jnp.full((), jnp.nan)
+
+    def val_at(y):
+        return validation(y, args) if has_val else nan
+
+    jax.debug.callback(_tick, run_id, 0, nan, nan, True, ordered=True)
+    state0 = _LoopState(
+        iteration=jnp.array(0),
+        y=y0,
+        solver_state=dynamic,
+        best_y=y0,
+        best_monitor=jnp.array(jnp.inf),
+        best_iteration=jnp.array(0),
+        history=jnp.full((2, max_steps + 1), jnp.nan),
+        reason=jnp.array(_RUNNING),
+    )
+
+    def record(state, k, y, loss, val):
+        """Enter iterate `k`'s losses; keep `y` if it is the best so far (NaN never is)."""
+        monitor = val if has_val else loss
+        better = monitor < state.best_monitor
+        return eqx.tree_at(
+            lambda s: (s.history, s.best_y, s.best_monitor, s.best_iteration),
+            state,
+            (
+                state.history.at[:, k].set(jnp.stack([loss, val])),
+                _where(better, y, state.best_y),
+                jnp.where(better, monitor, state.best_monitor),
+                jnp.where(better, k, state.best_iteration),
+            ),
+        )
+
+    def body(state):
+        k = state.iteration
+        new_y, solver_state, loss = solver.step(fn, state.y, args, options, eqx.combine(state.solver_state, static), tags)
+        # As optimistix's own loop: `terminate` sees the pre-step iterate and the new state.
+        done, result = solver.terminate(fn, state.y, args, options, solver_state, tags)
+        val = val_at(state.y)
+        state = record(state, k, state.y, loss, val)
+        jax.debug.callback(_tick, run_id, k, loss, val, True, ordered=True)
+        reason = jnp.select(
+            [
+                ~jnp.isfinite(loss),
+                loss <= target,
+                k - state.best_iteration >= patience,
+                done & (result != optx.RESULTS.successful),
+                done,
+                k + 1 >= max_steps,
+            ],
+            [_NONFINITE, _TARGET, _PATIENCE, _FAILED, _CONVERGED, _MAX_STEPS],
+            _RUNNING,
+        )
+        # A stop decided by the loss of `y` leaves `y` the last iterate (the step beyond it
+        # is dropped); otherwise the new iterate is, and its loss is still to be evaluated.
+        advance = ~_stopped_by_loss(reason)
+        return eqx.tree_at(
+            lambda s: (s.iteration, s.y, s.solver_state, s.reason),
+            state,
+            (jnp.where(advance, k + 1, k), _where(advance, new_y, state.y), eqx.filter(solver_state, eqx.is_array),
+             reason),
+        )
+
+    state = jax.lax.while_loop(lambda s: s.reason == _RUNNING, body, state0)
+    evaluated = _stopped_by_loss(state.reason)
+    last_loss = fn(state.y, args)[1]
+    last_val = val_at(state.y)
+    jax.debug.callback(_tick, run_id, jnp.where(evaluated, 0, state.iteration), last_loss, last_val, False,
+                       ordered=True)
+    final = record(state, state.iteration, state.y, last_loss, last_val)
+    return jax.tree.map(lambda a, b: jnp.where(evaluated, a, b), state, final)
+
+
+def _stopped_by_loss(reason):
+    return (reason == _NONFINITE) | (reason == _TARGET) | (reason == _PATIENCE)
+
+
+def _where(pred, new, old):
+    return jax.tree.map(lambda a, b: jnp.where(pred, a, b), new, old)

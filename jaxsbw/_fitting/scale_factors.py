@@ -1,0 +1,579 @@
+"""Fitting Eq. (48)'s scale factors (a, b, c) by gradient through the simulation (docs/tuning.md).
+
+The handwheel torque is `T = Kwm (a X2 + b delta_fw + c tau_e)` (Eqs. 48-49, X2 in cm). In this
+simulator the driver's handwheel angle is prescribed and the feedback motor does not act on
+the vehicle, so `X2`, `delta_fw` and `tau_e` do not depend on `(a, b, c)` and the torque is
+linear in them: fitting a torque trace is a linear least-squares problem, whose closed-form
+answer ([`jaxsbw.closed_form_factors`][]) is the oracle of the gradient-based fit.
+"""
+
+import math
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from .._config import require_x64
+from .._custom_types import FloatArray, History
+from .._model.loop import CM_PER_M
+from .._model.params import SURFACES, Params, paper_params, stack_params
+from .._simulation.validation import check_int
+from .optimise import is_converged, make_solver, optimise, warn_unless_converged
+
+FIT_METHODS: tuple[str, ...] = ("gauss_newton", "lm", "bfgs", "adam")
+# The smooth peak's temperature, as a fraction of the band's upper edge (FeelObjective.residuals).
+PEAK_TEMPERATURE = 0.01
+
+
+# --------------------------------------------------------------------------------------------
+# The feel objective
+# --------------------------------------------------------------------------------------------
+
+
+class FeelObjective(eqx.Module):
+    """A target road feel for the handwheel torque, per surface (docs/tuning.md; why Table 1's factors need tuning: docs/model.md section 12).
+
+    The feel is a reference torque trace built from the same simulation,
+
+    $$T^\\star_s(t) = G_s\\, a_y(t) + R_s\\, X_2(t) / \\max_t |X_2|,$$
+
+    a build-up of torque with lateral acceleration `a_y` (gradient `G_s`) plus a road
+    texture of amplitude `R_s` from the wheel's vertical travel, together with bounds on the
+    peak torque: inside `peak_band[s]`, and lower on each surface than on the one before it
+    in `SURFACES` order (dry, wet, icy) by at least `order_margin`.
+
+    Fields (each per surface, in `SURFACES` order):
+
+    - `torque_gradient` `(3,)` (N m per m/s^2): target `G_s`.
+    - `road_torque` `(3,)` (N m): target `R_s`.
+    - `peak_band` `(3, 2)` (N m): admissible `(lower, upper)` peak handwheel torque.
+    - `order_margin` (N m): how much lower each surface's peak must be than the previous one's.
+    - `penalty_weight` (-): weight of the band and order penalties against the trace error.
+    """
+
+    torque_gradient: FloatArray = eqx.field(converter=lambda x: jnp.asarray(x, dtype=jnp.float64))
+    road_torque: FloatArray = eqx.field(converter=lambda x: jnp.asarray(x, dtype=jnp.float64))
+    peak_band: FloatArray = eqx.field(converter=lambda x: jnp.asarray(x, dtype=jnp.float64))
+    order_margin: FloatArray = eqx.field(converter=lambda x: jnp.asarray(x, dtype=jnp.float64))
+    penalty_weight: FloatArray = eqx.field(converter=lambda x: jnp.asarray(x, dtype=jnp.float64))
+
+    def __check_init__(self):
+        n = len(SURFACES)
+        for name, shape in (
+            ("torque_gradient", (n,)),
+            ("road_torque", (n,)),
+            ("peak_band", (n, 2)),
+            ("order_margin", ()),
+            ("penalty_weight", ()),
+        ):
+            got = jnp.shape(getattr(self, name))
+            if got != shape:
+                raise ValueError(f"FeelObjective.{name} has shape {got}; it must be {shape} (SURFACES order)")
+        values = [np.asarray(getattr(self, f)) for f in ("torque_gradient", "road_torque", "peak_band")]
+        if not all(np.all(np.isfinite(v) & (v > 0)) for v in values):
+            raise ValueError("FeelObjective: torque_gradient, road_torque and peak_band must be finite and > 0")
+        band = np.asarray(self.peak_band)
+        if np.any(band[:, 0] >= band[:, 1]):
+            raise ValueError(f"FeelObjective.peak_band={band.tolist()} needs lower < upper on every surface")
+
+    def reference(self, traj, index: int):
+        """The reference torque trace `T*` (N m) of surface `SURFACES[index]` on `traj`'s grid."""
+        x2 = traj.x2
+        return self.torque_gradient[index] * traj.lateral_acceleration + self.road_torque[index] * x2 / jnp.max(
+            jnp.abs(x2)
+        )
+
+    def residuals(self, torque, traj, indices):
+        """Dimensionless residuals: the trace error relative to the reference's RMS (each
+        surface's sum of squares is its relative mean squared error), then the penalties."""
+        n = torque.shape[-1]
+        out = []
+        # The lower edge and the order compare peaks, which have no per-sample form: a smooth
+        # peak, the log-mean-exp of |T| at a temperature of 1 % of the band's upper edge, whose
+        # derivative spreads over the near-equal peaks instead of jumping between them. It
+        # sits within a few temperatures below the maximum, and does not depend on dt.
+        temperature = PEAK_TEMPERATURE * self.peak_band[jnp.asarray(indices), 1][:, None]
+        peaks = temperature[:, 0] * (jax.nn.logsumexp(jnp.abs(torque) / temperature, axis=-1) - math.log(n))
+        w = self.penalty_weight
+        for row, i in enumerate(indices):
+            ref = self.reference(_row(traj, row), i)
+            scale = jnp.sqrt(jnp.mean(ref**2))
+            out.append((torque[row] - ref) / (scale * math.sqrt(n)))
+            lo, hi = self.peak_band[i, 0], self.peak_band[i, 1]
+            out.append(w * jnp.stack([jax.nn.relu(lo - peaks[row]) / lo]))
+            # The upper edge as a bound on every sample, not on the maximum: "peak <= hi" is the
+            # same statement, but a trace with several near-equal peaks (a sine over several
+            # periods) then gives one smooth penalty instead of a maximum that jumps from peak
+            # to peak between iterates, which made Gauss-Newton alternate (docs/tuning.md).
+            out.append(w * jax.nn.relu(jnp.abs(torque[row]) - hi) / (hi * math.sqrt(n)))
+        for row in range(1, len(indices)):
+            # "less on wet and less still on icy": each surface below the previous one.
+            excess = peaks[row] - (peaks[row - 1] - self.order_margin)
+            out.append(w * jnp.stack([jax.nn.relu(excess) / self.order_margin]))
+        return jnp.concatenate(out)
+
+    def report(self, torque, traj, surfaces) -> dict:
+        """What the feel looks like: per surface the peak torque (N m), the torque gradient
+        against lateral acceleration (N m per m/s^2, least squares), the peak of the road
+        part (N m), the relative RMS error against the reference, and the band and order checks."""
+        torque = np.asarray(torque)
+        out = {}
+        prev_peak = None
+        for row, s in enumerate(surfaces):
+            i = SURFACES.index(s)
+            tr = _row(traj, row)
+            ay = np.asarray(tr.lateral_acceleration)
+            ref = np.asarray(self.reference(tr, i))
+            peak = float(np.max(np.abs(torque[row])))
+            lo, hi = (float(v) for v in np.asarray(self.peak_band[i]))
+            out[s] = dict(
+                peak_torque=peak,
+                torque_gradient=float(ay @ torque[row] / (ay @ ay)),
+                target_torque_gradient=float(self.torque_gradient[i]),
+                relative_rms_error=float(np.sqrt(np.mean((torque[row] - ref) ** 2) / np.mean(ref**2))),
+                peak_band=[lo, hi],
+                in_band=bool(lo <= peak <= hi),
+                below_previous=None if prev_peak is None else bool(peak <= prev_peak - float(self.order_margin)),
+            )
+            prev_peak = peak
+        return out
+
+
+def default_feel() -> FeelObjective:
+    """The project's road feel (docs/tuning.md): 1.5, 1.0 and 0.6 N m per m/s^2 of lateral
+    acceleration and 0.3, 0.2 and 0.1 N m of road texture on dry, wet and icy; peak torque
+    within 1-5 N m on dry, lower by at least 0.2 N m on wet and lower again on icy."""
+    return FeelObjective(
+        torque_gradient=[1.5, 1.0, 0.6],
+        road_torque=[0.3, 0.2, 0.1],
+        peak_band=[[1.0, 5.0], [0.5, 5.0], [0.25, 5.0]],
+        order_margin=0.2,
+        penalty_weight=10.0,
+    )
+
+
+def _row(traj, row):
+    return jax.tree.map(lambda x: x[row], traj)
+
+
+# --------------------------------------------------------------------------------------------
+# The fit problem: residuals of the torque traces as a function of the factors
+# --------------------------------------------------------------------------------------------
+
+
+def _simulate_factors(base: Params, factors, t1, dt, steering=None, road=None):
+    """Trajectories of the stacked `base` parameters with `(a, b, c) = factors` `(S, 3)`, traced;
+    `steering`, `road`: sampled inputs as in `simulate` (rad, m; `None` for the analytic ones)."""
+    from .._simulation.simulate import simulate_batch
+
+    params = eqx.tree_at(lambda p: (p.a, p.b, p.c), base, (factors[:, 0], factors[:, 1], factors[:, 2]))
+    return simulate_batch(params, t1=t1, dt=dt, steering=steering, road=road)
+
+
+class _Problem(eqx.Module):
+    """Residuals of a fit as a function of the scaled factors `y = factors / scale`."""
+
+    base: Params
+    target: "Float[Array, 'S n'] | FeelObjective"  # (S, n) torque (N m), or a FeelObjective
+    target_scale: Float[Array, " S"]  # (S,) RMS of each surface's target torque (N m)
+    scale: Float[Array, "S 3"]  # (S, 3) typical size of each factor (its column's inverse RMS)
+    indices: tuple = eqx.field(static=True)
+    t1: float = eqx.field(static=True)
+    dt: float = eqx.field(static=True)
+    steering: "Float[Array, '...'] | None" = None  # a measured handwheel trace (rad), or None
+    road: "Float[Array, '...'] | None" = None  # a measured road trace (m), or None
+
+    def torque(self, factors):
+        traj = _simulate_factors(self.base, factors, self.t1, self.dt, self.steering, self.road)
+        return traj.feedback_torque, traj
+
+    def raw_residuals(self, factors):
+        """Unscaled residuals: `T - target` (N m) `(S, n)`, or the feel residuals (flat)."""
+        torque, traj = self.torque(factors)
+        if isinstance(self.target, FeelObjective):
+            return self.target.residuals(torque, traj, self.indices)
+        return torque - self.target
+
+    def residuals(self, factors):
+        r = self.raw_residuals(factors)
+        if isinstance(self.target, FeelObjective):
+            return r
+        n = r.shape[-1]
+        return (r / (self.target_scale[:, None] * math.sqrt(n))).ravel()
+
+    def loss(self, factors):
+        """Sum over surfaces of the relative mean squared error (dimensionless)."""
+        return jnp.sum(self.residuals(factors) ** 2)
+
+    def __call__(self, y, args):
+        # The residuals in the scaled factors, for `jaxsbw._fitting.optimise.optimise`.
+        return self.residuals(y * self.scale)
+
+
+# --------------------------------------------------------------------------------------------
+# Public entry points
+# --------------------------------------------------------------------------------------------
+
+
+class FitResult(eqx.Module):
+    """The outcome of [`jaxsbw.fit_scale_factors`][].
+
+    Fields:
+
+    - `surfaces`: the fitted surfaces, in the order of the rows below.
+    - `scale_factors` `(S, 3)`: fitted `(a [A/cm], b [A/rad], c [A/(N m)])` per surface.
+    - `standard_errors` `(S, 3)`: each factor's standard error from the Gauss-Newton
+      approximation of the Hessian, $\\sqrt{\\operatorname{diag}(\\sigma^2 (J^\\top J)^{-1})}$
+      with $J$ the Jacobian of the residuals by `jax.jacfwd` and
+      $\\sigma^2 = \\mathrm{RSS}/(m - 3)$ per surface ($m$ residuals). For a torque target they
+      are in the factors' units; for a feel objective they describe the flatness of the feel
+      loss and are no statistical statement.
+    - `history` `(iterations + 1,)`: the loss at the start and at each iterate the solver
+      takes (dimensionless: the sum over surfaces of the relative mean squared error of the
+      torque); an iterate repeats where a trust-region step was rejected.
+    - `loss`: the loss at `scale_factors`, the best finite iterate; `residual_rms` `(S,)`: RMS torque error (N m) against a torque
+      target (NaN for a feel objective).
+    - `method`, `stop_reason`, `wall_time` (s, compilation included), `t1`, `dt` (s).
+    - `converged` (property): whether the fit converged (`stop_reason` is `"converged"` or
+      `"target"`); a fit that did not issues a `jaxsbw.ConvergenceWarning`.
+    """
+
+    surfaces: tuple
+    scale_factors: Float[np.ndarray, "S 3"]
+    standard_errors: Float[np.ndarray, "S 3"]
+    history: History
+    loss: float
+    residual_rms: Float[np.ndarray, " S"]
+    method: str
+    stop_reason: str
+    wall_time: float
+    t1: float
+    dt: float
+
+    @property
+    def converged(self) -> bool:
+        return is_converged(self.stop_reason)
+
+    def as_dict(self) -> dict:
+        """JSON-ready summary: factors and standard errors per surface, loss, iterations."""
+        return dict(
+            surfaces=list(self.surfaces),
+            scale_factors={
+                s: dict(zip(("a", "b", "c"), map(float, self.scale_factors[i]))) for i, s in enumerate(self.surfaces)
+            },
+            standard_errors={
+                s: dict(zip(("a", "b", "c"), map(float, self.standard_errors[i]))) for i, s in enumerate(self.surfaces)
+            },
+            units=dict(a="A/cm", b="A/rad", c="A/(N m)"),
+            loss=float(self.loss),
+            residual_rms_N_m={s: float(self.residual_rms[i]) for i, s in enumerate(self.surfaces)},
+            iterations=len(self.history) - 1,
+            method=self.method,
+            stop_reason=self.stop_reason,
+            converged=self.converged,
+            wall_time_s=float(self.wall_time),
+            t1=self.t1,
+            dt=self.dt,
+        )
+
+
+def _check_surfaces(surfaces) -> tuple[str, ...]:
+    if isinstance(surfaces, str):
+        surfaces = (surfaces,)
+    surfaces = tuple(surfaces)
+    if not surfaces or any(s not in SURFACES for s in surfaces) or len(set(surfaces)) != len(surfaces):
+        raise ValueError(f"surfaces={surfaces!r} is not allowed; give distinct names from {SURFACES}")
+    # SURFACES order, so that "less on wet, less still on icy" compares neighbours.
+    if isinstance(surfaces, tuple) and list(surfaces) != sorted(surfaces, key=SURFACES.index):
+        raise ValueError(f"surfaces={surfaces!r} must be in SURFACES order {SURFACES}")
+    return surfaces
+
+
+def _check_factors(name, value, n_surfaces):
+    arr = np.asarray(value, dtype=np.float64) if value is not None else None
+    if arr is None:
+        return None
+    if arr.shape != (n_surfaces, 3):
+        raise ValueError(f"{name} has shape {arr.shape}; it must be (len(surfaces), 3) = ({n_surfaces}, 3)")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} contains non-finite values; all must be finite")
+    return arr
+
+
+def _check_target(target, surfaces, n):
+    if isinstance(target, str):
+        if target != "feel":
+            raise ValueError(f"target={target!r} is not allowed; give a torque array or 'feel'")
+        return default_feel()
+    if isinstance(target, FeelObjective):
+        return target
+    arr = np.asarray(target)
+    if not np.issubdtype(arr.dtype, np.number) or np.issubdtype(arr.dtype, np.complexfloating):
+        raise ValueError(f"target has dtype {arr.dtype}; it must be real torques (N m)")
+    if arr.shape != (len(surfaces), n):
+        raise ValueError(
+            f"target has shape {arr.shape}; it must be (len(surfaces), n_samples) = ({len(surfaces)}, {n}), "
+            "the feedback torque (N m) on the simulate grid 0, dt, ..., t1"
+        )
+    bad = ~np.isfinite(arr)
+    if np.any(bad):
+        raise ValueError(
+            f"target contains {int(bad.sum())} non-finite value(s) (first at {np.argwhere(bad)[0].tolist()})"
+        )
+    return jnp.asarray(arr, dtype=jnp.float64)
+
+
+def _build(target, surfaces, t1, dt, init, overrides, steering=None, road=None):
+    from .._simulation.validation import output_grid, raise_on_failure
+
+    require_x64()
+    surfaces = _check_surfaces(surfaces)
+    params = [paper_params(s, **overrides) for s in surfaces]
+    n, dt, _ = output_grid(t1, dt, params[0].ctrl_period)
+    t1 = float(t1)
+    target = _check_target(target, surfaces, n)
+    base = stack_params(params)
+    init = _check_factors("init", init, len(surfaces))
+    if init is None:
+        init = np.array([[float(p.a), float(p.b), float(p.c)] for p in params])
+    steering, road = _check_inputs(steering, road, base, n, dt)
+    traj = jax.block_until_ready(_simulate_jit(base, jnp.asarray(init), t1, dt, steering, road))
+    raise_on_failure(traj, labels=[f"surface {s!r}" for s in surfaces])
+    basis = _basis(traj, base)
+    rms = np.sqrt(np.mean(basis**2, axis=1))  # (S, 3) N m per unit factor
+    scale = np.where(rms > 0, 1.0 / np.where(rms > 0, rms, 1.0), 1.0)
+    if isinstance(target, FeelObjective):
+        target_scale = jnp.ones(len(surfaces))
+    else:
+        ts = np.sqrt(np.mean(np.asarray(target) ** 2, axis=1))
+        target_scale = jnp.asarray(np.where(ts > 0, ts, 1.0))
+    problem = _Problem(
+        base=base,
+        target=target,
+        target_scale=target_scale,
+        scale=jnp.asarray(scale),
+        indices=tuple(SURFACES.index(s) for s in surfaces),
+        t1=t1,
+        dt=dt,
+        steering=steering,
+        road=road,
+    )
+    return problem, surfaces, jnp.asarray(init), traj
+
+
+def _check_inputs(steering, road, base, n, dt):
+    """The sampled inputs, checked as `simulate` checks them (`None` stays `None`)."""
+    from .._simulation.validation import check_trace
+
+    periods = (n - 1) * round(dt / base.ctrl_period)
+    rows = int(np.shape(base.V)[0])
+    return tuple(None if x is None else jnp.asarray(check_trace(name, x, periods=periods, ctrl_period=base.ctrl_period,
+                                                                rows=rows))
+                 for name, x in (("steering", steering), ("road", road)))
+
+
+@eqx.filter_jit
+def _simulate_jit(base, factors, t1, dt, steering=None, road=None):
+    return _simulate_factors(base, factors, t1, dt, steering, road)
+
+
+def _basis(traj, base) -> np.ndarray:
+    """`Kwm (X2 [cm], delta_fw, tau_e)` `(S, n, 3)`: the torque per unit of each factor (N m)."""
+    kwm = np.asarray(base.Kwm)[:, None, None]
+    cols = np.stack([CM_PER_M * np.asarray(traj.x2), np.asarray(traj.delta_fw), np.asarray(traj.tau_e)], axis=-1)
+    return kwm * cols
+
+
+def fit_scale_factors(
+    target,
+    *,
+    surfaces=SURFACES,
+    t1: float,
+    dt: float | None = None,
+    init=None,
+    method: str = "gauss_newton",
+    max_steps: int = 50,
+    rtol: float = 1e-12,
+    atol: float = 1e-14,
+    learning_rate: float = 1e-2,
+    steering=None,
+    road=None,
+    **overrides,
+) -> FitResult:
+    """Fit per-surface Eq. (48) scale factors `(a, b, c)` by gradient through the simulation.
+
+    Each loss evaluation simulates the surfaces in one batch (as [`jaxsbw.simulate_surfaces`][])
+    with the factors as traced leaves of the parameters; derivatives come from `jax.jacfwd`
+    (Gauss-Newton, Levenberg-Marquardt) or `jax.grad` (BFGS, Adam) through the simulation.
+
+    **Arguments:**
+
+    - `target`: the feedback torque (N m) to match, `(len(surfaces), n_samples)` on the
+      `simulate` grid `0, dt, ..., t1`; or `"feel"` for [`jaxsbw.default_feel`][]; or a
+      [`jaxsbw.FeelObjective`][].
+    - `surfaces`: names from `SURFACES`, in that order (default all three).
+    - `t1`, `dt`: the simulated manoeuvre's duration and output interval (s; `dt` a whole
+      multiple of `ctrl_period`, default the period).
+    - `init`: `(len(surfaces), 3)` starting factors (default Table 1's).
+    - `method`: `"gauss_newton"` (`optimistix.GaussNewton`, default: the torque is linear in
+      the factors, so one step solves a torque target), `"lm"` (`optimistix.LevenbergMarquardt`),
+      `"bfgs"` (`optimistix.BFGS`) or `"adam"` (`optax.adam` at `learning_rate` through
+      `optimistix.OptaxMinimiser`); the last two minimise the loss, the sum of squared
+      residuals, all four stepped by the project's optimiser driver (`jaxsbw/_fitting/optimise.py`).
+    - `max_steps`: iteration limit; `rtol`, `atol`: optimistix's termination tolerances.
+    - `steering`, `road`: the manoeuvre's sampled inputs as in [`jaxsbw.simulate`][]
+      (handwheel angles in rad, road heights in m, on the controller's grid; one trace for
+      every surface or one per surface), e.g. from [`jaxsbw.read_trace`][] and
+      [`jaxsbw.resample`][]; `None` for the analytic inputs.
+    - `**overrides`: [`jaxsbw.paper_params`][] overrides applied to every surface (the
+      manoeuvre, the vehicle); `a`, `b`, `c` given here are starting values only if `init`
+      is not.
+
+    **Returns:** a [`jaxsbw.FitResult`][].
+
+    **Raises:** `ValueError` for a target of the wrong shape or with non-finite values, an
+    unknown surface or method, or a bad option; `SimulationError` if a simulation fails.
+    """
+    start = time.perf_counter()
+    if method not in FIT_METHODS:
+        raise ValueError(f"method={method!r} is not allowed; choose one of {FIT_METHODS}")
+    solver = make_solver(method, rtol=rtol, atol=atol, learning_rate=learning_rate)
+    max_steps = check_int("max_steps", max_steps, 1)
+    problem, surfaces, init, _ = _build(target, surfaces, t1, dt, init, overrides, steering, road)
+    run = optimise(problem, solver, init / problem.scale, max_steps=max_steps)
+    history, reason = run.loss, run.stop_reason
+    factors = run.y * problem.scale
+    se, rms = _standard_errors(problem, factors)
+    if not is_converged(reason):
+        warn_unless_converged("jaxsbw.fit_scale_factors", reason, history, advice=_advice(problem, factors, surfaces))
+    return FitResult(
+        surfaces=surfaces,
+        scale_factors=np.asarray(factors),
+        standard_errors=se,
+        history=history,
+        loss=float(np.nanmin(history)) if np.any(np.isfinite(history)) else float("nan"),
+        residual_rms=rms,
+        method=method,
+        stop_reason=reason,
+        wall_time=time.perf_counter() - start,
+        t1=problem.t1,
+        dt=problem.dt,
+    )
+
+
+def _advice(problem: _Problem, factors, surfaces) -> str | None:
+    """What to try after a feel fit that did not converge: where the feel's bounds bind at the
+    result, the loss has a floor and a kink there, which is the usual reason."""
+    if not isinstance(problem.target, FeelObjective):
+        return None
+    traj = _simulate_jit(problem.base, factors, problem.t1, problem.dt)
+    report = problem.target.report(traj.feedback_torque, traj, surfaces)
+    out = [f"{s} peak {r['peak_torque']:.3g} N m outside {r['peak_band']}" for s, r in report.items()
+           if not r["in_band"]]
+    out += [f"{s} not {float(problem.target.order_margin):g} N m below the previous surface" for s, r in report.items()
+            if r["below_previous"] is False]
+    if not out:
+        return None
+    return ("the feel's bounds bind at the result (" + "; ".join(out) + "), so its loss has a floor and a kink "
+            "there: the target asks for more than the bounds allow at this manoeuvre. Loosen peak_band or "
+            "order_margin, lower the manoeuvre's lateral acceleration (steer_amp, V), or take the result as the "
+            "best compromise (its loss falls monotonically); more steps help only slowly")
+
+
+@eqx.filter_jit
+def _residuals_and_jacobian(problem, factors):
+    r = problem.raw_residuals(factors)
+    return r, jax.jacfwd(problem.raw_residuals)(factors)
+
+
+def _standard_errors(problem: _Problem, factors):
+    """Gauss-Newton standard errors, $\\sqrt{\\mathrm{diag}(\\sigma^2 (J^\\top J)^{-1})}$."""
+    r, jac = (np.asarray(x) for x in _residuals_and_jacobian(problem, factors))
+    S = factors.shape[0]
+    se = np.full((S, 3), np.nan)
+    if isinstance(problem.target, FeelObjective):
+        jf = jac.reshape(r.size, S * 3)
+        dof = max(r.size - S * 3, 1)
+        cov = float(r @ r) / dof * np.linalg.pinv(jf.T @ jf)
+        se = np.sqrt(np.abs(np.diag(cov))).reshape(S, 3)
+        return se, np.full(S, np.nan)
+    rms = np.sqrt(np.mean(r**2, axis=1))
+    for s in range(S):
+        # The torque of surface s depends only on its own factors: J is block diagonal.
+        js = jac[s, :, s, :]
+        dof = max(r.shape[1] - 3, 1)
+        cov = float(r[s] @ r[s]) / dof * np.linalg.pinv(js.T @ js)
+        se[s] = np.sqrt(np.abs(np.diag(cov)))
+    return se, rms
+
+
+def fit_loss(factors, target, *, surfaces=SURFACES, t1: float, dt: float | None = None, **overrides):
+    """The loss [`jaxsbw.fit_scale_factors`][] minimises, as a differentiable function of
+    the factors `(len(surfaces), 3)` (for gradient checks and custom optimisers).
+
+    It simulates inside: `jax.grad(fit_loss)` differentiates through the simulation.
+    """
+    problem, _, _, _ = _build(target, surfaces, t1, dt, None, overrides)
+    return problem.loss(jnp.asarray(factors, dtype=jnp.float64))
+
+
+def make_fit_loss(target, *, surfaces=SURFACES, t1: float, dt: float | None = None, **overrides):
+    """`(loss, init)`: the loss of [`jaxsbw.fit_scale_factors`][] as a function of the factors
+    `(len(surfaces), 3)` (A/cm, A/rad, A/(N m)) alone, and Table 1's factors as a start.
+
+    Unlike [`jaxsbw.fit_loss`][], which builds the problem from concrete values at every call,
+    `loss` is an `eqx.Module` holding the built problem: `jax.jit(jax.grad(loss))` compiles
+    once and runs under any transformation (custom optimisers, gradient checks).
+    """
+    problem, _, init, _ = _build(target, surfaces, t1, dt, None, overrides)
+    return _Loss(problem), np.asarray(init)
+
+
+class _Loss(eqx.Module):
+    problem: _Problem
+
+    def __call__(self, factors):
+        return self.problem.loss(factors)
+
+
+def closed_form_factors(target, *, surfaces=SURFACES, t1: float, dt: float | None = None, **overrides):
+    """The least-squares oracle: `(a, b, c)` per surface by `numpy.linalg.lstsq` of the
+    torque target on `Kwm (X2 [cm], delta_fw, tau_e)`, the simulated regressors (Eqs. 48-49).
+
+    **Returns:** `(factors, standard_errors)`, both `(len(surfaces), 3)`, the latter the
+    textbook $\\sqrt{\\mathrm{diag}(s^2 (X^\\top X)^{-1})}$ with $s^2 = \\mathrm{RSS}/(n-3)$.
+    """
+    problem, surfaces, init, traj = _build(target, surfaces, t1, dt, None, overrides)
+    if isinstance(problem.target, FeelObjective):
+        raise ValueError("closed_form_factors needs a torque target array, not a feel objective")
+    basis = _basis(traj, problem.base)
+    y = np.asarray(problem.target)
+    factors, ses = [], []
+    for s in range(len(surfaces)):
+        coef, *_ = np.linalg.lstsq(basis[s], y[s], rcond=None)
+        res = y[s] - basis[s] @ coef
+        s2 = float(res @ res) / max(len(res) - 3, 1)
+        factors.append(coef)
+        ses.append(np.sqrt(np.diag(s2 * np.linalg.inv(basis[s].T @ basis[s]))))
+    return np.asarray(factors), np.asarray(ses)
+
+
+def simulate_factors(factors, *, surfaces=SURFACES, t1: float, dt: float | None = None, steering=None, road=None,
+                     **overrides):
+    """The stacked trajectories of `surfaces` with scale factors `factors` `(S, 3)`
+    (a leading surface axis on every field, as [`jaxsbw.simulate_surfaces`][]); `steering`,
+    `road` as in [`jaxsbw.fit_scale_factors`][]."""
+    from .._simulation.validation import output_grid, raise_on_failure
+
+    surfaces = _check_surfaces(surfaces)
+    base = stack_params([paper_params(s, **overrides) for s in surfaces])
+    n, dt, _ = output_grid(t1, dt, base.ctrl_period)
+    factors = _check_factors("factors", factors, len(surfaces))
+    steering, road = _check_inputs(steering, road, base, n, dt)
+    traj = _simulate_jit(base, jnp.asarray(factors), float(t1), dt, steering, road)
+    raise_on_failure(traj, labels=[f"surface {s!r}" for s in surfaces])
+    return traj
+

@@ -1,0 +1,1 @@
+"""The vehicle models as pure JAX functions (docs/modules.md): parameters, the front-wheel actuator, the bicycle model, the quarter car, tires, driver and road inputs, the position controller and the coupled loop."""

@@ -1,0 +1,1 @@
+"""Reporting: plots and the reproduction of the paper's tables and figures."""

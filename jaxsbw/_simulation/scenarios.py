@@ -1,0 +1,81 @@
+"""Scenarios of a sweep: parsing `grid=` and `samples=`, batched parameters, chunks."""
+
+import dataclasses
+from collections.abc import Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._model.params import Params, implies_relaxation, numeric_names
+
+
+def _as_values(name, values):
+    if isinstance(values, (str, bytes)) or isinstance(values, Mapping):
+        raise ValueError(f"values of {name!r} must be a sequence or array of numbers, not {type(values).__name__}")
+    if isinstance(values, jax.Array):
+        arr = values
+    else:
+        try:
+            arr = np.asarray(values, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"values of {name!r} must be numbers, got {values!r}") from None
+    if arr.ndim != 1 or arr.shape[0] == 0:
+        raise ValueError(f"values of {name!r} must be a non-empty 1-D sequence, got shape {tuple(arr.shape)}")
+    return jnp.asarray(arr, dtype=jnp.float64)
+
+
+def check_names(names) -> None:
+    allowed = numeric_names()
+    for name in names:
+        # ctrl_period is static (it fixes the number of steps): `sweep` runs one program per value.
+        if name not in allowed and name != "ctrl_period":
+            raise ValueError(f"unknown or non-numeric parameter {name!r}; sweepable names: {', '.join(allowed)}, ctrl_period")
+
+
+def scenarios(grid, samples) -> dict:
+    """Swept name -> `(n,)` values: every combination of `grid`, or the rows of `samples`."""
+    if grid is not None and samples is not None:
+        raise ValueError("give grid= or samples=, not both")
+    spec = grid if grid is not None else samples
+    if spec is None:
+        return {}
+    if not isinstance(spec, Mapping) or not spec:
+        raise ValueError("grid= and samples= must be non-empty dicts of parameter name -> values")
+    check_names(spec)
+    values = {k: _as_values(k, v) for k, v in spec.items()}
+    if samples is not None:
+        lengths = {k: v.shape[0] for k, v in values.items()}
+        if len(set(lengths.values())) != 1:
+            raise ValueError(f"every samples= array must have the same length, got {lengths}")
+        return values
+    # Row-major: the last name varies fastest, as itertools.product.
+    mesh = jnp.meshgrid(*values.values(), indexing="ij")
+    return {k: m.reshape(-1) for k, m in zip(values, mesh)}
+
+
+def batched_params(base: Params, swept: dict, n: int) -> Params:
+    """One `Params` whose numeric leaves are `(n,)`; validated as `paper_params` validates."""
+    fields = {f.name: getattr(base, f.name) for f in dataclasses.fields(base)}
+    for name in numeric_names():
+        fields[name] = swept[name] if name in swept else jnp.broadcast_to(jnp.asarray(fields[name]), (n,))
+    if implies_relaxation(swept):  # swept relaxation lengths > 0 need the lag states, as in `paper_params`
+        fields["relaxation"] = True
+    return Params(**fields)  # __check_init__ checks every concrete value, naming the bad one
+
+
+def take(params, start: int, size: int, n: int):
+    """Rows `start .. start + size` of a batched pytree (Params, traces), padded by repeating the last row."""
+    idx = np.minimum(np.arange(start, start + size), n - 1)
+    return jax.tree.map(lambda x: x[idx], params)
+
+
+def describe_base(base: Params, swept) -> str:
+    """The unswept parameters as `name=value ...` (empty when they are traced), for files."""
+    from .._model.params import structure_names
+
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(base)):
+        return ""
+    values = [f"{n}={float(getattr(base, n)):g}" for n in numeric_names() if n not in swept]
+    structure = [f"{f}={getattr(base, f)}" for f in structure_names()]
+    return " ".join(values + structure)

@@ -1,0 +1,474 @@
+"""Simulations of the coupled loop on a uniform grid: one scenario, or every surface at once."""
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._config import require_x64
+from .._custom_types import InputTrace, Signal, StateSignal, StatusCodes
+from .._engine.loop import run
+from .._engine.observers import TrajectoryObserver
+from .._engine.road_feel import PerScenario
+from .._engine.sampling import Traces
+from .._errors import SimulationError, Status
+from .._model.loop import SIGNAL_UNITS
+from .._model.params import (
+    SURFACES,
+    Params,
+    check_params_in_graph,
+    concrete_leaves_checked,
+    numeric_names,
+    paper_params,
+    stack_params,
+)
+from .._model.tire import tire_model
+from .validation import (
+    adaptive_options,
+    check_road_feel,
+    check_trace,
+    is_traced,
+    output_grid,
+    raise_on_failure,
+    refuse_tracers,
+)
+
+
+class Trajectory(eqx.Module):
+    """Every signal of one simulation on the grid `t = 0, dt, ..., t1`.
+
+    Fields (each `(n,)`, or `(batch, n)` from a batched call):
+
+    - `t` (s): sample times.
+    - `delta_sw` (rad): driver's handwheel angle.
+    - `delta_ref` (rad): front-wheel reference, `delta_sw / steering_ratio`.
+    - `delta_fw` (rad): front-wheel angle (actuator output).
+    - `beta` (rad): side-slip angle; `yaw_rate` (rad/s).
+    - `alpha_f` (rad): front slip angle, Eq. (17).
+    - `lateral_acceleration` (m/s^2): `V (dbeta/dt + r)`.
+    - `tau_e` (N m): self-aligning moment, Eq. (31).
+    - `x1`, `x2` (m): sprung and unsprung (front axle) vertical displacement.
+    - `w` (m): road height.
+    - `motor_voltage` (V): the voltage the controller holds from this sample to the next;
+      `motor_current` (A) of the front-wheel motor.
+    - `road_feel_current` (A): feedback-motor current, Eq. (48) or the network.
+    - `feedback_torque` (N m): `Kwm * road_feel_current`, Eq. (49).
+    - `state`: the 14 loop states (see `jaxsbw.STATE_NAMES`) at each sample, `(n, 14)`;
+      with `Params.relaxation` 16 (`jaxsbw.state_names(True)`), `(n, 16)`.
+    - `status` (int): 0 when the simulation succeeded; see `message`.
+    - `num_steps` (int): controller periods simulated (`integrator="exponential"`) or
+      accepted diffrax steps (`"adaptive"`).
+    - `limits`: the bounds [`Trajectory.warnings`][] checks against, per scenario (a
+      `ModelLimits`: `v_max` (V), `lateral_limit` (m/s^2; `mu g` for the linear tire, `inf`
+      for the others), `lr_over_V` (s), `feel_box` (the network's training box, `nan` if
+      none), `abc` (Eq. 48's factors)).
+    - `warnings` (property): one line for each way the run left the model, with its time.
+
+    After a divergence every later sample is `nan`.
+    """
+
+    t: Signal
+    delta_sw: Signal
+    delta_ref: Signal
+    delta_fw: Signal
+    beta: Signal
+    yaw_rate: Signal
+    alpha_f: Signal
+    lateral_acceleration: Signal
+    tau_e: Signal
+    x1: Signal
+    x2: Signal
+    w: Signal
+    motor_voltage: Signal
+    motor_current: Signal
+    road_feel_current: Signal
+    feedback_torque: Signal
+    state: StateSignal
+    status: StatusCodes
+    num_steps: StatusCodes
+    limits: "ModelLimits"
+
+    @property
+    def warnings(self) -> tuple:
+        """Where the result leaves the model, as one-line strings (empty when it does not):
+
+        - the voltage at the limit in more than `SATURATION_WARNING_FRACTION` of the samples
+          (the controller cannot hold the wheel: the tracking error is the actuator's, not
+          the controller's);
+        - the linear tire beyond `mu g` of lateral acceleration (a real tire would slide);
+        - the side slip `beta` or a slip angle beyond `SMALL_ANGLE_LIMIT` (rad), where the
+          bicycle model's small-angle forms (Eqs. 17-23) stop holding;
+        - a road-feel network driven outside the box of its training inputs
+          ([`jaxsbw.RoadFeelMLP`][] `input_box`).
+
+        Each line gives the sample time at which it starts. The status stays `ok` (the
+        numbers are right for the model); a batched trajectory gives one tuple per scenario.
+        Computed from the concrete arrays: not available inside `jit` (a `ValueError` there).
+        """
+        return trajectory_warnings(self)
+
+    @property
+    def ok(self):
+        """`True` where the simulation succeeded (boolean array for a batch; a JAX array when
+        the trajectory is traced, inside `jit` or `vmap`)."""
+        if is_traced(self.status):
+            return self.status == Status.OK
+        return np.asarray(self.status) == Status.OK
+
+    @property
+    def message(self):
+        """Human-readable status of each scenario (concrete trajectories only)."""
+        refuse_tracers("Trajectory.message", self.status, "use Trajectory.ok or Trajectory.status inside jit/vmap")
+        status = np.asarray(self.status)
+        if status.ndim == 0:
+            return Status(int(status)).message
+        return [Status(int(s)).message for s in status.ravel()]
+
+    def signals(self) -> dict:
+        """The recorded signals (not `state`, `status`, `num_steps`) as a dict of arrays."""
+        return {name: getattr(self, name) for name in SIGNAL_UNITS}
+
+
+# Where a result leaves the model (docs/choices.md, "Results that say when they leave the model").
+SATURATION_WARNING_FRACTION = 0.05  # of the samples at the voltage limit
+SMALL_ANGLE_LIMIT = math.radians(10.0)  # rad: tan(x) differs from x by 1% there
+
+
+class ModelLimits(eqx.Module):
+    """The bounds `Trajectory.warnings` checks against, one entry per scenario: `v_max` (V),
+    `lateral_limit` (m/s^2: `mu g` for the linear tire, `inf` otherwise), `lr_over_V` (s),
+    `feel_box` `(2, 6)` (the road-feel network's training box over `(X2 [cm], delta_fw [rad],
+    tau_e [N m], a, b, c)`, `nan` where there is none) and `abc` `(3,)` (Eq. 48's factors).
+    Indexing (`limits[i]`) indexes every field, as a `Trajectory`'s arrays are indexed."""
+
+    v_max: jax.Array
+    lateral_limit: jax.Array
+    lr_over_V: jax.Array
+    feel_box: jax.Array
+    abc: jax.Array
+
+    def __getitem__(self, index):
+        return jax.tree.map(lambda x: x[index], self)
+
+
+def trajectory_warnings(traj: "Trajectory"):
+    """[`Trajectory.warnings`][]: a tuple of strings, or a list of them for a batch."""
+    leaves = [traj.t, traj.motor_voltage, *jax.tree.leaves(traj.limits)]
+    if any(isinstance(x, jax.core.Tracer) for x in leaves):
+        raise ValueError("Trajectory.warnings needs concrete arrays; it is not available inside jit, vmap or grad "
+                         "(read it from the trajectory the call returns)")
+    t = np.asarray(traj.t)
+    if t.ndim == 2:
+        return [trajectory_warnings(jax.tree.map(lambda x: x[i], traj)) for i in range(t.shape[0])]
+    lim = {k: float(np.asarray(getattr(traj.limits, k))) for k in ("v_max", "lateral_limit", "lr_over_V")}
+    out = []
+
+    def first(mask):
+        return float(t[np.argmax(mask)])
+
+    u = np.asarray(traj.motor_voltage)
+    finite = np.isfinite(u)
+    at_limit = finite & (np.abs(u) >= lim["v_max"])
+    fraction = at_limit.sum() / max(int(finite.sum()), 1)
+    if fraction > SATURATION_WARNING_FRACTION:
+        out.append(f"t = {first(at_limit):.3f} s: motor voltage at the limit v_max = {lim['v_max']:g} V in "
+                   f"{100 * fraction:.1f}% of the samples (more than {100 * SATURATION_WARNING_FRACTION:g}%): "
+                   "the actuator cannot hold the wheel")
+    ay = np.abs(np.asarray(traj.lateral_acceleration))
+    over = ay > lim["lateral_limit"]
+    if over.any():
+        out.append(f"t = {first(over):.3f} s: lateral acceleration {np.nanmax(ay):.3g} m/s^2 beyond mu g = "
+                   f"{lim['lateral_limit']:.3g} m/s^2 with the linear tire (a real tire would slide)")
+    box = np.asarray(traj.limits.feel_box)
+    abc = np.asarray(traj.limits.abc)
+    inputs = (("X2", 100 * np.asarray(traj.x2), "cm"), ("delta_fw", np.asarray(traj.delta_fw), "rad"),
+              ("tau_e", np.asarray(traj.tau_e), "N m"), ("a", np.full_like(t, abc[0]), "A/cm"),
+              ("b", np.full_like(t, abc[1]), "A/rad"), ("c", np.full_like(t, abc[2]), "A/(N m)"))
+    for j, (name, x, unit) in enumerate(inputs):
+        lo, hi = box[0, j], box[1, j]
+        outside = (x < lo) | (x > hi)  # False where there is no box (nan)
+        if outside.any():
+            out.append(f"t = {first(outside):.3f} s: road-feel network input {name} = {x[np.argmax(outside)]:.4g} "
+                       f"{unit} outside its training box [{lo:.4g}, {hi:.4g}] {unit} ({100 * outside.mean():.1f}% of "
+                       "the samples)")
+    beta = np.asarray(traj.beta)
+    alpha_r = -beta + lim["lr_over_V"] * np.asarray(traj.yaw_rate)  # Eq. (18)
+    for name, x in (("side slip beta", beta), ("front slip angle alpha_f", np.asarray(traj.alpha_f)),
+                    ("rear slip angle alpha_r", alpha_r)):
+        big = np.abs(x) > SMALL_ANGLE_LIMIT
+        if big.any():
+            out.append(f"t = {first(big):.3f} s: {name} reaches {math.degrees(np.nanmax(np.abs(x))):.1f} deg, beyond "
+                       f"the small-angle model's {math.degrees(SMALL_ANGLE_LIMIT):g} deg")
+    return tuple(out)
+
+
+# ---------------------------------------------------------------------------------------------
+# The batched simulation every entry point calls
+# ---------------------------------------------------------------------------------------------
+
+
+def _feel_box(road_feel, batch):
+    """`(B, 2, 6)`: the training box of the road-feel network's inputs `(X2 [cm], delta_fw
+    [rad], tau_e [N m], a, b, c)`, `nan` where there is none (Eq. 48, a network without a
+    stored box, an input it does not take)."""
+    box = None
+    if isinstance(road_feel, PerScenario):
+        box = getattr(road_feel.networks, "input_box", None)  # (B, 2, n)
+    elif road_feel is not None and getattr(road_feel, "input_box", None) is not None:
+        box = jnp.broadcast_to(road_feel.input_box, (batch,) + road_feel.input_box.shape)
+    out = jnp.full((batch, 2, 6), jnp.nan)
+    if box is None:
+        return out
+    return out.at[:, :, : box.shape[-1]].set(jax.lax.stop_gradient(box))
+
+
+@eqx.filter_jit
+def _simulate_batch(params: Params, road_feel, n: int, dt: float, decimation: int, integrator: str,
+                    adaptive, progress: bool, single: bool = False, traces: Traces = Traces(),
+                    check: tuple[str, ...] = (), throw: bool = False) -> Trajectory:
+    if single:  # one scenario: a batch of one inside the compiled function (no dispatch per leaf)
+        params = jax.tree.map(lambda x: jnp.asarray(x)[None], params)
+        traces = Traces(*(None if x is None else jnp.asarray(x)[None] for x in traces))
+    # Traced parameters and traces are checked here, inside the compiled computation: eager,
+    # jitted and vmapped calls run the same check at the cost of one fused reduction.
+    checked_traces = tuple((name, x) for name, x in zip(Traces._fields, traces) if name in check)
+    params, checked_traces = check_params_in_graph(params, tuple(c for c in check if c not in Traces._fields),
+                                                   checked_traces, single)
+    traces = traces._replace(**dict(checked_traces))
+    (signals, state), status, steps = run(
+        params,
+        n=n,
+        decimation=decimation,
+        integrator=integrator,
+        road_feel=road_feel,
+        observer=TrajectoryObserver(),
+        adaptive=adaptive,
+        progress=progress,
+        traces=traces,
+    )
+    # A NaN signal with the state in bounds (a network's NaN output, say) is a failure too.
+    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v), axis=-1) for v in signals.values()]), axis=0)
+    status = jnp.where((status == Status.OK) & ~finite, Status.NONFINITE_SIGNAL, status).astype(status.dtype)
+    batch = status.shape[0]
+    t = jnp.broadcast_to(jnp.arange(n, dtype=jnp.float64) * dt, (batch, n))
+    linear = tire_model(params.tire).linear
+    limits = ModelLimits(v_max=params.v_max,
+                         lateral_limit=params.mu * params.g if linear else jnp.full_like(params.mu, jnp.inf),
+                         lr_over_V=params.lr / params.V,
+                         feel_box=_feel_box(road_feel, batch), abc=jnp.stack([params.a, params.b, params.c], axis=-1))
+    traj = Trajectory(t=t, **signals, state=state, status=status, num_steps=steps, limits=limits)
+    if throw:  # inside a user's jit or vmap: fail at run time, naming the reason and the scenario
+        traj = fail_if_status(traj, status, single)
+    return jax.tree.map(lambda x: x[0], traj) if single else traj
+
+
+def simulate_batch(params: Params, *, t1, dt=None, steering=None, road=None, road_feel=None, integrator="exponential",
+                   solver=None, rtol=None, atol=None, max_steps=None, adjoint=None, progress=False,
+                   single=False, throw=False) -> Trajectory:
+    """[`jaxsbw.simulate`][] for `params` whose leaves are `(B,)`: a `Trajectory` with a leading
+    axis `B`, without raising for failed scenarios. `road_feel` may be a `PerScenario`;
+    `steering` and `road` one trace `(samples,)` or one per scenario `(B, samples)`.
+    `single=True` takes one scenario's `params` (scalar leaves) and returns no batch axis."""
+    require_x64()
+    if not isinstance(params, Params):
+        raise ValueError(f"params must be a jaxsbw.Params (from paper_params), not {type(params).__name__}")
+    rows = check_batch_shape(params, single)
+    if not isinstance(road_feel, PerScenario):
+        check_road_feel(road_feel)
+    n, dt, decimation = output_grid(t1, dt, params.ctrl_period)
+    adaptive = adaptive_options(integrator, solver, rtol, atol, max_steps, adjoint)
+    traces = Traces(*(None if x is None else check_trace(name, x, periods=(n - 1) * decimation,
+                                                         ctrl_period=params.ctrl_period, rows=rows)
+                      for name, x in (("steering", steering), ("road", road))))
+    # Concrete values are checked here (ValueError), whatever built the Params; traced ones
+    # inside the compiled function.
+    check = concrete_leaves_checked(params) + tuple(name for name, x in zip(Traces._fields, traces) if is_traced(x))
+    traced = is_traced((params, traces, road_feel))
+    try:
+        return _simulate_batch(params, road_feel, n, dt, decimation, integrator, adaptive, bool(progress), single,
+                               traces, check, bool(throw) and traced)
+    except eqx.EquinoxRuntimeError as e:
+        reraise_readable(e)
+        raise
+
+
+def check_batch_shape(params: Params, single: bool) -> int | None:
+    """The number of scenarios of `params` (`None` for one scenario), or `ValueError` in the
+    user's terms when its leaves do not have the shape the entry point takes."""
+    shapes = {name: jnp.shape(getattr(params, name)) for name in numeric_names()}
+    if single:
+        stacked = {k: v for k, v in shapes.items() if v != ()}
+        if stacked:
+            name, shape = next(iter(stacked.items()))
+            raise ValueError(
+                f"params holds several scenarios (parameter {name} has shape {shape}); jaxsbw.simulate takes "
+                "one scenario: use jaxsbw.simulate_batch for a stacked Params, or jax.vmap over simulate"
+            )
+        return None
+    bad = {k: v for k, v in shapes.items() if len(v) != 1}
+    if bad or len(set(shapes.values())) != 1:
+        name, shape = next(iter(bad.items())) if bad else next(iter(shapes.items()))
+        raise ValueError(
+            f"params must hold one value per scenario in every field, all of one length (B,) (parameter {name} has "
+            f"shape {shape}); build it with jaxsbw.stack_params([...]), or pass one scenario to jaxsbw.simulate"
+        )
+    return int(shapes["V"][0])
+
+
+def fail_if_status(traj, status, single: bool):
+    """`traj`, raising at run time where a scenario's `status` is not ok: the reason and, for a
+    batch (or under vmap), the first failing scenario's index."""
+    from .._model.params import batch_position
+
+    rows = status.shape[0]
+    position = batch_position(status).astype(jnp.int64)
+    flat = (jnp.broadcast_to(position, (rows,)) if single
+            else jnp.where(position >= 0, position * rows, 0) + jnp.arange(rows, dtype=jnp.int64))
+    failed = status != Status.OK
+    code = jnp.where(failed, (2**24 - 1 - flat).astype(jnp.int64) << 8 | status.astype(jnp.int64), 0)
+    return eqx.branched_error_if(traj, jnp.any(failed), jnp.max(code), _StatusMessages())
+
+
+class _StatusMessages:
+    def __getitem__(self, code: int) -> str:
+        flat = 2**24 - 1 - (code >> 8)
+        where = "" if flat < 0 else f" for batch index [{flat}]"
+        status = code & 255
+        return (f"jaxsbw.simulate: simulation failed{where}: {Status(status).message} (status {status}); pass "
+                "throw=False to get the trajectory with its status")
+
+    def __len__(self) -> int:
+        return 2**63 - 1
+
+    def __hash__(self) -> int:
+        return 0
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, _StatusMessages)
+
+
+def reraise_readable(error: Exception) -> None:
+    """Equinox's runtime error of a call that ran now (not inside the user's jit), raised again
+    as the documented error: `ValueError` for a bad input, `SimulationError` for a failure."""
+    from .._model.params import InputMessages
+
+    text = str(error)
+    message = InputMessages.last
+    if message is not None and message in text:
+        raise ValueError(message) from None
+    for line in text.splitlines():
+        if line.startswith("equinox.EquinoxRuntimeError: jaxsbw.simulate: "):
+            raise SimulationError(line.removeprefix("equinox.EquinoxRuntimeError: jaxsbw.simulate: ")) from None
+
+
+def simulate(
+    params: Params,
+    *,
+    t1: float,
+    dt: float | None = None,
+    steering: InputTrace | None = None,
+    road: InputTrace | None = None,
+    road_feel=None,
+    integrator: str = "exponential",
+    solver=None,
+    rtol: float | None = None,
+    atol: float | None = None,
+    max_steps: int | None = None,
+    adjoint=None,
+    throw: bool = True,
+    progress: bool = False,
+) -> Trajectory:
+    """Simulate the coupled steer-by-wire loop from rest.
+
+    The position controller runs as an ECU runs it: every `params.ctrl_period` (s) it samples,
+    computes one voltage, clips it and holds it (docs/engine.md); the plant is continuous.
+
+    **Arguments:**
+
+    - `params`: a [`jaxsbw.Params`][], for example `paper_params("dry")`.
+    - `t1`: final time (s), > 0.
+    - `dt`: interval of the output grid (s), a whole multiple of `params.ctrl_period`
+      (default: the period itself, the paper's 1 ms); `dt = 10 ctrl_period` records every
+      tenth sample and leaves the dynamics as they are.
+    - `steering`: `None` for the analytic input of `params.steer_input`, or a measured
+      handwheel trace: angles (rad) at `t_k = k ctrl_period`, `k = 0, 1, ...`, at least
+      `t1 / ctrl_period + 1` of them (longer traces are cut). The controller reads the angle
+      at its samples and computes the rate as an ECU does, `(delta_k - delta_{k-1}) /
+      ctrl_period`, zero at `k = 0` (the analytic inputs use their exact derivative).
+      Differentiable with respect to the trace values.
+    - `road`: `None` for the analytic road of `params.road_input`, or road heights (m) on the
+      same grid, held first-order between samples (the road's rate is the slope of each
+      interval) and integrated exactly with the quarter car; see [`jaxsbw.iso8608_road`][].
+    - `road_feel`: `None` for Eq. (48), or a callable (such as a trained
+      [`jaxsbw.RoadFeelMLP`][]) mapping the `(3,)` input `(X2 [cm], delta_fw [rad],
+      tau_e [N m])` to the feedback-motor current (A).
+    - `integrator`: `"exponential"` (default): the engine's exact step for the linear tire and
+      an exponential Runge-Kutta step for the brush and Magic Formula tires
+      (docs/engine.md); or `"adaptive"`: diffrax integrates the same sampled-data loop over
+      each controller period, the reference the engine is tested against.
+    - `solver`, `rtol`, `atol`, `max_steps`, `adjoint`: only with `integrator="adaptive"`: a
+      diffrax solver (default `Tsit5`), the PID step-size controller's tolerances (default
+      1e-6, 1e-9), the step limit within one controller period (default 4096) and the
+      adjoint (default `RecursiveCheckpointAdjoint`, for `jax.grad`; `diffrax.ForwardMode()`
+      for `jax.jvp` and `jax.jacfwd`).
+    - `throw`: raise [`jaxsbw.SimulationError`][] when the simulation fails; with `False`
+      the failure is reported in `Trajectory.status` instead.
+    - `progress`: print the progress in percent (for long runs).
+
+    **Returns:** a [`jaxsbw.Trajectory`][] on the grid `0, dt, ..., t1`.
+
+    **Raises:** `ValueError` for a bad argument; `SimulationError` for a failed simulation.
+    """
+    traj = simulate_batch(params, t1=t1, dt=dt, steering=steering, road=road, road_feel=road_feel,
+                          integrator=integrator, solver=solver, rtol=rtol, atol=atol, max_steps=max_steps,
+                          adjoint=adjoint, progress=progress, single=True, throw=throw)
+    if throw and not is_traced(traj.status):
+        raise_on_failure(traj)
+    return traj
+
+
+def simulate_surfaces(
+    *,
+    t1: float,
+    dt: float | None = None,
+    steering: InputTrace | None = None,
+    road: InputTrace | None = None,
+    road_feel=None,
+    integrator: str = "exponential",
+    solver=None,
+    rtol: float | None = None,
+    atol: float | None = None,
+    max_steps: int | None = None,
+    adjoint=None,
+    throw: bool = True,
+    progress: bool = False,
+    **overrides,
+) -> Trajectory:
+    """Simulate every surface of `SURFACES` in one batched call.
+
+    Takes the options of [`jaxsbw.simulate`][] and the parameter overrides of
+    [`jaxsbw.paper_params`][] (applied to every surface). `road_feel` may also be a
+    sequence of one network per surface (in `SURFACES` order, all of one architecture).
+    Every field of the returned [`jaxsbw.Trajectory`][] gains a leading axis of length 3 in
+    `SURFACES` order (dry, wet, icy), equal to three separate `simulate` calls. `steering` and
+    `road` are one trace for every surface `(samples,)` or one per surface `(3, samples)`.
+    """
+    if isinstance(road_feel, (list, tuple)):
+        if len(road_feel) != len(SURFACES):
+            raise ValueError(
+                f"road_feel has {len(road_feel)} entries; give one per surface ({len(SURFACES)}, in SURFACES order)"
+            )
+        for law in road_feel:
+            check_road_feel(law)
+        try:
+            road_feel = PerScenario(jax.tree.map(lambda *xs: jnp.stack(xs), *road_feel))
+        except ValueError as e:
+            raise ValueError(f"the per-surface road_feel networks must share one architecture ({e})") from None
+    params = stack_params([paper_params(s, **overrides) for s in SURFACES])
+    traj = simulate_batch(params, t1=t1, dt=dt, steering=steering, road=road, road_feel=road_feel, integrator=integrator, solver=solver,
+                          rtol=rtol, atol=atol, max_steps=max_steps, adjoint=adjoint, progress=progress, throw=throw)
+    if throw and not is_traced(traj.status):
+        raise_on_failure(traj, labels=[f"surface {s!r}" for s in SURFACES])
+    return traj
