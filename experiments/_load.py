@@ -1,6 +1,6 @@
 """The one loader of experiments/ (a folder of scripts, not a package): a script that uses
 another imports it by name, `from _load import sibling; peers = sibling("peers")`. A script
-run as `python experiments/x.py` has this folder on its path; tests/helpers.py puts it there."""
+run as `python experiments/<name>.py` has this folder on its path; tests/helpers.py puts it there."""
 
 import importlib.util
 from pathlib import Path

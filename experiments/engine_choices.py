@@ -28,11 +28,15 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxsbw._engine.observers import MetricsObserver, TrajectoryObserver
 
 import jaxsbw
-from jaxsbw import _engine
 from jaxsbw._engine import autodiff as _autodiff  # private: this benchmark compares the engine's internals
+from jaxsbw._engine.discretisation import Discretisation, discretise
+from jaxsbw._engine.exponential import exponential_advance, matvec
+from jaxsbw._engine.loop import run, time_loop
+from jaxsbw._engine.observers import MetricsObserver, TrajectoryObserver
+from jaxsbw._engine.sampling import Traces, inputs_at
+from jaxsbw._engine.state import engine_rows, initial_state
 
 DEFAULT_OUT = Path("results/engine_choices")
 REF = dict(integrator="adaptive", solver=diffrax.Dopri8(), rtol=1e-10, atol=1e-12)
@@ -72,13 +76,13 @@ def schemes(t1, batch, smoke):
             for name, p in cases.items():
                 n = int(round(t1 / p.ctrl_period)) + 1
                 one = jax.tree.map(lambda x: jnp.asarray(x)[None], p)
-                (sig, _), _, _ = jax.jit(lambda q: _engine.run(q, n=n, decimation=1, integrator="exponential",
+                (sig, _), _, _ = jax.jit(lambda q: run(q, n=n, decimation=1, integrator="exponential",
                                                                road_feel=None, observer=TrajectoryObserver(),
                                                                substeps=substeps, order=order))(one)
                 errors[name] = max(float(np.max(np.abs(np.asarray(sig[k][0]) - np.asarray(getattr(refs[name], k))))
                                          / np.max(np.abs(np.asarray(getattr(refs[name], k)))))
                                    for k in sig if np.max(np.abs(np.asarray(getattr(refs[name], k)))) > 0)
-            fn = jax.jit(lambda q: _engine.run(q, n=n_timing, decimation=1, integrator="exponential", road_feel=None,
+            fn = jax.jit(lambda q: run(q, n=n_timing, decimation=1, integrator="exponential", road_feel=None,
                                                observer=MetricsObserver(dict(jaxsbw.METRICS)), substeps=substeps,
                                                order=order))
             seconds = best_time(lambda: fn(timing_params), 1 if smoke else 3)
@@ -92,7 +96,7 @@ class _SampledStep(diffrax.AbstractSolver):
     `(z, u)`, the engine's rows and the held voltage; the term is never evaluated."""
 
     params: jaxsbw.Params
-    disc: _engine.Discretisation
+    disc: Discretisation
     term_structure = diffrax.AbstractTerm
     interpolation_cls = diffrax.LocalLinearInterpolation
 
@@ -106,9 +110,9 @@ class _SampledStep(diffrax.AbstractSolver):
         # The engine's own controller at sample t / ctrl_period: the held voltage and the reference.
         p = self.params
         k = jnp.asarray(t / p.ctrl_period, jnp.float64)  # the sample index, as the engine counts
-        delta_sw, rate, _ = _engine.inputs_at(z, k, p, "exponential", _engine.Traces())
+        delta_sw, rate, _ = inputs_at(z, k, p, "exponential", Traces())
         ref = delta_sw / p.steering_ratio
-        rows = _engine.engine_rows(p)
+        rows = engine_rows(p)
         v = jaxsbw._model.position_controller.unclipped_voltage(
             ref, rate / p.steering_ratio, z[rows["delta_fw"]], z[rows["p18"]] / p.Jt, z[rows["error_integral"]], p,
             z[rows["q16"]], z[rows["p2"]] / p.Lwa)
@@ -118,9 +122,9 @@ class _SampledStep(diffrax.AbstractSolver):
         z, u = y0
         p = self.params
         _, ref, v = self._voltage(z, t0)
-        rows = _engine.engine_rows(p)
+        rows = engine_rows(p)
         integral = jaxsbw._model.position_controller.next_error_integral(z[rows["error_integral"]], ref, z[rows["delta_fw"]], p, v)
-        z1 = _engine.exponential_advance(self.disc, p, 1)(z, u, integral)
+        z1 = exponential_advance(self.disc, p, 1)(z, u, integral)
         y1 = (z1, self._voltage(z1, t1)[0])
         return y1, None, dict(y0=y0, y1=y1), None, diffrax.RESULTS.successful
 
@@ -136,9 +140,9 @@ def diffrax_driven(t1, smoke):
 
         @jax.jit
         def with_diffrax(p):
-            disc = _engine.discretise(p)
+            disc = discretise(p)
             solver = _SampledStep(p, disc)
-            z0 = _engine.initial_state(p)
+            z0 = initial_state(p)
             u0 = solver._voltage(z0, 0.0)[0]
             ts = jnp.arange(n, dtype=jnp.float64) * 1e-3
             sol = diffrax.diffeqsolve(diffrax.ODETerm(lambda t, y, a: y), solver, t0=0.0, t1=ts[-1], dt0=1e-3,
@@ -150,7 +154,7 @@ def diffrax_driven(t1, smoke):
         def with_scan(p):
             # The engine's loop with what it records (states, voltage, inputs: (n - 1, 17, B)),
             # before the signals are evaluated and laid out per scenario.
-            _, outs, _, _, _ = _engine.time_loop(p, None, _engine.Traces(), n=n, decimation=1,
+            _, outs, _, _, _ = time_loop(p, None, Traces(), n=n, decimation=1,
                                                 integrator="exponential", observer=TrajectoryObserver(),
                                                 adaptive=None, substeps=1, order=4, progress=False)
             return outs
@@ -174,7 +178,7 @@ def layout(smoke):
             jnp.ones((B, 10)), None, length=steps)[0])
         At = jnp.moveaxis(A, 0, -1)
         last = jax.jit(lambda At: jax.lax.scan(
-            lambda y, _: (jnp.concatenate([_engine.matvec(At, y), y[9:]]), None),
+            lambda y, _: (jnp.concatenate([matvec(At, y), y[9:]]), None),
             jnp.ones((10, B)), None, length=steps)[0])
         rows[B] = dict(einsum_scenarios_first_us=best_time(lambda: first(A)) / steps * 1e6,
                        columns_scenarios_last_us=best_time(lambda: last(At)) / steps * 1e6)

@@ -13,10 +13,10 @@ import time
 
 import jax
 import numpy as np
-from jaxsbw._engine.metrics import metric_specs
-from jaxsbw._engine.sampling import Traces
 
 import jaxsbw
+from jaxsbw._engine.metrics import metric_specs
+from jaxsbw._engine.sampling import Traces
 from jaxsbw._simulation import sweep as _sweep
 from jaxsbw._simulation.scenarios import batched_params
 

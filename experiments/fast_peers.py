@@ -38,7 +38,7 @@ from scipy.linalg import expm
 peers = sibling("peers")
 
 METRIC_NAMES = ("peak_feedback_torque", "rms_feedback_torque", "peak_tau_e", "peak_x2", "tracking_rms_error",
-                "peak_motor_voltage", "peak_motor_current")
+                "peak_motor_voltage", "peak_motor_current_incl_start")
 ANTIWINDUP = ("none", "clamp")
 _STEER_CODES = dict(sine=0, step=1)
 _STEP_EDGE = 1e-12  # s: a step that falls on a sample counts as at that sample, as in the engine
@@ -435,7 +435,7 @@ class NumpyLoop:
             q[4], q[5] = q[4] * cr + q[5] * sr, q[5] * cr - q[4] * sr
         return dict(peak_feedback_torque=pk_fb, rms_feedback_torque=np.sqrt(sq_fb / n), peak_tau_e=pk_tau,
                     peak_x2=pk_x2, tracking_rms_error=np.sqrt(sq_err / n), peak_motor_voltage=pk_u,
-                    peak_motor_current=pk_i)
+                    peak_motor_current_incl_start=pk_i)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -10,7 +10,7 @@ import pytest
 from helpers import sampled_data_reference
 
 import jaxsbw
-from jaxsbw import _engine
+from jaxsbw._engine.plant import quarter_car_matrix, steering_matrix
 
 # Scenarios the linear-tire engine must reproduce exactly (to rounding), saturation included.
 LINEAR_CASES = {
@@ -149,8 +149,8 @@ def test_closed_loop_transition_equals_an_independent_construction():
 def test_engine_matrices_are_the_plant():
     """`L y` and the quarter car's matrix equal `plant_vector_field` (linear tire)."""
     p = jaxsbw.paper_params("icy", V=17.0, road_freq=1.7)
-    L = np.asarray(_engine.steering_matrix(p))
-    Q = np.asarray(_engine.quarter_car_matrix(p))
+    L = np.asarray(steering_matrix(p))
+    Q = np.asarray(quarter_car_matrix(p))
     rng = np.random.default_rng(0)
     for t in (0.0, 0.37):
         x = rng.normal(size=13) * 1e-3

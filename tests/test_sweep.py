@@ -173,7 +173,7 @@ def test_save_npz_and_csv(mixed, tmp_path):
         (dict(grid={"V": [10.0]}, workers=0), "workers=0"),
         (dict(grid={"V": [10.0]}, t1=-1.0), "t1=-1.0"),
         (dict(grid={"V": [10.0]}, dt=0.0025), r"dt=0.0025 is not allowed with ctrl_period=0.001"),
-        (dict(grid={"ctrl_period": [1e-3, 2e-3]}, dt=0.003), r"dt=0.003 is not allowed with ctrl_period=0.002"),
+        (dict(grid={"ctrl_period": [1e-3, 2e-3]}, dt=0.003, t1=0.9), r"dt=0.003 is not allowed with ctrl_period=0.002"),
         (dict(grid={"ctrl_period": [1e-3, 2e-3]}, keep_trajectories=True), "needs one output grid"),
         (dict(grid={"ctrl_period": [1e-3, -2e-3]}), "ctrl_period"),
         (dict(grid={"ctrl_period": [1e-3]}, steering=np.zeros(1001)), "ctrl_period cannot be swept with steering"),

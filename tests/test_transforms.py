@@ -136,7 +136,7 @@ FIRST_BAD = r"parameter Gmr=-0.007367 is not allowed; it must be finite and > 0 
 def test_params_built_without_init_are_checked_eager_and_jitted_alike():
     with pytest.raises(ValueError, match="^" + FIRST_BAD):
         jaxsbw.simulate(NEGATED, t1=0.01, throw=False)
-    with pytest.raises(ValueError, match=r"^parameter V=-3.0 is not allowed; it must be finite and > 0 \(m/s\)"):
+    with pytest.raises(ValueError, match=r"^parameter V=-3.0 is not allowed; it must be finite and >= 1 \(m/s\)"):
         jaxsbw.simulate(eqx.tree_at(lambda q: q.V, P, -3.0), t1=0.01)
     # Inside the user's jit the same check runs when the program runs; eqx.filter_jit reports it
     # briefly, plain jax.jit inside a longer runtime error.
@@ -151,7 +151,7 @@ def test_eager_vmap_raises_the_documented_error_with_the_batch_index():
     f = jax.vmap(lambda V: jaxsbw.simulate(P.replace(V=V), t1=0.01).status)
     np.testing.assert_array_equal(f(jnp.array([10.0, 20.0])), [0, 0])
     with pytest.raises(ValueError, match=r"^parameter V=-3 \(at batch index \[2\]\) is not allowed; it must be "
-                                         r"finite and > 0 \(m/s\)"):
+                                         r"finite and >= 1 \(m/s\)"):
         f(jnp.array([10.0, 20.0, -3.0]))
     with pytest.raises(eqx.EquinoxRuntimeError, match=r"parameter V=0 \(at batch index \[1\]\)"):
         eqx.filter_jit(f)(jnp.array([10.0, 0.0, -3.0]))
