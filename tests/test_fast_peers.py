@@ -42,6 +42,7 @@ def test_numba_and_numpy_loops_equal_the_engine_sweep_below_and_at_the_limit():
             assert _rel(metrics[name], engine.metrics[name]) < 1e-9, name
 
 
+@pytest.mark.slow  # the default run keeps the sine sweep below and at the limit
 def test_numba_loop_equals_the_engine_for_a_step_on_a_flat_road():
     base = jaxsbw.paper_params("icy", steer_input="step", steer_amp=0.8, steer_t0=0.2, road_input="flat")
     V = np.array([10.0, 28.0])
@@ -81,6 +82,7 @@ def _clamped_reference(params, t1):
     return float(np.sqrt(np.mean(np.square(errs)))), held
 
 
+@pytest.mark.slow  # the default run keeps the sine sweep below and at the limit
 def test_clamp_antiwindup_holds_the_integral_at_the_limit_as_a_plain_loop_does():
     base = jaxsbw.paper_params("dry")
     params = [base.replace(V=30.0), base.replace(V=8.0)]  # at the limit, and never near it
@@ -109,6 +111,7 @@ def _brush_set():
     return base, V, fp.numba_brush(fp.brush_discretise([base.replace(V=float(v)) for v in V]), 0.4)
 
 
+@pytest.mark.slow  # the default run keeps the sine sweep below and at the limit
 def test_numba_etdrk4_brush_loop_equals_the_engine():
     base, V, metrics = _brush_set()
     engine = jaxsbw.sweep(base, samples=dict(V=V), t1=0.4, progress=False)

@@ -483,6 +483,7 @@ def test_every_reduction_propagates_nan_and_a_nan_signal_fails_the_scenario():
     assert np.all(np.isnan(result.metrics["peak_feedback_torque"]))
 
 
+@pytest.mark.slow  # 45 s of compiling; the period sweep's refusals run by default
 def test_ctrl_period_sweeps_one_program_per_period_and_equals_simulate():
     base = jaxsbw.paper_params("dry")
     rows = dict(ctrl_period=[1e-3, 2e-3, 1e-3, 5e-4], V=[10.0, 12.0, 30.0, 30.0])  # row 2 at the voltage limit
