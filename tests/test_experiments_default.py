@@ -5,7 +5,8 @@ table can always be regenerated (a signature change in the engine fails here, no
 import json
 
 import numpy as np
-from helpers import load_experiment
+import pytest
+from helpers import EXPERIMENTS, load_experiment
 
 
 def test_engine_choices_diffrax_section(tmp_path):
@@ -39,3 +40,15 @@ def test_controller_tracking_reports_a_stable_loop():
     assert len(rows) == 3 and all(np.isfinite(v) for _, _, f in rows for v in f.values())
     # The discrete steering loop over one period is a contraction at every period and stiffness.
     assert all(0 < r < 1 for r in radii.values()), radii
+
+
+_SCRIPTS = sorted(p.stem for p in EXPERIMENTS.glob("*.py") if not p.stem.startswith("_"))
+_LIBRARIES = ("peers", "fast_peers")  # imported by the other scripts; no main of their own
+
+
+@pytest.mark.parametrize("name", _SCRIPTS)
+def test_every_experiment_script_loads_and_has_a_main(name):
+    # Not a smoke run (most scripts have one, above or `-m slow`): the cheap guard that a
+    # refactor of the package has not broken a script's imports or its top-level code.
+    module = load_experiment(name)
+    assert name in _LIBRARIES or callable(getattr(module, "main", None)), f"experiments/{name}.py has no main()"
