@@ -102,6 +102,15 @@ def closed_loop_transition(params: Params):
     return Psi[0, loop, loop]
 
 
+@eqx.filter_jit
+def closed_loop_transitions(params: Params):
+    """[`jaxsbw.closed_loop_transition`][] for a batch: `params` with `(B,)` leaves, `(B, n, n)`."""
+    linear = params.replace(tire="linear", steer_input="sine")
+    Psi, _ = loop_matrices(linear)
+    loop = engine_rows(linear).loop
+    return Psi[:, loop][:, :, loop]
+
+
 def _bmm(x, y):
     """`x @ y` per scenario: `x` `(B, m, j)` or `(B, k, m, j)`, `y` `(B, j, i)`."""
     if x.ndim == 3:

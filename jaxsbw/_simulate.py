@@ -61,7 +61,8 @@ class Trajectory(eqx.Module):
     - `limits`: the bounds [`Trajectory.warnings`][] checks against, per scenario (a
       `ModelLimits`: `v_max` (V), `lateral_limit` (m/s^2; `mu g` for the linear tire, `inf`
       for the others), `lr_over_V` (s), `feel_box` (the network's training box, `nan` if
-      none), `abc` (Eq. 48's factors)).
+      none), `abc` (Eq. 48's factors), `loop_mode` (the sampled loop's dominant mode,
+      `jaxsbw.closed_loop_transition`)).
     - `warnings` (property): one line for each way the run left the model, with its time.
 
     After a divergence every later sample is `nan`.
@@ -99,7 +100,12 @@ class Trajectory(eqx.Module):
         - the side slip `beta` or a slip angle beyond `SMALL_ANGLE_LIMIT` (rad), where the
           bicycle model's small-angle forms (Eqs. 17-23) stop holding;
         - a road-feel network driven outside the box of its training inputs
-          ([`jaxsbw.RoadFeelMLP`][] `input_box`).
+          ([`jaxsbw.RoadFeelMLP`][] `input_box`);
+        - the sampled loop itself unstable (an eigenvalue of [`jaxsbw.closed_loop_transition`][]
+          outside the unit circle) or nearly so (a mode's damping ratio below
+          `LOOP_DAMPING_WARNING`), below the voltage limit; with a nonlinear tire that is the
+          linear tire's loop, the small-slip linearisation, and the line says so. Computed
+          once per call from concrete parameters; no line for a call inside `jit` or `vmap`.
 
         Each line gives the sample time at which it starts. The status stays `ok` (the
         numbers are right for the model); a batched trajectory gives one tuple per scenario.
@@ -132,6 +138,10 @@ class Trajectory(eqx.Module):
 # Where a result leaves the model (docs/choices.md, "Results that say when they leave the model").
 SATURATION_WARNING_FRACTION = 0.05  # of the samples at the voltage limit
 SMALL_ANGLE_LIMIT = math.radians(10.0)  # rad: tan(x) differs from x by 1% there
+# A mode of the sampled loop less damped than this is "nearly unstable": a step rings for
+# more than 1 / (2 pi 0.02) = 8 periods of it. The paper's loop's least damped mode, the
+# actuator's 510 Hz structural pair, has 0.033 (docs/choices.md).
+LOOP_DAMPING_WARNING = 0.02
 
 
 class ModelLimits(eqx.Module):
@@ -146,6 +156,7 @@ class ModelLimits(eqx.Module):
     lr_over_V: jax.Array
     feel_box: jax.Array
     abc: jax.Array
+    loop_mode: jax.Array
 
     def __getitem__(self, index):
         return jax.tree.map(lambda x: x[index], self)
@@ -191,6 +202,7 @@ def trajectory_warnings(traj: "Trajectory"):
             out.append(f"t = {first(outside):.3f} s: road-feel network input {name} = {x[np.argmax(outside)]:.4g} "
                        f"{unit} outside its training box [{lo:.4g}, {hi:.4g}] {unit} ({100 * outside.mean():.1f}% of "
                        "the samples)")
+    out.extend(_loop_warnings(np.asarray(traj.limits.loop_mode)))
     beta = np.asarray(traj.beta)
     alpha_r = -beta + lim["lr_over_V"] * np.asarray(traj.yaw_rate)  # Eq. (18)
     for name, x in (("side slip beta", beta), ("front slip angle alpha_f", np.asarray(traj.alpha_f)),
@@ -200,6 +212,41 @@ def trajectory_warnings(traj: "Trajectory"):
             out.append(f"t = {first(big):.3f} s: {name} reaches {math.degrees(np.nanmax(np.abs(x))):.1f} deg, beyond "
                        f"the small-angle model's {math.degrees(SMALL_ANGLE_LIMIT):g} deg")
     return tuple(out)
+
+
+def _loop_warnings(mode) -> list:
+    """The line for an unstable or nearly unstable sampled loop, from `ModelLimits.loop_mode`."""
+    radius, freq, zeta, growth, linear = (float(x) for x in mode)
+    if not np.isfinite(radius):
+        return []
+    where = "" if linear else " (the linear tire's loop: the small-slip linearisation)"
+    if radius > 1.0:
+        what = f"a real mode grows by {100 * (growth - 1):.3g}% per period" if freq == 0 else (
+            f"mode at {freq:.1f} Hz grows (damping ratio {zeta:.3f}, {100 * (growth - 1):.3g}% per period)")
+        return [f"t = 0.000 s: the closed loop is unstable{where}: {what}, spectral radius {radius:.5f} of "
+                "closed_loop_transition: a small disturbance grows until the voltage limit bounds it"]
+    if zeta < LOOP_DAMPING_WARNING:
+        return [f"t = 0.000 s: the closed loop is nearly unstable{where}: mode at {freq:.1f} Hz with damping ratio "
+                f"{zeta:.3f} (below {LOOP_DAMPING_WARNING:g}), spectral radius {radius:.5f} of closed_loop_transition"]
+    return []
+
+
+def loop_modes(params: Params, single: bool):
+    """`ModelLimits.loop_mode` for concrete `params` (`(B, 5)`, or `(5,)` when `single`): one
+    eigendecomposition of the sampled loop per scenario (numpy)."""
+    from ._blocks import closed_loop_transitions
+
+    linear = 1.0 if tire_model(params.tire).linear else 0.0
+    batched = jax.tree.map(lambda x: jnp.asarray(x)[None], params) if single else params
+    z = np.linalg.eigvals(np.asarray(closed_loop_transitions(batched))).astype(complex)  # (B, n)
+    s = np.log(np.where(z == 0, 1e-300, z)) / np.asarray(params.ctrl_period).reshape(-1, 1)
+    zeta = np.where(np.abs(s) > 0, -s.real / np.maximum(np.abs(s), 1e-300), 1.0)
+    zeta = np.where(np.abs(z) > 1e-12, zeta, 1.0)  # a deadbeat mode is damped
+    worst = np.where(np.abs(z).max(axis=1) > 1.0, np.argmax(np.abs(z), axis=1), np.argmin(zeta, axis=1))
+    pick = lambda x: np.take_along_axis(x, worst[:, None], axis=1)[:, 0]  # noqa: E731
+    freq = np.where(np.abs(pick(z).imag) > 1e-12, np.abs(pick(s)) / (2 * np.pi), 0.0)
+    out = np.stack([np.abs(z).max(axis=1), freq, pick(zeta), np.abs(pick(z)), np.full(z.shape[0], linear)], axis=1)
+    return jnp.asarray(out[0] if single else out)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -252,7 +299,8 @@ def _simulate_batch(params: Params, road_feel, n: int, dt: float, decimation: in
     limits = ModelLimits(v_max=params.v_max,
                          lateral_limit=params.mu * params.g if linear else jnp.full_like(params.mu, jnp.inf),
                          lr_over_V=params.lr / params.V,
-                         feel_box=_feel_box(road_feel, batch), abc=jnp.stack([params.a, params.b, params.c], axis=-1))
+                         feel_box=_feel_box(road_feel, batch), abc=jnp.stack([params.a, params.b, params.c], axis=-1),
+                         loop_mode=jnp.full((batch, 5), jnp.nan))
     traj = Trajectory(t=t, **signals, state=state, status=status, num_steps=steps, limits=limits)
     if throw:  # inside a user's jit or vmap: fail at run time, naming the reason and the scenario
         traj = fail_if_status(traj, status, single)
@@ -282,11 +330,14 @@ def simulate_batch(params: Params, *, t1, dt=None, steering=None, road=None, roa
     check = concrete_leaves_checked(params) + tuple(name for name, x in zip(Traces._fields, traces) if is_traced(x))
     traced = is_traced((params, traces, road_feel))
     try:
-        return _simulate_batch(params, road_feel, n, dt, decimation, integrator, adaptive, bool(progress), single,
+        traj = _simulate_batch(params, road_feel, n, dt, decimation, integrator, adaptive, bool(progress), single,
                                traces, check, bool(throw) and traced)
     except eqx.EquinoxRuntimeError as e:
         reraise_readable(e)
         raise
+    if is_traced(params):
+        return traj
+    return eqx.tree_at(lambda x: x.limits.loop_mode, traj, loop_modes(params, single))
 
 
 def check_batch_shape(params: Params, single: bool) -> int | None:

@@ -223,3 +223,32 @@ def test_the_damped_gain_set_tracks_within_2_percent_at_10_m_s():
     traj = jaxsbw.simulate(jaxsbw.paper_params("dry", **dict(zip(design.GAINS, design.DAMPED))), t1=10.0)
     e = np.asarray(traj.delta_ref - traj.delta_fw)
     assert np.sqrt(np.mean(e**2)) < 0.02 * float(traj.delta_ref.max())
+
+
+def test_warning_for_an_unstable_loop():
+    # With tire relaxation the default gains leave the ~19 Hz tracking mode growing at 20 m/s;
+    # the warning's growth per period must be the one a run without the voltage limit shows.
+    relaxed = jaxsbw.paper_params("dry", V=20.0, relax_f=0.4, relax_r=0.5, v_max=1e12, steer_amp=1e-4)
+    traj = jaxsbw.simulate(relaxed, t1=1.5)
+    loop = [w for w in traj.warnings if "closed loop is unstable" in w]
+    assert len(loop) == 1 and "small-slip" not in loop[0]
+    radius, freq, zeta, growth, linear = np.asarray(traj.limits.loop_mode)
+    z = np.linalg.eigvals(np.asarray(jaxsbw.closed_loop_transition(relaxed)))
+    np.testing.assert_allclose(radius, np.max(np.abs(z)), rtol=1e-12)
+    assert radius > 1.0 and zeta < 0.0 and 15.0 < freq < 25.0 and linear == 1.0
+    assert f"mode at {freq:.1f} Hz grows" in loop[0]
+    # The sine's start excites the mode; its envelope (peaks of the wheel's angular
+    # acceleration, where the 0.5 Hz response is 1400 times weaker) grows by `growth` per period.
+    rate = np.diff(np.asarray(traj.delta_fw), 2)
+    t = np.asarray(traj.t)[2:]
+    early, late = np.abs(rate[(t > 0.8) & (t < 1.0)]).max(), np.abs(rate[(t > 1.3) & (t < 1.5)]).max()
+    np.testing.assert_allclose(np.log(late / early) / 0.5, 1000 * np.log(growth), rtol=0.05)
+    # A nonlinear tire gets the linear tire's loop, said as such; a traced call has no line.
+    brush = jaxsbw.simulate(relaxed.replace(tire="brush", v_max=100.0, steer_amp=0.5), t1=0.05)
+    assert any("small-slip linearisation" in w for w in brush.warnings)
+    # The paper's loop is damped at every speed: no line (its least damped mode is the
+    # actuator's structural pair near 500 Hz).
+    for V in (3.0, 40.0):
+        paper = jaxsbw.simulate(jaxsbw.paper_params("dry", V=V), t1=0.05)
+        assert not any("closed loop" in w for w in paper.warnings)
+        assert np.asarray(paper.limits.loop_mode)[0] < 1.0
