@@ -507,8 +507,10 @@ def paper_params(surface: str = "dry", *, preset: str = "paper", **overrides) ->
     - `surface`: one of `SURFACES` (`"dry"`, `"wet"`, `"icy"`); selects Table 5's tire
       stiffness `k2` (N/m) and road amplitude `w_amp` (m), and Table 1's scale factors
       `a` (A/cm), `b` (A/rad), `c` (A/(N m)).
-    - `preset`: `"paper"` (Table 1's scale factors) or `"tuned"` (the factors tuned to a
-      plausible road feel, `jaxsbw._model.presets`, docs/tuning.md); `**overrides` apply on top.
+    - `preset`: `"paper"` (Table 1's scale factors), `"tuned"` (the factors tuned to a
+      plausible road feel, `jaxsbw._model.presets`, docs/tuning.md) or `"sbw"` (the tuned
+      factors with relaxing tires, `relax_f` 0.4 m and `relax_r` 0.5 m, and the road-wheel
+      gains chosen for them on the sampled loop, docs/choices.md); `**overrides` apply on top.
     - `**overrides`: any field of [`jaxsbw.Params`][] by its name (docs/model.md section 10), for example
       `paper_params("wet", V=25.0, lf=1.1, Caf=90000.0, k2=9000.0)`; also
       `steer_input="sine" | "step" | "ramp_hold"`, `road_input="sine" | "flat"` and
@@ -524,14 +526,16 @@ def paper_params(surface: str = "dry", *, preset: str = "paper", **overrides) ->
     require_x64()
     if surface not in SURFACES:
         raise ValueError(f"surface={surface!r} is not allowed; choose one of {SURFACES}")
-    from .presets import PRESETS, TUNED_SCALE_FACTORS
+    from .presets import PRESETS, SBW_VALUES, TUNED_SCALE_FACTORS
 
     if preset not in PRESETS:
         raise ValueError(f"preset={preset!r} is not allowed; choose one of {PRESETS}")
     _check_names(overrides)
-    tuned = TUNED_SCALE_FACTORS[surface] if preset == "tuned" else {}
-    values = {**_TABLE_4, **_SURFACE_VALUES[surface], **_SURFACE_FRICTION[surface], **tuned, **_PROJECT, **overrides}
-    if "relaxation" not in overrides and _relaxes(overrides):
+    tuned = TUNED_SCALE_FACTORS[surface] if preset in ("tuned", "sbw") else {}
+    sbw = SBW_VALUES if preset == "sbw" else {}
+    values = {**_TABLE_4, **_SURFACE_VALUES[surface], **_SURFACE_FRICTION[surface], **tuned, **_PROJECT, **sbw,
+              **overrides}
+    if "relaxation" not in overrides and _relaxes({**sbw, **overrides}):
         values["relaxation"] = True
     return Params(**values)
 
