@@ -252,3 +252,56 @@ def test_warning_for_an_unstable_loop():
         paper = jaxsbw.simulate(jaxsbw.paper_params("dry", V=V), t1=0.05)
         assert not any("closed loop" in w for w in paper.warnings)
         assert np.asarray(paper.limits.loop_mode)[0] < 1.0
+
+
+def test_the_sbw_preset_meets_the_small_signal_requirements_with_and_without_relaxation():
+    """`preset="sbw"` (docs/choices.md): at 3-40 m/s, with and without the road load, with its
+    relaxing tires and with the paper's tire, the sampled loop is stable; every oscillatory mode
+    between 1 and 100 Hz has a damping ratio >= 0.3, except the vehicle's own modes (those of
+    the bicycle with the wheel held, from `bicycle_state_space`), which keep at least
+    min(0.3, 0.9 of their wheel-held damping); the structural modes (above 300 Hz) are no less
+    damped than open loop. Eigenvalues read here as s = ln(z) / Ts."""
+
+    def oscillatory(params):
+        names = jaxsbw.state_names(params.relaxation)
+        rows = [i for i, n in enumerate(names) if n not in ("x1", "dx1", "x2", "dx2")]  # the quarter car
+        z = np.linalg.eigvals(np.asarray(jaxsbw.closed_loop_transition(params))[np.ix_(rows, rows)])
+        s = np.log(z[z.imag > 1e-12].astype(complex)) / params.ctrl_period
+        return s[np.argsort(np.abs(s))], np.max(np.abs(z))
+
+    zero = dict(ctrl_kp=0.0, ctrl_ki=0.0, ctrl_kd=0.0, ctrl_kt=0.0, ctrl_kc=0.0)
+    for relax in ({}, dict(relax_f=0.0, relax_r=0.0)):
+        for V in (3.0, 5.0, 10.0, 20.0, 40.0):
+            for Cf in (165000.0, 1e-6):
+                params = jaxsbw.paper_params("dry", preset="sbw", V=V, Cf=Cf, **relax)
+                assert params.relaxation == (not relax) and params.ctrl_kt > 0 and params.ctrl_kc > 0
+                s, radius = oscillatory(params)
+                assert radius < 1.0, (V, Cf, relax, radius)
+                f, zeta = np.abs(s) / (2 * np.pi), -s.real / np.abs(s)
+                A = np.asarray(jaxsbw.bicycle_state_space(params)[0])
+                held = [x for x in np.linalg.eigvals(A) if x.imag > 1e-9]
+                vehicle = np.zeros(len(s), bool)
+                for sv in held:
+                    j = np.argmin(np.abs(s - sv) + 1e9 * (vehicle | (f > 300)))
+                    vehicle[j] = True
+                    assert zeta[j] >= min(0.3, 0.9 * -sv.real / abs(sv)), (V, Cf, relax, f[j], zeta[j])
+                band = (f >= 1) & (f <= 100) & ~vehicle
+                assert band.any() and np.all(zeta[band] >= 0.3), (V, Cf, relax, f[band], zeta[band])
+                s0, _ = oscillatory(params.replace(**zero))
+                f0, zeta0 = np.abs(s0) / (2 * np.pi), -s0.real / np.abs(s0)
+                assert np.all(zeta[f > 300] >= zeta0[f0 > 300]), (V, Cf, relax)
+        # The default gains with the same tires: the ~19 Hz mode grows from 5 m/s on.
+        if not relax:
+            _, radius = oscillatory(jaxsbw.paper_params("dry", V=20.0, relax_f=0.4, relax_r=0.5))
+            assert radius > 1.0
+    # And the warning stays quiet for the preset.
+    traj = jaxsbw.simulate(jaxsbw.paper_params("dry", preset="sbw", V=20.0), t1=0.05)
+    assert not any("closed loop" in w for w in traj.warnings)
+
+
+@pytest.mark.slow
+def test_the_sbw_preset_tracks_within_2_percent_at_10_m_s():
+    for relax in ({}, dict(relax_f=0.0, relax_r=0.0)):
+        traj = jaxsbw.simulate(jaxsbw.paper_params("dry", preset="sbw", V=10.0, **relax), t1=10.0)
+        e = np.asarray(traj.delta_ref - traj.delta_fw)
+        assert np.sqrt(np.mean(e**2)) < 0.02 * float(traj.delta_ref.max())
