@@ -237,8 +237,14 @@ def loop_modes(params: Params, single: bool):
     from ._blocks import closed_loop_transitions
 
     linear = 1.0 if tire_model(params.tire).linear else 0.0
-    batched = jax.tree.map(lambda x: jnp.asarray(x)[None], params) if single else params
-    z = np.linalg.eigvals(np.asarray(closed_loop_transitions(batched))).astype(complex)  # (B, n)
+    linear_params = params.replace(tire="linear", steer_input="sine")
+    batched = jax.tree.map(lambda x: jnp.asarray(x)[None], linear_params) if single else linear_params
+    # Padded to a power of two (repeating the first scenario): one compilation serves many sizes.
+    batch = int(jnp.shape(batched.V)[0])
+    rows = np.zeros(1 << (batch - 1).bit_length(), dtype=int)
+    rows[:batch] = np.arange(batch)
+    padded = jax.tree.map(lambda x: jnp.asarray(x)[rows], batched)
+    z = np.linalg.eigvals(np.asarray(closed_loop_transitions(padded))[:batch]).astype(complex)  # (B, n)
     s = np.log(np.where(z == 0, 1e-300, z)) / np.asarray(params.ctrl_period).reshape(-1, 1)
     zeta = np.where(np.abs(s) > 0, -s.real / np.maximum(np.abs(s), 1e-300), 1.0)
     zeta = np.where(np.abs(z) > 1e-12, zeta, 1.0)  # a deadbeat mode is damped

@@ -154,4 +154,4 @@ def test_bench_peers_smoke(tmp_path):
 def test_controller_design_smoke(capsys):
     load_experiment("controller_design").main(smoke=True)
     out = capsys.readouterr().out
-    assert "damped set" in out and "smallest damping ratio 1-100 Hz: 0.3" in out
+    assert "sbw preset" in out and out.count("smallest damping ratio of a steering mode 1-100 Hz: 0.3") == 2
