@@ -34,8 +34,9 @@ def add_simulate_parser(sub):
     p.add_argument(
         "--preset",
         default="paper",
-        choices=["paper", "tuned"],
-        help="scale factors a, b, c of Eq. (48): the paper's Table 1, or tuned to a handwheel torque (docs/tuning.md)",
+        choices=["paper", "tuned", "sbw"],
+        help="scale factors a, b, c of Eq. (48): the paper's Table 1, or tuned to a handwheel torque (docs/tuning.md); "
+        "sbw: the tuned factors with relaxing tires and the road-wheel gains chosen for them (docs/choices.md)",
     )
     p.add_argument("--model", default=None, help="a saved road-feel network to use in place of Eq. (48)")
     p.add_argument("--out", required=True, help=OUT_HELP)
