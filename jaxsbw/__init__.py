@@ -120,6 +120,7 @@ from ._serialise import (
     save_model as save_model,
 )
 from ._simulate import (
+    LOOP_DAMPING_WARNING as LOOP_DAMPING_WARNING,
     SATURATION_WARNING_FRACTION as SATURATION_WARNING_FRACTION,
     SMALL_ANGLE_LIMIT as SMALL_ANGLE_LIMIT,
     ModelLimits as ModelLimits,
