@@ -341,7 +341,7 @@ def simulate_batch(params: Params, *, t1, dt=None, steering=None, road=None, roa
     except eqx.EquinoxRuntimeError as e:
         reraise_readable(e)
         raise
-    if is_traced(params):
+    if is_traced(params) or is_traced(traj.t):  # traced, or concrete values inside a user's jit
         return traj
     return eqx.tree_at(lambda x: x.limits.loop_mode, traj, loop_modes(params, single))
 

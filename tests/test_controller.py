@@ -305,3 +305,11 @@ def test_the_sbw_preset_tracks_within_2_percent_at_10_m_s():
         traj = jaxsbw.simulate(jaxsbw.paper_params("dry", preset="sbw", V=10.0, **relax), t1=10.0)
         e = np.asarray(traj.delta_ref - traj.delta_fw)
         assert np.sqrt(np.mean(e**2)) < 0.02 * float(traj.delta_ref.max())
+
+
+def test_loop_mode_is_nan_inside_jit_with_concrete_params():
+    import jax
+
+    params = jaxsbw.paper_params("dry", V=20.0, relax_f=0.4, relax_r=0.5)
+    mode = jax.jit(lambda: jaxsbw.simulate(params, t1=0.01, throw=False).limits.loop_mode)()
+    assert np.all(np.isnan(np.asarray(mode)))
