@@ -61,6 +61,7 @@ from ._model.loop import (
 
 # --- Simulation: one scenario, the three surfaces, sweeps; results, status and warnings -------
 from ._simulation.simulate import (
+    LOOP_DAMPING_WARNING as LOOP_DAMPING_WARNING,
     SATURATION_WARNING_FRACTION as SATURATION_WARNING_FRACTION,
     SMALL_ANGLE_LIMIT as SMALL_ANGLE_LIMIT,
     ModelLimits as ModelLimits,
