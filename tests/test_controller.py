@@ -313,3 +313,29 @@ def test_loop_mode_is_nan_inside_jit_with_concrete_params():
     params = jaxsbw.paper_params("dry", V=20.0, relax_f=0.4, relax_r=0.5)
     mode = jax.jit(lambda: jaxsbw.simulate(params, t1=0.01, throw=False).limits.loop_mode)()
     assert np.all(np.isnan(np.asarray(mode)))
+
+
+def test_the_loop_modes_are_computed_when_read_not_by_simulate(monkeypatch):
+    # simulate must not pay for the eigendecomposition (it used to cost more than a short run);
+    # reading the warnings computes it, and a trajectory returned from jit gets its line too.
+    import jax
+
+    from jaxsbw._simulation import simulate as module
+
+    calls = []
+    real = module.loop_modes
+    monkeypatch.setattr(module, "loop_modes", lambda params, single: calls.append(single) or real(params, single))
+    relaxed = jaxsbw.paper_params("dry", V=20.0, relax_f=0.4, relax_r=0.5)
+    traj = jaxsbw.simulate(relaxed, t1=0.01, throw=False)
+    jitted = jax.jit(lambda p: jaxsbw.simulate(p, t1=0.01, throw=False))(relaxed)
+    assert calls == []
+    for result in (traj, jitted):
+        assert any("closed loop is unstable" in w for w in result.warnings)
+    assert calls == [True, True]
+    np.testing.assert_array_equal(np.asarray(traj.limits.loop_mode), np.asarray(jitted.limits.loop_mode))
+    # A batch: one eigendecomposition per scenario, each its own line (it grows from 5 m/s).
+    batch = module.simulate_batch(jaxsbw.stack_params([relaxed.replace(V=3.0), relaxed]), t1=0.01)
+    lines = batch.warnings
+    assert len(lines) == 2 and not any("closed loop is unstable" in w for w in lines[0])
+    assert [w for w in lines[1] if "closed loop" in w] == [w for w in traj.warnings if "closed loop" in w]
+    np.testing.assert_allclose(np.asarray(batch.limits.loop_mode)[1], np.asarray(traj.limits.loop_mode), rtol=1e-12)

@@ -64,8 +64,9 @@ class Trajectory(eqx.Module):
     - `limits`: the bounds [`Trajectory.warnings`][] checks against, per scenario (a
       `ModelLimits`: `v_max` (V), `lateral_limit` (m/s^2; `mu g` for the linear tire, `inf`
       for the others), `lr_over_V` (s), `feel_box` (the network's training box, `nan` if
-      none), `abc` (Eq. 48's factors), `loop_mode` (the sampled loop's dominant mode,
-      `jaxsbw.closed_loop_transition`)).
+      none), `abc` (Eq. 48's factors), `params` (the scenario's parameters), and the property
+      `loop_mode` (the sampled loop's dominant mode, `jaxsbw.closed_loop_transition`,
+      computed when read)).
     - `warnings` (property): one line for each way the run left the model, with its time.
 
     After a divergence every later sample is `nan`.
@@ -108,7 +109,8 @@ class Trajectory(eqx.Module):
           outside the unit circle) or nearly so (a mode's damping ratio below
           `LOOP_DAMPING_WARNING`), below the voltage limit; with a nonlinear tire that is the
           linear tire's loop, the small-slip linearisation, and the line says so. Computed
-          once per call from concrete parameters; no line for a call inside `jit` or `vmap`.
+          here, when the warnings are read (one eigendecomposition per scenario), not by
+          `simulate`.
 
         Each line gives the sample time at which it starts. The status stays `ok` (the
         numbers are right for the model); a batched trajectory gives one tuple per scenario.
@@ -151,7 +153,8 @@ class ModelLimits(eqx.Module):
     """The bounds `Trajectory.warnings` checks against, one entry per scenario: `v_max` (V),
     `lateral_limit` (m/s^2: `mu g` for the linear tire, `inf` otherwise), `lr_over_V` (s),
     `feel_box` `(2, 6)` (the road-feel network's training box over `(X2 [cm], delta_fw [rad],
-    tau_e [N m], a, b, c)`, `nan` where there is none) and `abc` `(3,)` (Eq. 48's factors).
+    tau_e [N m], a, b, c)`, `nan` where there is none), `abc` `(3,)` (Eq. 48's factors) and
+    `params` (the scenario's [`jaxsbw.Params`][] as simulated, for the loop's modes).
     Indexing (`limits[i]`) indexes every field, as a `Trajectory`'s arrays are indexed."""
 
     v_max: jax.Array
@@ -159,10 +162,22 @@ class ModelLimits(eqx.Module):
     lr_over_V: jax.Array
     feel_box: jax.Array
     abc: jax.Array
-    loop_mode: jax.Array
+    params: Params
 
     def __getitem__(self, index):
         return jax.tree.map(lambda x: x[index], self)
+
+    @property
+    def loop_mode(self):
+        """The sampled loop's dominant mode, `(5,)` per scenario: spectral radius of
+        [`jaxsbw.closed_loop_transition`][], the mode's frequency (Hz), damping ratio, growth
+        per period, and 1 for the linear tire (0: the small-slip linearisation of a nonlinear
+        one). Computed when read (one eigendecomposition per scenario, numpy): `simulate`
+        does not pay for it. `nan` for traced parameters (inside `jit` or `vmap`)."""
+        shape = jnp.shape(self.params.V)
+        if is_traced(self.params):
+            return jnp.full(shape + (5,), jnp.nan)
+        return loop_modes(self.params, single=shape == ())
 
 
 def trajectory_warnings(traj: "Trajectory"):
@@ -171,16 +186,25 @@ def trajectory_warnings(traj: "Trajectory"):
     if any(isinstance(x, jax.core.Tracer) for x in leaves):
         raise ValueError("Trajectory.warnings needs concrete arrays; it is not available inside jit, vmap or grad "
                          "(read it from the trajectory the call returns)")
-    t = np.asarray(traj.t)
-    if t.ndim == 2:
-        return [trajectory_warnings(jax.tree.map(lambda x: x[i], traj)) for i in range(t.shape[0])]
-    lim = {k: float(np.asarray(getattr(traj.limits, k))) for k in ("v_max", "lateral_limit", "lr_over_V")}
+    # Read back once (indexing device arrays scenario by scenario dispatches an op each), and
+    # the loop's modes for the whole batch at once.
+    modes = np.asarray(traj.limits.loop_mode)
+    traj = jax.tree.map(np.asarray, eqx.tree_at(lambda x: x.limits.params, traj, None))
+    if traj.t.ndim == 2:
+        return [_warnings(jax.tree.map(lambda x: x[i], traj), modes[i]) for i in range(traj.t.shape[0])]
+    return _warnings(traj, modes)
+
+
+def _warnings(traj: "Trajectory", loop_mode) -> tuple:
+    """The warnings of one scenario from its NumPy arrays and its loop mode `(5,)`."""
+    t = traj.t
+    lim = {k: float(getattr(traj.limits, k)) for k in ("v_max", "lateral_limit", "lr_over_V")}
     out = []
 
     def first(mask):
         return float(t[np.argmax(mask)])
 
-    u = np.asarray(traj.motor_voltage)
+    u = traj.motor_voltage
     finite = np.isfinite(u)
     at_limit = finite & (np.abs(u) >= lim["v_max"])
     fraction = at_limit.sum() / max(int(finite.sum()), 1)
@@ -188,15 +212,15 @@ def trajectory_warnings(traj: "Trajectory"):
         out.append(f"t = {first(at_limit):.3f} s: motor voltage at the limit v_max = {lim['v_max']:g} V in "
                    f"{100 * fraction:.1f}% of the samples (more than {100 * SATURATION_WARNING_FRACTION:g}%): "
                    "the actuator cannot hold the wheel")
-    ay = np.abs(np.asarray(traj.lateral_acceleration))
+    ay = np.abs(traj.lateral_acceleration)
     over = ay > lim["lateral_limit"]
     if over.any():
         out.append(f"t = {first(over):.3f} s: lateral acceleration {np.nanmax(ay):.3g} m/s^2 beyond mu g = "
                    f"{lim['lateral_limit']:.3g} m/s^2 with the linear tire (a real tire would slide)")
-    box = np.asarray(traj.limits.feel_box)
-    abc = np.asarray(traj.limits.abc)
-    inputs = (("X2", 100 * np.asarray(traj.x2), "cm"), ("delta_fw", np.asarray(traj.delta_fw), "rad"),
-              ("tau_e", np.asarray(traj.tau_e), "N m"), ("a", np.full_like(t, abc[0]), "A/cm"),
+    box = traj.limits.feel_box
+    abc = traj.limits.abc
+    inputs = (("X2", 100 * traj.x2, "cm"), ("delta_fw", traj.delta_fw, "rad"),
+              ("tau_e", traj.tau_e, "N m"), ("a", np.full_like(t, abc[0]), "A/cm"),
               ("b", np.full_like(t, abc[1]), "A/rad"), ("c", np.full_like(t, abc[2]), "A/(N m)"))
     for j, (name, x, unit) in enumerate(inputs):
         lo, hi = box[0, j], box[1, j]
@@ -205,10 +229,10 @@ def trajectory_warnings(traj: "Trajectory"):
             out.append(f"t = {first(outside):.3f} s: road-feel network input {name} = {x[np.argmax(outside)]:.4g} "
                        f"{unit} outside its training box [{lo:.4g}, {hi:.4g}] {unit} ({100 * outside.mean():.1f}% of "
                        "the samples)")
-    out.extend(_loop_warnings(np.asarray(traj.limits.loop_mode)))
-    beta = np.asarray(traj.beta)
-    alpha_r = -beta + lim["lr_over_V"] * np.asarray(traj.yaw_rate)  # Eq. (18)
-    for name, x in (("side slip beta", beta), ("front slip angle alpha_f", np.asarray(traj.alpha_f)),
+    out.extend(_loop_warnings(loop_mode))
+    beta = traj.beta
+    alpha_r = -beta + lim["lr_over_V"] * traj.yaw_rate  # Eq. (18)
+    for name, x in (("side slip beta", beta), ("front slip angle alpha_f", traj.alpha_f),
                     ("rear slip angle alpha_r", alpha_r)):
         big = np.abs(x) > SMALL_ANGLE_LIMIT
         if big.any():
@@ -238,22 +262,24 @@ def loop_modes(params: Params, single: bool):
     """`ModelLimits.loop_mode` for concrete `params` (`(B, 5)`, or `(5,)` when `single`): one
     eigendecomposition of the sampled loop per scenario (numpy)."""
     linear = 1.0 if tire_model(params.tire).linear else 0.0
-    linear_params = params.replace(tire="linear", steer_input="sine")
-    batched = jax.tree.map(lambda x: jnp.asarray(x)[None], linear_params) if single else linear_params
-    # Padded to a power of two (repeating the first scenario): one compilation serves many sizes.
-    batch = int(jnp.shape(batched.V)[0])
+    # The leaves on the host, `(B,)`, padded to a power of two (repeating the first scenario):
+    # one compilation of the transition per loop structure serves every batch size, and the
+    # padding costs no dispatch of device ops.
+    leaves = {name: np.asarray(getattr(params, name), dtype=np.float64).reshape(-1) for name in numeric_names()}
+    batch = leaves["V"].shape[0]
     rows = np.zeros(1 << (batch - 1).bit_length(), dtype=int)
     rows[:batch] = np.arange(batch)
-    padded = jax.tree.map(lambda x: jnp.asarray(x)[rows], batched)
+    padded = eqx.tree_at(lambda p: [getattr(p, name) for name in leaves], params,
+                         [x[rows] for x in leaves.values()]).replace(tire="linear", steer_input="sine")
     z = np.linalg.eigvals(np.asarray(closed_loop_transitions(padded))[:batch]).astype(complex)  # (B, n)
-    s = np.log(np.where(z == 0, 1e-300, z)) / np.asarray(params.ctrl_period).reshape(-1, 1)
+    s = np.log(np.where(z == 0, 1e-300, z)) / params.ctrl_period
     zeta = np.where(np.abs(s) > 0, -s.real / np.maximum(np.abs(s), 1e-300), 1.0)
     zeta = np.where(np.abs(z) > 1e-12, zeta, 1.0)  # a deadbeat mode is damped
     worst = np.where(np.abs(z).max(axis=1) > 1.0, np.argmax(np.abs(z), axis=1), np.argmin(zeta, axis=1))
     pick = lambda x: np.take_along_axis(x, worst[:, None], axis=1)[:, 0]  # noqa: E731
     freq = np.where(np.abs(pick(z).imag) > 1e-12, np.abs(pick(s)) / (2 * np.pi), 0.0)
     out = np.stack([np.abs(z).max(axis=1), freq, pick(zeta), np.abs(pick(z)), np.full(z.shape[0], linear)], axis=1)
-    return jnp.asarray(out[0] if single else out)
+    return out[0] if single else out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -310,7 +336,7 @@ def _simulate_batch(params: Params, road_feel, n: int, dt: float, decimation: in
                          lateral_limit=params.mu * params.g if linear else jnp.full_like(params.mu, jnp.inf),
                          lr_over_V=params.lr / params.V,
                          feel_box=_feel_box(road_feel, batch), abc=jnp.stack([params.a, params.b, params.c], axis=-1),
-                         loop_mode=jnp.full((batch, 5), jnp.nan))
+                         params=jax.lax.stop_gradient(params))
     traj = Trajectory(t=t, **signals, state=state, status=status, num_steps=steps, limits=limits)
     if throw:  # inside a user's jit or vmap: fail at run time, naming the reason and the scenario
         traj = fail_if_status(traj, status, single)
@@ -345,9 +371,7 @@ def simulate_batch(params: Params, *, t1, dt=None, steering=None, road=None, roa
     except eqx.EquinoxRuntimeError as e:
         reraise_readable(e)
         raise
-    if is_traced(params) or is_traced(traj.t):  # traced, or concrete values inside a user's jit
-        return traj
-    return eqx.tree_at(lambda x: x.limits.loop_mode, traj, loop_modes(params, single))
+    return traj
 
 
 def check_batch_shape(params: Params, single: bool) -> int | None:
