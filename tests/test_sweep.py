@@ -530,3 +530,19 @@ def test_a_sweep_of_16_scenarios_runs_in_one_chunk_per_core(capsys):
                  metrics=["peak_x2"])
     lines = [x for x in capsys.readouterr().err.splitlines() if "chunk" in x]
     assert len(lines) == 2 and "chunk 2/2 (16/16 scenarios)" in lines[-1]
+
+
+def test_the_csv_comment_names_a_trace_as_the_input_it_replaces():
+    # With steering= or road= traces the analytic input does not run: the file must not say
+    # steer_input=sine, nor list the sine's amplitude and frequency as if they had driven it.
+    from jaxsbw._simulation.scenarios import describe_base
+
+    base = jaxsbw.paper_params("dry")
+    analytic = describe_base(base, {"V": None})
+    assert "steer_input=sine" in analytic and " steer_amp=" in analytic and "road_input=sine" in analytic
+    steered = describe_base(base, {"V": None}, steering=np.zeros(11))
+    assert "steer_input=trace" in steered and "steer_amp=" not in steered and "steer_freq=" not in steered
+    assert "road_input=sine" in steered and " w_amp=" in steered and " k2=" in steered and " V=" not in steered
+    both = describe_base(base, {}, steering=np.zeros(11), road=np.zeros(11))
+    assert "road_input=trace" in both and "w_amp=" not in both and "road_freq=" not in both and " V=" in both
+    # sweep passes its traces (tests/test_traces.py checks a sweep's description).

@@ -123,6 +123,8 @@ def test_sweep_and_surfaces_take_one_trace_or_one_per_scenario():
     speeds = [10.0, 20.0, 30.0]
     per = jaxsbw.sweep(params, grid={"V": speeds}, t1=0.5, steering=traces, road=road, keep_trajectories=True,
                        progress=False)
+    # Its files name the traces as the inputs (not the analytic sine they replace).
+    assert "steer_input=trace" in per.base_description and "road_input=trace" in per.base_description
     for i, V in enumerate(speeds):
         one = jaxsbw.simulate(params.replace(V=V), t1=0.5, steering=traces[i], road=road)
         np.testing.assert_allclose(per.trajectories["feedback_torque"][i], one.feedback_torque, rtol=1e-12, atol=1e-9)

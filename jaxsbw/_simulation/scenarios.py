@@ -70,12 +70,20 @@ def take(params, start: int, size: int, n: int):
     return jax.tree.map(lambda x: x[idx], params)
 
 
-def describe_base(base: Params, swept) -> str:
-    """The unswept parameters as `name=value ...` (empty when they are traced), for files."""
+def describe_base(base: Params, swept, steering=None, road=None) -> str:
+    """The unswept parameters as `name=value ...` (empty when they are traced), for files. A
+    steering or road trace replaces the analytic input: `steer_input=trace` (`road_input=trace`)
+    then, without the analytic input's parameters, which drive nothing."""
     from .._model.params import structure_names
 
     if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(base)):
         return ""
-    values = [f"{n}={float(getattr(base, n)):g}" for n in numeric_names() if n not in swept]
-    structure = [f"{f}={getattr(base, f)}" for f in structure_names()]
+    unused = set()
+    if steering is not None:
+        unused |= {"steer_amp", "steer_freq", "steer_t0", "steer_ramp_time", "steer_fade_time"}
+    if road is not None:
+        unused |= {"w_amp", "road_freq"}
+    values = [f"{n}={float(getattr(base, n)):g}" for n in numeric_names() if n not in swept and n not in unused]
+    traced_input = {"steer_input": steering is not None, "road_input": road is not None}
+    structure = [f"{f}={'trace' if traced_input.get(f) else getattr(base, f)}" for f in structure_names()]
     return " ".join(values + structure)

@@ -285,7 +285,7 @@ def sweep(
         trajectories=traj,
         t1=float(t1),
         dt=dt,
-        base_description=describe_base(base_params, swept),
+        base_description=describe_base(base_params, swept, steering, road),
     )
 
 
@@ -331,4 +331,4 @@ def _sweep_periods(base_params: Params, swept: dict, n: int, kwargs: dict) -> Sw
         dt_out = part.dt if dt_out is None or dt_out == part.dt else float("nan")
     return SweepResult(params={k: np.asarray(v) for k, v in swept.items()}, metrics=metrics_out, status=status,
                        metric_specs=specs, trajectories=traj, t1=float(kwargs["t1"]), dt=dt_out,
-                       base_description=describe_base(base_params, swept))
+                       base_description=describe_base(base_params, swept, kwargs["steering"], kwargs["road"]))
