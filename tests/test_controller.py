@@ -318,24 +318,34 @@ def test_loop_mode_is_nan_inside_jit_with_concrete_params():
 def test_the_loop_modes_are_computed_when_read_not_by_simulate(monkeypatch):
     # simulate must not pay for the eigendecomposition (it used to cost more than a short run);
     # reading the warnings computes it, and a trajectory returned from jit gets its line too.
+    # (t1 = 1.5 s: the program test_warning_for_an_unstable_loop compiled.)
     import jax
 
+    from jaxsbw._engine.blocks import closed_loop_transitions
     from jaxsbw._simulation import simulate as module
 
     calls = []
     real = module.loop_modes
     monkeypatch.setattr(module, "loop_modes", lambda params, single: calls.append(single) or real(params, single))
     relaxed = jaxsbw.paper_params("dry", V=20.0, relax_f=0.4, relax_r=0.5)
-    traj = jaxsbw.simulate(relaxed, t1=0.01, throw=False)
+    traj = jaxsbw.simulate(relaxed, t1=1.5, throw=False)
+    slow = jaxsbw.simulate(relaxed.replace(V=3.0), t1=1.5, throw=False)
     jitted = jax.jit(lambda p: jaxsbw.simulate(p, t1=0.01, throw=False))(relaxed)
     assert calls == []
     for result in (traj, jitted):
         assert any("closed loop is unstable" in w for w in result.warnings)
     assert calls == [True, True]
     np.testing.assert_array_equal(np.asarray(traj.limits.loop_mode), np.asarray(jitted.limits.loop_mode))
-    # A batch: one eigendecomposition per scenario, each its own line (it grows from 5 m/s).
-    batch = module.simulate_batch(jaxsbw.stack_params([relaxed.replace(V=3.0), relaxed]), t1=0.01)
+    # A batch: one eigendecomposition for all its scenarios, each its own line (the loop grows
+    # from 5 m/s).
+    batch = jax.tree.map(lambda *x: np.stack(x), slow, traj)
+    calls.clear()
     lines = batch.warnings
-    assert len(lines) == 2 and not any("closed loop is unstable" in w for w in lines[0])
-    assert [w for w in lines[1] if "closed loop" in w] == [w for w in traj.warnings if "closed loop" in w]
+    assert len(lines) == 2 and calls == [False]
+    assert not any("closed loop is unstable" in w for w in lines[0]) and lines[1] == traj.warnings
     np.testing.assert_allclose(np.asarray(batch.limits.loop_mode)[1], np.asarray(traj.limits.loop_mode), rtol=1e-12)
+    # The modes are computed with the road input and the anti-windup law normalised (neither
+    # acts below the limit with the inputs at zero): the same transition as the raw structure's.
+    other = relaxed.replace(road_input="flat", ctrl_antiwindup="none", steer_input="step")
+    raw = np.asarray(closed_loop_transitions(jax.tree.map(lambda x: np.asarray(x)[None], other)))[0]
+    np.testing.assert_allclose(module.loop_modes(other, True)[0], np.max(np.abs(np.linalg.eigvals(raw))), rtol=1e-12)

@@ -269,8 +269,11 @@ def loop_modes(params: Params, single: bool):
     batch = leaves["V"].shape[0]
     rows = np.zeros(1 << (batch - 1).bit_length(), dtype=int)
     rows[:batch] = np.arange(batch)
+    # Below the limit no anti-windup law acts, and the inputs are zero: the structure that
+    # does not change the loop's block is normalised, so that it compiles once.
     padded = eqx.tree_at(lambda p: [getattr(p, name) for name in leaves], params,
-                         [x[rows] for x in leaves.values()]).replace(tire="linear", steer_input="sine")
+                         [x[rows] for x in leaves.values()]).replace(tire="linear", steer_input="sine",
+                                                                     road_input="sine", ctrl_antiwindup="clamp")
     z = np.linalg.eigvals(np.asarray(closed_loop_transitions(padded))[:batch]).astype(complex)  # (B, n)
     s = np.log(np.where(z == 0, 1e-300, z)) / params.ctrl_period
     zeta = np.where(np.abs(s) > 0, -s.real / np.maximum(np.abs(s), 1e-300), 1.0)
