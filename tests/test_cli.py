@@ -94,6 +94,7 @@ def trained(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow  # trains a network (about a minute on busy cores); the train command's bad inputs stay in the default run
 def test_train_writes_model_history_and_plots(trained):
     names = sorted(p.name for p in trained.iterdir())
     assert names == [MANIFEST_NAME, "wet.mlp", "wet_current.png", "wet_history.csv", "wet_loss.png"]

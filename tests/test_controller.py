@@ -129,14 +129,28 @@ def test_warnings_flag_saturation_linear_tire_and_slip():
     assert saturation[0].startswith(f"t = {float(traj.t[np.argmax(np.abs(u) >= 100.0)]):.3f} s")
     ay = np.abs(np.asarray(traj.lateral_acceleration))
     assert (any("beyond mu g" in w for w in traj.warnings)) == bool(np.any(ay > 9.81))
+    # The paper's operating point leaves nothing to report.
+    paper = jaxsbw.simulate(jaxsbw.paper_params("dry"), t1=1.0)
+    assert paper.warnings == ()
+    # A side slip beyond the small-angle model (the brush tire's at 40 m/s, below): the line
+    # gives the first sample beyond 10 deg and the peak.
+    import equinox as eqx
+
+    beta = np.where(np.asarray(paper.t) >= 0.5, 0.3, 0.0)
+    slid = eqx.tree_at(lambda x: x.beta, paper, beta)
+    assert [w for w in slid.warnings if "side slip beta" in w] == [
+        "t = 0.500 s: side slip beta reaches 17.2 deg, beyond the small-angle model's 10 deg"]
+
+
+@pytest.mark.slow  # the brush tire's program; the slip warning's line is checked in the default run above
+def test_warnings_flag_the_brush_tire_sliding_beyond_the_small_angle_model():
     # The brush tire at 40 m/s slides far beyond the small-angle model, status ok.
     brush = jaxsbw.simulate(jaxsbw.paper_params("dry", V=40.0, tire="brush"), t1=2.0)
     assert brush.status == 0
     beta = np.abs(np.asarray(brush.beta))
     assert any("side slip beta" in w for w in brush.warnings) == bool(np.any(beta > math.radians(10)))
+    assert np.any(beta > math.radians(10))
     assert not any("beyond mu g" in w for w in brush.warnings)  # the brush tire saturates itself
-    # The paper's operating point leaves nothing to report.
-    assert jaxsbw.simulate(jaxsbw.paper_params("dry"), t1=1.0).warnings == ()
 
 
 def test_warnings_refuse_tracers():

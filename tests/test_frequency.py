@@ -36,6 +36,7 @@ def _fitted_gains(traj, f, amp, t0, modes=()):
     return gains
 
 
+@pytest.mark.slow  # long simulated sines; test_matches_python_control_on_independently_built_matrices is the default run's oracle
 @pytest.mark.parametrize("input", ["delta_sw", "w"])
 def test_matches_the_steady_state_of_simulated_sines(input):
     params = jaxsbw.paper_params("dry")

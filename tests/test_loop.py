@@ -91,6 +91,7 @@ def test_step_and_ramp_settle_on_the_reference(kind):
     assert np.max(np.abs(traj.motor_voltage)) <= params.v_max + 1e-9
 
 
+@pytest.mark.slow  # tests/test_traces.py checks simulate_surfaces against three simulate calls by default
 def test_simulate_surfaces_equals_three_simulate_calls():
     batch = jaxsbw.simulate_surfaces(t1=1.0, V=15.0)
     assert batch.delta_fw.shape == (3, 1001)
@@ -126,6 +127,7 @@ def test_overrides_reach_the_model():
     np.testing.assert_allclose(A[0, 0], -(90000.0 + 165000.0) / (1300.0 * 25.0))
 
 
+@pytest.mark.slow  # the adaptive program; tests/test_sweep.py reports the step limit by default
 def test_step_limit_of_the_adaptive_integrator_is_reported():
     params = jaxsbw.paper_params("dry")
     with pytest.raises(jaxsbw.SimulationError, match="max_steps"):
@@ -157,6 +159,7 @@ def test_integrator_options_are_checked(kwargs, pattern):
         jaxsbw.simulate(jaxsbw.paper_params("dry"), t1=0.1, **kwargs)
 
 
+@pytest.mark.slow  # a batched network program; tests/test_traces.py checks simulate_surfaces by default
 def test_simulate_surfaces_with_one_network_per_surface(getkey):
     nets = [jaxsbw.RoadFeelMLP(key=getkey()) for _ in jaxsbw.SURFACES]
     batch = jaxsbw.simulate_surfaces(t1=0.2, road_feel=nets)

@@ -57,6 +57,7 @@ def test_metrics_equal_simulate_per_scenario(mixed):
     assert float(result.metrics["peak_motor_voltage"][2]) == pytest.approx(base.v_max)
 
 
+@pytest.mark.slow  # two brush-tire programs; tests/test_traces.py compares kept trajectories with simulate by default
 def test_kept_trajectories_equal_simulate():
     base = jaxsbw.paper_params("dry", tire="brush")
     rows = dict(V=[12.0, 30.0])
@@ -79,6 +80,7 @@ def test_failure_stays_local(mixed):
         assert np.all(np.isfinite(values[:3])), name
 
 
+@pytest.mark.slow  # the adaptive sweep program; the engine against the adaptive reference is in tests/test_engine.py
 def test_adaptive_integrator_gives_the_same_metrics_and_failures():
     base = jaxsbw.paper_params("dry")
     rows = dict(w_amp=[0.009, 5.0, 0.003], V=[10.0, 10.0, 30.0])
@@ -115,6 +117,7 @@ def test_grid_order_chunking_and_padding():
     assert np.all(x2[:, 0] != x2[:, 1]) and np.allclose(tau[:, 0], tau[:, 1], rtol=1e-12)
 
 
+@pytest.mark.slow  # one more sweep program; every reduction is checked by test_every_reduction_propagates_nan...
 def test_custom_metrics_and_odd_grid_length():
     # n - 1 = 277 output intervals: not a multiple of the gradient checkpoints' segment.
     base = jaxsbw.paper_params("icy")
@@ -185,6 +188,7 @@ def test_bad_arguments_raise_before_any_work(kwargs, pattern):
         jaxsbw.sweep(jaxsbw.paper_params("dry"), **kwargs)
 
 
+@pytest.mark.slow  # the heaviest sweep test; tests/test_traces.py differentiates a sweep in the default run
 def test_grad_of_a_sweep_metric_matches_finite_differences():
     base = jaxsbw.paper_params("dry")
 
@@ -245,6 +249,7 @@ def _run_sharded(integrators):
     return out
 
 
+@pytest.mark.slow  # a subprocess with four devices; test_threads_equal_one_worker stays in the default run
 def test_sharded_over_four_cpu_devices_equals_one_device():
     _run_sharded(["exponential"])
 
@@ -391,6 +396,7 @@ def test_bench_sweep_smoke(tmp_path):
     assert r["ratios"]["scipy_over_jaxsbw"] > 1
 
 
+@pytest.mark.slow  # one more sweep program; tests/test_traces.py compares a sweep with simulate by default
 def test_step_input_matches_simulate():
     base = jaxsbw.paper_params("dry", steer_input="step")
     r = jaxsbw.sweep(base, samples={"steer_t0": [0.1, 0.25]}, t1=0.5, progress=False)
@@ -401,6 +407,7 @@ def test_step_input_matches_simulate():
             np.testing.assert_allclose(r.metrics[name][i], expected[name], rtol=1e-10, err_msg=name)
 
 
+@pytest.mark.slow  # one more sweep program; the metrics against simulate stay in the default run
 def test_road_feel_callable_equals_eq48():
     base = jaxsbw.paper_params("wet")
 

@@ -209,6 +209,7 @@ def test_sweep_cli_takes_a_trace_file_and_an_iso8608_road_per_speed(tmp_path, ca
         assert data["metric_peak_feedback_torque"][i] == pytest.approx(float(np.max(np.abs(one.feedback_torque))), rel=1e-12)
 
 
+@pytest.mark.slow  # compiles a fit; the reader itself is tested by default
 def test_fit_simulates_the_measured_inputs_it_is_given():
     t1 = 0.05
     steering = 0.1 * np.sin(np.arange(51) * 0.06)

@@ -57,6 +57,7 @@ def test_traces_equal_an_independent_sampled_data_loop(case):
         assert np.sum(np.abs(ref["motor_voltage"]) == params.v_max) > 10  # the clip is exercised
 
 
+@pytest.mark.slow  # four programs (ramp and step, trace and analytic); the traces against an independent loop stay in the default run
 def test_the_controller_reads_the_backward_difference_of_a_trace():
     # A ramp sampled on the grid: its backward difference is the ramp's slope from k = 1 on and
     # 0 at k = 0, which is what the analytic ramp's exact rate is at those samples (0 at the
@@ -106,6 +107,7 @@ def test_nonlinear_tires_with_traces_match_the_adaptive_reference(tire):
         assert _peak_error(getattr(fast, name), np.asarray(getattr(ref, name))) < 1e-6, name
 
 
+@pytest.mark.slow  # decimation is checked by default in tests/test_engine.py (test_output_interval_only_decimates)
 def test_decimated_output_of_a_trace_run_is_every_tenth_sample():
     params = jaxsbw.paper_params("wet")
     n = _n(params)
