@@ -15,10 +15,13 @@ import jax.numpy as jnp
 import jaxsbw
 
 
-def main():
+def main(cases=((0.01, 20), (10.0, 5)), n=16):
+    """Time each `(t1, repeats)` of `cases` over `n` scenarios; print and return
+    `{(t1, label): (first_ms, median_ms)}`."""
     p = jaxsbw.paper_params("dry")
-    V = jnp.linspace(8.0, 30.0, 16)
-    for t1, reps in ((0.01, 20), (10.0, 5)):
+    V = jnp.linspace(8.0, 30.0, n)
+    results = {}
+    for t1, reps in cases:
         f = lambda v, t1=t1: jaxsbw.simulate(p.replace(V=v), t1=t1).feedback_torque  # noqa: E731
         for label, g in (("eager vmap", jax.vmap(f)), ("jit(vmap)", jax.jit(jax.vmap(f)))):
             t0 = time.perf_counter()
@@ -29,7 +32,9 @@ def main():
                 t0 = time.perf_counter()
                 jax.block_until_ready(g(V))
                 times.append(time.perf_counter() - t0)
+            results[(t1, label)] = (1e3 * first, 1e3 * statistics.median(times))
             print(f"t1={t1:5} s  {label:10}  first {1e3 * first:8.1f} ms   median {1e3 * statistics.median(times):8.2f} ms")
+    return results
 
 
 if __name__ == "__main__":

@@ -35,15 +35,18 @@ def _computations(text):
     return blocks
 
 
-def main(chunk=128, timed=False):
+def main(chunk=128, timed=False, n=10001):
+    """Print the kernels of one chunk of `chunk` scenarios over `n` samples (10 s by default);
+    return the number of `while` loops found."""
     base = jaxsbw.paper_params("dry")
     params = jax.tree.map(np.asarray, batched_params(base, {"V": jax.numpy.linspace(6.0, 34.0, chunk)}, chunk))
-    options = _sweep.SweepOptions(n=10001, decimation=1, specs=metric_specs(None), keep=False,
+    options = _sweep.SweepOptions(n=n, decimation=1, specs=metric_specs(None), keep=False,
                                   integrator="exponential", adaptive=None)
     mesh = _sweep.mesh_of(None)
     compiled = _sweep._run_chunk.lower((params, Traces()), None, options, mesh).compile()
     text = compiled.compiled.as_text()
     blocks = _computations(text)
+    loops = 0
     for line in (x for x in text.splitlines() if " while(" in x):
         body = re.search(r"body=(%[\w.\-]+)", line).group(1)
         trips = re.search(r'known_trip_count":\{"n":"(\d+)"', line)
@@ -54,6 +57,7 @@ def main(chunk=128, timed=False):
             if k:
                 kernels.append(f"{k.group(3)} -> {k.group(2).split('{')[0]}")
         print(f"while body {body}: trip count {trips or '?'}, {len(kernels)} kernels an iteration")
+        loops += 1
         for x in kernels:
             print("   ", x)
     if timed:
@@ -62,8 +66,10 @@ def main(chunk=128, timed=False):
 
         call()
         best = min((lambda s: (call(), time.perf_counter() - s)[1])(time.perf_counter()) for _ in range(3))
-        print(f"chunk of {chunk}, one core: {best * 1e3:.1f} ms, {best / chunk / 10000 * 1e9:.1f} ns per "
-              f"scenario-step, {best / 10000 * 1e6:.2f} us per step")
+        steps = n - 1
+        print(f"chunk of {chunk}, one core: {best * 1e3:.1f} ms, {best / chunk / steps * 1e9:.1f} ns per "
+              f"scenario-step, {best / steps * 1e6:.2f} us per step")
+    return loops
 
 
 if __name__ == "__main__":

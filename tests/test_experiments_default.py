@@ -42,6 +42,29 @@ def test_controller_tracking_reports_a_stable_loop():
     assert all(0 < r < 1 for r in radii.values()), radii
 
 
+@pytest.mark.slow  # eager vmap's first call compiles op by op (seconds): over the smoke set's budget
+def test_eager_vmap_cost_times_both_ways():
+    # The script behind the eager-vmap figure (docs/engine.md): 2 scenarios, 0.01 s, one repeat.
+    results = load_experiment("eager_vmap_cost").main(cases=((0.01, 1),), n=2)
+    assert set(results) == {(0.01, "eager vmap"), (0.01, "jit(vmap)")}
+    assert all(first > 0 and median > 0 for first, median in results.values())
+
+
+def test_engine_kernels_lists_the_time_loop():
+    # The kernels of a chunk of 2 scenarios over 11 samples: the time loop is a while loop.
+    assert load_experiment("engine_kernels").main(chunk=2, n=11) >= 1
+
+
+@pytest.mark.slow  # four programs and two transitions: over the smoke set's budget
+def test_relaxation_table_at_one_speed():
+    # One speed, 0.05 s of sine: with the 0.4/0.5 m lengths the default gains' loop grows at
+    # 20 m/s (docs/choices.md), without them it is damped; the fitted lag is sigma_f / V's order.
+    rows = load_experiment("relaxation").main(speeds=(20.0,), t1=0.05)
+    plain, relaxed = rows
+    assert plain["relax"] == (0.0, 0.0) and plain["spectral_radius"] < 1.0 < relaxed["spectral_radius"]
+    assert 0.3 < relaxed["lag_s"] / relaxed["sigma_over_V_s"] < 3.0
+
+
 _SCRIPTS = sorted(p.stem for p in EXPERIMENTS.glob("*.py") if not p.stem.startswith("_"))
 _LIBRARIES = ("peers", "fast_peers")  # imported by the other scripts; no main of their own
 
