@@ -80,6 +80,7 @@ def test_output_interval_must_be_a_multiple_of_the_period(dt):
         jaxsbw.simulate(jaxsbw.paper_params("dry"), t1=1.0, dt=dt)
 
 
+@pytest.mark.slow  # two more programs; tests/test_params.py checks the period under jit by default
 def test_controller_period_changes_the_dynamics():
     # A slower ECU lags more: the discrete loop at 4 ms is not the one at 1 ms.
     base = jaxsbw.paper_params("dry")

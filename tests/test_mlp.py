@@ -123,6 +123,7 @@ def test_cli_train_prints_normalised_mse(tmp_path, capsys):
     assert re.search(r"iteration +4 +train MSE \S+ A\^2 \(normalised \S+\)", out)
 
 
+@pytest.mark.slow  # trains twice more; the trained fixture's tests stay in the default run
 def test_lm_beats_first_order_in_iterations(sim_data):
     (x, y), val, _ = sim_data
     mses = {}
