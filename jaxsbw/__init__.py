@@ -50,16 +50,27 @@ from ._model.tire import (
     magic_aligning_moment as magic_aligning_moment,
     magic_lateral_force as magic_lateral_force,
 )
+from ._model.road_feel import (
+    AbstractRoadFeel as AbstractRoadFeel,
+    Eq48RoadFeel as Eq48RoadFeel,
+    NetworkRoadFeel as NetworkRoadFeel,
+    PerScenarioRoadFeel as PerScenarioRoadFeel,
+    eq48_current as eq48_current,
+)
 from ._model.loop import (
     SIGNAL_UNITS as SIGNAL_UNITS,
     STATE_NAMES as STATE_NAMES,
-    eq48_current as eq48_current,
     loop_signals as loop_signals,
     plant_vector_field as plant_vector_field,
     state_names as state_names,
 )
 
 # --- Simulation: one scenario, the three surfaces, sweeps; results, status and warnings -------
+from ._engine.integrator import (
+    AbstractIntegrator as AbstractIntegrator,
+    Adaptive as Adaptive,
+    Exponential as Exponential,
+)
 from ._simulation.simulate import (
     LOOP_DAMPING_WARNING as LOOP_DAMPING_WARNING,
     SATURATION_WARNING_FRACTION as SATURATION_WARNING_FRACTION,

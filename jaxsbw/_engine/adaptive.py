@@ -3,7 +3,6 @@ the same held voltage (docs/engine.md).
 """
 
 import diffrax
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 
@@ -14,20 +13,11 @@ from .._model.params import Params
 from .state import engine_rows
 
 
-class AdaptiveOptions(eqx.Module):
-    """The diffrax set-up of `integrator="adaptive"`: solver, tolerances, step limit, adjoint."""
-
-    solver: diffrax.AbstractSolver
-    rtol: float = eqx.field(static=True)
-    atol: float = eqx.field(static=True)
-    max_steps: int = eqx.field(static=True)
-    adjoint: diffrax.AbstractAdjoint
-
-
-def adaptive_advance(p: Params, options: AdaptiveOptions):
+def adaptive_advance(p: Params, options):
     """`advance(z, u, I_next, t_k, segment) -> (z, code, steps)`: diffrax integrates the plant
     of every scenario over `[t_k, t_k + Ts]` with the voltage held; `code` is a status per
-    scenario and `steps` the accepted steps. `segment` `(w_k, s_k)` `(2, B)` is a road trace's
+    scenario and `steps` the accepted steps; `options` is the `Adaptive` integrator (its solver,
+    tolerances, step limit and adjoint, `_engine/integrator.py`). `segment` `(w_k, s_k)` `(2, B)` is a road trace's
     straight line over the period (`None`: the analytic road)."""
 
     def road(t, t0, q, segment):

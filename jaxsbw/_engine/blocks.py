@@ -27,10 +27,12 @@ import numpy as np
 
 from .._model.params import Params
 from .._model.position_controller import next_error_integral
+from .._model.road_feel import Eq48RoadFeel
 from .._model.tire import tire_model
 from . import metrics as _metrics
 from .discretisation import discretise
 from .exponential import exponential_advance
+from .integrator import Exponential
 from .loop import Sample
 from .road_feel import signals_function
 from .sampling import sampled_controller
@@ -43,13 +45,15 @@ SEGMENT = 256  # blocks per segment at most: bounds memory to chunk x 18 x segme
 
 def applies(params: Params, road_feel) -> bool:
     """Whether the loop is autonomous and linear below the limit: sine steering without a
-    fade-in, linear tire, Eq. (48) (a network would make the current nonlinear)."""
+    fade-in, the linear tire, a road-feel law linear in the signals (Eq. 48; a network would make
+    the current nonlinear)."""
     # The fade-in makes the loop time-varying over its first `steer_fade_time` seconds.
     no_fade = not isinstance(params.steer_fade_time, jax.core.Tracer) and bool(np.all(np.asarray(params.steer_fade_time) == 0))
-    return params.steer_input == "sine" and tire_model(params.tire).linear and road_feel is None and no_fade
+    return params.steer_input == "sine" and (not tire_model(params.tire).needs_forcing and road_feel.linear_in_signals
+                                          and no_fade)
 
 
-def loop_matrices(params: Params, names=()):
+def loop_matrices(params: Params, names=(), road_feel=Eq48RoadFeel()):
     """`Psi` `(B, 18, 18)` of one controller period with the clip removed, and `C` `(B, K, 18)`
     of the signals `names` (`tracking_error` among them), from the engine's own step and signals
     (20 rows with relaxation, `engine_rows`). Needs the sine steering (and a sine or flat road),
@@ -58,15 +62,15 @@ def loop_matrices(params: Params, names=()):
     p = eqx.tree_at(lambda q: (q.v_max, q.steer_fade_time), params,
                     (jnp.full_like(params.v_max, jnp.inf), jnp.zeros_like(params.steer_fade_time)))
     advance = exponential_advance(discretise(p), p, 1)
-    signals = signals_function(p, None)
+    signals = signals_function(p, road_feel)
     layout = engine_rows(p)
 
     def step(z):
-        u, ref, _, _, v = sampled_controller(z, 0.0, p, "exponential", unclipped=True)
+        u, ref, _, _, v = sampled_controller(z, 0.0, p, Exponential(), unclipped=True)
         return advance(z, u, next_error_integral(z[layout["error_integral"]], ref, z[layout["delta_fw"]], p, v))
 
     def rows(z):
-        u, _, delta_sw, w = sampled_controller(z, 0.0, p, "exponential")
+        u, _, delta_sw, w = sampled_controller(z, 0.0, p, Exponential())
         s = _metrics.with_tracking_error(signals(Sample(z[layout.loop], u, delta_sw, w)))
         return jnp.stack([s[name] for name in names]) if names else jnp.zeros((0,) + z.shape[1:])
 
@@ -168,8 +172,9 @@ def _power_table(first, powers: _Powers, count):
     return table.reshape(first.shape[:2] + (n1 * n2, n))[:, :, :count]
 
 
-def block_metrics(params: Params, n: int, specs: dict):
-    """Metrics `name -> (B,)` over the controller samples `0 .. n - 1` (each an output sample),
+def block_metrics(params: Params, n: int, specs: dict, road_feel=Eq48RoadFeel()):
+    """Metrics `name -> (B,)` over the controller samples `0 .. n - 1` (each an output sample)
+    with the road-feel law `road_feel` (linear in the signals, `applies`),
     the peak of the unclipped voltage (V) and the peaks of `delta_fw`, `beta`, `x2` (the
     divergence bounds), all `(B,)`."""
     checks = {"_voltage": ("motor_voltage", "peak"), "_delta_fw": ("delta_fw", "peak"), "_beta": ("beta", "peak"),
@@ -181,7 +186,7 @@ def block_metrics(params: Params, n: int, specs: dict):
     every = {**specs_in, **checks}
     names = tuple(sorted({sig for sig, _ in every.values()}))
     col = {name: i for i, name in enumerate(names)}
-    Phi, C = loop_matrices(params, names)
+    Phi, C = loop_matrices(params, names, road_feel)
     z0 = jnp.moveaxis(initial_state(params), -1, 0)  # (B, 18)
     B, width = z0.shape
     s0 = jnp.einsum("bkj,bj->bk", C, z0)

@@ -15,9 +15,8 @@ from .state import engine_rows
 
 # The exponential integrator of the nonlinear tires, by measurement (docs/engine.md,
 # experiments/engine_choices.py): Cox and Matthews' fourth-order ETDRK4, one step per period.
-NONLINEAR_ORDER = 4  # 4 (ETDRK4) or 2 (ETD2RK)
-
-
+NONLINEAR_ORDER = 4
+ETD_ORDERS = (4, 2)  # ETDRK4, ETD2RK
 NONLINEAR_SUBSTEPS = 1
 
 
@@ -57,7 +56,7 @@ def discretise(params: Params, substeps: int = 1, order: int = NONLINEAR_ORDER,
     ETDRK4's phi functions) and the quarter car with its road (docs/engine.md); `road_trace`:
     the road is a sampled trace held first-order ([`jaxsbw._engine.plant.quarter_car_matrix`][]).
     """
-    nonlinear = not tire_model(params.tire).linear
+    nonlinear = tire_model(params.tire).needs_forcing
     h = params.ctrl_period / substeps
     Ls = jax.vmap(steering_matrix)(params)  # (B, 10, 10)
     Qs = jax.vmap(lambda q: quarter_car_matrix(q, road_trace))(params)  # (B, 6, 6)

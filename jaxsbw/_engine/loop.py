@@ -8,9 +8,10 @@ recursion over the samples `t_k = k Ts`:
 2. record the signals at `t_k` (every `decimation`-th sample is an output sample);
 3. advance the plant over `[t_k, t_{k+1}]` with `Vw = u_k` held, and `I_{k+1} = I_k + Ts e_k`.
 
-Only step 3 depends on the integrator (docs/engine.md):
+Only step 3 depends on the integrator, an `AbstractIntegrator` (`_engine/integrator.py`,
+docs/engine.md):
 
-- `"exponential"` (default). With the voltage held, the steering plant (actuator and bicycle,
+- `Exponential()` (default). With the voltage held, the steering plant (actuator and bicycle,
   9 states; 11 with the tires' relaxation) and the quarter car with its sinusoidal road are linear ODEs with constant input,
   so for the linear tire one matrix exponential per scenario gives the next sample exactly,
   saturation included (the clip acts on a number computed once per sample). For the brush and
@@ -20,7 +21,7 @@ Only step 3 depends on the integrator (docs/engine.md):
   through tau_e, beta and r through the axle forces) and depends on two numbers (the slip
   angles the tires act on: the kinematic ones, or with relaxation the lag states), so the
   four stages cost a few small products.
-- `"adaptive"`: diffrax's adaptive solvers integrate the same plant over each period, with the
+- `Adaptive(...)`: diffrax's adaptive solvers integrate the same plant over each period, with the
   same held voltage: the reference the engine is tested against.
 
 Layout, chosen by measurement (docs/engine.md): the scenarios of a batch sit on the last axis.
@@ -40,17 +41,11 @@ from .._errors import Status
 from .._model.actuator import ACTUATOR_STATES
 from .._model.params import Params
 from .._model.position_controller import next_error_integral
-from .._model.tire import tire_model
-from .adaptive import AdaptiveOptions, adaptive_advance
 from .autodiff import checkpointed_scan, per_scenario_jvp
-from .discretisation import NONLINEAR_ORDER, NONLINEAR_SUBSTEPS, discretise
-from .exponential import exponential_advance
+from .integrator import AbstractIntegrator
 from .road_feel import signals_function
 from .sampling import Traces, sample_at, sampled_controller
 from .state import ROAD_ROWS, engine_rows, initial_state, within_bounds
-
-INTEGRATORS = ("exponential", "adaptive")
-
 
 # The steering matrix puts the bicycle's input column at the actuator's last state.
 assert ACTUATOR_STATES[-1] == "delta_fw"
@@ -61,12 +56,9 @@ def run(
     *,
     n: int,
     decimation: int,
-    integrator: str,
+    integrator: AbstractIntegrator,
     road_feel,
     observer,
-    adaptive: AdaptiveOptions | None = None,
-    substeps: int = NONLINEAR_SUBSTEPS,
-    order: int = NONLINEAR_ORDER,
     progress: bool = False,
     traces: Traces = Traces(),
 ):
@@ -76,9 +68,9 @@ def run(
 
     - `params`: a `Params` whose leaves are `(B,)` (one scenario per entry).
     - `n`: output samples `t = 0, dt, ..., (n - 1) dt` with `dt = decimation * ctrl_period`.
-    - `integrator`: `"exponential"` or `"adaptive"` (then `adaptive` holds the diffrax set-up).
-    - `road_feel`: `None` (Eq. 48), a callable on `(3,)`, or `PerScenario(stacked)` for one
-      network per scenario (leading axis `B`).
+    - `integrator`: an `AbstractIntegrator` (`Exponential(...)` or `Adaptive(...)`).
+    - `road_feel`: the law, an `AbstractRoadFeel` (`_model/road_feel.py`): Eq. (48), one
+      network for every scenario, or one per scenario.
     - `observer`: what to keep of the output samples (`_engine/observers.py`): every signal, or
       running reductions.
     - `traces`: sampled steering and road inputs `(B, K + 1)`, `K = (n - 1) decimation`, in
@@ -87,8 +79,7 @@ def run(
     **Returns:** `(observed, status (B,) int32, steps (B,) int32)`; `steps` counts controller
     periods (exponential) or accepted diffrax steps (adaptive).
     """
-    config = dict(n=n, decimation=decimation, integrator=integrator, observer=observer, adaptive=adaptive,
-                  substeps=substeps, order=order, progress=progress)
+    config = dict(n=n, decimation=decimation, integrator=integrator, observer=observer, progress=progress)
     # The signals (and with them the road-feel law) enter the time loop only if the observer
     # reduces them there; otherwise they are evaluated after it, from the recorded samples.
     loop_params = params
@@ -101,7 +92,7 @@ def run(
     # Samples first, scenarios last, as every other array of the loop.
     trace_leaves = [None if x is None else jnp.moveaxis(x, 0, -1) for x in traces]
     present = [x is not None for x in trace_leaves]
-    network_in_loop = observer.signals_in_loop and road_feel is not None
+    weights_in_loop = observer.signals_in_loop and road_feel.weights_outside_params
 
     def rollout(*leaves):
         p = jax.tree.unflatten(treedef, leaves[:n_params])
@@ -112,7 +103,7 @@ def run(
         # Floats only, for the forward-mode rule (the counts are exact in float64).
         return partial, outs, last, code.astype(jnp.float64), steps.astype(jnp.float64)
 
-    if integrator == "exponential" and not network_in_loop:
+    if integrator.per_scenario_derivatives and not weights_in_loop:
         # Derivatives by forward-mode Jacobians of the perturbed parameters (`_engine/autodiff.py`);
         # a network inside the loop has weights shared by every scenario, which that rule
         # does not cover, so it takes JAX's own reverse mode.
@@ -124,8 +115,8 @@ def run(
     return observer.finish(partial, outs, last, n, signals_function(params, road_feel)), status, steps
 
 
-def time_loop(p: Params, signals, traces: Traces, *, n, decimation, integrator, observer, adaptive, substeps, order,
-             progress):
+def time_loop(p: Params, signals, traces: Traces, *, n, decimation, integrator: AbstractIntegrator, observer,
+              progress):
     """The time loop: `(partial, outs, out_last, status, steps)` of `run`.
 
     `code` is each scenario's status, carried through the loop: the first failure (a period
@@ -135,14 +126,8 @@ def time_loop(p: Params, signals, traces: Traces, *, n, decimation, integrator, 
     rows = engine_rows(p)
     road_rows = rows.span(*ROAD_ROWS)
     batch = jnp.shape(p.V)
-    code0 = jnp.full(batch, Status.OK, jnp.int32)
-    if integrator == "exponential":
-        m = 1 if tire_model(p.tire).linear else substeps
-        disc = discretise(p, m, order, road_trace=traces.road is not None)
-        exp_advance = exponential_advance(disc, p, m)
-        code0 = jnp.where(disc.valid, code0, Status.NOT_DISCRETISED)
-    else:
-        ad_advance = adaptive_advance(p, adaptive)
+    advance, valid = integrator.advancer(p, road_trace=traces.road is not None)
+    code0 = jnp.where(valid, jnp.full(batch, Status.OK, jnp.int32), Status.NOT_DISCRETISED)
 
     def period(z, u, code, steps, k):
         """From sample k (state z, its held voltage u) to sample k + 1 and its voltage."""
@@ -154,11 +139,8 @@ def time_loop(p: Params, signals, traces: Traces, *, n, decimation, integrator, 
             w0 = sample_at(traces.road, i)
             segment = jnp.stack([w0, (sample_at(traces.road, i + 1) - w0) / Ts])
             z = jnp.concatenate([z[: road_rows.start], segment, z[road_rows.stop :]])
-        if integrator == "exponential":
-            z, steps = exp_advance(z, u, integral), steps + 1
-        else:
-            z, c, s = ad_advance(z, u, integral, k * Ts, segment)
-            code, steps = jnp.where(code == Status.OK, c, code), steps + s
+        z, c, s = advance(z, u, integral, k * Ts, segment)
+        code, steps = jnp.where(code == Status.OK, c, code), steps + s
         return z, sampled_controller(z, k + 1, p, integrator, traces)[0], code, steps
 
     def observe(partial, code, z, u, k):

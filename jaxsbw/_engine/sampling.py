@@ -32,11 +32,12 @@ def sample_at(trace, k):
     return jax.lax.dynamic_index_in_dim(trace, k, axis=0, keepdims=False)
 
 
-def inputs_at(z, k, p: Params, integrator: str, traces: Traces):
+def inputs_at(z, k, p: Params, integrator, traces: Traces):
     """Handwheel angle, its rate (rad, rad/s) and road height (m) at sample `k` (float).
 
-    The exponential integrator carries the sines in its oscillator rows (exact rotations);
-    the adaptive one evaluates them at `t`: the two paths agree without sharing this code.
+    An integrator with `oscillator_inputs` (the exponential one) carries the sines in the
+    oscillator rows (exact rotations); the adaptive one evaluates them at `t`: the two paths
+    agree without sharing this code. `integrator` is an `AbstractIntegrator`.
     A trace is read at its sample.
     """
     rows = engine_rows(p)
@@ -45,7 +46,7 @@ def inputs_at(z, k, p: Params, integrator: str, traces: Traces):
     if traces.steering is not None:
         delta_sw = sample_at(traces.steering, i)
         rate = (delta_sw - sample_at(traces.steering, jnp.maximum(i - 1, 0))) / p.ctrl_period
-    elif p.steer_input == "sine" and integrator == "exponential":
+    elif p.steer_input == "sine" and integrator.oscillator_inputs:
         # The oscillator carries the sine exactly; the fade-in window multiplies at the sample.
         window, window_rate = fade_in(t, p)
         sine, cosine = z[rows["steer_sin"]], z[rows["steer_cos"]]
@@ -55,14 +56,14 @@ def inputs_at(z, k, p: Params, integrator: str, traces: Traces):
         delta_sw, rate = handwheel_angle(t, p)
     if traces.road is not None:
         w = sample_at(traces.road, i)
-    elif p.road_input == "sine" and integrator == "exponential":
+    elif p.road_input == "sine" and integrator.oscillator_inputs:
         w = z[rows["road_sin"]]
     else:
         w, _ = road_height(t, p)
     return delta_sw, rate, w
 
 
-def sampled_controller(z, k, p: Params, integrator: str, traces: Traces = Traces(), unclipped: bool = False):
+def sampled_controller(z, k, p: Params, integrator, traces: Traces = Traces(), unclipped: bool = False):
     """The controller at sample `k` (a float, `t_k = k Ts`) of state `z`: `(u, delta_ref,
     delta_sw, w)`, the clipped voltage it holds (V), the front-wheel reference (rad), the
     handwheel angle (rad) and the road height (m) there (`motor_voltage` of

@@ -51,16 +51,7 @@ def slip_forces(alpha_f, alpha_r, params: Params):
     trail times the lateral force, `tau_e = Mz(alpha_f) + tm Fy(alpha_f)`, both with
     stiffness `Cf`. For small slip every tire is the linear one.
     """
-    p = params
-    tire = tire_model(p.tire)
-    if tire.linear:  # Eqs. (19)-(23), (31) as printed: no loads, no friction
-        return p.Caf * alpha_f, p.Car * alpha_r, p.Cf * (p.tp + p.tm) * alpha_f
-    Fzf, Fzr = axle_loads(p)
-    Mz = tire.aligning_moment(alpha_f, mu=p.mu, Fz=Fzf, C_alpha=p.Cf, trail=p.tp)
-    tau_e = Mz + p.tm * tire.lateral_force(alpha_f, mu=p.mu, Fz=Fzf, C_alpha=p.Cf)
-    Fyf = tire.lateral_force(alpha_f, mu=p.mu, Fz=Fzf, C_alpha=p.Caf)
-    Fyr = tire.lateral_force(alpha_r, mu=p.mu, Fz=Fzr, C_alpha=p.Car)
-    return Fyf, Fyr, tau_e
+    return tire_model(params.tire).axle_forces(alpha_f, alpha_r, params, axle_loads(params))
 
 
 def tire_slip_angles(state, delta_fw, params: Params):
@@ -86,8 +77,6 @@ def aligning_moment(state, delta_fw, params: Params):
     (`tire_slip_angles`)."""
     p = params
     alpha_f, alpha_r = tire_slip_angles(state, delta_fw, p)
-    if tire_model(p.tire).linear:
-        return p.Cf * (p.tp + p.tm) * alpha_f
     return slip_forces(alpha_f, alpha_r, p)[2]
 
 

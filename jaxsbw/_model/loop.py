@@ -28,13 +28,13 @@ parameter leaves of shape `(B,)` evaluates `B` scenarios at once (the engine's l
 import dataclasses
 import functools
 
-import jax
 import jax.numpy as jnp
 
 from .actuator import ACTUATOR_STATES, actuator_vector_field
 from .bicycle import aligning_moment, bicycle_vector_field, front_slip_angle
 from .params import Params
 from .quarter_car import quarter_car_vector_field
+from .road_feel import road_feel_law
 
 BICYCLE_STATES = ("beta", "r")
 LAG_STATES = ("alpha_f_eff", "alpha_r_eff")  # the tires' relaxation (docs/model.md section 9)
@@ -140,14 +140,6 @@ SIGNAL_UNITS = dict(
 )
 
 
-def eq48_current(x2_cm, delta_fw, tau_e, params: Params):
-    """Road-feel current `I_E = a X2 + b delta_fw + c tau_e` (A), Eq. (48).
-
-    `X2` in cm (as the paper's tables quote it), `delta_fw` in rad, `tau_e` in N m.
-    """
-    return params.a * x2_cm + params.b * delta_fw + params.c * tau_e
-
-
 def plant_vector_field(x, voltage, road, params: Params):
     """Time derivative of the 13 plant states, Eqs. (3)-(9), (13), (17)-(23), (31), (32)-(43).
 
@@ -184,8 +176,9 @@ def loop_signals(state, voltage, delta_sw, w, params: Params, road_feel=None) ->
       `state_names`).
     - `voltage`: the voltage `u_k` (V) the controller computed at this sample and holds.
     - `delta_sw`: the handwheel angle (rad) at the sample; `w`: the road height (m).
-    - `params`: a [`jaxsbw.Params`][]; `road_feel`: `None` for Eq. (48), or a callable on
-      `(X2 [cm], delta_fw [rad], tau_e [N m])` giving the current (A).
+    - `params`: a [`jaxsbw.Params`][]; `road_feel`: the law, a [`jaxsbw.AbstractRoadFeel`][]
+      (`None` for Eq. (48); a callable on `(X2 [cm], delta_fw [rad], tau_e [N m])` giving the
+      current (A) for that network).
 
     **Returns:** a dict with the signals of `jaxsbw.SIGNAL_UNITS` (but `t`).
     """
@@ -196,17 +189,7 @@ def loop_signals(state, voltage, delta_sw, w, params: Params, road_feel=None) ->
     tau_e = aligning_moment(bic, delta_fw, p)
     x2 = state[rows["x2"]]
     x2_cm = CM_PER_M * x2
-    if road_feel is None:
-        current = eq48_current(x2_cm, delta_fw, tau_e, p)
-    else:
-        features = jnp.stack([x2_cm, delta_fw, tau_e])
-        # Rows of scenarios (the engine's layout) map the network over the last axis, unless
-        # the law is mapped already (one network per scenario).
-        if features.ndim == 1 or getattr(road_feel, "mapped", False):
-            current = road_feel(features)
-        else:
-            flat = features.reshape(3, -1)
-            current = jax.vmap(road_feel, in_axes=-1)(flat).reshape(features.shape[1:])
+    current = road_feel_law(road_feel).current(x2_cm, delta_fw, tau_e, p)
     dbeta = bicycle_vector_field(bic, delta_fw, p)[0]
     return dict(
         delta_sw=delta_sw,

@@ -15,6 +15,8 @@ from typing import ClassVar
 
 import equinox as eqx
 import jax.numpy as jnp
+import lineax as lx
+import optimistix as optx
 
 # Pacejka's Magic Formula shape factors (Pacejka, *Tire and Vehicle Dynamics*, 3rd ed., 2012,
 # Sec. 4.3.2; Pacejka and Bakker 1992 give C about 1.3 for the lateral force and about 2.4 for
@@ -158,8 +160,14 @@ class AbstractTire(eqx.Module):
     """
 
     name: ClassVar[str] = "custom"
-    # The paper's tire: the bicycle model then uses Eqs. (19)-(23), (31) as printed.
-    linear: ClassVar[bool] = False
+    # Whether the forces saturate at the friction limit `mu Fz`: then the steady turns end at
+    # `mu g` and the steering torque falls before; a tire that does not saturate runs on
+    # beyond `mu g`, and the simulation says so (`Trajectory.warnings`).
+    saturates: ClassVar[bool] = True
+    # Whether the forces differ from the linear tire's, the linear part of the engine's
+    # exponential step: then the step needs the forcing (ETDRK stages, docs/engine.md); the
+    # linear tire's step is the exact matrix exponential.
+    needs_forcing: ClassVar[bool] = True
 
     @abc.abstractmethod
     def lateral_force(self, alpha, *, mu, Fz, C_alpha):
@@ -170,13 +178,50 @@ class AbstractTire(eqx.Module):
     def aligning_moment(self, alpha, *, mu, Fz, C_alpha, trail):
         """The tire's own aligning moment (N m), with pneumatic trail `trail` (m) at zero slip."""
 
+    def lateral_limit(self, mu, g):
+        """The largest steady lateral acceleration (m/s^2) on friction `mu` (-) with gravity
+        `g` (m/s^2): `mu g` for a tire that saturates (both axles saturate at once, their loads
+        being in the ratio of their steady forces), `inf` for one that does not."""
+        return mu * g if self.saturates else jnp.full_like(mu, jnp.inf)
+
+    def axle_forces(self, alpha_f, alpha_r, p, loads):
+        """`(Fy_f, Fy_r, tau_e)` (N, N, N m) at the slip angles `alpha_f`, `alpha_r` (rad) of the
+        parameters `p` (a `Params`) with axle loads `loads = (Fz_f, Fz_r)` (N): the saturating
+        forces with each axle's cornering stiffness, and the aligning moment the tire's own
+        (pneumatic trail `tp` at zero slip) plus the mechanical trail times the lateral force,
+        both with stiffness `Cf`."""
+        Fzf, Fzr = loads
+        Mz = self.aligning_moment(alpha_f, mu=p.mu, Fz=Fzf, C_alpha=p.Cf, trail=p.tp)
+        tau_e = Mz + p.tm * self.lateral_force(alpha_f, mu=p.mu, Fz=Fzf, C_alpha=p.Cf)
+        Fyf = self.lateral_force(alpha_f, mu=p.mu, Fz=Fzf, C_alpha=p.Caf)
+        Fyr = self.lateral_force(alpha_r, mu=p.mu, Fz=Fzr, C_alpha=p.Car)
+        return Fyf, Fyr, tau_e
+
+    def slip_angle(self, force, *, mu, Fz, C_alpha):
+        """The slip angles (rad) at which the lateral force is `force` (N), elementwise, and
+        whether each was found: `(alpha, found)`. By Newton from the linear guess
+        `force / C_alpha`: for a force curve concave up to its peak the iterates rise
+        monotonically to the root. The Jacobian is diagonal (the elements are independent), so
+        one forward pass gives it. A force beyond the peak has no slip angle (`found` False)."""
+        guess = force / C_alpha
+
+        def residual(a, _):  # in rad (force over stiffness): one absolute tolerance fits every load
+            return (self.lateral_force(a, mu=mu, Fz=Fz, C_alpha=C_alpha) - force) / C_alpha
+
+        solver = optx.Newton(rtol=1e-10, atol=1e-13, linear_solver=lx.Diagonal())
+        sol = optx.root_find(residual, solver, guess, max_steps=NEWTON_STEPS, throw=False,
+                             tags=frozenset({lx.diagonal_tag}))
+        found = (sol.result == optx.RESULTS.successful) & (jnp.abs(residual(sol.value, None)) <= 1e-10)
+        return sol.value, found
+
 
 class LinearTire(AbstractTire):
     """The paper's tire, Eqs. (19)-(23) and (31): force `C_alpha alpha`, moment
     `C_alpha trail alpha`, unbounded and independent of friction."""
 
     name: ClassVar[str] = "linear"
-    linear: ClassVar[bool] = True
+    saturates: ClassVar[bool] = False
+    needs_forcing: ClassVar[bool] = False
 
     def lateral_force(self, alpha, *, mu, Fz, C_alpha):
         del mu, Fz
@@ -185,6 +230,15 @@ class LinearTire(AbstractTire):
     def aligning_moment(self, alpha, *, mu, Fz, C_alpha, trail):
         del mu, Fz
         return C_alpha * trail * alpha
+
+    def axle_forces(self, alpha_f, alpha_r, p, loads):
+        # Eqs. (19)-(23), (31) as printed: no loads, no friction.
+        del loads
+        return p.Caf * alpha_f, p.Car * alpha_r, p.Cf * (p.tp + p.tm) * alpha_f
+
+    def slip_angle(self, force, *, mu, Fz, C_alpha):
+        del mu, Fz
+        return force / C_alpha, jnp.ones(jnp.shape(force), bool)
 
 
 class BrushTire(AbstractTire):
@@ -212,6 +266,9 @@ class MagicFormulaTire(AbstractTire):
     def aligning_moment(self, alpha, *, mu, Fz, C_alpha, trail):
         return magic_aligning_moment(alpha, mu=mu, Fz=Fz, C_alpha=C_alpha, trail=trail)
 
+
+# Newton steps of `AbstractTire.slip_angle` at most (it converges in about ten).
+NEWTON_STEPS = 200
 
 TIRE_MODELS: dict[str, AbstractTire] = {t.name: t for t in (LinearTire(), BrushTire(), MagicFormulaTire())}
 

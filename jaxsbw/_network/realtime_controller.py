@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .._custom_types import ParamValue
-from .._model.loop import eq48_current
+from .._model.road_feel import eq48_current
 from .._model.params import Params
 
 

@@ -24,19 +24,16 @@ static loads are shared in the ratio of the forces).
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import numpy as np
-import optimistix as optx
 from jaxtyping import Array, Bool, Float
 
 from .._model.bicycle import axle_loads, slip_forces
-from .._model.loop import eq48_current
+from .._model.road_feel import eq48_current
 from .._model.params import Params
 from .._model.tire import tire_model
 
 DEFAULT_POINTS = 41
 DEFAULT_LIMIT_FRACTION = 0.95
-_NEWTON_STEPS = 200
 
 # Curves over the lateral acceleration (per speed) and their units.
 CURVE_UNITS = dict(
@@ -143,27 +140,10 @@ class SteadyStateHandling(eqx.Module):
     converged: Bool[Array, "*batch S N"]
 
 
-def _invert_force(force_fn, target, stiffness):
-    """The slip angles (rad) at which the elementwise `force_fn` gives `target` (N), every element
-    at once, by Newton from the linear guess `target / stiffness`: for a force curve concave up to
-    its peak the iterates rise monotonically to the root. The Jacobian is diagonal (the elements
-    are independent), so one forward pass gives it. Returns `(alpha, converged)`."""
-    guess = target / stiffness
-    # The residual in rad (force over stiffness), so that one absolute tolerance fits every load.
-    solver = optx.Newton(rtol=1e-10, atol=1e-13, linear_solver=lx.Diagonal())
-    sol = optx.root_find(lambda a, _: (force_fn(a) - target) / stiffness, solver, guess, max_steps=_NEWTON_STEPS,
-                         throw=False, tags=frozenset({lx.diagonal_tag}))
-    residual = (force_fn(sol.value) - target) / stiffness
-    ok = (sol.result == optx.RESULTS.successful) & (jnp.abs(residual) <= 1e-10)
-    return sol.value, ok
-
-
 def lateral_acceleration_limit(params: Params):
     """The largest steady lateral acceleration (m/s^2): `mu g` for a tire with friction (both axles
     saturate at once, their loads being in the ratio of their steady forces), `inf` for the linear tire."""
-    if tire_model(params.tire).linear:
-        return jnp.full_like(params.mu, jnp.inf)
-    return params.mu * params.g
+    return tire_model(params.tire).lateral_limit(params.mu, params.g)
 
 
 def _slip_angles(p: Params, ay):
@@ -172,8 +152,6 @@ def _slip_angles(p: Params, ay):
     Fyf = p.m * p.lr * ay / L
     Fyr = p.m * p.lf * ay / L
     tire = tire_model(p.tire)
-    if tire.linear:
-        return Fyf / p.Caf, Fyr / p.Car, jnp.ones(ay.shape, bool)
     Fzf, Fzr = axle_loads(p)
     # Beyond the limit there is no steady state; solve at zero force and mask it out later.
     reachable = ay < lateral_acceleration_limit(p)
@@ -181,7 +159,7 @@ def _slip_angles(p: Params, ay):
     target = jnp.where(jnp.concatenate([reachable, reachable]), jnp.concatenate([Fyf, Fyr]), 0.0)
     Fz = jnp.concatenate([jnp.full(n, Fzf), jnp.full(n, Fzr)])
     C = jnp.concatenate([jnp.full(n, p.Caf), jnp.full(n, p.Car)])
-    alpha, ok = _invert_force(lambda a: tire.lateral_force(a, mu=p.mu, Fz=Fz, C_alpha=C), target, C)
+    alpha, ok = tire.slip_angle(target, mu=p.mu, Fz=Fz, C_alpha=C)
     # Beyond the limit the figures are nan by definition (documented), not a solver failure.
     return alpha[:n], alpha[n:], jnp.broadcast_to(ok, (2 * n,))[:n] & jnp.broadcast_to(ok, (2 * n,))[n:] | ~reachable
 
@@ -273,7 +251,7 @@ def _figures(p: Params, grid):
     negative = K < 0
     safe_pos = jnp.where(positive, K, 1.0)
     safe_neg = jnp.where(negative, -K, 1.0)
-    if tire_model(p.tire).linear:  # the torque is linear through the origin
+    if not tire_model(p.tire).saturates:  # the torque grows with the turn: it never falls back to zero
         zero_torque = jnp.full_like(p.V, jnp.inf)
     else:
         zero_torque = _zero_torque(grid, curves["torque"], curves["torque_gradient"])
@@ -369,7 +347,7 @@ def _compute(params, speeds, grid, points, batch_dims):
     def one(p, v):
         p = eqx.tree_at(lambda q: q.V, p, v)
         if grid is None:
-            top = p.g if tire_model(p.tire).linear else p.mu * p.g
+            top = p.mu * p.g if tire_model(p.tire).saturates else p.g
             g = DEFAULT_LIMIT_FRACTION * top * jnp.linspace(0.0, 1.0, points)
         else:
             g = grid

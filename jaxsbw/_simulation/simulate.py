@@ -10,9 +10,9 @@ import numpy as np
 from .._config import require_x64
 from .._custom_types import InputTrace, Signal, StateSignal, StatusCodes
 from .._engine.blocks import closed_loop_transitions
+from .._engine.integrator import AbstractIntegrator, as_integrator
 from .._engine.loop import run
 from .._engine.observers import TrajectoryObserver
-from .._engine.road_feel import PerScenario
 from .._engine.sampling import Traces
 from .._errors import SimulationError, Status
 from .._model.loop import SIGNAL_UNITS
@@ -25,9 +25,9 @@ from .._model.params import (
     paper_params,
     stack_params,
 )
+from .._model.road_feel import AbstractRoadFeel, PerScenarioRoadFeel
 from .._model.tire import tire_model
 from .validation import (
-    adaptive_options,
     check_road_feel,
     check_trace,
     is_traced,
@@ -59,8 +59,8 @@ class Trajectory(eqx.Module):
     - `state`: the 14 loop states (see `jaxsbw.STATE_NAMES`) at each sample, `(n, 14)`;
       with `Params.relaxation` 16 (`jaxsbw.state_names(True)`), `(n, 16)`.
     - `status` (int): 0 when the simulation succeeded; see `message`.
-    - `num_steps` (int): controller periods simulated (`integrator="exponential"`) or
-      accepted diffrax steps (`"adaptive"`).
+    - `num_steps` (int): controller periods simulated (`jaxsbw.Exponential`) or accepted
+      diffrax steps (`jaxsbw.Adaptive`).
     - `limits`: the bounds [`Trajectory.warnings`][] checks against, per scenario (a
       `ModelLimits`: `v_max` (V), `lateral_limit` (m/s^2; `mu g` for the linear tire, `inf`
       for the others), `lr_over_V` (s), `feel_box` (the network's training box, `nan` if
@@ -237,7 +237,7 @@ def _loop_warnings(mode) -> list:
 def loop_modes(params: Params, single: bool):
     """`ModelLimits.loop_mode` for concrete `params` (`(B, 5)`, or `(5,)` when `single`): one
     eigendecomposition of the sampled loop per scenario (numpy)."""
-    linear = 1.0 if tire_model(params.tire).linear else 0.0
+    linear = 0.0 if tire_model(params.tire).needs_forcing else 1.0
     linear_params = params.replace(tire="linear", steer_input="sine")
     batched = jax.tree.map(lambda x: jnp.asarray(x)[None], linear_params) if single else linear_params
     # Padded to a power of two (repeating the first scenario): one compilation serves many sizes.
@@ -261,15 +261,11 @@ def loop_modes(params: Params, single: bool):
 # ---------------------------------------------------------------------------------------------
 
 
-def _feel_box(road_feel, batch):
+def _feel_box(road_feel: AbstractRoadFeel, batch):
     """`(B, 2, 6)`: the training box of the road-feel network's inputs `(X2 [cm], delta_fw
     [rad], tau_e [N m], a, b, c)`, `nan` where there is none (Eq. 48, a network without a
     stored box, an input it does not take)."""
-    box = None
-    if isinstance(road_feel, PerScenario):
-        box = getattr(road_feel.networks, "input_box", None)  # (B, 2, n)
-    elif road_feel is not None and getattr(road_feel, "input_box", None) is not None:
-        box = jnp.broadcast_to(road_feel.input_box, (batch,) + road_feel.input_box.shape)
+    box = road_feel.input_box(batch)
     out = jnp.full((batch, 2, 6), jnp.nan)
     if box is None:
         return out
@@ -277,8 +273,8 @@ def _feel_box(road_feel, batch):
 
 
 @eqx.filter_jit
-def _simulate_batch(params: Params, road_feel, n: int, dt: float, decimation: int, integrator: str,
-                    adaptive, progress: bool, single: bool = False, traces: Traces = Traces(),
+def _simulate_batch(params: Params, road_feel: AbstractRoadFeel, n: int, dt: float, decimation: int,
+                    integrator: AbstractIntegrator, progress: bool, single: bool = False, traces: Traces = Traces(),
                     check: tuple[str, ...] = (), throw: bool = False) -> Trajectory:
     if single:  # one scenario: a batch of one inside the compiled function (no dispatch per leaf)
         params = jax.tree.map(lambda x: jnp.asarray(x)[None], params)
@@ -296,7 +292,6 @@ def _simulate_batch(params: Params, road_feel, n: int, dt: float, decimation: in
         integrator=integrator,
         road_feel=road_feel,
         observer=TrajectoryObserver(),
-        adaptive=adaptive,
         progress=progress,
         traces=traces,
     )
@@ -305,9 +300,10 @@ def _simulate_batch(params: Params, road_feel, n: int, dt: float, decimation: in
     status = jnp.where((status == Status.OK) & ~finite, Status.NONFINITE_SIGNAL, status).astype(status.dtype)
     batch = status.shape[0]
     t = jnp.broadcast_to(jnp.arange(n, dtype=jnp.float64) * dt, (batch, n))
-    linear = tire_model(params.tire).linear
+    # A tire that saturates slides by itself; one that does not is warned about beyond mu g.
+    saturates = tire_model(params.tire).saturates
     limits = ModelLimits(v_max=params.v_max,
-                         lateral_limit=params.mu * params.g if linear else jnp.full_like(params.mu, jnp.inf),
+                         lateral_limit=jnp.full_like(params.mu, jnp.inf) if saturates else params.mu * params.g,
                          lr_over_V=params.lr / params.V,
                          feel_box=_feel_box(road_feel, batch), abc=jnp.stack([params.a, params.b, params.c], axis=-1),
                          loop_mode=jnp.full((batch, 5), jnp.nan))
@@ -318,20 +314,19 @@ def _simulate_batch(params: Params, road_feel, n: int, dt: float, decimation: in
 
 
 def simulate_batch(params: Params, *, t1, dt=None, steering=None, road=None, road_feel=None, integrator="exponential",
-                   solver=None, rtol=None, atol=None, max_steps=None, adjoint=None, progress=False,
-                   single=False, throw=False) -> Trajectory:
+                   progress=False, single=False, throw=False) -> Trajectory:
     """[`jaxsbw.simulate`][] for `params` whose leaves are `(B,)`: a `Trajectory` with a leading
-    axis `B`, without raising for failed scenarios. `road_feel` may be a `PerScenario`;
+    axis `B`, without raising for failed scenarios. `road_feel` may be a
+    [`jaxsbw.PerScenarioRoadFeel`][];
     `steering` and `road` one trace `(samples,)` or one per scenario `(B, samples)`.
     `single=True` takes one scenario's `params` (scalar leaves) and returns no batch axis."""
     require_x64()
     if not isinstance(params, Params):
         raise ValueError(f"params must be a jaxsbw.Params (from paper_params), not {type(params).__name__}")
     rows = check_batch_shape(params, single)
-    if not isinstance(road_feel, PerScenario):
-        check_road_feel(road_feel)
+    road_feel = check_road_feel(road_feel)
+    integrator = as_integrator(integrator)
     n, dt, decimation = output_grid(t1, dt, params.ctrl_period)
-    adaptive = adaptive_options(integrator, solver, rtol, atol, max_steps, adjoint)
     traces = Traces(*(None if x is None else check_trace(name, x, periods=(n - 1) * decimation,
                                                          ctrl_period=params.ctrl_period, rows=rows)
                       for name, x in (("steering", steering), ("road", road))))
@@ -340,7 +335,7 @@ def simulate_batch(params: Params, *, t1, dt=None, steering=None, road=None, roa
     check = concrete_leaves_checked(params) + tuple(name for name, x in zip(Traces._fields, traces) if is_traced(x))
     traced = is_traced((params, traces, road_feel))
     try:
-        traj = _simulate_batch(params, road_feel, n, dt, decimation, integrator, adaptive, bool(progress), single,
+        traj = _simulate_batch(params, road_feel, n, dt, decimation, integrator, bool(progress), single,
                                traces, check, bool(throw) and traced)
     except eqx.EquinoxRuntimeError as e:
         reraise_readable(e)
@@ -427,12 +422,7 @@ def simulate(
     steering: InputTrace | None = None,
     road: InputTrace | None = None,
     road_feel=None,
-    integrator: str = "exponential",
-    solver=None,
-    rtol: float | None = None,
-    atol: float | None = None,
-    max_steps: int | None = None,
-    adjoint=None,
+    integrator: AbstractIntegrator | str = "exponential",
     throw: bool = True,
     progress: bool = False,
 ) -> Trajectory:
@@ -457,18 +447,18 @@ def simulate(
     - `road`: `None` for the analytic road of `params.road_input`, or road heights (m) on the
       same grid, held first-order between samples (the road's rate is the slope of each
       interval) and integrated exactly with the quarter car; see [`jaxsbw.iso8608_road`][].
-    - `road_feel`: `None` for Eq. (48), or a callable (such as a trained
+    - `road_feel`: the road-feel law, a [`jaxsbw.AbstractRoadFeel`][]: `None` (default) for
+      Eq. (48) ([`jaxsbw.Eq48RoadFeel`][]), or a callable (such as a trained
       [`jaxsbw.RoadFeelMLP`][]) mapping the `(3,)` input `(X2 [cm], delta_fw [rad],
-      tau_e [N m])` to the feedback-motor current (A).
-    - `integrator`: `"exponential"` (default): the engine's exact step for the linear tire and
-      an exponential Runge-Kutta step for the brush and Magic Formula tires
-      (docs/engine.md); or `"adaptive"`: diffrax integrates the same sampled-data loop over
-      each controller period, the reference the engine is tested against.
-    - `solver`, `rtol`, `atol`, `max_steps`, `adjoint`: only with `integrator="adaptive"`: a
-      diffrax solver (default `Tsit5`), the PID step-size controller's tolerances (default
-      1e-6, 1e-9), the step limit within one controller period (default 4096) and the
-      adjoint (default `RecursiveCheckpointAdjoint`, for `jax.grad`; `diffrax.ForwardMode()`
-      for `jax.jvp` and `jax.jacfwd`).
+      tau_e [N m])` to the feedback-motor current (A), which is the shorthand for
+      [`jaxsbw.NetworkRoadFeel`][].
+    - `integrator`: an [`jaxsbw.AbstractIntegrator`][]: [`jaxsbw.Exponential`][] (default,
+      `"exponential"`): the engine's exact step for the linear tire and an exponential
+      Runge-Kutta step for the brush and Magic Formula tires (docs/engine.md); or
+      [`jaxsbw.Adaptive`][] (`"adaptive"` for its defaults): diffrax integrates the same
+      sampled-data loop over each controller period, the reference the engine is tested
+      against, with the solver, tolerances, step limit and adjoint it holds
+      (`Adaptive(solver=diffrax.Dopri8(), rtol=1e-10, atol=1e-12)`).
     - `throw`: raise [`jaxsbw.SimulationError`][] when the simulation fails; with `False`
       the failure is reported in `Trajectory.status` instead.
     - `progress`: print the progress in percent (for long runs).
@@ -478,8 +468,7 @@ def simulate(
     **Raises:** `ValueError` for a bad argument; `SimulationError` for a failed simulation.
     """
     traj = simulate_batch(params, t1=t1, dt=dt, steering=steering, road=road, road_feel=road_feel,
-                          integrator=integrator, solver=solver, rtol=rtol, atol=atol, max_steps=max_steps,
-                          adjoint=adjoint, progress=progress, single=True, throw=throw)
+                          integrator=integrator, progress=progress, single=True, throw=throw)
     if throw and not is_traced(traj.status):
         raise_on_failure(traj)
     return traj
@@ -492,12 +481,7 @@ def simulate_surfaces(
     steering: InputTrace | None = None,
     road: InputTrace | None = None,
     road_feel=None,
-    integrator: str = "exponential",
-    solver=None,
-    rtol: float | None = None,
-    atol: float | None = None,
-    max_steps: int | None = None,
-    adjoint=None,
+    integrator: AbstractIntegrator | str = "exponential",
     throw: bool = True,
     progress: bool = False,
     **overrides,
@@ -516,15 +500,18 @@ def simulate_surfaces(
             raise ValueError(
                 f"road_feel has {len(road_feel)} entries; give one per surface ({len(SURFACES)}, in SURFACES order)"
             )
-        for law in road_feel:
-            check_road_feel(law)
+        for network in road_feel:
+            if network is None or isinstance(network, AbstractRoadFeel):
+                raise ValueError(f"road_feel entry {type(network).__name__} is not allowed; a sequence for road_feel holds one "
+                                 "network per surface (a callable such as a RoadFeelMLP)")
+            check_road_feel(network)
         try:
-            road_feel = PerScenario(jax.tree.map(lambda *xs: jnp.stack(xs), *road_feel))
+            road_feel = PerScenarioRoadFeel(jax.tree.map(lambda *xs: jnp.stack(xs), *road_feel))
         except ValueError as e:
             raise ValueError(f"the per-surface road_feel networks must share one architecture ({e})") from None
     params = stack_params([paper_params(s, **overrides) for s in SURFACES])
-    traj = simulate_batch(params, t1=t1, dt=dt, steering=steering, road=road, road_feel=road_feel, integrator=integrator, solver=solver,
-                          rtol=rtol, atol=atol, max_steps=max_steps, adjoint=adjoint, progress=progress, throw=throw)
+    traj = simulate_batch(params, t1=t1, dt=dt, steering=steering, road=road, road_feel=road_feel, integrator=integrator,
+                          progress=progress, throw=throw)
     if throw and not is_traced(traj.status):
         raise_on_failure(traj, labels=[f"surface {s!r}" for s in SURFACES])
     return traj

@@ -23,7 +23,7 @@ import numpy as np
 
 from .._config import require_x64
 from .._engine import blocks as _blocks, metrics as _metrics
-from .._engine.adaptive import AdaptiveOptions
+from .._engine.integrator import AbstractIntegrator, as_integrator
 from .._engine.loop import run
 from .._engine.observers import MetricsObserver, TrajectoryObserver
 from .._engine.sampling import Traces
@@ -35,7 +35,7 @@ from .process import enable_compilation_cache
 from .scenarios import batched_params, describe_base, scenarios, take
 from .sharding import gathered, mesh_of, put, sharded, size_of, spans_processes
 from .sweep_result import SweepResult
-from .validation import adaptive_options, check_int, check_road_feel, check_trace, is_traced, output_grid
+from .validation import check_int, check_road_feel, check_trace, is_traced, output_grid
 
 
 class SweepOptions(eqx.Module):
@@ -45,8 +45,7 @@ class SweepOptions(eqx.Module):
     decimation: int = eqx.field(static=True)  # controller periods per output interval
     specs: dict = eqx.field(static=True)  # metric name -> (signal, reduction)
     keep: bool = eqx.field(static=True)  # also return every signal
-    integrator: str = eqx.field(static=True)
-    adaptive: AdaptiveOptions | None
+    integrator: AbstractIntegrator
 
 
 def _chunk(rows, road_feel, options: SweepOptions):
@@ -55,7 +54,7 @@ def _chunk(rows, road_feel, options: SweepOptions):
     params, traces = rows
     observer = TrajectoryObserver() if options.keep else MetricsObserver(options.specs)
     observed, status, _ = run(params, n=options.n, decimation=options.decimation, integrator=options.integrator,
-                              road_feel=road_feel, observer=observer, adaptive=options.adaptive, traces=traces)
+                              road_feel=road_feel, observer=observer, traces=traces)
     if not options.keep:
         return observed, status, None
     signals = _metrics.with_tracking_error(observed[0], params.v_max[:, None])  # name -> (B, n)
@@ -77,8 +76,8 @@ _NEEDS_ENGINE = -1
 BLOCK_MIN_SAMPLES = 10**8
 
 
-def _block_chunk(params: Params, options: SweepOptions):
-    metrics, voltage, (delta_fw, beta, x2) = _blocks.block_metrics(params, options.n, options.specs)
+def _block_chunk(params: Params, road_feel, options: SweepOptions):
+    metrics, voltage, (delta_fw, beta, x2) = _blocks.block_metrics(params, options.n, options.specs, road_feel)
     finite = jnp.all(jnp.stack([jnp.isfinite(v) for v in metrics.values()]), axis=0)
     status = jnp.where(within_bounds(delta_fw, beta, x2) & finite, Status.OK, Status.DIVERGED)
     # A row that reaches the limit, or whose sine fades in (a time-varying start), is the engine's.
@@ -88,8 +87,8 @@ def _block_chunk(params: Params, options: SweepOptions):
 
 
 @eqx.filter_jit
-def _run_block_chunk(params, options, mesh):
-    return sharded(lambda p: _block_chunk(p, options), mesh)(params)
+def _run_block_chunk(params, road_feel, options, mesh):
+    return sharded(lambda p: _block_chunk(p, road_feel, options), mesh)(params)
 
 
 # The most scenarios one compiled call takes by default (chunk_size=None), by tire: measured over
@@ -101,7 +100,7 @@ def default_chunk(n: int, params: Params, workers: int) -> int:
     """The chunk of a sweep of `n` scenarios when `chunk_size` is not given: at most
     `CHUNK_CAP` for the tire, and small enough that every worker gets a chunk (each compiled
     call keeps one core busy). A power of two, so sweeps of nearby sizes share one compilation."""
-    cap = CHUNK_CAP["linear" if tire_model(params.tire).linear else "nonlinear"]
+    cap = CHUNK_CAP["nonlinear" if tire_model(params.tire).needs_forcing else "linear"]
     per_worker = max(1, n // max(1, workers))
     return min(cap, 1 << (per_worker.bit_length() - 1))
 
@@ -126,13 +125,8 @@ def sweep(
     metrics=None,
     chunk_size: int | None = None,
     keep_trajectories: bool = False,
-    integrator: str = "exponential",
+    integrator: AbstractIntegrator | str = "exponential",
     road_feel=None,
-    solver=None,
-    rtol: float | None = None,
-    atol: float | None = None,
-    max_steps: int | None = None,
-    adjoint=None,
     devices=None,
     workers: int | None = None,
     progress: bool = True,
@@ -162,8 +156,7 @@ def sweep(
       (linear tire) or 64 (brush, Magic Formula), a power of two, and small enough that every
       worker gets a chunk (docs/sweeps.md gives the measurements).
     - `keep_trajectories`: also return every signal on the grid, `(n, samples)` per signal.
-    - `integrator`, `road_feel`, `solver`, `rtol`, `atol`, `max_steps`, `adjoint`: as
-      [`jaxsbw.simulate`][].
+    - `integrator`, `road_feel`: as [`jaxsbw.simulate`][].
     - `devices`: devices to shard each chunk over (default `jax.devices()`). Under
       `jax.distributed` that spans every host: each process makes the same call and gets the
       whole result (docs/sweeps.md); `jax.local_devices()` keeps a process to its own.
@@ -178,25 +171,24 @@ def sweep(
     **Raises:** `ValueError` for a bad argument, before any computation.
 
     Works under `jax.grad` and `jax.jacfwd` with respect to `base_params` or the swept values
-    (with `integrator="adaptive"`, forward mode needs `adjoint=diffrax.ForwardMode()`).
+    (with [`jaxsbw.Adaptive`][], forward mode needs `Adaptive(adjoint=diffrax.ForwardMode())`).
     """
     require_x64()
     if not isinstance(base_params, Params):
         raise ValueError(f"base_params must be a jaxsbw.Params (from paper_params), not {type(base_params).__name__}")
     chunk_size = None if chunk_size is None else check_int("chunk_size", chunk_size, 1)
     workers = None if workers is None else check_int("workers", workers, 1)
-    check_road_feel(road_feel)
+    road_feel = check_road_feel(road_feel)
+    integrator = as_integrator(integrator)
     spec = grid if grid is not None else samples
     if isinstance(spec, Mapping) and "ctrl_period" in spec:
         swept = scenarios(grid, samples)
         n = next(iter(swept.values())).shape[0]
         return _sweep_periods(base_params, swept, n, dict(
             t1=t1, dt=dt, steering=steering, road=road, metrics=metrics, chunk_size=chunk_size,
-            keep_trajectories=keep_trajectories, integrator=integrator, road_feel=road_feel, solver=solver, rtol=rtol,
-            atol=atol, max_steps=max_steps, adjoint=adjoint, devices=devices, workers=workers, progress=progress,
+            keep_trajectories=keep_trajectories, integrator=integrator, road_feel=road_feel, devices=devices, workers=workers, progress=progress,
             compilation_cache=compilation_cache))
     n_t, dt, decimation = output_grid(t1, dt, base_params.ctrl_period)
-    adaptive = adaptive_options(integrator, solver, rtol, atol, max_steps, adjoint)
     specs = _metrics.metric_specs(metrics)
     swept = scenarios(grid, samples)
     n = next(iter(swept.values())).shape[0] if swept else 1
@@ -222,7 +214,7 @@ def sweep(
         raise ValueError("gradients through a sweep over several processes are not supported; "
                          "pass devices=jax.local_devices()")
     options = SweepOptions(n=n_t, decimation=decimation, specs=specs, keep=bool(keep_trajectories),
-                           integrator=integrator, adaptive=adaptive)
+                           integrator=integrator)
     progress = progress and jax.process_index() == 0
     start_time = time.perf_counter()
 
@@ -255,11 +247,11 @@ def sweep(
     engine_fn = lambda p: _run_chunk(p, road_feel, options, mesh)  # noqa: E731
     # The block-start path steps from output sample to output sample, so it sees the voltage
     # only there: it needs every controller sample to be an output sample.
-    use_blocks = (integrator == "exponential" and _blocks.applies(base_params, road_feel) and not options.keep
+    use_blocks = (integrator.block_method and _blocks.applies(base_params, road_feel) and not options.keep
                   and decimation == 1 and not traced and n * (n_t - 1) >= BLOCK_MIN_SAMPLES
                   and all(x is None for x in traces))
     if use_blocks:
-        metrics_out, status, traj = run_rows(params, n, lambda p: _run_block_chunk(p, options, mesh), "block-start ")
+        metrics_out, status, traj = run_rows(params, n, lambda p: _run_block_chunk(p, road_feel, options, mesh), "block-start ")
         redo = np.flatnonzero(status == _NEEDS_ENGINE)
         if redo.size:  # the rows whose voltage reached the limit, through the engine
             sub = jax.tree.map(lambda x: x[redo], rows)

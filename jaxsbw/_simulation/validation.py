@@ -1,4 +1,4 @@
-"""The checks every entry point shares: output grids, integrator options, integers, tracers.
+"""The checks every entry point shares: output grids, road-feel laws, integers, tracers.
 
 Each check raises `ValueError` naming the argument, its value and what is allowed, before any
 work is done (docs/choices.md, "Bad input").
@@ -6,13 +6,11 @@ work is done (docs/choices.md, "Bad input").
 
 import math
 
-import diffrax
 import jax
 import numpy as np
 
-from .._engine.adaptive import AdaptiveOptions
-from .._engine.loop import INTEGRATORS
 from .._errors import SimulationError, Status
+from .._model.road_feel import AbstractRoadFeel, road_feel_law
 
 
 def check_int(name: str, value, minimum: int) -> int:
@@ -80,47 +78,21 @@ def output_grid(t1, dt, ctrl_period: float) -> tuple[int, float, int]:
     return n, decimation * ctrl_period, decimation
 
 
-def adaptive_options(integrator, solver, rtol, atol, max_steps, adjoint) -> AdaptiveOptions | None:
-    if integrator not in INTEGRATORS:
-        raise ValueError(f"integrator={integrator!r} is not allowed; choose one of {INTEGRATORS}")
-    given = dict(solver=solver, rtol=rtol, atol=atol, max_steps=max_steps, adjoint=adjoint)
-    if integrator == "exponential":
-        extra = [k for k, v in given.items() if v is not None]
-        if extra:
-            raise ValueError(
-                f"{', '.join(extra)} applies to integrator='adaptive' only; the exponential integrator "
-                "is exact (linear tire) or fixed-step (docs/engine.md) and differentiates without an adjoint"
-            )
-        return None
-    rtol = 1e-6 if rtol is None else rtol
-    atol = 1e-9 if atol is None else atol
-    for name, value in (("rtol", rtol), ("atol", atol)):
-        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-            raise ValueError(f"{name}={value!r} is not allowed; it must be a finite number > 0")
-    max_steps = check_int("max_steps", 4096 if max_steps is None else max_steps, 1)
-    return AdaptiveOptions(
-        solver=diffrax.Tsit5() if solver is None else solver,
-        rtol=float(rtol),
-        atol=float(atol),
-        max_steps=max_steps,
-        adjoint=diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint,
-    )
-
-
-def check_road_feel(road_feel):
-    if road_feel is None:
-        return
+def check_road_feel(road_feel) -> AbstractRoadFeel:
+    """`road_feel=` at the door, as an `AbstractRoadFeel`: a law as it is, `None` as Eq. (48),
+    a callable as the network of every scenario, after checking that it returns one current
+    for one input (`ValueError` otherwise)."""
+    if road_feel is None or isinstance(road_feel, AbstractRoadFeel):
+        return road_feel_law(road_feel)
     if not callable(road_feel):
         raise ValueError(
-            f"road_feel={road_feel!r} is not allowed; it must be None (Eq. 48) or a callable "
-            "mapping (X2 [cm], delta_fw [rad], tau_e [N m]) to a current [A]"
+            f"road_feel={road_feel!r} is not allowed; it must be None (Eq. 48), a jaxsbw.AbstractRoadFeel or a "
+            "callable mapping (X2 [cm], delta_fw [rad], tau_e [N m]) to a current [A]"
         )
-    if getattr(road_feel, "mapped", False):
-        return
     try:  # its output for one input, without computing it
         out = jax.eval_shape(road_feel, jax.ShapeDtypeStruct((3,), np.float64))
     except Exception:  # noqa: BLE001 - a law that cannot be traced alone fails in the simulation with its own error
-        return
+        return road_feel_law(road_feel)
     shapes = [getattr(x, "shape", None) for x in jax.tree.leaves(out)]
     if len(shapes) != 1 or shapes[0] != ():
         shown = shapes[0] if len(shapes) == 1 else f"a pytree of {len(shapes)} arrays"
@@ -128,6 +100,7 @@ def check_road_feel(road_feel):
             f"road_feel returns {shown} for one input of shape (3,); it must return one current (A), a scalar: "
             "the input is (X2 [cm], delta_fw [rad], tau_e [N m]) of one sample"
         )
+    return road_feel_law(road_feel)
 
 
 def raise_on_failure(traj, labels=None):

@@ -1,0 +1,116 @@
+"""The road-feel law: the feedback-motor current from the road and the steering, Eq. (48) or a
+network, as an object.
+
+As the tires are, every law subclasses one abstract Module; the concrete classes are final.
+A law says how it is applied to the recorded signals (`current`): one sample `()`, or rows
+over the scenarios `(..., B)` (the engine's layout). `road_feel_law` converts the shorthands
+the entry points take (`None` for Eq. 48, a bare callable such as a `RoadFeelMLP`).
+"""
+
+import abc
+from typing import ClassVar
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from .params import Params
+
+
+def eq48_current(x2_cm, delta_fw, tau_e, params: Params):
+    """Road-feel current `I_E = a X2 + b delta_fw + c tau_e` (A), Eq. (48).
+
+    `X2` in cm (as the paper's tables quote it), `delta_fw` in rad, `tau_e` in N m.
+    """
+    return params.a * x2_cm + params.b * delta_fw + params.c * tau_e
+
+
+class AbstractRoadFeel(eqx.Module):
+    """A road-feel law: the feedback-motor current (A) from the front axle's vertical
+    displacement `X2` (cm), the front-wheel angle `delta_fw` (rad) and the aligning moment
+    `tau_e` (N m)."""
+
+    # Whether the current is a linear function of `(X2, delta_fw, tau_e)` without offset, for
+    # each scenario: then the loop below the voltage limit stays linear, and long sweeps may take
+    # the block method (`_engine/blocks.py`).
+    linear_in_signals: ClassVar[bool] = False
+    # Whether the law has parameters of its own (a network's weights), beyond those of
+    # `Params`: the engine's per-scenario derivative rule covers only `Params`, so such a law
+    # inside the loop is differentiated by JAX's reverse mode (`_engine/loop.py`).
+    weights_outside_params: ClassVar[bool] = True
+
+    @abc.abstractmethod
+    def current(self, x2_cm, delta_fw, tau_e, params: Params):
+        """The current (A), of the shape of the signals: one sample `()`, or rows over the
+        scenarios `(..., B)` with `params` leaves `(B,)`."""
+
+    def input_box(self, batch: int):
+        """`(batch, 2, n)`: the training box of the law's inputs (`X2` cm, `delta_fw` rad,
+        `tau_e` N m, then any further inputs), or `None` where the law has none."""
+        return None
+
+
+class Eq48RoadFeel(AbstractRoadFeel):
+    """Eq. (48), the default: `I_E = a X2 + b delta_fw + c tau_e` with the factors `a` (A/cm),
+    `b` (A/rad), `c` (A/(N m)) of `Params`."""
+
+    linear_in_signals: ClassVar[bool] = True
+    weights_outside_params: ClassVar[bool] = False
+
+    def current(self, x2_cm, delta_fw, tau_e, params: Params):
+        return eq48_current(x2_cm, delta_fw, tau_e, params)
+
+
+class NetworkRoadFeel(AbstractRoadFeel):
+    """One network for every scenario: `network` maps the `(3,)` input `(X2 [cm], delta_fw
+    [rad], tau_e [N m])` of one sample to the current (A), such as a trained
+    [`jaxsbw.RoadFeelMLP`][] or any JAX-traceable callable."""
+
+    network: object
+
+    def current(self, x2_cm, delta_fw, tau_e, params: Params):
+        features = jnp.stack([x2_cm, delta_fw, tau_e])
+        if features.ndim == 1:
+            return self.network(features)
+        # Rows of scenarios (the engine's layout): the network over every entry.
+        flat = features.reshape(3, -1)
+        return jax.vmap(self.network, in_axes=-1)(flat).reshape(features.shape[1:])
+
+    def input_box(self, batch: int):
+        box = getattr(self.network, "input_box", None)
+        return None if box is None else jnp.broadcast_to(box, (batch,) + box.shape)
+
+
+class PerScenarioRoadFeel(AbstractRoadFeel):
+    """One network per scenario: `networks` is a network pytree whose leaves have a leading
+    axis `B` (all of one architecture), network `b` driving scenario `b`."""
+
+    networks: object
+
+    def current(self, x2_cm, delta_fw, tau_e, params: Params):
+        x = jnp.stack([x2_cm, delta_fw, tau_e])  # (3, ..., B): network b on the entries of column b
+
+        def one(net, xb):  # (3, ...)
+            flat = xb.reshape(3, -1)
+            return jax.vmap(net, in_axes=-1)(flat).reshape(xb.shape[1:])
+
+        return jnp.moveaxis(jax.vmap(one, in_axes=(0, -1))(self.networks, x), 0, -1)
+
+    def input_box(self, batch: int):
+        return getattr(self.networks, "input_box", None)  # (B, 2, n)
+
+
+def road_feel_law(road_feel) -> AbstractRoadFeel:
+    """`road_feel` as an `AbstractRoadFeel`: a law as it is, `None` as Eq. (48), a callable as
+    the network of every scenario. (The entry points check a callable's output at the door,
+    `_simulation/validation.py`.)"""
+    if road_feel is None:
+        return Eq48RoadFeel()
+    if isinstance(road_feel, AbstractRoadFeel):
+        return road_feel
+    if callable(road_feel):
+        return NetworkRoadFeel(road_feel)
+    raise ValueError(
+        f"road_feel={road_feel!r} is not allowed; it must be None (Eq. 48), a jaxsbw.AbstractRoadFeel or a "
+        "callable mapping (X2 [cm], delta_fw [rad], tau_e [N m]) to a current [A]"
+    )
