@@ -223,8 +223,8 @@ def main(*, smoke=False, out=DEFAULT_OUT, n=None, brush_n=None, repeats=None, sc
     import diffrax
 
     ref_samples = {k: v[ref_idx] for k, v in bsamples.items()}
-    ref = jaxsbw.sweep(bbase, samples=ref_samples, t1=ref_t1, progress=False, integrator="adaptive",
-                       solver=diffrax.Dopri8(), rtol=1e-10, atol=1e-12)
+    ref = jaxsbw.sweep(bbase, samples=ref_samples, t1=ref_t1, progress=False, integrator=jaxsbw.Adaptive(
+                       solver=diffrax.Dopri8(), rtol=1e-10, atol=1e-12))
     eng_short = jaxsbw.sweep(bbase, samples=ref_samples, t1=ref_t1, progress=False)
     nb_short = fp.numba_brush(fp.brush_discretise(rows(bbase, ref_samples)), ref_t1)
     brush_row = dict(n=brush_n, ok=int(bres.ok.sum()), jaxsbw_per_scenario_s=bbest / brush_n,

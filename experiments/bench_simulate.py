@@ -37,7 +37,7 @@ import jaxsbw
 HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = Path("results/bench_simulate")
 RTOL, ATOL = 1e-6, 1e-9
-REF = dict(integrator="adaptive", solver=diffrax.Dopri8(), rtol=1e-10, atol=1e-12)
+REF = dict(integrator=jaxsbw.Adaptive(solver=diffrax.Dopri8(), rtol=1e-10, atol=1e-12))
 
 
 def timed(fn, repeats):

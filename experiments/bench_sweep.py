@@ -39,7 +39,7 @@ import jaxsbw
 HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = Path("results/bench_sweep")
 RTOL, ATOL = 1e-6, 1e-9  # scipy's tolerances
-REF = dict(integrator="adaptive", solver=diffrax.Dopri8(), rtol=1e-10, atol=1e-12)
+REF = dict(integrator=jaxsbw.Adaptive(solver=diffrax.Dopri8(), rtol=1e-10, atol=1e-12))
 COMPARED = ("peak_feedback_torque", "rms_feedback_torque", "peak_tau_e", "peak_x2", "tracking_rms_error",
             "peak_motor_voltage", "peak_motor_current_incl_start")
 # Flops per controller step of the discretised model, as the earlier benchmarks defined the

@@ -39,7 +39,7 @@ from jaxsbw._engine.sampling import Traces, inputs_at
 from jaxsbw._engine.state import engine_rows, initial_state
 
 DEFAULT_OUT = Path("results/engine_choices")
-REF = dict(integrator="adaptive", solver=diffrax.Dopri8(), rtol=1e-10, atol=1e-12)
+REF = dict(integrator=jaxsbw.Adaptive(solver=diffrax.Dopri8(), rtol=1e-10, atol=1e-12))
 SECTIONS = ("schemes", "diffrax", "layout", "chunks", "block_start", "gradient")
 
 
@@ -76,15 +76,17 @@ def schemes(t1, batch, smoke):
             for name, p in cases.items():
                 n = int(round(t1 / p.ctrl_period)) + 1
                 one = jax.tree.map(lambda x: jnp.asarray(x)[None], p)
-                (sig, _), _, _ = jax.jit(lambda q: run(q, n=n, decimation=1, integrator="exponential",
-                                                               road_feel=None, observer=TrajectoryObserver(),
-                                                               substeps=substeps, order=order))(one)
+                (sig, _), _, _ = jax.jit(lambda q: run(q, n=n, decimation=1,
+                                                       integrator=jaxsbw.Exponential(substeps=substeps, order=order),
+                                                       road_feel=jaxsbw.Eq48RoadFeel(),
+                                                       observer=TrajectoryObserver()))(one)
                 errors[name] = max(float(np.max(np.abs(np.asarray(sig[k][0]) - np.asarray(getattr(refs[name], k))))
                                          / np.max(np.abs(np.asarray(getattr(refs[name], k)))))
                                    for k in sig if np.max(np.abs(np.asarray(getattr(refs[name], k)))) > 0)
-            fn = jax.jit(lambda q: run(q, n=n_timing, decimation=1, integrator="exponential", road_feel=None,
-                                               observer=MetricsObserver(dict(jaxsbw.METRICS)), substeps=substeps,
-                                               order=order))
+            fn = jax.jit(lambda q: run(q, n=n_timing, decimation=1,
+                                       integrator=jaxsbw.Exponential(substeps=substeps, order=order),
+                                       road_feel=jaxsbw.Eq48RoadFeel(),
+                                       observer=MetricsObserver(dict(jaxsbw.METRICS))))
             seconds = best_time(lambda: fn(timing_params), 1 if smoke else 3)
             rows.append(dict(order=order, substeps=substeps, error=errors,
                              ms_per_scenario_one_core=seconds / batch * 1e3 * (10.0 / ((n_timing - 1) * 1e-3))))
@@ -110,7 +112,7 @@ class _SampledStep(diffrax.AbstractSolver):
         # The engine's own controller at sample t / ctrl_period: the held voltage and the reference.
         p = self.params
         k = jnp.asarray(t / p.ctrl_period, jnp.float64)  # the sample index, as the engine counts
-        delta_sw, rate, _ = inputs_at(z, k, p, "exponential", Traces())
+        delta_sw, rate, _ = inputs_at(z, k, p, jaxsbw.Exponential(), Traces())
         ref = delta_sw / p.steering_ratio
         rows = engine_rows(p)
         v = jaxsbw._model.position_controller.unclipped_voltage(
@@ -155,8 +157,8 @@ def diffrax_driven(t1, smoke):
             # The engine's loop with what it records (states, voltage, inputs: (n - 1, 17, B)),
             # before the signals are evaluated and laid out per scenario.
             _, outs, _, _, _ = time_loop(p, None, Traces(), n=n, decimation=1,
-                                                integrator="exponential", observer=TrajectoryObserver(),
-                                                adaptive=None, substeps=1, order=4, progress=False)
+                                                integrator=jaxsbw.Exponential(substeps=1, order=4),
+                                                observer=TrajectoryObserver(), progress=False)
             return outs
 
         repeats = 1 if smoke else 3

@@ -39,9 +39,9 @@ def main(chunk=128, timed=False):
     base = jaxsbw.paper_params("dry")
     params = jax.tree.map(np.asarray, batched_params(base, {"V": jax.numpy.linspace(6.0, 34.0, chunk)}, chunk))
     options = _sweep.SweepOptions(n=10001, decimation=1, specs=metric_specs(None), keep=False,
-                                  integrator="exponential", adaptive=None)
+                                  integrator=jaxsbw.Exponential())
     mesh = _sweep.mesh_of(None)
-    compiled = _sweep._run_chunk.lower((params, Traces()), None, options, mesh).compile()
+    compiled = _sweep._run_chunk.lower((params, Traces()), jaxsbw.Eq48RoadFeel(), options, mesh).compile()
     text = compiled.compiled.as_text()
     blocks = _computations(text)
     for line in (x for x in text.splitlines() if " while(" in x):

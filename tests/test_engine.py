@@ -95,7 +95,7 @@ def test_nonlinear_tires_match_the_adaptive_reference(tire, steer_input):
     params = jaxsbw.paper_params("wet", tire=tire, V=22.0, steer_amp=1.2, steer_input=steer_input, steer_t0=0.05)
     t1 = 0.5
     engine = jaxsbw.simulate(params, t1=t1)
-    ref = jaxsbw.simulate(params, t1=t1, integrator="adaptive", solver=diffrax.Dopri8(), rtol=1e-10, atol=1e-12)
+    ref = jaxsbw.simulate(params, t1=t1, integrator=jaxsbw.Adaptive(solver=diffrax.Dopri8(), rtol=1e-10, atol=1e-12))
     # Full sliding of the brush tire on the wet road: tan(alpha) = 3 mu Fz / C ~ 0.081 rad.
     assert np.max(np.abs(ref.alpha_f)) > 0.05
     for name in jaxsbw.SIGNAL_UNITS:
@@ -107,7 +107,7 @@ def test_nonlinear_tires_match_the_adaptive_reference(tire, steer_input):
 def test_adaptive_reference_agrees_with_the_exact_linear_engine():
     params = jaxsbw.paper_params("dry", V=30.0)  # saturates
     exact = jaxsbw.simulate(params, t1=0.5)
-    ref = jaxsbw.simulate(params, t1=0.5, integrator="adaptive", solver=diffrax.Dopri8(), rtol=1e-10, atol=1e-13)
+    ref = jaxsbw.simulate(params, t1=0.5, integrator=jaxsbw.Adaptive(solver=diffrax.Dopri8(), rtol=1e-10, atol=1e-13))
     for name in ("delta_fw", "tau_e", "motor_voltage", "motor_current", "x2", "feedback_torque"):
         assert _peak_error(getattr(exact, name), np.asarray(getattr(ref, name))) < 1e-8, name
     assert int(ref.num_steps) > int(exact.num_steps)
@@ -215,7 +215,7 @@ def test_divergence_is_reported_with_nan_after_it():
 
 def test_a_failed_adaptive_period_masks_every_later_sample():
     params = jaxsbw.paper_params("dry")
-    traj = jaxsbw.simulate(params, t1=0.02, integrator="adaptive", max_steps=2, throw=False)
+    traj = jaxsbw.simulate(params, t1=0.02, integrator=jaxsbw.Adaptive(max_steps=2), throw=False)
     assert int(traj.status) == 1 and "max_steps" in traj.message
     failed = ~np.isfinite(np.asarray(traj.motor_voltage))
     assert failed[-1] and np.all(failed[np.argmax(failed):])  # no plausible number after it
@@ -227,8 +227,8 @@ def test_forward_mode_through_the_adaptive_reference():
     base = jaxsbw.paper_params("dry", V=28.0)
 
     def loss(kp):
-        traj = jaxsbw.simulate(base.replace(ctrl_kp=kp), t1=0.03, integrator="adaptive", rtol=1e-10, atol=1e-13,
-                               adjoint=diffrax.ForwardMode())
+        traj = jaxsbw.simulate(base.replace(ctrl_kp=kp), t1=0.03, integrator=jaxsbw.Adaptive(
+                               rtol=1e-10, atol=1e-13, adjoint=diffrax.ForwardMode()))
         return jnp.mean(traj.motor_voltage**2) + jnp.mean(traj.feedback_torque**2)
 
     h = 1.0

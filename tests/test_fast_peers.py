@@ -122,8 +122,8 @@ def test_numba_etdrk4_brush_loop_equals_the_engine():
 @pytest.mark.slow
 def test_numba_etdrk4_brush_loop_equals_the_adaptive_reference():
     base, V, metrics = _brush_set()
-    ref = jaxsbw.sweep(base, samples=dict(V=V), t1=0.4, progress=False, integrator="adaptive",
-                       solver=diffrax.Dopri8(), rtol=1e-10, atol=1e-12)
+    ref = jaxsbw.sweep(base, samples=dict(V=V), t1=0.4, progress=False, integrator=jaxsbw.Adaptive(
+                       solver=diffrax.Dopri8(), rtol=1e-10, atol=1e-12))
     for name in fp.METRIC_NAMES:
         assert _rel(metrics[name], ref.metrics[name]) < 1e-6, name
 

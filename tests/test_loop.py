@@ -129,8 +129,8 @@ def test_overrides_reach_the_model():
 def test_step_limit_of_the_adaptive_integrator_is_reported():
     params = jaxsbw.paper_params("dry")
     with pytest.raises(jaxsbw.SimulationError, match="max_steps"):
-        jaxsbw.simulate(params, t1=0.05, integrator="adaptive", max_steps=1)
-    traj = jaxsbw.simulate(params, t1=0.05, integrator="adaptive", max_steps=1, throw=False)
+        jaxsbw.simulate(params, t1=0.05, integrator=jaxsbw.Adaptive(max_steps=1))
+    traj = jaxsbw.simulate(params, t1=0.05, integrator=jaxsbw.Adaptive(max_steps=1), throw=False)
     assert not bool(traj.ok) and "max_steps" in traj.message
 
 
@@ -138,23 +138,9 @@ def test_step_limit_of_the_adaptive_integrator_is_reported():
 def test_implicit_adaptive_solver_agrees_with_the_engine():
     params = jaxsbw.paper_params("icy")
     a = jaxsbw.simulate(params, t1=0.2)
-    b = jaxsbw.simulate(params, t1=0.2, integrator="adaptive", solver=diffrax.Kvaerno5(), rtol=1e-9, atol=1e-12)
+    b = jaxsbw.simulate(params, t1=0.2, integrator=jaxsbw.Adaptive(solver=diffrax.Kvaerno5(), rtol=1e-9, atol=1e-12))
     np.testing.assert_allclose(a.delta_fw, b.delta_fw, rtol=0, atol=1e-6 * np.max(np.abs(b.delta_fw)))
     np.testing.assert_allclose(a.tau_e, b.tau_e, rtol=0, atol=1e-5 * np.max(np.abs(b.tau_e)))
-
-
-@pytest.mark.parametrize(
-    "kwargs, pattern",
-    [
-        (dict(solver=diffrax.Tsit5()), "solver applies to integrator='adaptive' only"),
-        (dict(rtol=1e-8), "rtol applies to integrator='adaptive' only"),
-        (dict(integrator="rk4"), "integrator='rk4' is not allowed"),
-        (dict(integrator="adaptive", max_steps=0), "max_steps=0"),
-    ],
-)
-def test_integrator_options_are_checked(kwargs, pattern):
-    with pytest.raises(ValueError, match=pattern):
-        jaxsbw.simulate(jaxsbw.paper_params("dry"), t1=0.1, **kwargs)
 
 
 def test_simulate_surfaces_with_one_network_per_surface(getkey):

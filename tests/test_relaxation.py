@@ -125,8 +125,8 @@ def test_exponential_step_matches_the_adaptive_reference(tire):
         return jaxsbw.simulate(p.replace(V=V), t1=0.15, **how)
 
     exact = jax.vmap(run)(Vs)
-    reference = jax.vmap(lambda V: run(V, integrator="adaptive", solver=diffrax.Dopri8(), rtol=1e-10,
-                                       atol=1e-12))(Vs)
+    reference = jax.vmap(lambda V: run(V, integrator=jaxsbw.Adaptive(solver=diffrax.Dopri8(), rtol=1e-10,
+                                                                      atol=1e-12)))(Vs)
     assert np.all(exact.ok) and np.all(reference.ok) and exact.state.shape == (2, 151, 16)
     if tire == "brush":  # beyond the brush tire's full sliding on ice, tan(alpha) ~ 0.012 rad
         assert np.max(np.abs(exact.state[1, :, jaxsbw.state_names(True).index("alpha_f_eff")])) > 0.012

@@ -84,7 +84,7 @@ def test_adaptive_integrator_gives_the_same_metrics_and_failures():
     rows = dict(w_amp=[0.009, 5.0, 0.003], V=[10.0, 10.0, 30.0])
     kw = dict(samples=rows, t1=0.3, chunk_size=3, progress=False, metrics=["peak_x2", "rms_feedback_torque"])
     exact = jaxsbw.sweep(base, **kw)
-    adaptive = jaxsbw.sweep(base, integrator="adaptive", rtol=1e-10, atol=1e-12, **kw)
+    adaptive = jaxsbw.sweep(base, integrator=jaxsbw.Adaptive(rtol=1e-10, atol=1e-12), **kw)
     for r in (exact, adaptive):
         np.testing.assert_array_equal(r.ok, [True, False, True])
         assert "diverged" in r.reasons[1]
@@ -93,8 +93,8 @@ def test_adaptive_integrator_gives_the_same_metrics_and_failures():
 
 
 def test_step_limit_is_reported_per_row():
-    r = jaxsbw.sweep(jaxsbw.paper_params("dry"), grid={"V": [10.0, 20.0]}, t1=0.02, integrator="adaptive",
-                     max_steps=1, progress=False, metrics=["peak_x2"])
+    r = jaxsbw.sweep(jaxsbw.paper_params("dry"), grid={"V": [10.0, 20.0]}, t1=0.02, integrator=jaxsbw.Adaptive(max_steps=1),
+                     progress=False, metrics=["peak_x2"])
     assert not r.ok.any() and all("max_steps" in m for m in r.reasons)
     assert np.all(np.isnan(r.metrics["peak_x2"]))
 

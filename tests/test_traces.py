@@ -101,7 +101,7 @@ def test_nonlinear_tires_with_traces_match_the_adaptive_reference(tire):
     n = _n(params, 0.5)
     steering, road = _walk(2, n, 0.1), _walk(3, n, 3e-3)  # well into the nonlinear range on ice
     fast = jaxsbw.simulate(params, t1=0.5, steering=steering, road=road)
-    ref = jaxsbw.simulate(params, t1=0.5, steering=steering, road=road, integrator="adaptive", rtol=1e-10, atol=1e-13)
+    ref = jaxsbw.simulate(params, t1=0.5, steering=steering, road=road, integrator=jaxsbw.Adaptive(rtol=1e-10, atol=1e-13))
     for name in ("delta_fw", "yaw_rate", "tau_e", "x2", "feedback_torque", "motor_voltage"):
         assert _peak_error(getattr(fast, name), np.asarray(getattr(ref, name))) < 1e-6, name
 
