@@ -52,6 +52,14 @@ def add_set_option(parser, help: str = "override a parameter, e.g. --set V=20 or
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help=help)
 
 
+def add_integrator_option(parser) -> None:
+    """`--integrator NAME`: the shorthand names of `integrator=` (their defaults)."""
+    from .._engine.integrator import INTEGRATOR_NAMES
+
+    parser.add_argument("--integrator", default="exponential", choices=list(INTEGRATOR_NAMES),
+                        help="the engine's exponential step (default) or diffrax's adaptive reference (docs/engine.md)")
+
+
 def add_model_options(p, *, preset: bool = True, throw: bool = True) -> None:
     """`--tire`, `--preset`, `--steer`, `--road`, `--throw/--no-throw` and the trace options,
     the same on every command that simulates."""

@@ -5,7 +5,7 @@ import time
 import numpy as np
 
 from .._config import VERSION
-from .common import OUT_HELP, add_model_options, add_set_option, model_overrides, parse_overrides
+from .common import OUT_HELP, add_integrator_option, add_model_options, add_set_option, model_overrides, parse_overrides
 
 
 def add_simulate_parser(sub):
@@ -17,6 +17,7 @@ def add_simulate_parser(sub):
     p.add_argument("--dt", type=float, default=None, help="output interval [s] (default: the controller's period)")
     add_set_option(p)
     add_model_options(p)
+    add_integrator_option(p)
     p.add_argument("--model", default=None, help="a saved road-feel network to use in place of Eq. (48)")
     p.add_argument("--out", required=True, help=OUT_HELP)
     p.set_defaults(run=_run_simulate)
@@ -68,7 +69,7 @@ def _run_simulate(args) -> int:
     print(f"jaxsbw simulate: {', '.join(surfaces)}; t1={args.t1} s, dt={dt} s", flush=True)
     start = time.perf_counter()
     options = dict(t1=args.t1, dt=args.dt, steering=steering, road=road, road_feel=road_feel, progress=True,
-                   throw=args.throw)
+                   throw=args.throw, integrator=args.integrator)
     if len(surfaces) == 1:
         traj = simulate(paper_params(surfaces[0], **overrides), **options)
     else:

@@ -5,7 +5,7 @@ import time
 
 import numpy as np
 
-from .common import OUT_HELP, add_model_options, add_set_option, model_overrides, parse_overrides
+from .common import OUT_HELP, add_integrator_option, add_model_options, add_set_option, model_overrides, parse_overrides
 
 
 def add_sweep_parser(subparsers):
@@ -33,7 +33,7 @@ def add_sweep_parser(subparsers):
     p.add_argument("--dt", type=float, default=None, help="output interval [s] (default: the controller's period)")
     p.add_argument("--chunk-size", type=int, default=None,
                    help="scenarios per compiled call (default: chosen so that every core gets a chunk)")
-    p.add_argument("--integrator", default="exponential", choices=["exponential", "adaptive"])
+    add_integrator_option(p)
     p.add_argument(
         "--cache-dir", default=None, help="persistent compilation cache (default ~/.cache/jaxsbw/xla; 'none' to disable)"
     )
