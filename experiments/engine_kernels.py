@@ -41,9 +41,9 @@ def main(chunk=128, timed=False, n=10001):
     base = jaxsbw.paper_params("dry")
     params = jax.tree.map(np.asarray, batched_params(base, {"V": jax.numpy.linspace(6.0, 34.0, chunk)}, chunk))
     options = _sweep.SweepOptions(n=n, decimation=1, specs=metric_specs(None), keep=False,
-                                  integrator="exponential", adaptive=None)
+                                  integrator=jaxsbw.Exponential())
     mesh = _sweep.mesh_of(None)
-    compiled = _sweep._run_chunk.lower((params, Traces()), None, options, mesh).compile()
+    compiled = _sweep._run_chunk.lower((params, Traces()), jaxsbw.Eq48RoadFeel(), options, mesh).compile()
     text = compiled.compiled.as_text()
     blocks = _computations(text)
     loops = 0
