@@ -194,3 +194,24 @@ def test_t1_off_the_grid_is_refused_not_rounded(t1, dt, ctrl_period, message):
     params = jaxsbw.paper_params("dry", ctrl_period=ctrl_period)
     with pytest.raises(ValueError, match=message):
         jaxsbw.simulate(params, t1=t1, dt=dt)
+
+
+def test_sweep_and_frequency_response_check_traced_parameters_in_the_graph():
+    # A gradient through a sweep or a frequency response traces the parameters themselves: the
+    # range check runs in the graph as simulate's does, naming the value and the scenario,
+    # before any program of the sweep is compiled. (The fitting entry points simulate through
+    # simulate, which checks.)
+    base = jaxsbw.paper_params("dry")
+
+    def sweep_loss(V):
+        return jnp.sum(jaxsbw.sweep(base, samples={"V": V}, t1=0.05, progress=False).metrics["peak_tau_e"])
+
+    with pytest.raises(ValueError, match=r"^parameter V=-2 \(at batch index \[1\]\) is not allowed; it must be "
+                                         r"finite and >= 1 \(m/s\)"):
+        jax.grad(sweep_loss)(jnp.array([10.0, -2.0]))
+
+    def gain(k2):
+        return jnp.abs(jaxsbw.frequency_response(base.replace(k2=k2), [1.0], input="w", outputs=["x2"])["x2"]).sum()
+
+    with pytest.raises(ValueError, match=r"^parameter k2=-5 is not allowed; it must be finite and > 0 \(N/m\)"):
+        jax.grad(gain)(-5.0)

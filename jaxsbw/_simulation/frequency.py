@@ -35,6 +35,7 @@ from .._engine.blocks import loop_matrices
 from .._engine.state import ROAD_ROWS, STEER_ROWS, engine_rows
 from .._model.loop import SIGNAL_UNITS
 from .._model.params import Params, numeric_names
+from .validation import check_traced_params
 
 # The inputs a response is taken from: name -> (unit, the names of the engine's oscillator rows).
 RESPONSE_INPUTS = {"delta_sw": ("rad", STEER_ROWS), "w": ("m", ROAD_ROWS)}
@@ -173,6 +174,7 @@ def frequency_response(params: Params, freqs, *, input: str = "delta_sw", output
     params = params.replace(tire="linear", steer_input="sine", road_input="sine")
     if not batch:
         params = jax.tree.map(lambda x: x[None], params)
+    params = check_traced_params(params, single=not batch)  # traced leaves, as simulate checks them
     gains = _gains(params, jnp.atleast_1d(freqs))[input]
     out_shape = batch + shape
     return {name: gains[:, :, RESPONSE_OUTPUTS.index(name)].reshape(out_shape) for name in outputs}

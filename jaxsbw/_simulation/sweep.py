@@ -35,7 +35,7 @@ from .process import enable_compilation_cache
 from .scenarios import batched_params, describe_base, scenarios, take
 from .sharding import gathered, mesh_of, put, sharded, size_of, spans_processes
 from .sweep_result import SweepResult
-from .validation import check_int, check_road_feel, check_trace, is_traced, output_grid
+from .validation import check_int, check_road_feel, check_trace, check_traced_params, is_traced, output_grid
 
 
 class SweepOptions(eqx.Module):
@@ -196,6 +196,9 @@ def sweep(
     # Concrete leaves go to the host once, so each chunk is sliced by NumPy (a jnp gather per
     # leaf and chunk cost about as much as a chunk's computation, measured).
     params = jax.tree.map(lambda x: x if isinstance(x, jax.core.Tracer) else np.asarray(x), params)
+    # Traced parameters (a gradient through the sweep, eqx.tree_at values) are range-checked in
+    # the graph, as simulate checks them; concrete ones were checked above.
+    params = check_traced_params(params)
     if compilation_cache is not None:
         enable_compilation_cache(compilation_cache)
     mesh = mesh_of(devices)

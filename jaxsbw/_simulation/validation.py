@@ -6,10 +6,12 @@ work is done (docs/choices.md, "Bad input").
 
 import math
 
+import equinox as eqx
 import jax
 import numpy as np
 
 from .._errors import SimulationError, Status
+from .._model.params import InputMessages, Params, check_params_in_graph, numeric_names
 from .._model.road_feel import AbstractRoadFeel, road_feel_law
 
 
@@ -18,6 +20,24 @@ def check_int(name: str, value, minimum: int) -> int:
     if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < minimum:
         raise ValueError(f"{name}={value!r} is not allowed; it must be an integer >= {minimum}")
     return int(value)
+
+
+def check_traced_params(params: Params, single: bool = False) -> Params:
+    """`params` with the range check of its traced leaves in the graph (the check `simulate`
+    runs inside its compiled function, here for the entry points that trace the parameters
+    themselves: `sweep`, `frequency_response`); its concrete leaves were checked when the
+    `Params` was made. Run eagerly (under `jax.grad`, say) a bad value is the documented
+    `ValueError`, with its batch index; under `jit` equinox's runtime error says the same."""
+    names = tuple(name for name in numeric_names() if isinstance(getattr(params, name), jax.core.Tracer))
+    if not names:
+        return params
+    try:
+        checked, _ = check_params_in_graph(params, names, (), single)
+    except eqx.EquinoxRuntimeError as e:
+        if InputMessages.last is not None and InputMessages.last in str(e):
+            raise ValueError(InputMessages.last) from None
+        raise
+    return checked
 
 
 def is_traced(tree) -> bool:
