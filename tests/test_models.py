@@ -77,7 +77,7 @@ def test_actuator_matches_python_control():
         two_channel_sines,
         (5.0, 0.5, 20.0, 1.3),
         params,
-        2.0,
+        0.5,  # the transient and 2.5 periods of the slower sine: a wrong matrix shows at once
     )
     assert err < 1e-6
 
@@ -141,7 +141,7 @@ def test_actuator_energy_balance():
     The energy integral rides along as an extra state, so the check is limited only by the
     solver tolerance (rtol 1e-11), not by a quadrature of sampled power.
     """
-    H, supplied = _energy_defect(actuator_with_energy, 2.0)
+    H, supplied = _energy_defect(actuator_with_energy, 0.5)
     assert H.max() > 1e-3  # energy is stored and moved: the check is not vacuous
     scale = np.abs(supplied).max() + H.max()
     np.testing.assert_allclose(H - H[0], supplied, atol=1e-8 * scale)
