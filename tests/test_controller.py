@@ -151,6 +151,9 @@ def test_warnings_flag_the_brush_tire_sliding_beyond_the_small_angle_model():
     assert any("side slip beta" in w for w in brush.warnings) == bool(np.any(beta > math.radians(10)))
     assert np.any(beta > math.radians(10))
     assert not any("beyond mu g" in w for w in brush.warnings)  # the brush tire saturates itself
+    # With the relaxing tires' growing loop the line says it is the linear tire's loop.
+    relaxed = jaxsbw.paper_params("dry", V=20.0, relax_f=0.4, relax_r=0.5, v_max=100.0, steer_amp=0.5, tire="brush")
+    assert any("small-slip linearisation" in w for w in jaxsbw.simulate(relaxed, t1=0.05).warnings)
 
 
 def test_warnings_refuse_tracers():
@@ -257,9 +260,13 @@ def test_warning_for_an_unstable_loop():
     t = np.asarray(traj.t)[2:]
     early, late = np.abs(rate[(t > 0.8) & (t < 1.0)]).max(), np.abs(rate[(t > 1.3) & (t < 1.5)]).max()
     np.testing.assert_allclose(np.log(late / early) / 0.5, 1000 * np.log(growth), rtol=0.05)
-    # A nonlinear tire gets the linear tire's loop, said as such; a traced call has no line.
-    brush = jaxsbw.simulate(relaxed.replace(tire="brush", v_max=100.0, steer_amp=0.5), t1=0.05)
-    assert any("small-slip linearisation" in w for w in brush.warnings)
+    # A nonlinear tire gets the linear tire's loop, said as such (a brush-tire run: the slow
+    # test_warnings_flag_the_brush_tire_sliding_beyond_the_small_angle_model).
+    from jaxsbw._simulation.simulate import _loop_warnings, loop_modes
+
+    brush_mode = loop_modes(relaxed.replace(tire="brush"), True)
+    np.testing.assert_array_equal(brush_mode[:4], np.asarray(traj.limits.loop_mode)[:4])
+    assert brush_mode[4] == 0.0 and "small-slip linearisation" in _loop_warnings(brush_mode)[0]
     # The paper's loop is damped at every speed: no line (its least damped mode is the
     # actuator's structural pair near 500 Hz).
     for V in (3.0, 40.0):

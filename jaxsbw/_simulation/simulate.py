@@ -175,7 +175,7 @@ class ModelLimits(eqx.Module):
         one). Computed when read (one eigendecomposition per scenario, numpy): `simulate`
         does not pay for it. `nan` for traced parameters (inside `jit` or `vmap`)."""
         shape = jnp.shape(self.params.V)
-        if is_traced(self.params):
+        if is_traced(self):  # read inside jit or vmap (the parameters may be concrete there)
             return jnp.full(shape + (5,), jnp.nan)
         return loop_modes(self.params, single=shape == ())
 
@@ -335,7 +335,7 @@ def _simulate_batch(params: Params, road_feel: AbstractRoadFeel, n: int, dt: flo
                          lateral_limit=jnp.full_like(params.mu, jnp.inf) if saturates else params.mu * params.g,
                          lr_over_V=params.lr / params.V,
                          feel_box=_feel_box(road_feel, batch), abc=jnp.stack([params.a, params.b, params.c], axis=-1),
-                         params=jax.lax.stop_gradient(params))
+                         params=None)  # the caller's, set outside: no output of the program
     traj = Trajectory(t=t, **signals, state=state, status=status, num_steps=steps, limits=limits)
     if throw:  # inside a user's jit or vmap: fail at run time, naming the reason and the scenario
         traj = fail_if_status(traj, status, single)
@@ -369,7 +369,9 @@ def simulate_batch(params: Params, *, t1, dt=None, steering=None, road=None, roa
     except eqx.EquinoxRuntimeError as e:
         reraise_readable(e)
         raise
-    return traj
+    # The parameters ride along for the loop's modes (computed when read): the caller's own
+    # leaves, so the compiled program returns none of them (nor batches them under vmap).
+    return eqx.tree_at(lambda x: x.limits.params, traj, params, is_leaf=lambda x: x is None)
 
 
 def check_batch_shape(params: Params, single: bool) -> int | None:
