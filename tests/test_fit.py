@@ -37,6 +37,7 @@ def test_recovery_from_factors_off_by_two(table_1_torque):
     assert fit.stop_reason == "converged"
 
 
+@pytest.mark.slow  # another fit program; the recovery and the gradient through the solve stay in the default run
 def test_noisy_fit_equals_ols_and_its_standard_errors(table_1_torque):
     rng = np.random.default_rng(0)
     noise = 0.02 * np.sqrt(np.mean(table_1_torque**2, axis=1, keepdims=True))
@@ -51,6 +52,7 @@ def test_noisy_fit_equals_ols_and_its_standard_errors(table_1_torque):
     np.testing.assert_allclose(fit.residual_rms, noise[:, 0], rtol=0.3)
 
 
+@pytest.mark.slow  # compiles two more optimisers through the simulation; test_optimise.py runs every method on closed forms by default
 @pytest.mark.parametrize("method, steps", [("bfgs", 10), ("adam", 10)])
 def test_minimisers_lower_the_loss_through_the_simulation(table_1_torque, method, steps):
     # Gauss-Newton and LM solve this linear problem (the tests above); BFGS and Adam minimise
