@@ -82,7 +82,10 @@ CHEAP_WEAVE = dict(tire="linear", t1=7.5, dt=0.01, t_start=2.5)
 
 
 # bfgs and adam were the broken ones; lm is the default method's trust-region sibling (slow).
-@pytest.mark.parametrize("method", ["gauss_newton", pytest.param("lm", marks=pytest.mark.slow), "bfgs", "adam"])
+# In the default run adam only (the first-order loop that was broken); the second-order ones
+# compile Jacobians through the weave (a minute on busy cores) and run with -m slow.
+@pytest.mark.parametrize("method", [pytest.param(m, marks=pytest.mark.slow) for m in ("gauss_newton", "lm", "bfgs")]
+                         + ["adam"])
 def test_tune_feel_every_method(method):
     # One metric, two factors: with the linear tire the torque at 0.1 g is linear in (b, c),
     # so Gauss-Newton (minimum-norm step) and BFGS hit the target exactly; LM (damped) and

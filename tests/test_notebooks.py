@@ -26,7 +26,8 @@ def test_committed_without_outputs(path):
 # three compilations of a derivative, 100 s or more on a loaded 2-core machine): they run
 # with `-m slow` (their APIs are tested in test_end_to_end.py, test_fit.py, test_mlp.py,
 # test_transforms.py).
-HEAVY = {"02_training.ipynb", "03_gradient_tuning.ipynb", "06_jax_patterns.ipynb"}
+# 01_tour runs a minute on busy cores; tests/test_readme.py runs the README's simulation tour by default.
+HEAVY = {"01_tour.ipynb", "02_training.ipynb", "03_gradient_tuning.ipynb", "06_jax_patterns.ipynb"}
 # The explorer runs whole (and then some) in test_feel_explorer_redraws_for_new_values.
 RUN_ELSEWHERE = {"05_feel_explorer.ipynb"}
 
