@@ -4,7 +4,6 @@ shorthands (strings, `None`, a bare network) give the same numbers as the object
 are refused in one line naming the parameter."""
 
 import diffrax
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest

@@ -5,7 +5,14 @@ import time
 import numpy as np
 
 from .._config import VERSION
-from .common import OUT_HELP, add_integrator_option, add_model_options, add_set_option, model_overrides, parse_overrides
+from .common import (
+    OUT_HELP,
+    add_integrator_option,
+    add_model_options,
+    add_set_option,
+    model_overrides,
+    parse_overrides,
+)
 
 
 def add_simulate_parser(sub):

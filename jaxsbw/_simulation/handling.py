@@ -28,8 +28,8 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from .._model.bicycle import axle_loads, slip_forces
-from .._model.road_feel import eq48_current
 from .._model.params import Params
+from .._model.road_feel import eq48_current
 from .._model.tire import tire_model
 
 DEFAULT_POINTS = 41
