@@ -55,6 +55,7 @@ from ._model.road_feel import (
     Eq48RoadFeel as Eq48RoadFeel,
     NetworkRoadFeel as NetworkRoadFeel,
     PerScenarioRoadFeel as PerScenarioRoadFeel,
+    ScaleFactors as ScaleFactors,
     eq48_current as eq48_current,
 )
 from ._model.loop import (
@@ -133,6 +134,11 @@ from ._network.realtime_controller import RoadFeelController as RoadFeelControll
 
 # --- Fitting through the simulator: the driver, factors, feel, identification, training ------
 from ._fitting.optimise import (
+    FIT_METHODS as FIT_METHODS,
+    CONVERGED_REASONS as CONVERGED_REASONS,
+    STOP_REASONS as STOP_REASONS,
+    TRAIN_METHODS as TRAIN_METHODS,
+    AbstractFitResult as AbstractFitResult,
     ConvergenceWarning as ConvergenceWarning,
     Optimisation as Optimisation,
     make_solver as make_solver,
@@ -151,12 +157,16 @@ from ._fitting.scale_factors import (
 from ._fitting.feel import (
     FEEL_METRIC_UNITS as FEEL_METRIC_UNITS,
     WEAVE_T1 as WEAVE_T1,
+    FeelTuning as FeelTuning,
     feel_metrics as feel_metrics,
     feel_metrics_from_signals as feel_metrics_from_signals,
     tune_feel as tune_feel,
     weave_params as weave_params,
 )
-from ._fitting.network_feel import tune_network_feel as tune_network_feel
+from ._fitting.network_feel import (
+    NetworkFeelTuning as NetworkFeelTuning,
+    tune_network_feel as tune_network_feel,
+)
 from ._fitting.identification import (
     IDENTIFIABLE as IDENTIFIABLE,
     SysIdResult as SysIdResult,

@@ -88,9 +88,9 @@ def test_tune_feel_every_method(method):
     # so Gauss-Newton (minimum-norm step) and BFGS hit the target exactly; LM (damped) and
     # Adam (steps of 1 % of the factors) go downhill.
     r = jaxsbw.tune_feel({"torque_at_0p1g": 2.0}, "dry", method=method, max_steps=5, **CHEAP_WEAVE)
-    before, after = r["metrics_before"]["torque_at_0p1g"], r["metrics_after"]["torque_at_0p1g"]
+    before, after = r.metrics_before["torque_at_0p1g"], r.metrics_after["torque_at_0p1g"]
     assert abs(before / 2.0 - 1) > 0.5  # the tuned preset is far from this target
-    history = np.asarray(r["history"])
+    history = np.asarray(r.history)
     assert history[0] == pytest.approx((before / 2.0 - 1) ** 2, rel=1e-9)
     if method in ("gauss_newton", "bfgs"):
         assert after == pytest.approx(2.0, rel=1e-9)
@@ -98,7 +98,7 @@ def test_tune_feel_every_method(method):
         assert history[-1] < 0.1 * history[0] and abs(after - 2.0) < abs(before - 2.0)
     else:
         assert np.all(np.diff(history) < 0) and before < after < 2.0
-    assert r["a"] == float(jaxsbw.weave_params("dry", tire="linear").a)  # kept: the road is flat
+    assert r.a == float(jaxsbw.weave_params("dry", tire="linear").a)  # kept: the road is flat
 
 
 @pytest.mark.slow  # the default weave: 15 s at the 1 ms controller period, brush tire
@@ -107,7 +107,7 @@ def test_tune_feel_defaults_with_minimisers(method):
     # These raised TypeError (a residual vector given to a scalar minimiser) before the
     # fits shared one driver; the default dt raised too.
     r = jaxsbw.tune_feel({"torque_at_0p1g": 2.0}, "dry", method=method, max_steps=3)
-    assert r["history"][-1] < r["history"][0]
+    assert r.history[-1] < r.history[0]
 
 
 @pytest.mark.slow  # about 40 s on 2 busy cores: two tires compiled for the weave

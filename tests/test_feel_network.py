@@ -29,10 +29,10 @@ def _errors(metrics):
 def test_tuned_network_meets_feel_targets_it_missed_at_the_start():
     start = _eq48_network()
     model, history = jaxsbw.tune_network_feel(TARGETS, "dry", model=start, max_steps=6)
-    before, after = _errors(history["metrics_before"]), _errors(history["metrics_after"])
+    before, after = _errors(history.metrics_before), _errors(history.metrics_after)
     assert all(e > 0.4 for e in before.values()), before  # the tuned preset is far from the targets
-    assert all(e < TOL for e in after.values()), (after, history["loss"])
-    assert history["loss"][-1] < 1e-3 * history["loss"][0]
+    assert all(e < TOL for e in after.values()), (after, history.loss)
+    assert history.loss[-1] < 1e-3 * history.loss[0]
     # Still a network: (3,) -> scalar current, and no longer Eq. (48).
     x = jnp.asarray([0.5, 0.004, 60.0])
     out = model(x)
@@ -52,9 +52,9 @@ def test_every_other_method_goes_downhill(method):
     targets = {"torque_at_0p1g": 2.0, "torque_gradient_0g": 2.1}
     _, history = jaxsbw.tune_network_feel(targets, "dry", model=_eq48_network(), method=method, max_steps=4,
                                           tire="linear")
-    loss = np.asarray(history["loss"])
-    errors = {k: abs(history["metrics_after"][k] / v - 1) for k, v in targets.items()}
-    assert all(abs(history["metrics_before"][k] / v - 1) > 0.6 for k, v in targets.items())
+    loss = np.asarray(history.loss)
+    errors = {k: abs(history.metrics_after[k] / v - 1) for k, v in targets.items()}
+    assert all(abs(history.metrics_before[k] / v - 1) > 0.6 for k, v in targets.items())
     if method == "gauss_newton":
         # Undamped steps overshoot after the first; the best iterate is the one returned.
         assert loss.min() < 1e-5 * loss[0] and all(e < 1e-3 for e in errors.values()), (loss, errors)

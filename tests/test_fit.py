@@ -56,9 +56,10 @@ def test_minimisers_lower_the_loss_through_the_simulation(table_1_torque, method
     # Gauss-Newton and LM solve this linear problem (the tests above); BFGS and Adam minimise
     # the sum of squares through jax.grad. From 20 % off, both must go downhill, BFGS far.
     with pytest.warns(jaxsbw.ConvergenceWarning, match=rf"jaxsbw\.fit_scale_factors did not converge: it stopped "
-                                                       rf"on 'max_steps' after {steps} iterations, last two losses"):
+                                                       rf"on 'max_steps' after {steps} iterations, last two losses") as caught:
         fit = jaxsbw.fit_scale_factors(table_1_torque, t1=T1, dt=DT, init=1.2 * TABLE_1, method=method,
                                        max_steps=steps)
+    assert caught[0].filename == __file__  # the warning points at the caller's line
     assert fit.method == method and len(fit.history) == steps + 1 and fit.stop_reason == "max_steps"
     assert not fit.converged and fit.as_dict()["converged"] is False
     assert fit.history[0] == pytest.approx(0.12, rel=1e-6)  # 3 surfaces x (0.2)^2: the torque is linear

@@ -90,6 +90,9 @@ def test_history_reports_normalised_mse(sim_data, trained):
     np.testing.assert_array_equal(table[:, 4], hist.train_normalised_mse)
     _, no_val = jaxsbw.train_mlp(*sim_data[0], max_steps=2)
     assert np.all(np.isnan(no_val.val_normalised_mse)) and np.all(np.isfinite(no_val.train_normalised_mse))
+    # The history is a fit result: the network it returned, its losses, its stop.
+    assert hist.params is model and hist.losses is hist.train_mse and hist.converged == (hist.stop_reason in
+                                                                                          jaxsbw.CONVERGED_REASONS)
 
 
 @pytest.mark.slow  # 9-14 s; test_history_reports_normalised_mse covers the reporting in the default run

@@ -117,3 +117,69 @@ def test_the_tires_say_what_they_need():
     printed = linear.axle_forces(af, ar, p, jaxsbw.axle_loads(p))
     general = jaxsbw.AbstractTire.axle_forces(linear, af, ar, p, jaxsbw.axle_loads(p))
     np.testing.assert_allclose(printed, general, rtol=1e-13)
+
+
+# --- Fitting: one problem shape, one result shape, the methods in one place ------------------
+
+
+def test_every_fit_problem_is_one_abstract_problem():
+    from jaxsbw._fitting.feel import FeelProblem
+    from jaxsbw._fitting.identification import IdentificationProblem
+    from jaxsbw._fitting.network_feel import NetworkFeelProblem
+    from jaxsbw._fitting.optimise import METHODS
+    from jaxsbw._fitting.problem import AbstractFitProblem
+    from jaxsbw._fitting.scale_factors import ScaleFactorProblem
+
+    for problem in (ScaleFactorProblem, FeelProblem, NetworkFeelProblem, IdentificationProblem):
+        assert issubclass(problem, AbstractFitProblem) and problem.ENTRY_POINT.startswith("jaxsbw.")
+        assert problem.METHODS == jaxsbw.FIT_METHODS and set(problem.METHODS) <= set(METHODS)
+    for result in (jaxsbw.FitResult, jaxsbw.SysIdResult, jaxsbw.TrainHistory, jaxsbw.FeelTuning,
+                   jaxsbw.NetworkFeelTuning, jaxsbw.Optimisation):
+        assert issubclass(result, jaxsbw.AbstractFitResult)
+
+
+@pytest.mark.parametrize(
+    "make, pattern",
+    [
+        (lambda: jaxsbw.fit_scale_factors(np.zeros((3, 11)), t1=0.01, method="sgd"),
+         r"method='sgd' is not allowed; choose one of \('gauss_newton', 'lm', 'bfgs', 'adam'\)"),
+        (lambda: jaxsbw.tune_feel({"torque_at_0p1g": 2.0}, method="newton"), r"method='newton' is not allowed"),
+        (lambda: jaxsbw.identify_parameter("k2", np.zeros(11), params=jaxsbw.paper_params(), t1=0.01, method="sgd"),
+         r"method='sgd' is not allowed"),
+        (lambda: jaxsbw.train_mlp(np.zeros((4, 3)), np.zeros(4), method="bfgs"),
+         r"method='bfgs' is not allowed; choose one of \('lm', 'adam', 'sgd'\)"),
+        (lambda: jaxsbw.identify_parameter("k2", np.zeros(11), params=jaxsbw.paper_params(), t1=0.01,
+                                           integrator="rk4"), r"integrator='rk4' is not allowed"),
+    ],
+)
+def test_bad_methods_and_integrators_of_the_fits_are_refused(make, pattern):
+    with pytest.raises(ValueError, match=pattern) as info:
+        make()
+    assert "\n" not in str(info.value)
+
+
+def test_the_results_say_what_was_fitted():
+    history = np.array([1.0, 0.1, 0.01])
+    factors = np.array([[5.0, 2.0, 10.0], [3.5, 4.0, 7.0]])
+    fit = jaxsbw.FitResult(surfaces=("dry", "wet"), scale_factors=factors, standard_errors=np.zeros((2, 3)),
+                           history=history, loss=0.01, residual_rms=np.zeros(2), method="lm", stop_reason="converged",
+                           wall_time=1.0, t1=1.0, dt=1e-3)
+    assert isinstance(fit.params, jaxsbw.ScaleFactors) and fit.converged
+    np.testing.assert_array_equal(fit.params.as_array(), factors)
+    np.testing.assert_array_equal(fit.losses, history)
+    sysid = jaxsbw.SysIdResult(name="k2", signal="x2", estimate=15000.0, initial=10000.0, standard_error=1.0,
+                               residual_rms=0.0, history=history, stop_reason="max_steps", wall_time=1.0)
+    assert sysid.params == 15000.0 and not sysid.converged and sysid.losses is history
+
+
+def test_scale_factors_as_one_module():
+    p = jaxsbw.paper_params("wet")
+    f = jaxsbw.ScaleFactors.of(p)
+    assert f.as_dict() == {"a": 3.5, "b": 4.0, "c": 7.0}  # Table 1, wet
+    stacked = jaxsbw.stack_params([jaxsbw.paper_params("dry"), p])
+    new = jaxsbw.ScaleFactors.from_array(jnp.array([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]))
+    applied = new.apply(stacked)
+    np.testing.assert_array_equal(jaxsbw.ScaleFactors.of(applied).as_array(), [[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]])
+    assert float(applied.V[1]) == float(p.V)  # nothing else changed
+    # Eq. (48), written out here.
+    assert float(jaxsbw.eq48_current(0.5, 0.01, 20.0, p)) == pytest.approx(3.5 * 0.5 + 4.0 * 0.01 + 7.0 * 20.0)

@@ -27,7 +27,7 @@ from .common import (
 
 
 def add_fit_parser(subparsers) -> None:
-    from .._fitting.scale_factors import FIT_METHODS
+    from .._fitting.optimise import FIT_METHODS
     from .._model.params import SURFACES
     from .._model.presets import PRESETS
 
@@ -92,9 +92,10 @@ def _run_fit(args) -> int:
     from .._fitting.optimise import ConvergenceWarning, convergence_message
     from .._fitting.scale_factors import fit_scale_factors, simulate_factors
     from .._model.params import ROAD_INPUTS, STEER_INPUTS, SURFACES, paper_params
+    from .._model.road_feel import ScaleFactors
     from .._report.plots import plot_fit_torque
     from .._simulation.validation import output_grid
-    from .inputs import _offset as _time_offset, check_input_spec, road_input, trace_on_grid
+    from .inputs import _offset as _time_offset, check_input_spec, handwheel_trace, road_input
 
     surfaces = tuple(SURFACES) if args.surface == "all" else (args.surface,)
     overrides = parse_overrides(args.set)
@@ -110,14 +111,11 @@ def _run_fit(args) -> int:
     ctrl_period = init_params[0].ctrl_period
     n, dt_out, _ = output_grid(args.t1, args.dt, ctrl_period)  # t1, dt and their fit to the controller's period
     t_end = (n - 1) * dt_out
-    init = np.array([[float(p.a), float(p.b), float(p.c)] for p in init_params])
+    init = np.array([ScaleFactors.of(p).as_array() for p in init_params])
     # Validate the inputs and the target before any simulation or file.
     inputs = {}
     if args.steer not in STEER_INPUTS:
-        inputs["steering"], notes = trace_on_grid(args.steer, "delta_sw", t1=t_end, ctrl_period=ctrl_period,
-                                                  args=args, label="handwheel trace")
-        for note in notes:
-            print(f"jaxsbw fit: {note}", flush=True)
+        inputs["steering"] = handwheel_trace(args, t1=t_end, ctrl_period=ctrl_period, command="fit")
     if args.road not in ROAD_INPUTS:
         roads = [road_input(args.road, V=float(p.V), t1=t_end, ctrl_period=ctrl_period, args=args)
                  for p in init_params]

@@ -46,6 +46,20 @@ def trace_on_grid(path, column: str, *, t1: float, ctrl_period: float, args=None
     return samples, notes
 
 
+def handwheel_trace(args, *, t1: float, ctrl_period: float, command: str):
+    """The handwheel trace `--steer FILE` asks for, on the controller's grid up to `t1` (s) (rad),
+    its notes printed as `jaxsbw COMMAND: ...`; `None` where `--steer` names an analytic input."""
+    from .._model.params import STEER_INPUTS
+
+    if args.steer in STEER_INPUTS:
+        return None
+    steering, notes = trace_on_grid(args.steer, "delta_sw", t1=t1, ctrl_period=ctrl_period, args=args,
+                                    label="handwheel trace")
+    for note in notes:
+        print(f"jaxsbw {command}: {note}", flush=True)
+    return steering
+
+
 def looks_like_file(spec: str) -> bool:
     return spec.lower().endswith((".csv", ".txt", ".tsv", ".dat")) or Path(spec).exists()
 

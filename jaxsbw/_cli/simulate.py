@@ -38,7 +38,7 @@ def _run_simulate(args) -> int:
     from .._model.params import ROAD_INPUTS, STEER_INPUTS, SURFACES, paper_params, stack_params
     from .._report.plots import write_paper_figures
     from .._simulation.simulate import simulate, simulate_surfaces
-    from .inputs import check_input_spec, road_input, trace_on_grid
+    from .inputs import check_input_spec, handwheel_trace, road_input
 
     overrides = model_overrides(args, parse_overrides(args.set))
     overrides["preset"] = args.preset
@@ -54,12 +54,8 @@ def _run_simulate(args) -> int:
     # t1 and dt first: a trace is read, or a road drawn, for the grid they give.
     n, dt_out, decimation = output_grid(args.t1, args.dt, base.ctrl_period)
     t_end = (n - 1) * dt_out
-    steering = road = None
-    if args.steer not in STEER_INPUTS:
-        steering, notes = trace_on_grid(args.steer, "delta_sw", t1=t_end, ctrl_period=base.ctrl_period, args=args,
-                                        label="handwheel trace")
-        for note in notes:
-            print(f"jaxsbw simulate: {note}", flush=True)
+    road = None
+    steering = handwheel_trace(args, t1=t_end, ctrl_period=base.ctrl_period, command="simulate")
     if args.road not in ROAD_INPUTS:
         roads = [road_input(args.road, V=float(paper_params(s, **overrides).V), t1=t_end,
                             ctrl_period=base.ctrl_period, args=args) for s in surfaces]

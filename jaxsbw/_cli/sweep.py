@@ -83,7 +83,7 @@ def _run_sweep(args) -> int:
     from .._simulation.scenarios import batched_params, scenarios
     from .._simulation.sweep import sweep
     from .._simulation.validation import output_grid
-    from .inputs import check_input_spec, road_input, trace_on_grid
+    from .inputs import check_input_spec, handwheel_trace, road_input
 
     # Validate everything before any work or any file.
     grid = {}
@@ -107,12 +107,8 @@ def _run_sweep(args) -> int:
         raise ValueError(f"--chunk-size {args.chunk_size} is not allowed; it must be >= 1")
     n_t, dt_out, _ = output_grid(args.t1, args.dt, base.ctrl_period)  # t1, dt and the controller's period
     t_end = (n_t - 1) * dt_out
-    steering = road = None
-    if args.steer not in STEER_INPUTS:
-        steering, notes = trace_on_grid(args.steer, "delta_sw", t1=t_end, ctrl_period=base.ctrl_period, args=args,
-                                        label="handwheel trace")
-        for note in notes:
-            print(f"jaxsbw sweep: {note}", flush=True)
+    road = None
+    steering = handwheel_trace(args, t1=t_end, ctrl_period=base.ctrl_period, command="sweep")
     if args.road not in ROAD_INPUTS:
         # An ISO 8608 road in time depends on the speed: one per scenario where V is swept.
         speeds = np.atleast_1d(np.asarray(params.V, dtype=np.float64))

@@ -6,11 +6,11 @@ import warnings
 
 import numpy as np
 
+from .._fitting.optimise import TRAIN_METHODS
 from .._model.params import SURFACES
 from .common import OUT_HELP, add_accept_option, convergence_status
 
 CLI_SURFACES = SURFACES + ("all",)
-CLI_METHODS = ("lm", "adam", "sgd")
 
 
 def add_train_parser(subparsers) -> argparse.ArgumentParser:
@@ -25,7 +25,7 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
                    help="one surface, or 'all' for one network per surface (see --shared)")
     p.add_argument("--shared", action="store_true",
                    help="with --surface all: one network for all surfaces, taking (a, b, c) as extra inputs")
-    p.add_argument("--method", choices=CLI_METHODS, default="lm", help="lm (trainlm), adam or sgd (learngdm)")
+    p.add_argument("--method", choices=TRAIN_METHODS, default="lm", help="lm (trainlm), adam or sgd (learngdm)")
     p.add_argument("--out", required=True, help=OUT_HELP)
     p.add_argument("--n-scenarios", type=int, default=20, help="simulated manoeuvres per surface")
     p.add_argument("--t1", type=float, default=3.0, help="duration of each manoeuvre (s)")

@@ -33,7 +33,6 @@ fuses into one vectorised loop (a batched `einsum` of such small matrices ran 2-
 
 from typing import NamedTuple
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 
@@ -41,6 +40,7 @@ from .._errors import Status
 from .._model.actuator import ACTUATOR_STATES
 from .._model.params import Params
 from .._model.position_controller import next_error_integral
+from .._model.road_feel import ScaleFactors
 from .autodiff import checkpointed_scan, per_scenario_jvp
 from .integrator import AbstractIntegrator
 from .road_feel import signals_function
@@ -86,7 +86,7 @@ def run(
     if not observer.signals_in_loop:
         # Then the factors of Eq. (48) enter only those signals, and the loop's derivative
         # rule has no Jacobian column to compute for them.
-        loop_params = eqx.tree_at(lambda q: (q.a, q.b, q.c), params, replace_fn=jax.lax.stop_gradient)
+        loop_params = jax.tree.map(jax.lax.stop_gradient, ScaleFactors.of(params)).apply(params)
     leaves, treedef = jax.tree.flatten(loop_params)
     n_params = len(leaves)
     # Samples first, scenarios last, as every other array of the loop.

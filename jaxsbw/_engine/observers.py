@@ -14,6 +14,7 @@ import jax.numpy as jnp
 
 from .._model.loop import SIGNAL_UNITS
 from . import metrics as _metrics
+from .loop import Sample
 
 _RECORDED = tuple(k for k in SIGNAL_UNITS if k != "t")
 
@@ -37,7 +38,6 @@ class TrajectoryObserver(eqx.Module):
         return None, jnp.where(alive, rows, jnp.nan)
 
     def finish(self, partial, outs, out_last, n, signals):
-        from .loop import Sample
 
         stacked = out_last[None] if outs is None else jnp.concatenate([outs, out_last[None]])  # (n, 17, B)
         rows = jnp.moveaxis(stacked, 1, 0)  # (17, n, B)

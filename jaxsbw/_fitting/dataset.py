@@ -16,6 +16,8 @@ import numpy as np
 
 from .._config import require_x64
 from .._model.params import SURFACES, numeric_names, paper_params, stack_params
+from .._simulation.simulate import simulate_batch
+from .._simulation.validation import check_int, raise_on_failure
 
 # Ranges of the scenario family (uniform draws). Handwheel amplitude in rad (the front
 # wheel sees it divided by the steering ratio), frequencies in Hz, speed in m/s. They span
@@ -84,8 +86,6 @@ def make_dataset(
 
     **Raises:** `ValueError` for a bad argument; `SimulationError` if a scenario fails.
     """
-    from .._simulation.simulate import simulate_batch
-    from .._simulation.validation import check_int, raise_on_failure
 
     require_x64()
     if surface not in SURFACES:

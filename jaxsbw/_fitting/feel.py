@@ -19,7 +19,15 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .._model.params import Params, paper_params
+from .._custom_types import History
+from .._engine.integrator import as_integrator
+from .._model.bicycle import bicycle_state_space
+from .._model.params import Params, paper_params, stack_params
+from .._model.road_feel import ScaleFactors
+from .._simulation.validation import output_grid
+from .optimise import FIT_METHODS, AbstractFitResult, make_solver
+from .problem import AbstractFitProblem, solve
+from .scale_factors import simulate_with_factors
 
 G = 9.81  # m/s^2 per g, as the default `Params.g`
 WEAVE_SPEED = 100.0 / 3.6  # m/s
@@ -41,8 +49,6 @@ FEEL_METRIC_UNITS = dict(
 
 def _lateral_gain(p: Params, freq):
     """|a_y / delta_fw| (m/s^2 per rad) of the linear bicycle model at `freq` (Hz)."""
-    from .._model.bicycle import bicycle_state_space
-
     A, B, _, _ = (np.asarray(x) for x in bicycle_state_space(p))
     s = 2j * np.pi * freq
     x = np.linalg.solve(s * np.eye(A.shape[0]) - A, B[:, 0])  # (beta, r[, lags]) per rad of steer
@@ -190,7 +196,8 @@ def feel_metrics(trajectory, *, t_start: float = 5.0, bandwidth: float = 0.1, mi
     )
 
 
-def _as_floats(metrics: dict) -> dict:
+def as_floats(metrics: dict) -> dict:
+    """A dict of scalar arrays as Python floats (for results and files)."""
     return {k: float(v) for k, v in jax.device_get(metrics).items()}
 
 
@@ -199,10 +206,13 @@ def _as_floats(metrics: dict) -> dict:
 # --------------------------------------------------------------------------------------------
 
 
-class _FeelProblem(eqx.Module):
+class FeelProblem(AbstractFitProblem):
     """Relative errors of the chosen feel metrics as a function of the scaled `(b, c)`."""
 
-    base: Params  # stacked over one surface, leading axis 1 (for `_fit._simulate_factors`)
+    ENTRY_POINT = "jaxsbw.tune_feel"
+    METHODS = FIT_METHODS
+
+    base: Params  # stacked over one surface, leading axis 1 (for `simulate_with_factors`)
     a: Float[Array, ""]
     scale: Float[Array, " 2"]  # (2,) starting (b, c)
     targets: Float[Array, " k"]  # (k,)
@@ -210,12 +220,11 @@ class _FeelProblem(eqx.Module):
     t1: float = eqx.field(static=True)
     dt: float = eqx.field(static=True)
     t_start: float = eqx.field(static=True)
+    integrator: object = "exponential"  # an AbstractIntegrator (or its name)
 
     def metrics(self, bc):
-        from .scale_factors import _simulate_factors
-
         factors = jnp.concatenate([self.a[None], bc])[None, :]
-        traj = _simulate_factors(self.base, factors, self.t1, self.dt)
+        traj = simulate_with_factors(self.base, factors, self.t1, self.dt, integrator=self.integrator)
         row = jax.tree.map(lambda x: x[0], traj)
         return feel_metrics(row, t_start=self.t_start)
 
@@ -236,6 +245,54 @@ def check_feel_targets(targets) -> None:
             raise ValueError(f"target {name}={value!r} is not allowed; it must be finite and non-zero")
 
 
+class FeelTuning(AbstractFitResult):
+    """The outcome of [`jaxsbw.tune_feel`][] (an [`jaxsbw.AbstractFitResult`][]: `params` is the
+    tuned `ScaleFactors`, `losses` the `history`).
+
+    Fields: `surface`; `factors` and `initial` ([`jaxsbw.ScaleFactors`][], `a` in A/cm, `b` in
+    A/rad, `c` in A/(N m)); `targets`, `metrics_before`, `metrics_after` (metric name -> value,
+    `FEEL_METRIC_UNITS`); `history` (the loss, dimensionless, at the start and after each
+    iteration); `stop_reason`. `a`, `b`, `c` (properties) are the tuned factors as floats.
+    """
+
+    surface: str
+    factors: ScaleFactors
+    initial: ScaleFactors
+    targets: dict
+    metrics_before: dict
+    metrics_after: dict
+    history: History
+    stop_reason: str
+
+    @property
+    def params(self) -> ScaleFactors:
+        return self.factors
+
+    @property
+    def losses(self) -> np.ndarray:
+        return self.history
+
+    @property
+    def a(self) -> float:
+        return float(self.factors.a)
+
+    @property
+    def b(self) -> float:
+        return float(self.factors.b)
+
+    @property
+    def c(self) -> float:
+        return float(self.factors.c)
+
+    def as_dict(self) -> dict:
+        """JSON-ready summary: the factors before and after, the metrics, the losses."""
+        return dict(surface=self.surface, **self.factors.as_dict(),
+                    initial={k: v for k, v in self.initial.as_dict().items() if k != "a"},
+                    targets=dict(self.targets), metrics_before=dict(self.metrics_before),
+                    metrics_after=dict(self.metrics_after), history=[float(h) for h in self.history],
+                    stop_reason=self.stop_reason, converged=self.converged)
+
+
 def tune_feel(
     targets: dict,
     surface: str = "dry",
@@ -246,8 +303,9 @@ def tune_feel(
     t_start: float = 5.0,
     method: str = "gauss_newton",
     max_steps: int = 10,
+    integrator="exponential",
     **overrides,
-) -> dict:
+) -> FeelTuning:
     """Tune `(b, c)` of Eq. (48) so that the weave's feel metrics hit `targets`.
 
     The loss is the sum of squared relative errors of the metrics of [`jaxsbw.feel_metrics`][]
@@ -264,26 +322,22 @@ def tune_feel(
     - `t1`, `dt`, `t_start`: simulation length, sampling interval (a whole multiple of
       `ctrl_period`, default the period) and transient cut (s).
     - `method`, `max_steps`: as for `fit_scale_factors` (`"gauss_newton"`, `"lm"`, ...).
+    - `integrator`: as in [`jaxsbw.simulate`][].
 
-    **Returns:** a dict with `b` (A/rad), `c` (A/(N m)), `a` (A/cm, unchanged), the metrics
-    before and after, the loss history, the stop reason and `converged` (bool; a tuning that did
-    not converge issues a `jaxsbw.ConvergenceWarning`).
+    **Returns:** a [`jaxsbw.FeelTuning`][]: the tuned `b` (A/rad), `c` (A/(N m)) and the
+    unchanged `a` (A/cm), the metrics before and after, the loss history, the stop reason and
+    `converged` (a tuning that did not converge issues a `jaxsbw.ConvergenceWarning`).
 
     **Raises:** `ValueError` for an unknown metric or a non-finite or zero target.
     """
-    from .._model.params import stack_params
-    from .._simulation.validation import output_grid
-    from .optimise import make_solver, optimise, warn_unless_converged
-    from .scale_factors import FIT_METHODS
-
     check_feel_targets(targets)
-    if method not in FIT_METHODS:
-        raise ValueError(f"method={method!r} is not allowed; choose one of {FIT_METHODS}")
+    solver = make_solver(method, rtol=1e-10, atol=1e-12, allowed=FeelProblem.METHODS)
+    integrator = as_integrator(integrator)
     p = weave_params(surface, ay_peak=ay_peak, **overrides)
     _, dt, _ = output_grid(t1, dt, p.ctrl_period)
     names = tuple(targets)
     scale = jnp.stack([p.b, p.c])
-    problem = _FeelProblem(
+    problem = FeelProblem(
         base=stack_params([p]),
         a=p.a,
         scale=scale,
@@ -292,23 +346,19 @@ def tune_feel(
         t1=float(t1),
         dt=float(dt),
         t_start=float(t_start),
+        integrator=integrator,
     )
-    before = _as_floats(eqx.filter_jit(problem.metrics)(scale))
-    run = optimise(problem, make_solver(method, rtol=1e-10, atol=1e-12), jnp.ones(2), max_steps=max_steps)
-    history, reason = run.loss, run.stop_reason
+    before = as_floats(eqx.filter_jit(problem.metrics)(scale))
+    run = solve(problem, solver, jnp.ones(2), max_steps=max_steps)
     bc = run.y * scale
-    after = _as_floats(eqx.filter_jit(problem.metrics)(bc))
-    converged = warn_unless_converged("jaxsbw.tune_feel", reason, history)
-    return dict(
+    after = as_floats(eqx.filter_jit(problem.metrics)(bc))
+    return FeelTuning(
         surface=surface,
-        a=float(p.a),
-        b=float(bc[0]),
-        c=float(bc[1]),
-        initial=dict(b=float(p.b), c=float(p.c)),
+        factors=ScaleFactors(p.a, bc[0], bc[1]),
+        initial=ScaleFactors.of(p),
         targets={k: float(v) for k, v in targets.items()},
         metrics_before=before,
         metrics_after=after,
-        history=[float(h) for h in history],
-        stop_reason=reason,
-        converged=converged,
+        history=np.asarray(run.loss),
+        stop_reason=run.stop_reason,
     )

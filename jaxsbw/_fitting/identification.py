@@ -19,17 +19,22 @@ from jaxtyping import Array, Float
 
 from .._config import require_x64
 from .._custom_types import History
+from .._engine.integrator import as_integrator
+from .._model.loop import SIGNAL_UNITS
 from .._model.params import Params
-from .optimise import is_converged, make_solver, optimise, warn_unless_converged
-from .scale_factors import FIT_METHODS
+from .._simulation.simulate import simulate
+from .._simulation.validation import output_grid
+from .optimise import FIT_METHODS, AbstractFitResult, make_solver
+from .problem import AbstractFitProblem, solve
 
 # Identifiable parameter -> the signal it is identified from by default.
 IDENTIFIABLE: dict[str, str] = dict(k2="x2", Caf="tau_e", Cf="tau_e")
 SIGNALS: tuple[str, ...] = ("x2", "tau_e", "delta_fw", "yaw_rate", "lateral_acceleration", "beta")
 
 
-class SysIdResult(eqx.Module):
-    """The outcome of [`jaxsbw.identify_parameter`][].
+class SysIdResult(AbstractFitResult):
+    """The outcome of [`jaxsbw.identify_parameter`][] (an [`jaxsbw.AbstractFitResult`][]:
+    `params` is the `estimate`, `losses` the `history`).
 
     Fields:
 
@@ -57,11 +62,21 @@ class SysIdResult(eqx.Module):
     wall_time: float
 
     @property
-    def converged(self) -> bool:
-        return is_converged(self.stop_reason)
+    def params(self) -> float:
+        return self.estimate
+
+    @property
+    def losses(self) -> np.ndarray:
+        return self.history
 
 
-class _SysIdProblem(eqx.Module):
+class IdentificationProblem(AbstractFitProblem):
+    """Relative residuals of the simulated against the measured signal as a function of the
+    log of the parameter's ratio to its start, `y = log(theta / init)`."""
+
+    ENTRY_POINT = "jaxsbw.identify_parameter"
+    METHODS = FIT_METHODS
+
     params: Params
     measured: Float[Array, " n"]
     init: Float[Array, ""]
@@ -70,12 +85,11 @@ class _SysIdProblem(eqx.Module):
     signal: str = eqx.field(static=True)
     t1: float = eqx.field(static=True)
     dt: float = eqx.field(static=True)
+    integrator: object = "exponential"  # an AbstractIntegrator (or its name)
 
     def simulated(self, theta):
-        from .._simulation.simulate import simulate
-
         p = eqx.tree_at(lambda q: getattr(q, self.name), self.params, theta)
-        return getattr(simulate(p, t1=self.t1, dt=self.dt), self.signal)
+        return getattr(simulate(p, t1=self.t1, dt=self.dt, integrator=self.integrator), self.signal)
 
     def theta(self, y):
         # Log parameterisation: the stiffness stays positive whatever step the solver takes.
@@ -88,7 +102,7 @@ class _SysIdProblem(eqx.Module):
 
 
 @eqx.filter_jit
-def _signal_and_jacobian(problem: _SysIdProblem, theta):
+def _signal_and_jacobian(problem: IdentificationProblem, theta):
     return problem.simulated(theta), jax.jacfwd(problem.simulated)(theta)
 
 
@@ -105,6 +119,7 @@ def identify_parameter(
     max_steps: int = 30,
     rtol: float = 1e-10,
     atol: float = 1e-12,
+    integrator="exponential",
 ) -> SysIdResult:
     """Identify one parameter of `params` from a measured trace by least squares through the simulation.
 
@@ -119,15 +134,14 @@ def identify_parameter(
     - `init`: starting value (default `params`' own value of `name`).
     - `method`: `"gauss_newton"` (default), `"lm"`, `"bfgs"` or `"adam"`.
     - `max_steps`, `rtol`, `atol`: iteration limit and optimistix tolerances.
+    - `integrator`: as in [`jaxsbw.simulate`][] (with [`jaxsbw.Adaptive`][] the standard
+      error's `jax.jacfwd` needs `Adaptive(adjoint=diffrax.ForwardMode())`).
 
     **Returns:** a [`jaxsbw.SysIdResult`][].
 
     **Raises:** `ValueError` for an unknown parameter or signal, a measured trace of the
     wrong shape or with non-finite values, or a non-positive `init`.
     """
-    from .._model.loop import SIGNAL_UNITS
-    from .._simulation.validation import output_grid
-
     require_x64()
     start = time.perf_counter()
     if name not in IDENTIFIABLE:
@@ -137,8 +151,8 @@ def identify_parameter(
         raise ValueError(f"signal={signal!r} is not allowed; choose one of {SIGNALS}")
     if not isinstance(params, Params):
         raise ValueError(f"params must be a jaxsbw.Params, not {type(params).__name__}")
-    if method not in FIT_METHODS:
-        raise ValueError(f"method={method!r} is not allowed; choose one of {FIT_METHODS}")
+    solver = make_solver(method, rtol=rtol, atol=atol, allowed=IdentificationProblem.METHODS)
+    integrator = as_integrator(integrator)
     n, dt, _ = output_grid(t1, dt, params.ctrl_period)
     y = np.asarray(measured)
     if y.shape != (n,):
@@ -149,7 +163,7 @@ def identify_parameter(
     if not (math.isfinite(theta0) and theta0 > 0):
         raise ValueError(f"init={init!r} is not allowed; {name} must be finite and > 0 ({SIGNAL_UNITS.get(signal)})")
     scale = float(np.sqrt(np.mean(y**2))) or 1.0
-    problem = _SysIdProblem(
+    problem = IdentificationProblem(
         params=params,
         measured=jnp.asarray(y, dtype=jnp.float64),
         init=jnp.asarray(theta0),
@@ -158,8 +172,9 @@ def identify_parameter(
         signal=signal,
         t1=float(t1),
         dt=dt,
+        integrator=integrator,
     )
-    run = optimise(problem, make_solver(method, rtol=rtol, atol=atol), jnp.zeros(1), max_steps=max_steps)
+    run = solve(problem, solver, jnp.zeros(1), max_steps=max_steps)
     history, reason = run.loss, run.stop_reason
     theta = problem.theta(run.y)
     # Standard error from the forward-mode Jacobian (one tangent), whatever the method.
@@ -167,7 +182,6 @@ def identify_parameter(
     res = y - sim
     sigma2 = float(res @ res) / max(n - 1, 1)
     se = math.sqrt(sigma2 / float(jac @ jac)) if float(jac @ jac) > 0 else math.inf
-    warn_unless_converged("jaxsbw.identify_parameter", reason, history)
     return SysIdResult(
         name=name,
         signal=signal,

@@ -17,6 +17,7 @@ is the linear law, so training starts from the tuned preset's feel.
 """
 
 import math
+import time
 
 import equinox as eqx
 import jax
@@ -24,16 +25,26 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
+from .._custom_types import History
+from .._engine.integrator import as_integrator
 from .._model.params import Params
 from .._network.mlp import RoadFeelMLP
-from .feel import WEAVE_AY, _as_floats, check_feel_targets, feel_metrics, weave_params
+from .._simulation.simulate import simulate
+from .dataset import make_dataset
+from .feel import WEAVE_AY, as_floats, check_feel_targets, feel_metrics, weave_params
+from .optimise import FIT_METHODS, AbstractFitResult, make_solver
+from .problem import AbstractFitProblem, solve
+from .training import train_mlp
 
 NETWORK_FEEL_T1 = 7.5  # s: one and a half weave periods; the first half is dropped as the start transient
 
 
-class _NetworkFeelProblem(eqx.Module):
+class NetworkFeelProblem(AbstractFitProblem):
     """Relative errors of the chosen feel metrics, and the weights' change, as a function
     of the flat trainable weights `y`."""
+
+    ENTRY_POINT = "jaxsbw.tune_network_feel"
+    METHODS = FIT_METHODS
 
     model: RoadFeelMLP
     params: Params
@@ -45,15 +56,15 @@ class _NetworkFeelProblem(eqx.Module):
     dt: float = eqx.field(static=True)
     t_start: float = eqx.field(static=True)
     min_samples: float = eqx.field(static=True)
+    integrator: object = "exponential"  # an AbstractIntegrator (or its name)
 
     def unpack(self, y) -> RoadFeelMLP:
         _, unravel = ravel_pytree(self.model.trainable())
         return self.model.with_trainable(unravel(y))
 
     def metrics(self, y):
-        from .._simulation.simulate import simulate
-
-        traj = simulate(self.params, t1=self.t1, dt=self.dt, road_feel=self.unpack(y), throw=False)
+        traj = simulate(self.params, t1=self.t1, dt=self.dt, road_feel=self.unpack(y), integrator=self.integrator,
+                        throw=False)
         return feel_metrics(traj, t_start=self.t_start, min_samples=self.min_samples)
 
     def __call__(self, y, args):
@@ -76,9 +87,6 @@ def initial_network(
     """A 3-input network with the skip term fitted by Levenberg-Marquardt to Eq. (48) with
     `surface`'s tuned factors on `n_scenarios` random manoeuvres of `t1` (s) sampled every
     `dt` (s) ([`jaxsbw.make_dataset`][] with `preset="tuned"`, [`jaxsbw.train_mlp`][])."""
-    from .dataset import make_dataset
-    from .training import train_mlp
-
     x, y = make_dataset(surface, n_scenarios=n_scenarios, t1=t1, dt=dt, seed=seed, subsample=2, preset="tuned")
     model, _ = train_mlp(x, y, method="lm", hidden=hidden, skip=True, seed=seed, max_steps=max_steps)
     return model
@@ -100,8 +108,9 @@ def tune_network_feel(
     min_samples: float = 5.0,
     hidden: int = 6,
     seed: int = 0,
+    integrator="exponential",
     **overrides,
-) -> tuple[RoadFeelMLP, dict]:
+) -> tuple[RoadFeelMLP, "NetworkFeelTuning"]:
     """Train a road-feel network's weights so that the weave's feel metrics hit `targets`.
 
     Minimises, over the network's trainable weights `w` (`RoadFeelMLP.trainable()`; the
@@ -134,25 +143,22 @@ def tune_network_feel(
       iteration limit.
     - `regularisation`: `lambda` (-), weight of the weights' change against the relative errors.
     - `min_samples`: as for `feel_metrics`; lower than its default 20 for the coarse `dt`.
+    - `integrator`: as in [`jaxsbw.simulate`][].
 
-    **Returns:** `(model, history)`: the tuned network (a map from `(3,)` inputs to a scalar
-    current in A), and a dict with `targets`, `metrics_before` and `metrics_after` (all
-    metrics, `FEEL_METRIC_UNITS`), `loss` (the objective at the start and after each
-    iteration, dimensionless), `stop_reason`, `converged` (bool; a tuning that did not converge
-    issues a `jaxsbw.ConvergenceWarning`) and `wall_time` (s).
+    **Returns:** `(model, tuning)`: the tuned network (a map from `(3,)` inputs to a scalar
+    current in A), and a [`jaxsbw.NetworkFeelTuning`][] with `targets`, `metrics_before` and
+    `metrics_after` (all metrics, `FEEL_METRIC_UNITS`), `loss` (the objective at the start and
+    after each iteration, dimensionless), `stop_reason`, `converged` (a tuning that did not
+    converge issues a `jaxsbw.ConvergenceWarning`), `wall_time` (s) and the network as
+    `params`.
 
     **Raises:** `ValueError` for an unknown metric, a non-finite or zero target, a model that
     is not a 3-input `RoadFeelMLP`, or a start whose targeted metrics are not finite.
     """
-    import time
-
-    from .optimise import make_solver, optimise, warn_unless_converged
-    from .scale_factors import FIT_METHODS
-
     start = time.perf_counter()
     check_feel_targets(targets)
-    if method not in FIT_METHODS:
-        raise ValueError(f"method={method!r} is not allowed; choose one of {FIT_METHODS}")
+    solver = make_solver(method, rtol=1e-10, atol=1e-12, allowed=NetworkFeelProblem.METHODS)
+    integrator = as_integrator(integrator)
     if not (isinstance(regularisation, (int, float)) and math.isfinite(regularisation) and regularisation >= 0):
         raise ValueError(f"regularisation={regularisation!r} is not allowed; it must be a finite number >= 0")
     if model is None:
@@ -162,7 +168,7 @@ def tune_network_feel(
     params = weave_params(surface, ay_peak=ay_peak, tire=tire, **overrides)
     names = tuple(targets)
     y0, _ = ravel_pytree(model.trainable())
-    problem = _NetworkFeelProblem(
+    problem = NetworkFeelProblem(
         model=model,
         params=params,
         y0=y0,
@@ -173,27 +179,54 @@ def tune_network_feel(
         dt=float(dt),
         t_start=float(t_start),
         min_samples=float(min_samples),
+        integrator=integrator,
     )
     metrics = problem.metrics  # the solve inside is jit-compiled; the metrics are cheap eagerly
-    before = _as_floats(metrics(y0))
+    before = as_floats(metrics(y0))
     bad = [k for k in names if not np.isfinite(before[k])]
     if bad:
         raise ValueError(
             f"the starting network's {bad} are not finite on this weave (too few samples or no reach); "
             "lower min_samples or dt, or choose other metrics"
         )
-    run = optimise(problem, make_solver(method, rtol=1e-10, atol=1e-12), y0, max_steps=max_steps)
-    loss, reason = run.loss, run.stop_reason
+    run = solve(problem, solver, y0, max_steps=max_steps)
     tuned = problem.unpack(run.y)
-    after = _as_floats(metrics(run.y))
-    converged = warn_unless_converged("jaxsbw.tune_network_feel", reason, loss)
-    return tuned, dict(
+    after = as_floats(metrics(run.y))
+    return tuned, NetworkFeelTuning(
         surface=surface,
+        model=tuned,
         targets={k: float(v) for k, v in targets.items()},
         metrics_before=before,
         metrics_after=after,
-        loss=[float(v) for v in loss],
-        stop_reason=reason,
-        converged=converged,
+        loss=np.asarray(run.loss),
+        stop_reason=run.stop_reason,
         wall_time=time.perf_counter() - start,
     )
+
+
+class NetworkFeelTuning(AbstractFitResult):
+    """The outcome of [`jaxsbw.tune_network_feel`][] (an [`jaxsbw.AbstractFitResult`][]: `params`
+    is the tuned network, `losses` the `loss`).
+
+    Fields: `surface`; `model` (the tuned [`jaxsbw.RoadFeelMLP`][]); `targets`,
+    `metrics_before`, `metrics_after` (metric name -> value, `FEEL_METRIC_UNITS`); `loss` (the
+    objective, dimensionless, at the start and after each iteration); `stop_reason`;
+    `wall_time` (s, compilation included).
+    """
+
+    surface: str
+    model: RoadFeelMLP
+    targets: dict
+    metrics_before: dict
+    metrics_after: dict
+    loss: History
+    stop_reason: str
+    wall_time: float
+
+    @property
+    def params(self) -> RoadFeelMLP:
+        return self.model
+
+    @property
+    def losses(self) -> np.ndarray:
+        return self.loss

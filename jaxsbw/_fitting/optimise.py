@@ -17,9 +17,11 @@ the current iterate from the step that moves away from it: no extra simulation p
 The one iterate that no step has evaluated, the last, is evaluated once after the loop.
 """
 
+import abc
 import itertools
 import math
 import time
+import warnings
 from collections.abc import Callable
 
 import equinox as eqx
@@ -28,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import optimistix as optx
+from equinox import AbstractVar
 from jaxtyping import Array, Float, Int
 
 from .._custom_types import History, PyTreeOfArrays
@@ -83,15 +86,19 @@ def warn_unless_converged(entry_point: str, stop_reason: str, losses, advice: st
                           stacklevel: int = 3) -> bool:
     """Issue a [`jaxsbw.ConvergenceWarning`][] unless `stop_reason` counts as converged;
     return whether it does."""
-    import warnings
-
     if is_converged(stop_reason):
         return True
     warnings.warn(convergence_message(entry_point, stop_reason, losses, advice), ConvergenceWarning,
                   stacklevel=stacklevel)
     return False
 
+
+# The method names `make_solver` knows, and the ones each kind of problem takes: the fits
+# through the simulation (scale factors, feel, network feel, identification) and the network's
+# training on a data set.
 METHODS: tuple[str, ...] = ("gauss_newton", "lm", "bfgs", "adam", "sgd")
+FIT_METHODS: tuple[str, ...] = ("gauss_newton", "lm", "bfgs", "adam")
+TRAIN_METHODS: tuple[str, ...] = ("lm", "adam", "sgd")
 
 
 class _Backtracking(optx.BacktrackingArmijo):
@@ -133,8 +140,10 @@ def make_solver(
     atol: float,
     learning_rate: float | None = None,
     momentum: float = 0.9,
+    allowed: tuple[str, ...] = METHODS,
 ):
-    """The optimistix solver a method name stands for.
+    """The optimistix solver a method name stands for (one of `allowed`, the methods the
+    caller takes).
 
     - `"gauss_newton"`: Gauss-Newton steps with a backtracking line search
       (`DampedGaussNewton`): the full step where it does not raise the loss, which on a problem
@@ -150,8 +159,8 @@ def make_solver(
     **Raises:** `ValueError` for an unknown method or a learning rate that is not a finite
     number > 0.
     """
-    if method not in METHODS:
-        raise ValueError(f"method={method!r} is not allowed; choose one of {METHODS}")
+    if method not in allowed:
+        raise ValueError(f"method={method!r} is not allowed; choose one of {allowed}")
     if method == "gauss_newton":
         return DampedGaussNewton(rtol=rtol, atol=atol)
     if method == "lm":
@@ -166,7 +175,36 @@ def make_solver(
     return optx.OptaxMinimiser(optim, rtol=rtol, atol=atol)
 
 
-class Optimisation(eqx.Module):
+class AbstractFitResult(eqx.Module):
+    """What every fit, tuning, identification and training returns.
+
+    - `params` (property): what was fitted (its type is the entry point's: `ScaleFactors`
+      per surface, a parameter value, a network).
+    - `losses` (property): the loss at the start and at each iterate (the entry point's unit).
+    - `stop_reason`: why the run stopped, one of `jaxsbw.STOP_REASONS`.
+    - `converged` (property): whether `stop_reason` is one of `CONVERGED_REASONS`; a run that
+      did not converge issues a `jaxsbw.ConvergenceWarning`.
+    """
+
+    stop_reason: AbstractVar[str]
+
+    @property
+    @abc.abstractmethod
+    def params(self):
+        """What was fitted."""
+
+    @property
+    @abc.abstractmethod
+    def losses(self) -> np.ndarray:
+        """The loss at the start and at each iterate."""
+
+    @property
+    def converged(self) -> bool:
+        """Whether `stop_reason` is one of `CONVERGED_REASONS` (`converged`, `target`, `patience`)."""
+        return is_converged(self.stop_reason)
+
+
+class Optimisation(AbstractFitResult):
     """The outcome of `optimise`.
 
     Fields (arrays of length `n_iterations + 1`; entry 0 is `y0`):
@@ -180,6 +218,7 @@ class Optimisation(eqx.Module):
     - `compile_time` (s): tracing and compilation, before the loop starts.
     - `best_iteration`, `stop_reason` (one of `STOP_REASONS`); `converged` (property): whether
       the stop reason is one of `CONVERGED_REASONS` (`converged`, `target`, `patience`).
+    - `params`, `losses` (properties, [`jaxsbw.AbstractFitResult`][]): `y` and `loss`.
     """
 
     y: PyTreeOfArrays
@@ -195,9 +234,13 @@ class Optimisation(eqx.Module):
         return len(self.loss) - 1
 
     @property
-    def converged(self) -> bool:
-        """Whether `stop_reason` is one of `CONVERGED_REASONS`."""
-        return is_converged(self.stop_reason)
+    def params(self):
+        """The best iterate, `y`."""
+        return self.y
+
+    @property
+    def losses(self) -> np.ndarray:
+        return self.loss
 
 
 class _SumOfSquares(eqx.Module):

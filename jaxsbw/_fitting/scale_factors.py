@@ -18,12 +18,15 @@ from jaxtyping import Array, Float
 
 from .._config import require_x64
 from .._custom_types import FloatArray, History
+from .._engine.integrator import as_integrator
 from .._model.loop import CM_PER_M
 from .._model.params import SURFACES, Params, paper_params, stack_params
-from .._simulation.validation import check_int
-from .optimise import is_converged, make_solver, optimise, warn_unless_converged
+from .._model.road_feel import SCALE_FACTOR_UNITS, ScaleFactors
+from .._simulation.simulate import simulate_batch
+from .._simulation.validation import check_int, check_trace, output_grid, raise_on_failure
+from .optimise import FIT_METHODS, AbstractFitResult, make_solver
+from .problem import AbstractFitProblem, solve
 
-FIT_METHODS: tuple[str, ...] = ("gauss_newton", "lm", "bfgs", "adam")
 # The smooth peak's temperature, as a fraction of the band's upper edge (FeelObjective.residuals).
 PEAK_TEMPERATURE = 0.01
 
@@ -164,17 +167,19 @@ def _row(traj, row):
 # --------------------------------------------------------------------------------------------
 
 
-def _simulate_factors(base: Params, factors, t1, dt, steering=None, road=None):
+def simulate_with_factors(base: Params, factors, t1, dt, steering=None, road=None, integrator="exponential"):
     """Trajectories of the stacked `base` parameters with `(a, b, c) = factors` `(S, 3)`, traced;
     `steering`, `road`: sampled inputs as in `simulate` (rad, m; `None` for the analytic ones)."""
-    from .._simulation.simulate import simulate_batch
-
-    params = eqx.tree_at(lambda p: (p.a, p.b, p.c), base, (factors[:, 0], factors[:, 1], factors[:, 2]))
-    return simulate_batch(params, t1=t1, dt=dt, steering=steering, road=road)
+    params = ScaleFactors.from_array(factors).apply(base)
+    return simulate_batch(params, t1=t1, dt=dt, steering=steering, road=road, integrator=integrator)
 
 
-class _Problem(eqx.Module):
-    """Residuals of a fit as a function of the scaled factors `y = factors / scale`."""
+class ScaleFactorProblem(AbstractFitProblem):
+    """Residuals of a fit of Eq. (48)'s factors as a function of the scaled factors
+    `y = factors / scale`."""
+
+    ENTRY_POINT = "jaxsbw.fit_scale_factors"
+    METHODS = FIT_METHODS
 
     base: Params
     target: "Float[Array, 'S n'] | FeelObjective"  # (S, n) torque (N m), or a FeelObjective
@@ -185,9 +190,10 @@ class _Problem(eqx.Module):
     dt: float = eqx.field(static=True)
     steering: "Float[Array, '...'] | None" = None  # a measured handwheel trace (rad), or None
     road: "Float[Array, '...'] | None" = None  # a measured road trace (m), or None
+    integrator: object = "exponential"  # an AbstractIntegrator (or its name)
 
     def torque(self, factors):
-        traj = _simulate_factors(self.base, factors, self.t1, self.dt, self.steering, self.road)
+        traj = simulate_with_factors(self.base, factors, self.t1, self.dt, self.steering, self.road, self.integrator)
         return traj.feedback_torque, traj
 
     def raw_residuals(self, factors):
@@ -218,8 +224,9 @@ class _Problem(eqx.Module):
 # --------------------------------------------------------------------------------------------
 
 
-class FitResult(eqx.Module):
-    """The outcome of [`jaxsbw.fit_scale_factors`][].
+class FitResult(AbstractFitResult):
+    """The outcome of [`jaxsbw.fit_scale_factors`][] (an [`jaxsbw.AbstractFitResult`][]:
+    `params` is the fitted `ScaleFactors`, `(S,)` each, `losses` the `history`).
 
     Fields:
 
@@ -254,20 +261,22 @@ class FitResult(eqx.Module):
     dt: float
 
     @property
-    def converged(self) -> bool:
-        return is_converged(self.stop_reason)
+    def params(self) -> ScaleFactors:
+        return ScaleFactors.from_array(self.scale_factors)
+
+    @property
+    def losses(self) -> np.ndarray:
+        return self.history
 
     def as_dict(self) -> dict:
         """JSON-ready summary: factors and standard errors per surface, loss, iterations."""
         return dict(
             surfaces=list(self.surfaces),
-            scale_factors={
-                s: dict(zip(("a", "b", "c"), map(float, self.scale_factors[i]))) for i, s in enumerate(self.surfaces)
-            },
-            standard_errors={
-                s: dict(zip(("a", "b", "c"), map(float, self.standard_errors[i]))) for i, s in enumerate(self.surfaces)
-            },
-            units=dict(a="A/cm", b="A/rad", c="A/(N m)"),
+            scale_factors={s: ScaleFactors.from_array(self.scale_factors[i]).as_dict()
+                           for i, s in enumerate(self.surfaces)},
+            standard_errors={s: ScaleFactors.from_array(self.standard_errors[i]).as_dict()
+                             for i, s in enumerate(self.surfaces)},
+            units=dict(SCALE_FACTOR_UNITS),
             loss=float(self.loss),
             residual_rms_N_m={s: float(self.residual_rms[i]) for i, s in enumerate(self.surfaces)},
             iterations=len(self.history) - 1,
@@ -326,9 +335,8 @@ def _check_target(target, surfaces, n):
     return jnp.asarray(arr, dtype=jnp.float64)
 
 
-def _build(target, surfaces, t1, dt, init, overrides, steering=None, road=None):
-    from .._simulation.validation import output_grid, raise_on_failure
-
+def _build_problem(target, surfaces, t1, dt, init, overrides, steering=None, road=None, integrator="exponential"):
+    """`(problem, surfaces, init, trajectory at init)` of a scale-factor fit, every input checked."""
     require_x64()
     surfaces = _check_surfaces(surfaces)
     params = [paper_params(s, **overrides) for s in surfaces]
@@ -338,9 +346,9 @@ def _build(target, surfaces, t1, dt, init, overrides, steering=None, road=None):
     base = stack_params(params)
     init = _check_factors("init", init, len(surfaces))
     if init is None:
-        init = np.array([[float(p.a), float(p.b), float(p.c)] for p in params])
+        init = np.array([ScaleFactors.of(p).as_array() for p in params])
     steering, road = _check_inputs(steering, road, base, n, dt)
-    traj = jax.block_until_ready(_simulate_jit(base, jnp.asarray(init), t1, dt, steering, road))
+    traj = jax.block_until_ready(_simulate_jit(base, jnp.asarray(init), t1, dt, steering, road, integrator))
     raise_on_failure(traj, labels=[f"surface {s!r}" for s in surfaces])
     basis = _basis(traj, base)
     rms = np.sqrt(np.mean(basis**2, axis=1))  # (S, 3) N m per unit factor
@@ -350,7 +358,7 @@ def _build(target, surfaces, t1, dt, init, overrides, steering=None, road=None):
     else:
         ts = np.sqrt(np.mean(np.asarray(target) ** 2, axis=1))
         target_scale = jnp.asarray(np.where(ts > 0, ts, 1.0))
-    problem = _Problem(
+    problem = ScaleFactorProblem(
         base=base,
         target=target,
         target_scale=target_scale,
@@ -360,14 +368,13 @@ def _build(target, surfaces, t1, dt, init, overrides, steering=None, road=None):
         dt=dt,
         steering=steering,
         road=road,
+        integrator=integrator,
     )
     return problem, surfaces, jnp.asarray(init), traj
 
 
 def _check_inputs(steering, road, base, n, dt):
     """The sampled inputs, checked as `simulate` checks them (`None` stays `None`)."""
-    from .._simulation.validation import check_trace
-
     periods = (n - 1) * round(dt / base.ctrl_period)
     rows = int(np.shape(base.V)[0])
     return tuple(None if x is None else jnp.asarray(check_trace(name, x, periods=periods, ctrl_period=base.ctrl_period,
@@ -376,8 +383,8 @@ def _check_inputs(steering, road, base, n, dt):
 
 
 @eqx.filter_jit
-def _simulate_jit(base, factors, t1, dt, steering=None, road=None):
-    return _simulate_factors(base, factors, t1, dt, steering, road)
+def _simulate_jit(base, factors, t1, dt, steering=None, road=None, integrator="exponential"):
+    return simulate_with_factors(base, factors, t1, dt, steering, road, integrator)
 
 
 def _basis(traj, base) -> np.ndarray:
@@ -401,6 +408,7 @@ def fit_scale_factors(
     learning_rate: float = 1e-2,
     steering=None,
     road=None,
+    integrator="exponential",
     **overrides,
 ) -> FitResult:
     """Fit per-surface Eq. (48) scale factors `(a, b, c)` by gradient through the simulation.
@@ -428,6 +436,9 @@ def fit_scale_factors(
       (handwheel angles in rad, road heights in m, on the controller's grid; one trace for
       every surface or one per surface), e.g. from [`jaxsbw.read_trace`][] and
       [`jaxsbw.resample`][]; `None` for the analytic inputs.
+    - `integrator`: as in [`jaxsbw.simulate`][] (an [`jaxsbw.AbstractIntegrator`][], or its
+      name; with [`jaxsbw.Adaptive`][] the Jacobians by `jax.jacfwd` need
+      `Adaptive(adjoint=diffrax.ForwardMode())`).
     - `**overrides`: [`jaxsbw.paper_params`][] overrides applied to every surface (the
       manoeuvre, the vehicle); `a`, `b`, `c` given here are starting values only if `init`
       is not.
@@ -438,17 +449,15 @@ def fit_scale_factors(
     unknown surface or method, or a bad option; `SimulationError` if a simulation fails.
     """
     start = time.perf_counter()
-    if method not in FIT_METHODS:
-        raise ValueError(f"method={method!r} is not allowed; choose one of {FIT_METHODS}")
-    solver = make_solver(method, rtol=rtol, atol=atol, learning_rate=learning_rate)
+    solver = make_solver(method, rtol=rtol, atol=atol, learning_rate=learning_rate, allowed=ScaleFactorProblem.METHODS)
     max_steps = check_int("max_steps", max_steps, 1)
-    problem, surfaces, init, _ = _build(target, surfaces, t1, dt, init, overrides, steering, road)
-    run = optimise(problem, solver, init / problem.scale, max_steps=max_steps)
+    problem, surfaces, init, _ = _build_problem(target, surfaces, t1, dt, init, overrides, steering, road,
+                                                as_integrator(integrator))
+    run = solve(problem, solver, init / problem.scale, max_steps=max_steps,
+                        advice=lambda r: _advice(problem, r.y * problem.scale, surfaces))
     history, reason = run.loss, run.stop_reason
     factors = run.y * problem.scale
     se, rms = _standard_errors(problem, factors)
-    if not is_converged(reason):
-        warn_unless_converged("jaxsbw.fit_scale_factors", reason, history, advice=_advice(problem, factors, surfaces))
     return FitResult(
         surfaces=surfaces,
         scale_factors=np.asarray(factors),
@@ -464,12 +473,12 @@ def fit_scale_factors(
     )
 
 
-def _advice(problem: _Problem, factors, surfaces) -> str | None:
+def _advice(problem: ScaleFactorProblem, factors, surfaces) -> str | None:
     """What to try after a feel fit that did not converge: where the feel's bounds bind at the
     result, the loss has a floor and a kink there, which is the usual reason."""
     if not isinstance(problem.target, FeelObjective):
         return None
-    traj = _simulate_jit(problem.base, factors, problem.t1, problem.dt)
+    traj = _simulate_jit(problem.base, factors, problem.t1, problem.dt, integrator=problem.integrator)
     report = problem.target.report(traj.feedback_torque, traj, surfaces)
     out = [f"{s} peak {r['peak_torque']:.3g} N m outside {r['peak_band']}" for s, r in report.items()
            if not r["in_band"]]
@@ -489,7 +498,7 @@ def _residuals_and_jacobian(problem, factors):
     return r, jax.jacfwd(problem.raw_residuals)(factors)
 
 
-def _standard_errors(problem: _Problem, factors):
+def _standard_errors(problem: ScaleFactorProblem, factors):
     """Gauss-Newton standard errors, $\\sqrt{\\mathrm{diag}(\\sigma^2 (J^\\top J)^{-1})}$."""
     r, jac = (np.asarray(x) for x in _residuals_and_jacobian(problem, factors))
     S = factors.shape[0]
@@ -516,7 +525,7 @@ def fit_loss(factors, target, *, surfaces=SURFACES, t1: float, dt: float | None 
 
     It simulates inside: `jax.grad(fit_loss)` differentiates through the simulation.
     """
-    problem, _, _, _ = _build(target, surfaces, t1, dt, None, overrides)
+    problem, _, _, _ = _build_problem(target, surfaces, t1, dt, None, overrides)
     return problem.loss(jnp.asarray(factors, dtype=jnp.float64))
 
 
@@ -528,12 +537,12 @@ def make_fit_loss(target, *, surfaces=SURFACES, t1: float, dt: float | None = No
     `loss` is an `eqx.Module` holding the built problem: `jax.jit(jax.grad(loss))` compiles
     once and runs under any transformation (custom optimisers, gradient checks).
     """
-    problem, _, init, _ = _build(target, surfaces, t1, dt, None, overrides)
+    problem, _, init, _ = _build_problem(target, surfaces, t1, dt, None, overrides)
     return _Loss(problem), np.asarray(init)
 
 
 class _Loss(eqx.Module):
-    problem: _Problem
+    problem: ScaleFactorProblem
 
     def __call__(self, factors):
         return self.problem.loss(factors)
@@ -546,7 +555,7 @@ def closed_form_factors(target, *, surfaces=SURFACES, t1: float, dt: float | Non
     **Returns:** `(factors, standard_errors)`, both `(len(surfaces), 3)`, the latter the
     textbook $\\sqrt{\\mathrm{diag}(s^2 (X^\\top X)^{-1})}$ with $s^2 = \\mathrm{RSS}/(n-3)$.
     """
-    problem, surfaces, init, traj = _build(target, surfaces, t1, dt, None, overrides)
+    problem, surfaces, init, traj = _build_problem(target, surfaces, t1, dt, None, overrides)
     if isinstance(problem.target, FeelObjective):
         raise ValueError("closed_form_factors needs a torque target array, not a feel objective")
     basis = _basis(traj, problem.base)
@@ -566,8 +575,6 @@ def simulate_factors(factors, *, surfaces=SURFACES, t1: float, dt: float | None 
     """The stacked trajectories of `surfaces` with scale factors `factors` `(S, 3)`
     (a leading surface axis on every field, as [`jaxsbw.simulate_surfaces`][]); `steering`,
     `road` as in [`jaxsbw.fit_scale_factors`][]."""
-    from .._simulation.validation import output_grid, raise_on_failure
-
     surfaces = _check_surfaces(surfaces)
     base = stack_params([paper_params(s, **overrides) for s in surfaces])
     n, dt, _ = output_grid(t1, dt, base.ctrl_period)

@@ -8,6 +8,7 @@ project's one optimiser driver (`jaxsbw/_fitting/optimise.py`), so that every it
 recorded and training can stop early on a validation set.
 """
 
+import io
 import math
 
 import equinox as eqx
@@ -19,15 +20,15 @@ from jaxtyping import Array, Float, Int
 
 from .._config import require_x64
 from .._custom_types import History
+from .._files import write_text
 from .._network.mlp import RoadFeelMLP, fit_normalisation
 from .._simulation.validation import check_int
-from .optimise import is_converged, make_solver, optimise, warn_unless_converged
-
-METHODS: tuple[str, ...] = ("lm", "adam", "sgd")
+from .optimise import TRAIN_METHODS, AbstractFitResult, make_solver, optimise, warn_unless_converged
 
 
-class TrainHistory(eqx.Module):
-    """Per-iteration record of one training run.
+class TrainHistory(AbstractFitResult):
+    """Per-iteration record of one training run (an [`jaxsbw.AbstractFitResult`][]: `params` is
+    the returned network, `losses` the `train_mse`).
 
     Fields (numpy arrays of length `n_iterations + 1`; entry 0 is the initial network):
 
@@ -57,18 +58,21 @@ class TrainHistory(eqx.Module):
     best_iteration: int
     method: str
     stop_reason: str
+    model: RoadFeelMLP | None = None
 
     @property
-    def converged(self) -> bool:
-        """Whether the training converged: `stop_reason` is `"converged"`, `"target"` or
-        `"patience"` (early stopping); one that did not issues a `jaxsbw.ConvergenceWarning`."""
-        return is_converged(self.stop_reason)
+    def params(self) -> RoadFeelMLP | None:
+        """The network `train_mlp` returned (the best iterate)."""
+        return self.model
+
+    @property
+    def losses(self) -> np.ndarray:
+        return self.train_mse
 
     def csv_text(self) -> str:
         """`iteration, train_mse_A2, val_mse_A2, wall_time_s, train_normalised_mse,
         val_normalised_mse` as CSV text, one row per iteration (the normalised columns last, so
         the first four stay where they were)."""
-        import io
 
         data = np.column_stack([self.iteration, self.train_mse, self.val_mse, self.wall_time,
                                 self.train_normalised_mse, self.val_normalised_mse])
@@ -86,7 +90,6 @@ class TrainHistory(eqx.Module):
 
     def to_csv(self, path) -> None:
         """Write `csv_text()` to `path` atomically."""
-        from .._files import write_text
 
         write_text(path, self.csv_text())
 
@@ -211,8 +214,10 @@ def train_mlp(
     mismatched `N`, non-finite data, an unknown method or a bad option.
     """
     require_x64()
-    if method not in METHODS:
-        raise ValueError(f"method={method!r} is not allowed; choose one of {METHODS}")
+    if learning_rate is not None and method == "lm":
+        learning_rate = None  # unused by LM
+    solver = make_solver(method, rtol=rtol, atol=atol, learning_rate=learning_rate, momentum=momentum,
+                         allowed=TRAIN_METHODS)
     x, y = _check_data("training", inputs, targets, None if model is None else model.n_inputs)
     if validation is not None:
         if not (isinstance(validation, (tuple, list)) and len(validation) == 2):
@@ -237,9 +242,6 @@ def train_mlp(
             # start's first-layer weights and throw it away in the first update.
             model = _linear_regime_start(model, np.asarray(x), np.asarray(y))
     flat0, unravel = ravel_pytree(model.trainable())
-    if learning_rate is not None and method == "lm":
-        learning_rate = None  # unused by LM
-    solver = make_solver(method, rtol=rtol, atol=atol, learning_rate=learning_rate, momentum=momentum)
     # The first-order methods minimise the mean squared standardised residual (their step
     # size is set for it); Levenberg-Marquardt gets the residuals themselves (its damping
     # and tolerances are set for those). `to_mse` turns the driver's loss into A^2.
@@ -260,6 +262,7 @@ def train_mlp(
         callback=progress,
     )
     train_mse = run.loss * to_mse
+    trained = model.with_trainable(unravel(run.y))
     history = TrainHistory(
         iteration=np.arange(run.n_iterations + 1),
         train_mse=train_mse,
@@ -271,10 +274,11 @@ def train_mlp(
         best_iteration=run.best_iteration,
         method=method,
         stop_reason=run.stop_reason,
+        model=trained,
     )
     warn_unless_converged("jaxsbw.train_mlp", run.stop_reason, train_mse,
                           advice="raise max_steps if the MSE is still falling, or try method='lm' or another seed")
-    return model.with_trainable(unravel(run.y)), history
+    return trained, history
 
 
 # A plain tanh network (no skip term) can only approach a linear law: it gets closer the smaller

@@ -6,6 +6,7 @@ and source live once, in its metadata, and drive validation, documentation and C
 """
 
 import dataclasses
+import difflib
 import functools
 import math
 import weakref
@@ -18,6 +19,7 @@ import numpy as np
 
 from .._config import require_x64
 from .._custom_types import ParamValue
+from .presets import PRESETS, SBW_VALUES, TUNED_SCALE_FACTORS
 from .tire import TIRE_MODELS, AbstractTire, check_zero_slip_slope, tire_model
 
 SURFACES: tuple[str, ...] = ("dry", "wet", "icy")
@@ -257,7 +259,6 @@ def _check_names(overrides: dict) -> None:
     allowed = _all_names()
     for name in overrides:
         if name not in allowed:
-            import difflib
 
             close = difflib.get_close_matches(str(name), allowed, n=1, cutoff=0.6)
             close = close or [a for a in allowed if a.lower() == str(name).lower()][:1]
@@ -554,7 +555,6 @@ def paper_params(surface: str = "dry", *, preset: str = "paper", **overrides) ->
     require_x64()
     if surface not in SURFACES:
         raise ValueError(f"surface={surface!r} is not allowed; choose one of {SURFACES}")
-    from .presets import PRESETS, SBW_VALUES, TUNED_SCALE_FACTORS
 
     if preset not in PRESETS:
         raise ValueError(f"preset={preset!r} is not allowed; choose one of {PRESETS}")

@@ -17,12 +17,52 @@ import jax.numpy as jnp
 from .params import Params
 
 
+class ScaleFactors(eqx.Module):
+    """Eq. (48)'s scale factors: `a` (A/cm), `b` (A/rad), `c` (A/(N m)), arrays of one shape
+    (a scalar each for one scenario, `(S,)` for a stack of them)."""
+
+    a: jax.Array
+    b: jax.Array
+    c: jax.Array
+
+    @classmethod
+    def of(cls, params: Params) -> "ScaleFactors":
+        """The factors of `params`."""
+        return cls(params.a, params.b, params.c)
+
+    @classmethod
+    def from_array(cls, x) -> "ScaleFactors":
+        """From an array `(..., 3)` of `(a, b, c)`."""
+        return cls(x[..., 0], x[..., 1], x[..., 2])
+
+    def as_array(self):
+        """`(..., 3)`: `(a, b, c)` on the last axis."""
+        return jnp.stack([self.a, self.b, self.c], axis=-1)
+
+    def as_dict(self) -> dict:
+        """`{"a": a, "b": b, "c": c}` as Python floats (one scenario)."""
+        return {"a": float(self.a), "b": float(self.b), "c": float(self.c)}
+
+    def apply(self, params: Params) -> Params:
+        """`params` with these factors."""
+        return eqx.tree_at(lambda p: (p.a, p.b, p.c), params, (self.a, self.b, self.c))
+
+    def current(self, x2_cm, delta_fw, tau_e):
+        """Eq. (48): `I_E = a X2 + b delta_fw + c tau_e` (A), `X2` in cm, `delta_fw` in rad,
+        `tau_e` in N m."""
+        return self.a * x2_cm + self.b * delta_fw + self.c * tau_e
+
+
+# The factors' units, for files and messages.
+SCALE_FACTOR_UNITS = {"a": "A/cm", "b": "A/rad", "c": "A/(N m)"}
+
+
 def eq48_current(x2_cm, delta_fw, tau_e, params: Params):
     """Road-feel current `I_E = a X2 + b delta_fw + c tau_e` (A), Eq. (48).
 
     `X2` in cm (as the paper's tables quote it), `delta_fw` in rad, `tau_e` in N m.
     """
-    return params.a * x2_cm + params.b * delta_fw + params.c * tau_e
+    return ScaleFactors.of(params).current(x2_cm, delta_fw, tau_e)
 
 
 class AbstractRoadFeel(eqx.Module):

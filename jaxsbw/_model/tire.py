@@ -11,9 +11,11 @@ pattern, so the unused branch never produces a NaN cotangent).
 """
 
 import abc
+import difflib
 from typing import ClassVar
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
@@ -275,7 +277,6 @@ TIRE_MODELS: dict[str, AbstractTire] = {t.name: t for t in (LinearTire(), BrushT
 
 def check_zero_slip_slope(tire: AbstractTire) -> None:
     """`ValueError` unless `tire` has the linear tire's slopes at zero slip (see `AbstractTire`)."""
-    import jax
 
     one = jnp.float64(1.0)
     _, force = jax.jvp(lambda a: tire.lateral_force(a, mu=one, Fz=one, C_alpha=one), (jnp.float64(0.0),), (one,))
@@ -296,7 +297,6 @@ def tire_model(tire) -> AbstractTire:
     try:
         return TIRE_MODELS[tire]
     except (KeyError, TypeError):
-        import difflib
 
         close = difflib.get_close_matches(str(tire), list(TIRE_MODELS), n=1) if isinstance(tire, str) else []
         hint = f"; did you mean {close[0]!r}?" if close else ""

@@ -13,6 +13,8 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .._config import require_x64
+from .._model.params import Params, paper_params
+from .._model.road_feel import ScaleFactors
 from .._simulation.validation import check_int, refuse_tracers
 
 # Inputs of the 3-input network, in order, with their units (X2 in cm as the paper's tables).
@@ -207,16 +209,15 @@ def add_scale_factors(inputs, surface_or_params):
 
 def scale_factors(surface_or_params) -> np.ndarray:
     """Eq. (48)'s `(a [A/cm], b [A/rad], c [A/(N m)])` of a surface name or a `Params`."""
-    from .._model.params import Params, paper_params
 
     p = paper_params(surface_or_params) if isinstance(surface_or_params, str) else surface_or_params
     if not isinstance(p, Params):
         raise ValueError(
             f"surface_or_params={surface_or_params!r} is not allowed; give a surface name or a jaxsbw.Params"
         )
-    refuse_tracers("scale_factors(params)", (p.a, p.b, p.c),
-                   "use jnp.stack([params.a, params.b, params.c]) inside jit/vmap/grad")
-    return np.array([float(p.a), float(p.b), float(p.c)])
+    factors = ScaleFactors.of(p)
+    refuse_tracers("scale_factors(params)", factors, "use jaxsbw.ScaleFactors.of(params).as_array() inside jit/vmap/grad")
+    return np.asarray(factors.as_array(), dtype=np.float64)
 
 
 class SurfaceRoadFeel(eqx.Module):

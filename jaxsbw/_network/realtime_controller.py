@@ -24,8 +24,8 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .._custom_types import ParamValue
-from .._model.road_feel import eq48_current
 from .._model.params import Params
+from .._model.road_feel import ScaleFactors, eq48_current
 
 
 class RoadFeelController(eqx.Module):
@@ -62,7 +62,7 @@ class RoadFeelController(eqx.Module):
             raise ValueError(f"cutoff_hz={cutoff_hz!r} is not allowed; it must be None or a finite number > 0 (Hz)")
         self.law = law
         if law is None:
-            self.factors = jnp.stack([jnp.asarray(v, dtype=jnp.float64) for v in (params.a, params.b, params.c)])
+            self.factors = jnp.asarray(ScaleFactors.of(params).as_array(), dtype=jnp.float64)
         else:
             self.factors = jnp.zeros(3)
         self.dt = float(dt)

@@ -1,11 +1,16 @@
 """Plots of the kinds in the paper's Figs. 8, 9 and 11, from a batch of surface trajectories."""
 
+from pathlib import Path
+
 import numpy as np
 
 from .._files import save_figure
 
 
 def pyplot():
+    """matplotlib's pyplot on the Agg backend (files only, no display)."""
+    # Imported here, not at the top: the backend must be chosen before pyplot loads, and
+    # matplotlib (about 0.7 s to import) is needed only by the plots, not by `import jaxsbw`.
     import matplotlib
 
     matplotlib.use("Agg")
@@ -72,7 +77,6 @@ def plot_steering(traj, labels, path):
 
 def write_paper_figures(traj, labels, out_dir) -> list:
     """Write Figs. 8, 9a-c and 11 analogues as PNGs into `out_dir`; return their paths."""
-    from pathlib import Path
 
     out = Path(out_dir)
     figures = [
@@ -226,7 +230,6 @@ def write_heatmaps(result, grid: dict, out) -> list:
 
     **Returns:** the paths written.
     """
-    from pathlib import Path
 
     plt = pyplot()
     units = result.units()

@@ -9,11 +9,18 @@ rather than asserted.
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 
 from .._config import VERSION
-from .._files import write_csv, write_json, write_text
+from .._files import output_set, save_figure, write_csv, write_json, write_text
+from .._fitting.dataset import make_dataset, paper_table, split_by_scenario
+from .._fitting.training import mse, train_mlp
+from .._model.bicycle import bicycle_state_space
 from .._model.params import SURFACES, Params, paper_params
+from .._model.road_feel import ScaleFactors
+from .._simulation.simulate import simulate, simulate_surfaces
+from .plots import plot_signal, pyplot, write_paper_figures
 
 # The paper's published figures that a reproduction can be compared with.
 PAPER_MSE_A2 = 3e-3  # Section 4.2: "in the order of 3 x 10^-3"
@@ -50,7 +57,7 @@ def eq48_columns(table) -> dict:
             y = table[f"{kind}_{s}"]
             abc, *_ = np.linalg.lstsq(x, y, rcond=None)
             rms = float(np.sqrt(np.mean((x @ abc - y) ** 2)))
-            table1 = np.array([float(getattr(paper_params(s), n)) for n in ("a", "b", "c")])
+            table1 = np.asarray(ScaleFactors.of(paper_params(s)).as_array())
             result[f"{kind}_{s}"] = dict(
                 abc=abc.tolist(),
                 residual_rms_A=rms,
@@ -79,7 +86,6 @@ def table6_relations(table) -> dict:
 
 def tau_e_consistency(table) -> dict:
     """Table 2's tau_e against the bicycle model's steady tau_e for the same front-wheel angle."""
-    from .._model.bicycle import bicycle_state_space
 
     p = paper_params("dry")
     A, B, C, D = (np.asarray(M) for M in bicycle_state_space(p))
@@ -98,10 +104,7 @@ def tau_e_consistency(table) -> dict:
 
 def reproduce_tables_2_and_6(out: Path, *, max_steps: int, seed: int, log) -> dict:
     """Train the paper's network (3-10-1 tanh, LM) on the 17 published points per surface."""
-    import jax
 
-    from .._fitting.dataset import paper_table
-    from .._fitting.training import train_mlp
 
     table = paper_table()
     x = table["inputs"]
@@ -126,8 +129,6 @@ def reproduce_tables_2_and_6(out: Path, *, max_steps: int, seed: int, log) -> di
 
 def train_surface_networks(*, n_scenarios, t1, max_steps, seed, log) -> dict:
     """One paper-sized network per surface, trained by LM on simulated Eq. (48) currents."""
-    from .._fitting.dataset import make_dataset, split_by_scenario
-    from .._fitting.training import mse, train_mlp
 
     nets = {}
     for k, s in enumerate(SURFACES):
@@ -143,9 +144,6 @@ def train_surface_networks(*, n_scenarios, t1, max_steps, seed, log) -> dict:
 
 def _fig10(out: Path, nets, t1, seed):
     """Fig. 10 kind: target and network current on a training-like and a validation manoeuvre."""
-    from .._files import save_figure
-    from .._simulation.simulate import simulate
-    from .plots import pyplot
 
     plt = pyplot()
     model = nets["dry"]["model"]
@@ -172,8 +170,6 @@ def _fig10(out: Path, nets, t1, seed):
 
 
 def _fig11(out: Path, nets, t1):
-    from .._simulation.simulate import simulate_surfaces
-    from .plots import plot_signal
 
     batch = simulate_surfaces(t1=t1, road_feel=[nets[s]["model"] for s in SURFACES])
     plot_signal(batch, list(SURFACES), "feedback_torque", "T_fb [N m]",
@@ -198,7 +194,6 @@ def reproduce(out, *, smoke: bool = False, seed: int = 0, log=print, argument: s
 
     **Raises:** `ValueError` if `out` holds files that no jaxsbw run wrote (before any work).
     """
-    from .._files import output_set
 
     with output_set(out, "reproduce", argument=argument) as staging:
         summary = _reproduce_into(staging, smoke=smoke, seed=seed, log=log)
@@ -207,8 +202,6 @@ def reproduce(out, *, smoke: bool = False, seed: int = 0, log=print, argument: s
 
 
 def _reproduce_into(out: Path, *, smoke: bool, seed: int, log) -> dict:
-    from .._simulation.simulate import simulate_surfaces
-    from .plots import write_paper_figures
 
     start = time.perf_counter()
     t1 = 2.0 if smoke else 10.0

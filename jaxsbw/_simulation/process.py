@@ -1,7 +1,9 @@
 """Process-wide settings that long sweeps benefit from: a persistent compilation cache, and
 glibc keeping XLA's freed buffers for reuse."""
 
+import ctypes
 import os
+import platform
 from pathlib import Path
 
 import jax
@@ -33,8 +35,6 @@ def keep_host_memory() -> bool:
     process keeps its peak memory. `jaxsbw sweep` calls it. Returns `False` (and does
     nothing) where the C library is not glibc.
     """
-    import ctypes
-    import platform
 
     if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
         return False

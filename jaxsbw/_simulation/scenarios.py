@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._model.params import Params, implies_relaxation, numeric_names
+from .._model.params import Params, implies_relaxation, numeric_names, structure_names
 
 
 def _as_values(name, values):
@@ -72,7 +72,6 @@ def take(params, start: int, size: int, n: int):
 
 def describe_base(base: Params, swept) -> str:
     """The unswept parameters as `name=value ...` (empty when they are traced), for files."""
-    from .._model.params import structure_names
 
     if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(base)):
         return ""

@@ -7,6 +7,7 @@ shards from the same host arrays and every process gets the whole result.
 
 import jax
 import numpy as np
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 
@@ -60,6 +61,5 @@ def gathered(out, mesh):
     """A mesh over several hosts: give every process the whole chunk's results."""
     if not spans_processes(mesh):
         return out
-    from jax.experimental import multihost_utils
 
     return jax.tree.map(np.asarray, multihost_utils.process_allgather(out, tiled=True))

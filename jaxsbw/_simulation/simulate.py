@@ -18,14 +18,16 @@ from .._errors import SimulationError, Status
 from .._model.loop import SIGNAL_UNITS
 from .._model.params import (
     SURFACES,
+    InputMessages,
     Params,
+    batch_position,
     check_params_in_graph,
     concrete_leaves_checked,
     numeric_names,
     paper_params,
     stack_params,
 )
-from .._model.road_feel import AbstractRoadFeel, PerScenarioRoadFeel
+from .._model.road_feel import AbstractRoadFeel, PerScenarioRoadFeel, ScaleFactors
 from .._model.tire import tire_model
 from .validation import (
     check_road_feel,
@@ -305,7 +307,7 @@ def _simulate_batch(params: Params, road_feel: AbstractRoadFeel, n: int, dt: flo
     limits = ModelLimits(v_max=params.v_max,
                          lateral_limit=jnp.full_like(params.mu, jnp.inf) if saturates else params.mu * params.g,
                          lr_over_V=params.lr / params.V,
-                         feel_box=_feel_box(road_feel, batch), abc=jnp.stack([params.a, params.b, params.c], axis=-1),
+                         feel_box=_feel_box(road_feel, batch), abc=ScaleFactors.of(params).as_array(),
                          loop_mode=jnp.full((batch, 5), jnp.nan))
     traj = Trajectory(t=t, **signals, state=state, status=status, num_steps=steps, limits=limits)
     if throw:  # inside a user's jit or vmap: fail at run time, naming the reason and the scenario
@@ -371,7 +373,6 @@ def check_batch_shape(params: Params, single: bool) -> int | None:
 def fail_if_status(traj, status, single: bool):
     """`traj`, raising at run time where a scenario's `status` is not ok: the reason and, for a
     batch (or under vmap), the first failing scenario's index."""
-    from .._model.params import batch_position
 
     rows = status.shape[0]
     position = batch_position(status).astype(jnp.int64)
@@ -403,7 +404,6 @@ class _StatusMessages:
 def reraise_readable(error: Exception) -> None:
     """Equinox's runtime error of a call that ran now (not inside the user's jit), raised again
     as the documented error: `ValueError` for a bad input, `SimulationError` for a failure."""
-    from .._model.params import InputMessages
 
     text = str(error)
     message = InputMessages.last

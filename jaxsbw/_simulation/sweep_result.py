@@ -8,7 +8,7 @@ import numpy as np
 from .._config import VERSION
 from .._engine.metrics import METRIC_SIGNAL_UNITS
 from .._errors import Status
-from .._files import atomic_path, write_csv
+from .._files import atomic_path, output_set, write_csv
 from .._model.params import Params
 from .validation import is_traced, refuse_tracers
 
@@ -79,7 +79,6 @@ class SweepResult(eqx.Module):
         **Raises:** `ValueError` if `directory` holds files that no jaxsbw run wrote, or if
         `name` is not a plain file name.
         """
-        from .._files import output_set
 
         refuse_tracers("SweepResult.save", self, "save the result outside jit/grad")
         if not isinstance(name, str) or not name or name != Path(name).name or name.startswith("."):

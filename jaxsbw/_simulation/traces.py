@@ -43,6 +43,8 @@ _REGISTRY = None
 def _units():
     global _REGISTRY
     if _REGISTRY is None:
+        # Imported here, not at the top: pint takes about 1 s to import (python -X importtime on
+        # two busy cores) and only a trace whose header carries units needs it.
         import pint
 
         _REGISTRY = pint.UnitRegistry(autoconvert_offset_to_baseunit=True)
@@ -111,7 +113,7 @@ def _conversion(path, line, name, unit_text, si_unit, assume_si):
             f"{path}, line {line}: column {name} has no unit in the header; write it as {name} [{wanted}] "
             f"(or [deg], [ms], [mm], ... as the data are), or pass assume_si=True (CLI: --assume-si) to read it in {wanted}"
         )
-    import pint
+    import pint  # here, as in `_units`: only a header with units needs it
 
     try:
         unit = _parse_unit(unit_text)

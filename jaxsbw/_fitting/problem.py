@@ -1,0 +1,47 @@
+"""The shape every fit through the simulation shares: one abstract problem.
+
+A problem (`AbstractFitProblem`) is an `eqx.Module` holding what its residuals need; its
+`__call__(y, args)` returns the residuals of the scaled unknowns `y`, which the optimiser
+driver (`optimise.py`) minimises; `solve` runs the driver on it and warns unless it converged. The
+concrete problems are final: the scale-factor fit (`scale_factors.py`), the feel tuning
+(`feel.py`), the network feel tuning (`network_feel.py`) and the identification
+(`identification.py`). Each returns a result built on the driver's, an `AbstractFitResult`
+(`optimise.py`).
+"""
+
+import abc
+
+import equinox as eqx
+from equinox import AbstractClassVar
+
+from .optimise import Optimisation, optimise, warn_unless_converged
+
+
+class AbstractFitProblem(eqx.Module):
+    """A least-squares problem through the simulation, in scaled unknowns `y`.
+
+    Subclasses hold the data their residuals need (a Module, so that the driver's compiled loop
+    is cached across calls of one structure), name their entry point (`ENTRY_POINT`, for
+    messages) and the methods it takes (`METHODS`, from `jaxsbw._fitting.optimise`); `solve`
+    runs the driver on one.
+    """
+
+    ENTRY_POINT: AbstractClassVar[str]
+    METHODS: AbstractClassVar[tuple[str, ...]]
+
+    @abc.abstractmethod
+    def __call__(self, y, args):
+        """The residuals (dimensionless) at the scaled unknowns `y`; `args` is unused."""
+
+
+def solve(problem: AbstractFitProblem, solver, y0, *, max_steps: int, advice=None) -> Optimisation:
+    """Minimise the sum of squared residuals of `problem` from `y0` with the optimistix `solver`
+    (from `make_solver(method, ..., allowed=problem.METHODS)`) by the optimiser driver; warn
+    (`ConvergenceWarning`, at the caller of the entry point) unless it converged, with
+    `advice(run)` (a string or `None`) as what to try. A function, not a method: equinox wraps
+    a Module's methods in one more frame, which the warning's `stacklevel` counts."""
+    run = optimise(problem, solver, y0, max_steps=max_steps)
+    if not run.converged:
+        warn_unless_converged(problem.ENTRY_POINT, run.stop_reason, run.loss, None if advice is None else advice(run),
+                              stacklevel=4)
+    return run
