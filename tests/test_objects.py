@@ -4,6 +4,8 @@ shorthands (strings, `None`, a bare network) give the same numbers as the object
 are refused in one line naming the parameter."""
 
 import diffrax
+import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -30,14 +32,34 @@ def test_integrator_shorthands_equal_the_objects(params):
 
 
 def test_road_feel_shorthands_equal_the_objects(params, getkey):
-    _same(jaxsbw.simulate(params, t1=T1), jaxsbw.simulate(params, t1=T1, road_feel=jaxsbw.Eq48RoadFeel()))
-    net = jaxsbw.RoadFeelMLP(key=getkey())
-    _same(jaxsbw.simulate(params, t1=T1, road_feel=net),
-          jaxsbw.simulate(params, t1=T1, road_feel=jaxsbw.NetworkRoadFeel(net)))
+    # The law on rows of scenarios (the engine's layout), evaluated on the recorded signals.
+    B = 2
+    state = jnp.asarray(np.random.default_rng(1).normal(scale=1e-2, size=(len(jaxsbw.STATE_NAMES), B)))
+    rows = jax.tree.map(lambda x: jnp.broadcast_to(x, (B,)), params)
+
+    @eqx.filter_jit  # compiled: faster than the many small eager operations of the networks
+    def signals(law):
+        return jaxsbw.loop_signals(state, jnp.zeros(B), jnp.zeros(B), jnp.zeros(B), rows, law)
+
+    def current(law):
+        return signals(law)["road_feel_current"]
+
+    eq48 = current(jaxsbw.Eq48RoadFeel())
+    np.testing.assert_array_equal(current(None), eq48)
     # Eq. (48) as the law computes it, against the formula written here.
-    traj = jaxsbw.simulate(params, t1=T1)
-    expected = params.a * 100 * traj.x2 + params.b * traj.delta_fw + params.c * traj.tau_e
-    np.testing.assert_allclose(traj.road_feel_current, expected, rtol=1e-12, atol=1e-15)
+    x2, delta_fw = state[jaxsbw.STATE_NAMES.index("x2")], state[jaxsbw.STATE_NAMES.index("delta_fw")]
+    tau_e = signals(None)["tau_e"]
+    np.testing.assert_allclose(eq48, params.a * 100 * x2 + params.b * delta_fw + params.c * tau_e, rtol=1e-13)
+    net = jaxsbw.RoadFeelMLP(key=getkey())
+    by_network = current(jaxsbw.NetworkRoadFeel(net))
+    np.testing.assert_array_equal(current(net), by_network)
+    np.testing.assert_allclose(by_network, jax.vmap(net, in_axes=-1)(jnp.stack([100 * x2, delta_fw, tau_e])),
+                               rtol=1e-13)
+    # One network per scenario: column b through network b.
+    nets = [jax.tree.map(lambda w, b=b: w * (1 + 0.1 * b) if eqx.is_inexact_array(w) else w, net) for b in range(B)]
+    stacked = jaxsbw.PerScenarioRoadFeel(jax.tree.map(lambda *xs: jnp.stack(xs), *nets))
+    features = jnp.stack([100 * x2, delta_fw, tau_e])
+    np.testing.assert_allclose(current(stacked), [nets[b](features[:, b]) for b in range(B)], rtol=1e-13)
 
 
 @pytest.mark.slow  # 30 s on two shared cores: five diffrax programs to compile
@@ -102,15 +124,17 @@ def test_the_tires_say_what_they_need():
     # solve on the linear force; the brush tire's solve inverts its force below the peak.
     force, Fz, C = jnp.array([0.0, 1e3, -3e3]), 4e3, 6e4
     closed, ok = linear.slip_angle(force, mu=1.0, Fz=Fz, C_alpha=C)
-    newton, ok_n = jaxsbw.AbstractTire.slip_angle(linear, force, mu=1.0, Fz=Fz, C_alpha=C)
+    newton, ok_n = jax.jit(jaxsbw.AbstractTire.slip_angle, static_argnums=0)(linear, force, mu=1.0, Fz=Fz, C_alpha=C)
     np.testing.assert_allclose(closed, force / C, rtol=1e-15)
     np.testing.assert_allclose(newton, closed, rtol=1e-12, atol=1e-15)
     assert np.all(ok) and np.all(ok_n)
-    alpha, ok = brush.slip_angle(force, mu=1.0, Fz=Fz, C_alpha=C)
+    # The brush tire's solve inverts its force below the peak (mu Fz), and finds none beyond it
+    # (one solve for the whole array: one force beyond the peak fails it all).
+    solve = jax.jit(brush.slip_angle)
+    alpha, ok = solve(force, mu=1.0, Fz=Fz, C_alpha=C)
     assert np.all(ok)
     np.testing.assert_allclose(brush.lateral_force(alpha, mu=1.0, Fz=Fz, C_alpha=C), force, rtol=1e-9, atol=1e-9)
-    _, beyond = brush.slip_angle(jnp.array([1.1 * Fz]), mu=1.0, Fz=Fz, C_alpha=C)
-    assert not bool(beyond[0])
+    assert not np.any(solve(force.at[0].set(1.1 * Fz), mu=1.0, Fz=Fz, C_alpha=C)[1])
     # The linear tire's forces as printed (Eqs. 19-23, 31) equal the general form with its laws.
     p = jaxsbw.paper_params("dry")
     af, ar = jnp.float64(0.01), jnp.float64(-0.004)
