@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._model.params import Params, implies_relaxation, numeric_names
+from .._model.params import Params, implies_relaxation, numeric_names, structure_names
 
 
 def _as_values(name, values):
@@ -74,8 +74,6 @@ def describe_base(base: Params, swept, steering=None, road=None) -> str:
     """The unswept parameters as `name=value ...` (empty when they are traced), for files. A
     steering or road trace replaces the analytic input: `steer_input=trace` (`road_input=trace`)
     then, without the analytic input's parameters, which drive nothing."""
-    from .._model.params import structure_names
-
     if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(base)):
         return ""
     unused = set()
