@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._model.loop import road_wheel_loop
 from .._model.params import Params
 from .._model.position_controller import next_error_integral
 from .._model.tire import tire_model
@@ -46,7 +47,8 @@ def applies(params: Params, road_feel) -> bool:
     fade-in, linear tire, Eq. (48) (a network would make the current nonlinear)."""
     # The fade-in makes the loop time-varying over its first `steer_fade_time` seconds.
     no_fade = not isinstance(params.steer_fade_time, jax.core.Tracer) and bool(np.all(np.asarray(params.steer_fade_time) == 0))
-    return params.steer_input == "sine" and tire_model(params.tire).linear and road_feel is None and no_fade
+    plain = params.handwheel == "none" and params.friction_law == "none"  # the handwheel side runs in `run`
+    return params.steer_input == "sine" and tire_model(params.tire).linear and road_feel is None and no_fade and plain
 
 
 def loop_matrices(params: Params, names=()):
@@ -92,7 +94,7 @@ def closed_loop_transition(params: Params):
 
     **Returns:** `T`, `(14, 14)` (`(16, 16)` with relaxation), float64.
     """
-    linear = jax.tree.map(lambda x: jnp.asarray(x)[None], params.replace(tire="linear", steer_input="sine"))
+    linear = jax.tree.map(lambda x: jnp.asarray(x)[None], road_wheel_loop(params).replace(tire="linear", steer_input="sine"))
     Psi, _ = loop_matrices(linear)
     # With the inputs at zero the oscillator rows stay zero: the loop's states are the block.
     loop = engine_rows(linear).loop
@@ -102,7 +104,7 @@ def closed_loop_transition(params: Params):
 @eqx.filter_jit
 def closed_loop_transitions(params: Params):
     """[`jaxsbw.closed_loop_transition`][] for a batch: `params` with `(B,)` leaves, `(B, n, n)`."""
-    linear = params.replace(tire="linear", steer_input="sine")
+    linear = road_wheel_loop(params).replace(tire="linear", steer_input="sine")
     Psi, _ = loop_matrices(linear)
     loop = engine_rows(linear).loop
     return Psi[:, loop][:, :, loop]

@@ -20,6 +20,17 @@ NONLINEAR_ORDER = 4  # 4 (ETDRK4) or 2 (ETD2RK)
 
 NONLINEAR_SUBSTEPS = 1
 
+# Substeps of the exponential integrator per period when friction is modelled, by measurement
+# (docs/engine.md, experiments/friction_substeps.py): the smooth Coulomb law is steep near zero
+# rate and Dahl's bristle stiff while sliding, and with 4 substeps (ETDRK4 at 0.25 ms) every
+# signal of the friction tests stays within 1e-6 of its peak from the adaptive reference.
+FRICTION_SUBSTEPS = 4
+
+
+def has_forcing(params: Params) -> bool:
+    """Whether the steering step has a nonlinear forcing: a nonlinear tire, or friction."""
+    return (not tire_model(params.tire).linear) or params.friction_law != "none"
+
 
 class Discretisation(eqx.Module):
     """Everything the exponential integrator needs for one period, for a batch (last axis).
@@ -57,7 +68,7 @@ def discretise(params: Params, substeps: int = 1, order: int = NONLINEAR_ORDER,
     ETDRK4's phi functions) and the quarter car with its road (docs/engine.md); `road_trace`:
     the road is a sampled trace held first-order ([`jaxsbw._engine.plant.quarter_car_matrix`][]).
     """
-    nonlinear = not tire_model(params.tire).linear
+    nonlinear = has_forcing(params)
     h = params.ctrl_period / substeps
     Ls = jax.vmap(steering_matrix)(params)  # (B, 10, 10)
     Qs = jax.vmap(lambda q: quarter_car_matrix(q, road_trace))(params)  # (B, 6, 6)
@@ -69,9 +80,11 @@ def discretise(params: Params, substeps: int = 1, order: int = NONLINEAR_ORDER,
         # expm([[A, hW, 0, 0], [0, 0, I, 0], [0, 0, 0, I], [0, 0, 0, 0]]) has top row
         # [e^A, phi_1(A) hW, phi_2(A) hW, phi_3(A) hW] (Sidje 1998); at half the step and
         # squared once it gives both steps ETDRK4 needs from one exponential.
-        aug = n_s + 9
-        X = jnp.zeros((B, aug, aug)).at[:, :n_s, :n_s].set(h * Ls).at[:, :n_s, n_s : n_s + 3].set(h * W)
-        X = X.at[:, n_s : n_s + 3, n_s + 3 : n_s + 6].set(jnp.eye(3)).at[:, n_s + 3 : n_s + 6, n_s + 6 :].set(jnp.eye(3))
+        nf = W.shape[-1]  # forcing terms: the tire's 3 (with friction 5)
+        aug = n_s + 3 * nf
+        X = jnp.zeros((B, aug, aug)).at[:, :n_s, :n_s].set(h * Ls).at[:, :n_s, n_s : n_s + nf].set(h * W)
+        X = X.at[:, n_s : n_s + nf, n_s + nf : n_s + 2 * nf].set(jnp.eye(nf))
+        X = X.at[:, n_s + nf : n_s + 2 * nf, n_s + 2 * nf :].set(jnp.eye(nf))
         steer_block = X / 2
     else:
         steer_block = h * Ls
@@ -89,9 +102,10 @@ def discretise(params: Params, substeps: int = 1, order: int = NONLINEAR_ORDER,
         return Discretisation(scenarios_last(E[:, :n_steer, :n_s]), quarter, road_rot, steer_rot, None, valid)
     half = E[:, :size_s, :size_s]
     full = jnp.einsum("bij,bjk->bik", half, half)
-    E_half, Q = half[:, :n_s, :n_s], half[:, :n_s, n_s : n_s + 3]  # Q = phi_1(hL/2) hW/2
+    nf = W.shape[-1]
+    E_half, Q = half[:, :n_s, :n_s], half[:, :n_s, n_s : n_s + nf]  # Q = phi_1(hL/2) hW/2
     E_full = full[:, :n_s, :n_s]
-    phi1, phi2, phi3 = (full[:, :n_s, n_s + 3 * i : n_s + 3 * i + 3] for i in range(3))  # h phi_i(hL) W
+    phi1, phi2, phi3 = (full[:, :n_s, n_s + nf * i : n_s + nf * i + nf] for i in range(3))  # h phi_i(hL) W
     mm = lambda a, b: jnp.einsum("bij,bjk->bik", a, b)  # noqa: E731
     if order == 2:  # ETD2RK: y+ = E y + h phi_1 g(y) + h phi_2 (g(a) - g(y)), a = E y + h phi_1 g(y)
         etd = dict(PE=scenarios_last(mm(P, E_full)), PPhi1=scenarios_last(mm(P, phi1)), Phi1=scenarios_last(phi1[:, :n_steer]),

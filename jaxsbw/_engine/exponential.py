@@ -7,7 +7,7 @@ import jax.numpy as jnp
 
 from .._model.params import Params
 from .discretisation import Discretisation
-from .plant import tire_excess
+from .plant import nonlinear_forcing
 from .state import ROAD_ROWS, STEER_ROWS, engine_rows
 
 
@@ -37,7 +37,7 @@ def exponential_advance(d: Discretisation, p: Params, substeps: int):
         def g(sigma):
             # Each stage's forcing is computed once and kept: left to itself, XLA fuses the
             # tire's arithmetic into every later stage that reads it (measured: 10x slower).
-            return jax.lax.optimization_barrier(tire_excess(sigma[0], sigma[1], p))
+            return jax.lax.optimization_barrier(nonlinear_forcing(sigma, p))
 
         g_u = g(matvec(e["P"], y))
         if "Phi2" in e:  # second order

@@ -40,13 +40,12 @@ from .._errors import Status
 from .._model.actuator import ACTUATOR_STATES
 from .._model.params import Params
 from .._model.position_controller import next_error_integral
-from .._model.tire import tire_model
 from .adaptive import AdaptiveOptions, adaptive_advance
 from .autodiff import checkpointed_scan, per_scenario_jvp
-from .discretisation import NONLINEAR_ORDER, NONLINEAR_SUBSTEPS, discretise
+from .discretisation import FRICTION_SUBSTEPS, NONLINEAR_ORDER, NONLINEAR_SUBSTEPS, discretise, has_forcing
 from .exponential import exponential_advance
-from .road_feel import signals_function
-from .sampling import Traces, sample_at, sampled_controller
+from .road_feel import adapted_law, signals_function
+from .sampling import Traces, hold_handwheel, sample_at, sampled_controller
 from .state import ROAD_ROWS, engine_rows, initial_state, within_bounds
 
 INTEGRATORS = ("exponential", "adaptive")
@@ -92,7 +91,9 @@ def run(
     # The signals (and with them the road-feel law) enter the time loop only if the observer
     # reduces them there; otherwise they are evaluated after it, from the recorded samples.
     loop_params = params
-    if not observer.signals_in_loop:
+    # With the handwheel side the road-feel law drives the feedback motor: it is in the loop.
+    feel_in_loop = params.handwheel != "none"
+    if not observer.signals_in_loop and not feel_in_loop:
         # Then the factors of Eq. (48) enter only those signals, and the loop's derivative
         # rule has no Jacobian column to compute for them.
         loop_params = eqx.tree_at(lambda q: (q.a, q.b, q.c), params, replace_fn=jax.lax.stop_gradient)
@@ -101,14 +102,15 @@ def run(
     # Samples first, scenarios last, as every other array of the loop.
     trace_leaves = [None if x is None else jnp.moveaxis(x, 0, -1) for x in traces]
     present = [x is not None for x in trace_leaves]
-    network_in_loop = observer.signals_in_loop and road_feel is not None
+    network_in_loop = (observer.signals_in_loop or feel_in_loop) and road_feel is not None
 
     def rollout(*leaves):
         p = jax.tree.unflatten(treedef, leaves[:n_params])
         extra = iter(leaves[n_params:])
         tr = Traces(*(next(extra) if here else None for here in present))
         loop_signals = signals_function(p, road_feel) if observer.signals_in_loop else None
-        partial, outs, last, code, steps = time_loop(p, loop_signals, tr, **config)
+        law = adapted_law(road_feel) if feel_in_loop else None
+        partial, outs, last, code, steps = time_loop(p, loop_signals, tr, law, **config)
         # Floats only, for the forward-mode rule (the counts are exact in float64).
         return partial, outs, last, code.astype(jnp.float64), steps.astype(jnp.float64)
 
@@ -124,7 +126,7 @@ def run(
     return observer.finish(partial, outs, last, n, signals_function(params, road_feel)), status, steps
 
 
-def time_loop(p: Params, signals, traces: Traces, *, n, decimation, integrator, observer, adaptive, substeps, order,
+def time_loop(p: Params, signals, traces: Traces, law=None, *, n, decimation, integrator, observer, adaptive, substeps, order,
              progress):
     """The time loop: `(partial, outs, out_last, status, steps)` of `run`.
 
@@ -137,7 +139,9 @@ def time_loop(p: Params, signals, traces: Traces, *, n, decimation, integrator, 
     batch = jnp.shape(p.V)
     code0 = jnp.full(batch, Status.OK, jnp.int32)
     if integrator == "exponential":
-        m = 1 if tire_model(p.tire).linear else substeps
+        m = 1 if not has_forcing(p) else substeps
+        if p.friction_law != "none":
+            m = max(m, FRICTION_SUBSTEPS)
         disc = discretise(p, m, order, road_trace=traces.road is not None)
         exp_advance = exponential_advance(disc, p, m)
         code0 = jnp.where(disc.valid, code0, Status.NOT_DISCRETISED)
@@ -159,6 +163,7 @@ def time_loop(p: Params, signals, traces: Traces, *, n, decimation, integrator, 
         else:
             z, c, s = ad_advance(z, u, integral, k * Ts, segment)
             code, steps = jnp.where(code == Status.OK, c, code), steps + s
+        z = hold_handwheel(z, k + 1, p, traces, law)
         return z, sampled_controller(z, k + 1, p, integrator, traces)[0], code, steps
 
     def observe(partial, code, z, u, k):
@@ -188,7 +193,7 @@ def time_loop(p: Params, signals, traces: Traces, *, n, decimation, integrator, 
                                                   k0 + jnp.arange(decimation, dtype=jnp.float64))
         return (z, u, partial, code, steps), out
 
-    z0 = initial_state(p)
+    z0 = hold_handwheel(initial_state(p), jnp.zeros(()), p, traces, law)
     u0 = sampled_controller(z0, jnp.zeros(()), p, integrator, traces)[0]
     carry = (z0, u0, observer.init(batch), code0, jnp.zeros(batch, jnp.int32))
     (z, u, partial, code, steps), outs = checkpointed_scan(interval, carry, n - 1, progress=progress)

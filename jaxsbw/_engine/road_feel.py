@@ -18,6 +18,20 @@ class PerScenario(eqx.Module):
 
 def signals_function(p: Params, road_feel):
     """`signals(sample) -> dict` of every recorded signal (`loop_signals`, `jaxsbw/_model/loop.py`)."""
+    road_feel = adapted_law(road_feel)
+
+    def signals(sample):
+        out = loop_signals(sample.state, sample.voltage, sample.delta_sw, sample.w, p, road_feel)
+        # 1 where the held voltage sits at the limit (for the `saturated_fraction` metric).
+        out["voltage_saturated"] = jnp.where(jnp.abs(sample.voltage) >= p.v_max, 1.0, 0.0)
+        return out
+
+    return signals
+
+
+def adapted_law(road_feel):
+    """The road-feel law as `jaxsbw/_model/loop.py`'s `feel_current` takes it: `None` (Eq. 48),
+    a network, or one network per scenario mapped over the scenarios' axis."""
     if isinstance(road_feel, PerScenario):
         stacked = road_feel.networks
 
@@ -28,14 +42,8 @@ def signals_function(p: Params, road_feel):
 
             return jnp.moveaxis(jax.vmap(one, in_axes=(0, -1))(stacked, x), 0, -1)
 
-        road_feel = MappedLaw(law)
-    def signals(sample):
-        out = loop_signals(sample.state, sample.voltage, sample.delta_sw, sample.w, p, road_feel)
-        # 1 where the held voltage sits at the limit (for the `saturated_fraction` metric).
-        out["voltage_saturated"] = jnp.where(jnp.abs(sample.voltage) >= p.v_max, 1.0, 0.0)
-        return out
-
-    return signals
+        return MappedLaw(law)
+    return road_feel
 
 
 class MappedLaw:

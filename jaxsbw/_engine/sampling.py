@@ -7,7 +7,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .._model.inputs import fade_in, handwheel_angle, road_height
+from .._model.handwheel import current_command, current_controller
+from .._model.inputs import driver_torque_input, fade_in, handwheel_angle, road_height
+from .._model.loop import state_feel_current
 from .._model.params import Params
 from .._model.position_controller import unclipped_voltage
 from .state import engine_rows
@@ -22,10 +24,13 @@ class Traces(NamedTuple):
       `(delta_k - delta_{k-1}) / Ts`, zero at `k = 0`, as an ECU computes it.
     - `road`: road heights (m), held first-order between samples (`dw/dt` is the slope of
       each interval), integrated exactly with the quarter car.
+    - `steering_torque`: the driver's torque on the handwheel (N m, `driver="torque"`), held
+      first-order between samples. With `driver="hands"`, `steering` is the intended angle.
     """
 
     steering: jax.Array | None = None
     road: jax.Array | None = None
+    steering_torque: jax.Array | None = None
 
 
 def sample_at(trace, k):
@@ -42,7 +47,10 @@ def inputs_at(z, k, p: Params, integrator: str, traces: Traces):
     rows = engine_rows(p)
     t = k * p.ctrl_period
     i = k.astype(jnp.int32)
-    if traces.steering is not None:
+    if p.driver != "angle":
+        # The handwheel is free: its sensor's angle and rate are the road wheel's reference.
+        delta_sw, rate = z[rows["hw_angle"]], z[rows["hw_rate"]]
+    elif traces.steering is not None:
         delta_sw = sample_at(traces.steering, i)
         rate = (delta_sw - sample_at(traces.steering, jnp.maximum(i - 1, 0))) / p.ctrl_period
     elif p.steer_input == "sine" and integrator == "exponential":
@@ -75,3 +83,46 @@ def sampled_controller(z, k, p: Params, integrator: str, traces: Traces = Traces
                           p, z[rows["q16"]], z[rows["p2"]] / p.Lwa)
     out = (jnp.clip(v, -p.v_max, p.v_max), delta_ref, delta_sw, w)
     return out + (v,) if unclipped else out
+
+
+def driver_sample(k, p: Params, traces: Traces, integrator: str = "exponential"):
+    """The driver's prescribed input at sample `k` (an integer array): the handwheel angle
+    (`driver="angle"`, rad; `"hands"`: the intended angle) or torque (`"torque"`, N m), from
+    its trace or the analytic input. Read at the samples only (no oscillator rows): both
+    integrators see the same straight lines between them."""
+    t = k.astype(jnp.float64) * p.ctrl_period
+    if p.driver == "torque":
+        if traces.steering_torque is not None:
+            return sample_at(traces.steering_torque, k)
+        return driver_torque_input(t, p)[0]
+    if traces.steering is not None:
+        return sample_at(traces.steering, k)
+    return handwheel_angle(t, p)[0]
+
+
+def hold_handwheel(z, k, p: Params, traces: Traces, road_feel=None):
+    """`z` with the handwheel side's held rows set for the period from sample `k` (a float):
+    the driver's straight line to sample `k + 1` (`jaxsbw/_model/handwheel.py`), and the
+    feedback motor's voltage from the ECU's current loop, tracking the road-feel torque of
+    the samples at `t_k` (Eq. 48 or the network `road_feel`, a law on the loop's rows)."""
+    rows = engine_rows(p)
+    if not rows.handwheel:
+        return z
+    Ts = p.ctrl_period
+    i = jnp.asarray(k).astype(jnp.int32)
+    now, ahead = driver_sample(i, p, traces), driver_sample(i + 1, p, traces)
+    slope = (ahead - now) / Ts
+    if p.driver == "angle":
+        # Before t = 0 the handwheel is at rest at its first sample.
+        before = driver_sample(jnp.maximum(i - 1, 0), p, traces)
+        held = dict(hw_angle=now, hw_rate=slope, driver_input=(ahead - 2 * now + before) / Ts**2,
+                    driver_slope=jnp.zeros_like(now))
+    else:
+        held = dict(driver_input=now, driver_slope=slope)
+    feedback = p.Kwm * state_feel_current(z[rows.loop], p, road_feel)  # Eq. (49)
+    voltage, integral = current_controller(current_command(feedback, p), z[rows["fm_current"]],
+                                           z[rows["column_rate"]], z[rows["fm_integral"]], p)
+    held.update(fm_voltage=voltage, fm_integral=integral)
+    for name, value in held.items():
+        z = z.at[rows[name]].set(jnp.broadcast_to(value, z.shape[1:]))
+    return z

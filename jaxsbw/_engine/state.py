@@ -7,7 +7,7 @@ import math
 
 import jax.numpy as jnp
 
-from .._model.loop import StateLayout, state_layout
+from .._model.loop import StateLayout, params_layout
 from .._model.params import Params
 
 # Rows of the engine's state: the loop states (`jaxsbw/_model/loop.py`), then the two
@@ -23,7 +23,7 @@ STEER_ROWS = ("steer_sin", "steer_cos")
 def engine_rows(params: Params) -> StateLayout:
     """The rows of the engine's state for the structure of `params` (with or without the
     tires' lag states), oscillators included."""
-    return state_layout(params.relaxation, ROAD_ROWS + STEER_ROWS)
+    return params_layout(params, ROAD_ROWS + STEER_ROWS)
 
 
 # Bounds no physical run of this model reaches; a state beyond them means the loop diverged

@@ -4,6 +4,7 @@ The paper drives its models with a sinusoidal handwheel angle and a sinusoidal r
 neither frequency nor the steering amplitude; docs/choices.md records the values chosen.
 """
 
+import equinox as eqx
 import jax.numpy as jnp
 
 from .params import Params
@@ -57,6 +58,13 @@ def handwheel_angle(t, params: Params):
         angle = p.steer_amp * jnp.clip(s, 0.0, 1.0)
         return angle, jnp.where(ramping, p.steer_amp / p.steer_ramp_time, 0.0)
     raise ValueError(f"steer_input={p.steer_input!r} is not allowed")
+
+
+def driver_torque_input(t, params: Params):
+    """The driver's torque on the handwheel (N m) and its rate (N m/s) with `driver="torque"`:
+    the shape of `handwheel_angle` (`steer_input`, its times and fade-in) with amplitude or
+    final value `steer_torque_amp` (N m) in place of `steer_amp`."""
+    return handwheel_angle(t, eqx.tree_at(lambda q: q.steer_amp, params, params.steer_torque_amp))
 
 
 def road_height(t, params: Params):

@@ -33,6 +33,8 @@ import jax.numpy as jnp
 
 from .actuator import ACTUATOR_STATES, actuator_vector_field
 from .bicycle import aligning_moment, bicycle_vector_field, front_slip_angle
+from .friction import column_friction_torque, dahl_rate, friction_states, kingpin_scale, rack_friction_torque
+from .handwheel import HANDWHEEL_STATES, handwheel_torque, handwheel_vector_field, torsion_bar_torque
 from .params import Params
 from .quarter_car import quarter_car_vector_field
 
@@ -41,17 +43,25 @@ LAG_STATES = ("alpha_f_eff", "alpha_r_eff")  # the tires' relaxation (docs/model
 QUARTER_CAR_STATES = ("x1", "dx1", "x2", "dx2")
 
 
-def state_names(relaxation: bool = False) -> tuple[str, ...]:
-    """The loop's states in order: actuator, bicycle (with relaxation its two lag states),
-    quarter car, the controller's error integral.
+def state_names(relaxation: bool = False, handwheel: str = "none", friction: tuple[str, ...] = ()) -> tuple[str, ...]:
+    """The loop's states in order: actuator, bicycle (with relaxation its two lag states), the
+    handwheel side, friction's states, quarter car, the controller's error integral.
 
     **Arguments:** `relaxation`, as `Params.relaxation`: whether the tires' lag states
-    `alpha_f_eff`, `alpha_r_eff` (rad) follow `(beta, r)`.
+    `alpha_f_eff`, `alpha_r_eff` (rad) follow `(beta, r)`; `handwheel`, as `Params.handwheel`
+    (`"actuator"` adds `jaxsbw/_model/handwheel.py`'s nine states); `friction`, the states of
+    the friction law (`jaxsbw/_model/friction.py`, `friction_states`).
 
-    **Returns:** the names, `jaxsbw.STATE_NAMES` (14) without relaxation, 16 with it.
+    **Returns:** the names, `jaxsbw.STATE_NAMES` (14) for the paper's model, 16 with relaxation.
     """
     bicycle = BICYCLE_STATES + (LAG_STATES if relaxation else ())
-    return ACTUATOR_STATES + bicycle + QUARTER_CAR_STATES + ("error_integral",)
+    side = HANDWHEEL_STATES if handwheel == "actuator" else ()
+    return ACTUATOR_STATES + bicycle + side + tuple(friction) + QUARTER_CAR_STATES + ("error_integral",)
+
+
+def params_state_names(params: Params) -> tuple[str, ...]:
+    """`state_names` for the structure of `params`."""
+    return state_names(params.relaxation, params.handwheel, friction_states(params))
 
 
 STATE_NAMES = state_names(False)  # the paper's model
@@ -93,9 +103,21 @@ class StateLayout:
         return self.span("beta", LAG_STATES[-1] if self.relaxation else "r")
 
     @property
+    def handwheel(self) -> bool:
+        return HANDWHEEL_STATES[0] in self.names
+
+    @property
+    def hand(self) -> slice:
+        """The handwheel side's states (empty without it)."""
+        if not self.handwheel:
+            return slice(self.bicycle.stop, self.bicycle.stop)
+        return self.span(HANDWHEEL_STATES[0], HANDWHEEL_STATES[-1])
+
+    @property
     def steering(self) -> slice:
-        """Actuator and bicycle: the part of the plant the tire acts in."""
-        return slice(0, self.bicycle.stop)
+        """Actuator, bicycle, the handwheel side and friction's states: everything the engine's
+        steering step carries (all but the quarter car)."""
+        return slice(0, self.quarter_car.start)
 
     @property
     def quarter_car(self) -> slice:
@@ -113,9 +135,16 @@ class StateLayout:
 
 
 @functools.cache
-def state_layout(relaxation: bool = False, extra: tuple[str, ...] = ()) -> StateLayout:
-    """The `StateLayout` of the loop's states (`state_names(relaxation)`) and `extra` rows."""
-    return StateLayout(state_names(relaxation) + tuple(extra))
+def state_layout(relaxation: bool = False, extra: tuple[str, ...] = (), handwheel: str = "none",
+                 friction: tuple[str, ...] = ()) -> StateLayout:
+    """The `StateLayout` of the loop's states (`state_names(relaxation, handwheel, friction)`)
+    and `extra` rows."""
+    return StateLayout(state_names(relaxation, handwheel, friction) + tuple(extra))
+
+
+def params_layout(params: Params, extra: tuple[str, ...] = ()) -> StateLayout:
+    """The `StateLayout` of the loop's states for the structure of `params`, and `extra` rows."""
+    return state_layout(params.relaxation, tuple(extra), params.handwheel, friction_states(params))
 
 CM_PER_M = 100.0
 
@@ -137,6 +166,8 @@ SIGNAL_UNITS = dict(
     motor_current="A",
     road_feel_current="A",
     feedback_torque="N m",
+    handwheel_torque="N m",
+    torsion_bar_torque="N m",
 )
 
 
@@ -146,6 +177,40 @@ def eq48_current(x2_cm, delta_fw, tau_e, params: Params):
     `X2` in cm (as the paper's tables quote it), `delta_fw` in rad, `tau_e` in N m.
     """
     return params.a * x2_cm + params.b * delta_fw + params.c * tau_e
+
+
+def feel_current(x2_cm, delta_fw, tau_e, params: Params, road_feel=None):
+    """The road-feel current (A): Eq. (48) (`road_feel=None`) or the network `road_feel` on
+    `(X2 [cm], delta_fw [rad], tau_e [N m])`, elementwise over rows of scenarios."""
+    if road_feel is None:
+        return eq48_current(x2_cm, delta_fw, tau_e, params)
+    features = jnp.stack([x2_cm, delta_fw, tau_e])
+    # Rows of scenarios (the engine's layout) map the network over the last axis, unless
+    # the law is mapped already (one network per scenario).
+    if features.ndim == 1 or getattr(road_feel, "mapped", False):
+        return road_feel(features)
+    flat = features.reshape(3, -1)
+    return jax.vmap(road_feel, in_axes=-1)(flat).reshape(features.shape[1:])
+
+
+def state_feel_current(state, params: Params, road_feel=None):
+    """`feel_current` from the loop's states (rows first): what the ECU computes at a sample."""
+    p = params
+    rows = params_layout(p)
+    delta_fw = state[rows["delta_fw"]]
+    tau_e = aligning_moment(state[rows.bicycle], delta_fw, p)
+    return feel_current(CM_PER_M * state[rows["x2"]], delta_fw, tau_e, p, road_feel)
+
+
+def road_wheel_loop(params: Params) -> Params:
+    """`params` without the handwheel side and friction: the road-wheel loop the paper models,
+    whose linearisation `closed_loop_transition` and `frequency_response` take."""
+    p = params
+    if p.handwheel == "none" and p.friction_law == "none":
+        return p
+    zero = lambda x: jnp.zeros_like(x)  # noqa: E731
+    return p.replace(handwheel="none", driver="angle", friction_law="none",
+                     column_friction=zero(p.column_friction), rack_friction=zero(p.rack_friction))
 
 
 def plant_vector_field(x, voltage, road, params: Params):
@@ -163,16 +228,26 @@ def plant_vector_field(x, voltage, road, params: Params):
     **Returns:** `dx/dt` `(13,)` (`(15,)`), each entry in its state's unit per second.
     """
     p = params
-    rows = state_layout(p.relaxation)
+    rows = params_layout(p)
     delta_fw = x[rows["delta_fw"]]
     tau_e = aligning_moment(x[rows.bicycle], delta_fw, p)
-    return jnp.concatenate(
-        [
-            actuator_vector_field(x[rows.actuator], jnp.stack([voltage, tau_e]), p),
-            bicycle_vector_field(x[rows.bicycle], delta_fw, p),
-            quarter_car_vector_field(x[rows.quarter_car], road, p),
-        ]
-    )
+    omega_t = x[rows["p18"]] / p.Jt
+    bristle = lambda name: x[rows[name]] if name in rows.names else None  # noqa: E731
+    # The rack's friction opposes the wheel's turning as the road torque does (Eq. 8).
+    rack = rack_friction_torque(omega_t, bristle("rack_bristle"), p) if p.friction_law != "none" else 0.0
+    parts = [actuator_vector_field(x[rows.actuator], jnp.stack([voltage, tau_e + rack]), p),
+             bicycle_vector_field(x[rows.bicycle], delta_fw, p)]
+    if rows.handwheel:
+        hw = x[rows.hand]
+        column = column_friction_torque(hw[1], bristle("column_bristle"), p) if p.friction_law != "none" else 0.0
+        parts.append(handwheel_vector_field(hw, column, p))
+    if p.friction_law == "dahl":
+        scale = kingpin_scale(p)
+        parts.append(dahl_rate(omega_t, x[rows["rack_bristle"]], p.friction_presliding * scale)[None])
+        if rows.handwheel:
+            parts.append(dahl_rate(x[rows["hw_rate"]], x[rows["column_bristle"]], p.friction_presliding)[None])
+    parts.append(quarter_car_vector_field(x[rows.quarter_car], road, p))
+    return jnp.concatenate(parts)
 
 
 def loop_signals(state, voltage, delta_sw, w, params: Params, road_feel=None) -> dict:
@@ -190,24 +265,22 @@ def loop_signals(state, voltage, delta_sw, w, params: Params, road_feel=None) ->
     **Returns:** a dict with the signals of `jaxsbw.SIGNAL_UNITS` (but `t`).
     """
     p = params
-    rows = state_layout(p.relaxation)
+    rows = params_layout(p)
     delta_fw = state[rows["delta_fw"]]
     bic = state[rows.bicycle]
     tau_e = aligning_moment(bic, delta_fw, p)
     x2 = state[rows["x2"]]
     x2_cm = CM_PER_M * x2
-    if road_feel is None:
-        current = eq48_current(x2_cm, delta_fw, tau_e, p)
-    else:
-        features = jnp.stack([x2_cm, delta_fw, tau_e])
-        # Rows of scenarios (the engine's layout) map the network over the last axis, unless
-        # the law is mapped already (one network per scenario).
-        if features.ndim == 1 or getattr(road_feel, "mapped", False):
-            current = road_feel(features)
-        else:
-            flat = features.reshape(3, -1)
-            current = jax.vmap(road_feel, in_axes=-1)(flat).reshape(features.shape[1:])
+    current = feel_current(x2_cm, delta_fw, tau_e, p, road_feel)
     dbeta = bicycle_vector_field(bic, delta_fw, p)[0]
+    feedback = p.Kwm * current  # Eq. (49)
+    if rows.handwheel:
+        hw = state[rows.hand]
+        bristle = state[rows["column_bristle"]] if "column_bristle" in rows.names else None
+        column = column_friction_torque(hw[1], bristle, p)
+        felt, bar = handwheel_torque(hw, column, p), torsion_bar_torque(hw, p)
+    else:  # the paper's model: the hands hold the feedback torque itself
+        felt, bar = feedback, feedback
     return dict(
         delta_sw=delta_sw,
         delta_ref=delta_sw / p.steering_ratio,
@@ -223,5 +296,7 @@ def loop_signals(state, voltage, delta_sw, w, params: Params, road_feel=None) ->
         motor_voltage=voltage,
         motor_current=state[rows["p2"]] / p.Lwa,
         road_feel_current=current,
-        feedback_torque=p.Kwm * current,  # Eq. (49)
+        feedback_torque=feedback,
+        handwheel_torque=felt,
+        torsion_bar_torque=bar,
     )

@@ -25,6 +25,9 @@ STEER_INPUTS: tuple[str, ...] = ("sine", "step", "ramp_hold")
 ROAD_INPUTS: tuple[str, ...] = ("sine", "flat")
 TIRES: tuple[str, ...] = tuple(TIRE_MODELS)
 ANTIWINDUP: tuple[str, ...] = ("clamp", "back_calculation", "none")
+HANDWHEELS: tuple[str, ...] = ("none", "actuator")
+DRIVERS: tuple[str, ...] = ("angle", "torque", "hands")
+FRICTION_LAWS: tuple[str, ...] = ("none", "coulomb", "dahl")
 
 # Admissible ranges, by kind of quantity.
 _RANGES = {
@@ -175,6 +178,52 @@ class Params(eqx.Module):
     relax_r: ParamValue = _param("m", "nonnegative", "project",
                                  "rear tire relaxation length (0: no lag, the paper's tire; > 0 with relaxation)",
                                  default=0.0)
+    # --- Handwheel side, project (docs/model.md section 13) ----------------------------------
+    hw_inertia: ParamValue = _param("kg m^2", "positive", "project",
+                                    "handwheel and upper-column inertia above the torsion bar", default=0.04)
+    hw_damping: ParamValue = _param("N m s/rad", "nonnegative", "project", "upper-column viscous damping",
+                                    default=0.05)
+    tb_stiffness: ParamValue = _param("N m/rad", "positive", "project",
+                                      "torsion-bar (torque sensor) stiffness", default=140.0)
+    tb_damping: ParamValue = _param("N m s/rad", "nonnegative", "project", "torsion-bar damping", default=0.1)
+    fm_gear: ParamValue = _param("-", "positive", "project",
+                                 "feedback-motor gear ratio (motor angle / column angle)", default=15.0)
+    fm_inertia: ParamValue = _param("kg m^2", "positive", "project", "feedback-motor rotor inertia (at the motor)",
+                                    default=5.0e-5)
+    fm_damping: ParamValue = _param("N m s/rad", "nonnegative", "project",
+                                    "feedback-motor and gear viscous damping (at the motor)", default=2.0e-3)
+    fm_torque_constant: ParamValue = _param("N m/A", "positive", "project",
+                                            "feedback-motor torque constant (= back-EMF constant, V s/rad)",
+                                            default=0.05)
+    fm_resistance: ParamValue = _param("ohm", "positive", "project", "feedback-motor winding resistance",
+                                       default=0.1)
+    fm_inductance: ParamValue = _param("H", "positive", "project", "feedback-motor winding inductance",
+                                       default=2.0e-4)
+    fm_v_max: ParamValue = _param("V", "positive", "project", "feedback-motor voltage limit (symmetric clip)",
+                                  default=12.0)
+    fm_kp: ParamValue = _param("V/A", "real", "project", "current controller's proportional gain", default=0.1)
+    fm_ki: ParamValue = _param("V/(A s)", "real", "project", "current controller's integral gain", default=50.0)
+    steer_torque_amp: ParamValue = _param("N m", "real", "project",
+                                          "driver torque amplitude (sine) or final value (step, ramp) with "
+                                          "driver='torque'", default=1.0)
+    arm_stiffness: ParamValue = _param("N m/rad", "nonnegative", "project",
+                                       "driver's arm stiffness about the intended angle (driver='hands')",
+                                       default=20.0)
+    arm_damping: ParamValue = _param("N m s/rad", "nonnegative", "project",
+                                     "driver's arm damping (driver='hands')", default=2.0)
+    arm_inertia: ParamValue = _param("kg m^2", "nonnegative", "project",
+                                     "driver's arm inertia, added to the handwheel's (driver='hands')", default=0.1)
+    # --- Friction, project (docs/model.md section 14) -------------------------------------
+    column_friction: ParamValue = _param("N m", "nonnegative", "project",
+                                         "Coulomb friction torque of the upper column (0: none)", default=0.0)
+    rack_friction: ParamValue = _param("N m", "nonnegative", "project",
+                                       "Coulomb friction torque of the rack, at the kingpin (0: none)", default=0.0)
+    friction_speed: ParamValue = _param("rad/s", "positive", "project",
+                                        "velocity scale of the smooth Coulomb law T tanh(omega / scale), at the "
+                                        "handwheel (the kingpin's is this / steering_ratio)", default=0.02)
+    friction_presliding: ParamValue = _param("rad", "positive", "project",
+                                             "Dahl pre-sliding angle T / sigma0 at the handwheel (the kingpin's is "
+                                             "this / steering_ratio)", default=0.005)
     # --- Structure ------------------------------------------------------------------------
     steer_input: Literal["sine", "step", "ramp_hold"] = eqx.field(static=True, default="sine")
     road_input: Literal["sine", "flat"] = eqx.field(static=True, default="sine")
@@ -187,6 +236,16 @@ class Params(eqx.Module):
     # changes the shape of the state, so it is structure (static), not a leaf; `paper_params`
     # and `replace` switch it on when given nonzero relaxation lengths (docs/choices.md).
     relaxation: bool = eqx.field(static=True, default=False)
+    # The handwheel side (docs/model.md section 13): "none" (the paper: the feedback torque is
+    # the output) or "actuator" (handwheel, torsion bar, feedback motor and its current loop).
+    handwheel: Literal["none", "actuator"] = eqx.field(static=True, default="none")
+    # Who moves the handwheel: a steering robot ("angle"), a prescribed driver torque
+    # ("torque"), or the driver's arms about an intended angle ("hands").
+    driver: Literal["angle", "torque", "hands"] = eqx.field(static=True, default="angle")
+    # Friction's law (docs/model.md section 14): "none" (no friction terms, the paper's model),
+    # "coulomb" (smooth Coulomb) or "dahl" (a state model with pre-sliding). `paper_params` and
+    # `replace` switch "none" to "coulomb" when given a nonzero friction torque.
+    friction_law: Literal["none", "coulomb", "dahl"] = eqx.field(static=True, default="none")
     # The controller's sample period fixes how many steps a simulation takes, so it is part of
     # the structure (static), not a traced leaf: it is known inside `jit`, `vmap` and `grad`.
     ctrl_period: float = eqx.field(
@@ -210,6 +269,7 @@ class Params(eqx.Module):
         for name in numeric_names() + ("ctrl_period",):
             _check_value(name, getattr(self, name))
         _check_relaxation(self)
+        _check_handwheel(self)
 
     def replace(self, **overrides) -> "Params":
         """Return a copy with the named fields replaced (validated as in `paper_params`)."""
@@ -221,6 +281,8 @@ class Params(eqx.Module):
         _check_convertible(overrides)
         if "relaxation" not in overrides and implies_relaxation(overrides):
             values["relaxation"] = True
+        if "friction_law" not in overrides and values["friction_law"] == "none" and implies_friction(overrides):
+            values["friction_law"] = "coulomb"
         return Params(**values)
 
     @staticmethod
@@ -288,6 +350,38 @@ def implies_relaxation(values: dict) -> bool:
         if value is not None and not isinstance(value, jax.core.Tracer) and np.any(np.asarray(value) != 0):
             return True
     return False
+
+
+def implies_friction(values: dict) -> bool:
+    """Whether `values` give a concrete nonzero friction torque (which needs a friction law)."""
+    for name in ("column_friction", "rack_friction"):
+        value = values.get(name)
+        if value is not None and not isinstance(value, jax.core.Tracer) and np.any(np.asarray(value) != 0):
+            return True
+    return False
+
+
+def _check_handwheel(p: "Params") -> None:
+    """The handwheel side's structure: allowed names, and the combinations that have a model."""
+    for name, allowed in (("handwheel", HANDWHEELS), ("driver", DRIVERS), ("friction_law", FRICTION_LAWS)):
+        if getattr(p, name) not in allowed:
+            raise ValueError(f"{name}={getattr(p, name)!r} is not allowed; choose one of {allowed}")
+    if p.driver != "angle" and p.handwheel != "actuator":
+        raise ValueError(f"driver={p.driver!r} is not allowed with handwheel='none'; it needs handwheel='actuator' "
+                         "(a handwheel the driver can turn), or use driver='angle'")
+    for name, needs_handwheel in (("column_friction", True), ("rack_friction", False)):
+        value = getattr(p, name)
+        if isinstance(value, jax.core.Tracer):
+            continue
+        arr = np.asarray(value)
+        if np.any(arr != 0):
+            shown = arr[arr != 0].flat[0].item() if arr.ndim else arr.item()
+            if p.friction_law == "none":
+                raise ValueError(f"parameter {name}={shown!r} is not allowed with friction_law='none'; it must be 0 "
+                                 "(N m), or choose friction_law='coulomb' or 'dahl'")
+            if needs_handwheel and p.handwheel != "actuator":
+                raise ValueError(f"parameter {name}={shown!r} is not allowed with handwheel='none'; it must be 0 "
+                                 "(N m): the column has no model there, choose handwheel='actuator'")
 
 
 def _check_relaxation(p: "Params") -> None:
@@ -373,6 +467,7 @@ def concrete_leaves_checked(params: "Params") -> tuple[str, ...]:
         else:
             _check_value(name, value)
     _check_relaxation(params)  # the lengths against the structure (traced ones are skipped)
+    _check_handwheel(params)
     return tuple(traced)
 
 
@@ -566,6 +661,8 @@ def paper_params(surface: str = "dry", *, preset: str = "paper", **overrides) ->
     _check_convertible(overrides)
     if "relaxation" not in overrides and implies_relaxation({**sbw, **overrides}):
         values["relaxation"] = True
+    if "friction_law" not in values and implies_friction({**sbw, **overrides}):
+        values["friction_law"] = "coulomb"
     return Params(**values)
 
 

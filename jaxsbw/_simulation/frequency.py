@@ -33,7 +33,7 @@ import numpy as np
 from .._config import require_x64
 from .._engine.blocks import loop_matrices
 from .._engine.state import ROAD_ROWS, STEER_ROWS, engine_rows
-from .._model.loop import SIGNAL_UNITS
+from .._model.loop import SIGNAL_UNITS, road_wheel_loop
 from .._model.params import Params, numeric_names
 
 # The inputs a response is taken from: name -> (unit, the names of the engine's oscillator rows).
@@ -170,7 +170,7 @@ def frequency_response(params: Params, freqs, *, input: str = "delta_sw", output
     freqs = _check_freqs(freqs, params.ctrl_period)
     shape = jnp.shape(freqs)
     # Only the linear loop's structure matters: normalising it keeps one compilation for all.
-    params = params.replace(tire="linear", steer_input="sine", road_input="sine")
+    params = road_wheel_loop(params).replace(tire="linear", steer_input="sine", road_input="sine")
     if not batch:
         params = jax.tree.map(lambda x: x[None], params)
     gains = _gains(params, jnp.atleast_1d(freqs))[input]

@@ -56,6 +56,11 @@ class Trajectory(eqx.Module):
       `motor_current` (A) of the front-wheel motor.
     - `road_feel_current` (A): feedback-motor current, Eq. (48) or the network.
     - `feedback_torque` (N m): `Kwm * road_feel_current`, Eq. (49).
+    - `handwheel_torque` (N m): the torque at the driver's hands: the steering robot's with
+      `driver="angle"`, the driver's own with `"torque"` and `"hands"` (docs/model.md section
+      13); with `handwheel="none"` the feedback torque (the hands hold it).
+    - `torsion_bar_torque` (N m): what the handwheel's torque sensor reads (`handwheel="none"`:
+      the feedback torque).
     - `state`: the 14 loop states (see `jaxsbw.STATE_NAMES`) at each sample, `(n, 14)`;
       with `Params.relaxation` 16 (`jaxsbw.state_names(True)`), `(n, 16)`.
     - `status` (int): 0 when the simulation succeeded; see `message`.
@@ -87,6 +92,8 @@ class Trajectory(eqx.Module):
     motor_current: Signal
     road_feel_current: Signal
     feedback_torque: Signal
+    handwheel_torque: Signal
+    torsion_bar_torque: Signal
     state: StateSignal
     status: StatusCodes
     num_steps: StatusCodes
@@ -317,9 +324,20 @@ def _simulate_batch(params: Params, road_feel, n: int, dt: float, decimation: in
     return jax.tree.map(lambda x: x[0], traj) if single else traj
 
 
+def check_driver_traces(params: Params, steering, steering_torque) -> None:
+    """A driver trace must match `params.driver`: `steering_torque` (N m) the torque driver's,
+    `steering` (rad) the robot's angle or the hands' intended angle."""
+    if steering_torque is not None and params.driver != "torque":
+        raise ValueError(f"steering_torque is not allowed with driver={params.driver!r}; it needs driver='torque' "
+                         "(with handwheel='actuator')")
+    if steering is not None and params.driver == "torque":
+        raise ValueError("steering is not allowed with driver='torque' (the handwheel angle is then a state); give "
+                         "the driver's torque as steering_torque= (N m), or use driver='angle' or 'hands'")
+
+
 def simulate_batch(params: Params, *, t1, dt=None, steering=None, road=None, road_feel=None, integrator="exponential",
                    solver=None, rtol=None, atol=None, max_steps=None, adjoint=None, progress=False,
-                   single=False, throw=False) -> Trajectory:
+                   single=False, throw=False, steering_torque=None) -> Trajectory:
     """[`jaxsbw.simulate`][] for `params` whose leaves are `(B,)`: a `Trajectory` with a leading
     axis `B`, without raising for failed scenarios. `road_feel` may be a `PerScenario`;
     `steering` and `road` one trace `(samples,)` or one per scenario `(B, samples)`.
@@ -332,9 +350,10 @@ def simulate_batch(params: Params, *, t1, dt=None, steering=None, road=None, roa
         check_road_feel(road_feel)
     n, dt, decimation = output_grid(t1, dt, params.ctrl_period)
     adaptive = adaptive_options(integrator, solver, rtol, atol, max_steps, adjoint)
+    check_driver_traces(params, steering, steering_torque)
     traces = Traces(*(None if x is None else check_trace(name, x, periods=(n - 1) * decimation,
                                                          ctrl_period=params.ctrl_period, rows=rows)
-                      for name, x in (("steering", steering), ("road", road))))
+                      for name, x in (("steering", steering), ("road", road), ("steering_torque", steering_torque))))
     # Concrete values are checked here (ValueError), whatever built the Params; traced ones
     # inside the compiled function.
     check = concrete_leaves_checked(params) + tuple(name for name, x in zip(Traces._fields, traces) if is_traced(x))
@@ -435,6 +454,7 @@ def simulate(
     adjoint=None,
     throw: bool = True,
     progress: bool = False,
+    steering_torque: InputTrace | None = None,
 ) -> Trajectory:
     """Simulate the coupled steer-by-wire loop from rest.
 
@@ -453,7 +473,11 @@ def simulate(
       `t1 / ctrl_period + 1` of them (longer traces are cut). The controller reads the angle
       at its samples and computes the rate as an ECU does, `(delta_k - delta_{k-1}) /
       ctrl_period`, zero at `k = 0` (the analytic inputs use their exact derivative).
-      Differentiable with respect to the trace values.
+      Differentiable with respect to the trace values. With `driver="hands"` it is the
+      intended angle the arms pull toward; not with `driver="torque"`.
+    - `steering_torque`: with `driver="torque"` (and `handwheel="actuator"`), `None` for the
+      analytic input (the shape of `steer_input` with amplitude `steer_torque_amp`), or the
+      driver's torque (N m) on the same grid, held first-order between samples.
     - `road`: `None` for the analytic road of `params.road_input`, or road heights (m) on the
       same grid, held first-order between samples (the road's rate is the slope of each
       interval) and integrated exactly with the quarter car; see [`jaxsbw.iso8608_road`][].
@@ -479,7 +503,8 @@ def simulate(
     """
     traj = simulate_batch(params, t1=t1, dt=dt, steering=steering, road=road, road_feel=road_feel,
                           integrator=integrator, solver=solver, rtol=rtol, atol=atol, max_steps=max_steps,
-                          adjoint=adjoint, progress=progress, single=True, throw=throw)
+                          adjoint=adjoint, progress=progress, single=True, throw=throw,
+                          steering_torque=steering_torque)
     if throw and not is_traced(traj.status):
         raise_on_failure(traj)
     return traj

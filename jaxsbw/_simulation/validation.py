@@ -151,7 +151,7 @@ def check_trace(name: str, trace, *, periods: int, ctrl_period: float, rows: int
     `(rows, samples)`, one per scenario; `samples >= periods + 1` (longer traces are cut).
     Traced values (inside `jax.grad`) are taken as they are, after the shape checks.
     """
-    unit = "rad" if name == "steering" else "m"
+    unit = {"steering": "rad", "steering_torque": "N m"}.get(name, "m")
     what = f"{name} must be an array of {unit} on the controller's grid t_k = k ctrl_period"
     if isinstance(trace, (str, bytes, dict)) or trace is None:
         raise ValueError(f"{name}={trace!r} is not allowed; {what}")
