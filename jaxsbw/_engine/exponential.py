@@ -57,8 +57,10 @@ def exponential_advance(d: Discretisation, p: Params, substeps: int):
 
     def advance(z, u, error_integral_next):
         y = jnp.concatenate([z[rows.steering], u[None]])
-        for _ in range(substeps):
+        if substeps == 1:
             y = jnp.concatenate([steer_step(y), u[None]])
+        else:  # a loop, not unrolled: the compile time stays that of one substep
+            y = jax.lax.fori_loop(0, substeps, lambda _, y: jnp.concatenate([steer_step(y), u[None]]), y)
         quarter = matvec(d.quarter, jnp.concatenate([z[rows.quarter_car], z[road]]))
         return jnp.concatenate(
             [y[:-1], quarter, error_integral_next[None], rotate(d.road_rot, z[road]),

@@ -64,7 +64,7 @@ def run(
     road_feel,
     observer,
     adaptive: AdaptiveOptions | None = None,
-    substeps: int = NONLINEAR_SUBSTEPS,
+    substeps: int | None = None,
     order: int = NONLINEAR_ORDER,
     progress: bool = False,
     traces: Traces = Traces(),
@@ -139,9 +139,9 @@ def time_loop(p: Params, signals, traces: Traces, law=None, *, n, decimation, in
     batch = jnp.shape(p.V)
     code0 = jnp.full(batch, Status.OK, jnp.int32)
     if integrator == "exponential":
-        m = 1 if not has_forcing(p) else substeps
-        if p.friction_law != "none":
-            m = max(m, FRICTION_SUBSTEPS)
+        # Substeps of the nonlinear step: given, or the measured default (friction needs more).
+        default = FRICTION_SUBSTEPS if p.friction_law != "none" else NONLINEAR_SUBSTEPS
+        m = 1 if not has_forcing(p) else (default if substeps is None else substeps)
         disc = discretise(p, m, order, road_trace=traces.road is not None)
         exp_advance = exponential_advance(disc, p, m)
         code0 = jnp.where(disc.valid, code0, Status.NOT_DISCRETISED)

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 
 from .._model.actuator import actuator_state_space
 from .._model.bicycle import bicycle_state_space, slip_forces
-from .._model.friction import coulomb_torque, kingpin_scale
+from .._model.friction import coulomb_torque, kingpin_scale, smooth_abs
 from .._model.handwheel import HANDWHEEL_STATES, handwheel_inertia, handwheel_vector_field
 from .._model.params import Params
 from .._model.quarter_car import quarter_car_state_space
@@ -139,6 +139,7 @@ def nonlinear_forcing(sigma, p: Params):
     """The exponential integrator's forcing from the projections `sigma = P y`
     (`forcing_maps`): the tire's excess; with friction also the rack's and the column's
     terms, the Coulomb torques `T tanh(omega / omega_s)` (N m) or Dahl's `-|omega| s / phi`
+    (`|omega|` rounded, `smooth_abs`)
     (1/s)."""
     tire = tire_excess(sigma[0], sigma[1], p)
     if p.friction_law == "none":
@@ -148,8 +149,8 @@ def nonlinear_forcing(sigma, p: Params):
         rack = coulomb_torque(sigma[2], p.rack_friction, p.friction_speed * scale)
         column = coulomb_torque(sigma[3], p.column_friction, p.friction_speed)
     else:
-        rack = -jnp.abs(sigma[2]) * sigma[4] / (p.friction_presliding * scale)
-        column = -jnp.abs(sigma[3]) * sigma[5] / p.friction_presliding
+        rack = -smooth_abs(sigma[2], p.friction_speed * scale) * sigma[4] / (p.friction_presliding * scale)
+        column = -smooth_abs(sigma[3], p.friction_speed) * sigma[5] / p.friction_presliding
     return jnp.concatenate([tire, jnp.stack([rack, column])])
 
 

@@ -11,6 +11,7 @@ Two laws, chosen by `Params.friction_law`:
 
       ds/dt = (omega - |omega| s) / phi,
 
+  (`|omega|` rounded below `friction_speed` as `omega tanh(omega / omega_s)`, `smooth_abs`),
   `phi` = `friction_presliding` (rad at the handwheel; at the kingpin `phi / steering_ratio`),
   the angle over which the friction builds up from rest to `T_c` (its pre-sliding stiffness
   is `T_c / phi`). At rest the bristle holds any torque below `T_c` as a stiff spring (the
@@ -46,9 +47,17 @@ def coulomb_torque(omega, torque, speed):
     return torque * jnp.tanh(omega / speed)
 
 
-def dahl_rate(omega, bristle, presliding):
-    """Dahl's `ds/dt = (omega - |omega| s) / phi` (1/s) for the normalised deflection `s`."""
-    return (omega - jnp.abs(omega) * bristle) / presliding
+def smooth_abs(omega, speed):
+    """`|omega|` rounded below `speed`: `omega tanh(omega / speed)` (rad/s). Dahl's law has a
+    kink at zero rate; rounded, it is smooth, so the exponential integrator keeps its order
+    through every reversal (docs/engine.md). Above a few `speed` it is `|omega|`."""
+    return omega * jnp.tanh(omega / speed)
+
+
+def dahl_rate(omega, bristle, presliding, speed):
+    """Dahl's `ds/dt = (omega - |omega| s) / phi` (1/s) for the normalised deflection `s`, with
+    `|omega|` rounded below `speed` (`smooth_abs`)."""
+    return (omega - smooth_abs(omega, speed) * bristle) / presliding
 
 
 def column_friction_torque(omega_hw, bristle, params: Params):

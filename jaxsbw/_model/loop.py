@@ -243,9 +243,11 @@ def plant_vector_field(x, voltage, road, params: Params):
         parts.append(handwheel_vector_field(hw, column, p))
     if p.friction_law == "dahl":
         scale = kingpin_scale(p)
-        parts.append(dahl_rate(omega_t, x[rows["rack_bristle"]], p.friction_presliding * scale)[None])
+        parts.append(dahl_rate(omega_t, x[rows["rack_bristle"]], p.friction_presliding * scale,
+                               p.friction_speed * scale)[None])
         if rows.handwheel:
-            parts.append(dahl_rate(x[rows["hw_rate"]], x[rows["column_bristle"]], p.friction_presliding)[None])
+            parts.append(dahl_rate(x[rows["hw_rate"]], x[rows["column_bristle"]], p.friction_presliding,
+                                   p.friction_speed)[None])
     parts.append(quarter_car_vector_field(x[rows.quarter_car], road, p))
     return jnp.concatenate(parts)
 

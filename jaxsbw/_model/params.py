@@ -220,7 +220,7 @@ class Params(eqx.Module):
                                        "Coulomb friction torque of the rack, at the kingpin (0: none)", default=0.0)
     friction_speed: ParamValue = _param("rad/s", "positive", "project",
                                         "velocity scale of the smooth Coulomb law T tanh(omega / scale), at the "
-                                        "handwheel (the kingpin's is this / steering_ratio)", default=0.02)
+                                        "handwheel (the kingpin's is this / steering_ratio)", default=0.1)
     friction_presliding: ParamValue = _param("rad", "positive", "project",
                                              "Dahl pre-sliding angle T / sigma0 at the handwheel (the kingpin's is "
                                              "this / steering_ratio)", default=0.005)
