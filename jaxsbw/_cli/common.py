@@ -4,13 +4,16 @@
 import argparse
 import difflib
 
+from .._model.params import structure_names
+
 OUT_HELP = (
     "output directory, replaced as a whole when the run succeeds (a failed or killed run "
     "leaves it as it was): new, empty, or an earlier jaxsbw run's output; see docs/choices.md"
 )
 
-# Parameters whose value is a name, not a number (`--set tire=brush`).
-STRING_FIELDS = ("steer_input", "road_input", "tire")
+# Parameters whose value is a name, not a number (`--set tire=brush`, `--set handwheel=actuator`):
+# every structural field of Params but the implied `relaxation` flag and the numeric period.
+STRING_FIELDS = tuple(name for name in structure_names() if name not in ("relaxation", "ctrl_period"))
 
 
 def did_you_mean(name: str, choices) -> str:

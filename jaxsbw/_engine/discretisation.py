@@ -22,9 +22,11 @@ NONLINEAR_SUBSTEPS = 1
 
 # Substeps of the exponential integrator per period when friction is modelled, by measurement
 # (docs/engine.md, experiments/friction_substeps.py): the smooth Coulomb law is steep near zero
-# rate and Dahl's bristle stiff while sliding, and with 4 substeps (ETDRK4 at 0.25 ms) every
-# signal of the friction tests stays within 1e-6 of its peak from the adaptive reference.
-FRICTION_SUBSTEPS = 4
+# rate (at the kingpin 20 N m over 0.0067 rad/s, a damper 75 times the wheel's Bt), and ETDRK4
+# treats it explicitly. The error falls as the fourth power of the substep; with 8 substeps
+# (0.125 ms) every signal of a 2 Hz torque-driven run with column and rack friction stays within
+# 1e-6 of its peak from the adaptive reference (4 substeps: 8.7e-6).
+FRICTION_SUBSTEPS = 8
 
 
 def has_forcing(params: Params) -> bool:

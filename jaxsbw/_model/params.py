@@ -632,8 +632,9 @@ def paper_params(surface: str = "dry", *, preset: str = "paper", **overrides) ->
       `a` (A/cm), `b` (A/rad), `c` (A/(N m)).
     - `preset`: `"paper"` (Table 1's scale factors), `"tuned"` (the factors tuned to a
       plausible road feel, `jaxsbw._model.presets`, docs/tuning.md) or `"sbw"` (the tuned
-      factors with relaxing tires, `relax_f` 0.4 m and `relax_r` 0.5 m, and the road-wheel
-      gains chosen for them on the sampled loop, docs/choices.md); `**overrides` apply on top.
+      factors with relaxing tires, `relax_f` 0.4 m and `relax_r` 0.5 m, the road-wheel
+      gains chosen for them on the sampled loop, docs/choices.md, the handwheel actuator and
+      Coulomb friction in the column and at the rack, docs/model.md sections 13-14); `**overrides` apply on top.
     - `**overrides`: any field of [`jaxsbw.Params`][] by its name (docs/model.md section 10), for example
       `paper_params("wet", V=25.0, lf=1.1, Caf=90000.0, k2=9000.0)`; also
       `steer_input="sine" | "step" | "ramp_hold"`, `road_input="sine" | "flat"` and

@@ -18,7 +18,12 @@ PRESETS: tuple[str, ...] = ("paper", "tuned", "sbw")
 # gains leave the wheel's ~19 Hz mode growing at 5 m/s and above; these damp every steering mode
 # between 1 and 100 Hz to a damping ratio of 0.3 or more at 3-40 m/s, with or without relaxation
 # and the road load.
-SBW_VALUES: dict[str, float] = dict(
+#
+# It also models the handwheel side (docs/model.md section 13: the handwheel actuator with the
+# parameters' defaults, a steering robot as the driver) and friction (section 14, the smooth
+# Coulomb law): 0.5 N m in the upper column (public range 0.2-1 N m) and 20 N m at the kingpin
+# (about 5% of the aligning moment at 2 deg of front-wheel angle on dry at 10 m/s).
+SBW_VALUES: dict[str, float | str] = dict(
     relax_f=0.4,
     relax_r=0.5,
     ctrl_kp=1.02e5,
@@ -27,6 +32,10 @@ SBW_VALUES: dict[str, float] = dict(
     ctrl_kt=9.54e4,
     ctrl_kc=0.525,
     ctrl_ff=1.0,
+    handwheel="actuator",
+    friction_law="coulomb",
+    column_friction=0.5,
+    rack_friction=20.0,
 )
 
 # Produced by experiments/fit_scale_factors.py (full size); do not edit by hand.

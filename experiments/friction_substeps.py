@@ -1,0 +1,58 @@
+"""How many exponential substeps friction needs (docs/engine.md, "Friction"): the largest error
+of any signal (over its peak) of the exponential step with 2, 4, 8 and 16 substeps per
+controller period against diffrax's Dopri8 at rtol 1e-11, for three runs with column and rack
+friction (0.5 N m and 20 N m): a 2 Hz driver torque with the Coulomb law, the hands about a
+2 Hz intended angle with Dahl's law, and a 2 Hz steering robot with the Coulomb law.
+
+    .venv/bin/python experiments/friction_substeps.py [--smoke]
+"""
+
+import argparse
+
+import diffrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxsbw
+from jaxsbw._engine.adaptive import AdaptiveOptions
+from jaxsbw._engine.loop import run
+from jaxsbw._engine.observers import TrajectoryObserver
+
+CASES = (("torque", "coulomb"), ("hands", "dahl"), ("angle", "coulomb"))
+
+
+def simulate(p, t1, integrator, substeps=None):
+    batch = jax.tree.map(lambda x: jnp.asarray(x)[None], p)
+    n = int(round(t1 / p.ctrl_period)) + 1
+    adaptive = None
+    if integrator == "adaptive":
+        adaptive = AdaptiveOptions(solver=diffrax.Dopri8(), rtol=1e-11, atol=1e-13, max_steps=100000,
+                                   adjoint=diffrax.RecursiveCheckpointAdjoint())
+    (signals, _), status, _ = run(batch, n=n, decimation=1, integrator=integrator, road_feel=None,
+                                  observer=TrajectoryObserver(), adaptive=adaptive, substeps=substeps)
+    assert int(status[0]) == 0
+    return {k: np.asarray(v[0]) for k, v in signals.items()}
+
+
+def main(smoke: bool = False):
+    t1 = 0.05 if smoke else 0.3
+    rows = {}
+    for driver, law in CASES[:1] if smoke else CASES:
+        p = jaxsbw.paper_params("dry", preset="tuned", handwheel="actuator", driver=driver, friction_law=law,
+                                column_friction=0.5, rack_friction=20.0, steer_torque_amp=3.0, steer_freq=2.0)
+        ref = simulate(p, t1, "adaptive")
+        for m in (2, 4) if smoke else (2, 4, 8, 16):
+            out = simulate(p, t1, "exponential", m)
+            errs = {k: float(np.abs(out[k] - ref[k]).max() / np.abs(ref[k]).max()) for k in ref
+                    if np.abs(ref[k]).max() > 0}
+            worst = max(errs, key=errs.get)
+            rows[(driver, law, m)] = (worst, errs[worst])
+            print(f"{driver:6s} {law:7s} substeps {m:2d}: worst {worst} {errs[worst]:.2e}", flush=True)
+    return rows
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--smoke", action="store_true")
+    main(parser.parse_args().smoke)
