@@ -10,29 +10,17 @@ friction (0.5 N m and 20 N m): a 2 Hz driver torque with the Coulomb law, the ha
 import argparse
 
 import diffrax
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 import jaxsbw
-from jaxsbw._engine.adaptive import AdaptiveOptions
-from jaxsbw._engine.loop import run
-from jaxsbw._engine.observers import TrajectoryObserver
 
 CASES = (("torque", "coulomb"), ("hands", "dahl"), ("angle", "coulomb"))
+REFERENCE = jaxsbw.Adaptive(solver=diffrax.Dopri8(), rtol=1e-11, atol=1e-13, max_steps=100000)
 
 
-def simulate(p, t1, integrator, substeps=None):
-    batch = jax.tree.map(lambda x: jnp.asarray(x)[None], p)
-    n = int(round(t1 / p.ctrl_period)) + 1
-    adaptive = None
-    if integrator == "adaptive":
-        adaptive = AdaptiveOptions(solver=diffrax.Dopri8(), rtol=1e-11, atol=1e-13, max_steps=100000,
-                                   adjoint=diffrax.RecursiveCheckpointAdjoint())
-    (signals, _), status, _ = run(batch, n=n, decimation=1, integrator=integrator, road_feel=None,
-                                  observer=TrajectoryObserver(), adaptive=adaptive, substeps=substeps)
-    assert int(status[0]) == 0
-    return {k: np.asarray(v[0]) for k, v in signals.items()}
+def simulate(p, t1, integrator):
+    traj = jaxsbw.simulate(p, t1=t1, integrator=integrator)
+    return {k: np.asarray(getattr(traj, k)) for k in jaxsbw.SIGNAL_UNITS if k != "t"}
 
 
 def main(smoke: bool = False):
@@ -41,9 +29,9 @@ def main(smoke: bool = False):
     for driver, law in CASES[:1] if smoke else CASES:
         p = jaxsbw.paper_params("dry", preset="tuned", handwheel="actuator", driver=driver, friction_law=law,
                                 column_friction=0.5, rack_friction=20.0, steer_torque_amp=3.0, steer_freq=2.0)
-        ref = simulate(p, t1, "adaptive")
+        ref = simulate(p, t1, REFERENCE)
         for m in (2, 4) if smoke else (2, 4, 8, 16):
-            out = simulate(p, t1, "exponential", m)
+            out = simulate(p, t1, jaxsbw.Exponential(substeps=m))
             errs = {k: float(np.abs(out[k] - ref[k]).max() / np.abs(ref[k]).max()) for k in ref
                     if np.abs(ref[k]).max() > 0}
             worst = max(errs, key=errs.get)

@@ -108,7 +108,7 @@ def test_held_handwheel_feels_the_feedback_torque_of_eq49(driver):
 
 # --- Against the adaptive reference ------------------------------------------------------
 
-REFERENCE = dict(integrator="adaptive", solver=diffrax.Dopri8(), rtol=1e-11, atol=1e-13, max_steps=100000)
+REFERENCE = jaxsbw.Adaptive(solver=diffrax.Dopri8(), rtol=1e-11, atol=1e-13, max_steps=100000)
 
 
 @pytest.mark.parametrize("driver, law", [("torque", "coulomb"), pytest.param("hands", "dahl", marks=pytest.mark.slow)])
@@ -119,7 +119,7 @@ def test_friction_against_the_adaptive_reference(driver, law):
                             column_friction=0.5, rack_friction=20.0, steer_torque_amp=3.0, steer_freq=2.0)
     t1 = 0.15 if law == "coulomb" else 0.3
     fast = jaxsbw.simulate(p, t1=t1)
-    ref = jaxsbw.simulate(p, t1=t1, **REFERENCE)
+    ref = jaxsbw.simulate(p, t1=t1, integrator=REFERENCE)
     for name in jaxsbw.SIGNAL_UNITS:
         a, b = np.asarray(getattr(fast, name)), np.asarray(getattr(ref, name))
         peak = np.abs(b).max()

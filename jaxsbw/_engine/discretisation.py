@@ -15,9 +15,8 @@ from .state import engine_rows
 
 # The exponential integrator of the nonlinear tires, by measurement (docs/engine.md,
 # experiments/engine_choices.py): Cox and Matthews' fourth-order ETDRK4, one step per period.
-NONLINEAR_ORDER = 4  # 4 (ETDRK4) or 2 (ETD2RK)
-
-
+NONLINEAR_ORDER = 4
+ETD_ORDERS = (4, 2)  # ETDRK4, ETD2RK
 NONLINEAR_SUBSTEPS = 1
 
 # Substeps of the exponential integrator per period when friction is modelled, by measurement
@@ -31,7 +30,7 @@ FRICTION_SUBSTEPS = 8
 
 def has_forcing(params: Params) -> bool:
     """Whether the steering step has a nonlinear forcing: a nonlinear tire, or friction."""
-    return (not tire_model(params.tire).linear) or params.friction_law != "none"
+    return tire_model(params.tire).needs_forcing or params.friction_law != "none"
 
 
 class Discretisation(eqx.Module):

@@ -28,7 +28,6 @@ parameter leaves of shape `(B,)` evaluates `B` scenarios at once (the engine's l
 import dataclasses
 import functools
 
-import jax
 import jax.numpy as jnp
 
 from .actuator import ACTUATOR_STATES, actuator_vector_field
@@ -37,6 +36,7 @@ from .friction import column_friction_torque, dahl_rate, friction_states, kingpi
 from .handwheel import HANDWHEEL_STATES, handwheel_torque, handwheel_vector_field, torsion_bar_torque
 from .params import Params
 from .quarter_car import quarter_car_vector_field
+from .road_feel import road_feel_law
 
 BICYCLE_STATES = ("beta", "r")
 LAG_STATES = ("alpha_f_eff", "alpha_r_eff")  # the tires' relaxation (docs/model.md section 9)
@@ -171,35 +171,14 @@ SIGNAL_UNITS = dict(
 )
 
 
-def eq48_current(x2_cm, delta_fw, tau_e, params: Params):
-    """Road-feel current `I_E = a X2 + b delta_fw + c tau_e` (A), Eq. (48).
-
-    `X2` in cm (as the paper's tables quote it), `delta_fw` in rad, `tau_e` in N m.
-    """
-    return params.a * x2_cm + params.b * delta_fw + params.c * tau_e
-
-
-def feel_current(x2_cm, delta_fw, tau_e, params: Params, road_feel=None):
-    """The road-feel current (A): Eq. (48) (`road_feel=None`) or the network `road_feel` on
-    `(X2 [cm], delta_fw [rad], tau_e [N m])`, elementwise over rows of scenarios."""
-    if road_feel is None:
-        return eq48_current(x2_cm, delta_fw, tau_e, params)
-    features = jnp.stack([x2_cm, delta_fw, tau_e])
-    # Rows of scenarios (the engine's layout) map the network over the last axis, unless
-    # the law is mapped already (one network per scenario).
-    if features.ndim == 1 or getattr(road_feel, "mapped", False):
-        return road_feel(features)
-    flat = features.reshape(3, -1)
-    return jax.vmap(road_feel, in_axes=-1)(flat).reshape(features.shape[1:])
-
-
 def state_feel_current(state, params: Params, road_feel=None):
-    """`feel_current` from the loop's states (rows first): what the ECU computes at a sample."""
+    """The road-feel current (A) from the loop's states (rows first), by the law `road_feel`
+    (`jaxsbw/_model/road_feel.py`; `None` for Eq. 48): what the ECU computes at a sample."""
     p = params
     rows = params_layout(p)
     delta_fw = state[rows["delta_fw"]]
     tau_e = aligning_moment(state[rows.bicycle], delta_fw, p)
-    return feel_current(CM_PER_M * state[rows["x2"]], delta_fw, tau_e, p, road_feel)
+    return road_feel_law(road_feel).current(CM_PER_M * state[rows["x2"]], delta_fw, tau_e, p)
 
 
 def road_wheel_loop(params: Params) -> Params:
@@ -261,8 +240,9 @@ def loop_signals(state, voltage, delta_sw, w, params: Params, road_feel=None) ->
       `state_names`).
     - `voltage`: the voltage `u_k` (V) the controller computed at this sample and holds.
     - `delta_sw`: the handwheel angle (rad) at the sample; `w`: the road height (m).
-    - `params`: a [`jaxsbw.Params`][]; `road_feel`: `None` for Eq. (48), or a callable on
-      `(X2 [cm], delta_fw [rad], tau_e [N m])` giving the current (A).
+    - `params`: a [`jaxsbw.Params`][]; `road_feel`: the law, a [`jaxsbw.AbstractRoadFeel`][]
+      (`None` for Eq. (48); a callable on `(X2 [cm], delta_fw [rad], tau_e [N m])` giving the
+      current (A) for that network).
 
     **Returns:** a dict with the signals of `jaxsbw.SIGNAL_UNITS` (but `t`).
     """
@@ -273,7 +253,7 @@ def loop_signals(state, voltage, delta_sw, w, params: Params, road_feel=None) ->
     tau_e = aligning_moment(bic, delta_fw, p)
     x2 = state[rows["x2"]]
     x2_cm = CM_PER_M * x2
-    current = feel_current(x2_cm, delta_fw, tau_e, p, road_feel)
+    current = road_feel_law(road_feel).current(x2_cm, delta_fw, tau_e, p)
     dbeta = bicycle_vector_field(bic, delta_fw, p)[0]
     feedback = p.Kwm * current  # Eq. (49)
     if rows.handwheel:
