@@ -64,6 +64,7 @@ def test_handwheel_energy_balance(driver, amplitude):
     np.testing.assert_allclose(H - H[0], supplied, atol=1e-8 * scale)
 
 
+@pytest.mark.slow
 def test_handwheel_energy_balance_detects_a_wrong_sign():
     H, supplied = _energy_defect(handwheel_with_energy_wrong_back_emf, "torque", 3.0, t_end=0.1)
     assert np.max(np.abs(H - H[0] - supplied)) > 1e-3 * np.max(np.abs(H))
@@ -111,7 +112,9 @@ def test_held_handwheel_feels_the_feedback_torque_of_eq49(driver):
 REFERENCE = jaxsbw.Adaptive(solver=diffrax.Dopri8(), rtol=1e-11, atol=1e-13, max_steps=100000)
 
 
-@pytest.mark.parametrize("driver, law", [("torque", "coulomb"), pytest.param("hands", "dahl", marks=pytest.mark.slow)])
+# Slow: about 50 s on two shared cores, most of it compiling Dopri8 over the 25-row loop.
+@pytest.mark.slow
+@pytest.mark.parametrize("driver, law", [("torque", "coulomb"), ("hands", "dahl")])
 def test_friction_against_the_adaptive_reference(driver, law):
     """The exponential step with friction (substeps, docs/engine.md) within 1e-6 of every
     signal's peak from diffrax at rtol 1e-11, friction at the column and at the rack."""
@@ -129,6 +132,7 @@ def test_friction_against_the_adaptive_reference(driver, law):
 
 # --- Gradients ---------------------------------------------------------------------------
 
+@pytest.mark.slow  # about 33 s on two shared cores: the reverse pass through the balanced exponential compiles
 def test_gradient_of_one_period_through_the_new_parts_matches_central_differences():
     """One controller period of the engine (the ECU's current loop at the sample, the
     exponential step with the friction's forcing and the handwheel's matrix) differentiated
