@@ -110,4 +110,6 @@ def _provenance(surface, params, i, steer, road):
 
     driver = f"steer_input={steer}" if steer in STEER_INPUTS else f"steering={steer}"
     ground = f"road_input={road}" if road in ROAD_INPUTS else f"road={road}"
-    return f"jaxsbw {VERSION}; surface={surface}; {driver}; {ground}; tire={params.tire}\nparams: {pairs}"
+    side = (f"; handwheel={params.handwheel}; driver={params.driver}; friction_law={params.friction_law}"
+            if params.handwheel != "none" or params.friction_law != "none" else "")  # the paper's header otherwise
+    return f"jaxsbw {VERSION}; surface={surface}; {driver}; {ground}; tire={params.tire}{side}\nparams: {pairs}"
