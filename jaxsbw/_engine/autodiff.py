@@ -16,7 +16,10 @@ working. With more than `MAX_JACOBIAN_COLUMNS` perturbed leaves the rule falls b
 
 import functools
 import math
+from collections.abc import Callable
+from typing import NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -27,7 +30,7 @@ from jax.custom_derivatives import SymbolicZero
 MAX_JACOBIAN_COLUMNS = 16
 
 
-def per_scenario_jvp(fn, leaves, extra=()):
+def per_scenario_jvp(fn, leaves, extra=(), program=None):
     """`fn(*leaves, *extra)`, differentiated by forward-mode Jacobians of the perturbed leaves.
 
     Every leaf is `(B,)`, one value per scenario; every output has the scenarios on its last
@@ -35,15 +38,19 @@ def per_scenario_jvp(fn, leaves, extra=()):
     must be float arrays. `extra` are arrays of any shape `(..., B)` (sampled input traces):
     with one of them perturbed there are too many columns for forward mode, and the rule
     is JAX's own `jvp` (reverse mode through `checkpointed_scan`).
+
+    `program`: `fn` as a `ScanProgram` (`program.run` is `fn`). With more than
+    `MAX_JACOBIAN_COLUMNS` perturbed leaves (and no trace perturbed) the rule is then the
+    program's `adjoint_jvp`, whose transpose is the discrete adjoint of the loop.
     """
     for leaf in leaves:
         if jnp.ndim(leaf) != 1:
             raise ValueError(f"per_scenario_jvp takes leaves of shape (B,), got {jnp.shape(leaf)}")
-    return _jvp_rule_call(fn, len(leaves), *leaves, *extra)
+    return _jvp_rule_call(fn, len(leaves), program, *leaves, *extra)
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
-def _jvp_rule_call(fn, n_leaves, *leaves):
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
+def _jvp_rule_call(fn, n_leaves, program, *leaves):
     return batch_first(fn(*leaves))
 
 
@@ -81,14 +88,17 @@ def _batch_first_jvp(primals, tangents):
     return batch_first(outs), dots
 
 
-def _jvp_rule(fn, n_leaves, primals, tangents):
+def _jvp_rule(fn, n_leaves, program, primals, tangents):
     perturbed = [i for i, t in enumerate(tangents) if not isinstance(t, SymbolicZero)]
     if not perturbed:
         out = fn(*primals)
         return batch_first(out), jax.tree.map(jnp.zeros_like, out)
     if len(perturbed) > MAX_JACOBIAN_COLUMNS or max(perturbed) >= n_leaves:
         dense = tuple(jnp.zeros_like(p) if isinstance(t, SymbolicZero) else t for p, t in zip(primals, tangents))
-        out, dots = jax.jvp(fn, primals, dense)
+        if program is not None and max(perturbed) < n_leaves:
+            out, dots = adjoint_jvp(program, primals, dense)
+        else:
+            out, dots = jax.jvp(fn, primals, dense)
         return batch_first(out), dots
     # One tangent per perturbed leaf, equal to one in every scenario: scenario b's outputs then
     # carry d(output_b)/d(leaf_b), the Jacobian column of that leaf for every scenario at once.
@@ -105,6 +115,149 @@ def _jvp_rule(fn, n_leaves, primals, tangents):
 
 
 _jvp_rule_call.defjvp(_jvp_rule, symbolic_zeros=True)
+
+
+class ScanProgram(NamedTuple):
+    """A time loop in four parts, so that its derivative rules can see its structure:
+    `run(*leaves) = finish(scan(body, init(consts)), consts)` with `consts = setup(*leaves)`.
+
+    - `setup(*leaves) -> consts`: everything the loop reads that depends on the inputs (the
+      parameters, the discretisation's matrices), computed once;
+    - `init(consts) -> carry`; `body(carry, i, consts) -> (carry, out)` for `i` in
+      `range(length)`; `finish(carry, outs, consts) -> outputs`.
+
+    The body must read the inputs only through `consts`: `adjoint_jvp` differentiates it
+    with respect to them at every step at once.
+    """
+
+    setup: Callable
+    init: Callable
+    body: Callable
+    finish: Callable
+    length: int
+    progress: bool = False
+
+    def run(self, *leaves):
+        consts = self.setup(*leaves)
+        carry, outs = checkpointed_scan(lambda c, i: self.body(c, i, consts), self.init(consts), self.length,
+                                        progress=self.progress)
+        return self.finish(carry, outs, consts)
+
+
+# Steps times scenarios of one segment of the adjoint: enough lanes that the segment's
+# parameter derivatives run as large vectorised kernels (docs/engine.md).
+ADJOINT_SEGMENT_LANES = 16384
+
+
+def _is_float(x):
+    return eqx.is_array(x) and jnp.issubdtype(x.dtype, jnp.inexact)
+
+
+def _floats(tree):
+    """The float leaves of `tree`, `None` in place of the others (integer, bool, float0)."""
+    return eqx.filter(tree, _is_float)
+
+
+def _tangent_like(primal, float_tangent):
+    """A tangent of `primal`: `float_tangent`'s leaves, float0 zeros for the non-float leaves."""
+    return jax.tree.map(lambda x, t: t if _is_float(x) else np.zeros(jnp.shape(x), jax.dtypes.float0),
+                        primal, float_tangent)
+
+
+def _add(a, b):
+    return jax.tree.map(lambda x, y: x + y, a, b)
+
+
+def adjoint_segment(length: int, batch: int) -> int:
+    """Steps per segment of `adjoint_jvp`: about `ADJOINT_SEGMENT_LANES / batch`, at least
+    `sqrt(length)`, a divisor of `length` where one is near."""
+    target = max(math.isqrt(length), ADJOINT_SEGMENT_LANES // max(batch, 1), 1)
+    if target >= length:
+        return length
+    # The divisor of `length` nearest below the target, unless that is far below it.
+    best = max(d for d in range(1, target + 1) if length % d == 0)
+    return best if best * 2 >= target else target
+
+
+def adjoint_jvp(program: ScanProgram, primals, tangents, every: int | None = None):
+    """`jax.jvp(program.run, primals, tangents)`, written so that its transpose (what
+    `jax.grad` runs) is the discrete adjoint of the loop at a few forward runs' cost.
+
+    The loop is `c_{i+1} = body(c_i, i, q)` with `q = setup(theta)`. Its tangent is the
+    recursion `dc_{i+1} = J_i dc_i + w_i`, `J_i` the body's Jacobian in the carry at `c_i`
+    (for the exact linear-tire loop the transition with the saturation mask) and
+    `w_i = d body / d q (c_i) dq` its derivative in the constants. Written that way, the
+    transpose is a backward scan of `J_i^T` alone (the adjoint `lambda_i`), and everything the
+    parameters add, `sum_i (d body / d q (c_i))^T lambda_{i+1}` (for the matrices the sum of
+    `lambda_{i+1} c_i^T`), is computed for all the steps of a segment at once, as large
+    vectorised products, then taken to the parameters by one derivative of `setup` (the
+    discretisation's matrix exponential). Reverse mode through the loop itself would instead
+    accumulate the constants' cotangents step by step (many small kernels a step).
+
+    Memory stays bounded: the forward pass keeps the carry at the start of every segment of
+    `every` steps (`adjoint_segment`), and the transpose recomputes one segment's carries at a
+    time (`jax.checkpoint`).
+    """
+    consts, consts_dot = jax.jvp(program.setup, primals, tangents)
+    carry0, carry0_dot = jax.jvp(program.init, (consts,), (consts_dot,))
+    length = program.length
+    if length == 0:
+        return jax.jvp(program.finish, (carry0, None, consts), (carry0_dot, None, consts_dot))
+    batch = max((int(np.prod(jnp.shape(x)[-1:])) for x in jax.tree.leaves(carry0)), default=1)
+    every = min(length, every or adjoint_segment(length, batch))
+    n_seg, tail = divmod(length, every)
+    body = program.body
+
+    # The forward pass, keeping each segment's first carry.
+    def segment(c, s):
+        if program.progress:
+            jax.debug.callback(_Progress(length), s * every)
+        c_next, ys = jax.lax.scan(lambda c, j: body(c, s * every + j, consts), c, jnp.arange(every))
+        return c_next, (ys, c)
+
+    carry, (outs, starts) = jax.lax.scan(segment, carry0, jnp.arange(n_seg))
+    outs = jax.tree.map(lambda y: y.reshape((n_seg * every,) + y.shape[2:]), outs)
+    tail_start = carry
+    if tail:
+        carry, outs_tail = jax.lax.scan(lambda c, j: body(c, n_seg * every + j, consts), carry, jnp.arange(tail))
+        outs = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), outs, outs_tail)
+
+    q_dot = _floats(consts_dot)
+
+    def tangent_segment(steps):
+        @jax.checkpoint
+        def run_segment(start, c_dot, first, consts, q_dot):
+            i = first + jnp.arange(steps)
+            full_q_dot = _tangent_like(consts, q_dot)
+            # This segment's carries, recomputed from its first.
+            _, cs = jax.lax.scan(lambda c, j: (body(c, j, consts)[0], c), start, i)
+
+            def forcing(c, j):  # w_i: the derivative in the constants at a fixed carry
+                _, (cd, yd) = jax.jvp(lambda q: body(c, j, q), (consts,), (full_q_dot,))
+                return _floats(cd), yd
+
+            w_c, w_y = jax.vmap(forcing)(cs, i)
+
+            def linear(cd, xs):  # dc_{i+1} = J_i dc_i + w_i, and the output's tangent
+                c, j, wc, wy = xs
+                fixed = eqx.filter(c, _is_float, inverse=True)
+                _, (cd_next, yd) = jax.jvp(lambda cf: body(eqx.combine(cf, fixed), j, consts), (_floats(c),), (cd,))
+                return _add(_floats(cd_next), wc), _add(yd, wy)
+
+            return jax.lax.scan(linear, c_dot, (cs, i, w_c, w_y))
+
+        return run_segment
+
+    c_dot = _floats(carry0_dot)
+    main = tangent_segment(every)
+    c_dot, outs_dot = jax.lax.scan(lambda cd, xs: main(xs[0], cd, xs[1] * every, consts, q_dot), c_dot,
+                                   (starts, jnp.arange(n_seg)))
+    outs_dot = jax.tree.map(lambda y: y.reshape((n_seg * every,) + y.shape[2:]), outs_dot)
+    if tail:
+        c_dot, tail_dot = tangent_segment(tail)(tail_start, c_dot, n_seg * every, consts, q_dot)
+        outs_dot = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), outs_dot, tail_dot)
+    return jax.jvp(program.finish, (carry, outs, consts),
+                   (_tangent_like(carry, c_dot), outs_dot, consts_dot))
 
 
 def checkpointed_scan(body, carry, length: int, every: int | None = None, progress: bool = False):

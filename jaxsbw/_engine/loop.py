@@ -42,7 +42,7 @@ from .._model.params import Params
 from .._model.position_controller import next_error_integral
 from .._model.tire import tire_model
 from .adaptive import AdaptiveOptions, adaptive_advance
-from .autodiff import checkpointed_scan, per_scenario_jvp
+from .autodiff import ScanProgram, per_scenario_jvp
 from .discretisation import NONLINEAR_ORDER, NONLINEAR_SUBSTEPS, discretise
 from .exponential import exponential_advance
 from .road_feel import signals_function
@@ -103,73 +103,95 @@ def run(
     present = [x is not None for x in trace_leaves]
     network_in_loop = observer.signals_in_loop and road_feel is not None
 
-    def rollout(*leaves):
-        p = jax.tree.unflatten(treedef, leaves[:n_params])
-        extra = iter(leaves[n_params:])
-        tr = Traces(*(next(extra) if here else None for here in present))
-        loop_signals = signals_function(p, road_feel) if observer.signals_in_loop else None
-        partial, outs, last, code, steps = time_loop(p, loop_signals, tr, **config)
-        # Floats only, for the forward-mode rule (the counts are exact in float64).
-        return partial, outs, last, code.astype(jnp.float64), steps.astype(jnp.float64)
+    program = loop_program(treedef, n_params, present, signals_in_loop=observer.signals_in_loop,
+                           road_feel=road_feel, **config)
 
     if integrator == "exponential" and not network_in_loop:
-        # Derivatives by forward-mode Jacobians of the perturbed parameters (`_engine/autodiff.py`);
-        # a network inside the loop has weights shared by every scenario, which that rule
-        # does not cover, so it takes JAX's own reverse mode.
-        out = per_scenario_jvp(rollout, leaves, extra=[x for x in trace_leaves if x is not None])
+        # Derivatives by forward-mode Jacobians of the perturbed parameters, or for many of them
+        # by the discrete adjoint of the loop (`_engine/autodiff.py`); a network inside the loop
+        # has weights shared by every scenario, which that rule does not cover, so it takes
+        # JAX's own reverse mode.
+        out = per_scenario_jvp(program.run, leaves, extra=[x for x in trace_leaves if x is not None],
+                               program=program)
     else:
-        out = rollout(*leaves, *[x for x in trace_leaves if x is not None])
+        out = program.run(*leaves, *[x for x in trace_leaves if x is not None])
     partial, outs, last, status, steps = out
     status, steps = status.astype(jnp.int32), steps.astype(jnp.int32)
     return observer.finish(partial, outs, last, n, signals_function(params, road_feel)), status, steps
 
 
-def time_loop(p: Params, signals, traces: Traces, *, n, decimation, integrator, observer, adaptive, substeps, order,
-             progress):
-    """The time loop: `(partial, outs, out_last, status, steps)` of `run`.
+def loop_program(treedef, n_params: int, present, *, signals_in_loop: bool, road_feel, n, decimation, integrator,
+                 observer, adaptive, substeps, order, progress) -> ScanProgram:
+    """The time loop as a `ScanProgram` (`_engine/autodiff.py`): its constants from the leaves
+    (the parameters, the traces present and the discretisation), the carry at rest, one output
+    interval as the scan's body, and `(partial, outs, out_last, status, steps)` of `run`
+    (floats only, for the derivative rules) at the end.
 
-    `code` is each scenario's status, carried through the loop: the first failure (a period
-    the adaptive solver could not do, a sample beyond the physical bounds) stays, and every
-    sample from then on is masked (`alive` is `code == Status.OK`)."""
-    Ts = p.ctrl_period
-    rows = engine_rows(p)
-    road_rows = rows.span(*ROAD_ROWS)
-    batch = jnp.shape(p.V)
-    code0 = jnp.full(batch, Status.OK, jnp.int32)
-    if integrator == "exponential":
-        m = 1 if tire_model(p.tire).linear else substeps
-        disc = discretise(p, m, order, road_trace=traces.road is not None)
-        exp_advance = exponential_advance(disc, p, m)
-        code0 = jnp.where(disc.valid, code0, Status.NOT_DISCRETISED)
-    else:
-        ad_advance = adaptive_advance(p, adaptive)
+    `code` in the carry is each scenario's status: the first failure (a period the adaptive
+    solver could not do, a sample beyond the physical bounds) stays, and every sample from
+    then on is masked (`alive` is `code == Status.OK`)."""
 
-    def period(z, u, code, steps, k):
-        """From sample k (state z, its held voltage u) to sample k + 1 and its voltage."""
-        _, delta_ref, _, _, v = sampled_controller(z, k, p, integrator, traces, unclipped=True)
-        integral = next_error_integral(z[rows["error_integral"]], delta_ref, z[rows["delta_fw"]], p, v)
-        segment = None
-        if traces.road is not None:  # the trace's straight line over [t_k, t_k+1]: (w_k, slope)
-            i = k.astype(jnp.int32)
-            w0 = sample_at(traces.road, i)
-            segment = jnp.stack([w0, (sample_at(traces.road, i + 1) - w0) / Ts])
-            z = jnp.concatenate([z[: road_rows.start], segment, z[road_rows.stop :]])
+    def setup(*leaves):
+        p = jax.tree.unflatten(treedef, leaves[:n_params])
+        extra = iter(leaves[n_params:])
+        traces = Traces(*(next(extra) if here else None for here in present))
+        consts = dict(p=p, traces=traces)
         if integrator == "exponential":
-            z, steps = exp_advance(z, u, integral), steps + 1
+            m = 1 if tire_model(p.tire).linear else substeps
+            consts["disc"] = discretise(p, m, order, road_trace=traces.road is not None)
+        return consts
+
+    def steps_of(consts):
+        """`(period, observe)` of the loop with these constants (closures built at trace time)."""
+        p, traces = consts["p"], consts["traces"]
+        Ts = p.ctrl_period
+        rows = engine_rows(p)
+        road_rows = rows.span(*ROAD_ROWS)
+        signals = signals_function(p, road_feel) if signals_in_loop else None
+        if integrator == "exponential":
+            m = 1 if tire_model(p.tire).linear else substeps
+            exp_advance = exponential_advance(consts["disc"], p, m)
         else:
-            z, c, s = ad_advance(z, u, integral, k * Ts, segment)
-            code, steps = jnp.where(code == Status.OK, c, code), steps + s
-        return z, sampled_controller(z, k + 1, p, integrator, traces)[0], code, steps
+            ad_advance = adaptive_advance(p, adaptive)
 
-    def observe(partial, code, z, u, k):
-        """Record output sample k (state z, voltage u): the observer's partial results."""
-        _, _, delta_sw, w = sampled_controller(z, k, p, integrator, traces)
-        inside = within_bounds(z[rows["delta_fw"]], z[rows["beta"]], z[rows["x2"]])
-        code = jnp.where((code == Status.OK) & ~inside, Status.DIVERGED, code)
-        partial, out = observer.update(partial, Sample(z[rows.loop], u, delta_sw, w), code == Status.OK, signals)
-        return partial, code, out
+        def period(z, u, code, steps, k):
+            """From sample k (state z, its held voltage u) to sample k + 1 and its voltage."""
+            _, delta_ref, _, _, v = sampled_controller(z, k, p, integrator, traces, unclipped=True)
+            integral = next_error_integral(z[rows["error_integral"]], delta_ref, z[rows["delta_fw"]], p, v)
+            segment = None
+            if traces.road is not None:  # the trace's straight line over [t_k, t_k+1]: (w_k, slope)
+                i = k.astype(jnp.int32)
+                w0 = sample_at(traces.road, i)
+                segment = jnp.stack([w0, (sample_at(traces.road, i + 1) - w0) / Ts])
+                z = jnp.concatenate([z[: road_rows.start], segment, z[road_rows.stop :]])
+            if integrator == "exponential":
+                z, steps = exp_advance(z, u, integral), steps + 1
+            else:
+                z, c, s = ad_advance(z, u, integral, k * Ts, segment)
+                code, steps = jnp.where(code == Status.OK, c, code), steps + s
+            return z, sampled_controller(z, k + 1, p, integrator, traces)[0], code, steps
 
-    def interval(carry, i):
+        def observe(partial, code, z, u, k):
+            """Record output sample k (state z, voltage u): the observer's partial results."""
+            _, _, delta_sw, w = sampled_controller(z, k, p, integrator, traces)
+            inside = within_bounds(z[rows["delta_fw"]], z[rows["beta"]], z[rows["x2"]])
+            code = jnp.where((code == Status.OK) & ~inside, Status.DIVERGED, code)
+            partial, out = observer.update(partial, Sample(z[rows.loop], u, delta_sw, w), code == Status.OK, signals)
+            return partial, code, out
+
+        return period, observe
+
+    def init(consts):
+        p, traces = consts["p"], consts["traces"]
+        batch = jnp.shape(p.V)
+        code0 = jnp.full(batch, Status.OK, jnp.int32)
+        if integrator == "exponential":
+            code0 = jnp.where(consts["disc"].valid, code0, Status.NOT_DISCRETISED)
+        z0 = initial_state(p)
+        u0 = sampled_controller(z0, jnp.zeros(()), p, integrator, traces)[0]
+        return (z0, u0, observer.init(batch), code0, jnp.zeros(batch, jnp.int32))
+
+    def interval(carry, i, consts):
         """Output interval i: record output sample i, then `decimation` periods to i + 1.
 
         Every signal comes from the state and voltage the iteration starts with, so XLA
@@ -177,6 +199,7 @@ def time_loop(p: Params, signals, traces: Traces, *, n, decimation, integrator, 
         state fused a copy of the state update into every reduction; recomputing the voltage
         where the update needs it copied it into every row of the steering step; one carry
         array for everything made XLA copy the carry every step."""
+        period, observe = steps_of(consts)
         z, u, partial, code, steps = carry
         k0 = (i * decimation).astype(jnp.float64)
         partial, code, out = observe(partial, code, z, u, k0)
@@ -188,12 +211,14 @@ def time_loop(p: Params, signals, traces: Traces, *, n, decimation, integrator, 
                                                   k0 + jnp.arange(decimation, dtype=jnp.float64))
         return (z, u, partial, code, steps), out
 
-    z0 = initial_state(p)
-    u0 = sampled_controller(z0, jnp.zeros(()), p, integrator, traces)[0]
-    carry = (z0, u0, observer.init(batch), code0, jnp.zeros(batch, jnp.int32))
-    (z, u, partial, code, steps), outs = checkpointed_scan(interval, carry, n - 1, progress=progress)
-    partial, code, last = observe(partial, code, z, u, jnp.asarray((n - 1) * decimation, jnp.float64))
-    return partial, outs, last, code, steps
+    def finish(carry, outs, consts):
+        _, observe = steps_of(consts)
+        z, u, partial, code, steps = carry
+        partial, code, last = observe(partial, code, z, u, jnp.asarray((n - 1) * decimation, jnp.float64))
+        # Floats only, for the forward-mode rule (the counts are exact in float64).
+        return partial, outs, last, code.astype(jnp.float64), steps.astype(jnp.float64)
+
+    return ScanProgram(setup, init, interval, finish, n - 1, progress)
 
 
 class Sample(NamedTuple):
