@@ -168,6 +168,30 @@ def _add(a, b):
     return jax.tree.map(lambda x, y: x + y, a, b)
 
 
+def _rows(tree, leading=1):
+    """The array leaves of `tree` (each `(*lead, ..., B)`, `leading` axes first) as one array of
+    rows `(*lead, rows, B)`, and the inverse for trees with the same leading axes."""
+    leaves, treedef = jax.tree.flatten(tree)
+    lead = leaves[0].shape[:leading]
+    shapes = [x.shape[leading:-1] for x in leaves]
+    rows = jnp.concatenate([x.reshape(lead + (-1, x.shape[-1])) for x in leaves], axis=leading)
+
+    def unravel(r):
+        out, start = [], 0
+        for shape in shapes:
+            size = int(np.prod(shape, dtype=int))
+            out.append(r[..., start : start + size, :].reshape(r.shape[:-2] + shape + r.shape[-1:]))
+            start += size
+        return jax.tree.unflatten(treedef, out)
+
+    return rows, unravel
+
+
+def _unrows(r, like):
+    """`r` `(rows, B)` as a tree shaped as `like` (no leading axes)."""
+    return _rows(like, leading=0)[1](r)
+
+
 def adjoint_segment(length: int, batch: int) -> int:
     """Steps per segment of `adjoint_jvp`: about `ADJOINT_SEGMENT_LANES / batch`, at least
     `sqrt(length)`, a divisor of `length` where one is near."""
@@ -238,13 +262,46 @@ def adjoint_jvp(program: ScanProgram, primals, tangents, every: int | None = Non
 
             w_c, w_y = jax.vmap(forcing)(cs, i)
 
-            def linear(cd, xs):  # dc_{i+1} = J_i dc_i + w_i, and the output's tangent
-                c, j, wc, wy = xs
-                fixed = eqx.filter(c, _is_float, inverse=True)
-                _, (cd_next, yd) = jax.jvp(lambda cf: body(eqx.combine(cf, fixed), j, consts), (_floats(c),), (cd,))
-                return _add(_floats(cd_next), wc), _add(yd, wy)
+            # The recursion's matrices J_i, one column per row of the carry's float leaves,
+            # for all the steps at once; then the sequential part is one small matrix-vector
+            # product a step (and its transpose one more), the rest time-parallel.
+            fixed = eqx.filter(cs, _is_float, inverse=True)
+            xs, unravel = _rows(_floats(cs))
+            n_c = xs.shape[1]
 
-            return jax.lax.scan(linear, c_dot, (cs, i, w_c, w_y))
+            def next_rows(x, c_fixed, j):
+                c_next, _ = body(eqx.combine(unravel(x), c_fixed), j, consts)
+                return _rows(_floats(c_next), leading=0)[0]
+
+            basis = jnp.broadcast_to(jnp.eye(n_c)[:, :, None], (n_c,) + xs.shape[1:])
+
+            def jacobian(x, c_fixed, j):  # (n_c, n_c, B): column k is the tangent of row k
+                cols = jax.vmap(lambda e: jax.jvp(lambda x: next_rows(x, c_fixed, j), (x,), (e,))[1])(basis)
+                return jnp.moveaxis(cols, 0, 1)
+
+            J = jax.vmap(jacobian)(xs, fixed, i)
+            w = _rows(w_c)[0]
+
+            def linear(dx, xs):  # dx_{i+1} = J_i dx_i + w_i
+                # One contraction, not a sum over columns: its transpose is one kernel too
+                # (column slices of J_i would each be a residual and a reduction a step).
+                J_i, w_i = xs
+                return w_i + jnp.einsum("ijb,jb->ib", J_i, dx), dx
+
+            dx0 = _rows(c_dot, leading=0)[0]
+            dx_end, dxs = jax.lax.scan(linear, dx0, (J, w))
+
+            def out_tangent(c, j, dx, wy):  # the output's tangent from the carry's
+                c_fixed = eqx.filter(c, _is_float, inverse=True)
+                _, yd = jax.jvp(lambda cf: body(eqx.combine(cf, c_fixed), j, consts)[1], (_floats(c),),
+                                (unravel_one(dx, c),))
+                return _add(yd, wy)
+
+            def unravel_one(dx, c):
+                return _unrows(dx, _floats(c))
+
+            y_dot = jax.vmap(out_tangent)(cs, i, dxs, w_y)
+            return _unrows(dx_end, c_dot), y_dot
 
         return run_segment
 
