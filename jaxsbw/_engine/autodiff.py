@@ -146,7 +146,10 @@ class ScanProgram(NamedTuple):
 
 # Steps times scenarios of one segment of the adjoint: enough lanes that the segment's
 # parameter derivatives run as large vectorised kernels (docs/engine.md).
-ADJOINT_SEGMENT_LANES = 16384
+ADJOINT_SEGMENT_LANES = 4096
+# Up to this size of all the carries together the adjoint's forward pass keeps every carry
+# rather than recomputing them segment by segment.
+ADJOINT_STORE_BYTES = 16 * 2**20
 
 
 def _is_float(x):
@@ -232,29 +235,42 @@ def adjoint_jvp(program: ScanProgram, primals, tangents, every: int | None = Non
     n_seg, tail = divmod(length, every)
     body = program.body
 
-    # The forward pass, keeping each segment's first carry.
+    # The forward pass, keeping each segment's first carry, or every carry where they fit in
+    # `ADJOINT_STORE_BYTES` (then the transpose need not recompute them: one forward run less).
+    carry_bytes = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(carry0))
+    store = length * carry_bytes <= ADJOINT_STORE_BYTES
+
+    def step(c, j):
+        c_next, y = body(c, j, consts)
+        return c_next, (y, c) if store else y
+
     def segment(c, s):
         if program.progress:
             jax.debug.callback(_Progress(length), s * every)
-        c_next, ys = jax.lax.scan(lambda c, j: body(c, s * every + j, consts), c, jnp.arange(every))
+        c_next, ys = jax.lax.scan(step, c, s * every + jnp.arange(every))
         return c_next, (ys, c)
 
-    carry, (outs, starts) = jax.lax.scan(segment, carry0, jnp.arange(n_seg))
-    outs = jax.tree.map(lambda y: y.reshape((n_seg * every,) + y.shape[2:]), outs)
+    carry, (ys, starts) = jax.lax.scan(segment, carry0, jnp.arange(n_seg))
     tail_start = carry
     if tail:
-        carry, outs_tail = jax.lax.scan(lambda c, j: body(c, n_seg * every + j, consts), carry, jnp.arange(tail))
+        carry, ys_tail = jax.lax.scan(step, carry, n_seg * every + jnp.arange(tail))
+    if store:
+        (outs, stored), (outs_tail, stored_tail) = ys, ys_tail if tail else (None, None)
+    else:
+        outs, outs_tail, stored, stored_tail = ys, ys_tail if tail else None, starts, tail_start
+    outs = jax.tree.map(lambda y: y.reshape((n_seg * every,) + y.shape[2:]), outs)
+    if tail:
         outs = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), outs, outs_tail)
 
     q_dot = _floats(consts_dot)
 
     def tangent_segment(steps):
         @jax.checkpoint
-        def run_segment(start, c_dot, first, consts, q_dot):
+        def run_segment(cs, c_dot, first, consts, q_dot):
             i = first + jnp.arange(steps)
             full_q_dot = _tangent_like(consts, q_dot)
-            # This segment's carries, recomputed from its first.
-            _, cs = jax.lax.scan(lambda c, j: (body(c, j, consts)[0], c), start, i)
+            if not store:  # this segment's carries, recomputed from its first
+                _, cs = jax.lax.scan(lambda c, j: (body(c, j, consts)[0], c), cs, i)
 
             def forcing(c, j):  # w_i: the derivative in the constants at a fixed carry
                 _, (cd, yd) = jax.jvp(lambda q: body(c, j, q), (consts,), (full_q_dot,))
@@ -308,10 +324,10 @@ def adjoint_jvp(program: ScanProgram, primals, tangents, every: int | None = Non
     c_dot = _floats(carry0_dot)
     main = tangent_segment(every)
     c_dot, outs_dot = jax.lax.scan(lambda cd, xs: main(xs[0], cd, xs[1] * every, consts, q_dot), c_dot,
-                                   (starts, jnp.arange(n_seg)))
+                                   (stored, jnp.arange(n_seg)))
     outs_dot = jax.tree.map(lambda y: y.reshape((n_seg * every,) + y.shape[2:]), outs_dot)
     if tail:
-        c_dot, tail_dot = tangent_segment(tail)(tail_start, c_dot, n_seg * every, consts, q_dot)
+        c_dot, tail_dot = tangent_segment(tail)(stored_tail, c_dot, n_seg * every, consts, q_dot)
         outs_dot = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), outs_dot, tail_dot)
     return jax.jvp(program.finish, (carry, outs, consts),
                    (_tangent_like(carry, c_dot), outs_dot, consts_dot))
