@@ -3,6 +3,7 @@ loop over scipy's matrix exponential (linear tire), diffrax's adaptive solvers o
 controller period (every tire), central differences for derivatives."""
 
 import diffrax
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,7 +11,9 @@ import pytest
 from helpers import sampled_data_reference
 
 import jaxsbw
+from jaxsbw._engine import autodiff
 from jaxsbw._engine.plant import quarter_car_matrix, steering_matrix
+from jaxsbw._model.params import numeric_names
 
 # Scenarios the linear-tire engine must reproduce exactly (to rounding), saturation included.
 LINEAR_CASES = {
@@ -195,7 +198,7 @@ def test_gradient_of_the_scale_factors_and_of_many_parameters_at_once():
     def loss(params):
         return jnp.mean(jaxsbw.simulate(params, t1=0.3).feedback_torque ** 2)
 
-    g = jax.grad(loss)(base)  # every leaf perturbed: JAX's own reverse mode through the loop
+    g = jax.grad(loss)(base)  # every leaf perturbed: the discrete adjoint (`_engine/autodiff.py`)
     for name, h in (("c", 1e-4), ("ctrl_kd", 0.01)):
         fd = (loss(base.replace(**{name: float(getattr(base, name)) + h}))
               - loss(base.replace(**{name: float(getattr(base, name)) - h}))) / (2 * h)
@@ -234,3 +237,66 @@ def test_forward_mode_through_the_adaptive_reference():
     h = 1.0
     fd = (loss(1.2e4 + h) - loss(1.2e4 - h)) / (2 * h)
     np.testing.assert_allclose(jax.jacfwd(loss)(1.2e4), fd, rtol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def every_parameter_gradient():
+    """`eqx.filter_grad` over every float leaf of `Params` (the engine's discrete adjoint) of a
+    short loss at the voltage limit part of the time, and central differences of every leaf,
+    all `2 x 48` perturbed runs as one vmapped batch (one compilation)."""
+    base = jaxsbw.paper_params("dry", V=28.0, ctrl_antiwindup="clamp")
+
+    def loss(p):
+        traj = jaxsbw.simulate(p, t1=0.2)
+        return jnp.mean(traj.feedback_torque**2) + 1e-2 * jnp.mean(traj.motor_voltage**2) + 1e6 * jnp.mean(traj.x2**2)
+
+    g = eqx.filter_grad(loss)(base)
+    # Leaves at zero are switched-off features (the tires' relaxation lengths): their loss is not
+    # defined on both sides.
+    names = [n for n in numeric_names() if float(getattr(base, n)) != 0.0]
+    h = {n: 1e-6 * abs(float(getattr(base, n))) for n in names}
+    plus = [base.replace(**{n: float(getattr(base, n)) + h[n]}) for n in names]
+    minus = [base.replace(**{n: float(getattr(base, n)) - h[n]}) for n in names]
+    dyn, static = eqx.partition(base, eqx.is_inexact_array)
+    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *[eqx.partition(p, eqx.is_inexact_array)[0] for p in plus + minus])
+    values = np.asarray(jax.jit(jax.vmap(lambda d: loss(eqx.combine(d, static))))(stacked))
+    fd = {n: (values[i] - values[len(names) + i]) / (2 * h[n]) for i, n in enumerate(names)}
+    return base, g, fd
+
+
+# Both compile the adjoint's reverse pass (10-40 s with other work on the machine): slow.
+@pytest.mark.slow
+def test_gradient_in_every_parameter_equals_central_differences(every_parameter_gradient):
+    """Every float leaf at once takes the discrete adjoint (`_engine/autodiff.py`): the transposed
+    recursion with the saturation mask, the parameters' part for all steps at once. Each
+    log-derivative `x dL/dx` within 1e-5 of the largest."""
+    base, g, fd = every_parameter_gradient
+    assert np.sum(np.abs(np.asarray(jaxsbw.simulate(base, t1=0.2).motor_voltage)) >= base.v_max) > 10
+    scale = max(abs(fd[n] * float(getattr(base, n))) for n in fd)
+    for n, d in fd.items():
+        x = float(getattr(base, n))
+        assert abs(float(getattr(g, n)) - d) * abs(x) <= 1e-5 * scale, (n, float(getattr(g, n)), d)
+    moved = [n for n in fd if abs(fd[n] * float(getattr(base, n))) > 1e-3 * scale]
+    assert len(moved) > 20, moved  # the loss depends on most parameters: the check has teeth
+
+
+@pytest.mark.slow
+def test_the_adjoint_recomputing_its_segments_gives_the_same_gradient(monkeypatch, every_parameter_gradient):
+    """With no room to keep every carry the adjoint keeps one per segment and recomputes the rest
+    (bounded memory): the same gradient to rounding."""
+    base, g, _ = every_parameter_gradient
+    monkeypatch.setattr(autodiff, "ADJOINT_STORE_BYTES", 0)
+    monkeypatch.setattr(autodiff, "ADJOINT_SEGMENT_LANES", 30)  # 97 intervals: 3 segments of 30 and a tail
+
+    def loss(p):
+        traj = jaxsbw.simulate(p, t1=0.194, dt=2e-3)  # two periods an interval
+        return jnp.mean(traj.feedback_torque**2)
+
+    jax.clear_caches()  # the engine's compiled programs hold the constants above
+    segmented = eqx.filter_grad(loss)(base)
+    monkeypatch.undo()
+    jax.clear_caches()
+    stored = eqx.filter_grad(loss)(base)
+    for n in numeric_names():
+        np.testing.assert_allclose(float(getattr(segmented, n)), float(getattr(stored, n)), rtol=1e-9, atol=1e-300,
+                                   err_msg=n)
