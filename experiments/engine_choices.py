@@ -33,7 +33,7 @@ import jaxsbw
 from jaxsbw._engine import autodiff as _autodiff  # private: this benchmark compares the engine's internals
 from jaxsbw._engine.discretisation import Discretisation, discretise
 from jaxsbw._engine.exponential import exponential_advance, matvec
-from jaxsbw._engine.loop import run, time_loop
+from jaxsbw._engine.loop import loop_program, run
 from jaxsbw._engine.observers import MetricsObserver, TrajectoryObserver
 from jaxsbw._engine.sampling import Traces, inputs_at
 from jaxsbw._engine.state import engine_rows, initial_state
@@ -156,9 +156,12 @@ def diffrax_driven(t1, smoke):
         def with_scan(p):
             # The engine's loop with what it records (states, voltage, inputs: (n - 1, 17, B)),
             # before the signals are evaluated and laid out per scenario.
-            _, outs, _, _, _ = time_loop(p, None, Traces(), n=n, decimation=1,
-                                                integrator=jaxsbw.Exponential(substeps=1, order=4),
-                                                observer=TrajectoryObserver(), progress=False)
+            leaves, treedef = jax.tree.flatten(p)
+            program = loop_program(treedef, len(leaves), [False] * len(Traces()), signals_in_loop=False,
+                                   road_feel=None, n=n, decimation=1,
+                                   integrator=jaxsbw.Exponential(substeps=1, order=4),
+                                   observer=TrajectoryObserver(), progress=False)
+            _, outs, _, _, _ = program.run(*leaves)
             return outs
 
         repeats = 1 if smoke else 3
