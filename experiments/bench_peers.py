@@ -130,9 +130,11 @@ def gradient(t1, repeats):
     grad = eqx.filter_jit(eqx.filter_grad(loss))
     fwd_first, fwd_s, value = _time(lambda: fwd(p0).block_until_ready(), repeats)
     grad_first, grad_s, g = _time(lambda: jax.block_until_ready(grad(p0)), repeats)
-    names = list(numeric_names())  # every float leaf of Params
-    # Central differences: all 2 x 48 + 1 runs of the Numba loop as one batch.
-    h = {n: 1e-5 * (abs(float(getattr(p0, n))) or 1.0) for n in names}
+    # Every float leaf of Params but those at zero (switched-off features such as the fade-in
+    # and the relaxation lengths, whose loss is not defined on both sides).
+    names = [n for n in numeric_names() if float(getattr(p0, n)) != 0.0]
+    # Central differences: all 2 x len(names) + 1 runs of the Numba loop as one batch.
+    h = {n: 1e-5 * abs(float(getattr(p0, n))) for n in names}
     batch = [p0]
     for n in names:
         x = float(getattr(p0, n))
