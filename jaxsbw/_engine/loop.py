@@ -41,7 +41,7 @@ from .._model.actuator import ACTUATOR_STATES
 from .._model.params import Params
 from .._model.position_controller import next_error_integral
 from .._model.road_feel import ScaleFactors
-from .autodiff import checkpointed_scan, per_scenario_jvp
+from .autodiff import ScanProgram, per_scenario_jvp
 from .integrator import AbstractIntegrator
 from .road_feel import signals_function
 from .sampling import Traces, hold_handwheel, sample_at, sampled_controller
@@ -96,65 +96,91 @@ def run(
     present = [x is not None for x in trace_leaves]
     weights_in_loop = (observer.signals_in_loop or feel_in_loop) and road_feel.weights_outside_params
 
-    def rollout(*leaves):
-        p = jax.tree.unflatten(treedef, leaves[:n_params])
-        extra = iter(leaves[n_params:])
-        tr = Traces(*(next(extra) if here else None for here in present))
-        loop_signals = signals_function(p, road_feel) if observer.signals_in_loop else None
-        partial, outs, last, code, steps = time_loop(p, loop_signals, tr, road_feel if feel_in_loop else None, **config)
-        # Floats only, for the forward-mode rule (the counts are exact in float64).
-        return partial, outs, last, code.astype(jnp.float64), steps.astype(jnp.float64)
+    program = loop_program(treedef, n_params, present, signals_in_loop=observer.signals_in_loop,
+                           road_feel=road_feel,
+                           feel_law=road_feel if feel_in_loop else None, **config)
 
     if integrator.per_scenario_derivatives and not weights_in_loop:
-        # Derivatives by forward-mode Jacobians of the perturbed parameters (`_engine/autodiff.py`);
-        # a network inside the loop has weights shared by every scenario, which that rule
-        # does not cover, so it takes JAX's own reverse mode.
-        out = per_scenario_jvp(rollout, leaves, extra=[x for x in trace_leaves if x is not None])
+        # Derivatives by forward-mode Jacobians of the perturbed parameters, or for many of them
+        # by the discrete adjoint of the loop (`_engine/autodiff.py`); a network inside the loop
+        # has weights shared by every scenario, which that rule does not cover, so it takes
+        # JAX's own reverse mode.
+        out = per_scenario_jvp(program.run, leaves, extra=[x for x in trace_leaves if x is not None],
+                               program=program)
     else:
-        out = rollout(*leaves, *[x for x in trace_leaves if x is not None])
+        out = program.run(*leaves, *[x for x in trace_leaves if x is not None])
     partial, outs, last, status, steps = out
     status, steps = status.astype(jnp.int32), steps.astype(jnp.int32)
     return observer.finish(partial, outs, last, n, signals_function(params, road_feel)), status, steps
 
 
-def time_loop(p: Params, signals, traces: Traces, law=None, *, n, decimation, integrator: AbstractIntegrator,
-              observer, progress):
-    """The time loop: `(partial, outs, out_last, status, steps)` of `run`.
+def loop_program(treedef, n_params: int, present, *, signals_in_loop: bool, road_feel, feel_law=None,
+                 n, decimation,
+                 integrator: AbstractIntegrator, observer, progress) -> ScanProgram:
+    """The time loop as a `ScanProgram` (`_engine/autodiff.py`): its constants from the leaves
+    (the parameters, the traces present and the integrator's constants, such as the
+    discretisation), the carry at rest, one output interval as the scan's body, and
+    `(partial, outs, out_last, status, steps)` of `run` (floats only, for the derivative rules)
+    at the end.
 
-    `code` is each scenario's status, carried through the loop: the first failure (a period
-    the adaptive solver could not do, a sample beyond the physical bounds) stays, and every
-    sample from then on is masked (`alive` is `code == Status.OK`)."""
-    Ts = p.ctrl_period
-    rows = engine_rows(p)
-    road_rows = rows.span(*ROAD_ROWS)
-    batch = jnp.shape(p.V)
-    advance, valid = integrator.advancer(p, road_trace=traces.road is not None)
-    code0 = jnp.where(valid, jnp.full(batch, Status.OK, jnp.int32), Status.NOT_DISCRETISED)
+    `code` in the carry is each scenario's status: the first failure (a period the adaptive
+    solver could not do, a sample beyond the physical bounds) stays, and every sample from
+    then on is masked (`alive` is `code == Status.OK`)."""
 
-    def period(z, u, code, steps, k):
-        """From sample k (state z, its held voltage u) to sample k + 1 and its voltage."""
-        _, delta_ref, _, _, v = sampled_controller(z, k, p, integrator, traces, unclipped=True)
-        integral = next_error_integral(z[rows["error_integral"]], delta_ref, z[rows["delta_fw"]], p, v)
-        segment = None
-        if traces.road is not None:  # the trace's straight line over [t_k, t_k+1]: (w_k, slope)
-            i = k.astype(jnp.int32)
-            w0 = sample_at(traces.road, i)
-            segment = jnp.stack([w0, (sample_at(traces.road, i + 1) - w0) / Ts])
-            z = jnp.concatenate([z[: road_rows.start], segment, z[road_rows.stop :]])
-        z, c, s = advance(z, u, integral, k * Ts, segment)
-        code, steps = jnp.where(code == Status.OK, c, code), steps + s
-        z = hold_handwheel(z, k + 1, p, traces, law)
-        return z, sampled_controller(z, k + 1, p, integrator, traces)[0], code, steps
+    def setup(*leaves):
+        p = jax.tree.unflatten(treedef, leaves[:n_params])
+        extra = iter(leaves[n_params:])
+        traces = Traces(*(next(extra) if here else None for here in present))
+        return dict(p=p, traces=traces, integrator=integrator.constants(p, road_trace=traces.road is not None))
 
-    def observe(partial, code, z, u, k):
-        """Record output sample k (state z, voltage u): the observer's partial results."""
-        _, _, delta_sw, w = sampled_controller(z, k, p, integrator, traces)
-        inside = within_bounds(z[rows["delta_fw"]], z[rows["beta"]], z[rows["x2"]])
-        code = jnp.where((code == Status.OK) & ~inside, Status.DIVERGED, code)
-        partial, out = observer.update(partial, Sample(z[rows.loop], u, delta_sw, w), code == Status.OK, signals)
-        return partial, code, out
+    def advancer(consts):
+        p, traces = consts["p"], consts["traces"]
+        return integrator.advancer(p, road_trace=traces.road is not None, constants=consts["integrator"])
 
-    def interval(carry, i):
+    def steps_of(consts):
+        """`(period, observe)` of the loop with these constants (closures built at trace time)."""
+        p, traces = consts["p"], consts["traces"]
+        Ts = p.ctrl_period
+        rows = engine_rows(p)
+        road_rows = rows.span(*ROAD_ROWS)
+        signals = signals_function(p, road_feel) if signals_in_loop else None
+        advance, _ = advancer(consts)
+
+        def period(z, u, code, steps, k):
+            """From sample k (state z, its held voltage u) to sample k + 1 and its voltage."""
+            _, delta_ref, _, _, v = sampled_controller(z, k, p, integrator, traces, unclipped=True)
+            integral = next_error_integral(z[rows["error_integral"]], delta_ref, z[rows["delta_fw"]], p, v)
+            segment = None
+            if traces.road is not None:  # the trace's straight line over [t_k, t_k+1]: (w_k, slope)
+                i = k.astype(jnp.int32)
+                w0 = sample_at(traces.road, i)
+                segment = jnp.stack([w0, (sample_at(traces.road, i + 1) - w0) / Ts])
+                z = jnp.concatenate([z[: road_rows.start], segment, z[road_rows.stop :]])
+            z, c, s = advance(z, u, integral, k * Ts, segment)
+            code, steps = jnp.where(code == Status.OK, c, code), steps + s
+            z = hold_handwheel(z, k + 1, p, traces, feel_law)
+            return z, sampled_controller(z, k + 1, p, integrator, traces)[0], code, steps
+
+        def observe(partial, code, z, u, k):
+            """Record output sample k (state z, voltage u): the observer's partial results."""
+            _, _, delta_sw, w = sampled_controller(z, k, p, integrator, traces)
+            inside = within_bounds(z[rows["delta_fw"]], z[rows["beta"]], z[rows["x2"]])
+            code = jnp.where((code == Status.OK) & ~inside, Status.DIVERGED, code)
+            partial, out = observer.update(partial, Sample(z[rows.loop], u, delta_sw, w), code == Status.OK, signals)
+            return partial, code, out
+
+        return period, observe
+
+    def init(consts):
+        p, traces = consts["p"], consts["traces"]
+        batch = jnp.shape(p.V)
+        _, valid = advancer(consts)
+        code0 = jnp.where(valid, jnp.full(batch, Status.OK, jnp.int32), Status.NOT_DISCRETISED)
+        z0 = hold_handwheel(initial_state(p), jnp.zeros(()), p, traces, feel_law)
+        u0 = sampled_controller(z0, jnp.zeros(()), p, integrator, traces)[0]
+        return (z0, u0, observer.init(batch), code0, jnp.zeros(batch, jnp.int32))
+
+    def interval(carry, i, consts):
         """Output interval i: record output sample i, then `decimation` periods to i + 1.
 
         Every signal comes from the state and voltage the iteration starts with, so XLA
@@ -162,6 +188,7 @@ def time_loop(p: Params, signals, traces: Traces, law=None, *, n, decimation, in
         state fused a copy of the state update into every reduction; recomputing the voltage
         where the update needs it copied it into every row of the steering step; one carry
         array for everything made XLA copy the carry every step."""
+        period, observe = steps_of(consts)
         z, u, partial, code, steps = carry
         k0 = (i * decimation).astype(jnp.float64)
         partial, code, out = observe(partial, code, z, u, k0)
@@ -173,12 +200,14 @@ def time_loop(p: Params, signals, traces: Traces, law=None, *, n, decimation, in
                                                   k0 + jnp.arange(decimation, dtype=jnp.float64))
         return (z, u, partial, code, steps), out
 
-    z0 = hold_handwheel(initial_state(p), jnp.zeros(()), p, traces, law)
-    u0 = sampled_controller(z0, jnp.zeros(()), p, integrator, traces)[0]
-    carry = (z0, u0, observer.init(batch), code0, jnp.zeros(batch, jnp.int32))
-    (z, u, partial, code, steps), outs = checkpointed_scan(interval, carry, n - 1, progress=progress)
-    partial, code, last = observe(partial, code, z, u, jnp.asarray((n - 1) * decimation, jnp.float64))
-    return partial, outs, last, code, steps
+    def finish(carry, outs, consts):
+        _, observe = steps_of(consts)
+        z, u, partial, code, steps = carry
+        partial, code, last = observe(partial, code, z, u, jnp.asarray((n - 1) * decimation, jnp.float64))
+        # Floats only, for the forward-mode rule (the counts are exact in float64).
+        return partial, outs, last, code.astype(jnp.float64), steps.astype(jnp.float64)
+
+    return ScanProgram(setup, init, interval, finish, n - 1, progress)
 
 
 class Sample(NamedTuple):
