@@ -20,6 +20,11 @@ from ._model.params import (
     stack_params as stack_params,
 )
 from ._model.presets import PRESETS as PRESETS, TUNED_SCALE_FACTORS as TUNED_SCALE_FACTORS
+from ._model.schedule import (
+    INTERPOLATIONS as INTERPOLATIONS,
+    FactorSchedule as FactorSchedule,
+    scheduled_factors as scheduled_factors,
+)
 
 # --- The vehicle models as pure functions: actuator, bicycle, quarter car, tires, loop --------
 from ._model.actuator import (
@@ -144,6 +149,10 @@ from ._fitting.feel import (
     feel_metrics_from_signals as feel_metrics_from_signals,
     tune_feel as tune_feel,
     weave_params as weave_params,
+)
+from ._fitting.feel_schedule import (
+    SCHEDULE_TARGETS as SCHEDULE_TARGETS,
+    FeelScheduleResult as FeelScheduleResult,
 )
 from ._fitting.network_feel import tune_network_feel as tune_network_feel
 from ._fitting.identification import (

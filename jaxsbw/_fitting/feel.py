@@ -20,6 +20,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .._model.params import Params, paper_params
+from .feel_schedule import DEFAULT_FACTORS, DEFAULT_REGULARISATION, DEFAULT_SMOOTHNESS, tune_schedule
 
 G = 9.81  # m/s^2 per g, as the default `Params.g`
 WEAVE_SPEED = 100.0 / 3.6  # m/s
@@ -245,10 +246,16 @@ def tune_feel(
     dt: float | None = None,
     t_start: float = 5.0,
     method: str = "gauss_newton",
-    max_steps: int = 10,
+    max_steps: int | None = None,
+    speeds=None,
+    factors=DEFAULT_FACTORS,
+    interpolation: str = "linear",
+    smoothness: float = DEFAULT_SMOOTHNESS,
+    regularisation: float = DEFAULT_REGULARISATION,
     **overrides,
-) -> dict:
-    """Tune `(b, c)` of Eq. (48) so that the weave's feel metrics hit `targets`.
+):
+    """Tune `(b, c)` of Eq. (48) so that the weave's feel metrics hit `targets`; with `speeds=`,
+    tune them as a schedule over speed so that steady-state figures hit `targets` at every speed.
 
     The loss is the sum of squared relative errors of the metrics of [`jaxsbw.feel_metrics`][]
     on the weave of [`jaxsbw.weave_params`][] (brush tire by default), each evaluation a
@@ -263,14 +270,48 @@ def tune_feel(
     - `surface`, `ay_peak`, `**overrides`: the weave, as in `weave_params`.
     - `t1`, `dt`, `t_start`: simulation length, sampling interval (a whole multiple of
       `ctrl_period`, default the period) and transient cut (s).
-    - `method`, `max_steps`: as for `fit_scale_factors` (`"gauss_newton"`, `"lm"`, ...).
+    - `method`, `max_steps`: as for `fit_scale_factors` (`"gauss_newton"`, `"lm"`, ...);
+      `max_steps` defaults to 10 for the weave and 50 for a schedule.
 
-    **Returns:** a dict with `b` (A/rad), `c` (A/(N m)), `a` (A/cm, unchanged), the metrics
-    before and after, the loss history, the stop reason and `converged` (bool; a tuning that did
-    not converge issues a `jaxsbw.ConvergenceWarning`).
+    **Returns:** a dict with `b` (A/rad), `c` (A/(N m)), `a` (A/cm, unchanged), `params` (the
+    weave's [`jaxsbw.Params`][] with the tuned `b`, `c`), the metrics before and after, the
+    loss history, the stop reason and `converged` (bool; a tuning that did not converge issues a
+    `jaxsbw.ConvergenceWarning`).
+
+    **With `speeds=`** (a schedule over speed, docs/tuning.md "Feel across speed"):
+
+    - `targets`: steady-state figures of [`jaxsbw.steady_state_handling`][]: `torque_at_0p1g`
+      (N m), `torque_gradient_at_0p1g`, `torque_gradient_at_0g` (N m per m/s^2), each a number
+      (the same at every speed), one value per speed, or a function of the speed (m/s), e.g.
+      `{"torque_gradient_at_0p1g": lambda V: 1.0 + 0.02 * V}` (lighter when parking).
+    - `speeds`: the schedule's knots (m/s), increasing, >= 1; the targets hold there.
+    - `factors`: which factors are scheduled, `("b",)` by default, or `("b", "c")` (`a` acts on
+      the road's X2, zero in a steady turn); `interpolation`: `"linear"` or `"monotone_cubic"`
+      between knots.
+    - `smoothness` (-, default 1e-3): weight of the squared second derivative of the log
+      multipliers over the normalised log speed (a power law of V costs nothing);
+      `regularisation` (-, default 0): weight of the squared log multipliers, the pull towards the
+      preset's factors, needed (> 0) where there are more factors than figures.
+    - `surface`, `preset` (in `**overrides`, default `"tuned"`) and `**overrides`: the car, as
+      `jaxsbw.paper_params` (the paper's linear tire by default); `ay_peak`, `t1`, `dt` and
+      `t_start` do not apply (the figures are the loop's equilibrium).
+
+    Returns a [`jaxsbw.FeelScheduleResult`][]: `params` (with `feel_schedule`), the figures
+    before and after, `converged`.
 
     **Raises:** `ValueError` for an unknown metric or a non-finite or zero target.
     """
+    if speeds is not None:
+        weave_only = dict(ay_peak=(ay_peak, WEAVE_AY), t1=(t1, WEAVE_T1), dt=(dt, None), t_start=(t_start, 5.0))
+        given = [k for k, (v, default) in weave_only.items() if v != default]
+        if given:
+            raise ValueError(f"{given[0]}= is not allowed with speeds=: the schedule is tuned to the loop's steady "
+                             "state, not to a weave")
+        return tune_schedule(targets, surface, speeds=speeds, factors=factors, interpolation=interpolation,
+                             smoothness=smoothness, regularisation=regularisation, method=method,
+                             max_steps=50 if max_steps is None else max_steps, **overrides)
+    if max_steps is None:
+        max_steps = 10
     from .._model.params import stack_params
     from .._simulation.validation import output_grid
     from .optimise import make_solver, optimise, warn_unless_converged
@@ -300,6 +341,7 @@ def tune_feel(
     after = _as_floats(eqx.filter_jit(problem.metrics)(bc))
     converged = warn_unless_converged("jaxsbw.tune_feel", reason, history)
     return dict(
+        params=p.replace(b=bc[0], c=bc[1]),
         surface=surface,
         a=float(p.a),
         b=float(bc[0]),

@@ -35,6 +35,7 @@ from .actuator import ACTUATOR_STATES, actuator_vector_field
 from .bicycle import aligning_moment, bicycle_vector_field, front_slip_angle
 from .params import Params
 from .quarter_car import quarter_car_vector_field
+from .schedule import scheduled_factors
 
 BICYCLE_STATES = ("beta", "r")
 LAG_STATES = ("alpha_f_eff", "alpha_r_eff")  # the tires' relaxation (docs/model.md section 9)
@@ -143,9 +144,12 @@ SIGNAL_UNITS = dict(
 def eq48_current(x2_cm, delta_fw, tau_e, params: Params):
     """Road-feel current `I_E = a X2 + b delta_fw + c tau_e` (A), Eq. (48).
 
-    `X2` in cm (as the paper's tables quote it), `delta_fw` in rad, `tau_e` in N m.
+    `X2` in cm (as the paper's tables quote it), `delta_fw` in rad, `tau_e` in N m. With
+    `params.feel_schedule` the factors are scheduled by speed, `a(V), b(V), c(V)`
+    (`jaxsbw.FactorSchedule`, docs/tuning.md); without one they are `params.a, b, c`.
     """
-    return params.a * x2_cm + params.b * delta_fw + params.c * tau_e
+    a, b, c = scheduled_factors(params)
+    return a * x2_cm + b * delta_fw + c * tau_e
 
 
 def plant_vector_field(x, voltage, road, params: Params):

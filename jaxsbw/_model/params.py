@@ -18,6 +18,7 @@ import numpy as np
 
 from .._config import require_x64
 from .._custom_types import ParamValue
+from .schedule import FactorSchedule, check_schedule_values
 from .tire import TIRE_MODELS, AbstractTire, check_zero_slip_slope, tire_model
 
 SURFACES: tuple[str, ...] = ("dry", "wet", "icy")
@@ -175,6 +176,11 @@ class Params(eqx.Module):
     relax_r: ParamValue = _param("m", "nonnegative", "project",
                                  "rear tire relaxation length (0: no lag, the paper's tire; > 0 with relaxation)",
                                  default=0.0)
+    # --- Road-feel factors scheduled by speed, project (docs/tuning.md) -----------------------
+    # None: Eq. (48)'s factors are `a, b, c` at every speed (the paper). A `FactorSchedule`:
+    # they are `a, b, c` times its multipliers, interpolated in `V`; its multipliers are leaves
+    # (one scalar per knot, so that sweeps batch them as every other leaf), its knots structure.
+    feel_schedule: "FactorSchedule | None" = None
     # --- Structure ------------------------------------------------------------------------
     steer_input: Literal["sine", "step", "ramp_hold"] = eqx.field(static=True, default="sine")
     road_input: Literal["sine", "flat"] = eqx.field(static=True, default="sine")
@@ -210,6 +216,7 @@ class Params(eqx.Module):
         for name in numeric_names() + ("ctrl_period",):
             _check_value(name, getattr(self, name))
         _check_relaxation(self)
+        _check_schedule(self.feel_schedule)
 
     def replace(self, **overrides) -> "Params":
         """Return a copy with the named fields replaced (validated as in `paper_params`)."""
@@ -246,7 +253,7 @@ def numeric_names() -> tuple[str, ...]:
 
 def structure_names() -> tuple[str, ...]:
     """The static fields of `Params`: the inputs, the tire and the controller's sample period."""
-    return tuple(f.name for f in dataclasses.fields(Params) if f.name not in numeric_names())
+    return tuple(f.name for f in dataclasses.fields(Params) if f.name not in numeric_names() + ("feel_schedule",))
 
 
 def _all_names() -> tuple[str, ...]:
@@ -279,6 +286,24 @@ def _check_structure(steer_input, road_input, tire="linear") -> None:
     model = tire_model(tire)  # a built-in tire's name or an AbstractTire, else ValueError
     if not isinstance(tire, str):
         check_zero_slip_slope(model)
+
+
+def _check_schedule(schedule) -> None:
+    if schedule is None:
+        return
+    if not isinstance(schedule, FactorSchedule):
+        raise ValueError(f"feel_schedule={schedule!r} is not allowed; give None (the paper's factors at every "
+                         "speed) or a jaxsbw.FactorSchedule")
+    check_schedule_values(schedule)
+
+
+def same_structure(name: str, x, y) -> bool:
+    """Whether the static field or schedule `name` of two `Params` fixes the same computation."""
+    if name == "feel_schedule":
+        if x is None or y is None:
+            return x is None and y is None
+        return (x.speeds, x.interpolation) == (y.speeds, y.interpolation)
+    return x == y
 
 
 def implies_relaxation(values: dict) -> bool:
@@ -373,6 +398,7 @@ def concrete_leaves_checked(params: "Params") -> tuple[str, ...]:
         else:
             _check_value(name, value)
     _check_relaxation(params)  # the lengths against the structure (traced ones are skipped)
+    _check_schedule(params.feel_schedule)
     return tuple(traced)
 
 
@@ -574,8 +600,8 @@ def stack_params(params_list) -> Params:
     structure (inputs, tire, controller period)."""
     first = params_list[0]
     for p in params_list[1:]:
-        for name in structure_names():
-            if getattr(p, name) != getattr(first, name):
+        for name in structure_names() + ("feel_schedule",):
+            if not same_structure(name, getattr(p, name), getattr(first, name)):
                 raise ValueError(f"cannot stack parameters with different {name} ({getattr(first, name)!r} and "
                                  f"{getattr(p, name)!r}): it fixes the structure of the computation")
     return jax.tree.map(lambda *xs: jnp.stack(xs), *params_list)

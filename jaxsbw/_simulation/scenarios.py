@@ -59,6 +59,8 @@ def batched_params(base: Params, swept: dict, n: int) -> Params:
     fields = {f.name: getattr(base, f.name) for f in dataclasses.fields(base)}
     for name in numeric_names():
         fields[name] = swept[name] if name in swept else jnp.broadcast_to(jnp.asarray(fields[name]), (n,))
+    if base.feel_schedule is not None:  # its multipliers are leaves too: one per scenario, as the others
+        fields["feel_schedule"] = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,)), base.feel_schedule)
     if implies_relaxation(swept):  # swept relaxation lengths > 0 need the lag states, as in `paper_params`
         fields["relaxation"] = True
     return Params(**fields)  # __check_init__ checks every concrete value, naming the bad one
