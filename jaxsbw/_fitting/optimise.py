@@ -100,13 +100,20 @@ class _Backtracking(optx.BacktrackingArmijo):
     it needs no gradient (whose `J^T r` through a simulation would compile a transposed pass),
     and a step within rounding passes: at the answer the Gauss-Newton step is zero to rounding,
     and a strict test would reject it, and every halving of it, for ever, so that the solver's
-    termination test (run on accepted steps only) never fired."""
+    termination test (run on accepted steps only) never fired.
+
+    After a step passes, the next try is twice that step (at most the full step), not the full
+    step: where the loss has kinks (a bound that binds) the full Gauss-Newton step crosses them
+    every time, and starting each search from it again cost 4 to 10 rejected simulations per
+    accepted step (docs/tuning.md). Where the full step passes, it stays the full step."""
 
     def step(self, first_step, y, y_eval, f_info, f_eval_info, state):
         f_now = f_info.as_min()
         change = f_eval_info.as_min() - f_now
         accept = first_step | (change <= 1e-13 * jnp.abs(f_now))
-        step_size = jnp.where(accept, self.step_init, self.decrease_factor * state.step_size)
+        grown = jnp.minimum(self.step_init, 2.0 * state.step_size)
+        step_size = jnp.where(accept, jnp.where(first_step, self.step_init, grown),
+                              self.decrease_factor * state.step_size)
         return step_size, accept, optx.RESULTS.successful, type(state)(step_size=step_size)
 
 

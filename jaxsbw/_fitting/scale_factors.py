@@ -448,7 +448,7 @@ def fit_scale_factors(
     factors = run.y * problem.scale
     se, rms = _standard_errors(problem, factors)
     if not is_converged(reason):
-        warn_unless_converged("jaxsbw.fit_scale_factors", reason, history, advice=_advice(problem, factors, surfaces))
+        warn_unless_converged("jaxsbw.fit_scale_factors", reason, history, advice=_advice(problem, factors, surfaces, history))
     return FitResult(
         surfaces=surfaces,
         scale_factors=np.asarray(factors),
@@ -464,23 +464,51 @@ def fit_scale_factors(
     )
 
 
-def _advice(problem: _Problem, factors, surfaces) -> str | None:
+def _advice(problem: _Problem, factors, surfaces, history=()) -> str | None:
     """What to try after a feel fit that did not converge: where the feel's bounds bind at the
-    result, the loss has a floor and a kink there, which is the usual reason."""
+    result, the loss has a kink there (a penalty switches on), which is the usual reason: the
+    Gauss-Newton model of one side of the kink does not see the other, its steps are cut short,
+    and the iterates creep along the kink (docs/tuning.md, "Fits that say when they fail")."""
     if not isinstance(problem.target, FeelObjective):
         return None
+    history = np.asarray(history, dtype=np.float64)
+    steps = max(history.size - 1, 0)
+    rejected = int(np.sum(np.diff(history) == 0)) if steps else 0
+    tail = history[-min(11, history.size):]
+    falling = (tail[0] - tail[-1]) / abs(tail[0]) if tail.size > 1 and tail[0] != 0 else 0.0
     traj = _simulate_jit(problem.base, factors, problem.t1, problem.dt)
     report = problem.target.report(traj.feedback_torque, traj, surfaces)
     out = [f"{s} peak {r['peak_torque']:.3g} N m outside {r['peak_band']}" for s, r in report.items()
            if not r["in_band"]]
     out += [f"{s} not {float(problem.target.order_margin):g} N m below the previous surface" for s, r in report.items()
             if r["below_previous"] is False]
+    out += _order_binding(problem.target, traj.feedback_torque, problem.indices, surfaces)
     if not out:
         return None
-    return ("the feel's bounds bind at the result (" + "; ".join(out) + "), so its loss has a floor and a kink "
-            "there: the target asks for more than the bounds allow at this manoeuvre. Loosen peak_band or "
-            "order_margin, lower the manoeuvre's lateral acceleration (steer_amp, V), or take the result as the "
-            "best compromise (its loss falls monotonically); more steps help only slowly")
+    return ("the feel's bounds bind at the result (" + "; ".join(out) + "), so the loss has a kink at its "
+            f"minimum, where Gauss-Newton's steps overshoot and are halved ({rejected} of {steps} steps rejected; "
+            f"the loss fell by {falling:.2g} of itself over the last {tail.size - 1} steps): the target asks for "
+            "more than the bounds allow at this manoeuvre. Loosen peak_band or order_margin, lower the manoeuvre's "
+            "lateral acceleration (steer_amp, V), or take the result as the best compromise (its loss falls "
+            "monotonically); more steps converge only slowly")
+
+
+def _order_binding(feel: FeelObjective, torque, indices, surfaces) -> list[str]:
+    """The order bounds that bind in the objective's own terms (its smooth peaks, a few
+    temperatures below the maxima): within 2 % of the margin of the limit, or beyond it."""
+    torque = np.abs(np.asarray(torque))
+    temperature = PEAK_TEMPERATURE * np.asarray(feel.peak_band)[list(indices), 1][:, None]
+    x = torque / temperature
+    top = x.max(axis=1, keepdims=True)
+    peaks = temperature[:, 0] * (top[:, 0] + np.log(np.mean(np.exp(x - top), axis=1)))
+    margin = float(feel.order_margin)
+    out = []
+    for row in range(1, len(surfaces)):
+        excess = peaks[row] - (peaks[row - 1] - margin)
+        if excess > -0.02 * margin:
+            out.append(f"{surfaces[row]}'s smooth peak {margin + excess:.3g} N m below {surfaces[row - 1]}'s, "
+                       f"against an order margin of {margin:g} N m")
+    return out
 
 
 @eqx.filter_jit
