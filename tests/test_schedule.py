@@ -1,0 +1,169 @@
+"""Eq. (48)'s factors scheduled by speed (`FactorSchedule`) and the schedule's tuning.
+
+Oracles: `numpy.interp` and `scipy.interpolate.PchipInterpolator` for the interpolation; the
+linear tire's steady-state torque gradient in closed form (docs/handling.md),
+`dT/da_y = Kwm [b(V) (L/V^2 + K) + c(V) Cf (tp + tm) m lr / (L Caf)]`, linear in the factors,
+so that the schedule that meets a target at the knots is known exactly; central differences.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.interpolate import PchipInterpolator
+
+import jaxsbw
+from jaxsbw import FactorSchedule, scheduled_factors
+
+KNOTS = (5.0, 10.0, 20.0, 30.0, 40.0)
+
+
+def closed_form_gradient(p, V, gb=1.0, gc=1.0):
+    """The linear tire's steady torque gradient (N m per m/s^2) at speed V, multipliers gb, gc."""
+    p = {k: float(getattr(p, k)) for k in ("Kwm", "b", "c", "lf", "lr", "m", "Caf", "Car", "Cf", "tp", "tm")}
+    L = p["lf"] + p["lr"]
+    K = p["m"] / L * (p["lr"] / p["Caf"] - p["lf"] / p["Car"])
+    return p["Kwm"] * (p["b"] * gb * (L / V**2 + K) + p["c"] * gc * p["Cf"] * (p["tp"] + p["tm"]) * p["m"] * p["lr"]
+                       / (L * p["Caf"]))
+
+
+def test_no_schedule_is_the_papers_law_bit_for_bit():
+    p = jaxsbw.paper_params("dry", preset="tuned")
+    assert p.feel_schedule is None
+    assert all(x is y for x, y in zip(scheduled_factors(p), (p.a, p.b, p.c)))
+    x2, d, tau = jnp.array(0.3), jnp.array(0.01), jnp.array(12.0)
+    assert float(jaxsbw.eq48_current(x2, d, tau, p)) == float(p.a * x2 + p.b * d + p.c * tau)
+    # A schedule of ones is the same law (to one rounding of the interpolation weights).
+    ones = p.replace(feel_schedule=FactorSchedule(KNOTS))
+    for V in (3.0, 5.0, 12.5, 40.0, 55.0):
+        got = scheduled_factors(ones.replace(V=V))
+        np.testing.assert_allclose([float(g) for g in got], [float(p.a), float(p.b), float(p.c)], rtol=2e-16)
+
+
+@pytest.mark.parametrize("interpolation", ["linear", "monotone_cubic"])
+def test_interpolation_matches_numpy_and_scipy(interpolation):
+    rng = np.random.default_rng(0)
+    knots = np.array([2.0, 5.0, 6.0, 15.0, 27.0, 40.0])
+    values = rng.uniform(0.2, 3.0, knots.size)
+    values[3] = values[2]  # a flat piece: the monotone cubic stays flat on it
+    s = FactorSchedule(knots, b=values, interpolation=interpolation)
+    V = np.concatenate([np.linspace(0.5, 45.0, 301), knots])
+    _, gb, _ = jax.jit(lambda s, V: s.multipliers(V))(s, jnp.asarray(V))
+    inside = np.clip(V, knots[0], knots[-1])  # held at the end values outside the knots
+    if interpolation == "linear":
+        expected = np.interp(inside, knots, values)
+    else:
+        expected = PchipInterpolator(knots, values)(inside)
+    np.testing.assert_allclose(np.asarray(gb), expected, rtol=1e-13, atol=1e-14)
+
+
+def test_two_knots_and_batches():
+    s = FactorSchedule([10.0, 30.0], c=[1.0, 3.0], interpolation="monotone_cubic")
+    assert float(s.multipliers(20.0)[2]) == pytest.approx(2.0, rel=1e-15)
+    # Stacked scenarios: every multiplier a leaf of shape (B,), the speed (B,).
+    p = jaxsbw.paper_params("wet", feel_schedule=FactorSchedule(KNOTS, b=[1, 2, 3, 4, 5]))
+    batch = jaxsbw.stack_params([p.replace(V=v) for v in (5.0, 15.0, 40.0)])
+    _, b, _ = jax.jit(scheduled_factors)(batch)
+    np.testing.assert_allclose(np.asarray(b), float(p.b) * np.array([1.0, 2.5, 5.0]), rtol=1e-15)
+    vmapped = jax.jit(jax.vmap(lambda q: scheduled_factors(q)[1]))(batch)
+    np.testing.assert_array_equal(np.asarray(vmapped), np.asarray(b))
+    with pytest.raises(ValueError, match="feel_schedule"):
+        jaxsbw.stack_params([p, jaxsbw.paper_params("wet")])
+
+
+def test_gradient_in_the_tables_values_against_central_differences():
+    p = jaxsbw.paper_params("dry", preset="tuned")
+    x = jnp.array([0.4, 0.02, 30.0])
+
+    def current(values, V, interpolation):
+        q = eqx.tree_at(lambda q: q.V, p, V)
+        q = eqx.tree_at(lambda q: q.feel_schedule, q, FactorSchedule(KNOTS, b=values, c=values[::-1],
+                                                                    interpolation=interpolation),
+                        is_leaf=lambda x: x is None)
+        return jaxsbw.eq48_current(*x, q)
+
+    values = jnp.array([0.5, 1.0, 1.7, 2.2, 3.5])
+    h = 1e-6
+    steps = h * jnp.eye(values.size)
+    for interpolation in ("monotone_cubic",):  # the nonlinear one (the linear one is linear in the values)
+        grad = jax.jit(jax.vmap(jax.grad(current), in_axes=(None, 0, None)), static_argnums=2)
+        value = jax.jit(jax.vmap(jax.vmap(current, in_axes=(0, None, None)), in_axes=(None, 0, None)),
+                        static_argnums=2)
+        V = jnp.array([7.0, 23.0])
+        fd = (value(values + steps, V, interpolation) - value(values - steps, V, interpolation)) / (2 * h)
+        np.testing.assert_allclose(np.asarray(grad(values, V, interpolation)), np.asarray(fd), rtol=1e-7, atol=1e-9)
+
+
+def test_steady_state_torque_gradient_with_a_schedule_is_the_closed_form():
+    p = jaxsbw.paper_params("dry", preset="tuned")
+    gb, gc = np.array([0.25, 1.0, 4.0, 9.0, 16.0]), np.array([1.0, 1.2, 1.5, 1.5, 2.0])
+    q = p.replace(feel_schedule=FactorSchedule(KNOTS, b=gb, c=gc))
+    speeds = np.array([5.0, 7.5, 10.0, 25.0, 40.0])
+    h = jaxsbw.steady_state_handling(q, speeds)
+    mult_b, mult_c = np.interp(speeds, KNOTS, gb), np.interp(speeds, KNOTS, gc)
+    expected = [closed_form_gradient(p, V, b, c) for V, b, c in zip(speeds, mult_b, mult_c)]
+    np.testing.assert_allclose(np.asarray(h.torque_gradient_at_0p1g), expected, rtol=1e-12)
+
+
+def test_bad_schedules_and_targets_are_refused():
+    with pytest.raises(ValueError, match="increasing"):
+        FactorSchedule([10.0, 5.0])
+    with pytest.raises(ValueError, match=">= 1"):
+        FactorSchedule([0.5, 5.0])
+    with pytest.raises(ValueError, match="b has 2 values; it must have 3"):
+        FactorSchedule([5.0, 10.0, 20.0], b=[1.0, 2.0])
+    with pytest.raises(ValueError, match="finite"):
+        FactorSchedule([5.0, 10.0], c=[1.0, np.nan])
+    with pytest.raises(ValueError, match="interpolation"):
+        FactorSchedule([5.0, 10.0], interpolation="cubic")
+    with pytest.raises(ValueError, match="feel_schedule"):
+        jaxsbw.paper_params("dry", feel_schedule=[1.0, 2.0])
+    with pytest.raises(ValueError, match="unknown target 'hysteresis_ay'"):
+        jaxsbw.tune_feel({"hysteresis_ay": 0.5}, speeds=KNOTS)
+    with pytest.raises(ValueError, match="one per speed"):
+        jaxsbw.tune_feel({"torque_gradient_at_0p1g": [1.0, 2.0]}, speeds=KNOTS)
+    with pytest.raises(ValueError, match="underdetermined"):
+        jaxsbw.tune_feel({"torque_gradient_at_0p1g": 1.5}, speeds=KNOTS, factors=("b", "c"))
+    with pytest.raises(ValueError, match="t1= is not allowed with speeds"):
+        jaxsbw.tune_feel({"torque_gradient_at_0p1g": 1.5}, speeds=KNOTS, t1=3.0)
+    with pytest.raises(ValueError, match="speeds"):
+        jaxsbw.tune_feel({"torque_gradient_at_0p1g": 1.5}, speeds=[10.0])
+
+
+@pytest.mark.slow
+def test_simulate_with_a_schedule_is_simulate_with_the_scheduled_factors():
+    p = jaxsbw.paper_params("dry", preset="tuned", V=20.0)
+    q = p.replace(feel_schedule=FactorSchedule(KNOTS, a=[1, 1, 3, 1, 1], b=[1, 1, 2, 1, 1], c=[1, 2, 4, 1, 1]))
+    got = jaxsbw.simulate(q, t1=0.5)
+    ref = jaxsbw.simulate(p.replace(a=3 * p.a, b=2 * p.b, c=4 * p.c), t1=0.5)
+    np.testing.assert_array_equal(np.asarray(got.feedback_torque), np.asarray(ref.feedback_torque))
+    np.testing.assert_array_equal(np.asarray(got.delta_fw), np.asarray(ref.delta_fw))
+
+
+@pytest.mark.slow
+def test_tuned_schedule_meets_the_target_exactly_at_the_knots():
+    """b alone, one figure per knot, no smoothness: the linear tire's closed form gives the answer."""
+    p = jaxsbw.paper_params("dry", preset="tuned")
+
+    def target(V):
+        return 1.0 + 0.015 * V  # lighter at parking speeds, firmer on the motorway
+
+    r = jaxsbw.tune_feel({"torque_gradient_at_0p1g": target}, "dry", speeds=KNOTS, smoothness=0.0)
+    assert r.converged and r.stop_reason == "converged"
+    # Closed form: b g_b (L/V^2 + K) Kwm = target - c part, so g_b is known at each knot.
+    exact = [(target(V) - closed_form_gradient(p, V, 0.0, 1.0)) / (closed_form_gradient(p, V, 1.0, 0.0)
+                                                                  - closed_form_gradient(p, V, 0.0, 0.0))
+             for V in KNOTS]
+    np.testing.assert_allclose(np.asarray(r.schedule.table()["b"]), exact, rtol=1e-9)
+    np.testing.assert_allclose(r.factors[1], float(p.b) * np.asarray(exact), rtol=1e-9)
+    np.testing.assert_allclose(r.after["torque_gradient_at_0p1g"], [target(V) for V in KNOTS], rtol=1e-9)
+    np.testing.assert_allclose(r.before["torque_gradient_at_0p1g"], [4.64, 1.49, 0.70, 0.55, 0.50], atol=6e-3)
+    # result.params is ready for steady_state_handling and simulate.
+    h = jaxsbw.steady_state_handling(r.params, np.array(KNOTS))
+    np.testing.assert_allclose(np.asarray(h.torque_gradient_at_0p1g), [target(V) for V in KNOTS], rtol=1e-9)
+    # With the smoothness penalty (a power law of V is free) and b and c together, close.
+    both = jaxsbw.tune_feel({"torque_gradient_at_0p1g": 1.5}, "dry", speeds=KNOTS, factors=("b", "c"),
+                            regularisation=1e-3, interpolation="monotone_cubic")
+    np.testing.assert_allclose(both.after["torque_gradient_at_0p1g"], 1.5, rtol=0.02)
+    assert np.all(both.factors[1:] > 0)  # the log parametrisation keeps every factor's sign
