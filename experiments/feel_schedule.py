@@ -1,0 +1,67 @@
+"""The steady-state torque gradient over speed before and after tuning a factor schedule.
+
+    .venv/bin/python experiments/feel_schedule.py [--surface dry] [--tire linear]
+
+`jaxsbw.steady_state_handling(paper_params(surface, preset="tuned"), speeds)` at 5-40 m/s, then
+`jaxsbw.tune_feel(targets, surface, speeds=(5, 10, 20, 30, 40))` for a constant target (1.5 N m
+per m/s^2, the tuned preset's dry figure at 10 m/s) and for one that rises with speed (lighter
+when parking, firmer on the motorway), with linear and monotone cubic interpolation; prints the
+tables of docs/tuning.md ("Feel across speed"), including speeds between the knots.
+"""
+
+import argparse
+import time
+
+import numpy as np
+
+import jaxsbw
+
+KNOTS = (5.0, 10.0, 20.0, 30.0, 40.0)
+BETWEEN = (7.5, 15.0, 25.0, 35.0)
+
+
+def rising(V):
+    """A target that rises with speed (N m per m/s^2): 1.1 at 5 m/s, 1.8 at 40 m/s."""
+    return 1.0 + 0.02 * V
+
+
+def row(label, values):
+    return f"| {label} | " + " | ".join(f"{v:.3g}" for v in values) + " |"
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--surface", default="dry")
+    parser.add_argument("--tire", default="linear")
+    args = parser.parse_args()
+    speeds = np.array(sorted(KNOTS + BETWEEN))
+    base = jaxsbw.paper_params(args.surface, preset="tuned", tire=args.tire)
+    before = jaxsbw.steady_state_handling(base, speeds)
+    print(f"{args.surface}, preset tuned, {args.tire} tire: torque gradient at 0.1 g (N m per m/s^2)")
+    print("| V (m/s) | " + " | ".join(f"{v:g}" for v in speeds) + " |")
+    print("|---" * (speeds.size + 1) + "|")
+    print(row("before (one factor set)", np.asarray(before.torque_gradient_at_0p1g)))
+    results = {}
+    for name, target in (("1.5", 1.5), ("1 + 0.02 V", rising)):
+        for interpolation in ("linear", "monotone_cubic"):
+            start = time.perf_counter()
+            r = jaxsbw.tune_feel({"torque_gradient_at_0p1g": target}, args.surface, speeds=KNOTS,
+                                 interpolation=interpolation, tire=args.tire)
+            wall = time.perf_counter() - start
+            after = jaxsbw.steady_state_handling(r.params, speeds)
+            results[(name, interpolation)] = (r, wall)
+            print(row(f"target {name}, {interpolation}", np.asarray(after.torque_gradient_at_0p1g)))
+    print("| target 1 + 0.02 V | " + " | ".join(f"{rising(v):.3g}" for v in speeds) + " |")
+    print()
+    for (name, interpolation), (r, wall) in results.items():
+        print(f"target {name}, {interpolation}: {r.stop_reason} after {len(r.history) - 1} iterations "
+              f"({wall:.1f} s, compilation included), loss {r.history[-1]:.3g}")
+        print("  b at the knots (A/rad):", " ".join(f"{v:.4g}" for v in r.factors[1]))
+        print("  torque gradient at the knots:", " ".join(f"{v:.4f}" for v in r.after["torque_gradient_at_0p1g"]))
+        print("  torque at 0.1 g at the knots (N m):",
+              " ".join(f"{v:.3f}" for v in np.asarray(jaxsbw.steady_state_handling(r.params, np.array(KNOTS))
+                                                      .torque_at_0p1g)))
+
+
+if __name__ == "__main__":
+    main()
