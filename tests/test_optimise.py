@@ -202,3 +202,46 @@ def test_a_run_that_did_not_converge_warns_with_its_losses():
         for reason in CONVERGED_REASONS:
             assert warn_unless_converged("jaxsbw.demo", reason, [1.0]) is True
     assert set(CONVERGED_REASONS) < set(STOP_REASONS) and "max_steps" not in CONVERGED_REASONS
+
+
+# A fit whose minimum sits on a kink, as the feel fit at motorway speed (docs/tuning.md): a
+# trace that two nearly collinear columns (b delta_fw and c tau_e at one speed) cannot match,
+# and an order-like bound, 50 relu(peak - 4), that the target violates, so that it binds.
+KINK_BASIS = np.stack([np.sin(np.pi * T_GRID), np.sin(np.pi * T_GRID - 0.05), np.cos(3 * np.pi * T_GRID)], axis=1)
+
+
+def kinked(y, args):
+    torque = jnp.asarray(KINK_BASIS) @ y
+    trace = (torque - REFERENCE) / (math.sqrt(400.0) * 11.3)
+    bound = 50.0 * jax.nn.relu(jnp.atleast_1d(y[0] + y[1]) - 4.0) / 4.0
+    return jnp.concatenate([trace, bound])
+
+
+class _RestartingBacktracking(optx.BacktrackingArmijo):
+    """The line search before: every search starts again from the full step."""
+
+    def step(self, first_step, y, y_eval, f_info, f_eval_info, state):
+        accept = first_step | (f_eval_info.as_min() - f_info.as_min() <= 1e-13 * jnp.abs(f_info.as_min()))
+        step_size = jnp.where(accept, self.step_init, self.decrease_factor * state.step_size)
+        return step_size, accept, optx.RESULTS.successful, type(state)(step_size=step_size)
+
+
+def test_gauss_newton_on_a_kink_is_invariant_to_the_scaling_and_the_line_search_remembers_its_step():
+    from jaxsbw._fitting.optimise import DampedGaussNewton
+
+    y0 = jnp.array([1.0, 1.0, 0.0])
+    now = optimise(kinked, make_solver("gauss_newton", rtol=1e-12, atol=1e-14), y0, max_steps=40)
+    before = optimise(kinked, DampedGaussNewton(rtol=1e-12, atol=1e-14, search=_RestartingBacktracking(
+        decrease_factor=0.5)), y0, max_steps=40)
+    for run in (now, before):
+        assert np.all(np.diff(run.loss[1:]) <= 0.0)  # no step raises the loss
+    rejected_now, rejected_before = (int(np.sum(np.diff(r.loss) == 0)) for r in (now, before))
+    assert rejected_now < rejected_before  # fewer simulations spent on steps that cross the kink
+    # Restarting from the full step, the halved steps stall at the kink short of the minimum.
+    assert now.converged and not before.converged and now.loss.min() < before.loss.min() - 1e-3
+    # Gauss-Newton's step is invariant to a linear change of the unknowns (y = S z): scaling the
+    # factors, which differ by orders of magnitude in their effect, does not change its iterates.
+    S = jnp.array([1e3, 1.0, 1e-3])
+    scaled = optimise(lambda z, args: kinked(S * z, args), make_solver("gauss_newton", rtol=1e-12, atol=1e-14),
+                      y0 / S, max_steps=40)
+    np.testing.assert_allclose(scaled.loss[:20], now.loss[:20], rtol=1e-9)

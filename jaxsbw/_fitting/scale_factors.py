@@ -506,7 +506,7 @@ def _order_binding(feel: FeelObjective, torque, indices, surfaces) -> list[str]:
     for row in range(1, len(surfaces)):
         excess = peaks[row] - (peaks[row - 1] - margin)
         if excess > -0.02 * margin:
-            out.append(f"{surfaces[row]}'s smooth peak {margin + excess:.3g} N m below {surfaces[row - 1]}'s, "
+            out.append(f"{surfaces[row]}'s smooth peak {margin + excess:.4g} N m below {surfaces[row - 1]}'s, "
                        f"against an order margin of {margin:g} N m")
     return out
 
