@@ -485,12 +485,15 @@ def _advice(problem: _Problem, factors, surfaces, history=()) -> str | None:
     out += _order_binding(problem.target, traj.feedback_torque, problem.indices, surfaces)
     if not out:
         return None
+    where = ("the loss has stopped falling: the result is its minimum to within that, on the kink, where the "
+             "solver's termination test (successive iterates and every residual agreeing to rtol) cannot be met"
+             if falling < 1e-6 else "more steps converge only slowly")
     return ("the feel's bounds bind at the result (" + "; ".join(out) + "), so the loss has a kink at its "
             f"minimum, where Gauss-Newton's steps overshoot and are halved ({rejected} of {steps} steps rejected; "
-            f"the loss fell by {falling:.2g} of itself over the last {tail.size - 1} steps): the target asks for "
-            "more than the bounds allow at this manoeuvre. Loosen peak_band or order_margin, lower the manoeuvre's "
-            "lateral acceleration (steer_amp, V), or take the result as the best compromise (its loss falls "
-            "monotonically); more steps converge only slowly")
+            f"the loss fell by {falling:.2g} of itself over the last {tail.size - 1} steps): {where}. The target asks "
+            "for more than the bounds allow at this manoeuvre: loosen peak_band or order_margin, lower the "
+            "manoeuvre's lateral acceleration (steer_amp, V), or take the result as the best compromise (its loss "
+            "falls monotonically)")
 
 
 def _order_binding(feel: FeelObjective, torque, indices, surfaces) -> list[str]:
