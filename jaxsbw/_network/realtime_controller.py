@@ -24,8 +24,9 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .._custom_types import ParamValue
-from .._model.loop import eq48_current
+from .._model.road_feel import eq48_current
 from .._model.params import Params
+from .._model.schedule import scheduled_factors
 
 
 class RoadFeelController(eqx.Module):
@@ -62,7 +63,8 @@ class RoadFeelController(eqx.Module):
             raise ValueError(f"cutoff_hz={cutoff_hz!r} is not allowed; it must be None or a finite number > 0 (Hz)")
         self.law = law
         if law is None:
-            self.factors = jnp.stack([jnp.asarray(v, dtype=jnp.float64) for v in (params.a, params.b, params.c)])
+            # The factors at the parameters' speed (scheduled by speed where params hold a schedule).
+            self.factors = jnp.stack([jnp.asarray(v, dtype=jnp.float64) for v in scheduled_factors(params)])
         else:
             self.factors = jnp.zeros(3)
         self.dt = float(dt)
