@@ -59,6 +59,7 @@ from ._model.road_feel import (
     AbstractRoadFeel as AbstractRoadFeel,
     Eq48RoadFeel as Eq48RoadFeel,
     NetworkRoadFeel as NetworkRoadFeel,
+    SpeedRoadFeel as SpeedRoadFeel,
     PerScenarioRoadFeel as PerScenarioRoadFeel,
     eq48_current as eq48_current,
 )

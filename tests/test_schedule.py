@@ -73,26 +73,27 @@ def test_two_knots_and_batches():
 
 
 def test_gradient_in_the_tables_values_against_central_differences():
+    """Through the monotone cubic (the nonlinear interpolation) and Eq. (48), by `jax.jacfwd`."""
     p = jaxsbw.paper_params("dry", preset="tuned")
     x = jnp.array([0.4, 0.02, 30.0])
+    V = jnp.array([5.0, 7.0, 23.0, 38.0])
 
-    def current(values, V, interpolation):
-        q = eqx.tree_at(lambda q: q.V, p, V)
-        q = eqx.tree_at(lambda q: q.feel_schedule, q, FactorSchedule(KNOTS, b=values, c=values[::-1],
-                                                                    interpolation=interpolation),
-                        is_leaf=lambda x: x is None)
+    def currents(values):  # (K,) multipliers of b, reversed for c -> (len(V),) currents (A)
+        s = FactorSchedule(KNOTS, b=values, c=values[::-1], interpolation="monotone_cubic")
+        q = eqx.tree_at(lambda q: (q.V, q.feel_schedule), p, (V, s), is_leaf=lambda v: v is None)
         return jaxsbw.eq48_current(*x, q)
 
-    values = jnp.array([0.5, 1.0, 1.7, 2.2, 3.5])
     h = 1e-6
-    steps = h * jnp.eye(values.size)
-    for interpolation in ("monotone_cubic",):  # the nonlinear one (the linear one is linear in the values)
-        grad = jax.jit(jax.vmap(jax.grad(current), in_axes=(None, 0, None)), static_argnums=2)
-        value = jax.jit(jax.vmap(jax.vmap(current, in_axes=(0, None, None)), in_axes=(None, 0, None)),
-                        static_argnums=2)
-        V = jnp.array([7.0, 23.0])
-        fd = (value(values + steps, V, interpolation) - value(values - steps, V, interpolation)) / (2 * h)
-        np.testing.assert_allclose(np.asarray(grad(values, V, interpolation)), np.asarray(fd), rtol=1e-7, atol=1e-9)
+    steps = h * jnp.eye(len(KNOTS))
+
+    @jax.jit
+    def both(values):
+        fd = jax.vmap(lambda e: (currents(values + e) - currents(values - e)) / (2 * h))(steps).T
+        return jax.jacfwd(currents)(values), fd
+
+    jac, fd = both(jnp.array([0.5, 1.0, 1.7, 2.2, 3.5]))
+    np.testing.assert_allclose(np.asarray(jac), np.asarray(fd), rtol=1e-7, atol=1e-9)
+    assert np.all(np.any(np.asarray(jac) != 0, axis=0))  # every knot's value reaches some speed
 
 
 def test_steady_state_torque_gradient_with_a_schedule_is_the_closed_form():
@@ -167,3 +168,36 @@ def test_tuned_schedule_meets_the_target_exactly_at_the_knots():
                             regularisation=1e-3, interpolation="monotone_cubic")
     np.testing.assert_allclose(both.after["torque_gradient_at_0p1g"], 1.5, rtol=0.02)
     assert np.all(both.factors[1:] > 0)  # the log parametrisation keeps every factor's sign
+
+
+def test_speed_road_feel_gives_the_network_the_scenarios_speed():
+    p = jaxsbw.paper_params("dry")
+    law = jaxsbw.SpeedRoadFeel(lambda x: x[3] * x[1] + x[0])  # V delta_fw + X2
+    one = law.current(jnp.array(0.5), jnp.array(0.01), jnp.array(3.0), p.replace(V=20.0))
+    assert float(one) == pytest.approx(20.0 * 0.01 + 0.5, rel=1e-15)
+    # The engine's layout: rows over the scenarios (..., B), the speed one per scenario (B,).
+    batch = jaxsbw.stack_params([p.replace(V=v) for v in (5.0, 30.0)])
+    d = jnp.array([[0.01, 0.02], [0.03, 0.04]])  # (2 samples, B = 2)
+    rows = law.current(jnp.zeros_like(d), d, jnp.zeros_like(d), batch)
+    np.testing.assert_allclose(np.asarray(rows), d * jnp.array([5.0, 30.0]), rtol=1e-15)
+
+
+@pytest.mark.slow
+def test_a_network_with_the_speed_learns_a_schedule_that_one_without_cannot():
+    """`make_dataset(..., with_speed=True)` over speeds, `train_mlp`, then the network in the loop."""
+    schedule = FactorSchedule(KNOTS, b=[0.25, 1.0, 4.0, 9.0, 16.0], interpolation="monotone_cubic")
+    common = dict(n_scenarios=8, t1=1.0, seed=3, subsample=5, road_input="flat", feel_schedule=schedule)
+    x, y = jaxsbw.make_dataset("dry", with_speed=True, **common)
+    assert x.shape[1] == 4 and np.all((x[:, 3] >= 5.0) & (x[:, 3] <= 25.0))
+    with_speed, _ = jaxsbw.train_mlp(x, y, hidden=8, skip=True, max_steps=200, seed=0)
+    without, _ = jaxsbw.train_mlp(x[:, :3], y, hidden=8, skip=True, max_steps=200, seed=0)
+    rms = float(np.sqrt(np.mean(y**2)))
+    err_with = float(np.sqrt(jaxsbw.mse(with_speed, x, y))) / rms
+    err_without = float(np.sqrt(jaxsbw.mse(without, x[:, :3], y))) / rms
+    assert err_with < 0.05 and err_with < 0.3 * err_without
+    # In the loop: the scheduled Eq. (48) against the network reading the scenario's speed.
+    p = jaxsbw.paper_params("dry", V=15.0, road_input="flat", feel_schedule=schedule)
+    eq48 = jaxsbw.simulate(p, t1=1.0)
+    net = jaxsbw.simulate(p, t1=1.0, road_feel=jaxsbw.SpeedRoadFeel(with_speed))
+    scale = float(np.max(np.abs(np.asarray(eq48.road_feel_current))))
+    assert float(np.max(np.abs(np.asarray(net.road_feel_current - eq48.road_feel_current)))) < 0.1 * scale

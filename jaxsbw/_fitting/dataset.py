@@ -61,6 +61,7 @@ def make_dataset(
     dt: float | None = None,
     subsample: int = 10,
     ranges: dict | None = None,
+    with_speed: bool = False,
     **overrides,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Simulated `(inputs, targets)` for one surface, Eq. (48) as target.
@@ -76,10 +77,13 @@ def make_dataset(
     - `subsample`: keep every `subsample`-th sample of each trajectory (neighbouring
       1 kHz samples are nearly identical).
     - `ranges`: overrides of `SCENARIO_RANGES`, `{name: (lo, hi)}` for any `Params` field.
+    - `with_speed`: add each scenario's speed `V` (m/s) as a fourth column, for a network of a
+      law that changes with speed (`feel_schedule=` among the overrides; `jaxsbw.SpeedRoadFeel`
+      runs such a network in the loop).
     - `**overrides`: fixed `Params` overrides for every scenario.
 
     **Returns:** `inputs` `(n_scenarios * n_per, 3)` with columns `(X2 [cm], delta_fw [rad],
-    tau_e [N m])` and `targets` `(n_scenarios * n_per,)`, the Eq. (48) current (A). Rows are
+    tau_e [N m])` (then `V` [m/s] with `with_speed`) and `targets` `(n_scenarios * n_per,)`, the Eq. (48) current (A). Rows are
     scenario-major: scenario `k` owns rows `k * n_per ... (k + 1) * n_per - 1`.
 
     **Raises:** `ValueError` for a bad argument; `SimulationError` if a scenario fails.
@@ -99,7 +103,9 @@ def make_dataset(
     # Skip t = 0: every trajectory starts from rest at the same point.
     sl = slice(subsample, None, subsample)
     x = np.stack([100.0 * np.asarray(traj.x2), np.asarray(traj.delta_fw), np.asarray(traj.tau_e)], axis=-1)
-    inputs = x[:, sl].reshape(-1, 3)
+    if with_speed:  # the scenario's speed on each of its rows
+        x = np.concatenate([x, np.broadcast_to(np.asarray(params.V)[:, None, None], x.shape[:2] + (1,))], axis=-1)
+    inputs = x[:, sl].reshape(-1, x.shape[-1])
     targets = np.asarray(traj.road_feel_current)[:, sl].reshape(-1)
     return inputs, targets
 

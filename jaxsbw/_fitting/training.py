@@ -95,13 +95,14 @@ def _check_data(name: str, inputs, targets, n_inputs: int | None):
     x = np.asarray(inputs)
     y = np.asarray(targets)
     if x.ndim != 2 or (n_inputs is not None and x.shape[1] != n_inputs) or x.shape[0] < 1:
-        want = "(N, 3) or (N, 6)" if n_inputs is None else f"(N, {n_inputs})"
+        want = "(N, 3), (N, 4) or (N, 6)" if n_inputs is None else f"(N, {n_inputs})"
         raise ValueError(
             f"{name} inputs have shape {x.shape}; they must be {want}: "
-            "(X2 [cm], delta_fw [rad], tau_e [N m]) per row, optionally followed by (a, b, c)"
+            "(X2 [cm], delta_fw [rad], tau_e [N m]) per row, optionally followed by V [m/s] or by (a, b, c)"
         )
-    if x.shape[1] not in (3, 6):
-        raise ValueError(f"{name} inputs have shape {x.shape}; they must be (N, 3) or (N, 6)")
+    if x.shape[1] not in (3, 4, 6):
+        raise ValueError(f"{name} inputs have shape {x.shape}; they must be (N, 3), (N, 4) with the speed V or "
+                         "(N, 6) with the scale factors")
     if y.ndim != 1:
         raise ValueError(f"{name} targets have shape {y.shape}; they must be (N,), the current in A")
     if y.shape[0] != x.shape[0]:
@@ -176,8 +177,10 @@ def train_mlp(
 
     **Arguments:**
 
-    - `inputs`: `(N, 3)` rows `(X2 [cm], delta_fw [rad], tau_e [N m])`, or `(N, 6)` with the
-      scale factors `(a, b, c)` appended ([`jaxsbw.add_scale_factors`][]).
+    - `inputs`: `(N, 3)` rows `(X2 [cm], delta_fw [rad], tau_e [N m])`, `(N, 4)` with the speed
+      `V` (m/s) appended (`make_dataset(..., with_speed=True)`, a network over speeds for
+      `jaxsbw.SpeedRoadFeel`), or `(N, 6)` with the scale factors `(a, b, c)` appended
+      ([`jaxsbw.add_scale_factors`][]).
     - `targets`: `(N,)` currents (A), for example Eq. (48)'s.
     - `method`: `"lm"` (Levenberg-Marquardt, `optimistix.LevenbergMarquardt`, the paper's
       `trainlm`), `"adam"` (`optax.adam`) or `"sgd"` (`optax.sgd` with momentum, the
@@ -207,7 +210,7 @@ def train_mlp(
 
     **Returns:** `(model, history)`: the best network and a [`jaxsbw.TrainHistory`][].
 
-    **Raises:** `ValueError` for inputs not `(N, 3)` / `(N, 6)`, targets not `(N,)`,
+    **Raises:** `ValueError` for inputs not `(N, 3)` / `(N, 4)` / `(N, 6)`, targets not `(N,)`,
     mismatched `N`, non-finite data, an unknown method or a bad option.
     """
     require_x64()

@@ -86,6 +86,31 @@ class NetworkRoadFeel(AbstractRoadFeel):
         return None if box is None else jnp.broadcast_to(box, (batch,) + box.shape)
 
 
+class SpeedRoadFeel(AbstractRoadFeel):
+    """One network for every scenario that also reads the speed: `network` maps the `(4,)` input
+    `(X2 [cm], delta_fw [rad], tau_e [N m], V [m/s])` of one sample to the current (A), for a
+    law that changes with speed (Eq. 48 with a `jaxsbw.FactorSchedule`), such as a
+    [`jaxsbw.RoadFeelMLP`][] trained by `train_mlp` on `make_dataset(..., with_speed=True)`."""
+
+    network: object
+
+    def current(self, x2_cm, delta_fw, tau_e, params: Params):
+        speed = jnp.broadcast_to(params.V, jnp.shape(x2_cm))  # (B,) in the engine's layout
+        features = jnp.stack([x2_cm, delta_fw, tau_e, speed])
+        if features.ndim == 1:
+            return self.network(features)
+        flat = features.reshape(4, -1)
+        return jax.vmap(self.network, in_axes=-1)(flat).reshape(features.shape[1:])
+
+    def input_box(self, batch: int):
+        # The box's columns in the order of `Trajectory.limits.feel_box`: V after (a, b, c).
+        box = getattr(self.network, "input_box", None)
+        if box is None:
+            return None
+        full = jnp.full((2, 7), jnp.nan).at[:, :3].set(box[:, :3]).at[:, 6].set(box[:, 3])
+        return jnp.broadcast_to(full, (batch, 2, 7))
+
+
 class PerScenarioRoadFeel(AbstractRoadFeel):
     """One network per scenario: `networks` is a network pytree whose leaves have a leading
     axis `B` (all of one architecture), network `b` driving scenario `b`."""

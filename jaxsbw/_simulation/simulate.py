@@ -151,8 +151,9 @@ LOOP_DAMPING_WARNING = 0.02
 class ModelLimits(eqx.Module):
     """The bounds `Trajectory.warnings` checks against, one entry per scenario: `v_max` (V),
     `lateral_limit` (m/s^2: `mu g` for the linear tire, `inf` otherwise), `lr_over_V` (s),
-    `feel_box` `(2, 6)` (the road-feel network's training box over `(X2 [cm], delta_fw [rad],
-    tau_e [N m], a, b, c)`, `nan` where there is none) and `abc` `(3,)` (Eq. 48's factors).
+    `feel_box` `(2, 7)` (the road-feel network's training box over `(X2 [cm], delta_fw [rad],
+    tau_e [N m], a, b, c, V [m/s])`, `nan` where there is none), `abc` `(3,)` (Eq. 48's
+    factors, at the speed where they are scheduled) and `speed` (m/s).
     Indexing (`limits[i]`) indexes every field, as a `Trajectory`'s arrays are indexed."""
 
     v_max: jax.Array
@@ -161,6 +162,7 @@ class ModelLimits(eqx.Module):
     feel_box: jax.Array
     abc: jax.Array
     loop_mode: jax.Array
+    speed: jax.Array
 
     def __getitem__(self, index):
         return jax.tree.map(lambda x: x[index], self)
@@ -198,7 +200,8 @@ def trajectory_warnings(traj: "Trajectory"):
     abc = np.asarray(traj.limits.abc)
     inputs = (("X2", 100 * np.asarray(traj.x2), "cm"), ("delta_fw", np.asarray(traj.delta_fw), "rad"),
               ("tau_e", np.asarray(traj.tau_e), "N m"), ("a", np.full_like(t, abc[0]), "A/cm"),
-              ("b", np.full_like(t, abc[1]), "A/rad"), ("c", np.full_like(t, abc[2]), "A/(N m)"))
+              ("b", np.full_like(t, abc[1]), "A/rad"), ("c", np.full_like(t, abc[2]), "A/(N m)"),
+              ("V", np.full_like(t, np.asarray(traj.limits.speed)), "m/s"))
     for j, (name, x, unit) in enumerate(inputs):
         lo, hi = box[0, j], box[1, j]
         outside = (x < lo) | (x > hi)  # False where there is no box (nan)
@@ -263,11 +266,11 @@ def loop_modes(params: Params, single: bool):
 
 
 def _feel_box(road_feel: AbstractRoadFeel, batch):
-    """`(B, 2, 6)`: the training box of the road-feel network's inputs `(X2 [cm], delta_fw
-    [rad], tau_e [N m], a, b, c)`, `nan` where there is none (Eq. 48, a network without a
+    """`(B, 2, 7)`: the training box of the road-feel network's inputs `(X2 [cm], delta_fw
+    [rad], tau_e [N m], a, b, c, V [m/s])`, `nan` where there is none (Eq. 48, a network without a
     stored box, an input it does not take)."""
     box = road_feel.input_box(batch)
-    out = jnp.full((batch, 2, 6), jnp.nan)
+    out = jnp.full((batch, 2, 7), jnp.nan)
     if box is None:
         return out
     return out.at[:, :, : box.shape[-1]].set(jax.lax.stop_gradient(box))
@@ -307,7 +310,7 @@ def _simulate_batch(params: Params, road_feel: AbstractRoadFeel, n: int, dt: flo
                          lateral_limit=jnp.full_like(params.mu, jnp.inf) if saturates else params.mu * params.g,
                          lr_over_V=params.lr / params.V,
                          feel_box=_feel_box(road_feel, batch), abc=jnp.stack(scheduled_factors(params), axis=-1),
-                         loop_mode=jnp.full((batch, 5), jnp.nan))
+                         loop_mode=jnp.full((batch, 5), jnp.nan), speed=params.V)
     traj = Trajectory(t=t, **signals, state=state, status=status, num_steps=steps, limits=limits)
     if throw:  # inside a user's jit or vmap: fail at run time, naming the reason and the scenario
         traj = fail_if_status(traj, status, single)
