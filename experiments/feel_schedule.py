@@ -34,14 +34,14 @@ def row(label, values):
 
 def network(schedule, surface, tire):
     """Train the road-feel network over speeds on the scheduled Eq. (48), with and without V."""
-    data = dict(n_scenarios=24, t1=2.0, seed=0, subsample=10, feel_schedule=schedule, tire=tire)
+    data = dict(n_scenarios=12, t1=2.0, seed=0, subsample=20, feel_schedule=schedule, tire=tire)
     x, y = jaxsbw.make_dataset(surface, with_speed=True, **data)
     rms = float(np.sqrt(np.mean(y**2)))
-    print(f"network over speeds: {x.shape[0]} rows of 24 scenarios at V = {x[:, 3].min():.1f}-{x[:, 3].max():.1f} m/s")
+    print(f"network over speeds: {x.shape[0]} rows of 12 scenarios at V = {x[:, 3].min():.1f}-{x[:, 3].max():.1f} m/s")
     models = {}
     for label, cols in (("(X2, delta_fw, tau_e, V)", 4), ("(X2, delta_fw, tau_e)", 3)):
         start = time.perf_counter()
-        model, history = jaxsbw.train_mlp(x[:, :cols], y, hidden=10, skip=True, max_steps=300, seed=0)
+        model, history = jaxsbw.train_mlp(x[:, :cols], y, hidden=8, skip=True, max_steps=100, seed=0)
         err = float(np.sqrt(jaxsbw.mse(model, x[:, :cols], y))) / rms
         print(f"  inputs {label}: relative RMS error {err:.3g} ({history.stop_reason}, "
               f"{time.perf_counter() - start:.0f} s)")
