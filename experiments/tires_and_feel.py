@@ -168,7 +168,8 @@ def main(out="results/tires_and_feel", smoke: bool = False, docs: bool = False, 
     tuning = {}
     if tune:
         for s, (ay, targets) in TUNE_TARGETS.items():
-            tuning[s] = jaxsbw.tune_feel(targets, s, ay_peak=ay, t1=t1, t_start=t_start)
+            tuned = jaxsbw.tune_feel(targets, s, ay_peak=ay, t1=t1, t_start=t_start)
+            tuning[s] = {k: v for k, v in tuned.items() if k != "params"}  # the JSON-ready part
     if docs:
         aligning_moment_plot(DOCS / "tires_aligning_moment.png", 70)
         feel_loop_plot(DOCS / "tires_feel_loop.png", runs, t_start, 60)

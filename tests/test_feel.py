@@ -92,6 +92,7 @@ def test_tune_feel_every_method(method):
     assert abs(before / 2.0 - 1) > 0.5  # the tuned preset is far from this target
     history = np.asarray(r["history"])
     assert history[0] == pytest.approx((before / 2.0 - 1) ** 2, rel=1e-9)
+    assert (float(r["params"].b), float(r["params"].c)) == (r["b"], r["c"])  # the tuned Params
     if method in ("gauss_newton", "bfgs"):
         assert after == pytest.approx(2.0, rel=1e-9)
     elif method == "lm":
