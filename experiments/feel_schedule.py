@@ -34,7 +34,7 @@ def row(label, values):
 
 def network(schedule, surface, tire):
     """Train the road-feel network over speeds on the scheduled Eq. (48), with and without V."""
-    data = dict(n_scenarios=12, t1=2.0, seed=0, subsample=20, feel_schedule=schedule, tire=tire)
+    data = dict(n_scenarios=12, t1=2.0, seed=0, subsample=20, preset="tuned", feel_schedule=schedule, tire=tire)
     x, y = jaxsbw.make_dataset(surface, with_speed=True, **data)
     rms = float(np.sqrt(np.mean(y**2)))
     print(f"network over speeds: {x.shape[0]} rows of 12 scenarios at V = {x[:, 3].min():.1f}-{x[:, 3].max():.1f} m/s")

@@ -186,7 +186,7 @@ def test_speed_road_feel_gives_the_network_the_scenarios_speed():
 def test_a_network_with_the_speed_learns_a_schedule_that_one_without_cannot():
     """`make_dataset(..., with_speed=True)` over speeds, `train_mlp`, then the network in the loop."""
     schedule = FactorSchedule(KNOTS, b=[0.25, 1.0, 4.0, 9.0, 16.0], interpolation="monotone_cubic")
-    common = dict(n_scenarios=6, t1=1.0, seed=3, subsample=20, road_input="flat", feel_schedule=schedule)
+    common = dict(n_scenarios=6, t1=1.0, seed=3, subsample=20, road_input="flat", preset="tuned", feel_schedule=schedule)
     x, y = jaxsbw.make_dataset("dry", with_speed=True, **common)
     assert x.shape[1] == 4 and np.all((x[:, 3] >= 5.0) & (x[:, 3] <= 25.0))
     with_speed, _ = jaxsbw.train_mlp(x, y, hidden=6, skip=True, max_steps=100, seed=0)

@@ -184,7 +184,8 @@ def scheduled_factors(params):
     """Eq. (48)'s `(a [A/cm], b [A/rad], c [A/(N m)])` at the parameters' speed `params.V`: the
     `Params` fields themselves without a schedule (the paper's law, bit for bit), else times the
     schedule's multipliers at `V`."""
-    schedule = params.feel_schedule
+    # Anything with `a, b, c` (the real-time controller's factor holder) counts as unscheduled.
+    schedule = getattr(params, "feel_schedule", None)
     if schedule is None:
         return params.a, params.b, params.c
     ga, gb, gc = schedule.multipliers(params.V)
