@@ -24,8 +24,8 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .._custom_types import ParamValue
-from .._model.road_feel import eq48_current
 from .._model.params import Params
+from .._model.road_feel import eq48_current
 from .._model.schedule import scheduled_factors
 
 
