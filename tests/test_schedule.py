@@ -196,7 +196,7 @@ def test_a_network_with_the_speed_learns_a_schedule_that_one_without_cannot():
     err_without = float(np.sqrt(jaxsbw.mse(without, x[:, :3], y))) / rms
     assert err_with < 0.05 and err_with < 0.3 * err_without
     # In the loop: the scheduled Eq. (48) against the network reading the scenario's speed.
-    p = jaxsbw.paper_params("dry", V=15.0, road_input="flat", feel_schedule=schedule)
+    p = jaxsbw.paper_params("dry", preset="tuned", V=15.0, road_input="flat", feel_schedule=schedule)
     eq48 = jaxsbw.simulate(p, t1=1.0)
     net = jaxsbw.simulate(p, t1=1.0, road_feel=jaxsbw.SpeedRoadFeel(with_speed))
     scale = float(np.max(np.abs(np.asarray(eq48.road_feel_current))))
