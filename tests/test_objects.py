@@ -4,6 +4,7 @@ shorthands (strings, `None`, a bare network) give the same numbers as the object
 are refused in one line naming the parameter."""
 
 import diffrax
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -31,14 +32,34 @@ def test_integrator_shorthands_equal_the_objects(params):
 
 
 def test_road_feel_shorthands_equal_the_objects(params, getkey):
-    _same(jaxsbw.simulate(params, t1=T1), jaxsbw.simulate(params, t1=T1, road_feel=jaxsbw.Eq48RoadFeel()))
-    net = jaxsbw.RoadFeelMLP(key=getkey())
-    _same(jaxsbw.simulate(params, t1=T1, road_feel=net),
-          jaxsbw.simulate(params, t1=T1, road_feel=jaxsbw.NetworkRoadFeel(net)))
+    # The law on rows of scenarios (the engine's layout), evaluated on the recorded signals.
+    B = 2
+    state = jnp.asarray(np.random.default_rng(1).normal(scale=1e-2, size=(len(jaxsbw.STATE_NAMES), B)))
+    rows = jax.tree.map(lambda x: jnp.broadcast_to(x, (B,)), params)
+
+    @eqx.filter_jit  # compiled: faster than the many small eager operations of the networks
+    def signals(law):
+        return jaxsbw.loop_signals(state, jnp.zeros(B), jnp.zeros(B), jnp.zeros(B), rows, law)
+
+    def current(law):
+        return signals(law)["road_feel_current"]
+
+    eq48 = current(jaxsbw.Eq48RoadFeel())
+    np.testing.assert_array_equal(current(None), eq48)
     # Eq. (48) as the law computes it, against the formula written here.
-    traj = jaxsbw.simulate(params, t1=T1)
-    expected = params.a * 100 * traj.x2 + params.b * traj.delta_fw + params.c * traj.tau_e
-    np.testing.assert_allclose(traj.road_feel_current, expected, rtol=1e-12, atol=1e-15)
+    x2, delta_fw = state[jaxsbw.STATE_NAMES.index("x2")], state[jaxsbw.STATE_NAMES.index("delta_fw")]
+    tau_e = signals(None)["tau_e"]
+    np.testing.assert_allclose(eq48, params.a * 100 * x2 + params.b * delta_fw + params.c * tau_e, rtol=1e-13)
+    net = jaxsbw.RoadFeelMLP(key=getkey())
+    by_network = current(jaxsbw.NetworkRoadFeel(net))
+    np.testing.assert_array_equal(current(net), by_network)
+    np.testing.assert_allclose(by_network, jax.vmap(net, in_axes=-1)(jnp.stack([100 * x2, delta_fw, tau_e])),
+                               rtol=1e-13)
+    # One network per scenario: column b through network b.
+    nets = [jax.tree.map(lambda w, b=b: w * (1 + 0.1 * b) if eqx.is_inexact_array(w) else w, net) for b in range(B)]
+    stacked = jaxsbw.PerScenarioRoadFeel(jax.tree.map(lambda *xs: jnp.stack(xs), *nets))
+    features = jnp.stack([100 * x2, delta_fw, tau_e])
+    np.testing.assert_allclose(current(stacked), [nets[b](features[:, b]) for b in range(B)], rtol=1e-13)
 
 
 @pytest.mark.slow  # 30 s on two shared cores: five diffrax programs to compile
@@ -103,18 +124,86 @@ def test_the_tires_say_what_they_need():
     # solve on the linear force; the brush tire's solve inverts its force below the peak.
     force, Fz, C = jnp.array([0.0, 1e3, -3e3]), 4e3, 6e4
     closed, ok = linear.slip_angle(force, mu=1.0, Fz=Fz, C_alpha=C)
-    newton, ok_n = jaxsbw.AbstractTire.slip_angle(linear, force, mu=1.0, Fz=Fz, C_alpha=C)
+    newton, ok_n = jax.jit(jaxsbw.AbstractTire.slip_angle, static_argnums=0)(linear, force, mu=1.0, Fz=Fz, C_alpha=C)
     np.testing.assert_allclose(closed, force / C, rtol=1e-15)
     np.testing.assert_allclose(newton, closed, rtol=1e-12, atol=1e-15)
     assert np.all(ok) and np.all(ok_n)
-    alpha, ok = brush.slip_angle(force, mu=1.0, Fz=Fz, C_alpha=C)
+    # The brush tire's solve inverts its force below the peak (mu Fz), and finds none beyond it
+    # (one solve for the whole array: one force beyond the peak fails it all).
+    solve = jax.jit(brush.slip_angle)
+    alpha, ok = solve(force, mu=1.0, Fz=Fz, C_alpha=C)
     assert np.all(ok)
     np.testing.assert_allclose(brush.lateral_force(alpha, mu=1.0, Fz=Fz, C_alpha=C), force, rtol=1e-9, atol=1e-9)
-    _, beyond = brush.slip_angle(jnp.array([1.1 * Fz]), mu=1.0, Fz=Fz, C_alpha=C)
-    assert not bool(beyond[0])
+    assert not np.any(solve(force.at[0].set(1.1 * Fz), mu=1.0, Fz=Fz, C_alpha=C)[1])
     # The linear tire's forces as printed (Eqs. 19-23, 31) equal the general form with its laws.
     p = jaxsbw.paper_params("dry")
     af, ar = jnp.float64(0.01), jnp.float64(-0.004)
     printed = linear.axle_forces(af, ar, p, jaxsbw.axle_loads(p))
     general = jaxsbw.AbstractTire.axle_forces(linear, af, ar, p, jaxsbw.axle_loads(p))
     np.testing.assert_allclose(printed, general, rtol=1e-13)
+
+
+# --- Fitting: one problem shape, one result shape, the methods in one place ------------------
+
+
+def test_every_fit_problem_is_one_abstract_problem():
+    from jaxsbw._fitting.feel import FeelProblem
+    from jaxsbw._fitting.identification import IdentificationProblem
+    from jaxsbw._fitting.network_feel import NetworkFeelProblem
+    from jaxsbw._fitting.optimise import METHODS
+    from jaxsbw._fitting.problem import AbstractFitProblem
+    from jaxsbw._fitting.scale_factors import ScaleFactorProblem
+
+    for problem in (ScaleFactorProblem, FeelProblem, NetworkFeelProblem, IdentificationProblem):
+        assert issubclass(problem, AbstractFitProblem) and problem.ENTRY_POINT.startswith("jaxsbw.")
+        assert problem.METHODS == jaxsbw.FIT_METHODS and set(problem.METHODS) <= set(METHODS)
+    for result in (jaxsbw.FitResult, jaxsbw.SysIdResult, jaxsbw.TrainHistory, jaxsbw.FeelTuning,
+                   jaxsbw.NetworkFeelTuning, jaxsbw.Optimisation):
+        assert issubclass(result, jaxsbw.AbstractFitResult)
+
+
+@pytest.mark.parametrize(
+    "make, pattern",
+    [
+        (lambda: jaxsbw.fit_scale_factors(np.zeros((3, 11)), t1=0.01, method="sgd"),
+         r"method='sgd' is not allowed; choose one of \('gauss_newton', 'lm', 'bfgs', 'adam'\)"),
+        (lambda: jaxsbw.tune_feel({"torque_at_0p1g": 2.0}, method="newton"), r"method='newton' is not allowed"),
+        (lambda: jaxsbw.identify_parameter("k2", np.zeros(11), params=jaxsbw.paper_params(), t1=0.01, method="sgd"),
+         r"method='sgd' is not allowed"),
+        (lambda: jaxsbw.train_mlp(np.zeros((4, 3)), np.zeros(4), method="bfgs"),
+         r"method='bfgs' is not allowed; choose one of \('lm', 'adam', 'sgd'\)"),
+        (lambda: jaxsbw.identify_parameter("k2", np.zeros(11), params=jaxsbw.paper_params(), t1=0.01,
+                                           integrator="rk4"), r"integrator='rk4' is not allowed"),
+    ],
+)
+def test_bad_methods_and_integrators_of_the_fits_are_refused(make, pattern):
+    with pytest.raises(ValueError, match=pattern) as info:
+        make()
+    assert "\n" not in str(info.value)
+
+
+def test_the_results_say_what_was_fitted():
+    history = np.array([1.0, 0.1, 0.01])
+    factors = np.array([[5.0, 2.0, 10.0], [3.5, 4.0, 7.0]])
+    fit = jaxsbw.FitResult(surfaces=("dry", "wet"), scale_factors=factors, standard_errors=np.zeros((2, 3)),
+                           history=history, loss=0.01, residual_rms=np.zeros(2), method="lm", stop_reason="converged",
+                           wall_time=1.0, t1=1.0, dt=1e-3)
+    assert isinstance(fit.params, jaxsbw.ScaleFactors) and fit.converged
+    np.testing.assert_array_equal(fit.params.as_array(), factors)
+    np.testing.assert_array_equal(fit.losses, history)
+    sysid = jaxsbw.SysIdResult(name="k2", signal="x2", estimate=15000.0, initial=10000.0, standard_error=1.0,
+                               residual_rms=0.0, history=history, stop_reason="max_steps", wall_time=1.0)
+    assert sysid.params == 15000.0 and not sysid.converged and sysid.losses is history
+
+
+def test_scale_factors_as_one_module():
+    p = jaxsbw.paper_params("wet")
+    f = jaxsbw.ScaleFactors.of(p)
+    assert f.as_dict() == {"a": 3.5, "b": 4.0, "c": 7.0}  # Table 1, wet
+    stacked = jaxsbw.stack_params([jaxsbw.paper_params("dry"), p])
+    new = jaxsbw.ScaleFactors.from_array(jnp.array([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]))
+    applied = new.apply(stacked)
+    np.testing.assert_array_equal(jaxsbw.ScaleFactors.of(applied).as_array(), [[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]])
+    assert float(applied.V[1]) == float(p.V)  # nothing else changed
+    # Eq. (48), written out here.
+    assert float(jaxsbw.eq48_current(0.5, 0.01, 20.0, p)) == pytest.approx(3.5 * 0.5 + 4.0 * 0.01 + 7.0 * 20.0)

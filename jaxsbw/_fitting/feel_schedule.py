@@ -24,7 +24,7 @@ from jaxtyping import Array, Float
 from .._model.params import Params, paper_params
 from .._model.schedule import INTERPOLATIONS, FactorSchedule
 from .._simulation.handling import steady_state_handling
-from .optimise import is_converged, make_solver, optimise, warn_unless_converged
+from .optimise import FIT_METHODS, AbstractFitResult, make_solver, optimise, warn_unless_converged
 
 # The steady-state figures a schedule can be tuned to (`jaxsbw.SteadyStateHandling`'s names).
 SCHEDULE_TARGETS: dict[str, str] = dict(
@@ -42,13 +42,15 @@ DEFAULT_SMOOTHNESS = 1e-3
 DEFAULT_REGULARISATION = 0.0
 
 
-class FeelScheduleResult(eqx.Module):
-    """The outcome of [`jaxsbw.tune_feel`][] with `speeds=`: a factor schedule over speed.
+class FeelScheduleResult(AbstractFitResult):
+    """The outcome of [`jaxsbw.tune_feel`][] with `speeds=`: a factor schedule over speed (an
+    [`jaxsbw.AbstractFitResult`][]: `params` is the tuned `Params`, `losses` the `history`).
 
     Fields:
 
-    - `params`: the tuned [`jaxsbw.Params`][], `params.feel_schedule` the schedule; ready for
-      `jaxsbw.simulate` (at any `V`) and `jaxsbw.steady_state_handling`.
+    - `params` (property, the field `tuned`): the tuned [`jaxsbw.Params`][],
+      `params.feel_schedule` the schedule; ready for `jaxsbw.simulate` (at any `V`) and
+      `jaxsbw.steady_state_handling`.
     - `schedule`: that [`jaxsbw.FactorSchedule`][] (multipliers of `params.a, b, c`, -).
     - `speeds` `(K,)` (m/s): the knots, where the targets are met.
     - `targets`, `before`, `after`: dicts of the tuned figures `(K,)` (units in
@@ -59,7 +61,7 @@ class FeelScheduleResult(eqx.Module):
       `jaxsbw.ConvergenceWarning`.
     """
 
-    params: Params
+    tuned: Params
     schedule: FactorSchedule
     speeds: Float[np.ndarray, " K"]
     targets: dict
@@ -70,8 +72,12 @@ class FeelScheduleResult(eqx.Module):
     stop_reason: str
 
     @property
-    def converged(self) -> bool:
-        return is_converged(self.stop_reason)
+    def params(self) -> Params:
+        return self.tuned
+
+    @property
+    def losses(self) -> np.ndarray:
+        return self.history
 
 
 def _check_speeds(speeds) -> np.ndarray:
@@ -152,8 +158,6 @@ def tune_schedule(targets: dict, surface: str = "dry", *, speeds, factors=DEFAUL
                   regularisation: float = DEFAULT_REGULARISATION, method: str = "gauss_newton",
                   max_steps: int = 50, preset: str = "tuned", **overrides) -> FeelScheduleResult:
     """[`jaxsbw.tune_feel`][] with `speeds=`: see there."""
-    from .scale_factors import FIT_METHODS
-
     speeds = _check_speeds(speeds)
     target_values = _check_targets(targets, speeds)
     factors = tuple(factors) if not isinstance(factors, str) else (factors,)
@@ -187,7 +191,7 @@ def tune_schedule(targets: dict, surface: str = "dry", *, speeds, factors=DEFAUL
     )
     u0 = jnp.zeros((len(factors), speeds.size))
     before = np.asarray(eqx.filter_jit(problem.figures)(u0))
-    run = optimise(problem, make_solver(method, rtol=1e-10, atol=1e-12), u0, max_steps=max_steps)
+    run = optimise(problem, make_solver(method, rtol=1e-10, atol=1e-12, allowed=FIT_METHODS), u0, max_steps=max_steps)
     u = run.y
     after = np.asarray(eqx.filter_jit(problem.figures)(u))
     schedule = problem.schedule(u)
@@ -196,7 +200,7 @@ def tune_schedule(targets: dict, surface: str = "dry", *, speeds, factors=DEFAUL
     table = np.stack([float(base.a) * ga, float(base.b) * gb, float(base.c) * gc])
     warn_unless_converged("jaxsbw.tune_feel", run.stop_reason, run.loss, stacklevel=4)
     return FeelScheduleResult(
-        params=params,
+        tuned=params,
         schedule=schedule,
         speeds=speeds,
         targets=target_values,

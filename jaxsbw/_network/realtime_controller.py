@@ -25,8 +25,7 @@ from jaxtyping import Array, Float
 
 from .._custom_types import ParamValue
 from .._model.params import Params
-from .._model.road_feel import eq48_current
-from .._model.schedule import scheduled_factors
+from .._model.road_feel import ScaleFactors, eq48_current
 
 
 class RoadFeelController(eqx.Module):
@@ -63,8 +62,8 @@ class RoadFeelController(eqx.Module):
             raise ValueError(f"cutoff_hz={cutoff_hz!r} is not allowed; it must be None or a finite number > 0 (Hz)")
         self.law = law
         if law is None:
-            # The factors at the parameters' speed (scheduled by speed where params hold a schedule).
-            self.factors = jnp.stack([jnp.asarray(v, dtype=jnp.float64) for v in scheduled_factors(params)])
+            # The factors in effect at the parameters' speed (scheduled where params hold a schedule).
+            self.factors = jnp.asarray(ScaleFactors.in_effect(params).as_array(), dtype=jnp.float64)
         else:
             self.factors = jnp.zeros(3)
         self.dt = float(dt)
