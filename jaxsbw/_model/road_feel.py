@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 
 from .params import Params
+from .schedule import scheduled_factors
 
 
 class ScaleFactors(eqx.Module):
@@ -34,6 +35,12 @@ class ScaleFactors(eqx.Module):
     def from_array(cls, x) -> "ScaleFactors":
         """From an array `(..., 3)` of `(a, b, c)`."""
         return cls(x[..., 0], x[..., 1], x[..., 2])
+
+    @classmethod
+    def in_effect(cls, params: Params) -> "ScaleFactors":
+        """The factors Eq. (48) uses at `params.V`: those of `params`, times the multipliers of
+        `params.feel_schedule` at that speed where there is one (`jaxsbw.FactorSchedule`)."""
+        return cls(*scheduled_factors(params))
 
     def as_array(self):
         """`(..., 3)`: `(a, b, c)` on the last axis."""
@@ -60,9 +67,11 @@ SCALE_FACTOR_UNITS = {"a": "A/cm", "b": "A/rad", "c": "A/(N m)"}
 def eq48_current(x2_cm, delta_fw, tau_e, params: Params):
     """Road-feel current `I_E = a X2 + b delta_fw + c tau_e` (A), Eq. (48).
 
-    `X2` in cm (as the paper's tables quote it), `delta_fw` in rad, `tau_e` in N m.
+    `X2` in cm (as the paper's tables quote it), `delta_fw` in rad, `tau_e` in N m. With
+    `params.feel_schedule` the factors are scheduled by speed, `a(V), b(V), c(V)`
+    (`jaxsbw.FactorSchedule`, docs/tuning.md); without one they are `params.a, b, c`.
     """
-    return ScaleFactors.of(params).current(x2_cm, delta_fw, tau_e)
+    return ScaleFactors.in_effect(params).current(x2_cm, delta_fw, tau_e)
 
 
 class AbstractRoadFeel(eqx.Module):
@@ -92,7 +101,8 @@ class AbstractRoadFeel(eqx.Module):
 
 class Eq48RoadFeel(AbstractRoadFeel):
     """Eq. (48), the default: `I_E = a X2 + b delta_fw + c tau_e` with the factors `a` (A/cm),
-    `b` (A/rad), `c` (A/(N m)) of `Params`."""
+    `b` (A/rad), `c` (A/(N m)) of `Params`, scheduled by speed where `Params.feel_schedule`
+    holds a `jaxsbw.FactorSchedule` (constant in a simulation, whose speed is)."""
 
     linear_in_signals: ClassVar[bool] = True
     weights_outside_params: ClassVar[bool] = False
@@ -119,6 +129,31 @@ class NetworkRoadFeel(AbstractRoadFeel):
     def input_box(self, batch: int):
         box = getattr(self.network, "input_box", None)
         return None if box is None else jnp.broadcast_to(box, (batch,) + box.shape)
+
+
+class SpeedRoadFeel(AbstractRoadFeel):
+    """One network for every scenario that also reads the speed: `network` maps the `(4,)` input
+    `(X2 [cm], delta_fw [rad], tau_e [N m], V [m/s])` of one sample to the current (A), for a
+    law that changes with speed (Eq. 48 with a `jaxsbw.FactorSchedule`), such as a
+    [`jaxsbw.RoadFeelMLP`][] trained by `train_mlp` on `make_dataset(..., with_speed=True)`."""
+
+    network: object
+
+    def current(self, x2_cm, delta_fw, tau_e, params: Params):
+        speed = jnp.broadcast_to(params.V, jnp.shape(x2_cm))  # (B,) in the engine's layout
+        features = jnp.stack([x2_cm, delta_fw, tau_e, speed])
+        if features.ndim == 1:
+            return self.network(features)
+        flat = features.reshape(4, -1)
+        return jax.vmap(self.network, in_axes=-1)(flat).reshape(features.shape[1:])
+
+    def input_box(self, batch: int):
+        # The box's columns in the order of `Trajectory.limits.feel_box`: V after (a, b, c).
+        box = getattr(self.network, "input_box", None)
+        if box is None:
+            return None
+        full = jnp.full((2, 7), jnp.nan).at[:, :3].set(box[:, :3]).at[:, 6].set(box[:, 3])
+        return jnp.broadcast_to(full, (batch, 2, 7))
 
 
 class PerScenarioRoadFeel(AbstractRoadFeel):

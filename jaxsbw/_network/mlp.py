@@ -208,15 +208,17 @@ def add_scale_factors(inputs, surface_or_params):
 
 
 def scale_factors(surface_or_params) -> np.ndarray:
-    """Eq. (48)'s `(a [A/cm], b [A/rad], c [A/(N m)])` of a surface name or a `Params`."""
+    """Eq. (48)'s `(a [A/cm], b [A/rad], c [A/(N m)])` of a surface name or a `Params` (at its
+    speed `V`, where it holds a `jaxsbw.FactorSchedule`)."""
 
     p = paper_params(surface_or_params) if isinstance(surface_or_params, str) else surface_or_params
     if not isinstance(p, Params):
         raise ValueError(
             f"surface_or_params={surface_or_params!r} is not allowed; give a surface name or a jaxsbw.Params"
         )
-    factors = ScaleFactors.of(p)
-    refuse_tracers("scale_factors(params)", factors, "use jaxsbw.ScaleFactors.of(params).as_array() inside jit/vmap/grad")
+    factors = ScaleFactors.in_effect(p)  # at the parameters' speed, where they hold a schedule
+    refuse_tracers("scale_factors(params)", factors,
+                   "use jaxsbw.ScaleFactors.in_effect(params).as_array() inside jit/vmap/grad")
     return np.asarray(factors.as_array(), dtype=np.float64)
 
 

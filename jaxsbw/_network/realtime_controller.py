@@ -62,7 +62,8 @@ class RoadFeelController(eqx.Module):
             raise ValueError(f"cutoff_hz={cutoff_hz!r} is not allowed; it must be None or a finite number > 0 (Hz)")
         self.law = law
         if law is None:
-            self.factors = jnp.asarray(ScaleFactors.of(params).as_array(), dtype=jnp.float64)
+            # The factors in effect at the parameters' speed (scheduled where params hold a schedule).
+            self.factors = jnp.asarray(ScaleFactors.in_effect(params).as_array(), dtype=jnp.float64)
         else:
             self.factors = jnp.zeros(3)
         self.dt = float(dt)
