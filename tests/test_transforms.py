@@ -215,7 +215,7 @@ def test_public_functions_under_jit_work_or_say_what_to_use():
     status = jax.jit(lambda V: jaxsbw.simulate_surfaces(t1=0.01, V=V).status)(12.0)  # throw=True by default
     np.testing.assert_array_equal(status, [0, 0, 0])
     assert bool(jax.jit(lambda V: jaxsbw.simulate(P.replace(V=V), t1=0.01).ok)(12.0))
-    with pytest.raises(ValueError, match=r"scale_factors\(params\) cannot be traced .*; use jnp.stack"):
+    with pytest.raises(ValueError, match=r"scale_factors\(params\) cannot be traced .*; use jaxsbw.ScaleFactors.in_effect"):
         jax.jit(lambda q: jnp.asarray(jaxsbw.scale_factors(q)))(P)
     with pytest.raises(ValueError, match=r"iso8608_road's V cannot be traced .*pass it to simulate\(..., road=\)"):
         jax.jit(lambda V: jnp.asarray(jaxsbw.iso8608_road("C", V=V, t1=0.1)))(10.0)
