@@ -16,9 +16,15 @@ import numpy as np
 
 from .._errors import Status
 from .._model.params import Params
-from .._model.tire import tire_model
 from .adaptive import adaptive_advance
-from .discretisation import ETD_ORDERS, NONLINEAR_ORDER, NONLINEAR_SUBSTEPS, discretise
+from .discretisation import (
+    ETD_ORDERS,
+    FRICTION_SUBSTEPS,
+    NONLINEAR_ORDER,
+    NONLINEAR_SUBSTEPS,
+    discretise,
+    has_forcing,
+)
 from .exponential import exponential_advance
 
 
@@ -29,9 +35,16 @@ class AbstractIntegrator(eqx.Module):
     period; the two properties say what the integrator offers the rest of the engine.
     """
 
+    def constants(self, p: Params, road_trace: bool):
+        """What the integrator computes once per simulation from the parameters (a pytree of
+        arrays, or `None`), such as the exact step's matrices: the engine computes it once and
+        passes it to `advancer`, so that its derivative rules differentiate it once
+        (`_engine/autodiff.py`)."""
+        return None
+
     @abc.abstractmethod
-    def advancer(self, p: Params, road_trace: bool):
-        """`(advance, valid)`: `advance(z, u, I_next, t_k, segment) -> (z, code, steps)`, the
+    def advancer(self, p: Params, road_trace: bool, constants=None):
+        """`(advance, valid)` from `constants` (`self.constants(p, road_trace)` when `None`): `advance(z, u, I_next, t_k, segment) -> (z, code, steps)`, the
         engine's state `(rows, B)` one period on with the voltage `u` (V) held and the error
         integral set to `I_next`, each scenario's status code and the steps taken; `segment`
         `(2, B)` is a road trace's straight line over the period (`None`: the analytic road).
@@ -65,23 +78,34 @@ class Exponential(AbstractIntegrator):
     **Arguments:**
 
     - `substeps`: exponential Runge-Kutta steps per controller period for the nonlinear
-      tires (default 1; the linear tire's step is exact and takes one).
+      tires and friction (default `None`: the measured default, 1 for the tires and
+      `FRICTION_SUBSTEPS` = 8 with friction, docs/engine.md; the linear step, the linear tire's
+      without friction, is exact and takes one).
     - `order`: 4 (ETDRK4, default) or 2 (ETD2RK), for the nonlinear tires.
     """
 
-    substeps: int = eqx.field(default=NONLINEAR_SUBSTEPS, static=True)
+    substeps: int | None = eqx.field(default=None, static=True)
     order: int = eqx.field(default=NONLINEAR_ORDER, static=True)
 
     def __check_init__(self):
-        if not isinstance(self.substeps, (int, np.integer)) or isinstance(self.substeps, bool) or self.substeps < 1:
+        if self.substeps is None:
+            pass
+        elif not isinstance(self.substeps, (int, np.integer)) or isinstance(self.substeps, bool) or self.substeps < 1:
             raise ValueError(f"Exponential(substeps={self.substeps!r}) is not allowed; it must be an integer >= 1")
         if self.order not in ETD_ORDERS:
             raise ValueError(f"Exponential(order={self.order!r}) is not allowed; choose one of {ETD_ORDERS}")
 
-    def advancer(self, p: Params, road_trace: bool):
-        m = self.substeps if tire_model(p.tire).needs_forcing else 1
-        disc = discretise(p, m, self.order, road_trace=road_trace)
-        step = exponential_advance(disc, p, m)
+    def _substeps(self, p: Params) -> int:
+        # Substeps of the nonlinear step: given, or the measured default (friction needs more).
+        default = FRICTION_SUBSTEPS if p.friction_law != "none" else NONLINEAR_SUBSTEPS
+        return (default if self.substeps is None else self.substeps) if has_forcing(p) else 1
+
+    def constants(self, p: Params, road_trace: bool):
+        return discretise(p, self._substeps(p), self.order, road_trace=road_trace)
+
+    def advancer(self, p: Params, road_trace: bool, constants=None):
+        disc = self.constants(p, road_trace) if constants is None else constants
+        step = exponential_advance(disc, p, self._substeps(p))
         ok = jnp.full(jnp.shape(p.V), Status.OK, jnp.int32)
 
         def advance(z, u, error_integral_next, t0, segment=None):
@@ -138,7 +162,7 @@ class Adaptive(AbstractIntegrator):
         if not isinstance(steps, (int, np.integer)) or isinstance(steps, bool) or steps < 1:
             raise ValueError(f"Adaptive(max_steps={steps!r}) is not allowed; it must be an integer >= 1")
 
-    def advancer(self, p: Params, road_trace: bool):
+    def advancer(self, p: Params, road_trace: bool, constants=None):
         return adaptive_advance(p, self), jnp.ones(jnp.shape(p.V), bool)
 
     @property

@@ -58,6 +58,11 @@ class Trajectory(eqx.Module):
       `motor_current` (A) of the front-wheel motor.
     - `road_feel_current` (A): feedback-motor current, Eq. (48) or the network.
     - `feedback_torque` (N m): `Kwm * road_feel_current`, Eq. (49).
+    - `handwheel_torque` (N m): the torque at the driver's hands: the steering robot's with
+      `driver="angle"`, the driver's own with `"torque"` and `"hands"` (docs/model.md section
+      13); with `handwheel="none"` the feedback torque (the hands hold it).
+    - `torsion_bar_torque` (N m): what the handwheel's torque sensor reads (`handwheel="none"`:
+      the feedback torque).
     - `state`: the 14 loop states (see `jaxsbw.STATE_NAMES`) at each sample, `(n, 14)`;
       with `Params.relaxation` 16 (`jaxsbw.state_names(True)`), `(n, 16)`.
     - `status` (int): 0 when the simulation succeeded; see `message`.
@@ -90,6 +95,8 @@ class Trajectory(eqx.Module):
     motor_current: Signal
     road_feel_current: Signal
     feedback_torque: Signal
+    handwheel_torque: Signal
+    torsion_bar_torque: Signal
     state: StateSignal
     status: StatusCodes
     num_steps: StatusCodes
@@ -154,9 +161,10 @@ LOOP_DAMPING_WARNING = 0.02
 class ModelLimits(eqx.Module):
     """The bounds `Trajectory.warnings` checks against, one entry per scenario: `v_max` (V),
     `lateral_limit` (m/s^2: `mu g` for the linear tire, `inf` otherwise), `lr_over_V` (s),
-    `feel_box` `(2, 6)` (the road-feel network's training box over `(X2 [cm], delta_fw [rad],
-    tau_e [N m], a, b, c)`, `nan` where there is none), `abc` `(3,)` (Eq. 48's factors) and
-    `params` (the scenario's [`jaxsbw.Params`][] as simulated, for the loop's modes).
+    `feel_box` `(2, 7)` (the road-feel network's training box over `(X2 [cm], delta_fw [rad],
+    tau_e [N m], a, b, c, V [m/s])`, `nan` where there is none), `abc` `(3,)` (Eq. 48's
+    factors, at the speed where they are scheduled), `speed` (m/s) and `params` (the
+    scenario's [`jaxsbw.Params`][] as simulated, for the loop's modes).
     Indexing (`limits[i]`) indexes every field, as a `Trajectory`'s arrays are indexed."""
 
     v_max: jax.Array
@@ -164,6 +172,7 @@ class ModelLimits(eqx.Module):
     lr_over_V: jax.Array
     feel_box: jax.Array
     abc: jax.Array
+    speed: jax.Array
     params: Params
 
     def __getitem__(self, index):
@@ -223,7 +232,8 @@ def _warnings(traj: "Trajectory", loop_mode) -> tuple:
     abc = traj.limits.abc
     inputs = (("X2", 100 * traj.x2, "cm"), ("delta_fw", traj.delta_fw, "rad"),
               ("tau_e", traj.tau_e, "N m"), ("a", np.full_like(t, abc[0]), "A/cm"),
-              ("b", np.full_like(t, abc[1]), "A/rad"), ("c", np.full_like(t, abc[2]), "A/(N m)"))
+              ("b", np.full_like(t, abc[1]), "A/rad"), ("c", np.full_like(t, abc[2]), "A/(N m)"),
+              ("V", np.full_like(t, traj.limits.speed), "m/s"))
     for j, (name, x, unit) in enumerate(inputs):
         lo, hi = box[0, j], box[1, j]
         outside = (x < lo) | (x > hi)  # False where there is no box (nan)
@@ -293,11 +303,11 @@ def loop_modes(params: Params, single: bool):
 
 
 def _feel_box(road_feel: AbstractRoadFeel, batch):
-    """`(B, 2, 6)`: the training box of the road-feel network's inputs `(X2 [cm], delta_fw
-    [rad], tau_e [N m], a, b, c)`, `nan` where there is none (Eq. 48, a network without a
+    """`(B, 2, 7)`: the training box of the road-feel network's inputs `(X2 [cm], delta_fw
+    [rad], tau_e [N m], a, b, c, V [m/s])`, `nan` where there is none (Eq. 48, a network without a
     stored box, an input it does not take)."""
     box = road_feel.input_box(batch)
-    out = jnp.full((batch, 2, 6), jnp.nan)
+    out = jnp.full((batch, 2, 7), jnp.nan)
     if box is None:
         return out
     return out.at[:, :, : box.shape[-1]].set(jax.lax.stop_gradient(box))
@@ -336,16 +346,27 @@ def _simulate_batch(params: Params, road_feel: AbstractRoadFeel, n: int, dt: flo
     limits = ModelLimits(v_max=params.v_max,
                          lateral_limit=jnp.full_like(params.mu, jnp.inf) if saturates else params.mu * params.g,
                          lr_over_V=params.lr / params.V,
-                         feel_box=_feel_box(road_feel, batch), abc=ScaleFactors.of(params).as_array(),
-                         params=None)  # the caller's, set outside: no output of the program
+                         feel_box=_feel_box(road_feel, batch), abc=ScaleFactors.in_effect(params).as_array(),
+                         speed=params.V, params=None)  # params: the caller's, set outside (no output)
     traj = Trajectory(t=t, **signals, state=state, status=status, num_steps=steps, limits=limits)
     if throw:  # inside a user's jit or vmap: fail at run time, naming the reason and the scenario
         traj = fail_if_status(traj, status, single)
     return jax.tree.map(lambda x: x[0], traj) if single else traj
 
 
+def check_driver_traces(params: Params, steering, steering_torque) -> None:
+    """A driver trace must match `params.driver`: `steering_torque` (N m) the torque driver's,
+    `steering` (rad) the robot's angle or the hands' intended angle."""
+    if steering_torque is not None and params.driver != "torque":
+        raise ValueError(f"steering_torque is not allowed with driver={params.driver!r}; it needs driver='torque' "
+                         "(with handwheel='actuator')")
+    if steering is not None and params.driver == "torque":
+        raise ValueError("steering is not allowed with driver='torque' (the handwheel angle is then a state); give "
+                         "the driver's torque as steering_torque= (N m), or use driver='angle' or 'hands'")
+
+
 def simulate_batch(params: Params, *, t1, dt=None, steering=None, road=None, road_feel=None, integrator="exponential",
-                   progress=False, single=False, throw=False) -> Trajectory:
+                   progress=False, single=False, throw=False, steering_torque=None) -> Trajectory:
     """[`jaxsbw.simulate`][] for `params` whose leaves are `(B,)`: a `Trajectory` with a leading
     axis `B`, without raising for failed scenarios. `road_feel` may be a
     [`jaxsbw.PerScenarioRoadFeel`][];
@@ -358,9 +379,10 @@ def simulate_batch(params: Params, *, t1, dt=None, steering=None, road=None, roa
     road_feel = check_road_feel(road_feel)
     integrator = as_integrator(integrator)
     n, dt, decimation = output_grid(t1, dt, params.ctrl_period)
+    check_driver_traces(params, steering, steering_torque)
     traces = Traces(*(None if x is None else check_trace(name, x, periods=(n - 1) * decimation,
                                                          ctrl_period=params.ctrl_period, rows=rows)
-                      for name, x in (("steering", steering), ("road", road))))
+                      for name, x in (("steering", steering), ("road", road), ("steering_torque", steering_torque))))
     # Concrete values are checked here (ValueError), whatever built the Params; traced ones
     # inside the compiled function.
     check = concrete_leaves_checked(params) + tuple(name for name, x in zip(Traces._fields, traces) if is_traced(x))
@@ -454,6 +476,7 @@ def simulate(
     integrator: AbstractIntegrator | str = "exponential",
     throw: bool = True,
     progress: bool = False,
+    steering_torque: InputTrace | None = None,
 ) -> Trajectory:
     """Simulate the coupled steer-by-wire loop from rest.
 
@@ -472,7 +495,11 @@ def simulate(
       `t1 / ctrl_period + 1` of them (longer traces are cut). The controller reads the angle
       at its samples and computes the rate as an ECU does, `(delta_k - delta_{k-1}) /
       ctrl_period`, zero at `k = 0` (the analytic inputs use their exact derivative).
-      Differentiable with respect to the trace values.
+      Differentiable with respect to the trace values. With `driver="hands"` it is the
+      intended angle the arms pull toward; not with `driver="torque"`.
+    - `steering_torque`: with `driver="torque"` (and `handwheel="actuator"`), `None` for the
+      analytic input (the shape of `steer_input` with amplitude `steer_torque_amp`), or the
+      driver's torque (N m) on the same grid, held first-order between samples.
     - `road`: `None` for the analytic road of `params.road_input`, or road heights (m) on the
       same grid, held first-order between samples (the road's rate is the slope of each
       interval) and integrated exactly with the quarter car; see [`jaxsbw.iso8608_road`][].
@@ -497,7 +524,8 @@ def simulate(
     **Raises:** `ValueError` for a bad argument; `SimulationError` for a failed simulation.
     """
     traj = simulate_batch(params, t1=t1, dt=dt, steering=steering, road=road, road_feel=road_feel,
-                          integrator=integrator, progress=progress, single=True, throw=throw)
+                          integrator=integrator, progress=progress, single=True, throw=throw,
+                          steering_torque=steering_torque)
     if throw and not is_traced(traj.status):
         raise_on_failure(traj)
     return traj
