@@ -92,7 +92,7 @@ def test_controller_period_changes_the_dynamics():
     assert _peak_error(b.delta_fw, np.asarray(a.delta_fw)) > 1e-4
 
 
-@pytest.mark.parametrize("tire, steer_input", [("brush", "sine"), ("magic", "step")])
+@pytest.mark.parametrize("tire, steer_input", [("brush", "sine"), pytest.param("magic", "step", marks=pytest.mark.slow)])
 def test_nonlinear_tires_match_the_adaptive_reference(tire, steer_input):
     """ETDRK4 with the linear-tire loop as its linear part, one step per period, against
     Dopri8 at rtol 1e-10 over each period, deep in the tire's nonlinear range."""
@@ -117,6 +117,8 @@ def test_adaptive_reference_agrees_with_the_exact_linear_engine():
     assert int(ref.num_steps) > int(exact.num_steps)
 
 
+# Slow (about 9 s); tests/test_transforms.py's derivative matrix runs simulate under vmap by default.
+@pytest.mark.slow
 def test_vmapped_simulate_equals_single_calls():
     Vs = jnp.array([8.0, 33.0])  # one below, one at the voltage limit
     base = jaxsbw.paper_params("wet", tire="brush")

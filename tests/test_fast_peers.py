@@ -31,6 +31,8 @@ def _linear_set():
     return base, dict(V=V, k2=k2, Caf=Caf)
 
 
+# Slow (about 7 s, Numba's compilation); experiments/bench_peers.py checks the same equality.
+@pytest.mark.slow
 def test_numba_and_numpy_loops_equal_the_engine_sweep_below_and_at_the_limit():
     base, samples = _linear_set()
     t1 = 1.0

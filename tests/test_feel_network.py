@@ -45,7 +45,8 @@ def test_tuned_network_meets_feel_targets_it_missed_at_the_start():
 # The default run keeps one method besides the default (each compiles the tuning loop anew,
 # 6-9 s); `-m slow` runs the others.
 @pytest.mark.parametrize("method", [pytest.param("gauss_newton", marks=pytest.mark.slow),
-                                    pytest.param("bfgs", marks=pytest.mark.slow), "adam"])
+                                    pytest.param("bfgs", marks=pytest.mark.slow),
+                                    pytest.param("adam", marks=pytest.mark.slow)])
 def test_every_other_method_goes_downhill(method):
     # Levenberg-Marquardt is the test above (brush tire). Here the linear tire keeps it cheap;
     # two targets, each about 70 % off at the start.

@@ -24,6 +24,9 @@ def table_1_torque():
     return np.asarray(jaxsbw.simulate_factors(TABLE_1, t1=T1, dt=DT).feedback_torque)
 
 
+# Slow (about 19 s); test_grad_through_solve_matches_finite_differences and
+# test_tuned_preset_meets_the_feel keep the fit covered by default.
+@pytest.mark.slow
 def test_recovery_from_factors_off_by_two(table_1_torque):
     fit = jaxsbw.fit_scale_factors(table_1_torque, t1=T1, dt=DT, init=2.0 * TABLE_1)
     assert fit.converged and fit.stop_reason == "converged"

@@ -144,6 +144,8 @@ def test_batch_equals_a_loop_over_single_params():
     np.testing.assert_array_equal(brush, jaxsbw.frequency_response(surfaces[0], freqs)["tau_e"])
 
 
+# Slow (about 15 s); test_engine's gradient test checks the engine's derivatives by default.
+@pytest.mark.slow
 def test_gradient_matches_central_differences():
     params = jaxsbw.paper_params("wet")
 

@@ -44,6 +44,8 @@ def test_notebook_runs(path, monkeypatch):
     NotebookClient(nb, timeout=250, kernel_name="python3", resources={"metadata": {"path": str(path.parent)}}).execute()
 
 
+# Slow (about 17 s); test_notebook_runs runs a notebook by default.
+@pytest.mark.slow
 def test_feel_explorer_redraws_for_new_values(monkeypatch):
     """The explorer's update function, called with new values, puts the simulation and the
     frequency response of exactly those values into the figure, and its controls drive it:

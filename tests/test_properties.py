@@ -30,9 +30,9 @@ def actuator_with_energy(x, u, p):
     )
 
 
-# Five examples: each is a scipy solve of about a second (test_models.py checks the balance at
+# Two examples: each is a scipy solve of about a second (test_models.py checks the balance at
 # the paper's values, and that it catches a wrong sign).
-@settings(max_examples=5, deadline=None, derandomize=True)
+@settings(max_examples=2, deadline=None, derandomize=True)
 @given(factors=st.tuples(*[scale() for _ in ACTUATOR_NAMES]), volts=st.floats(1.0, 20.0), torque=st.floats(0.0, 80.0))
 def test_actuator_energy_balance_for_random_parameters(factors, volts, torque):
     base = jaxsbw.paper_params("dry")

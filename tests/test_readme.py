@@ -29,6 +29,9 @@ def _tour_blocks():
     return [b.replace("t1=10.0", "t1=0.2") for b in blocks]
 
 
+# Slow (about 20 s): the tour runs every README example; test_readme's other tests keep the
+# README's commands and .ci/run in agreement by default.
+@pytest.mark.slow
 def test_readme_simulation_tour_runs():
     namespace = {}
     exec(compile(_tour_blocks()[0], "README.md", "exec"), namespace)

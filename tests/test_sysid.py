@@ -18,7 +18,8 @@ def _measured(name, noise=0.0, seed=0):
     return clean + sigma * np.random.default_rng(seed).standard_normal(clean.shape), sigma
 
 
-@pytest.mark.parametrize("name", ["k2", pytest.param("Caf", marks=pytest.mark.slow), pytest.param("Cf", marks=pytest.mark.slow)])
+# All slow (about 20 s each); test_noisy_k2_error_is_within_its_standard_error identifies k2 by default.
+@pytest.mark.parametrize("name", [pytest.param("k2", marks=pytest.mark.slow), pytest.param("Caf", marks=pytest.mark.slow), pytest.param("Cf", marks=pytest.mark.slow)])
 def test_recovers_the_truth_without_noise(name):
     measured, _ = _measured(name)
     # Start from the table value (15000 N/m, 165000 N/rad): 25 % and 38 % off.

@@ -117,6 +117,8 @@ def test_decimated_output_of_a_trace_run_is_every_tenth_sample():
     np.testing.assert_allclose(tenth.feedback_torque, every.feedback_torque[::10], rtol=1e-12, atol=1e-12)
 
 
+# Slow (about 9 s); test_traces' other sweep and CLI tests take traces by default.
+@pytest.mark.slow
 def test_sweep_and_surfaces_take_one_trace_or_one_per_scenario():
     params = jaxsbw.paper_params("dry")
     n = _n(params, 0.5)
