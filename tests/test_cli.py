@@ -6,6 +6,8 @@ import sys
 import numpy as np
 import pytest
 
+import jaxsbw._fitting.dataset
+import jaxsbw._fitting.scale_factors
 from jaxsbw._cli import main
 from jaxsbw._files import MANIFEST_NAME, verify_output_dir
 
@@ -160,3 +162,32 @@ def test_simulate_prints_where_the_result_leaves_the_model(tmp_path, capsys):
     assert any("motor voltage at the limit" in line for line in lines)
     assert any("beyond mu g" in line for line in lines)
     assert all(line.startswith("  warning (icy): t = ") for line in lines)
+
+
+class _Stop(Exception):
+    """Raised by a stand-in for the library call: what the command passed it is recorded."""
+
+
+@pytest.mark.parametrize("command", ["fit", "train"])
+def test_fit_and_train_take_the_integrator(command, tmp_path, capsys, monkeypatch):
+    argv = [command, "--out", str(tmp_path / "never")] + (["--target", "feel", "--t1", "0.01"] if command == "fit"
+                                                         else ["--t1", "0.01", "--n-scenarios", "3"])
+    # A bad name: argparse's one line, naming the option and what is allowed.
+    assert main(argv + ["--integrator", "rk4"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "--integrator: invalid choice: 'rk4'" in err
+    assert "'exponential', 'adaptive'" in err
+    # A good one reaches the library call that simulates (the call is stopped there).
+    seen = {}
+
+    def stand_in(*args, integrator, **kwargs):
+        seen["integrator"] = integrator
+        raise _Stop
+
+    module, name = ((jaxsbw._fitting.scale_factors, "fit_scale_factors") if command == "fit"
+                    else (jaxsbw._fitting.dataset, "make_dataset"))
+    monkeypatch.setattr(module, name, stand_in)
+    with pytest.raises(_Stop):
+        main(argv + ["--integrator", "adaptive"])
+    assert seen == {"integrator": "adaptive"}
+    assert not (tmp_path / "never").exists()

@@ -207,3 +207,60 @@ def test_scale_factors_as_one_module():
     assert float(applied.V[1]) == float(p.V)  # nothing else changed
     # Eq. (48), written out here.
     assert float(jaxsbw.eq48_current(0.5, 0.01, 20.0, p)) == pytest.approx(3.5 * 0.5 + 4.0 * 0.01 + 7.0 * 20.0)
+
+
+# --- `integrator=` on the fitting entry points ---------------------------------------------
+
+
+class _Reached(Exception):
+    """Raised by `_Probe`: the integrator given to an entry point reached the engine."""
+
+
+class _Probe(jaxsbw.AbstractIntegrator):
+    # An integrator that stops the simulation where the engine first asks it for anything.
+    def constants(self, p, road_trace):
+        raise _Reached
+
+    def advancer(self, p, road_trace, constants=None):
+        raise _Reached
+
+    oscillator_inputs = True
+    per_scenario_derivatives = True
+    block_method = False
+
+
+_TABLE_1 = np.array([[5.0, 2.0, 10.0], [3.5, 4.0, 7.0], [2.0, 6.0, 3.0]])
+_T1_FIT = 0.01  # s: 11 samples on the controller's grid
+_FITTING_ENTRY_POINTS = {
+    "simulate_factors": lambda integrator: jaxsbw.simulate_factors(_TABLE_1, t1=_T1_FIT, integrator=integrator),
+    "fit_loss": lambda integrator: jaxsbw.fit_loss(_TABLE_1, np.zeros((3, 11)), t1=_T1_FIT, integrator=integrator),
+    "make_fit_loss": lambda integrator: jaxsbw.make_fit_loss(np.zeros((3, 11)), t1=_T1_FIT, integrator=integrator),
+    "closed_form_factors": lambda integrator: jaxsbw.closed_form_factors(np.zeros((3, 11)), t1=_T1_FIT,
+                                                                         integrator=integrator),
+    "make_dataset": lambda integrator: jaxsbw.make_dataset("dry", n_scenarios=2, t1=_T1_FIT, seed=0, subsample=1,
+                                                           integrator=integrator),
+}
+
+
+@pytest.mark.parametrize("entry", sorted(_FITTING_ENTRY_POINTS))
+def test_the_fitting_entry_points_take_an_integrator(entry):
+    run = _FITTING_ENTRY_POINTS[entry]
+    with pytest.raises(ValueError, match=r"^integrator='rk4' is not allowed; it must be jaxsbw.Exponential") as info:
+        run("rk4")
+    assert "\n" not in str(info.value)
+    # The object itself reaches the engine (not a default put in its place).
+    with pytest.raises(_Reached):
+        run(_Probe())
+
+
+@pytest.mark.slow  # 8 s on two shared cores: a diffrax program to compile
+def test_simulate_factors_adaptive_shorthand_equals_the_object():
+    # One diffrax program: the shorthand becomes an equal object before anything compiles.
+    wet = _TABLE_1[1:2]
+    by_name = jaxsbw.simulate_factors(wet, surfaces=("wet",), t1=_T1_FIT, integrator="adaptive")
+    _same(by_name, jaxsbw.simulate_factors(wet, surfaces=("wet",), t1=_T1_FIT, integrator=jaxsbw.Adaptive()))
+    # ... and it is the adaptive reference, not the exponential step: near it, not equal to it.
+    exponential = jaxsbw.simulate_factors(wet, surfaces=("wet",), t1=_T1_FIT)
+    assert int(np.sum(by_name.num_steps)) > int(np.sum(exponential.num_steps))
+    torque = np.asarray(exponential.feedback_torque)
+    np.testing.assert_allclose(by_name.feedback_torque, torque, rtol=0, atol=1e-6 * np.max(np.abs(torque)))

@@ -1,6 +1,7 @@
 """`jaxsbw fit`: fit Eq. (48)'s scale factors to a torque file or to the road-feel objective.
 
-    jaxsbw fit --target FILE|feel [--surface dry|wet|icy|all] [--t1 10] [--dt 0.001] --out DIR
+    jaxsbw fit --target FILE|feel [--surface dry|wet|icy|all] [--t1 10] [--dt 0.001]
+               [--integrator exponential|adaptive] --out DIR
 
 A target FILE is a CSV (lines starting with `#` are comments) with a column `t` and one
 column `feedback_torque_<surface>` (N m) per fitted surface, on the grid 0, dt, ..., t1;
@@ -18,6 +19,7 @@ from .._config import VERSION
 from .common import (
     OUT_HELP,
     add_accept_option,
+    add_integrator_option,
     add_model_options,
     add_set_option,
     convergence_status,
@@ -40,6 +42,7 @@ def add_fit_parser(subparsers) -> None:
     p.add_argument("--init", "--preset", dest="init", default="paper", choices=PRESETS,
                    help="starting factors: the paper's Table 1 (default) or the tuned preset (docs/tuning.md)")
     p.add_argument("--max-steps", type=int, default=50, help="iteration limit")
+    add_integrator_option(p)
     add_set_option(p)
     add_model_options(p, preset=False, throw=False)
     add_accept_option(p)
@@ -137,13 +140,16 @@ def _run_fit(args) -> int:
         warnings.simplefilter("ignore", ConvergenceWarning)
         fit = fit_scale_factors(
             target, surfaces=surfaces, t1=args.t1, dt=args.dt, init=init, method=args.method,
-            max_steps=args.max_steps, **inputs, **overrides,
+            max_steps=args.max_steps, integrator=args.integrator, **inputs, **overrides,
         )
-    before = simulate_factors(init, surfaces=surfaces, t1=args.t1, dt=args.dt, **inputs, **overrides)
-    after = simulate_factors(fit.scale_factors, surfaces=surfaces, t1=args.t1, dt=args.dt, **inputs, **overrides)
+    before = simulate_factors(init, surfaces=surfaces, t1=args.t1, dt=args.dt, integrator=args.integrator, **inputs,
+                              **overrides)
+    after = simulate_factors(fit.scale_factors, surfaces=surfaces, t1=args.t1, dt=args.dt,
+                             integrator=args.integrator, **inputs, **overrides)
     summary = fit.as_dict()
     summary["target"] = str(args.target)
     summary["init"] = args.init
+    summary["integrator"] = args.integrator
 
     summary["jaxsbw_version"] = VERSION
     summary["overrides"] = overrides

@@ -8,7 +8,7 @@ import numpy as np
 
 from .._fitting.optimise import TRAIN_METHODS
 from .._model.params import SURFACES
-from .common import OUT_HELP, add_accept_option, convergence_status
+from .common import OUT_HELP, add_accept_option, add_integrator_option, convergence_status
 
 CLI_SURFACES = SURFACES + ("all",)
 
@@ -35,6 +35,7 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=1000, help="maximum training iterations")
     p.add_argument("--patience", type=int, default=200, help="early-stopping patience (iterations)")
     p.add_argument("--seed", type=int, default=0, help="seed of data draws and initial weights")
+    add_integrator_option(p)
     add_accept_option(p)
     p.set_defaults(run=run_train)
     return p
@@ -60,7 +61,7 @@ def _datasets(surfaces, args, with_factors):
     for k, s in enumerate(surfaces):
         print(f"simulating {args.n_scenarios} scenarios on {s} (t1={args.t1} s) ...", flush=True)
         x, y = make_dataset(s, n_scenarios=args.n_scenarios, t1=args.t1, seed=args.seed + 1000 * k,
-                            subsample=args.subsample)
+                            subsample=args.subsample, integrator=args.integrator)
         split = split_by_scenario(x, y, n_scenarios=args.n_scenarios, seed=args.seed)
         for name, (xi, yi) in zip(parts, split):
             parts[name].append((add_scale_factors(xi, s) if with_factors else xi, yi))
@@ -98,8 +99,8 @@ def _train_one(name, surfaces, args, with_factors):
     # Fig. 10 kind: target and network current over time, on the surface's default manoeuvre.
     params = paper_params(surfaces[0])
     net = SurfaceRoadFeel(model, scale_factors(params)) if with_factors else model
-    ref = simulate(params, t1=args.t1)
-    out = simulate(params, t1=args.t1, road_feel=net)
+    ref = simulate(params, t1=args.t1, integrator=args.integrator)
+    out = simulate(params, t1=args.t1, road_feel=net, integrator=args.integrator)
     return model, hist, (np.asarray(ref.t), np.asarray(ref.road_feel_current), np.asarray(out.road_feel_current))
 
 

@@ -15,6 +15,7 @@ import jax
 import numpy as np
 
 from .._config import require_x64
+from .._engine.integrator import as_integrator
 from .._model.params import SURFACES, numeric_names, paper_params, stack_params
 from .._simulation.simulate import simulate_batch
 from .._simulation.validation import check_int, raise_on_failure
@@ -64,6 +65,7 @@ def make_dataset(
     subsample: int = 10,
     ranges: dict | None = None,
     with_speed: bool = False,
+    integrator="exponential",
     **overrides,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Simulated `(inputs, targets)` for one surface, Eq. (48) as target.
@@ -82,6 +84,7 @@ def make_dataset(
     - `with_speed`: add each scenario's speed `V` (m/s) as a fourth column, for a network of a
       law that changes with speed (`feel_schedule=` among the overrides; `jaxsbw.SpeedRoadFeel`
       runs such a network in the loop).
+    - `integrator`: as in [`jaxsbw.simulate`][] (an [`jaxsbw.AbstractIntegrator`][], or its name).
     - `**overrides`: fixed `Params` overrides for every scenario.
 
     **Returns:** `inputs` `(n_scenarios * n_per, 3)` with columns `(X2 [cm], delta_fw [rad],
@@ -96,9 +99,10 @@ def make_dataset(
         raise ValueError(f"surface={surface!r} is not allowed; choose one of {SURFACES}")
     for name, value, minimum in (("n_scenarios", n_scenarios, 1), ("subsample", subsample, 1), ("seed", seed, 0)):
         check_int(name, value, minimum)
+    integrator = as_integrator(integrator)
     params = stack_params(sample_scenarios(surface, n_scenarios=n_scenarios, seed=seed, ranges=ranges, **overrides))
     # One batched simulation; failures are reported per scenario.
-    traj = simulate_batch(params, t1=t1, dt=dt)
+    traj = simulate_batch(params, t1=t1, dt=dt, integrator=integrator)
     raise_on_failure(traj, labels=[f"scenario {k}" for k in range(n_scenarios)])
     # Skip t = 0: every trajectory starts from rest at the same point.
     sl = slice(subsample, None, subsample)

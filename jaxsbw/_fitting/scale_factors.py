@@ -338,6 +338,7 @@ def _check_target(target, surfaces, n):
 def _build_problem(target, surfaces, t1, dt, init, overrides, steering=None, road=None, integrator="exponential"):
     """`(problem, surfaces, init, trajectory at init)` of a scale-factor fit, every input checked."""
     require_x64()
+    integrator = as_integrator(integrator)
     surfaces = _check_surfaces(surfaces)
     params = [paper_params(s, **overrides) for s in surfaces]
     n, dt, _ = output_grid(t1, dt, params[0].ctrl_period)
@@ -451,8 +452,7 @@ def fit_scale_factors(
     start = time.perf_counter()
     solver = make_solver(method, rtol=rtol, atol=atol, learning_rate=learning_rate, allowed=ScaleFactorProblem.METHODS)
     max_steps = check_int("max_steps", max_steps, 1)
-    problem, surfaces, init, _ = _build_problem(target, surfaces, t1, dt, init, overrides, steering, road,
-                                                as_integrator(integrator))
+    problem, surfaces, init, _ = _build_problem(target, surfaces, t1, dt, init, overrides, steering, road, integrator)
     run = solve(problem, solver, init / problem.scale, max_steps=max_steps,
                 advice=lambda r: _advice(problem, r.y * problem.scale, surfaces, r.loss))
     history, reason = run.loss, run.stop_reason
@@ -550,25 +550,29 @@ def _standard_errors(problem: ScaleFactorProblem, factors):
     return se, rms
 
 
-def fit_loss(factors, target, *, surfaces=SURFACES, t1: float, dt: float | None = None, **overrides):
+def fit_loss(factors, target, *, surfaces=SURFACES, t1: float, dt: float | None = None, integrator="exponential",
+             **overrides):
     """The loss [`jaxsbw.fit_scale_factors`][] minimises, as a differentiable function of
     the factors `(len(surfaces), 3)` (for gradient checks and custom optimisers).
 
     It simulates inside: `jax.grad(fit_loss)` differentiates through the simulation.
+    `integrator`: as in [`jaxsbw.simulate`][] (an [`jaxsbw.AbstractIntegrator`][], or its name).
     """
-    problem, _, _, _ = _build_problem(target, surfaces, t1, dt, None, overrides)
+    problem, _, _, _ = _build_problem(target, surfaces, t1, dt, None, overrides, integrator=integrator)
     return problem.loss(jnp.asarray(factors, dtype=jnp.float64))
 
 
-def make_fit_loss(target, *, surfaces=SURFACES, t1: float, dt: float | None = None, **overrides):
+def make_fit_loss(target, *, surfaces=SURFACES, t1: float, dt: float | None = None, integrator="exponential",
+                  **overrides):
     """`(loss, init)`: the loss of [`jaxsbw.fit_scale_factors`][] as a function of the factors
     `(len(surfaces), 3)` (A/cm, A/rad, A/(N m)) alone, and Table 1's factors as a start.
 
     Unlike [`jaxsbw.fit_loss`][], which builds the problem from concrete values at every call,
     `loss` is an `eqx.Module` holding the built problem: `jax.jit(jax.grad(loss))` compiles
     once and runs under any transformation (custom optimisers, gradient checks).
+    `integrator`: as in [`jaxsbw.simulate`][] (an [`jaxsbw.AbstractIntegrator`][], or its name).
     """
-    problem, _, init, _ = _build_problem(target, surfaces, t1, dt, None, overrides)
+    problem, _, init, _ = _build_problem(target, surfaces, t1, dt, None, overrides, integrator=integrator)
     return _Loss(problem), np.asarray(init)
 
 
@@ -579,14 +583,18 @@ class _Loss(eqx.Module):
         return self.problem.loss(factors)
 
 
-def closed_form_factors(target, *, surfaces=SURFACES, t1: float, dt: float | None = None, **overrides):
+def closed_form_factors(target, *, surfaces=SURFACES, t1: float, dt: float | None = None, integrator="exponential",
+                        **overrides):
     """The least-squares oracle: `(a, b, c)` per surface by `numpy.linalg.lstsq` of the
     torque target on `Kwm (X2 [cm], delta_fw, tau_e)`, the simulated regressors (Eqs. 48-49).
 
     **Returns:** `(factors, standard_errors)`, both `(len(surfaces), 3)`, the latter the
     textbook $\\sqrt{\\mathrm{diag}(s^2 (X^\\top X)^{-1})}$ with $s^2 = \\mathrm{RSS}/(n-3)$.
+
+    `integrator` simulates the regressors: as in [`jaxsbw.simulate`][] (an
+    [`jaxsbw.AbstractIntegrator`][], or its name).
     """
-    problem, surfaces, init, traj = _build_problem(target, surfaces, t1, dt, None, overrides)
+    problem, surfaces, init, traj = _build_problem(target, surfaces, t1, dt, None, overrides, integrator=integrator)
     if isinstance(problem.target, FeelObjective):
         raise ValueError("closed_form_factors needs a torque target array, not a feel objective")
     basis = _basis(traj, problem.base)
@@ -602,16 +610,17 @@ def closed_form_factors(target, *, surfaces=SURFACES, t1: float, dt: float | Non
 
 
 def simulate_factors(factors, *, surfaces=SURFACES, t1: float, dt: float | None = None, steering=None, road=None,
-                     **overrides):
+                     integrator="exponential", **overrides):
     """The stacked trajectories of `surfaces` with scale factors `factors` `(S, 3)`
     (a leading surface axis on every field, as [`jaxsbw.simulate_surfaces`][]); `steering`,
-    `road` as in [`jaxsbw.fit_scale_factors`][]."""
+    `road`, `integrator` as in [`jaxsbw.fit_scale_factors`][]."""
+    integrator = as_integrator(integrator)
     surfaces = _check_surfaces(surfaces)
     base = stack_params([paper_params(s, **overrides) for s in surfaces])
     n, dt, _ = output_grid(t1, dt, base.ctrl_period)
     factors = _check_factors("factors", factors, len(surfaces))
     steering, road = _check_inputs(steering, road, base, n, dt)
-    traj = _simulate_jit(base, jnp.asarray(factors), float(t1), dt, steering, road)
+    traj = _simulate_jit(base, jnp.asarray(factors), float(t1), dt, steering, road, integrator)
     raise_on_failure(traj, labels=[f"surface {s!r}" for s in surfaces])
     return traj
 
