@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import jaxsbw
+from jaxsbw._model.friction import FRICTION_SUBSTEPS, friction_needs_forcing, friction_substeps_needed
 
 T1 = 0.02  # s: 20 controller periods, enough to compare and cheap to compile
 
@@ -142,6 +143,19 @@ def test_the_tires_say_what_they_need():
     general = jaxsbw.AbstractTire.axle_forces(linear, af, ar, p, jaxsbw.axle_loads(p))
     np.testing.assert_allclose(printed, general, rtol=1e-13)
 
+
+
+def test_the_friction_says_what_it_needs():
+    assert FRICTION_SUBSTEPS == 8  # the measured figure docs/engine.md states
+    for law, forcing, substeps in (("none", False, 1), ("coulomb", True, 8), ("dahl", True, 8)):
+        p = jaxsbw.paper_params("dry", friction_law=law)
+        assert friction_needs_forcing(p) is forcing and friction_substeps_needed(p) == substeps
+        # The exponential step asks the friction model (and the tire) for its substeps; a given
+        # number overrides the default wherever there is a forcing.
+        assert jaxsbw.Exponential()._substeps(p) == substeps
+        assert jaxsbw.Exponential(substeps=3)._substeps(p) == (3 if forcing else 1)
+        brush = jaxsbw.paper_params("dry", friction_law=law, tire="brush")
+        assert jaxsbw.Exponential()._substeps(brush) == substeps
 
 # --- Fitting: one problem shape, one result shape, the methods in one place ------------------
 

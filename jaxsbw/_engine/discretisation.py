@@ -7,6 +7,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from .._model.friction import friction_needs_forcing
 from .._model.params import Params
 from .._model.tire import tire_model
 from .expm import balanced_expm
@@ -19,18 +20,10 @@ NONLINEAR_ORDER = 4
 ETD_ORDERS = (4, 2)  # ETDRK4, ETD2RK
 NONLINEAR_SUBSTEPS = 1
 
-# Substeps of the exponential integrator per period when friction is modelled, by measurement
-# (docs/engine.md, experiments/friction_substeps.py): the smooth Coulomb law is steep near zero
-# rate (at the kingpin 20 N m over 0.0067 rad/s, a damper 75 times the wheel's Bt), and ETDRK4
-# treats it explicitly. The error falls as the fourth power of the substep; with 8 substeps
-# (0.125 ms) every signal of a 2 Hz torque-driven run with column and rack friction stays within
-# 1e-6 of its peak from the adaptive reference (4 substeps: 8.7e-6).
-FRICTION_SUBSTEPS = 8
-
-
 def has_forcing(params: Params) -> bool:
-    """Whether the steering step has a nonlinear forcing: a nonlinear tire, or friction."""
-    return tire_model(params.tire).needs_forcing or params.friction_law != "none"
+    """Whether the steering step has a nonlinear forcing: a nonlinear tire, or friction (each
+    says so itself: `AbstractTire.needs_forcing`, `friction_needs_forcing`)."""
+    return tire_model(params.tire).needs_forcing or friction_needs_forcing(params)
 
 
 class Discretisation(eqx.Module):

@@ -15,11 +15,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._errors import Status
+from .._model.friction import friction_substeps_needed
 from .._model.params import Params
 from .adaptive import adaptive_advance
 from .discretisation import (
     ETD_ORDERS,
-    FRICTION_SUBSTEPS,
     NONLINEAR_ORDER,
     NONLINEAR_SUBSTEPS,
     discretise,
@@ -79,7 +79,7 @@ class Exponential(AbstractIntegrator):
 
     - `substeps`: exponential Runge-Kutta steps per controller period for the nonlinear
       tires and friction (default `None`: the measured default, 1 for the tires and
-      `FRICTION_SUBSTEPS` = 8 with friction, docs/engine.md; the linear step, the linear tire's
+      `FRICTION_SUBSTEPS` = 8 with friction (`_model/friction.py`, docs/engine.md); the linear step, the linear tire's
       without friction, is exact and takes one).
     - `order`: 4 (ETDRK4, default) or 2 (ETD2RK), for the nonlinear tires.
     """
@@ -96,8 +96,9 @@ class Exponential(AbstractIntegrator):
             raise ValueError(f"Exponential(order={self.order!r}) is not allowed; choose one of {ETD_ORDERS}")
 
     def _substeps(self, p: Params) -> int:
-        # Substeps of the nonlinear step: given, or the measured default (friction needs more).
-        default = FRICTION_SUBSTEPS if p.friction_law != "none" else NONLINEAR_SUBSTEPS
+        # Substeps of the nonlinear step: given, or the measured default, the tires' or more
+        # where the friction model says it needs more.
+        default = max(NONLINEAR_SUBSTEPS, friction_substeps_needed(p))
         return (default if self.substeps is None else self.substeps) if has_forcing(p) else 1
 
     def constants(self, p: Params, road_trace: bool):

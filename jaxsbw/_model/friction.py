@@ -27,6 +27,26 @@ import jax.numpy as jnp
 
 from .params import Params
 
+# The exponential integrator's substeps per controller period friction needs, by measurement
+# (docs/engine.md, experiments/friction_substeps.py): the smooth Coulomb law is steep near zero
+# rate (at the kingpin 20 N m over 0.0067 rad/s, a damper 75 times the wheel's Bt), and ETDRK4
+# treats it explicitly. The error falls as the fourth power of the substep; with 8 substeps
+# (0.125 ms) every signal of a 2 Hz torque-driven run with column and rack friction stays within
+# 1e-6 of its peak from the adaptive reference (4 substeps: 8.7e-6).
+FRICTION_SUBSTEPS = 8
+
+
+def friction_needs_forcing(params: Params) -> bool:
+    """Whether friction adds a nonlinear forcing to the steering (either law; not `"none"`),
+    as a tire says so of itself (`AbstractTire.needs_forcing`)."""
+    return params.friction_law != "none"
+
+
+def friction_substeps_needed(params: Params) -> int:
+    """The exponential integrator's steps per controller period that friction needs:
+    `FRICTION_SUBSTEPS` (8) with either law, 1 without friction (docs/engine.md)."""
+    return FRICTION_SUBSTEPS if friction_needs_forcing(params) else 1
+
 
 def friction_states(params: Params) -> tuple[str, ...]:
     """The loop states friction adds: `rack_bristle` and, with `handwheel="actuator"`,
