@@ -73,6 +73,18 @@ def test_minimisers_lower_the_loss_through_the_simulation(table_1_torque, method
     assert float(loss(jnp.asarray(fit.scale_factors))) == pytest.approx(fit.loss, rel=1e-9)
 
 
+def test_fit_loss_is_make_fit_loss_in_one_call(table_1_torque):
+    x = 1.3 * TABLE_1
+    loss, init = make_fit_loss(table_1_torque, t1=T1, dt=DT)
+    once = jaxsbw.fit_loss(x, table_1_torque, t1=T1, dt=DT)
+    assert float(once) == float(loss(jnp.asarray(x)))  # one implementation: the same bits
+    np.testing.assert_array_equal(init, [jaxsbw.ScaleFactors.of(jaxsbw.paper_params(s)).as_array()
+                                         for s in jaxsbw.SURFACES])
+    # The torque is linear in the factors: 30 % too large everywhere is a relative mean squared
+    # error of 0.3^2 on each of the three surfaces.
+    assert float(once) == pytest.approx(3 * 0.3**2, rel=1e-9)
+
+
 def _central_difference(f, x, rel_step=1e-4):
     g = np.zeros_like(x)
     for idx in np.ndindex(x.shape):

@@ -550,33 +550,42 @@ def _standard_errors(problem: ScaleFactorProblem, factors):
     return se, rms
 
 
-def fit_loss(factors, target, *, surfaces=SURFACES, t1: float, dt: float | None = None, integrator="exponential",
-             **overrides):
-    """The loss [`jaxsbw.fit_scale_factors`][] minimises, as a differentiable function of
-    the factors `(len(surfaces), 3)` (for gradient checks and custom optimisers).
-
-    It simulates inside: `jax.grad(fit_loss)` differentiates through the simulation.
-    `integrator`: as in [`jaxsbw.simulate`][] (an [`jaxsbw.AbstractIntegrator`][], or its name).
-    """
-    problem, _, _, _ = _build_problem(target, surfaces, t1, dt, None, overrides, integrator=integrator)
-    return problem.loss(jnp.asarray(factors, dtype=jnp.float64))
-
-
 def make_fit_loss(target, *, surfaces=SURFACES, t1: float, dt: float | None = None, integrator="exponential",
                   **overrides):
-    """`(loss, init)`: the loss of [`jaxsbw.fit_scale_factors`][] as a function of the factors
-    `(len(surfaces), 3)` (A/cm, A/rad, A/(N m)) alone, and Table 1's factors as a start.
+    """`(loss, init)`: the loss [`jaxsbw.fit_scale_factors`][] minimises (dimensionless, the sum
+    over surfaces of the relative mean squared torque error, or the feel residuals' sum of
+    squares) as a function of the factors `(len(surfaces), 3)` (A/cm, A/rad, A/(N m)) alone,
+    and the starting factors `(len(surfaces), 3)` (Table 1's, or those `**overrides` give).
 
-    Unlike [`jaxsbw.fit_loss`][], which builds the problem from concrete values at every call,
-    `loss` is an `eqx.Module` holding the built problem: `jax.jit(jax.grad(loss))` compiles
-    once and runs under any transformation (custom optimisers, gradient checks).
-    `integrator`: as in [`jaxsbw.simulate`][] (an [`jaxsbw.AbstractIntegrator`][], or its name).
+    The one implementation of the loss: [`jaxsbw.fit_loss`][] is its one-call form. Use this
+    one wherever the loss is evaluated more than once (custom optimisers, gradient checks,
+    scans): the problem is checked and built once here, and `loss` is an `eqx.Module` holding
+    it, so `jax.jit(jax.grad(loss))` compiles once and runs under any transformation.
+
+    **Arguments:** `target`, `surfaces`, `t1`, `dt` (s), `**overrides` as in
+    [`jaxsbw.fit_scale_factors`][]; `integrator`: as in [`jaxsbw.simulate`][] (an
+    [`jaxsbw.AbstractIntegrator`][], or its name).
     """
     problem, _, init, _ = _build_problem(target, surfaces, t1, dt, None, overrides, integrator=integrator)
     return _Loss(problem), np.asarray(init)
 
 
+def fit_loss(factors, target, *, surfaces=SURFACES, t1: float, dt: float | None = None, integrator="exponential",
+             **overrides):
+    """The loss of [`jaxsbw.make_fit_loss`][] at `factors` `(len(surfaces), 3)` in one call
+    (dimensionless): `make_fit_loss(target, ...)[0](factors)`.
+
+    For a single evaluation or a single `jax.grad(fit_loss)(factors, target, ...)`, which
+    differentiates through the simulation. Every call checks and builds the problem again
+    (one simulation at the starting factors besides the loss's own), so a loop of calls should
+    take [`jaxsbw.make_fit_loss`][] instead. Arguments as there.
+    """
+    loss, _ = make_fit_loss(target, surfaces=surfaces, t1=t1, dt=dt, integrator=integrator, **overrides)
+    return loss(jnp.asarray(factors, dtype=jnp.float64))
+
+
 class _Loss(eqx.Module):
+    # make_fit_loss's loss: the built problem, called on the factors.
     problem: ScaleFactorProblem
 
     def __call__(self, factors):
