@@ -35,8 +35,8 @@ from .discretisation import discretise
 from .exponential import exponential_advance
 from .integrator import Exponential
 from .loop import Sample
-from .road_feel import signals_function
 from .sampling import sampled_controller
+from .signals import signals_function
 from .state import engine_rows, initial_state
 
 BLOCK = 64  # samples per block, L

@@ -43,8 +43,8 @@ from .._model.position_controller import next_error_integral
 from .._model.road_feel import ScaleFactors
 from .autodiff import ScanProgram, per_scenario_jvp
 from .integrator import AbstractIntegrator
-from .road_feel import signals_function
 from .sampling import Traces, hold_handwheel, sample_at, sampled_controller
+from .signals import signals_function
 from .state import ROAD_ROWS, engine_rows, initial_state, within_bounds
 
 # The steering matrix puts the bicycle's input column at the actuator's last state.
