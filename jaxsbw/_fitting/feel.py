@@ -25,9 +25,6 @@ from .._model.bicycle import bicycle_state_space
 from .._model.params import Params, paper_params, stack_params
 from .._model.road_feel import ScaleFactors
 from .._simulation.validation import output_grid
-from .optimise import FIT_METHODS, AbstractFitResult, make_solver
-from .problem import AbstractFitProblem, solve
-from .scale_factors import simulate_with_factors
 from .feel_schedule import (
     DEFAULT_FACTORS,
     DEFAULT_REGULARISATION,
@@ -35,6 +32,9 @@ from .feel_schedule import (
     FeelScheduleResult,
     tune_schedule,
 )
+from .optimise import FIT_METHODS, AbstractFitResult, make_solver
+from .problem import AbstractFitProblem, solve
+from .scale_factors import simulate_with_factors
 
 G = 9.81  # m/s^2 per g, as the default `Params.g`
 WEAVE_SPEED = 100.0 / 3.6  # m/s
