@@ -239,3 +239,25 @@ def test_cli_set_reaches_the_structural_fields():
     out = parse_overrides(["handwheel=actuator", "driver=hands", "friction_law=dahl", "column_friction=0.4"])
     assert out == dict(handwheel="actuator", driver="hands", friction_law="dahl", column_friction=0.4)
     assert jaxsbw.paper_params("dry", **out).friction_law == "dahl"
+
+
+def test_cli_takes_a_driver_torque_trace_with_its_units(tmp_path, capsys):
+    from jaxsbw._cli.main import main
+
+    t = np.arange(0, 51) * 1e-3
+    trace = tmp_path / "torque.csv"
+    trace.write_text("t [s],T_d [N cm]\n" + "\n".join(f"{a:g},{150.0 * np.sin(20 * a):.12g}" for a in t) + "\n")
+    out = tmp_path / "out"
+    argv = ["simulate", "--surface", "dry", "--t1", "0.05", "--set", "handwheel=actuator", "--set", "driver=torque",
+            "--steering-torque", str(trace), "--out", str(out)]
+    assert main(argv) == 0
+    assert "T_d [N cm] converted to N m (x 0.01)" in capsys.readouterr().out
+    lines = (out / "trajectory_dry.csv").read_text().splitlines()
+    header = next(ln for ln in lines if ln.startswith("t")).split(",")
+    data = np.array([[float(v) for v in ln.split(",")] for ln in lines[lines.index(",".join(header)) + 1:]])
+    column = next(i for i, name in enumerate(header) if name.startswith("handwheel_torque"))
+    # With driver="torque" the torque at the hands is the driver's own: the trace, in N m.
+    np.testing.assert_allclose(data[:, column], 1.5 * np.sin(20 * t), rtol=1e-9, atol=1e-12)
+    # One surface only, said in one line.
+    assert main(argv[:2] + ["all"] + argv[3:-1] + [str(tmp_path / "out2")]) != 0
+    assert "--steering-torque" in capsys.readouterr().err

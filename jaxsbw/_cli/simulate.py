@@ -26,6 +26,9 @@ def add_simulate_parser(sub):
     add_model_options(p)
     add_integrator_option(p)
     p.add_argument("--model", default=None, help="a saved road-feel network to use in place of Eq. (48)")
+    p.add_argument("--steering-torque", default=None, metavar="FILE",
+                   help="the driver's torque on the rim as a trace (columns t and T_d, units in the header, "
+                        "e.g. 't [s],T_d [N m]'), for --set handwheel=actuator --set driver=torque and one --surface")
     p.add_argument("--out", required=True, help=OUT_HELP)
     p.set_defaults(run=_run_simulate)
 
@@ -38,7 +41,7 @@ def _run_simulate(args) -> int:
     from .._model.params import ROAD_INPUTS, STEER_INPUTS, SURFACES, paper_params, stack_params
     from .._report.plots import write_paper_figures
     from .._simulation.simulate import simulate, simulate_surfaces
-    from .inputs import check_input_spec, handwheel_trace, road_input
+    from .inputs import check_input_spec, handwheel_trace, road_input, trace_on_grid
 
     overrides = model_overrides(args, parse_overrides(args.set))
     overrides["preset"] = args.preset
@@ -56,6 +59,15 @@ def _run_simulate(args) -> int:
     t_end = (n - 1) * dt_out
     road = None
     steering = handwheel_trace(args, t1=t_end, ctrl_period=base.ctrl_period, command="simulate")
+    steering_torque = None
+    if args.steering_torque is not None:
+        if len(surfaces) != 1:
+            raise ValueError(f"--steering-torque {args.steering_torque!r} needs one surface; "
+                             f"pass --surface with one of {list(SURFACES)}")
+        steering_torque, notes = trace_on_grid(args.steering_torque, "T_d", t1=t_end, ctrl_period=base.ctrl_period,
+                                               args=args, label="driver torque trace")
+        for note in notes:
+            print(f"jaxsbw simulate: {note}", flush=True)
     if args.road not in ROAD_INPUTS:
         roads = [road_input(args.road, V=float(paper_params(s, **overrides).V), t1=t_end,
                             ctrl_period=base.ctrl_period, args=args) for s in surfaces]
@@ -74,7 +86,7 @@ def _run_simulate(args) -> int:
     options = dict(t1=args.t1, dt=args.dt, steering=steering, road=road, road_feel=road_feel, progress=True,
                    throw=args.throw, integrator=args.integrator)
     if len(surfaces) == 1:
-        traj = simulate(paper_params(surfaces[0], **overrides), **options)
+        traj = simulate(paper_params(surfaces[0], **overrides), **options, steering_torque=steering_torque)
     else:
         traj = simulate_surfaces(**options, **overrides)
     jax.block_until_ready(traj)

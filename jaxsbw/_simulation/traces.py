@@ -25,7 +25,7 @@ MAX_GAP_INTERVALS = 5.0
 
 # The SI unit each known column is read in (what the model takes); any other column is
 # converted to its unit's SI base units.
-_COLUMN_UNITS = {**SIGNAL_UNITS, "tracking_error": "rad"}
+_COLUMN_UNITS = {**SIGNAL_UNITS, "tracking_error": "rad", "T_d": "N m"}  # T_d: a driver-torque trace
 
 
 def _column_unit(name: str) -> str | None:
