@@ -539,6 +539,28 @@ def test_a_sweep_of_16_scenarios_runs_in_one_chunk_per_core(capsys):
     assert len(lines) == 2 and "chunk 2/2 (16/16 scenarios)" in lines[-1]
 
 
+@pytest.mark.slow  # ~20 s: the handwheel side compiled for a sweep and a simulate; the describe_base test
+# below keeps the comment's wording in the default run
+def test_a_sweep_driven_by_a_driver_torque_trace_is_simulate_and_its_csv_says_so(tmp_path):
+    # Two scenarios of 0.02 s, each with its own driver's torque trace (none, and a 2 N m sine):
+    # the rows differ by their traces, each equals simulate with its trace, and the file's
+    # comment names the trace instead of the analytic torque.
+    base = jaxsbw.paper_params("dry", handwheel="actuator", driver="torque")
+    sine = 2.0 * np.sin(2 * np.pi * 10.0 * np.arange(21) * 1e-3)  # N m on the 1 ms grid
+    torques = np.stack([np.zeros_like(sine), sine])
+    r = jaxsbw.sweep(base, samples={"V": np.array([20.0, 20.0])}, t1=0.02, steering_torque=torques,
+                     metrics=["peak_feedback_torque"], progress=False)
+    peaks = r.metrics["peak_feedback_torque"]
+    traj = jaxsbw.simulate(base.replace(V=20.0), t1=0.02, steering_torque=sine)
+    np.testing.assert_allclose(peaks[1], np.max(np.abs(traj.feedback_torque)), rtol=1e-12)
+    assert abs(peaks[1] - peaks[0]) > 1e-3 * peaks[1]
+    comment = "".join(line for line in r.save(tmp_path, "s")["csv"].read_text().splitlines(True)
+                      if line.startswith("#"))
+    assert "steering_torque=trace" in comment and "steer_input=trace" in comment
+    with pytest.raises(ValueError, match="steering_torque is not allowed with driver='angle'"):
+        jaxsbw.sweep(jaxsbw.paper_params("dry"), t1=0.02, steering_torque=sine, progress=False)
+
+
 def test_the_csv_comment_names_a_trace_as_the_input_it_replaces():
     # With steering= or road= traces the analytic input does not run: the file must not say
     # steer_input=sine, nor list the sine's amplitude and frequency as if they had driven it.
@@ -553,3 +575,6 @@ def test_the_csv_comment_names_a_trace_as_the_input_it_replaces():
     both = describe_base(base, {}, steering=np.zeros(11), road=np.zeros(11))
     assert "road_input=trace" in both and "w_amp=" not in both and "road_freq=" not in both and " V=" in both
     # sweep passes its traces (tests/test_traces.py checks a sweep's description).
+    torqued = describe_base(base.replace(handwheel="actuator", driver="torque"), {}, steering_torque=np.zeros(11))
+    assert "steer_input=trace" in torqued and "steering_torque=trace" in torqued and "driver=torque" in torqued
+    assert "steer_torque_amp=" not in torqued and "steer_freq=" not in torqued and "road_input=sine" in torqued

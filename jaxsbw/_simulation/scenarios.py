@@ -72,18 +72,22 @@ def take(params, start: int, size: int, n: int):
     return jax.tree.map(lambda x: x[idx], params)
 
 
-def describe_base(base: Params, swept, steering=None, road=None) -> str:
+def describe_base(base: Params, swept, steering=None, road=None, steering_torque=None) -> str:
     """The unswept parameters as `name=value ...` (empty when they are traced), for files. A
-    steering or road trace replaces the analytic input: `steer_input=trace` (`road_input=trace`)
-    then, without the analytic input's parameters, which drive nothing."""
+    trace replaces the analytic input it stands for, named `trace` without the analytic input's
+    parameters, which drive nothing: a steering trace `steer_input=trace`, a road trace
+    `road_input=trace`, a driver-torque trace (`driver=torque`) `steer_input=trace` (the shape
+    `steer_input` gives the analytic torque) and `steering_torque=trace`."""
     if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(base)):
         return ""
     unused = set()
-    if steering is not None:
+    if steering is not None or steering_torque is not None:
         unused |= {"steer_amp", "steer_freq", "steer_t0", "steer_ramp_time", "steer_fade_time"}
+    if steering_torque is not None:
+        unused.add("steer_torque_amp")
     if road is not None:
         unused |= {"w_amp", "road_freq"}
     values = [f"{n}={float(getattr(base, n)):g}" for n in numeric_names() if n not in swept and n not in unused]
-    traced_input = {"steer_input": steering is not None, "road_input": road is not None}
+    traced_input = {"steer_input": steering is not None or steering_torque is not None, "road_input": road is not None}
     structure = [f"{f}={'trace' if traced_input.get(f) else getattr(base, f)}" for f in structure_names()]
-    return " ".join(values + structure)
+    return " ".join(values + structure + (["steering_torque=trace"] if steering_torque is not None else []))

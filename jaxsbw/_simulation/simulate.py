@@ -30,6 +30,7 @@ from .._model.params import (
 from .._model.road_feel import AbstractRoadFeel, PerScenarioRoadFeel, ScaleFactors
 from .._model.tire import tire_model
 from .validation import (
+    check_driver_traces,
     check_road_feel,
     check_trace,
     is_traced,
@@ -352,17 +353,6 @@ def _simulate_batch(params: Params, road_feel: AbstractRoadFeel, n: int, dt: flo
     if throw:  # inside a user's jit or vmap: fail at run time, naming the reason and the scenario
         traj = fail_if_status(traj, status, single)
     return jax.tree.map(lambda x: x[0], traj) if single else traj
-
-
-def check_driver_traces(params: Params, steering, steering_torque) -> None:
-    """A driver trace must match `params.driver`: `steering_torque` (N m) the torque driver's,
-    `steering` (rad) the robot's angle or the hands' intended angle."""
-    if steering_torque is not None and params.driver != "torque":
-        raise ValueError(f"steering_torque is not allowed with driver={params.driver!r}; it needs driver='torque' "
-                         "(with handwheel='actuator')")
-    if steering is not None and params.driver == "torque":
-        raise ValueError("steering is not allowed with driver='torque' (the handwheel angle is then a state); give "
-                         "the driver's torque as steering_torque= (N m), or use driver='angle' or 'hands'")
 
 
 def simulate_batch(params: Params, *, t1, dt=None, steering=None, road=None, road_feel=None, integrator="exponential",

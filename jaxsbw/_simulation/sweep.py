@@ -35,7 +35,15 @@ from .process import enable_compilation_cache
 from .scenarios import batched_params, describe_base, scenarios, take
 from .sharding import gathered, mesh_of, put, sharded, size_of, spans_processes
 from .sweep_result import SweepResult
-from .validation import check_int, check_road_feel, check_trace, check_traced_params, is_traced, output_grid
+from .validation import (
+    check_driver_traces,
+    check_int,
+    check_road_feel,
+    check_trace,
+    check_traced_params,
+    is_traced,
+    output_grid,
+)
 
 
 class SweepOptions(eqx.Module):
@@ -122,6 +130,7 @@ def sweep(
     dt: float | None = None,
     steering=None,
     road=None,
+    steering_torque=None,
     metrics=None,
     chunk_size: int | None = None,
     keep_trajectories: bool = False,
@@ -148,6 +157,8 @@ def sweep(
     - `steering`, `road`: sampled inputs as in [`jaxsbw.simulate`][] (handwheel angles in rad,
       road heights in m, on the controller's grid): one trace for every scenario
       `(samples,)`, or one per scenario `(n_scenarios, samples)` in the order of the rows.
+    - `steering_torque`: with `driver="torque"`, the driver's torque on the handwheel (N m) on
+      the controller's grid, shaped as `steering` (it replaces the analytic torque).
     - `metrics`: `None` (all of `METRICS`), a sequence of names from `METRICS`, or a dict
       `name -> (signal, reduction)` with a signal of `METRIC_SIGNAL_UNITS` and a reduction of
       `REDUCTIONS` (`"peak"` = max |x|, `"rms"`, `"mean"`, `"max"`, `"min"`, `"final"`).
@@ -185,7 +196,7 @@ def sweep(
         swept = scenarios(grid, samples)
         n = next(iter(swept.values())).shape[0]
         return _sweep_periods(base_params, swept, n, dict(
-            t1=t1, dt=dt, steering=steering, road=road, metrics=metrics, chunk_size=chunk_size,
+            t1=t1, dt=dt, steering=steering, road=road, steering_torque=steering_torque, metrics=metrics, chunk_size=chunk_size,
             keep_trajectories=keep_trajectories, integrator=integrator, road_feel=road_feel, devices=devices, workers=workers, progress=progress,
             compilation_cache=compilation_cache))
     n_t, dt, decimation = output_grid(t1, dt, base_params.ctrl_period)
@@ -208,9 +219,10 @@ def sweep(
         chunk_size = default_chunk(n, base_params, workers)
     chunk = -(-chunk_size // n_dev) * n_dev
     periods = (n_t - 1) * decimation
+    check_driver_traces(base_params, steering, steering_torque)
     traces = Traces(*(None if x is None else check_trace(name, x, periods=periods, ctrl_period=base_params.ctrl_period,
                                                          rows=n)
-                      for name, x in (("steering", steering), ("road", road))))
+                      for name, x in (("steering", steering), ("road", road), ("steering_torque", steering_torque))))
     rows = (params, traces)
     traced = is_traced((base_params, swept, traces, road_feel))
     if traced and spans_processes(mesh):
@@ -280,7 +292,7 @@ def sweep(
         trajectories=traj,
         t1=float(t1),
         dt=dt,
-        base_description=describe_base(base_params, swept, steering, road),
+        base_description=describe_base(base_params, swept, steering, road, steering_torque),
     )
 
 
@@ -291,8 +303,8 @@ def _sweep_periods(base_params: Params, swept: dict, n: int, kwargs: dict) -> Sw
     if is_traced((base_params, swept, kwargs["road_feel"])):
         raise ValueError("ctrl_period cannot be swept under a JAX transformation (it fixes the number of "
                          "controller steps); sweep it with concrete values")
-    if kwargs["steering"] is not None or kwargs["road"] is not None:
-        raise ValueError("ctrl_period cannot be swept with steering= or road= traces (they are sampled on one "
+    if any(kwargs[k] is not None for k in ("steering", "road", "steering_torque")):
+        raise ValueError("ctrl_period cannot be swept with steering=, road= or steering_torque= traces (they are sampled on one "
                          "controller grid); run one sweep per period")
     periods = np.asarray(swept["ctrl_period"])
     rest = {k: np.asarray(v) for k, v in swept.items() if k != "ctrl_period"}
@@ -326,4 +338,5 @@ def _sweep_periods(base_params: Params, swept: dict, n: int, kwargs: dict) -> Sw
         dt_out = part.dt if dt_out is None or dt_out == part.dt else float("nan")
     return SweepResult(params={k: np.asarray(v) for k, v in swept.items()}, metrics=metrics_out, status=status,
                        metric_specs=specs, trajectories=traj, t1=float(kwargs["t1"]), dt=dt_out,
-                       base_description=describe_base(base_params, swept, kwargs["steering"], kwargs["road"]))
+                       base_description=describe_base(base_params, swept, kwargs["steering"], kwargs["road"],
+                                                      kwargs["steering_torque"]))

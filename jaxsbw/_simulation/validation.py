@@ -201,3 +201,14 @@ def _check_plausible(name: str, trace) -> None:
             f"road reaches {peak:.4g} m of height; more than {MAX_ROAD_HEIGHT:g} m is no road: is the trace in mm "
             "or cm? (road is in m: trace / 1000 from mm)"
         )
+
+
+def check_driver_traces(params: Params, steering, steering_torque) -> None:
+    """A driver trace must match `params.driver`: `steering_torque` (N m) the torque driver's,
+    `steering` (rad) the robot's angle or the hands' intended angle."""
+    if steering_torque is not None and params.driver != "torque":
+        raise ValueError(f"steering_torque is not allowed with driver={params.driver!r}; it needs driver='torque' "
+                         "(with handwheel='actuator')")
+    if steering is not None and params.driver == "torque":
+        raise ValueError("steering is not allowed with driver='torque' (the handwheel angle is then a state); give "
+                         "the driver's torque as steering_torque= (N m), or use driver='angle' or 'hands'")
