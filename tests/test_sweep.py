@@ -30,6 +30,8 @@ def metrics_of(traj):
         tracking_rms_error=np.sqrt(np.mean(tracking**2)),
         peak_motor_voltage=np.max(np.abs(traj.motor_voltage)),
         peak_motor_current_incl_start=np.max(np.abs(traj.motor_current)),
+        # After the start transient: the samples from t = 0.1 s on (docs/sweeps.md).
+        peak_motor_current=np.max(np.abs(np.asarray(traj.motor_current)[np.asarray(traj.t) >= 0.1 - 1e-12])),
     )
 
 
@@ -437,10 +439,14 @@ def test_block_start_path_equals_the_engine(monkeypatch):
 
     base = jaxsbw.paper_params("wet")
     rows = dict(V=[8.0, 34.0, 15.0, 10.0, 28.0], w_amp=[0.005, 0.005, 0.005, 5.0, 0.005])
-    kw = dict(samples=rows, t1=0.6, chunk_size=2, progress=False, dt=0.002)
+    # Every controller sample an output sample (dt = ctrl_period): the path is taken only then.
+    kw = dict(samples=rows, t1=0.6, chunk_size=2, progress=False)
     engine = jaxsbw.sweep(base, **kw)
     monkeypatch.setattr(_sweep, "BLOCK_MIN_SAMPLES", 0)
+    calls = []
+    monkeypatch.setattr(_sweep, "_run_block_chunk", lambda *a, f=_sweep._run_block_chunk: calls.append(1) or f(*a))
     blocks = jaxsbw.sweep(base, **kw)
+    assert calls  # the block-start path ran
     np.testing.assert_array_equal(blocks.status, engine.status)
     np.testing.assert_array_equal(blocks.ok, [True, True, True, False, True])
     at_limit = engine.metrics["peak_motor_voltage"] >= float(base.v_max) * (1 - 1e-12)
@@ -488,6 +494,30 @@ def test_every_reduction_propagates_nan_and_a_nan_signal_fails_the_scenario():
     result = jaxsbw.sweep(params, grid={"V": [10.0, 20.0]}, t1=0.05, road_feel=law, progress=False)
     assert not np.any(result.ok) and all("non-finite" in r for r in result.reasons)
     assert np.all(np.isnan(result.metrics["peak_feedback_torque"]))
+    # 0.05 s holds no sample after the start transient: the default set leaves that metric out.
+    assert "peak_motor_current" not in result.metrics and "peak_motor_current_incl_start" in result.metrics
+
+
+def test_the_motor_current_after_the_start_transient_keeps_a_nan_of_the_transient():
+    from jaxsbw._engine import metrics as _metrics
+
+    t = np.arange(5) * 0.05  # s: 0 .. 0.2, the transient ends at 0.1
+    current = np.array([28.5, np.nan, 0.3, -0.4, 0.2])
+    signals = dict(motor_current=jnp.asarray(current), delta_ref=jnp.zeros(5), delta_fw=jnp.zeros(5))
+    gated = _metrics.with_tracking_error(signals, t=jnp.asarray(t))["motor_current_after_start"]
+    # The transient's samples count as zero, but a NaN among them stays a NaN: never 0.4 A.
+    assert np.isnan(_metrics.reduce_samples("peak", gated))
+    current[1] = 14.6
+    gated = _metrics.with_tracking_error({**signals, "motor_current": jnp.asarray(current)}, t=jnp.asarray(t))
+    assert float(_metrics.reduce_samples("peak", gated["motor_current_after_start"])) == 0.4
+
+
+def test_the_motor_current_after_the_start_transient_needs_a_sample_after_it():
+    # (test_block_start_path_equals_the_engine checks the block-start path's value of it, and
+    # test_every_reduction_propagates_nan that the default set leaves it out at 0.05 s.)
+    base = jaxsbw.paper_params("dry")
+    with pytest.raises(ValueError, match=r"metric 'peak_motor_current' reduces the samples after the start transient"):
+        jaxsbw.sweep(base, t1=0.05, progress=False, metrics=["peak_motor_current"])
 
 
 @pytest.mark.slow  # 45 s of compiling; the period sweep's refusals run by default

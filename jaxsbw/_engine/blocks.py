@@ -174,11 +174,22 @@ def _power_table(first, powers: _Powers, count):
     return table.reshape(first.shape[:2] + (n1 * n2, n))[:, :, :count]
 
 
-def block_metrics(params: Params, n: int, specs: dict, road_feel=Eq48RoadFeel()):
-    """Metrics `name -> (B,)` over the controller samples `0 .. n - 1` (each an output sample)
-    with the road-feel law `road_feel` (linear in the signals, `applies`),
+def block_metrics(params: Params, n: int, specs: dict, road_feel=Eq48RoadFeel(), start: int = 0):
+    """Metrics `name -> (B,)` over the controller samples `start .. start + n - 1` (each an
+    output sample) with the road-feel law `road_feel` (linear in the signals, `applies`),
     the peak of the unclipped voltage (V) and the peaks of `delta_fw`, `beta`, `x2` (the
     divergence bounds), all `(B,)`."""
+    gated = {k: spec for k, spec in specs.items() if spec[0] == _metrics.AFTER_START}
+    if gated:
+        # The motor current after the start transient: the same reductions of `motor_current`
+        # over the samples from the transient's end on (the inputs live in the state, so the
+        # state there starts them at the right phase). The other metrics see every sample.
+        k0 = _metrics.start_sample(float(params.ctrl_period))
+        rest = {k: spec for k, spec in specs.items() if k not in gated}
+        out, voltage, bounds = block_metrics(params, n, rest, road_feel, start)
+        late, _, _ = block_metrics(params, n - k0, {k: ("motor_current", red) for k, (_, red) in gated.items()},
+                                   road_feel, start + k0)
+        return {k: {**out, **late}[k] for k in specs}, voltage, bounds
     checks = {"_voltage": ("motor_voltage", "peak"), "_delta_fw": ("delta_fw", "peak"), "_beta": ("beta", "peak"),
               "_x2": ("x2", "peak")}
     # Below the limit (the only case this path returns) no sample is saturated: that indicator,
@@ -190,6 +201,8 @@ def block_metrics(params: Params, n: int, specs: dict, road_feel=Eq48RoadFeel())
     col = {name: i for i, name in enumerate(names)}
     Phi, C = loop_matrices(params, names, road_feel)
     z0 = jnp.moveaxis(initial_state(params), -1, 0)  # (B, 18)
+    if start:
+        z0 = _bmv(_Powers(Phi)(start), z0)
     B, width = z0.shape
     s0 = jnp.einsum("bkj,bj->bk", C, z0)
     L = min(BLOCK, n - 1)

@@ -166,7 +166,8 @@ def loop_program(treedef, n_params: int, present, *, signals_in_loop: bool, road
             _, _, delta_sw, w = sampled_controller(z, k, p, integrator, traces)
             inside = within_bounds(z[rows["delta_fw"]], z[rows["beta"]], z[rows["x2"]])
             code = jnp.where((code == Status.OK) & ~inside, Status.DIVERGED, code)
-            partial, out = observer.update(partial, Sample(z[rows.loop], u, delta_sw, w), code == Status.OK, signals)
+            sample = Sample(z[rows.loop], u, delta_sw, w, k * Ts)
+            partial, out = observer.update(partial, sample, code == Status.OK, signals)
             return partial, code, out
 
         return period, observe
@@ -213,9 +214,11 @@ def loop_program(treedef, n_params: int, present, *, signals_in_loop: bool, road
 class Sample(NamedTuple):
     """What the loop is at one output sample: the loop's states `(14, ...)` (16 with
     relaxation), the held voltage (V),
-    the handwheel angle (rad) and the road height (m) (rows over the scenarios)."""
+    the handwheel angle (rad) and the road height (m) (rows over the scenarios), and the
+    sample's time (s; `None` where no reduction needs it)."""
 
     state: jax.Array
     voltage: jax.Array
     delta_sw: jax.Array
     w: jax.Array
+    t: jax.Array | None = None

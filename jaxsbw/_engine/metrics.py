@@ -9,6 +9,7 @@ engine's time loop, which keeps no samples) and an array of stored samples:
 - `finish` of the combined value with the sample count (`sqrt(s / n)` for an RMS).
 """
 
+import math
 from collections.abc import Mapping
 
 import jax.numpy as jnp
@@ -17,8 +18,14 @@ from .._model.loop import SIGNAL_UNITS
 
 # Signals a metric can reduce: everything a simulation records, plus the tracking error.
 # `voltage_saturated` is 1 at a sample whose held voltage sits at the limit `v_max`, else 0.
+# `motor_current_after_start` is the motor current from `START_TRANSIENT` on, zero before it.
 METRIC_SIGNAL_UNITS = {**{k: v for k, v in SIGNAL_UNITS.items() if k != "t"}, "tracking_error": "rad",
-                       "voltage_saturated": "-"}
+                       "voltage_saturated": "-", "motor_current_after_start": "A"}
+AFTER_START = "motor_current_after_start"
+# s: the loop starts from rest with the sine at its full rate, and the front-wheel motor's
+# current peaks at 28.5 A at 5 ms whatever the speed; by 0.05 s it is below 0.5 A at 5-30 m/s
+# (docs/sweeps.md gives the measurement). The transient is taken to end at twice that.
+START_TRANSIENT = 0.1
 
 def _later(a, b):
     return b
@@ -60,6 +67,7 @@ METRICS = dict(
     rms_tracking_error=("tracking_error", "rms"),
     saturated_fraction=("voltage_saturated", "mean"),
     peak_motor_voltage=("motor_voltage", "peak"),
+    peak_motor_current=(AFTER_START, "peak"),
     peak_motor_current_incl_start=("motor_current", "peak"),
 )
 
@@ -105,12 +113,26 @@ def reduce_samples(reduction: str, xs, axis: int = -1):
     return finish(reduction, partial, xs.shape[0])
 
 
-def with_tracking_error(signals: dict, v_max=None) -> dict:
-    """The recorded signals plus `tracking_error = delta_ref - delta_fw` (rad) and, given the
-    limit `v_max` (V, broadcast against the signals), `voltage_saturated` (-)."""
+def start_sample(ctrl_period: float) -> int:
+    """The first controller sample at or after `START_TRANSIENT` (the period is static)."""
+    return math.ceil(START_TRANSIENT / ctrl_period - 1e-9)
+
+
+def after_start(x, t):
+    """`x` at the samples from `START_TRANSIENT` on, zero before; `0 * x` keeps a NaN sample
+    of the transient a NaN, so no reduction hides it."""
+    return jnp.where(t >= START_TRANSIENT * (1 - 1e-12), x, 0.0 * x)
+
+
+def with_tracking_error(signals: dict, v_max=None, t=None) -> dict:
+    """The recorded signals plus `tracking_error = delta_ref - delta_fw` (rad), given the limit
+    `v_max` (V, broadcast against the signals) `voltage_saturated` (-), and given the samples'
+    times `t` (s, broadcast likewise) `motor_current_after_start` (A)."""
     out = {**signals, "tracking_error": signals["delta_ref"] - signals["delta_fw"]}
     if v_max is not None:
         out["voltage_saturated"] = jnp.where(jnp.abs(signals["motor_voltage"]) >= v_max, 1.0, 0.0)
+    if t is not None:
+        out[AFTER_START] = after_start(signals["motor_current"], t)
     return out
 
 

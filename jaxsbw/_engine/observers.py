@@ -63,7 +63,7 @@ class MetricsObserver(eqx.Module):
         return jnp.stack([_metrics.neutral(red, batch_shape) for _, red in self._pairs()])
 
     def update(self, rows, sample, alive, signals):
-        values = _metrics.with_tracking_error(signals(sample))
+        values = _metrics.with_tracking_error(signals(sample), t=sample.t)
         new = [_metrics.update(red, rows[i], values[sig]) for i, (sig, red) in enumerate(self._pairs())]
         return jnp.stack(new), None
 

@@ -56,6 +56,19 @@ class SweepOptions(eqx.Module):
     integrator: AbstractIntegrator
 
 
+def _after_start_possible(specs: dict, t1: float, default: bool) -> dict:
+    """`specs`, less the metrics of the samples after the start transient when `t1` leaves
+    none: left out of the default set, refused when asked for by name."""
+    gated = [k for k, (sig, _) in specs.items() if sig == _metrics.AFTER_START]
+    if not gated or float(t1) >= _metrics.START_TRANSIENT * (1 - 1e-12):
+        return specs
+    if default:
+        return {k: v for k, v in specs.items() if k not in gated}
+    raise ValueError(f"metric {gated[0]!r} reduces the samples after the start transient (t >= "
+                     f"{_metrics.START_TRANSIENT:g} s), and t1={float(t1):g} has none; take t1 >= "
+                     f"{_metrics.START_TRANSIENT:g} s, or peak_motor_current_incl_start")
+
+
 def _chunk(rows, road_feel, options: SweepOptions):
     """Metrics (and, with `keep`, every signal) of one chunk of scenarios: `rows` is the
     chunk's `(params, traces)`."""
@@ -65,7 +78,8 @@ def _chunk(rows, road_feel, options: SweepOptions):
                               road_feel=road_feel, observer=observer, traces=traces)
     if not options.keep:
         return observed, status, None
-    signals = _metrics.with_tracking_error(observed[0], params.v_max[:, None])  # name -> (B, n)
+    t = jnp.arange(options.n) * (options.decimation * params.ctrl_period)
+    signals = _metrics.with_tracking_error(observed[0], params.v_max[:, None], t)  # name -> (B, n)
     metrics = {k: _metrics.reduce_samples(red, signals[sig], axis=-1) for k, (sig, red) in options.specs.items()}
     return metrics, status, signals
 
@@ -200,7 +214,7 @@ def sweep(
             keep_trajectories=keep_trajectories, integrator=integrator, road_feel=road_feel, devices=devices, workers=workers, progress=progress,
             compilation_cache=compilation_cache))
     n_t, dt, decimation = output_grid(t1, dt, base_params.ctrl_period)
-    specs = _metrics.metric_specs(metrics)
+    specs = _after_start_possible(_metrics.metric_specs(metrics), t1, metrics is None)
     swept = scenarios(grid, samples)
     n = next(iter(swept.values())).shape[0] if swept else 1
     params = batched_params(base_params, swept, n)
