@@ -270,3 +270,18 @@ def test_paper_table():
         abc, *_ = np.linalg.lstsq(t["inputs"], t[name], rcond=None)
         rms = np.sqrt(np.mean((t["inputs"] @ abc - t[name]) ** 2))
         assert (rms < 1e-5) == linear, (name, rms)
+
+
+def test_training_is_a_fit_problem_whose_warning_names_the_callers_line_in_amperes():
+    # train_mlp solves a TrainingProblem by the fits' one `solve`: an unconverged run warns at
+    # the caller's line, with the training MSE in A^2 (the driver's loss converted), not the
+    # driver's standardised sum of squares.
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(8, 3))
+    y = 50.0 * np.tanh(x[:, 0]) + 3.0 * x[:, 1] ** 2
+    with pytest.warns(jaxsbw.ConvergenceWarning, match="jaxsbw.train_mlp did not converge") as caught:
+        _, history = jaxsbw.train_mlp(x, y, hidden=2, max_steps=2, method="adam")
+    (warning,) = caught
+    assert warning.filename == __file__
+    assert f"last two losses {history.train_mse[-2]:.6g}, {history.train_mse[-1]:.6g}" in str(warning.message)
+    assert history.train_mse[-1] > 1.0  # A^2: the standardised loss would be of order 1 / N

@@ -167,10 +167,12 @@ def test_every_fit_problem_is_one_abstract_problem():
     from jaxsbw._fitting.optimise import METHODS
     from jaxsbw._fitting.problem import AbstractFitProblem
     from jaxsbw._fitting.scale_factors import ScaleFactorProblem
+    from jaxsbw._fitting.training import TrainingProblem
 
-    for problem in (ScaleFactorProblem, FeelProblem, NetworkFeelProblem, IdentificationProblem):
+    for problem in (ScaleFactorProblem, FeelProblem, NetworkFeelProblem, IdentificationProblem, TrainingProblem):
         assert issubclass(problem, AbstractFitProblem) and problem.ENTRY_POINT.startswith("jaxsbw.")
-        assert problem.METHODS == jaxsbw.FIT_METHODS and set(problem.METHODS) <= set(METHODS)
+        assert problem.METHODS == (jaxsbw.TRAIN_METHODS if problem is TrainingProblem else jaxsbw.FIT_METHODS)
+        assert set(problem.METHODS) <= set(METHODS)
     for result in (jaxsbw.FitResult, jaxsbw.SysIdResult, jaxsbw.TrainHistory, jaxsbw.FeelTuning,
                    jaxsbw.NetworkFeelTuning, jaxsbw.Optimisation):
         assert issubclass(result, jaxsbw.AbstractFitResult)

@@ -4,9 +4,10 @@ A problem (`AbstractFitProblem`) is an `eqx.Module` holding what its residuals n
 `__call__(y, args)` returns the residuals of the scaled unknowns `y`, which the optimiser
 driver (`optimise.py`) minimises; `solve` runs the driver on it and warns unless it converged. The
 concrete problems are final: the scale-factor fit (`scale_factors.py`), the feel tuning
-(`feel.py`), the network feel tuning (`network_feel.py`) and the identification
-(`identification.py`). Each returns a result built on the driver's, an `AbstractFitResult`
-(`optimise.py`).
+(`feel.py`), the network feel tuning (`network_feel.py`), the identification
+(`identification.py`) and the network's training on a data set (`training.py`, whose first-order
+methods are optax's, stepped by the same driver through `optimistix.OptaxMinimiser`). Each
+returns a result built on the driver's, an `AbstractFitResult` (`optimise.py`).
 """
 
 import abc
@@ -33,15 +34,22 @@ class AbstractFitProblem(eqx.Module):
     def __call__(self, y, args):
         """The residuals (dimensionless) at the scaled unknowns `y`; `args` is unused."""
 
+    def reported_losses(self, losses):
+        """The driver's losses as the entry point reports them (its warning): as they are,
+        unless a problem states them in its own unit."""
+        return losses
 
-def solve(problem: AbstractFitProblem, solver, y0, *, max_steps: int, advice=None) -> Optimisation:
+
+def solve(problem: AbstractFitProblem, solver, y0, *, max_steps: int, advice=None, **driver) -> Optimisation:
     """Minimise the sum of squared residuals of `problem` from `y0` with the optimistix `solver`
     (from `make_solver(method, ..., allowed=problem.METHODS)`) by the optimiser driver; warn
     (`ConvergenceWarning`, at the caller of the entry point) unless it converged, with
-    `advice(run)` (a string or `None`) as what to try. A function, not a method: equinox wraps
-    a Module's methods in one more frame, which the warning's `stacklevel` counts."""
-    run = optimise(problem, solver, y0, max_steps=max_steps)
+    `advice(run)` (a string or `None`) as what to try. `driver`: the driver's other options
+    (`validation`, `patience`, `target_loss`, `options`, `callback`; `optimise`). A function,
+    not a method: equinox wraps a Module's methods in one more frame, which the warning's
+    `stacklevel` counts."""
+    run = optimise(problem, solver, y0, max_steps=max_steps, **driver)
     if not run.converged:
-        warn_unless_converged(problem.ENTRY_POINT, run.stop_reason, run.loss, None if advice is None else advice(run),
-                              stacklevel=4)
+        warn_unless_converged(problem.ENTRY_POINT, run.stop_reason, problem.reported_losses(run.loss),
+                              None if advice is None else advice(run), stacklevel=4)
     return run

@@ -23,7 +23,8 @@ from .._custom_types import History
 from .._files import write_text
 from .._network.mlp import RoadFeelMLP, fit_normalisation
 from .._simulation.validation import check_int
-from .optimise import TRAIN_METHODS, AbstractFitResult, make_solver, optimise, warn_unless_converged
+from .optimise import TRAIN_METHODS, AbstractFitResult, make_solver
+from .problem import AbstractFitProblem, solve
 
 
 class TrainHistory(AbstractFitResult):
@@ -148,9 +149,29 @@ def _residuals(flat, args):
     return jax.vmap(m.standardised)(z) - (y - m.out_mean) / m.out_std
 
 
-def _scaled_residuals(flat, args):
-    model, x, y, scale = args
-    return scale * _residuals(flat, (model, x, y))
+class TrainingProblem(AbstractFitProblem):
+    """The network's training on a data set: the standardised residuals of `model` with the
+    flat trainable weights `y` on `(inputs, targets)`, times `residual_scale` (1 for
+    Levenberg-Marquardt, which gets the residuals; `1 / sqrt(N)` for the first-order methods,
+    whose step sizes are set for the mean square: a static constant, as it always was, so that
+    the compiled residuals are the same program). `mse_per_loss` (A^2) turns the driver's loss
+    (the sum of squares) into the training MSE; a leaf, so that a new data set's figure does
+    not recompile the loop."""
+
+    model: RoadFeelMLP
+    inputs: Float[Array, "rows n_inputs"]
+    targets: Float[Array, " rows"]
+    residual_scale: float = eqx.field(static=True)
+    mse_per_loss: Float[Array, ""]
+
+    ENTRY_POINT = "jaxsbw.train_mlp"
+    METHODS = TRAIN_METHODS
+
+    def __call__(self, y, args):
+        return self.residual_scale * _residuals(y, (self.model, self.inputs, self.targets))
+
+    def reported_losses(self, losses):
+        return losses * float(self.mse_per_loss)
 
 
 def train_mlp(
@@ -250,21 +271,22 @@ def train_mlp(
     # and tolerances are set for those). `to_mse` turns the driver's loss into A^2.
     residual_scale = 1.0 if method == "lm" else 1.0 / math.sqrt(x.shape[0])
     to_mse = float(model.out_std) ** 2 / (x.shape[0] * residual_scale**2)
+    problem = TrainingProblem(model, x, y, residual_scale, jnp.asarray(to_mse))
     progress = None if callback is None else (lambda it, loss, val: callback(it, loss * to_mse, val))
-    run = optimise(
-        _scaled_residuals,
+    run = solve(
+        problem,
         solver,
         flat0,
-        (model, x, y, residual_scale),
         max_steps=max_steps,
-        validation=None if xv is None else _ValidationMSE(xv, yv),
+        advice=lambda run: "raise max_steps if the MSE is still falling, or try method='lm' or another seed",
+        validation=None if xv is None else _ValidationMSE(model, xv, yv),
         patience=patience,
         target_loss=None if target_mse is None else float(target_mse) / to_mse,
         # Forward-mode Jacobian: P = 51 JVPs rather than N VJPs.
         options=dict(jac="fwd") if method == "lm" else None,
         callback=progress,
     )
-    train_mse = run.loss * to_mse
+    train_mse = problem.reported_losses(run.loss)
     trained = model.with_trainable(unravel(run.y))
     history = TrainHistory(
         iteration=np.arange(run.n_iterations + 1),
@@ -279,8 +301,6 @@ def train_mlp(
         stop_reason=run.stop_reason,
         model=trained,
     )
-    warn_unless_converged("jaxsbw.train_mlp", run.stop_reason, train_mse,
-                          advice="raise max_steps if the MSE is still falling, or try method='lm' or another seed")
     return trained, history
 
 
@@ -328,15 +348,15 @@ def _variance(targets) -> float:
 
 
 class _ValidationMSE(eqx.Module):
-    """The validation MSE (A^2) of the network with flat weights `flat`."""
+    """The validation MSE (A^2) of the network `model` with flat weights `flat`."""
 
+    model: RoadFeelMLP
     inputs: Float[Array, "rows n_inputs"]
     targets: Float[Array, " rows"]
 
     def __call__(self, flat, args):
-        model = args[0]
-        _, unravel = ravel_pytree(model.trainable())
-        return _mse(model.with_trainable(unravel(flat)), self.inputs, self.targets)
+        _, unravel = ravel_pytree(self.model.trainable())
+        return _mse(self.model.with_trainable(unravel(flat)), self.inputs, self.targets)
 
 
 def mse(model, inputs, targets) -> float:
