@@ -34,23 +34,29 @@ def per_scenario(base, n, t1, chunk, repeats):
     return best / n
 
 
-def main(smoke=False, repeats=2, tires=tuple(CASES), sizes=None):
+def main(smoke=False, repeats=2, tires=tuple(CASES), sizes=None, t1=None):
+    """Print the table; return its rows, `{(tire, scenarios, chunk): (ms per scenario, the
+    default rule's chunk)}`. `smoke`: 0.2 s, the first size; `t1` overrides the time."""
     print(f"load average {os.getloadavg()[0]:.2f}, {len(os.sched_getaffinity(0))} cores")
     print("| tire | scenarios | chunk | ms per scenario | default rule picks |")
     print("|---|---|---|---|---|")
+    rows = {}
     for tire in tires:
-        base, t1, default_sizes = CASES[tire]
+        base, tire_t1, default_sizes = CASES[tire]
         ns = default_sizes if sizes is None else sizes
         if smoke:
-            t1, ns = 0.2, ns[:1]
+            tire_t1, ns = 0.2, ns[:1]
+        tire_t1 = tire_t1 if t1 is None else float(t1)
         for n in ns:
             chunks = [c for c in (8, 16, 32, 64, 128, 256) if c <= n]
             for c in chunks:
-                ms = per_scenario(base, n, t1, c, repeats) * 1e3
+                ms = per_scenario(base, n, tire_t1, c, repeats) * 1e3
                 pick = default_chunk(n, base, 2)
+                rows[(tire, n, c)] = (ms, pick)
                 print(f"| {tire} | {n} | {c} | {ms:.3f} | {'**' + str(pick) + '**' if pick == c else pick} |",
                       flush=True)
     print(f"load average {os.getloadavg()[0]:.2f}")
+    return rows
 
 
 if __name__ == "__main__":

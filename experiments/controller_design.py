@@ -106,10 +106,10 @@ def requirements(gains, bases):
     return worst, vehicle, margin, radius
 
 
-def tracking(gains, V=10.0, **overrides):
-    """RMS of `delta_ref - delta_fw` over 10 s of the default sine, in % of its amplitude."""
+def tracking(gains, V=10.0, t1=10.0, **overrides):
+    """RMS of `delta_ref - delta_fw` over `t1` (s, 10 by default) of the default sine, in % of its amplitude."""
     p = jaxsbw.paper_params("dry", V=V, **dict(zip(GAINS, gains)), **overrides)
-    traj = jaxsbw.simulate(p, t1=10.0)
+    traj = jaxsbw.simulate(p, t1=t1)
     e = np.asarray(traj.delta_ref - traj.delta_fw)
     return 100 * np.sqrt(np.mean(e**2)) / float(p.steer_amp / p.steering_ratio)
 
@@ -150,26 +150,40 @@ def table(gains, bases):
               + ", ".join(f"{a:.1f} Hz/{b:.3f}{c}" for a, b, c in zip(f, zeta, label)) + f"  (radius {rad:.5f})")
 
 
-def main(smoke=False, rerun_search=False):
-    speeds = (SPEEDS[0], SPEEDS[-1]) if smoke else SPEEDS
+def main(smoke=False, rerun_search=False, speeds=None, designs=None, tracking_t1=10.0):
+    """Print the tables; return `{design: {"paper tire" | "relaxation 0.4/0.5 m": requirements,
+    "tracking_percent": (without, with relaxation)}}` (`requirements` as the function of that
+    name). `smoke`: the slowest and fastest speeds, two designs; `speeds`, `designs` (names of
+    `DESIGNS`) and `tracking_t1` (s, `None`: no tracking runs) override."""
+    speeds = ((SPEEDS[0], SPEEDS[-1]) if smoke else SPEEDS) if speeds is None else tuple(speeds)
     bases = cases(speeds)
     print("open loop (all gains 0); s steering, v vehicle (wheel held:", end=" ")
     print(", ".join(f"{V:g} m/s{' relaxed' if r else ''} " + "/".join(
         f"{abs(s) / (2 * np.pi):.2f} Hz {-s.real / abs(s):.3f}" for s in wheel_held(V, r))
         for V in speeds for r in (False, True)) + "), h structural:")
     table(None, bases)
-    designs = DESIGNS if not smoke else {k: v for k, v in DESIGNS.items() if k.startswith(("old", "sbw"))}
+    if designs is None:
+        designs = DESIGNS if not smoke else {k: v for k, v in DESIGNS.items() if k.startswith(("old", "sbw"))}
+    else:
+        designs = {k: DESIGNS[k] for k in designs}
+    results = {}
     for name, gains in designs.items():
         print(f"\n{name}: " + ", ".join(f"{g}={v:g}" for g, v in zip(GAINS, gains)))
         table(gains, bases)
+        results[name] = {}
         for r in (False, True):
             sub = {k: v for k, v in bases.items() if k[2] == r}
             worst, vehicle, margin, radius = requirements(gains, sub)
-            print(f"  {'relaxation 0.4/0.5 m' if r else 'paper tire'}: smallest damping ratio of a steering mode "
+            label = "relaxation 0.4/0.5 m" if r else "paper tire"
+            results[name][label] = (worst, vehicle, margin, radius)
+            print(f"  {label}: smallest damping ratio of a steering mode "
                   f"1-100 Hz: {worst:.3f}; vehicle modes' margin: {vehicle:+.3f}; structural modes over open loop, "
                   f"smallest margin: {margin:+.2e}; largest spectral radius {radius:.5f}")
-        print(f"  RMS tracking error at 10 m/s dry: {tracking(gains):.2f}% of the amplitude, with relaxation "
-              f"{tracking(gains, **RELAX):.2f}%")
+        if tracking_t1 is not None:
+            plain, relaxed = tracking(gains, t1=tracking_t1), tracking(gains, t1=tracking_t1, **RELAX)
+            results[name]["tracking_percent"] = (plain, relaxed)
+            print(f"  RMS tracking error at 10 m/s dry over {tracking_t1:g} s: {plain:.2f}% of the amplitude, with "
+                  f"relaxation {relaxed:.2f}%")
         if not smoke:
             for V in (20.0, 34.0):
                 print(f"  RMS tracking error at {V:g} m/s dry without the voltage limit: "
@@ -178,6 +192,7 @@ def main(smoke=False, rerun_search=False):
         print("\nsearch (random samples, then Nelder-Mead):")
         best = search(bases)
         print(f"  best: {best[0]:+.4f} at " + ", ".join(f"{v:.4g}" for v in best[1]))
+    return results
 
 
 if __name__ == "__main__":

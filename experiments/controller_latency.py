@@ -27,10 +27,10 @@ import jaxsbw
 MODEL = Path(__file__).resolve().parent.parent / "results" / "train_mlp" / "dry.mlp"
 
 
-def _laws(params):
+def _laws(model):
     laws = {"eq48": None}
-    if MODEL.is_file():
-        laws["mlp"] = jaxsbw.load_model(MODEL)
+    if model is not None and Path(model).is_file():
+        laws["mlp"] = jaxsbw.load_model(model)
     return laws
 
 
@@ -50,17 +50,19 @@ def _time_loop(fn, state, meas, n_warm=200):
                 n=len(us), over_1ms=int((us > 1000).sum()))
 
 
-def main(out="results/controller_latency", smoke: bool = False):
-    """Run the measurement; returns the results dict (also written to `out`)."""
+def main(out="results/controller_latency", smoke: bool = False, t1=None, n_steps=None, n_warm=200, model=MODEL):
+    """Run the measurement; returns the results dict (also written to `out`). `smoke`: 2 s
+    and 2000 timed steps; `t1` (s), `n_steps`, `n_warm` (untimed steps first) override;
+    `model`: the network file (`None`: Eq. (48) alone)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    t1 = 2.0 if smoke else 10.0
-    n_steps = 2000 if smoke else 20000
+    t1 = (2.0 if smoke else 10.0) if t1 is None else float(t1)
+    n_steps = (2000 if smoke else 20000) if n_steps is None else int(n_steps)
     params = jaxsbw.paper_params("dry")
     result = dict(config=dict(smoke=smoke, t1=t1, n_steps=n_steps, device=str(jax.devices()[0]),
                               cpu_count=os.cpu_count(), load_average_start=list(os.getloadavg())),
                   laws={})
-    for name, law in _laws(params).items():
+    for name, law in _laws(model).items():
         traj = jaxsbw.simulate(params, t1=t1, road_feel=law)
         meas = np.stack([100 * np.asarray(traj.x2), np.asarray(traj.delta_fw), np.asarray(traj.tau_e)], axis=1)
         ref = np.asarray(traj.road_feel_current)
@@ -80,8 +82,8 @@ def main(out="results/controller_latency", smoke: bool = False):
         ctrl = jaxsbw.RoadFeelController(law, params)
         reps = int(np.ceil(n_steps / len(meas)))
         stream = np.tile(meas, (reps, 1))[:n_steps]
-        row["latency"]["step_filter_jit"] = _time_loop(ctrl.step, ctrl.init(meas[0]), stream)
-        row["latency"]["compiled_step_aot"] = _time_loop(ctrl.compiled_step(), ctrl.init(meas[0]), stream)
+        row["latency"]["step_filter_jit"] = _time_loop(ctrl.step, ctrl.init(meas[0]), stream, n_warm)
+        row["latency"]["compiled_step_aot"] = _time_loop(ctrl.compiled_step(), ctrl.init(meas[0]), stream, n_warm)
         run = jax.jit(lambda m, c=ctrl: c.run(m)[0])
         run(stream).block_until_ready()
         t0 = time.perf_counter()

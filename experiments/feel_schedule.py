@@ -55,25 +55,28 @@ def network(schedule, surface, tire):
         print(f"  in the loop at {V:g} m/s: feedback torque relative RMS error {err:.3g} (SpeedRoadFeel)")
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--surface", default="dry")
-    parser.add_argument("--tire", default="linear")
-    parser.add_argument("--network", action="store_true")
-    args = parser.parse_args()
-    speeds = np.array(sorted(KNOTS + BETWEEN))
-    base = jaxsbw.paper_params(args.surface, preset="tuned", tire=args.tire)
+TARGETS = (("1.5", 1.5), ("1 + 0.02 V", rising))
+INTERPOLATIONS = ("linear", "monotone_cubic")
+
+
+def main(surface="dry", tire="linear", with_network=False, targets=TARGETS, interpolations=INTERPOLATIONS,
+         between=BETWEEN):
+    """Print the tables; return `{(target name, interpolation): (FeelScheduleResult, wall s)}`.
+    `targets` are `(name, N m per m/s^2 or a function of V)` pairs; `between` the speeds
+    between the knots the tables add."""
+    speeds = np.array(sorted(KNOTS + tuple(between)))
+    base = jaxsbw.paper_params(surface, preset="tuned", tire=tire)
     before = jaxsbw.steady_state_handling(base, speeds)
-    print(f"{args.surface}, preset tuned, {args.tire} tire: torque gradient at 0.1 g (N m per m/s^2)")
+    print(f"{surface}, preset tuned, {tire} tire: torque gradient at 0.1 g (N m per m/s^2)")
     print("| V (m/s) | " + " | ".join(f"{v:g}" for v in speeds) + " |")
     print("|---" * (speeds.size + 1) + "|")
     print(row("before (one factor set)", np.asarray(before.torque_gradient_at_0p1g)))
     results = {}
-    for name, target in (("1.5", 1.5), ("1 + 0.02 V", rising)):
-        for interpolation in ("linear", "monotone_cubic"):
+    for name, target in targets:
+        for interpolation in interpolations:
             start = time.perf_counter()
-            r = jaxsbw.tune_feel({"torque_gradient_at_0p1g": target}, args.surface, speeds=KNOTS,
-                                 interpolation=interpolation, tire=args.tire)
+            r = jaxsbw.tune_feel({"torque_gradient_at_0p1g": target}, surface, speeds=KNOTS,
+                                 interpolation=interpolation, tire=tire)
             wall = time.perf_counter() - start
             after = jaxsbw.steady_state_handling(r.params, speeds)
             results[(name, interpolation)] = (r, wall)
@@ -88,9 +91,15 @@ def main():
         print("  torque at 0.1 g at the knots (N m):",
               " ".join(f"{v:.3f}" for v in np.asarray(jaxsbw.steady_state_handling(r.params, np.array(KNOTS))
                                                       .torque_at_0p1g)))
-    if args.network:
-        network(results[("1.5", "monotone_cubic")][0].schedule, args.surface, args.tire)
+    if with_network:
+        network(results[("1.5", "monotone_cubic")][0].schedule, surface, tire)
+    return results
 
 
 if __name__ == "__main__":
-    main()
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--surface", default="dry")
+    parser.add_argument("--tire", default="linear")
+    parser.add_argument("--network", action="store_true")
+    args = parser.parse_args()
+    main(args.surface, args.tire, args.network)

@@ -201,13 +201,13 @@ def section(report, freqs, check_freqs, t1, t0):
 
 
 def main(out="results/frequency_response", points=200, fmin=0.05, fmax=50.0, check_freqs=(0.5, 2.0, 10.0),
-         t1=6.0, t0=4.0, docs=False, smoke=False):
+         t1=6.0, t0=4.0, docs=False, smoke=False, surfaces=jaxsbw.SURFACES):
     """Run the experiment; returns the figures (also written to `out/results.json`)."""
     if smoke:
         points, check_freqs, t1, t0 = 5, (2.0,), 5.0, 3.0
     freqs = np.geomspace(fmin, fmax, points)
     report = {}
-    for surface in jaxsbw.SURFACES:
+    for surface in surfaces:
         params = jaxsbw.paper_params(surface)
         gains = {}
         for input, output in PAIRS:

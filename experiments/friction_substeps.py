@@ -23,14 +23,18 @@ def simulate(p, t1, integrator):
     return {k: np.asarray(getattr(traj, k)) for k in jaxsbw.SIGNAL_UNITS if k != "t"}
 
 
-def main(smoke: bool = False):
-    t1 = 0.05 if smoke else 0.3
+def main(smoke: bool = False, t1=None, cases=None, substeps=None):
+    """Print and return `{(driver, law, substeps): (worst signal, its error over its peak)}`.
+    `smoke`: 0.05 s, the first case, 2 and 4 substeps; `t1`, `cases`, `substeps` override."""
+    t1 = (0.05 if smoke else 0.3) if t1 is None else float(t1)
+    cases = (CASES[:1] if smoke else CASES) if cases is None else cases
+    substeps = ((2, 4) if smoke else (2, 4, 8, 16)) if substeps is None else substeps
     rows = {}
-    for driver, law in CASES[:1] if smoke else CASES:
+    for driver, law in cases:
         p = jaxsbw.paper_params("dry", preset="tuned", handwheel="actuator", driver=driver, friction_law=law,
                                 column_friction=0.5, rack_friction=20.0, steer_torque_amp=3.0, steer_freq=2.0)
         ref = simulate(p, t1, REFERENCE)
-        for m in (2, 4) if smoke else (2, 4, 8, 16):
+        for m in substeps:
             out = simulate(p, t1, jaxsbw.Exponential(substeps=m))
             errs = {k: float(np.abs(out[k] - ref[k]).max() / np.abs(ref[k]).max()) for k in ref
                     if np.abs(ref[k]).max() > 0}

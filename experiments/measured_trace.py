@@ -62,8 +62,10 @@ def read_csv(path):
     return {h: data[:, i] for i, h in enumerate(header)}
 
 
-def main(out, smoke=False, docs=False):
-    t1 = 2.0 if smoke else 8.0
+def main(out, smoke=False, docs=False, t1=None):
+    """Run the experiment (`smoke`: 2 s, the trace written into `out`; `t1` overrides the time);
+    return the command's worst difference from the API and the peak torques."""
+    t1 = (2.0 if smoke else 8.0) if t1 is None else float(t1)
     trace_path = TRACE if not smoke else Path(out) / "trace.csv"
     write_trace(trace_path, t1)
     logged = jaxsbw.read_trace(trace_path, column="delta_sw")  # the file's own digits, as the command reads them

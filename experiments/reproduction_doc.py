@@ -58,12 +58,12 @@ docs/choices.md gives each in full. In short:
 """
 
 
-def main(out="results/reproduce", smoke=False):
-    out = Path(out)
-    command = [sys.executable, "-m", "jaxsbw", "reproduce", "--out", str(out)] + (["--smoke"] if smoke else [])
-    subprocess.run(command, check=True)
+def write_doc(out, root=ROOT):
+    """`root/docs/reproduction.md` and `root/docs/reproduction/*.png` from the output `out` of
+    `jaxsbw reproduce`; returns its summary."""
+    out, root = Path(out), Path(root)
     summary = json.loads((out / "summary.json").read_text())
-    figures = ROOT / "docs" / "reproduction"
+    figures = root / "docs" / "reproduction"
     figures.mkdir(parents=True, exist_ok=True)
     for name in summary["figures"]:
         (figures / name).write_bytes((out / name).read_bytes())
@@ -71,9 +71,16 @@ def main(out="results/reproduce", smoke=False):
     body = report.split("\n", 1)[1]  # drop the report's own title
     for name in summary["figures"]:
         body = body.replace(f"]({name})", f"](reproduction/{name})")
-    (ROOT / "docs" / "reproduction.md").write_text(PREAMBLE + body)
-    print(f"wrote docs/reproduction.md and {len(summary['figures'])} figures in docs/reproduction/")
+    (root / "docs" / "reproduction.md").write_text(PREAMBLE + body)
+    print(f"wrote {root / 'docs' / 'reproduction.md'} and {len(summary['figures'])} figures in {figures}")
     return summary
+
+
+def main(out="results/reproduce", smoke=False, root=ROOT):
+    """Run `jaxsbw reproduce` into `out` (a subprocess, as a user runs it), then `write_doc`."""
+    command = [sys.executable, "-m", "jaxsbw", "reproduce", "--out", str(out)] + (["--smoke"] if smoke else [])
+    subprocess.run(command, check=True)
+    return write_doc(out, root)
 
 
 if __name__ == "__main__":

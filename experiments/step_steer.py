@@ -63,9 +63,9 @@ def windup_comparison(t1, amplitude):
     return out
 
 
-def run(t1, amplitude):
+def run(t1, amplitude, tires=TIRES):
     rows = {}
-    for tire in TIRES:
+    for tire in tires:
         traj = jaxsbw.simulate_surfaces(
             t1=t1, throw=False, preset="tuned", tire=tire, V=V, road_input="flat", steer_input="ramp_hold",
             steer_t0=T0, steer_ramp_time=jaxsbw.STEP_STEER_RAMP_TIME, steer_amp=amplitude,
@@ -191,15 +191,16 @@ def write_section(path, body):
     os.replace(tmp, path)
 
 
-def main(out="results/step_steer", smoke: bool = False, docs: bool = False):
-    """Run the experiment; returns the results dict (also written to `out`)."""
+def main(out="results/step_steer", smoke: bool = False, docs: bool = False, tires=TIRES, windup: bool = True):
+    """Run the experiment; returns the results dict (also written to `out`). `tires`: the
+    tires of the table; `windup`: also the anti-windup comparison (linear tire)."""
     start = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t1 = 2.5 if smoke else 5.0
     amplitude = handwheel_amplitude()
-    rows = run(t1, amplitude)
-    body = section(rows, amplitude, t1, windup_comparison(t1, amplitude))
+    rows = run(t1, amplitude, tires)
+    body = section(rows, amplitude, t1, windup_comparison(t1, amplitude) if windup else None)
     result = dict(config=dict(V=V, t0=T0, ramp_time=jaxsbw.STEP_STEER_RAMP_TIME, handwheel_rad=amplitude,
                               t1=t1, smoke=smoke),
                   rows={f"{t}/{s}": r for (t, s), r in rows.items()}, wall_time_s=time.perf_counter() - start)

@@ -87,9 +87,9 @@ def aligning_moment_plot(path, dpi):
     return peaks
 
 
-def weave_runs(t1, t_start):
+def weave_runs(t1, t_start, tires=("linear", "brush")):
     runs, metrics = {}, {}
-    for tire in ("linear", "brush"):
+    for tire in tires:
         for s in jaxsbw.SURFACES:
             traj = jaxsbw.simulate(jaxsbw.weave_params(s, tire=tire), t1=t1)
             runs[(tire, s)] = traj
@@ -154,13 +154,17 @@ def _md(metrics, tuning, peaks, wall):
     return "\n".join(lines) + "\n"
 
 
-def main(out="results/tires_and_feel", smoke: bool = False, docs: bool = False, tune: bool | None = None):
-    """Run the experiment; returns the results dict (also written to `out`)."""
+def main(out="results/tires_and_feel", smoke: bool = False, docs: bool = False, tune: bool | None = None,
+         t1=None, t_start=None):
+    """Run the experiment; returns the results dict (also written to `out`). `smoke`: 6-s
+    weaves from 1 s on, no tuning; `t1`, `t_start` (s) override the weave's length and start."""
     start = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     tune = (not smoke) if tune is None else tune
-    t1, t_start = (6.0, 1.0) if smoke else (jaxsbw.WEAVE_T1, 5.0)
+    t1_default, t_start_default = (6.0, 1.0) if smoke else (jaxsbw.WEAVE_T1, 5.0)
+    t1 = t1_default if t1 is None else float(t1)
+    t_start = t_start_default if t_start is None else float(t_start)
     dpi = 60 if smoke else 120
     peaks = aligning_moment_plot(out / "aligning_moment.png", dpi)
     runs, metrics = weave_runs(t1, t_start)

@@ -24,9 +24,9 @@ def _first_time_below(hist, level):
     return (None, None) if below.size == 0 else (int(below[0]), float(hist.wall_time[below[0]]))
 
 
-def simulated(out, *, n_scenarios, t1, subsample, max_steps, adam_steps, seed):
+def simulated(out, *, n_scenarios, t1, subsample, max_steps, adam_steps, seed, surfaces=jaxsbw.SURFACES):
     rows = {}
-    for k, surface in enumerate(jaxsbw.SURFACES):
+    for k, surface in enumerate(surfaces):
         t = time.perf_counter()
         x, y = jaxsbw.make_dataset(surface, n_scenarios=n_scenarios, t1=t1, seed=seed + k, subsample=subsample)
         sim_time = time.perf_counter() - t
