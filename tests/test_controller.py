@@ -370,3 +370,19 @@ def test_the_loop_modes_are_computed_when_read_not_by_simulate(monkeypatch):
     other = relaxed.replace(road_input="flat", ctrl_antiwindup="none", steer_input="step")
     raw = np.asarray(closed_loop_transitions(jax.tree.map(lambda x: np.asarray(x)[None], other)))[0]
     np.testing.assert_allclose(module.loop_modes(other, True)[0], np.max(np.abs(np.linalg.eigvals(raw))), rtol=1e-12)
+
+
+def test_controller_design_experiment_at_one_speed():
+    # experiments/controller_design.py at 10 m/s for the sbw preset's gains, without its
+    # tracking runs (test_the_damped_gain_set_tracks_within_2_percent_at_10_m_s, -m slow): the
+    # steering modes damped to 0.3 with and without relaxation, a stable loop. The transitions
+    # are those test_the_damped_gain_set_meets_the_small_signal_requirements compiled.
+    from helpers import load_experiment
+
+    design = load_experiment("controller_design")
+    name = "sbw preset (the same feedbacks, chosen with relaxation)"
+    results = design.main(speeds=(10.0,), designs=(name,), tracking_t1=None)
+    for label in ("paper tire", "relaxation 0.4/0.5 m"):
+        worst, vehicle, margin, radius = results[name][label]
+        assert worst >= 0.3 and radius < 1.0, (label, results[name][label])
+    assert "tracking_percent" not in results[name]

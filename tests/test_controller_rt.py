@@ -79,3 +79,19 @@ def test_controller_latency_experiment_smoke(tmp_path):
     for row in result["laws"].values():
         assert row["agreement"]["unfiltered"]["max_rel"] < 1e-12
         assert row["latency"]["compiled_step_aot"]["median_us"] < 1000.0
+
+
+def test_controller_latency_experiment_at_a_tiny_size(tmp_path):
+    # experiments/controller_latency.py with 0.2 s, a few timed steps and Eq. (48) only: the
+    # controller run sample by sample equals the simulation's current unfiltered, and the
+    # 100 Hz filter departs from it. No timing is asserted (the machine is shared).
+    from helpers import load_experiment
+
+    result = load_experiment("controller_latency").main(out=tmp_path, t1=0.2, n_steps=20, n_warm=2, model=None)
+    assert set(result["laws"]) == {"eq48"}
+    agreement = result["laws"]["eq48"]["agreement"]
+    assert agreement["unfiltered"]["max_rel"] < 1e-12
+    assert agreement["lowpass_100Hz"]["max_rel"] > 1e3 * max(agreement["unfiltered"]["max_rel"], 1e-16)
+    latency = result["laws"]["eq48"]["latency"]
+    assert latency["compiled_step_aot"]["n"] == 20 and latency["scan_per_sample_us"] > 0
+    assert (tmp_path / "results.md").read_text().count("| eq48 |") == 5

@@ -1,5 +1,7 @@
 """jaxsbw.frequency_response against simulated sines, python-control, loops, finite differences."""
 
+import json
+
 import control
 import equinox as eqx
 import jax
@@ -231,3 +233,16 @@ def test_cli_bad_input_one_line_and_nothing_written(extra, pattern, tmp_path, ca
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and pattern in err and "Traceback" not in err, err
     assert not out.exists()
+
+
+def test_frequency_response_experiment_on_one_surface(tmp_path):
+    # experiments/frequency_response.py (docs/inputs.md's Bode plots and agreement) on dry, five
+    # points, one check frequency: the simulated sines' steady state is frequency_response's.
+    from helpers import load_experiment
+
+    report = load_experiment("frequency_response").main(str(tmp_path), smoke=True, surfaces=("dry",))
+    assert set(report) == {"dry"}
+    for input, errors in report["dry"]["max_relative_error"].items():
+        assert errors and max(errors.values()) < 1e-6, (input, errors)
+    assert 0 < report["dry"]["peak_voltage_of_checks"] < float(jaxsbw.paper_params("dry").v_max)
+    assert json.loads((tmp_path / "results.json").read_text())["points"] == 5

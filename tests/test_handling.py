@@ -317,3 +317,19 @@ def test_cli_handling_rejects_bad_speeds(tmp_path, capsys, speeds, message):
     err = capsys.readouterr().err.strip()
     assert rc == 2 and message in err and len(err.splitlines()) == 1 and "--speeds" in err
     assert not out.exists()
+
+
+def test_handling_table_experiment_checks_the_table_against_slow_ramps():
+    # experiments/handling_table.py (docs/handling.md's table) at the four speeds of the
+    # fixture and the ramp of test_slow_ramp_simulation_ends_in_the_steady_turn_linear (8 s at
+    # dt = 0.01): the compiled programs are theirs. The ramp's torque slope over 0.05-0.15 g is
+    # the steady gradient at 0.1 g (the linear tire's is constant), and the hold ends on the
+    # steady torque.
+    from helpers import load_experiment
+
+    rows = load_experiment("handling_table").main(tires=("linear",), speeds=SPEEDS, ramp_time=5.0, hold_time=2.5)
+    assert set(rows) == {("linear", V) for V in SPEEDS}
+    for (_, V), row in rows.items():
+        np.testing.assert_allclose(row["ramp_slope"], row["gradient_at_0p1g"], rtol=2e-3, err_msg=f"V={V}")
+        np.testing.assert_allclose(row["end_of_hold"], row["steady_at_end"], rtol=1e-6, err_msg=f"V={V}")
+        assert row["gradient_at_0p1g"] > 0 and 0.15 * 9.81 < row["ay_end"] < 0.25 * 9.81

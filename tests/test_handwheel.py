@@ -261,3 +261,14 @@ def test_cli_takes_a_driver_torque_trace_with_its_units(tmp_path, capsys):
     # One surface only, said in one line.
     assert main(argv[:2] + ["all"] + argv[3:-1] + [str(tmp_path / "out2")]) != 0
     assert "--steering-torque" in capsys.readouterr().err
+
+
+@pytest.mark.slow  # Dopri8 at rtol 1e-11 through the handwheel side and friction compiles for about 10 s alone
+def test_friction_substeps_experiment_error_falls_with_the_substeps():
+    # experiments/friction_substeps.py (docs/engine.md, "Friction") on its first case over
+    # 0.05 s: against Dopri8, four substeps are far more accurate than two.
+    from helpers import load_experiment
+
+    rows = load_experiment("friction_substeps").main(smoke=True)
+    (_, e2), (_, e4) = rows[("torque", "coulomb", 2)], rows[("torque", "coulomb", 4)]
+    assert e4 < e2 / 4 and e4 < 1e-4, (e2, e4)

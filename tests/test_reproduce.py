@@ -1,17 +1,30 @@
 """The main job: `jaxsbw reproduce` writes every table, figure and the report."""
 
+import contextlib
+import io
 import json
 
 import numpy as np
+import pytest
+from helpers import load_experiment
 
 from jaxsbw._cli import main
 from jaxsbw._report.reproduction import eq48_columns, table6_relations
 
 
-def test_reproduce_smoke_writes_everything(tmp_path, capsys):
-    out = tmp_path / "rep"
-    assert main(["reproduce", "--smoke", "--out", str(out)]) == 0
-    assert "[5/5]" in capsys.readouterr().out  # progress
+@pytest.fixture(scope="module")
+def reproduced(tmp_path_factory):
+    """`jaxsbw reproduce --smoke` once for this file: `(its directory, what it printed)`."""
+    out = tmp_path_factory.mktemp("reproduce") / "rep"
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        assert main(["reproduce", "--smoke", "--out", str(out)]) == 0
+    return out, printed.getvalue()
+
+
+def test_reproduce_smoke_writes_everything(reproduced):
+    out, printed = reproduced
+    assert "[5/5]" in printed  # progress
     expected = {
         "report.md", "summary.json", "tables_1_4_5.csv", "tables_2_and_6.csv",
         "fig8_road_profiles.png", "fig9a_steering.png", "fig9b_vertical_displacement.png",
@@ -43,3 +56,17 @@ def test_inconsistencies_found_by_computation():
     assert relations["icy"]["rows_off_ratio"] == [4, 5, 6, 7, 10, 11, 12, 13]
     np.testing.assert_allclose(relations["icy"]["offsets_of_those_rows"], -1.0, atol=1e-3)
     assert relations["dry"]["rows_off_ratio"] == [] and relations["wet"]["rows_off_ratio"] == []
+
+
+def test_reproduction_doc_experiment_writes_the_page_and_its_figures(reproduced, tmp_path):
+    # experiments/reproduction_doc.py's page from this file's `reproduce --smoke` run, written
+    # under tmp_path in place of the repository: the preamble, the report without its title,
+    # every figure copied and linked from reproduction/.
+    out, _ = reproduced
+    experiment = load_experiment("reproduction_doc")
+    summary = experiment.write_doc(out, root=tmp_path)
+    page = (tmp_path / "docs" / "reproduction.md").read_text()
+    assert page.startswith(experiment.PREAMBLE) and page.count("# Reproduction of the paper") == 1
+    assert summary["figures"] and all(f"](reproduction/{name})" in page for name in summary["figures"])
+    for name in summary["figures"]:
+        assert (tmp_path / "docs" / "reproduction" / name).read_bytes() == (out / name).read_bytes()

@@ -201,3 +201,16 @@ def test_a_network_with_the_speed_learns_a_schedule_that_one_without_cannot():
     net = jaxsbw.simulate(p, t1=1.0, road_feel=jaxsbw.SpeedRoadFeel(with_speed))
     scale = float(np.max(np.abs(np.asarray(eq48.road_feel_current))))
     assert float(np.max(np.abs(np.asarray(net.road_feel_current - eq48.road_feel_current)))) < 0.1 * scale
+
+
+def test_feel_schedule_experiment_one_target():
+    # experiments/feel_schedule.py (docs/tuning.md, "Feel across speed") for its constant
+    # target with the monotone cubic: the tuned gradient is the target at every knot.
+    from helpers import load_experiment
+
+    results = load_experiment("feel_schedule").main(targets=(("1.5", 1.5),), interpolations=("monotone_cubic",),
+                                                     between=(15.0,))
+    (r, wall), = results.values()
+    assert r.converged and wall > 0
+    np.testing.assert_allclose(r.after["torque_gradient_at_0p1g"], 1.5, rtol=1e-6)
+    assert r.before["torque_gradient_at_0p1g"][0] > 3 * r.before["torque_gradient_at_0p1g"][-1]  # not flat before

@@ -193,3 +193,17 @@ def test_what_the_signal_did_before_the_step_is_not_the_response():
     m = jaxsbw.step_response_metrics(traj)
     np.testing.assert_allclose(m["response_time"], tau * math.log(10), atol=DT**2 / (8 * tau) + 1e-12)
     assert m["overshoot"] == 0.0  # the bump (2 K) came before the step
+
+
+def test_experiment_at_a_tiny_size(tmp_path):
+    # experiments/step_steer.py with the linear tire only and no anti-windup comparison: the
+    # handwheel sized for 0.4 g in the linear model gives 0.4 g on dry.
+    from helpers import load_experiment
+
+    experiment = load_experiment("step_steer")
+    result = experiment.main(out=tmp_path, smoke=True, tires=("linear",), windup=False)
+    rows = result["rows"]
+    assert set(rows) == {f"linear/{s}" for s in jaxsbw.SURFACES}
+    np.testing.assert_allclose(rows["linear/dry"]["lateral_acceleration"]["steady_state"], 0.4 * 9.81, rtol=1e-3)
+    text = (tmp_path / "results.md").read_text()
+    assert text.startswith(experiment.SECTION) and text.count("| linear |") == 3

@@ -608,3 +608,15 @@ def test_the_csv_comment_names_a_trace_as_the_input_it_replaces():
     torqued = describe_base(base.replace(handwheel="actuator", driver="torque"), {}, steering_torque=np.zeros(11))
     assert "steer_input=trace" in torqued and "steering_torque=trace" in torqued and "driver=torque" in torqued
     assert "steer_torque_amp=" not in torqued and "steer_freq=" not in torqued and "road_input=sine" in torqued
+
+
+def test_bench_chunks_experiment_tables_one_chunk():
+    # experiments/bench_chunks.py (docs/sweeps.md's chunk rule) at 8 scenarios of 0.2 s.
+    from helpers import load_experiment
+
+    from jaxsbw._simulation.sweep import default_chunk
+
+    rows = load_experiment("bench_chunks").main(tires=("linear",), sizes=(8,), t1=0.2, repeats=1)
+    assert set(rows) == {("linear", 8, 8)}
+    ms, pick = rows["linear", 8, 8]
+    assert ms > 0 and pick == default_chunk(8, jaxsbw.paper_params("dry"), 2) == 4  # every worker a chunk

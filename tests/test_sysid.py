@@ -84,3 +84,18 @@ def test_bad_arguments():
         jaxsbw.identify_parameter("k2", np.full(101, np.nan), params=p, t1=T1, dt=DT)
     with pytest.raises(ValueError, match="init"):
         jaxsbw.identify_parameter("k2", np.zeros(101), params=p, t1=T1, dt=DT, init=-1.0)
+
+
+def test_sysid_experiment_at_the_default_tests_size(tmp_path):
+    # experiments/sysid.py for k2 on this file's grid (the identification compiled above), one
+    # noise-free fit and one noisy seed: the truth to rounding, and the noisy estimate within
+    # four standard errors.
+    from helpers import load_experiment
+
+    results = load_experiment("sysid").main(out=tmp_path, names=("k2",), noises=(0.0, 0.05), seeds=1,
+                                             t1=T1, dt=DT, gradients=False)
+    clean, noisy = results["k2"]["fits"]
+    assert clean["max_abs_relative_error"] < 1e-8
+    assert 0 < noisy["mean_relative_standard_error"] < 0.1
+    assert noisy["max_abs_relative_error"] < 4 * noisy["mean_relative_standard_error"]
+    assert (tmp_path / "results.md").read_text().count("| k2 | x2 |") == 2
