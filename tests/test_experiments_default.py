@@ -68,6 +68,44 @@ def test_relaxation_table_at_one_speed():
 _SCRIPTS = sorted(p.stem for p in EXPERIMENTS.glob("*.py") if not p.stem.startswith("_"))
 _LIBRARIES = ("peers", "fast_peers")  # imported by the other scripts; no main of their own
 
+# Where each script's smoke run stands in the default run: beside the tests whose compiled
+# programs it shares (the same t1, grid and structure), so that it costs little more than its
+# own run time.
+DEFAULT_SMOKE = {
+    "bad_inputs": "test_experiments_default.py::test_bad_inputs_each_give_a_one_line_error",
+    "bench_chunks": "test_sweep.py::test_bench_chunks_experiment_tables_one_chunk",
+    "controller_design": "test_controller.py::test_controller_design_experiment_at_one_speed",
+    "controller_latency": "test_controller_rt.py::test_controller_latency_experiment_at_a_tiny_size",
+    "controller_tracking": "test_experiments_default.py::test_controller_tracking_reports_a_stable_loop",
+    "engine_choices": "test_experiments_default.py::test_engine_choices_diffrax_section",
+    "engine_kernels": "test_experiments_default.py::test_engine_kernels_lists_the_time_loop",
+    "feel_schedule": "test_schedule.py::test_feel_schedule_experiment_one_target",
+    "frequency_response": "test_frequency.py::test_frequency_response_experiment_on_one_surface",
+    "handling_table": "test_handling.py::test_handling_table_experiment_checks_the_table_against_slow_ramps",
+    "iso8608_psd": "test_road.py::test_experiment_smoke",
+    "reproduction_doc": "test_reproduce.py::test_reproduction_doc_experiment_writes_the_page_and_its_figures",
+    "step_steer": "test_step.py::test_experiment_at_a_tiny_size",
+    "sysid": "test_sysid.py::test_sysid_experiment_at_the_default_tests_size",
+}
+# The scripts whose smallest run costs more than the default run can give one test (a few
+# seconds): each has a smoke run in `-m slow`, and the default run covers its subject otherwise.
+SLOW_SMOKE = {
+    "bench_adjoint": "clears JAX's caches and compiles the adjoint's gradient (tens of seconds); tests/test_engine.py's adjoint "
+                     "tests are -m slow too",
+    "bench_peers": "compiles the Numba peers; tests/test_fast_peers.py checks their right-hand side by default",
+    "bench_simulate": "a fresh process and six gradient programs; tests/test_engine.py checks the accuracy",
+    "bench_sweep": "the GEMM peak, scipy and the adaptive references; tests/test_sweep.py checks the sweep",
+    "eager_vmap_cost": "eager vmap compiles op by op; the figure is a timing",
+    "end_to_end": "Levenberg-Marquardt through the loop; tests/test_end_to_end.py runs its pieces by default",
+    "fit_convergence": "the feel fit over three surfaces compiles for about 20 s; tests/test_fit.py fits by default",
+    "fit_scale_factors": "the feel fit and the gradient costs; tests/test_fit.py checks recovery and gradients",
+    "friction_substeps": "Dopri8 through the handwheel side; tests/test_handwheel.py checks friction by default",
+    "measured_trace": "runs the command line in a fresh process; tests/test_traces.py checks traces by default",
+    "relaxation": "four programs and two transitions; tests/test_relaxation.py checks relaxation by default",
+    "tires_and_feel": "the brush and linear weaves; tests/test_feel.py checks the feel metrics by default",
+    "train_mlp": "Levenberg-Marquardt compiled for every data set's shape; tests/test_mlp.py trains by default",
+}
+
 
 @pytest.mark.parametrize("name", _SCRIPTS)
 def test_every_experiment_script_loads_and_has_a_main(name):
@@ -75,3 +113,28 @@ def test_every_experiment_script_loads_and_has_a_main(name):
     # refactor of the package has not broken a script's imports or its top-level code.
     module = load_experiment(name)
     assert name in _LIBRARIES or callable(getattr(module, "main", None)), f"experiments/{name}.py has no main()"
+
+
+def test_every_experiment_script_has_a_smoke_run_in_the_default_run_or_a_reason():
+    # A new script must be listed above; each default smoke test named must exist and not be
+    # marked slow, and a slow-only script must have a slow test that loads it.
+    tests = EXPERIMENTS.parent / "tests"
+    assert sorted(set(DEFAULT_SMOKE) | set(SLOW_SMOKE) | set(_LIBRARIES)) == _SCRIPTS
+    assert not set(DEFAULT_SMOKE) & set(SLOW_SMOKE)
+    for script, where in DEFAULT_SMOKE.items():
+        file, name = where.split("::")
+        lines = (tests / file).read_text().splitlines()
+        index = next((i for i, line in enumerate(lines) if line.startswith(f"def {name}(")), None)
+        assert index is not None, f"{where} (the smoke run of experiments/{script}.py) does not exist"
+        decorators = []
+        for line in reversed(lines[:index]):
+            if not line.startswith("@"):
+                break
+            decorators.append(line)
+        assert not any("mark.slow" in d for d in decorators), f"{where} is marked slow"
+        body = "\n".join(lines[index:index + 40])
+        assert f'load_experiment("{script}")' in body or f'_load("{script}")' in body, where
+    for script in SLOW_SMOKE:
+        assert any(f'load_experiment("{script}")' in p.read_text() or f'_load("{script}")' in p.read_text()
+                   for p in tests.glob("test_*.py")), f"experiments/{script}.py has no smoke run at all"
+

@@ -155,3 +155,21 @@ def test_controller_design_smoke(capsys):
     load_experiment("controller_design").main(smoke=True)
     out = capsys.readouterr().out
     assert "sbw preset" in out and out.count("smallest damping ratio of a steering mode 1-100 Hz: 0.3") == 2
+
+
+@pytest.mark.slow  # the feel fit's Gauss-Newton loop over three surfaces compiles for about 20 s however short
+def test_fit_convergence_smoke():
+    # experiments/fit_convergence.py (docs/tuning.md's motorway fit) at the default tests' grid
+    # and two steps: the loss falls, and the fit says it stopped on max_steps.
+    fit = _load("fit_convergence").main(max_steps=2, t1=FIT_T1, dt=FIT_DT)
+    assert fit.stop_reason == "max_steps" and not fit.converged
+    assert len(fit.history) == 3 and fit.history[-1] < fit.history[0]
+
+
+@pytest.mark.slow  # clears JAX's caches and compiles the discrete adjoint's gradient (tens of seconds)
+def test_bench_adjoint_smoke():
+    # experiments/bench_adjoint.py over 0.05 s, one repeat: both timed, every float leaf.
+    out = _load("bench_adjoint").main(t1=0.05, repeats=1)
+    (row,) = out["rows"].values()
+    assert row["forward_ms"] > 0 and row["grad_ms"] > 0 and row["leaves"] > 40
+

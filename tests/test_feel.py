@@ -126,21 +126,3 @@ def test_tires_and_feel_experiment_smoke(tmp_path):
     # and on ice the same input saturates the tires at 0.1 g.
     assert m["wet/brush"]["torque_gradient_0p1g"] < m["dry/brush"]["torque_gradient_0p1g"]
     assert m["icy/brush"]["ay_peak"] == pytest.approx(0.1 * G, rel=0.01)
-
-
-@pytest.mark.slow  # the brush and linear weaves and the brush aligning moment compile for about 8 s however short
-def test_tires_and_feel_experiment_at_a_tiny_size(tmp_path):
-    # experiments/tires_and_feel.py (docs/tires.md) with 1-s weaves and no tuning: the brush
-    # aligning moment peaks below full sliding on every surface, and the metrics are finite.
-    from helpers import load_experiment
-
-    result = load_experiment("tires_and_feel").main(out=tmp_path, smoke=True, t1=1.0, t_start=0.5)
-    peaks = result["aligning_moment_peaks"]
-    assert set(peaks) == set(jaxsbw.SURFACES)
-    for s, v in peaks.items():
-        assert 0 < v["peak_slip_deg"] < v["full_sliding_slip_deg"] and v["peak_moment_N_m"] > 0, s
-    # Seven weaves (two tires on three surfaces, ice at 0.05 g), each with every feel metric.
-    assert len(result["feel_metrics"]) == 7 and not result["tuning"]
-    assert all(set(m) == set(jaxsbw.FEEL_METRIC_UNITS) for m in result["feel_metrics"].values())
-    for name in ("aligning_moment.png", "feel_loop.png", "results.md"):
-        assert (tmp_path / name).is_file(), name

@@ -265,16 +265,3 @@ def test_cli_checks_t1_before_reading_a_trace_and_draws_the_road_for_the_grid(tm
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "t1=0.2005 is not allowed" in err and "e.g. 0.2 or 0.201" in err, err
     assert not out.exists()
-
-
-@pytest.mark.slow  # the script runs the command line in a subprocess (a fresh process imports JAX and compiles):
-# about 10 s however short; the command line on traces is checked in this file's default tests
-def test_measured_trace_experiment_at_a_tiny_size(tmp_path):
-    # experiments/measured_trace.py (docs/inputs.md) over 0.5 s: the command line's CSV, from
-    # the 100 Hz trace file, equals the API's run on the resampled trace to the CSV's digits.
-    from helpers import load_experiment
-
-    result = load_experiment("measured_trace").main(str(tmp_path), smoke=True, t1=0.5)
-    assert result["worst"] < 1e-8 and set(result["peaks"]) == set(jaxsbw.SURFACES)
-    assert all(v > 0 for v in result["peaks"].values())
-    assert (tmp_path / "measured_trace.png").is_file() and (tmp_path / "trace.csv").is_file()
