@@ -236,13 +236,15 @@ def test_cli_bad_input_one_line_and_nothing_written(extra, pattern, tmp_path, ca
 
 
 def test_frequency_response_experiment_on_one_surface(tmp_path):
-    # experiments/frequency_response.py (docs/inputs.md's Bode plots and agreement) on dry, five
-    # points, one check frequency: the simulated sines' steady state is frequency_response's.
+    # experiments/frequency_response.py (docs/inputs.md's Bode plots and agreement) on dry, at
+    # three points and three check frequencies, the shapes test_cli_writes_bode_plots_and_csv
+    # compiled: the simulated sines' steady state is frequency_response's.
     from helpers import load_experiment
 
-    report = load_experiment("frequency_response").main(str(tmp_path), smoke=True, surfaces=("dry",))
+    report = load_experiment("frequency_response").main(str(tmp_path), points=3, check_freqs=(2.0, 5.0, 10.0),
+                                                         t1=5.0, t0=3.0, surfaces=("dry",))
     assert set(report) == {"dry"}
     for input, errors in report["dry"]["max_relative_error"].items():
         assert errors and max(errors.values()) < 1e-6, (input, errors)
     assert 0 < report["dry"]["peak_voltage_of_checks"] < float(jaxsbw.paper_params("dry").v_max)
-    assert json.loads((tmp_path / "results.json").read_text())["points"] == 5
+    assert json.loads((tmp_path / "results.json").read_text())["points"] == 3
