@@ -278,6 +278,9 @@ def sweep(
     # only there: it needs every controller sample to be an output sample.
     use_blocks = (integrator.block_method and _blocks.applies(base_params, road_feel) and not options.keep
                   and decimation == 1 and not traced and n * (n_t - 1) >= BLOCK_MIN_SAMPLES
+                  # the metrics after the start transient need two samples after it there
+                  and (n_t - _metrics.start_sample(base_params.ctrl_period) >= 2
+                       or all(sig != _metrics.AFTER_START for sig, _ in specs.values()))
                   and all(x is None for x in traces))
     if use_blocks:
         metrics_out, status, traj = run_rows(params, n, lambda p: _run_block_chunk(p, road_feel, options, mesh), "block-start ")
