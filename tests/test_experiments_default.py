@@ -85,6 +85,7 @@ DEFAULT_SMOKE = {
     "reproduction_doc": "test_reproduce.py::test_reproduction_doc_experiment_writes_the_page_and_its_figures",
     "step_steer": "test_step.py::test_experiment_at_a_tiny_size",
     "sysid": "test_sysid.py::test_sysid_experiment_at_the_default_tests_size",
+    "train_mlp": "test_mlp.py::test_train_mlp_experiment_defaults_on_a_linear_law",
 }
 # The scripts whose smallest run costs more than the default run can give one test (a few
 # seconds): each has a smoke run in `-m slow`, and the default run covers its subject otherwise.
@@ -103,7 +104,6 @@ SLOW_SMOKE = {
     "measured_trace": "runs the command line in a fresh process; tests/test_traces.py checks traces by default",
     "relaxation": "four programs and two transitions; tests/test_relaxation.py checks relaxation by default",
     "tires_and_feel": "the brush and linear weaves; tests/test_feel.py checks the feel metrics by default",
-    "train_mlp": "Levenberg-Marquardt compiled for every data set's shape; tests/test_mlp.py trains by default",
 }
 
 

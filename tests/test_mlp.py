@@ -285,3 +285,19 @@ def test_training_is_a_fit_problem_whose_warning_names_the_callers_line_in_amper
     assert warning.filename == __file__
     assert f"last two losses {history.train_mse[-2]:.6g}, {history.train_mse[-1]:.6g}" in str(warning.message)
     assert history.train_mse[-1] > 1.0  # A^2: the standardised loss would be of order 1 / N
+
+
+def test_train_mlp_experiment_defaults_on_a_linear_law(sim_data, trained):
+    # experiments/train_mlp.py's measurement of train_mlp's defaults (its --defaults-only), on
+    # as many rows as test_history_reports_normalised_mse's two-step run, whose compiled loop
+    # it takes: the paper's plain network started in tanh's linear regime fits the linear law
+    # on held-out points after two steps.
+    from helpers import load_experiment
+
+    (x, _), _, _ = sim_data
+    result = load_experiment("train_mlp").defaults_on_linear_law(n_train=len(x), n_test=len(x), seeds=(0,),
+                                                                  max_steps=2)
+    row = result["seeds"]["0"]
+    assert row["iterations"] == 2 and row["held_out_normalised_mse"] < 1e-6, row
+    assert result["worst_normalised_mse"] == row["held_out_normalised_mse"] and result["n_train"] == len(x)
+
