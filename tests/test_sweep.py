@@ -371,6 +371,9 @@ def test_heatmap_cells_are_equal_and_ticks_are_the_swept_values():
         (["--param", "V=fast"], "values must be numbers"),
         (["--param", "V=5,10", "--set", "V=3"], "both swept"),
         (["--param", "V=5,10", "--t1", "0"], "t1=0.0 is not allowed"),
+        (["--param", "V=5,10", "--steering-torque", "torque.csv"], "steering_torque is not allowed with driver='angle'"),
+        (["--param", "V=5,10", "--set", "handwheel=actuator", "--set", "driver=torque", "--steering-torque",
+          "no_such_torque.csv"], "no_such_torque.csv"),
     ],
 )
 def test_cli_bad_input_one_line_and_nothing_written(args, pattern, tmp_path, capsys):
@@ -589,6 +592,26 @@ def test_a_sweep_driven_by_a_driver_torque_trace_is_simulate_and_its_csv_says_so
     assert "steering_torque=trace" in comment and "steer_input=trace" in comment
     with pytest.raises(ValueError, match="steering_torque is not allowed with driver='angle'"):
         jaxsbw.sweep(jaxsbw.paper_params("dry"), t1=0.02, steering_torque=sine, progress=False)
+
+
+@pytest.mark.slow  # the handwheel side compiled for a sweep (about 20 s); the refusals above run by default
+def test_cli_sweep_reads_a_driver_torque_trace_in_its_units(tmp_path, capsys):
+    # --steering-torque in N cm: the command converts it, sweeps with it, and its CSV names it.
+    t = np.arange(21) * 1e-3
+    torque = 2.0 * np.sin(2 * np.pi * 10.0 * t)  # N m
+    trace = tmp_path / "torque.csv"
+    trace.write_text("t [s],T_d [N cm]\n" + "".join(f"{a:.3f},{100 * b:.12g}\n" for a, b in zip(t, torque)))
+    out = tmp_path / "out"
+    argv = ["sweep", "--param", "V=10,30", "--t1", "0.02", "--set", "handwheel=actuator", "--set", "driver=torque",
+            "--steering-torque", str(trace), "--no-plots", "--cache-dir", "none", "--out", str(out)]
+    assert main(argv) == 0
+    assert "N cm" in capsys.readouterr().out  # it says what it converted
+    text = (out / "sweep.csv").read_text()
+    assert "steering_torque=trace" in text
+    base = jaxsbw.paper_params("dry", handwheel="actuator", driver="torque")
+    api = jaxsbw.sweep(base, grid={"V": [10.0, 30.0]}, t1=0.02, steering_torque=torque, progress=False)
+    saved = jaxsbw.SweepResult.load(out)
+    np.testing.assert_allclose(saved.metrics["peak_feedback_torque"], api.metrics["peak_feedback_torque"], rtol=1e-9)
 
 
 def test_the_csv_comment_names_a_trace_as_the_input_it_replaces():

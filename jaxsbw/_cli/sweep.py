@@ -44,6 +44,9 @@ def add_sweep_parser(subparsers):
     p.add_argument(
         "--cache-dir", default=None, help="persistent compilation cache (default ~/.cache/jaxsbw/xla; 'none' to disable)"
     )
+    p.add_argument("--steering-torque", default=None, metavar="FILE",
+                   help="the driver's torque on the rim as a trace (columns t and T_d, units in the header), one for "
+                        "every scenario, for --set handwheel=actuator --set driver=torque")
     p.add_argument("--no-plots", action="store_true", help="write only the CSV and NPZ files")
     p.add_argument("--out", required=True, help=OUT_HELP)
     p.set_defaults(run=_run_sweep)
@@ -82,8 +85,8 @@ def _run_sweep(args) -> int:
     from .._simulation.process import enable_compilation_cache, keep_host_memory
     from .._simulation.scenarios import batched_params, scenarios
     from .._simulation.sweep import sweep
-    from .._simulation.validation import output_grid
-    from .inputs import check_input_spec, handwheel_trace, road_input
+    from .._simulation.validation import check_driver_traces, output_grid
+    from .inputs import check_input_spec, handwheel_trace, road_input, trace_on_grid
 
     # Validate everything before any work or any file.
     grid = {}
@@ -109,6 +112,13 @@ def _run_sweep(args) -> int:
     t_end = (n_t - 1) * dt_out
     road = None
     steering = handwheel_trace(args, t1=t_end, ctrl_period=base.ctrl_period, command="sweep")
+    steering_torque = None
+    if args.steering_torque is not None:
+        check_driver_traces(base, steering, args.steering_torque)  # the driver it needs, before reading it
+        steering_torque, notes = trace_on_grid(args.steering_torque, "T_d", t1=t_end, ctrl_period=base.ctrl_period,
+                                               args=args, label="driver torque trace")
+        for note in notes:
+            print(f"jaxsbw sweep: {note}", flush=True)
     if args.road not in ROAD_INPUTS:
         # An ISO 8608 road in time depends on the speed: one per scenario where V is swept.
         speeds = np.atleast_1d(np.asarray(params.V, dtype=np.float64))
@@ -132,7 +142,7 @@ def _run_sweep(args) -> int:
           f"{jax.local_devices()[0].platform} device(s)", flush=True)
     start = time.perf_counter()
     result = sweep(base, grid=grid, t1=args.t1, dt=args.dt, chunk_size=args.chunk_size, integrator=args.integrator,
-                   steering=steering, road=road)
+                   steering=steering, road=road, steering_torque=steering_torque)
     elapsed = time.perf_counter() - start
     ok = result.ok
     print(f"  {int(ok.sum())}/{n} scenarios ok in {elapsed:.1f} s (compilation included)", flush=True)
