@@ -171,23 +171,39 @@ def test_engine_matrices_are_the_plant():
 
 
 # The brush tire's case compiles the exponential Runge-Kutta step's reverse pass (13-20 s): slow.
-@pytest.mark.parametrize("tire, names, steps", [("linear", ("k2", "ctrl_kp"), (1.0, 1.0)),
+@pytest.mark.parametrize("tire, names, steps", [("linear", ("k2", "ctrl_kp", "Caf"), (1.0, 1.0, 10.0)),
                                                 pytest.param("brush", ("Caf",), (10.0,), marks=pytest.mark.slow)])
-def test_gradients_match_central_differences(tire, names, steps):
-    """A vehicle parameter (of the quarter car, of the tire) and a controller gain, through the
-    exact linear step and through ETDRK4, both with the voltage at its limit part of the time:
-    reverse and forward mode against central differences."""
-    base = jaxsbw.paper_params("dry", tire=tire, V=28.0)  # reaches the voltage limit
+def test_gradients_match_central_differences(tire, names, steps, monkeypatch):
+    """Parameters of the quarter car, of the tire and of the controller, through the exact
+    linear step and through ETDRK4, both with the voltage at its limit part of the time (the
+    clamp's hold): reverse and forward mode against central differences to 1e-5.
 
-    def loss(theta):
+    For the linear tire both derivative rules of the engine (`_engine/autodiff.py`) are taken,
+    in the two programs this test compiles: forward mode (`jax.jacfwd`, two leaves) by the
+    per-scenario Jacobians, reverse mode (`jax.grad`, three leaves) by the discrete adjoint
+    (`adjoint_jvp`, which `jax.grad` takes with more than `MAX_JACOBIAN_COLUMNS` perturbed
+    leaves; the threshold is lowered here so that a short loss of a few leaves takes it). The
+    two rules agree to 1e-10; the slow tests take every leaf at once."""
+    base = jaxsbw.paper_params("dry", tire=tire, V=28.0, ctrl_antiwindup="clamp")  # reaches the voltage limit
+
+    def loss(theta, names=names):
         traj = jaxsbw.simulate(base.replace(**dict(zip(names, theta))), t1=0.2)
         return jnp.mean(traj.feedback_torque**2) + jnp.mean(traj.motor_voltage**2) + 1e6 * jnp.mean(traj.x2**2)
 
     x = jnp.asarray([float(getattr(base, n)) for n in names])
+    calls = []
+    adjoint = autodiff.adjoint_jvp
+    monkeypatch.setattr(autodiff, "adjoint_jvp", lambda *a, **k: calls.append(1) or adjoint(*a, **k))
+    if tire == "linear":
+        # Another set of perturbed leaves than the gradient's: JAX keeps the derivative it traced
+        # for a set, so the gradient below is traced afresh, with the threshold lowered.
+        forward = jax.jacfwd(lambda th: loss(th, names[:2]))(x[:2])
+        assert not calls
+        monkeypatch.setattr(autodiff, "MAX_JACOBIAN_COLUMNS", 0)
     reverse = jax.grad(loss)(x)
-    if tire == "linear":  # both modes share the engine's derivative rule: once is enough
-        forward = jax.jacfwd(loss)(x)
-        np.testing.assert_allclose(forward, reverse, rtol=1e-10)
+    if tire == "linear":
+        assert calls, "jax.grad did not take the discrete adjoint"
+        np.testing.assert_allclose(forward, reverse[:2], rtol=1e-10)
     for i, h in enumerate(steps):
         fd = (loss(x.at[i].add(h)) - loss(x.at[i].add(-h))) / (2 * h)
         np.testing.assert_allclose(reverse[i], fd, rtol=1e-5, err_msg=names[i])
@@ -303,3 +319,4 @@ def test_the_adjoint_recomputing_its_segments_gives_the_same_gradient(monkeypatc
     for n in numeric_names():
         np.testing.assert_allclose(float(getattr(segmented, n)), float(getattr(stored, n)), rtol=1e-9, atol=1e-300,
                                    err_msg=n)
+
