@@ -16,7 +16,11 @@
    `fast_peers.py`; the engine's as in `bench_sweep.py`) over its time, over a NumPy float64
    matrix product's rate measured in the same run (before and after).
 
-    .venv/bin/python experiments/bench_peers.py [--smoke] [--out DIR] [--repeats 3]
+    .venv/bin/python experiments/bench_peers.py [--smoke] [--out DIR] [--repeats 3] [--docs]
+
+`--docs` rewrites the speed tables of README.md and docs/engine.md (the blocks between
+`DOCS_BEGIN` and `DOCS_END`) from the run: the one command that regenerates them, about
+3-5 minutes on the 2-core machine (compilation included).
 """
 
 import argparse
@@ -56,6 +60,23 @@ def _time(fn, repeats):
         out = fn()
         best = min(best, time.perf_counter() - start)
     return first, best, out
+
+
+def _interleaved(fns, repeats):
+    """`{name: (first call s, best of `repeats` later calls s, last result)}`, the later calls
+    taken in turn (one of each per round), so that the machine's drift and the other work on
+    it hit every side alike."""
+    first, best, out = {}, {k: np.inf for k in fns}, {}
+    for k, fn in fns.items():
+        start = time.perf_counter()
+        out[k] = fn()
+        first[k] = time.perf_counter() - start
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            start = time.perf_counter()
+            out[k] = fn()
+            best[k] = min(best[k], time.perf_counter() - start)
+    return {k: (first[k], first[k] if repeats == 0 else best[k], out[k]) for k in fns}
 
 
 def gemm_gflops(size, repeats=5):
@@ -128,8 +149,9 @@ def gradient(t1, repeats):
 
     fwd = eqx.filter_jit(loss)
     grad = eqx.filter_jit(eqx.filter_grad(loss))
-    fwd_first, fwd_s, value = _time(lambda: fwd(p0).block_until_ready(), repeats)
-    grad_first, grad_s, g = _time(lambda: jax.block_until_ready(grad(p0)), repeats)
+    timed = _interleaved(dict(fwd=lambda: fwd(p0).block_until_ready(), grad=lambda: jax.block_until_ready(grad(p0))),
+                         repeats)
+    (fwd_first, fwd_s, value), (grad_first, grad_s, g) = timed["fwd"], timed["grad"]
     # Every float leaf of Params but those at zero (switched-off features such as the fade-in
     # and the relaxation lengths, whose loss is not defined on both sides).
     names = [n for n in numeric_names() if float(getattr(p0, n)) != 0.0]
@@ -160,7 +182,7 @@ def gradient(t1, repeats):
     ad = {n: float(getattr(g, n)) for n in names}
     scale = max(abs(v) * abs(float(getattr(p0, n))) for n, v in ad.items())  # d loss / d ln x
     worst = max(abs(ad[n] - fd[n]) * abs(float(getattr(p0, n))) / scale for n in names)
-    return dict(leaves=len(names), loss=float(value), forward_s=fwd_s, forward_first_s=fwd_first, grad_s=grad_s,
+    return dict(t1=t1, leaves=len(names), loss=float(value), forward_s=fwd_s, forward_first_s=fwd_first, grad_s=grad_s,
                 grad_first_s=grad_first, grad_over_forward=grad_s / fwd_s, numba_fd_runs=len(batch),
                 numba_fd_total_s=fd_total, numba_fd_loop_s=fd_loop, numba_one_run_s=one_numba,
                 numba_fd_over_jax_forward=fd_total / fwd_s, jax_grad_gain_over_fd=fd_total / grad_s,
@@ -169,7 +191,7 @@ def gradient(t1, repeats):
                 loss_rel_diff=abs(float(ms[0]) - float(value)) / float(value))
 
 
-def main(*, smoke=False, out=DEFAULT_OUT, n=None, brush_n=None, repeats=None, scipy_n=None):
+def main(*, smoke=False, out=DEFAULT_OUT, n=None, brush_n=None, repeats=None, scipy_n=None, docs=False):
     n = (8 if smoke else 256) if n is None else n
     brush_n = (4 if smoke else 64) if brush_n is None else brush_n
     t1 = 0.5 if smoke else 10.0
@@ -184,13 +206,14 @@ def main(*, smoke=False, out=DEFAULT_OUT, n=None, brush_n=None, repeats=None, sc
 
     # 1. The saturating sine sweep.
     base, samples = sine_set(n)
-    first, best, res = _time(lambda: jaxsbw.sweep(base, samples=samples, t1=t1, progress=False), repeats)
+    params = rows(base, samples)
+    disc_first, disc_s, d = _time(lambda: fp.discretise(params), 0 if smoke else 1)
+    timed = _interleaved(dict(jaxsbw=lambda: jaxsbw.sweep(base, samples=samples, t1=t1, progress=False),
+                              numba=lambda: fp.numba_linear(d, t1)), repeats)
+    (first, best, res), (nb_first, nb_s, nb) = timed["jaxsbw"], timed["numba"]
     at_limit = int(np.sum(res.metrics["peak_motor_voltage"] >= base.v_max * (1 - 1e-12)))
     steps = fp.n_samples(t1, base.ctrl_period) - 1
     jax_row = dict(per_scenario_s=best / n, compile_s=first - best, at_limit=at_limit, ok=int(res.ok.sum()))
-    params = rows(base, samples)
-    disc_first, disc_s, d = _time(lambda: fp.discretise(params), 0 if smoke else 1)
-    nb_first, nb_s, nb = _time(lambda: fp.numba_linear(d, t1), repeats)
     numba_row = dict(per_scenario_s=nb_s / n, with_discretisation_per_scenario_s=(nb_s + disc_s) / n,
                      discretisation_per_scenario_s=disc_s / n, compile_s=nb_first - nb_s,
                      max_rel_diff_to_jaxsbw=_rel(nb, res.metrics),
@@ -216,10 +239,11 @@ def main(*, smoke=False, out=DEFAULT_OUT, n=None, brush_n=None, repeats=None, sc
 
     # 2. The brush tire.
     bbase, bsamples = brush_set(brush_n, t0=0.1 if smoke else 0.5)
-    bfirst, bbest, bres = _time(lambda: jaxsbw.sweep(bbase, samples=bsamples, t1=brush_t1, progress=False), repeats)
     bparams = rows(bbase, bsamples)
     _, bdisc_s, bd = _time(lambda: fp.brush_discretise(bparams), 0)
-    bnb_first, bnb_s, bnb = _time(lambda: fp.numba_brush(bd, brush_t1), repeats)
+    timed = _interleaved(dict(jaxsbw=lambda: jaxsbw.sweep(bbase, samples=bsamples, t1=brush_t1, progress=False),
+                              numba=lambda: fp.numba_brush(bd, brush_t1)), repeats)
+    (bfirst, bbest, bres), (bnb_first, bnb_s, bnb) = timed["jaxsbw"], timed["numba"]
     ref_idx = [0, brush_n - 1]
     ref_t1 = min(1.0, brush_t1)  # the step at 0.5 s (0.1 s in the smoke run) and its transient
     import diffrax
@@ -251,7 +275,7 @@ def main(*, smoke=False, out=DEFAULT_OUT, n=None, brush_n=None, repeats=None, sc
         / brush_row["numba_per_scenario_s"] / 1e9,
     )
     results = dict(
-        config=dict(smoke=smoke, n=n, brush_n=brush_n, t1=t1, brush_t1=brush_t1, repeats=repeats,
+        config=dict(date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), smoke=smoke, n=n, brush_n=brush_n, t1=t1, brush_t1=brush_t1, repeats=repeats,
                     scipy_scenarios=len(pick), scipy_t1=scipy_t1, machine=_machine(), loadavg=load,
                     numba_threads=fp.numba.get_num_threads(),
                     versions=dict(jax=jax.__version__, numba=fp.numba.__version__, numpy=np.__version__)),
@@ -264,7 +288,84 @@ def main(*, smoke=False, out=DEFAULT_OUT, n=None, brush_n=None, repeats=None, sc
     table = markdown(results)
     (out / "bench_peers.md").write_text(table)
     print(table)
+    if docs:
+        update_docs(results)
     return results
+
+
+DOCS_BEGIN = "<!-- written by `experiments/bench_peers.py --docs`; edit that script, not this block -->"
+DOCS_END = "<!-- end of the block bench_peers.py writes -->"
+
+
+def _measured_line(r) -> str:
+    c = r["config"]
+    return (f"Measured {c['date']} on {c['machine']} (jax {c['versions']['jax']}, numba {c['versions']['numba']}), "
+            f"load average " + " -> ".join(f"{x:.1f}" for x in c["loadavg"]) + f" (other work on the machine "
+            f"raises every time; the ratios are taken within the run, each side the best of {c['repeats']} calls "
+            f"taken in turn).")
+
+
+def readme_block(r) -> str:
+    """The README's speed table against the strongest peers, from `main`'s results."""
+    c, s, b, g = r["config"], r["sine"], r["brush"], r["gradient"]
+    ms = lambda x: f"{x * 1e3:.3g} ms"  # noqa: E731
+    j = s["jaxsbw"]["per_scenario_s"]
+    lean = s["scipy"]["lean RK45"]
+    return "\n".join([
+        _measured_line(r),
+        "",
+        "| what | per scenario | peer's time over jaxsbw's |",
+        "|---|---|---|",
+        f"| `jaxsbw.sweep`, {c['n']} sine scenarios of {c['t1']:g} s, V 6-34 m/s, k2 and Caf at random "
+        f"({s['jaxsbw']['at_limit']} at the voltage limit) | {ms(j)} | |",
+        f"| Numba loop of the same discretisation (the loop; metrics equal to "
+        f"{s['numba']['max_rel_diff_to_jaxsbw']:.0e}) | {ms(s['numba']['per_scenario_s'])} "
+        f"| **{s['numba']['per_scenario_s'] / j:.2f}x** |",
+        f"| NumPy loop at its best (one `einsum` a block a step) | {ms(s['numpy']['per_scenario_s'])} "
+        f"| {s['numpy']['per_scenario_s'] / j:.1f}x |",
+        f"| scipy `solve_ivp` RK45, lean right-hand side ({c['scipy_scenarios']} scenarios) "
+        f"| {lean['per_scenario_s']:.3g} s | {lean['per_scenario_s'] / j:.0f}x |",
+        f"| `jaxsbw.sweep`, {c['brush_n']} brush-tire step steers of {c['brush_t1']:g} s "
+        f"| {ms(b['jaxsbw_per_scenario_s'])} | |",
+        f"| Numba ETDRK4 loop, brush tire (metrics equal to {b['numba_rel_diff_to_jaxsbw']:.0e}) "
+        f"| {ms(b['numba_per_scenario_s'])} | **{b['numba_per_scenario_s'] / b['jaxsbw_per_scenario_s']:.2f}x** |",
+        f"| gradient in all {g['leaves']} nonzero float parameters of a {g['t1']:g}-s loss, `eqx.filter_grad` "
+        f"| {g['grad_over_forward']:.1f} forward runs | |",
+        f"| same by central differences on the Numba loop ({g['numba_fd_runs']} runs, one batch) "
+        f"| {g['numba_fd_over_jax_forward']:.1f} forward runs | **{g['jax_grad_gain_over_fd']:.2f}x** |",
+    ])
+
+
+def engine_block(r) -> str:
+    """docs/engine.md's table of every peer and its gradient table, from `main`'s results."""
+    g = r["gradient"]
+    ms = lambda x: f"{x * 1e3:.3g} ms"  # noqa: E731
+    table = markdown(r).split("\n", 2)[2]  # without the title line
+    return "\n".join([
+        _measured_line(r),
+        "",
+        table.rstrip("\n"),
+        "",
+        f"| gradient in every nonzero float leaf ({g['leaves']}), {g['t1']:g}-s loss | time | over one jaxsbw forward run |",
+        "|---|---|---|",
+        f"| jaxsbw forward run (`simulate`, jitted) | {ms(g['forward_s'])} | 1 |",
+        f"| `eqx.filter_grad` (the discrete adjoint) | {ms(g['grad_s'])} | {g['grad_over_forward']:.1f} |",
+        f"| central differences, Numba loop, {g['numba_fd_runs']} runs in one batch (discretisation included) "
+        f"| {ms(g['numba_fd_total_s'])} | {g['numba_fd_over_jax_forward']:.1f} |",
+        f"| same, the Numba loop alone | {ms(g['numba_fd_loop_s'])} | {g['numba_fd_loop_s'] / g['forward_s']:.1f} |",
+    ])
+
+
+def update_docs(r, root=HERE.parent):
+    """Replace the blocks between `DOCS_BEGIN` and `DOCS_END` in README.md and docs/engine.md."""
+    for path, block in ((root / "README.md", readme_block(r)), (root / "docs" / "engine.md", engine_block(r))):
+        text = path.read_text()
+        if text.count(DOCS_BEGIN) != 1 or text.count(DOCS_END) != 1:
+            raise RuntimeError(f"{path}: expected one block between {DOCS_BEGIN!r} and {DOCS_END!r}")
+        head, rest = text.split(DOCS_BEGIN)
+        _, tail = rest.split(DOCS_END)
+        path.write_text(f"{head}{DOCS_BEGIN}\n{block}\n{DOCS_END}{tail}")
+        print(f"wrote {path}")
 
 
 def _machine():
@@ -346,5 +447,9 @@ if __name__ == "__main__":
     parser.add_argument("--brush-n", type=int, default=None)
     parser.add_argument("--repeats", type=int, default=None)
     parser.add_argument("--scipy-n", type=int, default=None)
+    parser.add_argument("--docs", action="store_true",
+                        help="also rewrite the speed tables of README.md and docs/engine.md from this run")
     a = parser.parse_args()
-    main(smoke=a.smoke, out=a.out, n=a.n, brush_n=a.brush_n, repeats=a.repeats, scipy_n=a.scipy_n)
+    if a.docs and a.smoke:
+        parser.error("--docs writes the full run's figures; leave out --smoke")
+    main(smoke=a.smoke, out=a.out, n=a.n, brush_n=a.brush_n, repeats=a.repeats, scipy_n=a.scipy_n, docs=a.docs)

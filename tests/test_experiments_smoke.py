@@ -6,6 +6,9 @@ import numpy as np
 import pytest
 from helpers import load_experiment
 
+import jaxsbw
+from jaxsbw._model.params import numeric_names
+
 
 def _load(name):
     return load_experiment(name)
@@ -145,7 +148,9 @@ def test_bench_peers_smoke(tmp_path):
     for row in (r["sine"]["numba"], r["sine"]["numpy"], r["sine"]["numpy_peers"]):
         assert row["max_rel_diff_to_jaxsbw"] < 1e-9
     assert r["brush"]["numba_rel_diff_to_jaxsbw"] < 1e-9 and r["brush"]["numba_rel_to_adaptive"] < 1e-6
-    assert r["gradient"]["max_diff_over_largest_log_derivative"] < 1e-5 and r["gradient"]["leaves"] == 48
+    p0 = jaxsbw.paper_params("dry", V=18.0)  # the leaves bench_peers.gradient differentiates: every nonzero float
+    leaves = [n for n in numeric_names() if float(getattr(p0, n)) != 0.0]
+    assert r["gradient"]["max_diff_over_largest_log_derivative"] < 1e-5 and r["gradient"]["leaves"] == len(leaves)
     assert r["sine"]["rhs_us"]["max_rel_diff"] < 1e-12
     assert 0 < r["flops"]["numba_gflops"] < r["flops"]["peak_gflops"]
 

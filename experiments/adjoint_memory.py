@@ -1,0 +1,66 @@
+"""Memory of the gradient in every float leaf of `Params` (the discrete adjoint) against the
+forward run: what XLA plans for each compiled program (`memory_analysis`: its temporaries and
+outputs) and the process's peak resident set, each program run in a fresh process.
+
+    .venv/bin/python experiments/adjoint_memory.py [--t1 10] [--what forward|grad|both]
+
+The loss is `bench_adjoint.py`'s (mean square feedback torque of a `simulate` at 18 m/s).
+"""
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+import jaxsbw
+from jaxsbw._engine import autodiff
+
+
+def measure(what: str, t1: float) -> dict:
+    """Compile and run one program (`"forward"` or `"grad"`) in this process: XLA's planned
+    bytes and this process's peak resident set after the run (MiB)."""
+    p0 = jaxsbw.paper_params("dry", V=18.0)
+    dyn, static = eqx.partition(p0, eqx.is_inexact_array)
+
+    def loss(d):
+        return jnp.mean(jaxsbw.simulate(eqx.combine(d, static), t1=t1).feedback_torque ** 2)
+
+    fn = jax.jit(loss if what == "forward" else jax.grad(loss))
+    compiled = fn.lower(dyn).compile()
+    m = compiled.memory_analysis()
+    jax.block_until_ready(compiled(dyn))
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # kB on Linux
+    n = jaxsbw.simulate(p0, t1=t1).t.shape[-1]
+    carry_bytes = (18 + 1) * 8 + 2 * 4  # state rows, held voltage, status and step count of one scenario
+    return dict(what=what, t1=t1, temp_mib=m.temp_size_in_bytes / 2**20, output_mib=m.output_size_in_bytes / 2**20,
+                argument_mib=m.argument_size_in_bytes / 2**20, peak_rss_mib=rss,
+                stored_carries_mib=(n - 1) * carry_bytes / 2**20 if what == "grad" else 0.0,
+                store_limit_mib=autodiff.ADJOINT_STORE_BYTES / 2**20)
+
+
+def main(t1=10.0, what=("forward", "grad")):
+    rows = []
+    for w in what:
+        out = subprocess.run([sys.executable, __file__, "--t1", str(t1), "--what", w, "--child"], check=True,
+                             capture_output=True, text=True, env=dict(os.environ))
+        rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
+    print(json.dumps(dict(rows=rows, load_average=os.getloadavg()), indent=1))
+    return rows
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--t1", type=float, default=10.0)
+    ap.add_argument("--what", default="both", choices=("forward", "grad", "both"))
+    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a.child:
+        print(json.dumps(measure(a.what, a.t1)))
+    else:
+        main(a.t1, ("forward", "grad") if a.what == "both" else (a.what,))
