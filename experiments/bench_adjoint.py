@@ -8,6 +8,11 @@ drift hits both alike), for the adjoint's settings given:
     .venv/bin/python experiments/bench_adjoint.py                   # 10 s, the defaults
     .venv/bin/python experiments/bench_adjoint.py --lanes 1024,4096,16384
     .venv/bin/python experiments/bench_adjoint.py --store-bytes 0   # recompute every segment
+    .venv/bin/python experiments/bench_adjoint.py --jvp             # also jax.jvp in every leaf
+
+`--jvp` also times `jax.jvp` with a tangent in every leaf: the same rule run forwards (the
+forward pass keeping the carries, the segments' vectorised passes, the tangent recursion), without
+the transpose; the gradient minus it is what the transpose adds.
 
 Each setting is compiled in a fresh process state (`jax.clear_caches`), so the ratios of one
 run share the machine's load; the load average is printed with them.
@@ -36,7 +41,8 @@ def _best(fns, repeats):
     return best
 
 
-def main(*, t1=10.0, lanes=(autodiff.ADJOINT_SEGMENT_LANES,), store_bytes=autodiff.ADJOINT_STORE_BYTES, repeats=5):
+def main(*, t1=10.0, lanes=(autodiff.ADJOINT_SEGMENT_LANES,), store_bytes=autodiff.ADJOINT_STORE_BYTES, repeats=5,
+         jvp=False):
     p0 = jaxsbw.paper_params("dry", V=18.0)
     dyn, static = eqx.partition(p0, eqx.is_inexact_array)
 
@@ -54,10 +60,18 @@ def main(*, t1=10.0, lanes=(autodiff.ADJOINT_SEGMENT_LANES,), store_bytes=autodi
             jax.block_until_ready(grad(dyn))
             compile_s = time.perf_counter() - start
             jax.block_until_ready(forward(dyn))
-            best = _best({"forward": lambda: forward(dyn), "grad": lambda: grad(dyn)}, repeats)
+            fns = {"forward": lambda: forward(dyn), "grad": lambda: grad(dyn)}
+            if jvp:
+                ones = jax.tree.map(jnp.ones_like, dyn)
+                tangent = jax.jit(lambda d: jax.jvp(loss, (d,), (ones,)))
+                jax.block_until_ready(tangent(dyn))
+                fns["jvp"] = lambda: tangent(dyn)
+            best = _best(fns, repeats)
             rows[lane] = dict(forward_ms=best["forward"] * 1e3, grad_ms=best["grad"] * 1e3,
                               grad_over_forward=best["grad"] / best["forward"], grad_first_call_s=compile_s,
                               leaves=len(jax.tree.leaves(dyn)))
+            if jvp:
+                rows[lane].update(jvp_ms=best["jvp"] * 1e3, jvp_over_forward=best["jvp"] / best["forward"])
     finally:
         autodiff.ADJOINT_SEGMENT_LANES, autodiff.ADJOINT_STORE_BYTES = saved
     out = dict(t1=t1, store_bytes=store_bytes, rows=rows, load_average=os.getloadavg())
@@ -72,5 +86,7 @@ if __name__ == "__main__":
                     help="comma-separated steps x scenarios per adjoint segment")
     ap.add_argument("--store-bytes", type=int, default=autodiff.ADJOINT_STORE_BYTES)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--jvp", action="store_true", help="also time jax.jvp with a tangent in every leaf")
     a = ap.parse_args()
-    main(t1=a.t1, lanes=tuple(int(x) for x in a.lanes.split(",")), store_bytes=a.store_bytes, repeats=a.repeats)
+    main(t1=a.t1, lanes=tuple(int(x) for x in a.lanes.split(",")), store_bytes=a.store_bytes, repeats=a.repeats,
+         jvp=a.jvp)

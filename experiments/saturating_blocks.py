@@ -9,7 +9,7 @@ method has two parts, each measured here on the sweep of `bench_peers.py` (256 s
 
 1. **Mode switches** per scenario, counted by a plain Numba loop of the same discretisation
    (`fast_peers.discretise`): how many blocks of `L` samples each scenario needs.
-2. **The switch-finding pass**: a `while` loop over blocks, every scenario at its own sample:
+2. **The switch-finding pass**: a loop over blocks, every scenario at its own sample:
    the mode's `L + 1` voltage and error rows (gathered by mode) times the start, the first sample
    of another mode, the state advanced by the mode's powers `Psi^(2^b)` for the bits of the
    block's length, the block recorded. Random stable matrices of the engine's shapes (19 rows
@@ -100,8 +100,8 @@ def switch_pass(B, L, iters, n):
 
     @jax.jit
     def run(tables, powers, z0):
-        def body(c):
-            i, z, k, mode, buf = c
+        def body(c, _):
+            z, k, mode = c
             T = jnp.take_along_axis(tables, mode[:, None, None, None, None], 1)[:, 0]
             pred = jnp.einsum("bslj,bj->bsl", T, z)  # voltage and error, L + 1 samples on
             v, e = pred[:, 0], pred[:, 1]
@@ -110,15 +110,16 @@ def switch_pass(B, L, iters, n):
             other = (ml != mode[:, None]) & (jnp.arange(L + 1) >= 1)
             j = jnp.minimum(jnp.where(jnp.any(other[:, :L], 1), jnp.argmax(other, 1), L), n - 1 - k)
             record = jnp.concatenate([z, k[:, None], mode[:, None], j[:, None]], 1)
-            buf = jax.lax.dynamic_update_index_in_dim(buf, record, i, 0)
             for bit in range(nb):
                 P = jnp.take_along_axis(powers[:, :, bit], mode[:, None, None, None], 1)[:, 0]
                 z = jnp.where(((j >> bit) & 1)[:, None] == 1, jnp.einsum("bij,bj->bi", P, z), z)
             mode = jnp.take_along_axis(ml, j[:, None], 1)[:, 0]
-            return i + 1, z / (1 + jnp.abs(z).max(1, keepdims=True)), k + j, mode, buf
+            return (z / (1 + jnp.abs(z).max(1, keepdims=True)), k + j, mode), record
 
-        c0 = (0, z0, jnp.zeros(B, jnp.int64), jnp.zeros(B, jnp.int64), jnp.zeros((iters, B, ROWS + 3)))
-        return jax.lax.while_loop(lambda c: c[0] < iters, body, c0)[4]
+        # The blocks recorded as the scan's outputs: a buffer in a `while` loop's carry was
+        # copied every iteration (2.3x slower, measured).
+        c0 = (z0, jnp.zeros(B, jnp.int64), jnp.zeros(B, jnp.int64))
+        return jax.lax.scan(body, c0, None, length=iters)[1]
 
     return lambda: run(tables, powers, z0).block_until_ready()
 
