@@ -87,8 +87,9 @@ def gemm_gflops(size, repeats=5):
 
 
 def _rel(values, reference):
+    """The largest relative difference over the metrics both sides compute."""
     out = {}
-    for k in reference:
+    for k in (k for k in values if k in reference):
         v, r = np.asarray(values[k]), np.asarray(reference[k])
         out[k] = float(np.max(np.abs(v - r) / np.where(r != 0, np.abs(r), 1.0)))
     return max(out.values())
@@ -340,7 +341,7 @@ def engine_block(r) -> str:
     """docs/engine.md's table of every peer and its gradient table, from `main`'s results."""
     g = r["gradient"]
     ms = lambda x: f"{x * 1e3:.3g} ms"  # noqa: E731
-    table = markdown(r).split("\n", 2)[2]  # without the title line
+    table = markdown(r).split("\n", 4)[4]  # without the title and the machine line (in `_measured_line`)
     return "\n".join([
         _measured_line(r),
         "",
