@@ -47,8 +47,10 @@ def measure(what: str, t1: float) -> dict:
 def main(t1=10.0, what=("forward", "grad")):
     rows = []
     for w in what:
+        # The child imports what this process imports (the same jaxsbw).
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
         out = subprocess.run([sys.executable, __file__, "--t1", str(t1), "--what", w, "--child"], check=True,
-                             capture_output=True, text=True, env=dict(os.environ))
+                             capture_output=True, text=True, env=env)
         rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
     print(json.dumps(dict(rows=rows, load_average=os.getloadavg()), indent=1))
     return rows
