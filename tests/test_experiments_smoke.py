@@ -160,3 +160,20 @@ def test_controller_design_smoke(capsys):
     load_experiment("controller_design").main(smoke=True)
     out = capsys.readouterr().out
     assert "sbw preset" in out and out.count("smallest damping ratio of a steering mode 1-100 Hz: 0.3") == 2
+
+
+@pytest.mark.slow  # it compiles the sweep's chunk, the block-start path and the switch pass (20-40 s)
+def test_saturating_blocks_smoke():
+    experiment = _load("saturating_blocks")
+    r = experiment.main(L=16, repeats=0, t1=0.3)
+    assert r["block_start_rel_diff_to_step_loop"] < 1e-9  # the block-start path's metrics are the engine's
+    assert r["saturating_scenarios"] > 0 and r["switches_max"] > 0  # the sweep crosses the limit
+    assert all(v > 0 for v in r["ns_per_scenario_sample"].values())
+
+
+@pytest.mark.slow  # two processes each compile a program, one of them the adjoint's reverse pass
+def test_adjoint_memory_smoke():
+    experiment = _load("adjoint_memory")
+    forward, grad = experiment.main(t1=0.05)
+    assert grad["temp_mib"] > forward["temp_mib"] > 0
+    assert 0 < grad["stored_carries_mib"] < grad["store_limit_mib"]
