@@ -183,7 +183,9 @@ def test_gradients_match_central_differences(tire, names, steps, monkeypatch):
     per-scenario Jacobians, reverse mode (`jax.grad`, three leaves) by the discrete adjoint
     (`adjoint_jvp`, which `jax.grad` takes with more than `MAX_JACOBIAN_COLUMNS` perturbed
     leaves; the threshold is lowered here so that a short loss of a few leaves takes it). The
-    two rules agree to 1e-10; the slow tests take every leaf at once."""
+    two rules agree to 1e-10; the slow tests take every leaf at once. (`jax.grad` through the
+    Jacobians is the default case of tests/test_transforms.py.) 64 s against the 50 s of the
+    test before the adjoint joined it, measured one after the other at load average 12-14."""
     base = jaxsbw.paper_params("dry", tire=tire, V=28.0, ctrl_antiwindup="clamp")  # reaches the voltage limit
 
     def loss(theta, names=names):
