@@ -109,7 +109,7 @@ def switch_pass(B, L, iters, n):
             ml = jnp.where((ml > 0) & (e * v > 0), ml + 2, ml)
             other = (ml != mode[:, None]) & (jnp.arange(L + 1) >= 1)
             j = jnp.minimum(jnp.where(jnp.any(other[:, :L], 1), jnp.argmax(other, 1), L), n - 1 - k)
-            record = jnp.concatenate([z, k[:, None], mode[:, None], j[:, None]], 1)
+            record = jnp.concatenate([z, jnp.stack([k, mode, j], 1).astype(z.dtype)], 1)
             for bit in range(nb):
                 P = jnp.take_along_axis(powers[:, :, bit], mode[:, None, None, None], 1)[:, 0]
                 z = jnp.where(((j >> bit) & 1)[:, None] == 1, jnp.einsum("bij,bj->bi", P, z), z)
