@@ -20,7 +20,7 @@
 
 `--docs` rewrites the speed tables of README.md and docs/engine.md (the blocks between
 `DOCS_BEGIN` and `DOCS_END`) from the run: the one command that regenerates them, about
-3-5 minutes on the 2-core machine (compilation included).
+5.4 minutes at load average 14 on the 2-core machine (compilation included).
 """
 
 import argparse
