@@ -90,6 +90,7 @@ DEFAULT_SMOKE = {
 # The scripts whose smallest run costs more than the default run can give one test (a few
 # seconds): each has a smoke run in `-m slow`, and the default run covers its subject otherwise.
 SLOW_SMOKE = {
+    "adjoint_memory": "two processes each compile a program, one of them the adjoint's reverse pass",
     "bench_adjoint": "clears JAX's caches and compiles the adjoint's gradient (tens of seconds); tests/test_engine.py's adjoint "
                      "tests are -m slow too",
     "bench_peers": "compiles the Numba peers; tests/test_fast_peers.py checks their right-hand side by default",
@@ -102,6 +103,8 @@ SLOW_SMOKE = {
     "fit_scale_factors": "the feel fit and the gradient costs; tests/test_fit.py checks recovery and gradients",
     "friction_substeps": "Dopri8 through the handwheel side; tests/test_handwheel.py checks friction by default",
     "measured_trace": "runs the command line in a fresh process; tests/test_traces.py checks traces by default",
+    "saturating_blocks": "the sweep's chunk, the block-start path and the switch pass compile (20-40 s); "
+                         "tests/test_sweep.py checks the block-start path by default",
     "relaxation": "four programs and two transitions; tests/test_relaxation.py checks relaxation by default",
     "tires_and_feel": "the brush and linear weaves; tests/test_feel.py checks the feel metrics by default",
 }

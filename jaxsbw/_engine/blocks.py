@@ -181,15 +181,22 @@ def block_metrics(params: Params, n: int, specs: dict, road_feel=Eq48RoadFeel(),
     divergence bounds), all `(B,)`."""
     gated = {k: spec for k, spec in specs.items() if spec[0] == _metrics.AFTER_START}
     if gated:
-        # The motor current after the start transient: the same reductions of `motor_current`
-        # over the samples from the transient's end on (the inputs live in the state, so the
-        # state there starts them at the right phase). The other metrics see every sample.
+        # The motor current after the start transient is `motor_current`'s reduction over the
+        # samples from the transient's end on: the run is split there (the inputs live in the
+        # state, so the state there starts them at the right phase). The long part reduces
+        # every metric (the current's peak is one pair more at most, none beside the default
+        # `peak_motor_current_incl_start`), the start only the others; they are combined as the
+        # running accumulators combine partial results. Needs `2 <= k0 <= n - 2` (`sweep` checks).
         k0 = _metrics.start_sample(float(params.ctrl_period))
         rest = {k: spec for k, spec in specs.items() if k not in gated}
-        out, voltage, bounds = block_metrics(params, n, rest, road_feel, start)
-        late, _, _ = block_metrics(params, n - k0, {k: ("motor_current", red) for k, (_, red) in gated.items()},
-                                   road_feel, start + k0)
-        return {k: {**out, **late}[k] for k in specs}, voltage, bounds
+        late_specs = {**rest, **{k: ("motor_current", red) for k, (_, red) in gated.items()}}
+        early, v0, bounds0 = block_metrics(params, k0, rest, road_feel, start)
+        late, v1, bounds1 = block_metrics(params, n - k0, late_specs, road_feel, start + k0)
+        out = {k: late[k] for k in gated}
+        for k, (_, red) in rest.items():
+            out[k] = _metrics.join(red, early[k], k0, late[k], n - k0)
+        return ({k: out[k] for k in specs}, jnp.maximum(v0, v1),
+                tuple(jnp.maximum(a, b) for a, b in zip(bounds0, bounds1)))
     checks = {"_voltage": ("motor_voltage", "peak"), "_delta_fw": ("delta_fw", "peak"), "_beta": ("beta", "peak"),
               "_x2": ("x2", "peak")}
     # Below the limit (the only case this path returns) no sample is saturated: that indicator,

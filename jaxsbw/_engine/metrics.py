@@ -93,6 +93,16 @@ def combine(reduction: str, a, b):
     return _REDUCTIONS[reduction][1](a, b)
 
 
+def join(reduction: str, a, n_a: int, b, n_b: int):
+    """The metric of `n_a` samples then `n_b` more, from the two parts' finished metrics `a`
+    and `b` (an RMS or a mean weighted by its count, "final" the later part's)."""
+    if reduction == "rms":
+        return jnp.sqrt((n_a * a**2 + n_b * b**2) / (n_a + n_b))
+    if reduction == "mean":
+        return (n_a * a + n_b * b) / (n_a + n_b)
+    return combine(reduction, a, b)
+
+
 def fold(reduction: str, partials, axes):
     """Partial results combined over `axes` (for a reduction other than `"final"`)."""
     combine_ = _REDUCTIONS[reduction][1]
