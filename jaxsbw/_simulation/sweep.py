@@ -78,7 +78,7 @@ def _chunk(rows, road_feel, options: SweepOptions):
                               road_feel=road_feel, observer=observer, traces=traces)
     if not options.keep:
         return observed, status, None
-    t = jnp.arange(options.n) * (options.decimation * params.ctrl_period)
+    t = jnp.arange(options.n, dtype=jnp.float64) * (options.decimation * params.ctrl_period)
     signals = _metrics.with_tracking_error(observed[0], params.v_max[:, None], t)  # name -> (B, n)
     metrics = {k: _metrics.reduce_samples(red, signals[sig], axis=-1) for k, (sig, red) in options.specs.items()}
     return metrics, status, signals
