@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._model.loop import road_wheel_loop
+from .._model.loop import frictionless_loop
 from .._model.params import Params
 from .._model.position_controller import next_error_integral
 from .._model.road_feel import Eq48RoadFeel
@@ -35,7 +35,7 @@ from .discretisation import discretise
 from .exponential import exponential_advance
 from .integrator import Exponential
 from .loop import Sample
-from .sampling import sampled_controller
+from .sampling import Traces, hold_handwheel, sampled_controller
 from .signals import signals_function
 from .state import engine_rows, initial_state
 
@@ -60,16 +60,20 @@ def loop_matrices(params: Params, names=(), road_feel=Eq48RoadFeel()):
     of the signals `names` (`tracking_error` among them), from the engine's own step and signals
     (20 rows with relaxation, `engine_rows`). Needs the sine steering (and a sine or flat road),
     whose inputs live in the state."""
-    # No clip (so no anti-windup either), and the sine without its fade-in: the autonomous loop.
-    p = eqx.tree_at(lambda q: (q.v_max, q.steer_fade_time), params,
-                    (jnp.full_like(params.v_max, jnp.inf), jnp.zeros_like(params.steer_fade_time)))
+    # No clip (so no anti-windup either, in neither controller), and the sine without its
+    # fade-in: the autonomous loop. The handwheel side's driver reads the steering oscillator.
+    p = eqx.tree_at(lambda q: (q.v_max, q.fm_v_max, q.steer_fade_time), params,
+                    (jnp.full_like(params.v_max, jnp.inf), jnp.full_like(params.fm_v_max, jnp.inf),
+                     jnp.zeros_like(params.steer_fade_time)))
     advance = exponential_advance(discretise(p), p, 1)
     signals = signals_function(p, road_feel)
     layout = engine_rows(p)
 
     def step(z):
         u, ref, _, _, v = sampled_controller(z, 0.0, p, Exponential(), unclipped=True)
-        return advance(z, u, next_error_integral(z[layout["error_integral"]], ref, z[layout["delta_fw"]], p, v))
+        z = advance(z, u, next_error_integral(z[layout["error_integral"]], ref, z[layout["delta_fw"]], p, v))
+        # The engine's `period`: the handwheel side's held rows for the next period.
+        return hold_handwheel(z, 1.0, p, Traces(), road_feel, oscillator=True)
 
     def rows(z):
         u, _, delta_sw, w = sampled_controller(z, 0.0, p, Exponential())
@@ -85,20 +89,28 @@ def loop_matrices(params: Params, names=(), road_feel=Eq48RoadFeel()):
 
 @eqx.filter_jit
 def closed_loop_transition(params: Params):
-    """The sampled-data loop from one controller sample to the next, below the voltage limit:
-    `x_{k+1} = T x_k` for the 14 loop states (`jaxsbw.STATE_NAMES`; 16 with
-    `params.relaxation`, the tires' lag states after `r`) with the driver and road inputs at
-    zero and the linear tire.
+    """The sampled-data loop from one controller sample to the next, below the voltage limits:
+    `x_{k+1} = T x_k` for the loop's states (`jaxsbw.state_names`: the 14 of
+    `jaxsbw.STATE_NAMES`; 16 with `params.relaxation`, the tires' lag states after `r`; 23 (25)
+    with `handwheel="actuator"`, the handwheel side's nine after them) with the driver and road
+    inputs at zero and the linear tire.
+
+    With the handwheel side the whole loop is linearised: the road wheel, the handwheel, the
+    column and the feedback motor with the ECU's current loop (its voltage limit removed, as
+    the road wheel's), coupled through Eq. (48) and, with `driver="torque"` or `"hands"`, through
+    the handwheel angle that is the road wheel's reference. Friction is left out (a run's
+    friction law is not linearised: `frictionless_loop`, docs/choices.md). The handwheel side's
+    held rows are states of the recursion (the driver's rows, zero here, give eigenvalues 0).
 
     The loop is stable when every eigenvalue of `T` lies inside the unit circle; its spectral
     radius tells how fast the slowest mode decays per period (docs/choices.md).
 
-    **Arguments:** `params`, a [`jaxsbw.Params`][] (one scenario; its inputs and tire are not
-    used).
+    **Arguments:** `params`, a [`jaxsbw.Params`][] (one scenario; its inputs, tire and friction
+    are not used).
 
-    **Returns:** `T`, `(14, 14)` (`(16, 16)` with relaxation), float64.
+    **Returns:** `T`, `(n, n)` float64, `n` the number of loop states.
     """
-    linear = jax.tree.map(lambda x: jnp.asarray(x)[None], road_wheel_loop(params).replace(tire="linear", steer_input="sine"))
+    linear = jax.tree.map(lambda x: jnp.asarray(x)[None], _linear_structure(params))
     Psi, _ = loop_matrices(linear)
     # With the inputs at zero the oscillator rows stay zero: the loop's states are the block.
     loop = engine_rows(linear).loop
@@ -108,10 +120,14 @@ def closed_loop_transition(params: Params):
 @eqx.filter_jit
 def closed_loop_transitions(params: Params):
     """[`jaxsbw.closed_loop_transition`][] for a batch: `params` with `(B,)` leaves, `(B, n, n)`."""
-    linear = road_wheel_loop(params).replace(tire="linear", steer_input="sine")
+    linear = _linear_structure(params)
     Psi, _ = loop_matrices(linear)
     loop = engine_rows(linear).loop
     return Psi[:, loop][:, :, loop]
+
+
+def _linear_structure(params: Params) -> Params:
+    return frictionless_loop(params).replace(tire="linear", steer_input="sine")
 
 
 def _bmm(x, y):

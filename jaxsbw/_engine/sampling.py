@@ -101,28 +101,48 @@ def driver_sample(k, p: Params, traces: Traces, integrator: str = "exponential")
     return handwheel_angle(t, p)[0]
 
 
-def hold_handwheel(z, k, p: Params, traces: Traces, road_feel=None):
+def oscillator_driver_samples(z, p: Params):
+    """The driver's samples `(before, now, ahead)` at `k - 1, k, k + 1` from the steering
+    oscillator's rows `(A sin(w t_k), A cos(w t_k))` of `z`: `A sin(w t_k -+ w Ts)` by the
+    rotation of one period. The linear analyses (`jaxsbw/_engine/blocks.py`) drive the
+    handwheel side by it, so that a sine input of the driver is a state of the recursion."""
+    rows = engine_rows(p)
+    sine, cosine = z[rows["steer_sin"]], z[rows["steer_cos"]]
+    phase = 2 * jnp.pi * p.steer_freq * p.ctrl_period
+    c, s = jnp.cos(phase), jnp.sin(phase)
+    return sine * c - cosine * s, sine, sine * c + cosine * s
+
+
+def hold_handwheel(z, k, p: Params, traces: Traces, road_feel=None, oscillator: bool = False):
     """`z` with the handwheel side's held rows set for the period from sample `k` (a float):
     the driver's straight line to sample `k + 1` (`jaxsbw/_model/handwheel.py`), and the
     feedback motor's voltage from the ECU's current loop, tracking the road-feel torque of
-    the samples at `t_k` (Eq. 48 or the network `road_feel`, a law on the loop's rows)."""
+    the samples at `t_k` (Eq. 48 or the network `road_feel`, a law on the loop's rows).
+
+    With `oscillator`, the driver's samples are the steering oscillator's
+    (`oscillator_driver_samples`: the sine of `steer_freq` with the amplitude the rows hold,
+    an angle in rad or with `driver="torque"` a torque in N m), not `params`' input."""
     rows = engine_rows(p)
     if not rows.handwheel:
         return z
     Ts = p.ctrl_period
     i = jnp.asarray(k).astype(jnp.int32)
-    now, ahead = driver_sample(i, p, traces), driver_sample(i + 1, p, traces)
+    if oscillator:
+        before, now, ahead = oscillator_driver_samples(z, p)
+    else:
+        now, ahead = driver_sample(i, p, traces), driver_sample(i + 1, p, traces)
+        # Before t = 0 the handwheel is at rest at its first sample.
+        before = driver_sample(jnp.maximum(i - 1, 0), p, traces) if p.driver == "angle" else None
     slope = (ahead - now) / Ts
     if p.driver == "angle":
-        # Before t = 0 the handwheel is at rest at its first sample.
-        before = driver_sample(jnp.maximum(i - 1, 0), p, traces)
         held = dict(hw_angle=now, hw_rate=slope, driver_input=(ahead - 2 * now + before) / Ts**2,
                     driver_slope=jnp.zeros_like(now))
     else:
         held = dict(driver_input=now, driver_slope=slope)
     feedback = p.Kwm * state_feel_current(z[rows.loop], p, road_feel)  # Eq. (49)
-    voltage, integral = current_controller(current_command(feedback, p), z[rows["fm_current"]],
-                                           z[rows["column_rate"]], z[rows["fm_integral"]], p)
+    column_rate = z[rows["column_rate"]]
+    command = current_command(feedback, p, column_rate)
+    voltage, integral = current_controller(command, z[rows["fm_current"]], column_rate, z[rows["fm_integral"]], p)
     held.update(fm_voltage=voltage, fm_integral=integral)
     for name, value in held.items():
         z = z.at[rows[name]].set(jnp.broadcast_to(value, z.shape[1:]))

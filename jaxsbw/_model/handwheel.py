@@ -12,8 +12,9 @@ car that torque is a command: a handwheel actuator renders it. With `Params.hand
 in the column's coordinates (`theta_c` the column angle below the torsion bar, the motor
 turning `N theta_c`); `T_fc` the column friction (`jaxsbw/_model/friction.py`). The ECU
 samples at `ctrl_period`: it computes the road-feel torque from the samples at `t_k` (Eq. 48
-or the network, `T_fb = Kwm I_E`), commands the motor current `i_cmd = -T_fb / (N Kt)` (the
-motor resists the steer with `T_fb` at the column), and a PI current controller with back-EMF
+or the network, `T_fb = Kwm I_E`), commands the motor current `i_cmd = -(T_fb + c_ad omega_c) / (N Kt)` (the
+motor resists the steer with `T_fb` at the column, and its motion with the active damping
+`c_ad(V)`, `active_damping`), and a PI current controller with back-EMF
 feed-forward computes the voltage, clips it at `fm_v_max` and holds it (`current_controller`).
 
 The driver (`Params.driver`): `"angle"`, a steering robot: the handwheel angle is prescribed
@@ -106,10 +107,20 @@ def handwheel_torque(x, friction_torque, params: Params):
     return driver_torque(x, p)
 
 
-def current_command(feedback_torque, params: Params):
+def active_damping(params: Params):
+    """The active damping `c_ad(V) = fm_active_damping + fm_active_damping_slope V` (N m s/rad):
+    the torque per column rate that the feedback motor adds against the column's motion,
+    scheduled by speed (docs/choices.md, "The handwheel side's damping")."""
+    return params.fm_active_damping + params.fm_active_damping_slope * params.V
+
+
+def current_command(feedback_torque, params: Params, column_rate=0.0):
     """The feedback motor's commanded current (A) for the road-feel torque `T_fb` (N m, Eq. 49)
-    at the column: `-T_fb / (N Kt)`, so that the driver holds `T_fb` against it at rest."""
-    return -feedback_torque / (params.fm_gear * params.fm_torque_constant)
+    and the active damping `c_ad(V) omega_c` (`active_damping`, the column rate `omega_c` in
+    rad/s as the ECU samples it) at the column: `-(T_fb + c_ad omega_c) / (N Kt)`, so that the
+    driver holds `T_fb` against it at rest and the motor resists the column's motion."""
+    torque = feedback_torque + active_damping(params) * column_rate
+    return -torque / (params.fm_gear * params.fm_torque_constant)
 
 
 def current_controller(command, current, column_rate, integral, params: Params):

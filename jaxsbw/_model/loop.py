@@ -181,15 +181,24 @@ def state_feel_current(state, params: Params, road_feel=None):
     return road_feel_law(road_feel).current(CM_PER_M * state[rows["x2"]], delta_fw, tau_e, p)
 
 
-def road_wheel_loop(params: Params) -> Params:
-    """`params` without the handwheel side and friction: the road-wheel loop the paper models,
-    whose linearisation `closed_loop_transition` and `frequency_response` take."""
+def frictionless_loop(params: Params) -> Params:
+    """`params` without friction, the handwheel side kept: the loop whose linearisation
+    `closed_loop_transition` and `frequency_response` take. Friction is left out rather than
+    linearised: its slope at rest (`T_c / omega_s`, a steep damper) describes only motions
+    slower than `friction_speed`, and over a larger motion its damping per cycle falls as one
+    over the amplitude, so the loop without it is the one a large motion sees, the least
+    damped (docs/model.md section 14)."""
     p = params
-    if p.handwheel == "none" and p.friction_law == "none":
+    if p.friction_law == "none":
         return p
     zero = lambda x: jnp.zeros_like(x)  # noqa: E731
-    return p.replace(handwheel="none", driver="angle", friction_law="none",
-                     column_friction=zero(p.column_friction), rack_friction=zero(p.rack_friction))
+    return p.replace(friction_law="none", column_friction=zero(p.column_friction), rack_friction=zero(p.rack_friction))
+
+
+def road_wheel_loop(params: Params) -> Params:
+    """`params` without the handwheel side and friction: the road-wheel loop the paper models."""
+    p = frictionless_loop(params)
+    return p if p.handwheel == "none" else p.replace(handwheel="none", driver="angle")
 
 
 def plant_vector_field(x, voltage, road, params: Params):

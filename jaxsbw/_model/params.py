@@ -206,6 +206,12 @@ class Params(eqx.Module):
                                   default=12.0)
     fm_kp: ParamValue = _param("V/A", "real", "project", "current controller's proportional gain", default=0.1)
     fm_ki: ParamValue = _param("V/(A s)", "real", "project", "current controller's integral gain", default=50.0)
+    fm_active_damping: ParamValue = _param("N m s/rad", "real", "project",
+                                           "active damping at standstill: torque per column rate the feedback "
+                                           "motor adds against the sampled column rate", default=0.5)
+    fm_active_damping_slope: ParamValue = _param("N m s^2/(rad m)", "real", "project",
+                                                 "growth of the active damping with speed V (adds slope * V)",
+                                                 default=0.06)
     steer_torque_amp: ParamValue = _param("N m", "real", "project",
                                           "driver torque amplitude (sine) or final value (step, ramp) with "
                                           "driver='torque'", default=1.0)

@@ -15,7 +15,7 @@ from .._engine.loop import run
 from .._engine.observers import TrajectoryObserver
 from .._engine.sampling import Traces
 from .._errors import SimulationError, Status
-from .._model.loop import SIGNAL_UNITS
+from .._model.loop import SIGNAL_UNITS, frictionless_loop, params_layout
 from .._model.params import (
     SURFACES,
     InputMessages,
@@ -156,6 +156,11 @@ SMALL_ANGLE_LIMIT = math.radians(10.0)  # rad: tan(x) differs from x by 1% there
 # more than 1 / (2 pi 0.02) = 8 periods of it. The paper's loop's least damped mode, the
 # actuator's 510 Hz structural pair, has 0.033 (docs/choices.md).
 LOOP_DAMPING_WARNING = 0.02
+# A mode of the handwheel side (or of its coupling with the road wheel) less damped than this
+# is felt: a handwheel released or pushed rings for more than 1 / (2 pi 0.1) = 1.6 periods of
+# it, and a road wheel at its voltage limit lags the handwheel further, which can drive such a
+# mode into a large swing (docs/choices.md, "The handwheel side's damping").
+HANDWHEEL_DAMPING_WARNING = 0.1
 
 
 class ModelLimits(eqx.Module):
@@ -190,6 +195,18 @@ class ModelLimits(eqx.Module):
             return jnp.full(shape + (5,), jnp.nan)
         return loop_modes(self.params, single=shape == ())
 
+    @property
+    def handwheel_mode(self):
+        """The handwheel side's dominant mode, `(5,)` per scenario, as `loop_mode`: of the modes
+        of [`jaxsbw.closed_loop_transition`][] that the road-wheel loop alone does not have
+        (the handwheel, the column and the current loop, and their coupling with the road
+        wheel), the largest beyond the unit circle, else the least damped; friction left out.
+        `nan` with `handwheel="none"` and for traced parameters."""
+        shape = jnp.shape(self.params.V)
+        if is_traced(self):
+            return jnp.full(shape + (5,), jnp.nan)
+        return handwheel_modes(self.params, single=shape == ())
+
 
 def trajectory_warnings(traj: "Trajectory"):
     """[`Trajectory.warnings`][]: a tuple of strings, or a list of them for a batch."""
@@ -199,15 +216,19 @@ def trajectory_warnings(traj: "Trajectory"):
                          "(read it from the trajectory the call returns)")
     # Read back once (indexing device arrays scenario by scenario dispatches an op each), and
     # the loop's modes for the whole batch at once.
-    modes = np.asarray(traj.limits.loop_mode)
+    params = traj.limits.params
+    modes = mode_table(params)  # (B, 2, 5): the loop's and the handwheel side's
+    driver = params.driver if params.handwheel != "none" else None
     traj = jax.tree.map(np.asarray, eqx.tree_at(lambda x: x.limits.params, traj, None))
     if traj.t.ndim == 2:
-        return [_warnings(jax.tree.map(lambda x: x[i], traj), modes[i]) for i in range(traj.t.shape[0])]
-    return _warnings(traj, modes)
+        return [_warnings(jax.tree.map(lambda x: x[i], traj), modes[i], driver) for i in range(traj.t.shape[0])]
+    return _warnings(traj, modes[0], driver)
 
 
-def _warnings(traj: "Trajectory", loop_mode) -> tuple:
-    """The warnings of one scenario from its NumPy arrays and its loop mode `(5,)`."""
+def _warnings(traj: "Trajectory", modes, driver=None) -> tuple:
+    """The warnings of one scenario from its NumPy arrays and its modes `(2, 5)` (the loop's
+    and the handwheel side's, `mode_table`); `driver` the handwheel side's, `None` without it."""
+    loop_mode = modes[0]
     t = traj.t
     lim = {k: float(getattr(traj.limits, k)) for k in ("v_max", "lateral_limit", "lr_over_V")}
     out = []
@@ -241,7 +262,10 @@ def _warnings(traj: "Trajectory", loop_mode) -> tuple:
             out.append(f"t = {first(outside):.3f} s: road-feel network input {name} = {x[np.argmax(outside)]:.4g} "
                        f"{unit} outside its training box [{lo:.4g}, {hi:.4g}] {unit} ({100 * outside.mean():.1f}% of "
                        "the samples)")
-    out.extend(_loop_warnings(loop_mode))
+    loop_lines = _loop_warnings(loop_mode)
+    out.extend(loop_lines)
+    if driver is not None:
+        out.extend(_handwheel_warnings(modes[1], driver, loop_mode if loop_lines else None))
     beta = traj.beta
     alpha_r = -beta + lim["lr_over_V"] * traj.yaw_rate  # Eq. (18)
     for name, x in (("side slip beta", beta), ("front slip angle alpha_f", traj.alpha_f),
@@ -270,9 +294,60 @@ def _loop_warnings(mode) -> list:
     return []
 
 
+def _handwheel_warnings(mode, driver: str, reported=None) -> list:
+    """The line for an unstable or lightly damped mode of the handwheel side
+    (`ModelLimits.handwheel_mode`), unless the loop's line (`reported`, its mode) already gave it."""
+    radius, freq, zeta, growth, linear = (float(x) for x in mode)
+    if not np.isfinite(radius) or (reported is not None and np.allclose(mode[:3], reported[:3])):
+        return []
+    where = f"the handwheel side (driver={driver!r}; friction left out{'' if linear else ', the small-slip tire'})"
+    at = f"{freq:.2f} Hz" if freq else "0 Hz (a real mode)"
+    if radius > 1.0:
+        return [f"t = 0.000 s: {where} is unstable: mode at {at} grows by {100 * (growth - 1):.3g}% per period "
+                f"(damping ratio {zeta:.3f}), spectral radius {radius:.5f}: the handwheel runs away until a voltage "
+                "limit bounds it"]
+    if zeta < HANDWHEEL_DAMPING_WARNING:
+        return [f"t = 0.000 s: {where} is lightly damped: mode at {at} with damping ratio {zeta:.3f} (below "
+                f"{HANDWHEEL_DAMPING_WARNING:g}): the handwheel rings, and where the road wheel's voltage reaches "
+                "its limit, the wheel's lag can drive this mode into a large swing"]
+    return []
+
+
 def loop_modes(params: Params, single: bool):
     """`ModelLimits.loop_mode` for concrete `params` (`(B, 5)`, or `(5,)` when `single`): one
     eigendecomposition of the sampled loop per scenario (numpy)."""
+    out = mode_table(params)[:, 0]
+    return out[0] if single else out
+
+
+def handwheel_modes(params: Params, single: bool):
+    """`ModelLimits.handwheel_mode` for concrete `params` (`(B, 5)`, or `(5,)` when `single`)."""
+    out = mode_table(params)[:, 1]
+    return out[0] if single else out
+
+
+def _mode(z, s, zeta, mask, linear):
+    """`(B, 5)`: the dominant mode among the eigenvalues `z` where `mask` (`(B, n)`): the
+    largest modulus where it exceeds 1, else the least damped; `nan` where `mask` is empty."""
+    anywhere = mask.any(axis=1)
+    modulus = np.where(mask, np.abs(z), -np.inf)
+    radius = modulus.max(axis=1)
+    worst = np.where(radius > 1.0, np.argmax(modulus, axis=1), np.argmin(np.where(mask, zeta, np.inf), axis=1))
+    pick = lambda x: np.take_along_axis(x, worst[:, None], axis=1)[:, 0]  # noqa: E731
+    freq = np.where(np.abs(pick(z).imag) > 1e-12, np.abs(pick(s)) / (2 * np.pi), 0.0)
+    out = np.stack([radius, freq, pick(zeta), np.abs(pick(z)), np.full(z.shape[0], linear)], axis=1)
+    return np.where(anywhere[:, None], out, np.nan)
+
+
+def mode_table(params: Params):
+    """`(B, 2, 5)`: the sampled loop's dominant mode (`ModelLimits.loop_mode`) and that of the
+    handwheel side (`ModelLimits.handwheel_mode`, `nan` without it), from one
+    eigendecomposition per scenario of [`jaxsbw.closed_loop_transition`][] (numpy).
+
+    A mode of the whole loop is the handwheel side's (its own, or its coupling with the road
+    wheel through Eq. 48 and the reference) where the road-wheel loop alone, the transition's
+    block without the handwheel side's rows, has no eigenvalue within 5% of it in `s = ln(z) /
+    Ts`: in `driver="angle"` the transition is block-triangular and the split exact."""
     linear = 0.0 if tire_model(params.tire).needs_forcing else 1.0
     # The leaves on the host, `(B,)`, padded to a power of two (repeating the first scenario):
     # one compilation of the transition per loop structure serves every batch size, and the
@@ -286,15 +361,27 @@ def loop_modes(params: Params, single: bool):
     padded = eqx.tree_at(lambda p: [getattr(p, name) for name in leaves], params,
                          [x[rows] for x in leaves.values()]).replace(tire="linear", steer_input="sine",
                                                                      road_input="sine", ctrl_antiwindup="clamp")
-    z = np.linalg.eigvals(np.asarray(closed_loop_transitions(padded))[:batch]).astype(complex)  # (B, n)
-    s = np.log(np.where(z == 0, 1e-300, z)) / params.ctrl_period
+    T = np.asarray(closed_loop_transitions(padded))[:batch]
+    z, s, zeta = _eigen(T, params.ctrl_period)
+    everything = np.ones(z.shape, bool)
+    hand = params_layout(frictionless_loop(params)).hand
+    if hand.start == hand.stop:
+        return np.stack([_mode(z, s, zeta, everything, linear), np.full((batch, 5), np.nan)], axis=1)
+    keep = np.r_[0 : hand.start, hand.stop : T.shape[-1]]
+    _, s_road, _ = _eigen(T[:, keep][:, :, keep], params.ctrl_period)
+    near = np.abs(s[:, :, None] - s_road[:, None, :]) <= 0.05 * np.maximum(np.abs(s[:, :, None]), 1e-300)
+    handwheel = ~near.any(axis=2) & (np.abs(z) > 1e-12)
+    return np.stack([_mode(z, s, zeta, everything, linear), _mode(z, s, zeta, handwheel, linear)], axis=1)
+
+
+def _eigen(T, ctrl_period):
+    """Eigenvalues `z` of the transitions `T` `(B, n, n)`, `s = ln(z) / Ts` and each one's
+    damping ratio (1 for a real or deadbeat mode)."""
+    z = np.linalg.eigvals(T).astype(complex)  # (B, n)
+    s = np.log(np.where(z == 0, 1e-300, z)) / ctrl_period
     zeta = np.where(np.abs(s) > 0, -s.real / np.maximum(np.abs(s), 1e-300), 1.0)
     zeta = np.where(np.abs(z) > 1e-12, zeta, 1.0)  # a deadbeat mode is damped
-    worst = np.where(np.abs(z).max(axis=1) > 1.0, np.argmax(np.abs(z), axis=1), np.argmin(zeta, axis=1))
-    pick = lambda x: np.take_along_axis(x, worst[:, None], axis=1)[:, 0]  # noqa: E731
-    freq = np.where(np.abs(pick(z).imag) > 1e-12, np.abs(pick(s)) / (2 * np.pi), 0.0)
-    out = np.stack([np.abs(z).max(axis=1), freq, pick(zeta), np.abs(pick(z)), np.full(z.shape[0], linear)], axis=1)
-    return out[0] if single else out
+    return z, s, zeta
 
 
 # ---------------------------------------------------------------------------------------------
