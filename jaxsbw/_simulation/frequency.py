@@ -33,14 +33,19 @@ import numpy as np
 from .._config import require_x64
 from .._engine.blocks import loop_matrices
 from .._engine.state import ROAD_ROWS, STEER_ROWS, engine_rows
-from .._model.loop import SIGNAL_UNITS, road_wheel_loop
+from .._model.loop import SIGNAL_UNITS, frictionless_loop
 from .._model.params import Params, numeric_names
 from .validation import check_traced_params
 
 # The inputs a response is taken from: name -> (unit, the names of the engine's oscillator rows).
-RESPONSE_INPUTS = {"delta_sw": ("rad", STEER_ROWS), "w": ("m", ROAD_ROWS)}
+# The driver's input is the steering oscillator: the handwheel angle (the robot's, or with
+# `driver="hands"` the intended one) or, with `driver="torque"`, the driver's torque.
+RESPONSE_INPUTS = {"delta_sw": ("rad", STEER_ROWS), "w": ("m", ROAD_ROWS), "steering_torque": ("N m", STEER_ROWS)}
 RESPONSE_OUTPUTS = ("delta_fw", "yaw_rate", "lateral_acceleration", "tau_e", "x2", "road_feel_current",
                     "feedback_torque")
+# With `handwheel="actuator"` also what the driver's hands meet (docs/model.md section 13): the
+# handwheel angle (the input itself with `driver="angle"`), the torque at the hands, the torsion bar's.
+HANDWHEEL_OUTPUTS = ("delta_sw", "handwheel_torque", "torsion_bar_torque")
 
 
 def gain_unit(output: str, input: str) -> str:
@@ -71,18 +76,23 @@ def _check_freqs(freqs, ctrl_period: float):
     return jnp.asarray(values)
 
 
-def _check_names(input, outputs):
-    if input not in RESPONSE_INPUTS:
-        raise ValueError(f"input={input!r} is not allowed; choose one of {tuple(RESPONSE_INPUTS)}")
+def _check_names(input, outputs, params: Params):
+    torque = params.handwheel != "none" and params.driver == "torque"
+    allowed = ("steering_torque", "w") if torque else ("delta_sw", "w")
+    if input not in allowed:
+        why = ("the driver's torque is the input with handwheel='actuator' and driver='torque'" if torque else
+               "'steering_torque' needs handwheel='actuator' and driver='torque'")
+        raise ValueError(f"input={input!r} is not allowed; choose one of {allowed} ({why})")
+    names = RESPONSE_OUTPUTS + (HANDWHEEL_OUTPUTS if params.handwheel != "none" else ())
     if outputs is None:
-        return RESPONSE_OUTPUTS
+        return names
     if isinstance(outputs, str):
         outputs = (outputs,)
     outputs = tuple(outputs)
-    unknown = [name for name in outputs if name not in RESPONSE_OUTPUTS]
+    unknown = [name for name in outputs if name not in names]
     if unknown or not outputs:
         shown = unknown[0] if unknown else outputs
-        raise ValueError(f"outputs={shown!r} is not allowed; choose names from {RESPONSE_OUTPUTS}")
+        raise ValueError(f"outputs={shown!r} is not allowed; choose names from {names}")
     return outputs
 
 
@@ -95,15 +105,15 @@ def _batch_shape(params: Params):
 
 
 @eqx.filter_jit
-def _gains(params: Params, freqs):
-    """`input -> (B, F, K)` complex gains of every output of `RESPONSE_OUTPUTS`, for params
+def _gains(params: Params, freqs, outputs):
+    """`input -> (B, F, K)` complex gains of the outputs `outputs` (names), for params
     with leaves `(B,)` and frequencies `(F,)` (Hz)."""
     (B,), (F,) = jnp.shape(params.V), jnp.shape(freqs)
     # One scenario per (parameter set, frequency): the oscillators of both inputs turn at f.
     scenarios = jax.tree.map(lambda x: jnp.repeat(x, F), params)
     f = jnp.tile(freqs, B)
     scenarios = eqx.tree_at(lambda q: (q.steer_freq, q.road_freq), scenarios, (f, f))
-    Psi, C = loop_matrices(scenarios, RESPONSE_OUTPUTS)  # (B F, 18, 18), (B F, K, 18)
+    Psi, C = loop_matrices(scenarios, outputs)  # (B F, 18, 18), (B F, K, 18)
     phase = 2 * jnp.pi * f * params.ctrl_period  # omega Ts (rad)
     z = jax.lax.complex(jnp.cos(phase), jnp.sin(phase))
     layout = engine_rows(params)
@@ -112,13 +122,13 @@ def _gains(params: Params, freqs):
     shifted = z[:, None, None] * jnp.eye(A.shape[-1], dtype=jnp.complex128) - A
     phasor = jnp.array([1.0, 1.0j])  # the oscillator (sin, cos rows) of the input e^{j omega t}
     gains = {}
-    for name, (_, oscillator) in RESPONSE_INPUTS.items():
+    for name, (_, oscillator) in ((k, RESPONSE_INPUTS[k]) for k in ("delta_sw", "w")):  # "steering_torque": as delta_sw
         rows = layout.span(*oscillator)
         b = Psi[:, loop, rows].astype(jnp.complex128) @ phasor
         d = C[:, :, rows].astype(jnp.complex128) @ phasor
         x = jnp.linalg.solve(shifted, b[:, :, None])[:, :, 0]
         g = jnp.einsum("nkj,nj->nk", C[:, :, loop].astype(jnp.complex128), x) + d
-        gains[name] = g.reshape(B, F, len(RESPONSE_OUTPUTS))
+        gains[name] = g.reshape(B, F, len(outputs))
     return gains
 
 
@@ -142,6 +152,14 @@ def frequency_response(params: Params, freqs, *, input: str = "delta_sw", output
     `sin(2 pi f t)` gives `|G| sin(2 pi f t_k + arg G)`. The response is the loop's steady
     state only where the loop is stable (`jaxsbw.closed_loop_transition`).
 
+    With `handwheel="actuator"` the whole loop is linearised (the handwheel side and the
+    ECU's current loop too, its voltage limit removed; friction left out, docs/choices.md): the
+    driver's input drives the handwheel side as the engine does between its samples (the
+    robot's straight lines, the driver's torque or the intended angle of the arms), and the
+    outputs include the handwheel angle `delta_sw`, `handwheel_torque` and
+    `torsion_bar_torque` (N m): for example the robot's torque per radian of handwheel angle,
+    or the handwheel angle per N m of the driver's torque, hands off.
+
     **Arguments:**
 
     - `params`: a [`jaxsbw.Params`][]; scalar leaves, or leaves of one shape `(batch,)`
@@ -150,10 +168,13 @@ def frequency_response(params: Params, freqs, *, input: str = "delta_sw", output
       not used.
     - `freqs`: frequencies (Hz), a number or a 1-D array, each > 0 and below the Nyquist
       frequency `1 / (2 ctrl_period)`.
-    - `input`: `"delta_sw"`, the handwheel angle (rad), or `"w"`, the road height (m).
+    - `input`: `"delta_sw"`, the handwheel angle (rad; with `driver="hands"` the intended
+      angle), `"steering_torque"`, the driver's torque (N m; only with `handwheel="actuator"`
+      and `driver="torque"`, where it replaces `"delta_sw"`), or `"w"`, the road height (m).
     - `outputs`: names from `delta_fw` (rad), `yaw_rate` (rad/s), `lateral_acceleration`
-      (m/s^2), `tau_e` (N m), `x2` (m), `road_feel_current` (A), `feedback_torque` (N m);
-      default all.
+      (m/s^2), `tau_e` (N m), `x2` (m), `road_feel_current` (A), `feedback_torque` (N m), and
+      with `handwheel="actuator"` `delta_sw` (rad), `handwheel_torque`, `torsion_bar_torque`
+      (N m); default all.
 
     **Returns:** a dict `output -> complex128 array` of shape `freqs.shape`, or
     `(batch,) + freqs.shape` for batched `params`: each gain in the output's unit per unit
@@ -166,15 +187,16 @@ def frequency_response(params: Params, freqs, *, input: str = "delta_sw", output
     require_x64()
     if not isinstance(params, Params):
         raise ValueError(f"params must be a jaxsbw.Params (from paper_params), not {type(params).__name__}")
-    outputs = _check_names(input, outputs)
+    outputs = _check_names(input, outputs, params)
     batch = _batch_shape(params)
     freqs = _check_freqs(freqs, params.ctrl_period)
     shape = jnp.shape(freqs)
     # Only the linear loop's structure matters: normalising it keeps one compilation for all.
-    params = road_wheel_loop(params).replace(tire="linear", steer_input="sine", road_input="sine")
+    computed = RESPONSE_OUTPUTS + (HANDWHEEL_OUTPUTS if params.handwheel != "none" else ())
+    params = frictionless_loop(params).replace(tire="linear", steer_input="sine", road_input="sine")
     if not batch:
         params = jax.tree.map(lambda x: x[None], params)
     params = check_traced_params(params, single=not batch)  # traced leaves, as simulate checks them
-    gains = _gains(params, jnp.atleast_1d(freqs))[input]
+    gains = _gains(params, jnp.atleast_1d(freqs), computed)["w" if input == "w" else "delta_sw"]
     out_shape = batch + shape
-    return {name: gains[:, :, RESPONSE_OUTPUTS.index(name)].reshape(out_shape) for name in outputs}
+    return {name: gains[:, :, computed.index(name)].reshape(out_shape) for name in outputs}
