@@ -101,10 +101,16 @@ def test_held_handwheel_feels_the_feedback_torque_of_eq49(driver):
     end = -1
     fb, bar, hands = (float(np.asarray(getattr(traj, k))[end]) for k in
                       ("feedback_torque", "torsion_bar_torque", "handwheel_torque"))
-    assert fb > 0.5
-    assert bar == pytest.approx(fb, rel=1e-4) and hands == pytest.approx(fb, rel=1e-4)
+    # Still creeping at 3 s (the active damping slows the last approach): the motor adds
+    # c_ad(V) omega_c to T_fb (docs/model.md section 13) and the gear its N^2 c_fm omega_c,
+    # which the bar carries too.
+    p = jaxsbw.paper_params("dry", **ACTUATOR, driver=driver)
+    omega_c = float(np.asarray(traj.state)[end, jaxsbw.state_names(False, "actuator").index("column_rate")])
+    damping = float(p.fm_active_damping + p.fm_active_damping_slope * p.V + p.fm_gear**2 * p.fm_damping) * omega_c
+    assert fb > 0.5 and abs(damping) < 0.01 * fb
+    assert bar == pytest.approx(fb + damping, rel=1e-4) and hands == pytest.approx(fb + damping, rel=1e-4)
     if driver == "torque":
-        assert fb == pytest.approx(2.0, rel=1e-4)
+        assert fb + damping == pytest.approx(2.0, rel=1e-4)
 
 
 # --- Against the adaptive reference ------------------------------------------------------
