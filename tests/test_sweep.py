@@ -30,6 +30,8 @@ def metrics_of(traj):
         tracking_rms_error=np.sqrt(np.mean(tracking**2)),
         peak_motor_voltage=np.max(np.abs(traj.motor_voltage)),
         peak_motor_current_incl_start=np.max(np.abs(traj.motor_current)),
+        peak_handwheel_torque=np.max(np.abs(traj.handwheel_torque)),
+        peak_torsion_bar_torque=np.max(np.abs(traj.torsion_bar_torque)),
     )
 
 
@@ -553,3 +555,23 @@ def test_the_csv_comment_names_a_trace_as_the_input_it_replaces():
     both = describe_base(base, {}, steering=np.zeros(11), road=np.zeros(11))
     assert "road_input=trace" in both and "w_amp=" not in both and "road_freq=" not in both and " V=" in both
     # sweep passes its traces (tests/test_traces.py checks a sweep's description).
+
+
+def test_handwheel_torque_metrics_equal_simulate():
+    """`peak_handwheel_torque` and `peak_torsion_bar_torque` of a sweep with the handwheel side
+    (hands off but for a driver-torque sine) equal the peaks of `simulate`'s trajectories, and
+    differ from each other and from the feedback torque's."""
+    base = jaxsbw.paper_params("dry", preset="tuned", handwheel="actuator", driver="torque",
+                               steer_torque_amp=2.0, steer_freq=3.0, road_input="flat")
+    rows = dict(V=[12.0, 30.0])
+    names = ["peak_handwheel_torque", "peak_torsion_bar_torque", "peak_feedback_torque"]
+    result = jaxsbw.sweep(base, samples=rows, t1=0.3, metrics=names, progress=False)
+    for i, V in enumerate(rows["V"]):
+        traj = jaxsbw.simulate(base.replace(V=V), t1=0.3)
+        peaks = [np.max(np.abs(np.asarray(getattr(traj, n)))) for n in ("handwheel_torque", "torsion_bar_torque",
+                                                                         "feedback_torque")]
+        for name, value in zip(names, peaks):
+            np.testing.assert_allclose(result.metrics[name][i], value, rtol=1e-12, err_msg=f"{name} V={V}")
+        # The driver's own torque: the sine's largest sample.
+        assert peaks[0] == pytest.approx(2.0 * np.max(np.abs(np.sin(6 * np.pi * np.asarray(traj.t)))), rel=1e-12)
+        assert len({round(float(x), 6) for x in peaks}) == 3

@@ -61,6 +61,8 @@ METRICS = dict(
     saturated_fraction=("voltage_saturated", "mean"),
     peak_motor_voltage=("motor_voltage", "peak"),
     peak_motor_current_incl_start=("motor_current", "peak"),
+    peak_handwheel_torque=("handwheel_torque", "peak"),
+    peak_torsion_bar_torque=("torsion_bar_torque", "peak"),
 )
 
 
