@@ -133,3 +133,124 @@ def test_trajectory_warnings_carry_the_handwheel_line():
                              t1=0.01)
     assert len([w for w in before.warnings if "handwheel side" in w and "1.36 Hz" in w]) == 1
     assert np.all(np.isnan(np.asarray(jaxsbw.simulate(jaxsbw.paper_params("dry"), t1=0.01).limits.handwheel_mode)))
+
+
+# --- Gradients of one controller sample through the new parts ----------------------------
+
+HAND_VOLTAGE = 5  # fm_voltage among the handwheel side's rows (HANDWHEEL_STATES)
+
+def _one_sample(base, names, z0, k=3.0):
+    """`x -> (held rows, road-wheel voltage, next error integral, friction forcing)` of one
+    controller sample of the engine at state `z0`: the driver's straight line and the ECU's
+    current loop with the active damping (`hold_handwheel`), the road-wheel controller with
+    its anti-windup (`sampled_controller`, `next_error_integral`) and the friction's forcing
+    of the exponential step (`nonlinear_forcing`), the parameters `names` set to `x`."""
+    import jax.numpy as jnp
+
+    from jaxsbw._engine.integrator import Exponential
+    from jaxsbw._engine.plant import forcing_maps, nonlinear_forcing
+    from jaxsbw._engine.sampling import Traces, hold_handwheel, sampled_controller
+    from jaxsbw._engine.state import engine_rows
+    from jaxsbw._model.position_controller import next_error_integral
+
+    rows = engine_rows(base)
+
+    def f(x):
+        p = base.replace(**dict(zip(names, x)))
+        z = hold_handwheel(jnp.asarray(z0), jnp.asarray(k), p, Traces())
+        u, ref, _, _, v = sampled_controller(z, k, p, Exponential(), unclipped=True)
+        integral = next_error_integral(z[rows["error_integral"]], ref, z[rows["delta_fw"]], p, v)
+        _, P = forcing_maps(p)
+        forcing = nonlinear_forcing(P @ jnp.concatenate([z[rows.steering], u[None]]), p)
+        return jnp.concatenate([z[rows.hand], jnp.stack([u, v, integral]), forcing])
+
+    return f, rows
+
+
+def _state(base, rows, hw_angle):
+    """A state away from every switch: the column and the rack turning (friction's smooth
+    slope), the current loop inside its limit, the road-wheel error set by `hw_angle`."""
+    z = np.zeros(rows.size)
+    values = dict(hw_angle=hw_angle, hw_rate=0.4, column_angle=hw_angle - 0.01, column_rate=0.5, fm_current=1.0,
+                  fm_integral=0.01, p18=0.3 * float(base.Jt), delta_fw=0.002, error_integral=1e-4, beta=0.01, r=0.05)
+    for name, value in values.items():
+        z[rows[name]] = value
+    return z
+
+
+@pytest.mark.parametrize("law, hw_angle, beyond", [("back_calculation", 0.4, True), ("clamp", 0.4, True),
+                                                    ("clamp", 0.045, False)])
+def test_gradients_of_one_sample_match_central_differences(law, hw_angle, beyond):
+    """`jax.jacfwd` of one sample in a parameter of each new part (the active damping's slope
+    and the current loop's gain, the column's and the rack's friction, the back-calculation's
+    tracking time, the integral gain that the clamp switches off) against central
+    differences. The anti-windup laws are piecewise: each state lies well inside one piece
+    (the unclipped voltage beyond 1.5 times the limit, or below half of it), where the derivative is
+    that piece's, and the clamp's integral does not move with the gain beyond the limit."""
+    import jax
+    import jax.numpy as jnp
+
+    base = jaxsbw.paper_params("dry", preset="tuned", handwheel="actuator", driver="torque", column_friction=0.5,
+                               rack_friction=20.0, ctrl_antiwindup=law, steer_torque_amp=2.0, steer_input="ramp_hold",
+                               steer_t0=0.0)
+    names = ("fm_active_damping_slope", "fm_kp", "column_friction", "rack_friction", "ctrl_tracking_time", "ctrl_ki")
+    rows = jaxsbw._engine.state.engine_rows(base)
+    f, _ = _one_sample(base, names, _state(base, rows, hw_angle))
+    f = jax.jit(f)  # eager, the twelve evaluations below would dispatch op by op
+    x0 = jnp.array([float(getattr(base, n)) for n in names])
+    out = np.asarray(f(x0))
+    hand = rows.hand.stop - rows.hand.start
+    u, v, integral = out[hand : hand + 3]
+    v_max, fm_v = float(base.v_max), out[HAND_VOLTAGE]
+    assert (abs(v) > 1.5 * v_max) if beyond else (abs(v) < 0.5 * v_max), v
+    assert abs(fm_v) < 0.8 * float(base.fm_v_max)  # the current loop inside its limit
+    jac = np.asarray(jax.jacfwd(f)(x0))
+    for i, name in enumerate(names):
+        h = 1e-6 * float(x0[i])
+        e = jnp.zeros(len(names)).at[i].set(h)
+        fd = (np.asarray(f(x0 + e)) - np.asarray(f(x0 - e))) / (2 * h)
+        np.testing.assert_allclose(jac[:, i], fd, rtol=1e-6, atol=1e-9 * np.max(np.abs(fd)) + 1e-14, err_msg=name)
+    # Each part answers to its own parameter: the current loop's voltage to the damping and the
+    # gain, the forcing to the frictions, the integral to the anti-windup's.
+    col = {n: jac[:, i] for i, n in enumerate(names)}
+    assert col["fm_active_damping_slope"][HAND_VOLTAGE] != 0 and col["fm_kp"][HAND_VOLTAGE] != 0
+    assert col["column_friction"][-1] != 0 and col["rack_friction"][-2] != 0
+    tracking, gain = col["ctrl_tracking_time"][hand + 2], col["ctrl_ki"][hand + 2]
+    if law == "back_calculation":
+        assert tracking != 0 and gain != 0
+    else:  # the clamp: no tracking time; beyond the limit the integral is held, whatever the gain
+        assert tracking == 0 and gain == 0
+    if law == "clamp" and beyond:
+        assert integral == pytest.approx(1e-4, rel=1e-15)
+
+
+@pytest.mark.slow  # about 60 s on two loaded cores (the loop's forward-mode rule compiles); the one-sample test covers the parts by default
+def test_gradients_through_a_short_simulation_match_central_differences():
+    """`jax.jacfwd` of a loss of a 0.2-s simulation (the handwheel side, friction, the
+    back-calculation anti-windup with the road-wheel voltage at its limit in most samples)
+    in one parameter of each, against central differences. The loss is piecewise smooth in
+    the parameters (a sample's voltage crossing the limit switches the law); no sample of
+    this run sits at a switch, so the derivative is the piece's."""
+    import jax
+    import jax.numpy as jnp
+
+    base = jaxsbw.paper_params("dry", preset="sbw", driver="torque", steer_torque_amp=3.0, steer_freq=2.0,
+                               road_input="flat", ctrl_antiwindup="back_calculation", v_max=40.0)
+    names = ("fm_active_damping_slope", "column_friction", "ctrl_tracking_time")
+    traj = jaxsbw.simulate(base, t1=0.2, dt=0.01)
+    assert np.mean(np.abs(np.asarray(traj.motor_voltage)) >= 40.0 - 1e-9) > 0.5
+
+    @jax.jit
+    def loss(x):
+        p = base.replace(**dict(zip(names, x)))
+        t = jaxsbw.simulate(p, t1=0.2, dt=0.01)
+        return jnp.mean(t.handwheel_torque * t.delta_sw) + jnp.mean(t.torsion_bar_torque**2) + 10 * jnp.mean(t.delta_fw)
+
+    x0 = jnp.array([float(getattr(base, n)) for n in names])
+    grad = np.asarray(jax.jacfwd(loss)(x0))
+    for i, name in enumerate(names):
+        h = 1e-5 * float(x0[i])
+        e = jnp.zeros(len(names)).at[i].set(h)
+        fd = (float(loss(x0 + e)) - float(loss(x0 - e))) / (2 * h)
+        assert grad[i] == pytest.approx(fd, rel=1e-5, abs=1e-10), name
+        assert fd != 0, name
