@@ -147,6 +147,18 @@ def section(report, freqs, check_freqs, t1, t0):
         "`delta_fw` and tau_e) take their rows `C_x`, `C_o` from the engine's own signals, the function "
         "a simulation records them with.",
         "",
+        "With the handwheel side (`handwheel=\"actuator\"`, docs/model.md section 13) the whole loop is "
+        "linearised, the feedback motor's current loop included (its voltage limit removed; friction left "
+        "out, docs/choices.md \"The handwheel side's damping\"): the driver's sine drives the handwheel side "
+        "as the engine does (the robot's straight lines between samples, the driver's torque, or the arms' "
+        "intended angle), and three outputs join, `delta_sw` (rad: the handwheel angle, a response with "
+        "`driver=\"torque\"` or `\"hands\"`), `handwheel_torque` and `torsion_bar_torque` (N m). With "
+        "`driver=\"torque\"` the input is `\"steering_torque\"` (N m) instead of `\"delta_sw\"`: "
+        "`frequency_response(paper_params(\"dry\", preset=\"sbw\", driver=\"torque\"), freqs, "
+        "input=\"steering_torque\", outputs=[\"delta_sw\"])` is the free handwheel's angle per N m of the "
+        "driver's torque. tests/test_handwheel_loop.py checks it against a state space of the handwheel side "
+        "written out in the test.",
+        "",
         "A real input `sin(2 pi f t)` gives `|G| sin(2 pi f t_k + arg G)` at the samples once the loop's "
         "transients have died out; that is the steady state only where the loop is stable "
         "(`jaxsbw.closed_loop_transition`), and only below the voltage limit. Frequencies must lie in "

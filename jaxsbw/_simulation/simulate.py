@@ -117,9 +117,14 @@ class Trajectory(eqx.Module):
         - the sampled loop itself unstable (an eigenvalue of [`jaxsbw.closed_loop_transition`][]
           outside the unit circle) or nearly so (a mode's damping ratio below
           `LOOP_DAMPING_WARNING`), below the voltage limit; with a nonlinear tire that is the
-          linear tire's loop, the small-slip linearisation, and the line says so. Computed
-          here, when the warnings are read (one eigendecomposition per scenario), not by
-          `simulate`.
+          linear tire's loop, the small-slip linearisation, and the line says so; with
+          `handwheel="actuator"` the whole loop, the handwheel side included, friction left
+          out. Computed here, when the warnings are read (one eigendecomposition per
+          scenario), not by `simulate`;
+        - a mode of the handwheel side or of its coupling with the road wheel
+          (`ModelLimits.handwheel_mode`) unstable or damped below `HANDWHEEL_DAMPING_WARNING`:
+          the handwheel rings, and a road wheel at its voltage limit can drive it into a
+          large swing (docs/choices.md, "The handwheel side's damping").
 
         Each line gives the sample time at which it starts. The status stays `ok` (the
         numbers are right for the model); a batched trajectory gives one tuple per scenario.
