@@ -291,10 +291,14 @@ def test_the_sbw_preset_meets_the_small_signal_requirements_with_and_without_rel
         return s[np.argsort(np.abs(s))], np.max(np.abs(z))
 
     zero = dict(ctrl_kp=0.0, ctrl_ki=0.0, ctrl_kd=0.0, ctrl_kt=0.0, ctrl_kc=0.0)
+    # The road-wheel loop: the preset without its handwheel side and friction (with the robot
+    # the whole loop's transition is block-triangular and holds these eigenvalues; the
+    # handwheel side's are tests/test_handwheel_loop.py's).
+    road_wheel = dict(handwheel="none", friction_law="none", column_friction=0.0, rack_friction=0.0)
     for relax in ({}, dict(relax_f=0.0, relax_r=0.0)):
         for V in (3.0, 5.0, 10.0, 20.0, 40.0):
             for Cf in (165000.0, 1e-6):
-                params = jaxsbw.paper_params("dry", preset="sbw", V=V, Cf=Cf, **relax)
+                params = jaxsbw.paper_params("dry", preset="sbw", V=V, Cf=Cf, **relax, **road_wheel)
                 assert params.relaxation == (not relax) and params.ctrl_kt > 0 and params.ctrl_kc > 0
                 s, radius = oscillatory(params)
                 assert radius < 1.0, (V, Cf, relax, radius)
@@ -317,7 +321,7 @@ def test_the_sbw_preset_meets_the_small_signal_requirements_with_and_without_rel
             assert radius > 1.0
     # And the warning stays quiet for the preset.
     traj = jaxsbw.simulate(jaxsbw.paper_params("dry", preset="sbw", V=20.0), t1=0.05)
-    assert not any("closed loop" in w for w in traj.warnings)
+    assert not any("closed loop" in w or "handwheel side" in w for w in traj.warnings)
 
 
 @pytest.mark.slow
@@ -346,8 +350,8 @@ def test_the_loop_modes_are_computed_when_read_not_by_simulate(monkeypatch):
     from jaxsbw._simulation import simulate as module
 
     calls = []
-    real = module.loop_modes
-    monkeypatch.setattr(module, "loop_modes", lambda params, single: calls.append(single) or real(params, single))
+    real = module.mode_table  # the one eigendecomposition behind loop_mode, handwheel_mode and warnings
+    monkeypatch.setattr(module, "mode_table", lambda params: calls.append(np.ndim(params.V) == 0) or real(params))
     relaxed = jaxsbw.paper_params("dry", V=20.0, relax_f=0.4, relax_r=0.5)
     traj = jaxsbw.simulate(relaxed, t1=1.5, throw=False)
     slow = jaxsbw.simulate(relaxed.replace(V=3.0), t1=1.5, throw=False)
