@@ -79,6 +79,7 @@ from ._engine.integrator import (
     Exponential as Exponential,
 )
 from ._simulation.simulate import (
+    HANDWHEEL_DAMPING_WARNING as HANDWHEEL_DAMPING_WARNING,
     LOOP_DAMPING_WARNING as LOOP_DAMPING_WARNING,
     SATURATION_WARNING_FRACTION as SATURATION_WARNING_FRACTION,
     SMALL_ANGLE_LIMIT as SMALL_ANGLE_LIMIT,
@@ -109,6 +110,7 @@ from ._simulation.roads import (
 
 # --- Analyses: frequency response, steady-state handling, step steer ------------------------
 from ._simulation.frequency import (
+    HANDWHEEL_OUTPUTS as HANDWHEEL_OUTPUTS,
     RESPONSE_OUTPUTS as RESPONSE_OUTPUTS,
     frequency_response as frequency_response,
     gain_unit as gain_unit,

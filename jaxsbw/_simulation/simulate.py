@@ -73,7 +73,8 @@ class Trajectory(eqx.Module):
       for the others), `lr_over_V` (s), `feel_box` (the network's training box, `nan` if
       none), `abc` (Eq. 48's factors), `params` (the scenario's parameters), and the property
       `loop_mode` (the sampled loop's dominant mode, `jaxsbw.closed_loop_transition`,
-      computed when read)).
+      computed when read) and `handwheel_mode` (the handwheel side's, with
+      `handwheel="actuator"`)).
     - `warnings` (property): one line for each way the run left the model, with its time.
 
     After a divergence every later sample is `nan`.
