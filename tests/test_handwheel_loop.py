@@ -139,8 +139,8 @@ def test_trajectory_warnings_carry_the_handwheel_line():
 
 HAND_VOLTAGE = 5  # fm_voltage among the handwheel side's rows (HANDWHEEL_STATES)
 
-def _one_sample(base, names, z0, k=3.0):
-    """`x -> (held rows, road-wheel voltage, next error integral, friction forcing)` of one
+def _one_sample(base, names, k=3.0):
+    """`(x, z0) -> (held rows, road-wheel voltage, next error integral, friction forcing)` of one
     controller sample of the engine at state `z0`: the driver's straight line and the ECU's
     current loop with the active damping (`hold_handwheel`), the road-wheel controller with
     its anti-windup (`sampled_controller`, `next_error_integral`) and the friction's forcing
@@ -155,9 +155,9 @@ def _one_sample(base, names, z0, k=3.0):
 
     rows = engine_rows(base)
 
-    def f(x):
+    def f(x, z0):
         p = base.replace(**dict(zip(names, x)))
-        z = hold_handwheel(jnp.asarray(z0), jnp.asarray(k), p, Traces())
+        z = hold_handwheel(z0, jnp.asarray(k), p, Traces())
         u, ref, _, _, v = sampled_controller(z, k, p, Exponential(), unclipped=True)
         integral = next_error_integral(z[rows["error_integral"]], ref, z[rows["delta_fw"]], p, v)
         _, P = forcing_maps(p)
@@ -178,15 +178,16 @@ def _state(base, rows, hw_angle):
     return z
 
 
-@pytest.mark.parametrize("law, hw_angle, beyond", [("back_calculation", 0.4, True), ("clamp", 0.4, True),
-                                                    ("clamp", 0.045, False)])
-def test_gradients_of_one_sample_match_central_differences(law, hw_angle, beyond):
+@pytest.mark.parametrize("law, states", [("back_calculation", ((0.4, True),)),
+                                         ("clamp", ((0.4, True), (0.045, False)))])
+def test_gradients_of_one_sample_match_central_differences(law, states):
     """`jax.jacfwd` of one sample in a parameter of each new part (the active damping's slope
     and the current loop's gain, the column's and the rack's friction, the back-calculation's
     tracking time, the integral gain that the clamp switches off) against central
     differences. The anti-windup laws are piecewise: each state lies well inside one piece
-    (the unclipped voltage beyond 1.5 times the limit, or below half of it), where the derivative is
-    that piece's, and the clamp's integral does not move with the gain beyond the limit."""
+    (the unclipped voltage beyond 1.5 times the limit, or below half of it), where the
+    derivative is that piece's, and the clamp's integral does not move with the gain beyond
+    the limit."""
     import jax
     import jax.numpy as jnp
 
@@ -194,34 +195,36 @@ def test_gradients_of_one_sample_match_central_differences(law, hw_angle, beyond
                                rack_friction=20.0, ctrl_antiwindup=law, steer_torque_amp=2.0, steer_input="ramp_hold",
                                steer_t0=0.0)
     names = ("fm_active_damping_slope", "fm_kp", "column_friction", "rack_friction", "ctrl_tracking_time", "ctrl_ki")
-    rows = jaxsbw._engine.state.engine_rows(base)
-    f, _ = _one_sample(base, names, _state(base, rows, hw_angle))
-    f = jax.jit(f)  # eager, the twelve evaluations below would dispatch op by op
+    f, rows = _one_sample(base, names)
+    f = jax.jit(f)  # one program for every state and evaluation below
+    jacobian = jax.jit(jax.jacfwd(f))
     x0 = jnp.array([float(getattr(base, n)) for n in names])
-    out = np.asarray(f(x0))
     hand = rows.hand.stop - rows.hand.start
-    u, v, integral = out[hand : hand + 3]
-    v_max, fm_v = float(base.v_max), out[HAND_VOLTAGE]
-    assert (abs(v) > 1.5 * v_max) if beyond else (abs(v) < 0.5 * v_max), v
-    assert abs(fm_v) < 0.8 * float(base.fm_v_max)  # the current loop inside its limit
-    jac = np.asarray(jax.jacfwd(f)(x0))
-    for i, name in enumerate(names):
-        h = 1e-6 * float(x0[i])
-        e = jnp.zeros(len(names)).at[i].set(h)
-        fd = (np.asarray(f(x0 + e)) - np.asarray(f(x0 - e))) / (2 * h)
-        np.testing.assert_allclose(jac[:, i], fd, rtol=1e-6, atol=1e-9 * np.max(np.abs(fd)) + 1e-14, err_msg=name)
-    # Each part answers to its own parameter: the current loop's voltage to the damping and the
-    # gain, the forcing to the frictions, the integral to the anti-windup's.
-    col = {n: jac[:, i] for i, n in enumerate(names)}
-    assert col["fm_active_damping_slope"][HAND_VOLTAGE] != 0 and col["fm_kp"][HAND_VOLTAGE] != 0
-    assert col["column_friction"][-1] != 0 and col["rack_friction"][-2] != 0
-    tracking, gain = col["ctrl_tracking_time"][hand + 2], col["ctrl_ki"][hand + 2]
-    if law == "back_calculation":
-        assert tracking != 0 and gain != 0
-    else:  # the clamp: no tracking time; beyond the limit the integral is held, whatever the gain
-        assert tracking == 0 and gain == 0
-    if law == "clamp" and beyond:
-        assert integral == pytest.approx(1e-4, rel=1e-15)
+    for hw_angle, beyond in states:
+        z0 = jnp.asarray(_state(base, rows, hw_angle))
+        out = np.asarray(f(x0, z0))
+        u, v, integral = out[hand : hand + 3]
+        assert (abs(v) > 1.5 * float(base.v_max)) if beyond else (abs(v) < 0.5 * float(base.v_max)), v
+        assert abs(out[HAND_VOLTAGE]) < 0.8 * float(base.fm_v_max)  # the current loop inside its limit
+        jac = np.asarray(jacobian(x0, z0))
+        for i, name in enumerate(names):
+            h = 1e-6 * float(x0[i])
+            e = jnp.zeros(len(names)).at[i].set(h)
+            fd = (np.asarray(f(x0 + e, z0)) - np.asarray(f(x0 - e, z0))) / (2 * h)
+            np.testing.assert_allclose(jac[:, i], fd, rtol=1e-6, atol=1e-9 * np.max(np.abs(fd)) + 1e-14,
+                                       err_msg=f"{name} ({hw_angle})")
+        # Each part answers to its own parameter: the current loop's voltage to the damping and
+        # the gain, the forcing to the frictions, the integral to the anti-windup's.
+        col = {n: jac[:, i] for i, n in enumerate(names)}
+        assert col["fm_active_damping_slope"][HAND_VOLTAGE] != 0 and col["fm_kp"][HAND_VOLTAGE] != 0
+        assert col["column_friction"][-1] != 0 and col["rack_friction"][-2] != 0
+        tracking, gain = col["ctrl_tracking_time"][hand + 2], col["ctrl_ki"][hand + 2]
+        if law == "back_calculation":
+            assert tracking != 0 and gain != 0
+        elif beyond:  # the clamp beyond the limit: the integral is held, whatever the gain
+            assert tracking == 0 and gain == 0 and integral == pytest.approx(1e-4, rel=1e-15)
+        else:  # below it the clamp is the rectangle rule: no tracking time, the gain acts through v only
+            assert tracking == 0 and integral != pytest.approx(1e-4, rel=1e-6)
 
 
 @pytest.mark.slow  # about 60 s on two loaded cores (the loop's forward-mode rule compiles); the one-sample test covers the parts by default

@@ -557,6 +557,7 @@ def test_the_csv_comment_names_a_trace_as_the_input_it_replaces():
     # sweep passes its traces (tests/test_traces.py checks a sweep's description).
 
 
+@pytest.mark.slow  # two programs of the handwheel side; test_metrics_equal_simulate_per_scenario checks the same reductions by default
 def test_handwheel_torque_metrics_equal_simulate():
     """`peak_handwheel_torque` and `peak_torsion_bar_torque` of a sweep with the handwheel side
     (hands off but for a driver-torque sine) equal the peaks of `simulate`'s trajectories, and
