@@ -20,8 +20,10 @@ PRESETS: tuple[str, ...] = ("paper", "tuned", "sbw")
 # and the road load.
 #
 # It also models the handwheel side (docs/model.md section 13: the handwheel actuator with the
-# parameters' defaults, a steering robot as the driver) and friction (section 14, the smooth
-# Coulomb law): 0.5 N m in the upper column (public range 0.2-1 N m) and 20 N m at the kingpin.
+# parameters' defaults, its active damping scheduled by speed among them, a steering robot as
+# the driver; docs/choices.md, "The handwheel side's damping") and friction (section 14, the
+# smooth Coulomb law): 0.5 N m in the upper column (public range 0.2-1 N m) and 20 N m at the
+# kingpin.
 SBW_VALUES: dict[str, float | str] = dict(
     relax_f=0.4,
     relax_r=0.5,
