@@ -195,12 +195,6 @@ def frictionless_loop(params: Params) -> Params:
     return p.replace(friction_law="none", column_friction=zero(p.column_friction), rack_friction=zero(p.rack_friction))
 
 
-def road_wheel_loop(params: Params) -> Params:
-    """`params` without the handwheel side and friction: the road-wheel loop the paper models."""
-    p = frictionless_loop(params)
-    return p if p.handwheel == "none" else p.replace(handwheel="none", driver="angle")
-
-
 def plant_vector_field(x, voltage, road, params: Params):
     """Time derivative of the 13 plant states, Eqs. (3)-(9), (13), (17)-(23), (31), (32)-(43).
 
