@@ -34,8 +34,14 @@ docs/choices.md gives each in full. In short:
 - **Road input.** Table 5's amplitudes at 1 Hz (the paper gives no frequency).
 - **Front-wheel controller.** Back-EMF feed-forward plus PID on the wheel angle with a 100 V
   limit (the paper has none, yet its wheel follows the driver); it tracks the sine to 0.4% RMS.
-  Its anti-windup (the clamp) never acts here: at 10 m/s the voltage peaks at 96.0 V, below
-  the limit, so the figures are those of the loop without it.
+  Its anti-windup (the clamp) does not act in the default manoeuvre (at 10 m/s the voltage
+  peaks at 96.0 V, below the limit): Figs. 8, 9 and 11 and Tables 2 and 6 are those of the loop
+  without it. It acts in Fig. 10's training draws (sines up to 0.6 rad at up to 25 m/s): 2 of
+  the 12 dry scenarios, 3 wet and 6 icy reach the limit, in up to 72% of their samples. Without
+  anti-windup their integrals wound up and the wheel overswung, so the targets' spread was
+  821.8, 647.5 and 511.3 A; with the clamp it is 811.9, 544.3 and 420.8 A (measured by
+  `make_dataset(s, n_scenarios=12, t1=3.0, seed=k, subsample=10)` with `ctrl_antiwindup`
+  `"none"` and `"clamp"`). The networks' errors are unchanged in kind.
 - **Network.** The paper's 3-10-1 tanh network trained by Levenberg-Marquardt
   (`optimistix.LevenbergMarquardt`) on standardised data, with early stopping on whole held-out
   scenarios.
