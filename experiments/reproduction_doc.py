@@ -37,7 +37,8 @@ docs/choices.md gives each in full. In short:
   Its anti-windup (the clamp) does not act in the default manoeuvre (at 10 m/s the voltage
   peaks at 96.0 V, below the limit): Figs. 8, 9 and 11 and Tables 2 and 6 are those of the loop
   without it. It acts in Fig. 10's training draws (sines up to 0.6 rad at up to 25 m/s): 2 of
-  the 12 dry scenarios, 3 wet and 6 icy reach the limit, in up to 72% of their samples. Without
+  the 12 dry scenarios, 2 wet and 6 icy are at the limit in 27-72% of their samples (a few
+  more touch it at the start). Without
   anti-windup their integrals wound up and the wheel overswung, so the targets' spread was
   821.8, 647.5 and 511.3 A; with the clamp it is 811.9, 544.3 and 420.8 A (measured by
   `make_dataset(s, n_scenarios=12, t1=3.0, seed=k, subsample=10)` with `ctrl_antiwindup`
