@@ -147,6 +147,7 @@ from ._fitting.optimise import (
     AbstractFitResult as AbstractFitResult,
     ConvergenceWarning as ConvergenceWarning,
     Optimisation as Optimisation,
+    Stationarity as Stationarity,
     make_solver as make_solver,
     optimise as optimise,
 )

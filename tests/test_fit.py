@@ -4,6 +4,7 @@ differences, the tuned preset against the feel objective, and the `jaxsbw fit` c
 
 import json
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -231,3 +232,33 @@ def test_tuned_preset_is_the_feel_optimum_at_the_default_manoeuvre():
     fit = jaxsbw.fit_scale_factors("feel", t1=10.0, dt=0.001)
     tuned = np.array([[jaxsbw.TUNED_SCALE_FACTORS[s][k] for k in "abc"] for s in jaxsbw.SURFACES])
     np.testing.assert_allclose(fit.scale_factors, tuned, rtol=1e-6)
+
+
+# The feel fit at motorway speed (docs/tuning.md, "Fits that say when they fail"): its bounds bind,
+# its minimum sits on a kink, and optimistix's Cauchy test cannot pass there; the driver's
+# stationarity test stops it. About 3 minutes on 2 busy cores.
+@pytest.mark.slow
+def test_the_feel_fit_at_motorway_speed_converges_on_its_kinked_minimum():
+    import warnings
+
+    V = 27.78
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", jaxsbw.ConvergenceWarning)
+        fit = jaxsbw.fit_scale_factors("feel", t1=10.0, dt=0.01, V=V)
+    assert fit.converged and fit.stop_reason == "stationary" and len(fit.history) - 1 < 300
+    # The minimum measured without the test, by 300 iterations of the same solver: 0.6937458.
+    assert fit.loss == pytest.approx(0.6937458, rel=1e-6)
+    # An oracle of its own: no coordinate move of any factor, either way, lowers the loss.
+    loss, _ = make_fit_loss("feel", t1=10.0, dt=0.01, V=V)
+    loss = eqx.filter_jit(loss)
+    x = jnp.asarray(fit.scale_factors)
+    f0 = float(loss(x))
+    assert f0 == pytest.approx(fit.loss, rel=1e-12)
+    for i in range(3):
+        for j in range(3):
+            for h in (1e-3, -1e-3, 1e-5, -1e-5):
+                assert float(loss(x.at[i, j].multiply(1.0 + h))) >= f0 * (1.0 - 1e-10)
+    # The bounds bind there: dry and wet at the band's upper edge, every peak in order.
+    report = jaxsbw.default_feel().report(*(lambda t: (t.feedback_torque, t))(
+        jaxsbw.simulate_factors(fit.scale_factors, t1=10.0, dt=0.01, V=V)), fit.surfaces)
+    assert report["dry"]["peak_torque"] > 5.0 and report["wet"]["below_previous"] and report["icy"]["below_previous"]

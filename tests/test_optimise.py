@@ -16,6 +16,8 @@ from jaxsbw._fitting.optimise import (
     METHODS,
     STOP_REASONS,
     ConvergenceWarning,
+    Stationarity,
+    gauss_newton_decrement,
     make_solver,
     optimise,
     warn_unless_converged,
@@ -48,7 +50,9 @@ def test_every_method_on_linear_least_squares(method):
     assert len(run.loss) == run.n_iterations + 1 == len(run.wall_time)
     assert np.all(np.diff(run.wall_time) >= 0) and run.compile_time > 0
     if method in ("gauss_newton", "lm", "bfgs"):
-        assert run.stop_reason == "converged"
+        # Levenberg-Marquardt's damped steps reach the answer before its Cauchy test agrees to
+        # rtol: the driver's stationarity test stops it there (the loss flat, no descent left).
+        assert run.stop_reason == ("stationary" if method == "lm" else "converged") and run.converged
         # BFGS stops on the loss's flatness, a few 1e-9 from the answer here.
         np.testing.assert_allclose(run.y, Y_LSTSQ, rtol=0, atol=1e-8 if method == "bfgs" else 1e-12)
     else:
@@ -177,7 +181,10 @@ def test_damped_gauss_newton_descends_where_plain_gauss_newton_alternates():
     y0 = jnp.array([10.0, 10.0])
     plain = optimise(peak_penalty, optx.GaussNewton(rtol=1e-12, atol=1e-14), y0, max_steps=40)
     tail = plain.loss[-6:]
+    # Its best loss stops falling, but the Gauss-Newton model still promises descent at the best
+    # iterate: the driver's stationarity test does not call the 2-cycle converged.
     assert plain.stop_reason == "max_steps" and not plain.converged
+    assert float(gauss_newton_decrement(lambda y: peak_penalty(y, None), plain.y)) > 1e-3
     np.testing.assert_allclose(tail[::2], tail[0], rtol=1e-12)  # a 2-cycle ...
     np.testing.assert_allclose(tail[1::2], tail[1], rtol=1e-12)
     assert abs(tail[0] - tail[1]) > 1.0  # ... between two different losses, far above the minimum
@@ -245,3 +252,41 @@ def test_gauss_newton_on_a_kink_is_invariant_to_the_scaling_and_the_line_search_
     scaled = optimise(lambda z, args: kinked(S * z, args), make_solver("gauss_newton", rtol=1e-12, atol=1e-14),
                       y0 / S, max_steps=40)
     np.testing.assert_allclose(scaled.loss[:20], now.loss[:20], rtol=1e-9)
+
+
+def kinked_numpy(y):
+    torque = KINK_BASIS @ y
+    trace = (torque - REFERENCE) / (math.sqrt(400.0) * 11.3)
+    return np.concatenate([trace, [50.0 * max(y[0] + y[1] - 4.0, 0.0) / 4.0]])
+
+
+def test_the_stationarity_test_stops_a_kinked_minimum_the_cauchy_test_cannot_pass():
+    from scipy.optimize import least_squares
+
+    # rtol = atol = 0: optimistix's Cauchy test can never fire, as on the motorway feel fit.
+    solver = make_solver("gauss_newton", rtol=0.0, atol=0.0)
+    y0 = jnp.array([1.0, 1.0, 0.0])
+    run = optimise(kinked, solver, y0, max_steps=200)
+    assert run.stop_reason == "stationary" and run.converged and run.n_iterations < 200
+    # The oracle: scipy's trust-region reflective least squares on the same residuals in NumPy.
+    oracle = least_squares(kinked_numpy, np.asarray(y0), xtol=1e-15, ftol=1e-15, gtol=1e-15)
+    loss_oracle = float(np.sum(oracle.fun**2))
+    assert run.loss.min() == pytest.approx(loss_oracle, rel=1e-9)
+    # The bound binds at the answer (the kink): y0 + y1 sits just above 4.
+    assert 4.0 < float(run.y[0] + run.y[1]) < 4.01
+    # What the test read: the Gauss-Newton decrement there, and far from the answer.
+    assert float(gauss_newton_decrement(lambda y: kinked(y, None), run.y)) <= Stationarity().decrement_rtol
+    assert float(gauss_newton_decrement(lambda y: kinked(y, None), y0)) > 0.1
+
+
+def test_bad_stationarity_options():
+    with pytest.raises(ValueError, match="Stationarity.window=1 is not allowed"):
+        Stationarity(window=1)
+    with pytest.raises(ValueError, match="Stationarity.loss_rtol=-1"):
+        Stationarity(loss_rtol=-1.0)
+    with pytest.raises(ValueError, match="needs residuals"):
+        optimise(lambda y, args: jnp.sum(y**2), optx.BFGS(rtol=1e-8, atol=1e-8), jnp.ones(2), max_steps=5,
+                 stationarity=Stationarity())
+    with pytest.raises(ValueError, match="stationarity='yes' is not allowed"):
+        optimise(linear_residuals, make_solver("lm", rtol=1e-8, atol=1e-8), jnp.zeros(3), max_steps=5,
+                 stationarity="yes")

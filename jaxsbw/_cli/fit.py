@@ -41,7 +41,8 @@ def add_fit_parser(subparsers) -> None:
     p.add_argument("--method", default="gauss_newton", choices=FIT_METHODS)
     p.add_argument("--init", "--preset", dest="init", default="paper", choices=PRESETS,
                    help="starting factors: the paper's Table 1 (default) or the tuned preset (docs/tuning.md)")
-    p.add_argument("--max-steps", type=int, default=50, help="iteration limit")
+    p.add_argument("--max-steps", type=int, default=None,
+                   help="iteration limit (default 50 for a torque target, 300 for 'feel')")
     add_integrator_option(p)
     add_set_option(p)
     add_model_options(p, preset=False, throw=False)
@@ -105,7 +106,7 @@ def _run_fit(args) -> int:
     for bad in ("a", "b", "c"):
         if bad in overrides:
             raise ValueError(f"--set {bad}=...: the scale factors are what fit fits; use --init to choose the start")
-    if args.max_steps < 1:
+    if args.max_steps is not None and args.max_steps < 1:
         raise ValueError(f"--max-steps={args.max_steps} is not allowed; it must be >= 1")
     overrides = model_overrides(args, overrides)
     check_input_spec("--steer", args.steer, STEER_INPUTS)

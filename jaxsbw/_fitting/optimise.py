@@ -31,6 +31,7 @@ import numpy as np
 import optax
 import optimistix as optx
 from equinox import AbstractVar
+from jax.flatten_util import ravel_pytree
 from jaxtyping import Array, Float, Int
 
 from .._custom_types import History, PyTreeOfArrays
@@ -45,13 +46,15 @@ STOP_REASONS: tuple[str, ...] = (
     "converged",  # the solver's own termination test (optimistix's Cauchy criterion)
     "solver failed",  # the solver reported a failure (for example a singular linear solve)
     "non-finite loss",
+    "stationary",  # the loss stopped falling at a first-order stationary point (`Stationarity`)
 )
-_RUNNING, _MAX_STEPS, _TARGET, _PATIENCE, _CONVERGED, _FAILED, _NONFINITE = range(len(STOP_REASONS))
+_RUNNING, _MAX_STEPS, _TARGET, _PATIENCE, _CONVERGED, _FAILED, _NONFINITE, _STATIONARY = range(len(STOP_REASONS))
 
-# The stop reasons of a finished fit: the solver's own termination test, the target loss, or
+# The stop reasons of a finished fit: the solver's own termination test, the target loss,
 # early stopping (the monitored loss stopped improving, by design for a training with a
-# validation set). Every other reason leaves a result that is not a solution.
-CONVERGED_REASONS: tuple[str, ...] = ("converged", "target", "patience")
+# validation set), or the driver's stationarity test. Every other reason leaves a result that
+# is not a solution.
+CONVERGED_REASONS: tuple[str, ...] = ("converged", "target", "patience", "stationary")
 
 _ADVICE = {
     "max_steps": "raise max_steps if the loss is still falling; if it oscillates, take smaller or controlled "
@@ -182,6 +185,58 @@ def make_solver(
     return optx.OptaxMinimiser(optim, rtol=rtol, atol=atol)
 
 
+class Stationarity(eqx.Module):
+    """The driver's first-order stationarity test for least-squares problems, beside the
+    solver's own (optimistix's Cauchy test, which asks successive iterates and every residual to
+    agree to `rtol`, and which a minimum on a kink, where a bound's penalty switches on, does
+    not pass: the iterates keep moving by halved steps while the loss no longer changes).
+
+    The run stops as `"stationary"` (converged) when both hold at the best iterate `y`:
+
+    - **the loss has stopped falling**: over the last `window` iterations the best loss fell
+      by less than `loss_rtol` of itself;
+    - **the Gauss-Newton model predicts no further descent**: with `r` the residuals and `J`
+      their Jacobian at `y` (forward mode, one column per unknown, evaluated only when the loss
+      has stopped falling, every `window // 2` iterations), the relative reduction that the
+      full Gauss-Newton step promises, `||J d||^2 / ||r||^2` with `d` the least-squares
+      solution of `J d = -r`, is below `decrement_rtol`. It is `||P r||^2 / ||r||^2`, `P` the
+      projection onto the columns of `J` (the squared cosine of the angle between the residuals
+      and what the unknowns can change, Bates and Watts' relative offset squared): zero exactly
+      where the gradient `2 J^T r` of the loss vanishes, and invariant to any linear scaling of
+      the unknowns. Only the residuals that are active at `y` enter `J` (a penalty `relu(x)`
+      below its bound has a zero row), so at a kink it measures the side the iterate is on.
+
+    A loss that alternates between two iterates (undamped Gauss-Newton on a peak that jumps)
+    stops falling too, but its model still promises descent: the test does not fire there.
+    """
+
+    window: int = eqx.field(static=True, default=10)
+    loss_rtol: float = eqx.field(static=True, default=1e-9)
+    decrement_rtol: float = eqx.field(static=True, default=1e-9)
+
+    def __check_init__(self):
+        check_int("Stationarity.window", self.window, 2)
+        for name in ("loss_rtol", "decrement_rtol"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"Stationarity.{name}={value!r} is not allowed; it must be a finite number >= 0")
+
+
+def gauss_newton_decrement(residuals, y):
+    """`||J d||^2 / ||r||^2` at `y` for `residuals(y) -> r` (see `Stationarity`): the relative
+    reduction of the sum of squares that the full Gauss-Newton step `d` promises, in [0, 1]."""
+    flat, unravel = ravel_pytree(y)
+    r, jvp = jax.linearize(lambda z: jnp.ravel(residuals(unravel(z))), flat)
+    return _decrement(r, jax.vmap(jvp, out_axes=1)(jnp.eye(flat.size, dtype=flat.dtype)))
+
+
+def _decrement(r, jac):
+    """`gauss_newton_decrement` from the residuals `(m,)` and their Jacobian `(m, n)`."""
+    d = jnp.linalg.lstsq(jac, -r)[0]
+    rr = jnp.sum(r**2)
+    return jnp.where(rr > 0, jnp.sum((jac @ d) ** 2) / jnp.where(rr > 0, rr, 1.0), 0.0)
+
+
 class AbstractFitResult(eqx.Module):
     """What every fit, tuning, identification and training returns.
 
@@ -298,6 +353,7 @@ def optimise(
     target_loss: float | None = None,
     options: dict | None = None,
     callback: Callable | None = None,
+    stationarity: "Stationarity | None | str" = "default",
 ) -> Optimisation:
     """Minimise the sum of squares of `fn(y, args)` (or `fn` itself if it returns a scalar)
     from `y0` with an optimistix `solver`, in one jit-compiled loop.
@@ -319,6 +375,9 @@ def optimise(
     - `options`: passed to the solver (for example `{"jac": "fwd"}`).
     - `callback`: called on the host as `callback(iteration, loss, validation_loss)` for every
       iterate after the first (progress printing).
+    - `stationarity`: a `Stationarity` test (the stop reason `"stationary"`, converged), `None`
+      for none; `"default"`: `Stationarity()` for residuals without a `validation`, none for a
+      scalar objective or with a `validation` (early stopping decides there).
 
     **Returns:** an `Optimisation`.
 
@@ -342,6 +401,13 @@ def optimise(
         raise ValueError(
             f"solver={type(solver).__name__} is not allowed; give an optimistix least-squares solver or minimiser"
         )
+    if isinstance(stationarity, str) and stationarity == "default":
+        # With a validation set early stopping decides (`patience`), on the validation loss.
+        stationarity = None if out_struct.shape == () or validation is not None else Stationarity()
+    if not (stationarity is None or isinstance(stationarity, Stationarity)):
+        raise ValueError(f"stationarity={stationarity!r} is not allowed; give a Stationarity, None or 'default'")
+    if stationarity is not None and out_struct.shape == ():
+        raise ValueError("stationarity= needs residuals (its test is the Gauss-Newton model's); fn returns a scalar")
     clock: list[float] = []
     run_id = next(_RUN_IDS)
     _ACTIVE_RUNS[run_id] = (clock, callback)
@@ -363,6 +429,7 @@ def optimise(
                     # No target: -inf, which no loss (a scalar objective may be negative) reaches.
                     jnp.asarray(-jnp.inf if target_loss is None else float(target_loss)),
                     jnp.asarray(run_id),
+                    stationarity,
                 )
             )
     finally:
@@ -397,7 +464,7 @@ def _tick(run_id, iteration, loss, val, timed):
 
 
 @eqx.filter_jit
-def _run(fn, solver, y0, args, options, validation, max_steps, patience, target, run_id):
+def _run(fn, solver, y0, args, options, validation, max_steps, patience, target, run_id, stationarity):
     f_struct, aux_struct = jax.eval_shape(fn, y0, args)
     tags = frozenset()
     solver_state = solver.init(fn, y0, args, options, f_struct, aux_struct, tags)
@@ -443,6 +510,7 @@ def _run(fn, solver, y0, args, options, validation, max_steps, patience, target,
         val = val_at(state.y)
         state = record(state, k, state.y, loss, val)
         jax.debug.callback(_tick, run_id, k, loss, val, True, ordered=True)
+        stationary = _stationary(fn, args, stationarity, state, solver_state, k) if stationarity is not None else False
         reason = jnp.select(
             [
                 ~jnp.isfinite(loss),
@@ -450,9 +518,10 @@ def _run(fn, solver, y0, args, options, validation, max_steps, patience, target,
                 k - state.best_iteration >= patience,
                 done & (result != optx.RESULTS.successful),
                 done,
+                stationary,
                 k + 1 >= max_steps,
             ],
-            [_NONFINITE, _TARGET, _PATIENCE, _FAILED, _CONVERGED, _MAX_STEPS],
+            [_NONFINITE, _TARGET, _PATIENCE, _FAILED, _CONVERGED, _STATIONARY, _MAX_STEPS],
             _RUNNING,
         )
         # A stop decided by the loss of `y` leaves `y` the last iterate (the step beyond it
@@ -473,6 +542,37 @@ def _run(fn, solver, y0, args, options, validation, max_steps, patience, target,
                        ordered=True)
     final = record(state, state.iteration, state.y, last_loss, last_val)
     return jax.tree.map(lambda a, b: jnp.where(evaluated, a, b), state, final)
+
+
+def _stationary(fn, args, test: Stationarity, state: _LoopState, solver_state, k):
+    """`Stationarity`'s test at iterate `k` (whose loss is recorded): the best loss has fallen
+    by less than `loss_rtol` over the last `window` iterations, and the Gauss-Newton decrement
+    is below `decrement_rtol` (computed only then, every `window // 2` iterations)."""
+    losses = state.history[0]
+    steps = jnp.arange(losses.shape[0])
+    best_now = jnp.min(jnp.where(steps <= k, losses, jnp.inf))
+    best_before = jnp.min(jnp.where(steps <= k - test.window, losses, jnp.inf))
+    stalled = (k >= test.window) & (k % max(test.window // 2, 1) == 0) & jnp.isfinite(best_now)
+    stalled = stalled & (best_before - best_now <= test.loss_rtol * jnp.abs(best_now))
+    info = getattr(solver_state, "f_info", None)
+    if isinstance(info, optx.FunctionInfo.ResidualJac):
+        # A Gauss-Newton-type solver (Gauss-Newton, Levenberg-Marquardt) holds the residuals and
+        # their linearisation at its last accepted iterate, the next one the loop moves to (its
+        # accepted steps do not raise the loss; the loop evaluates and records it on stopping,
+        # as on the solver's own test): the test materialises that Jacobian, no new linearisation.
+        def decrement(info):
+            r = ravel_pytree(info.residual)[0]
+            return _decrement(r, info.jac.as_matrix().reshape(r.size, -1))
+
+        operand = info
+    else:
+        def decrement(y):
+            return gauss_newton_decrement(lambda z: fn(z, args)[0], y)
+
+        operand = state.best_y
+    dynamic, static = eqx.partition(operand, eqx.is_array)
+    value = jax.lax.cond(stalled, lambda d: decrement(eqx.combine(d, static)), lambda _: jnp.array(jnp.inf), dynamic)
+    return stalled & (value <= test.decrement_rtol)
 
 
 def _stopped_by_loss(reason):

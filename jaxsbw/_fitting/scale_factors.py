@@ -29,6 +29,9 @@ from .problem import AbstractFitProblem, solve
 
 # The smooth peak's temperature, as a fraction of the band's upper edge (FeelObjective.residuals).
 PEAK_TEMPERATURE = 0.01
+# A feel fit's default step budget: where its bounds bind, the minimum sits on a kink that
+# damped Gauss-Newton reaches with halved steps (220 iterations at 27.78 m/s, docs/tuning.md).
+FEEL_MAX_STEPS = 300
 
 
 # --------------------------------------------------------------------------------------------
@@ -403,7 +406,7 @@ def fit_scale_factors(
     dt: float | None = None,
     init=None,
     method: str = "gauss_newton",
-    max_steps: int = 50,
+    max_steps: int | None = None,
     rtol: float = 1e-12,
     atol: float = 1e-14,
     learning_rate: float = 1e-2,
@@ -432,7 +435,12 @@ def fit_scale_factors(
       `"bfgs"` (`optimistix.BFGS`) or `"adam"` (`optax.adam` at `learning_rate` through
       `optimistix.OptaxMinimiser`); the last two minimise the loss, the sum of squared
       residuals, all four stepped by the project's optimiser driver (`jaxsbw/_fitting/optimise.py`).
-    - `max_steps`: iteration limit; `rtol`, `atol`: optimistix's termination tolerances.
+    - `max_steps`: iteration limit (default 50 for a torque target, 300 for a feel objective:
+      where its bounds bind, the minimum sits on a kink that Gauss-Newton approaches with
+      halved steps, 220 iterations at motorway speed, docs/tuning.md); `rtol`, `atol`:
+      optimistix's termination tolerances. Besides optimistix's test, the driver stops a fit
+      whose loss has stopped falling at a stationary point (`stop_reason` `"stationary"`,
+      converged; docs/tuning.md "Fits that say when they fail").
     - `steering`, `road`: the manoeuvre's sampled inputs as in [`jaxsbw.simulate`][]
       (handwheel angles in rad, road heights in m, on the controller's grid; one trace for
       every surface or one per surface), e.g. from [`jaxsbw.read_trace`][] and
@@ -451,8 +459,11 @@ def fit_scale_factors(
     """
     start = time.perf_counter()
     solver = make_solver(method, rtol=rtol, atol=atol, learning_rate=learning_rate, allowed=ScaleFactorProblem.METHODS)
-    max_steps = check_int("max_steps", max_steps, 1)
+    if max_steps is not None:
+        max_steps = check_int("max_steps", max_steps, 1)
     problem, surfaces, init, _ = _build_problem(target, surfaces, t1, dt, init, overrides, steering, road, integrator)
+    if max_steps is None:
+        max_steps = FEEL_MAX_STEPS if isinstance(problem.target, FeelObjective) else 50
     run = solve(problem, solver, init / problem.scale, max_steps=max_steps,
                 advice=lambda r: _advice(problem, r.y * problem.scale, surfaces, r.loss))
     history, reason = run.loss, run.stop_reason
@@ -494,9 +505,10 @@ def _advice(problem: ScaleFactorProblem, factors, surfaces, history=()) -> str |
     out += _order_binding(problem.target, traj.feedback_torque, problem.indices, surfaces)
     if not out:
         return None
-    where = ("the loss has stopped falling: the result is its minimum to within that, on the kink, where the "
-             "solver's termination test (successive iterates and every residual agreeing to rtol) cannot be met"
-             if falling < 1e-6 else "more steps converge only slowly")
+    where = ("the loss has stopped falling, but the Gauss-Newton model at the result still promises descent, so "
+             "the stationarity test did not pass: more steps, or another start" if falling < 1e-9 else
+             "more steps converge only slowly (the default budget for a feel objective is 300; the driver stops "
+             "as 'stationary' once the loss has stopped falling at a stationary point)")
     return ("the feel's bounds bind at the result (" + "; ".join(out) + "), so the loss has a kink at its "
             f"minimum, where Gauss-Newton's steps overshoot and are halved ({rejected} of {steps} steps rejected; "
             f"the loss fell by {falling:.2g} of itself over the last {tail.size - 1} steps): {where}. The target asks "
