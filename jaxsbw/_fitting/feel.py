@@ -23,18 +23,22 @@ from .._custom_types import History
 from .._engine.integrator import as_integrator
 from .._model.bicycle import bicycle_state_space
 from .._model.params import Params, paper_params, stack_params
+from .._simulation.simulate import simulate_batch
+from .._simulation.validation import raise_on_failure
 from .._model.road_feel import ScaleFactors
 from .._simulation.validation import output_grid
 from .feel_schedule import (
     DEFAULT_FACTORS,
     DEFAULT_REGULARISATION,
     DEFAULT_SMOOTHNESS,
+    SCHEDULE_TARGETS,
+    WEAVE_SCHEDULE_TARGETS,
     FeelScheduleResult,
     tune_schedule,
 )
 from .optimise import FIT_METHODS, AbstractFitResult, make_solver
 from .problem import AbstractFitProblem, solve
-from .scale_factors import simulate_with_factors
+from .scale_factors import _basis, simulate_with_factors
 
 G = 9.81  # m/s^2 per g, as the default `Params.g`
 WEAVE_SPEED = 100.0 / 3.6  # m/s
@@ -116,6 +120,7 @@ def feel_metrics_from_signals(
 ) -> dict:
     """[`jaxsbw.feel_metrics`][] on plain arrays `(n,)`: time (s), handwheel angle (rad),
     lateral acceleration (m/s^2) and handwheel torque (N m)."""
+    t_given = t
     t, delta_sw, ay, torque = (jnp.asarray(v, dtype=jnp.float64) for v in (t, delta_sw, ay, torque))
     if not (t.ndim == 1 and t.shape == delta_sw.shape == ay.shape == torque.shape):
         raise ValueError(
@@ -124,8 +129,11 @@ def feel_metrics_from_signals(
         )
     if not (isinstance(t_start, (int, float)) and math.isfinite(t_start) and t_start >= 0):
         raise ValueError(f"t_start={t_start!r} is not allowed; it must be a number of seconds >= 0")
-    if not isinstance(t, jax.core.Tracer) and not t_start < float(t[-1]):
-        raise ValueError(f"t_start={t_start!r} is not allowed; it must be below t[-1] = {float(t[-1])} (s)")
+    # Read from the given array with NumPy: inside a trace (jit, eval_shape) even an operation on
+    # a concrete JAX array is staged, and its value unknown.
+    if not isinstance(t_given, jax.core.Tracer) and not t_start < float(np.asarray(t_given)[-1]):
+        raise ValueError(f"t_start={t_start!r} is not allowed; it must be below t[-1] = "
+                         f"{float(np.asarray(t_given)[-1])} (s)")
     up, down, used = _branches(t, delta_sw, t_start)
     ay_peak = jnp.max(jnp.abs(ay) * used)
     torque_peak = jnp.max(jnp.abs(torque) * used)
@@ -239,6 +247,42 @@ class FeelProblem(AbstractFitProblem):
         m = self.metrics(y * self.scale)
         values = jnp.stack([m[k] for k in self.names])
         return (values - self.targets) / jnp.abs(self.targets)
+
+
+class _WeaveAtKnots(eqx.Module):
+    """The weave's metrics at each knot's speed as a function of the factors there `(3, K)`.
+
+    With the paper's loop (`handwheel="none"`) the feedback torque does not act on the vehicle:
+    `X2`, `delta_fw`, `tau_e` and the lateral acceleration of a weave do not depend on the
+    factors, and its torque is `Kwm (a X2 + b delta_fw + c tau_e)` (Eqs. 48-49), linear in them.
+    So one simulation per speed, at the start, serves every iteration of the tuning, and the
+    metrics' derivatives are those of the local regressions alone."""
+
+    basis: Float[Array, "K n 3"]  # Kwm (X2 [cm], delta_fw, tau_e) per knot (N m per unit factor)
+    t: Float[Array, " n"]
+    delta_sw: Float[Array, "K n"]
+    ay: Float[Array, "K n"]
+    t_start: float = eqx.field(static=True)
+
+    def __call__(self, factors):
+        torque = jnp.einsum("knj,jk->kn", self.basis, factors)
+        return jax.vmap(lambda d, a, T: feel_metrics_from_signals(self.t, d, a, T, t_start=self.t_start))(
+            self.delta_sw, self.ay, torque)
+
+
+def _weave_at_knots(surface, speeds, *, ay_peak, t1, dt, t_start, integrator, overrides) -> _WeaveAtKnots:
+    """One weave per knot speed (`weave_params(surface, V=v, ...)`), simulated in one batch."""
+    ps = [weave_params(surface, ay_peak=ay_peak, **dict(overrides, V=float(v))) for v in speeds]
+    if ps[0].handwheel != "none":
+        raise ValueError(f"weave targets over speeds need handwheel='none' (got {ps[0].handwheel!r}): only then does "
+                         "the feedback torque not act on the vehicle, so that one weave per speed serves every "
+                         "iteration; tune the weave at one speed (tune_feel without speeds=) instead")
+    base = stack_params(ps)
+    _, dt, _ = output_grid(t1, dt, base.ctrl_period)
+    traj = jax.block_until_ready(eqx.filter_jit(simulate_batch)(base, t1=float(t1), dt=dt, integrator=integrator))
+    raise_on_failure(traj, labels=[f"the weave at V = {float(v):g} m/s" for v in speeds])
+    return _WeaveAtKnots(basis=jnp.asarray(_basis(traj, base)), t=traj.t[0], delta_sw=traj.delta_sw,
+                         ay=traj.lateral_acceleration, t_start=float(t_start))
 
 
 def check_feel_targets(targets) -> None:
@@ -366,14 +410,26 @@ def tune_feel(
     **Raises:** `ValueError` for an unknown metric or a non-finite or zero target.
     """
     if speeds is not None:
+        weave_targets = isinstance(targets, dict) and any(k in WEAVE_SCHEDULE_TARGETS and k not in SCHEDULE_TARGETS
+                                                          for k in targets)
         weave_only = dict(ay_peak=(ay_peak, WEAVE_AY), t1=(t1, WEAVE_T1), dt=(dt, None), t_start=(t_start, 5.0))
         given = [k for k, (v, default) in weave_only.items() if v != default]
-        if given:
-            raise ValueError(f"{given[0]}= is not allowed with speeds=: the schedule is tuned to the loop's steady "
-                             "state, not to a weave")
+        if given and not weave_targets:
+            raise ValueError(f"{given[0]}= is not allowed with speeds= and steady-state targets only: it sets the "
+                             f"weave, which only the weave's targets {tuple(WEAVE_SCHEDULE_TARGETS)} use")
+        weave = None
+        if weave_targets:
+            schedule_keys = ("preset",)
+            weave_overrides = {k: v for k, v in overrides.items() if k not in schedule_keys}
+            weave_overrides["preset"] = overrides.get("preset", "tuned")
+
+            def weave(knots):
+                return _weave_at_knots(surface, knots, ay_peak=ay_peak, t1=t1, dt=dt, t_start=t_start,
+                                       integrator=as_integrator(integrator), overrides=weave_overrides)
+
         return tune_schedule(targets, surface, speeds=speeds, factors=factors, interpolation=interpolation,
                              smoothness=smoothness, regularisation=regularisation, method=method,
-                             max_steps=50 if max_steps is None else max_steps, **overrides)
+                             max_steps=50 if max_steps is None else max_steps, weave=weave, **overrides)
     if max_steps is None:
         max_steps = 10
     check_feel_targets(targets)

@@ -15,6 +15,7 @@ unit, and zero is the preset.
 """
 
 import math
+from collections.abc import Callable
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -31,6 +32,15 @@ SCHEDULE_TARGETS: dict[str, str] = dict(
     torque_at_0p1g="N m",
     torque_gradient_at_0p1g="N m/(m/s^2)",
     torque_gradient_at_0g="N m/(m/s^2)",
+)
+# The weave's metrics (`jaxsbw.feel_metrics`) a schedule can be tuned to, simulated once at each
+# knot's speed: those the factors move (`torque_at_0p1g` is the steady state's figure above).
+WEAVE_SCHEDULE_TARGETS: dict[str, str] = dict(
+    torque_gradient_0g="N m/(m/s^2)",
+    torque_gradient_0p1g="N m/(m/s^2)",
+    hysteresis_ay="m/s^2",
+    steering_stiffness="N m/rad",
+    torque_peak="N m",
 )
 TUNABLE_FACTORS: tuple[str, ...] = ("b", "c")  # `a` acts on X2, which is 0 in a steady turn
 # By default `b` alone: one unknown per knot for one figure per knot, a well-posed problem that
@@ -91,15 +101,18 @@ def _check_speeds(speeds) -> np.ndarray:
     return arr
 
 
-def _check_targets(targets, speeds) -> dict:
+def _check_targets(targets, speeds, weave_units=None) -> dict:
+    """The targets `(K,)` per name; `weave_units`: the weave metrics also allowed (name -> unit)."""
+    units = dict(SCHEDULE_TARGETS, **(weave_units or {}))
     if not isinstance(targets, dict) or not targets:
         raise ValueError("targets must be a non-empty dict of figure name -> value (a number, one per speed, or a "
-                         f"function of the speed); figures: {tuple(SCHEDULE_TARGETS)}")
+                         f"function of the speed); figures: {tuple(units)}")
     out = {}
     for name, value in targets.items():
-        if name not in SCHEDULE_TARGETS:
+        if name not in units:
             raise ValueError(f"unknown target {name!r} for a schedule over speed; choose from "
-                             f"{tuple(SCHEDULE_TARGETS)} (the steady-state figures of jaxsbw.steady_state_handling)")
+                             f"{tuple(SCHEDULE_TARGETS)} (the steady-state figures of jaxsbw.steady_state_handling) "
+                             f"or {tuple(WEAVE_SCHEDULE_TARGETS)} (the weave's, jaxsbw.feel_metrics)")
         if callable(value):
             value = [value(float(v)) for v in speeds]
         try:
@@ -109,7 +122,7 @@ def _check_targets(targets, speeds) -> dict:
                              "per speed) or a function of the speed (m/s)") from None
         if not np.all(np.isfinite(arr) & (arr != 0)):
             raise ValueError(f"target {name}={value!r} is not allowed; every value must be finite and non-zero "
-                             f"({SCHEDULE_TARGETS[name]})")
+                             f"({units[name]})")
         out[name] = arr
     return out
 
@@ -125,6 +138,27 @@ class _ScheduleProblem(eqx.Module):
     interpolation: str = eqx.field(static=True)
     smoothness: float = eqx.field(static=True)
     regularisation: float = eqx.field(static=True)
+    # The weave's metrics at the knots, as a function of the factors there `(3, K)`, or None.
+    weave: "Callable | None" = None
+    weave_targets: "Float[Array, 'm K'] | None" = None
+    weave_names: tuple = eqx.field(static=True, default=())
+
+    def knot_factors(self, u):
+        """`(3, K)`: `a, b, c` at the knots (the base's times the multipliers there)."""
+        g = {f: jnp.exp(u[i]) for i, f in enumerate(self.factors)}
+        ones = jnp.ones(len(self.speeds))
+        return jnp.stack([getattr(self.base, f) * g.get(f, ones) for f in ("a", "b", "c")])
+
+    def weave_figures(self, u):
+        """`(m, K)`: the weave's metrics `weave_names` at the knots."""
+        metrics = self.weave(self.knot_factors(u))
+        return jnp.stack([metrics[name] for name in self.weave_names])
+
+    def all_figures(self, u):
+        """`(n + m, K)`: the steady-state figures `names`, then the weave's `weave_names`."""
+        rows = [self.figures(u)] if self.names else []
+        rows += [self.weave_figures(u)] if self.weave_names else []
+        return jnp.concatenate(rows)
 
     def schedule(self, u):
         return FactorSchedule(self.speeds, **{f: jnp.exp(u[i]) for i, f in enumerate(self.factors)},
@@ -137,8 +171,11 @@ class _ScheduleProblem(eqx.Module):
         return jnp.stack([getattr(h, name) for name in self.names])  # (n, K)
 
     def __call__(self, u, args):
-        misfit = (self.figures(u) - self.targets) / jnp.abs(self.targets)
-        out = [misfit.ravel()]
+        out = []
+        if self.names:
+            out.append(((self.figures(u) - self.targets) / jnp.abs(self.targets)).ravel())
+        if self.weave_names:
+            out.append(((self.weave_figures(u) - self.weave_targets) / jnp.abs(self.weave_targets)).ravel())
         xs = np.log(np.asarray(self.speeds))
         s = (xs - xs[0]) / (xs[-1] - xs[0])  # the knots' log speeds on [0, 1]
         if self.smoothness > 0 and len(xs) > 2:
@@ -156,10 +193,12 @@ class _ScheduleProblem(eqx.Module):
 def tune_schedule(targets: dict, surface: str = "dry", *, speeds, factors=DEFAULT_FACTORS,
                   interpolation: str = "linear", smoothness: float = DEFAULT_SMOOTHNESS,
                   regularisation: float = DEFAULT_REGULARISATION, method: str = "gauss_newton",
-                  max_steps: int = 50, preset: str = "tuned", **overrides) -> FeelScheduleResult:
-    """[`jaxsbw.tune_feel`][] with `speeds=`: see there."""
+                  max_steps: int = 50, preset: str = "tuned", weave=None, **overrides) -> FeelScheduleResult:
+    """[`jaxsbw.tune_feel`][] with `speeds=`: see there. `weave(speeds)`, if given, returns the
+    function from the factors at the knots `(3, K)` to the weave's metrics there (a dict of
+    `(K,)`), for the targets among `WEAVE_SCHEDULE_TARGETS`."""
     speeds = _check_speeds(speeds)
-    target_values = _check_targets(targets, speeds)
+    target_values = _check_targets(targets, speeds, WEAVE_SCHEDULE_TARGETS if weave is not None else None)
     factors = tuple(factors) if not isinstance(factors, str) else (factors,)
     if not factors or any(f not in TUNABLE_FACTORS for f in factors) or len(set(factors)) != len(factors):
         raise ValueError(f"factors={factors!r} is not allowed; give distinct names from {TUNABLE_FACTORS} (a acts on "
@@ -178,11 +217,15 @@ def tune_schedule(targets: dict, surface: str = "dry", *, speeds, factors=DEFAUL
         raise ValueError("feel_schedule is not allowed among the overrides of tune_feel(speeds=...): the tuning "
                          "builds the schedule (it starts from multipliers of 1, the preset's factors)")
     base = paper_params(surface, preset=preset, **overrides)
-    names = tuple(target_values)
+    names = tuple(k for k in target_values if k in SCHEDULE_TARGETS)
+    weave_names = tuple(k for k in target_values if k not in SCHEDULE_TARGETS)
     problem = _ScheduleProblem(
         base=base,
-        targets=jnp.asarray(np.stack([target_values[k] for k in names])),
+        targets=jnp.asarray(np.stack([target_values[k] for k in names])) if names else jnp.zeros((0, speeds.size)),
         names=names,
+        weave=weave(speeds) if weave_names else None,
+        weave_targets=jnp.asarray(np.stack([target_values[k] for k in weave_names])) if weave_names else None,
+        weave_names=weave_names,
         factors=factors,
         speeds=tuple(float(v) for v in speeds),
         interpolation=interpolation,
@@ -190,10 +233,12 @@ def tune_schedule(targets: dict, surface: str = "dry", *, speeds, factors=DEFAUL
         regularisation=float(regularisation),
     )
     u0 = jnp.zeros((len(factors), speeds.size))
-    before = np.asarray(eqx.filter_jit(problem.figures)(u0))
+    figures = eqx.filter_jit(problem.all_figures)
+    before = np.asarray(figures(u0))
     run = optimise(problem, make_solver(method, rtol=1e-10, atol=1e-12, allowed=FIT_METHODS), u0, max_steps=max_steps)
     u = run.y
-    after = np.asarray(eqx.filter_jit(problem.figures)(u))
+    after = np.asarray(figures(u))
+    names = names + weave_names
     schedule = problem.schedule(u)
     params = base.replace(feel_schedule=schedule)
     ga, gb, gc = (np.asarray(g) for g in schedule.table().values())
