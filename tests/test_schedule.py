@@ -120,8 +120,8 @@ def test_bad_schedules_and_targets_are_refused():
         FactorSchedule([5.0, 10.0], interpolation="cubic")
     with pytest.raises(ValueError, match="feel_schedule"):
         jaxsbw.paper_params("dry", feel_schedule=[1.0, 2.0])
-    with pytest.raises(ValueError, match="unknown target 'hysteresis_ay'"):
-        jaxsbw.tune_feel({"hysteresis_ay": 0.5}, speeds=KNOTS)
+    with pytest.raises(ValueError, match="unknown target 'steering_sensitivity'"):  # the factors cannot move it
+        jaxsbw.tune_feel({"steering_sensitivity": 0.5}, speeds=KNOTS)
     with pytest.raises(ValueError, match="one per speed"):
         jaxsbw.tune_feel({"torque_gradient_at_0p1g": [1.0, 2.0]}, speeds=KNOTS)
     with pytest.raises(ValueError, match="underdetermined"):
@@ -201,3 +201,100 @@ def test_a_network_with_the_speed_learns_a_schedule_that_one_without_cannot():
     net = jaxsbw.simulate(p, t1=1.0, road_feel=jaxsbw.SpeedRoadFeel(with_speed))
     scale = float(np.max(np.abs(np.asarray(eq48.road_feel_current))))
     assert float(np.max(np.abs(np.asarray(net.road_feel_current - eq48.road_feel_current)))) < 0.1 * scale
+
+
+# --- The command line: jaxsbw tune, and simulate / handling reading its schedule -----------------
+
+
+def _cli_error(argv, tmp_path, capsys):
+    from jaxsbw._cli.main import main
+
+    out = tmp_path / "never"
+    code = main(argv + ["--out", str(out)])
+    err = capsys.readouterr().err
+    assert code != 0 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    assert not out.exists()
+    return err
+
+
+@pytest.mark.parametrize("argv, pattern", [
+    (["tune", "--speeds", "10,20", "--target", "torque_gradient_at_0p1g"], "give NAME=VALUE"),
+    (["tune", "--speeds", "10,20", "--target", "torque_gradient_at_0p1g=1,2,3"], "has 3 values; give one, or one per"),
+    (["tune", "--speeds", "10,20", "--target", "torque_gradient_at_0p1g=heavy"], "the values must be numbers"),
+    (["tune", "--speeds", "10,20", "--target", "wobble=1"], "unknown target 'wobble'"),
+    (["tune", "--speeds", "20,10", "--target", "torque_gradient_at_0p1g=1.5"], "strictly increasing"),
+    (["tune", "--speeds", "10,20", "--target", "torque_gradient_at_0p1g=1.5", "--factors", "a"], "factors=('a',)"),
+    (["tune", "--speeds", "10,20", "--target", "torque_gradient_at_0p1g=1", "--target", "torque_gradient_at_0p1g=2"],
+     "given twice"),
+])
+def test_tune_command_refuses_bad_input_in_one_line(argv, pattern, tmp_path, capsys):
+    assert pattern in _cli_error(argv, tmp_path, capsys)
+
+
+def test_simulate_and_handling_refuse_a_bad_schedule_file_in_one_line(tmp_path, capsys):
+    import json
+
+    good = dict(surface="dry", preset="tuned", speeds_m_per_s=[10.0, 20.0], interpolation="linear",
+                multipliers=dict(a=[1.0, 1.0], b=[1.0, 2.0], c=[1.0, 1.0]))
+    files = {}
+    for name, doc in (("good", good), ("nan", dict(good, multipliers=dict(b=[1.0, float("nan")]))),
+                      ("short", dict(good, multipliers=dict(b=[1.0])))):
+        files[name] = tmp_path / f"{name}.json"
+        files[name].write_text(json.dumps(doc))
+    (tmp_path / "text.json").write_text("not json")
+    base = ["simulate", "--surface", "dry", "--t1", "0.1", "--preset", "tuned", "--schedule"]
+    assert "cannot read it" in _cli_error(base + [str(tmp_path / "missing.json")], tmp_path, capsys)
+    assert "not a JSON file" in _cli_error(base + [str(tmp_path / "text.json")], tmp_path, capsys)
+    assert "must be finite" in _cli_error(base + [str(files["nan"])], tmp_path, capsys)
+    assert "b has 1 values; it must have 2" in _cli_error(base + [str(files["short"])], tmp_path, capsys)
+    err = _cli_error(["simulate", "--surface", "dry", "--schedule", str(files["good"])], tmp_path, capsys)
+    assert "was tuned on preset 'tuned'" in err and "--preset tuned" in err
+    err = _cli_error(["handling", "--surface", "wet", "--preset", "tuned", "--schedule", str(files["good"])], tmp_path,
+                     capsys)
+    assert "was tuned on surface 'dry', not 'wet'" in err
+    assert "not allowed together" in _cli_error(base + [str(files["good"]), "--model", "m.eqx"], tmp_path, capsys)
+
+
+@pytest.mark.slow
+def test_tune_command_writes_a_schedule_that_handling_and_simulate_read(tmp_path, capsys):
+    import json
+
+    from jaxsbw._cli.main import main
+
+    out = tmp_path / "tuned"
+    assert main(["tune", "--speeds", "10,20,30", "--target", "torque_gradient_at_0p1g=1.2,1.4,1.6",
+                 "--interpolation", "monotone_cubic", "--smoothness", "0", "--out", str(out)]) == 0
+    doc = json.loads((out / "schedule.json").read_text())
+    assert doc["converged"] and doc["preset"] == "tuned" and doc["surface"] == "dry"
+    np.testing.assert_allclose(doc["after"]["torque_gradient_at_0p1g"], [1.2, 1.4, 1.6], rtol=1e-9)
+    # handling reads it: the closed form of the linear tire's gradient with the tuned multipliers.
+    assert main(["handling", "--preset", "tuned", "--speeds", "10,20,30", "--schedule", str(out / "schedule.json"),
+                 "--out", str(tmp_path / "h")]) == 0
+    table = np.genfromtxt(tmp_path / "h" / "handling_dry.csv", delimiter=",", names=True, comments="#")
+    column = [n for n in table.dtype.names if n.startswith("torque_gradient_at_0p1g")][0]
+    p = jaxsbw.paper_params("dry", preset="tuned")
+    expected = [closed_form_gradient(p, V, gb) for V, gb in zip((10.0, 20.0, 30.0), doc["multipliers"]["b"])]
+    np.testing.assert_allclose(table[column], expected, rtol=1e-9)
+    np.testing.assert_allclose(table[column], [1.2, 1.4, 1.6], rtol=1e-9)
+    # simulate reads it: at V = 20 m/s the feedback torque is that of b times the knot's multiplier.
+    assert main(["simulate", "--surface", "dry", "--preset", "tuned", "--set", "V=20", "--t1", "0.2", "--schedule",
+                 str(out / "schedule.json"), "--out", str(tmp_path / "s")]) == 0
+    csv = next((tmp_path / "s").glob("trajectory_dry*.csv"))
+    sim = np.genfromtxt(csv, delimiter=",", names=True, comments="#")
+    torque = [n for n in sim.dtype.names if n.startswith("feedback_torque")][0]
+    ref = jaxsbw.simulate(p.replace(V=20.0, b=p.b * doc["multipliers"]["b"][1]), t1=0.2)
+    np.testing.assert_allclose(sim[torque], np.asarray(ref.feedback_torque), rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.slow
+def test_a_weave_target_over_speed_is_met_by_the_simulated_schedule():
+    """The weave's torque gradient at 0 g tuned at two speeds (one weave per speed, simulated once,
+    the torque linear in the factors); checked by simulating the tuned Params afresh."""
+    r = jaxsbw.tune_feel({"torque_gradient_0g": 1.5}, "dry", speeds=[10.0, 27.78], t1=11.0, t_start=1.0, dt=0.01)
+    assert r.converged
+    np.testing.assert_allclose(r.after["torque_gradient_0g"], 1.5, rtol=1e-9)
+    np.testing.assert_allclose(r.before["torque_gradient_0g"], [1.475, 0.564], atol=2e-3)  # one factor set
+    for V in (10.0, 27.78):
+        p = jaxsbw.weave_params("dry", V=V).replace(feel_schedule=r.params.feel_schedule)
+        m = jaxsbw.feel_metrics(jaxsbw.simulate(p, t1=11.0, dt=0.01), t_start=1.0)
+        assert float(m["torque_gradient_0g"]) == pytest.approx(1.5, rel=1e-9)

@@ -137,3 +137,44 @@ def convergence_status(command: str, message: str | None, accept: bool) -> int:
         return 0
     print(f"jaxsbw {command}: {'warning' if accept else 'error'}: {message}", file=sys.stderr, flush=True)
     return 0 if accept else 1
+
+
+def add_schedule_option(parser) -> None:
+    """`--schedule FILE`: Eq. (48)'s factors scheduled by speed, from `jaxsbw tune`'s output."""
+    parser.add_argument("--schedule", default=None, metavar="FILE",
+                        help="a factor schedule over speed: the schedule.json that jaxsbw tune writes")
+
+
+def read_schedule(path, surfaces, preset: str):
+    """The `FactorSchedule` of a `jaxsbw tune` output file, for `surfaces` on `preset`.
+
+    **Raises:** `ValueError` starting "--schedule", for an unreadable file, a missing or bad
+    entry, or a schedule tuned on another surface or preset (its multipliers scale that preset's
+    factors on that surface)."""
+    import json
+
+    from .._model.schedule import FactorSchedule
+
+    what = f"--schedule {path}"
+    try:
+        with open(path) as f:
+            doc = json.load(f)
+    except OSError as e:
+        raise ValueError(f"{what}: cannot read it ({e.strerror or e})") from None
+    except ValueError as e:
+        raise ValueError(f"{what}: not a JSON file ({e})") from None
+    if not isinstance(doc, dict) or not all(k in doc for k in ("speeds_m_per_s", "multipliers", "interpolation")):
+        raise ValueError(f"{what}: not a schedule (it needs speeds_m_per_s, multipliers and interpolation, as jaxsbw "
+                         "tune writes them)")
+    if doc.get("preset") not in (None, preset):
+        raise ValueError(f"{what} was tuned on preset {doc['preset']!r}; its multipliers scale those factors: give "
+                         f"--preset {doc['preset']}")
+    other = [s for s in surfaces if doc.get("surface") not in (None, s)]
+    if other:
+        raise ValueError(f"{what} was tuned on surface {doc['surface']!r}, not {other[0]!r}: give --surface "
+                         f"{doc['surface']}")
+    try:
+        multipliers = {k: doc["multipliers"][k] for k in ("a", "b", "c") if k in doc["multipliers"]}
+        return FactorSchedule(doc["speeds_m_per_s"], **multipliers, interpolation=doc["interpolation"])
+    except (TypeError, ValueError, KeyError) as e:
+        raise ValueError(f"{what}: {str(e).splitlines()[0] if str(e) else type(e).__name__}") from None

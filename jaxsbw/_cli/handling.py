@@ -6,7 +6,7 @@ import time
 import numpy as np
 
 from .._config import VERSION
-from .common import OUT_HELP, add_set_option, parse_overrides
+from .common import OUT_HELP, add_schedule_option, add_set_option, parse_overrides, read_schedule
 
 
 def add_handling_parser(sub):
@@ -30,6 +30,7 @@ def add_handling_parser(sub):
     p.add_argument("--points", type=int, default=41,
                    help="lateral accelerations per curve, from 0 to 0.95 of the tire's limit (default 41)")
     add_set_option(p)
+    add_schedule_option(p)
     p.add_argument("--out", required=True, help=OUT_HELP)
     p.set_defaults(run=_run_handling)
 
@@ -69,6 +70,8 @@ def _run_handling(args) -> int:
     if args.points < 2:
         raise ValueError(f"--points={args.points!r} is not allowed; it must be an integer >= 2")
     surfaces = list(SURFACES) if args.surface == "all" else [args.surface]
+    if args.schedule is not None:
+        overrides["feel_schedule"] = read_schedule(args.schedule, surfaces, args.preset)
     params = {s: paper_params(s, preset=args.preset, tire=args.tire, **overrides) for s in surfaces}
     check_output_dir(args.out)
     print(f"jaxsbw handling: {', '.join(surfaces)}; {args.tire} tire, {args.preset} factors; "

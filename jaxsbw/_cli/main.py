@@ -14,6 +14,7 @@ from .response import add_response_parser
 from .simulate import add_simulate_parser
 from .sweep import add_sweep_parser
 from .train import add_train_parser
+from .tune import add_tune_parser
 
 
 def build_parser():
@@ -22,7 +23,7 @@ def build_parser():
     parser.add_argument("--version", action="version", version=f"jaxsbw {VERSION}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     for add in (add_simulate_parser, add_train_parser, add_fit_parser, add_sweep_parser, add_reproduce_parser,
-                add_response_parser, add_handling_parser):
+                add_response_parser, add_handling_parser, add_tune_parser):
         add(sub)
     return parser
 

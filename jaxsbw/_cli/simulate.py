@@ -9,9 +9,11 @@ from .common import (
     OUT_HELP,
     add_integrator_option,
     add_model_options,
+    add_schedule_option,
     add_set_option,
     model_overrides,
     parse_overrides,
+    read_schedule,
 )
 
 
@@ -29,6 +31,7 @@ def add_simulate_parser(sub):
     p.add_argument("--steering-torque", default=None, metavar="FILE",
                    help="the driver's torque on the rim as a trace (columns t and T_d, units in the header, "
                         "e.g. 't [s],T_d [N m]'), for --set handwheel=actuator --set driver=torque and one --surface")
+    add_schedule_option(p)
     p.add_argument("--out", required=True, help=OUT_HELP)
     p.set_defaults(run=_run_simulate)
 
@@ -46,6 +49,11 @@ def _run_simulate(args) -> int:
     overrides = model_overrides(args, parse_overrides(args.set))
     overrides["preset"] = args.preset
     surfaces = list(SURFACES) if args.surface == "all" else [args.surface]
+    if args.schedule is not None:
+        if args.model is not None:
+            raise ValueError("--schedule and --model are not allowed together: the schedule scales Eq. (48)'s "
+                             "factors, which the network replaces")
+        overrides["feel_schedule"] = read_schedule(args.schedule, surfaces, args.preset)
     check_input_spec("--steer", args.steer, STEER_INPUTS)
     check_input_spec("--road", args.road, ROAD_INPUTS, road=True)
     # Validate everything before any work or any file.
