@@ -3,7 +3,9 @@
     PYTHONPATH=. python experiments/eager_vmap_cost.py
 
 Prints, for t1 = 0.01 s and 10 s, the first call (compilation included) and the median of
-repeated calls of each, in milliseconds.
+repeated calls of each, in milliseconds; and `jax.vmap(jax.jit(f))`, the user's whole function
+jitted and then vmapped eagerly: one batched jitted call and nothing else, the floor of any eager
+`vmap` of a jitted function under JAX's dispatch.
 """
 
 import statistics
@@ -23,7 +25,8 @@ def main(cases=((0.01, 20), (10.0, 5)), n=16):
     results = {}
     for t1, reps in cases:
         f = lambda v, t1=t1: jaxsbw.simulate(p.replace(V=v), t1=t1).feedback_torque  # noqa: E731
-        for label, g in (("eager vmap", jax.vmap(f)), ("jit(vmap)", jax.jit(jax.vmap(f)))):
+        for label, g in (("eager vmap", jax.vmap(f)), ("jit(vmap)", jax.jit(jax.vmap(f))),
+                         ("vmap(jit)", jax.vmap(jax.jit(f)))):
             t0 = time.perf_counter()
             jax.block_until_ready(g(V))
             first = time.perf_counter() - t0

@@ -46,7 +46,7 @@ def test_controller_tracking_reports_a_stable_loop():
 def test_eager_vmap_cost_times_both_ways():
     # The script behind the eager-vmap figure (docs/engine.md): 2 scenarios, 0.01 s, one repeat.
     results = load_experiment("eager_vmap_cost").main(cases=((0.01, 1),), n=2)
-    assert set(results) == {(0.01, "eager vmap"), (0.01, "jit(vmap)")}
+    assert set(results) == {(0.01, "eager vmap"), (0.01, "jit(vmap)"), (0.01, "vmap(jit)")}
     assert all(first > 0 and median > 0 for first, median in results.values())
 
 
