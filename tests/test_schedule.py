@@ -206,6 +206,14 @@ def test_a_network_with_the_speed_learns_a_schedule_that_one_without_cannot():
 # --- The command line: jaxsbw tune, and simulate / handling reading its schedule -----------------
 
 
+def _read_csv(path) -> dict:
+    """A jaxsbw CSV (comment lines first, then `name [unit]` headers) as {name: column}."""
+    lines = [line for line in path.read_text().splitlines() if not line.startswith("#")]
+    names = [h.split("[", 1)[0].strip() for h in lines[0].split(",")]
+    values = np.array([[float(v) for v in line.split(",")] for line in lines[1:]])
+    return {n: values[:, i] for i, n in enumerate(names)}
+
+
 def _cli_error(argv, tmp_path, capsys):
     from jaxsbw._cli.main import main
 
@@ -270,20 +278,17 @@ def test_tune_command_writes_a_schedule_that_handling_and_simulate_read(tmp_path
     # handling reads it: the closed form of the linear tire's gradient with the tuned multipliers.
     assert main(["handling", "--preset", "tuned", "--speeds", "10,20,30", "--schedule", str(out / "schedule.json"),
                  "--out", str(tmp_path / "h")]) == 0
-    table = np.genfromtxt(tmp_path / "h" / "handling_dry.csv", delimiter=",", names=True, comments="#")
-    column = [n for n in table.dtype.names if n.startswith("torque_gradient_at_0p1g")][0]
+    gradient = _read_csv(tmp_path / "h" / "handling_dry.csv")["torque_gradient_at_0p1g"]
     p = jaxsbw.paper_params("dry", preset="tuned")
     expected = [closed_form_gradient(p, V, gb) for V, gb in zip((10.0, 20.0, 30.0), doc["multipliers"]["b"])]
-    np.testing.assert_allclose(table[column], expected, rtol=1e-9)
-    np.testing.assert_allclose(table[column], [1.2, 1.4, 1.6], rtol=1e-9)
+    np.testing.assert_allclose(gradient, expected, rtol=1e-9)
+    np.testing.assert_allclose(gradient, [1.2, 1.4, 1.6], rtol=1e-9)
     # simulate reads it: at V = 20 m/s the feedback torque is that of b times the knot's multiplier.
     assert main(["simulate", "--surface", "dry", "--preset", "tuned", "--set", "V=20", "--t1", "0.2", "--schedule",
                  str(out / "schedule.json"), "--out", str(tmp_path / "s")]) == 0
-    csv = next((tmp_path / "s").glob("trajectory_dry*.csv"))
-    sim = np.genfromtxt(csv, delimiter=",", names=True, comments="#")
-    torque = [n for n in sim.dtype.names if n.startswith("feedback_torque")][0]
+    torque = _read_csv(next((tmp_path / "s").glob("trajectory_dry*.csv")))["feedback_torque"]
     ref = jaxsbw.simulate(p.replace(V=20.0, b=p.b * doc["multipliers"]["b"][1]), t1=0.2)
-    np.testing.assert_allclose(sim[torque], np.asarray(ref.feedback_torque), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(torque, np.asarray(ref.feedback_torque), rtol=1e-9, atol=1e-12)
 
 
 @pytest.mark.slow

@@ -4,6 +4,8 @@
 import argparse
 import difflib
 
+import numpy as np
+
 from .._model.params import structure_names
 
 OUT_HELP = (
@@ -178,3 +180,13 @@ def read_schedule(path, surfaces, preset: str):
         return FactorSchedule(doc["speeds_m_per_s"], **multipliers, interpolation=doc["interpolation"])
     except (TypeError, ValueError, KeyError) as e:
         raise ValueError(f"{what}: {str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
+
+
+def schedule_note(schedule) -> str:
+    """A CSV comment's words for a factor schedule (empty without one): its knots and multipliers."""
+    if schedule is None:
+        return ""
+    table = schedule.table()
+    knots = ",".join(f"{v:g}" for v in schedule.speeds)
+    rows = "; ".join(f"{k} x " + ",".join(f"{float(v):.6g}" for v in np.asarray(table[k]).ravel()) for k in table)
+    return f"; feel_schedule ({schedule.interpolation}) at {knots} m/s: {rows}"

@@ -6,7 +6,14 @@ import time
 import numpy as np
 
 from .._config import VERSION
-from .common import OUT_HELP, add_schedule_option, add_set_option, parse_overrides, read_schedule
+from .common import (
+    OUT_HELP,
+    add_schedule_option,
+    add_set_option,
+    parse_overrides,
+    read_schedule,
+    schedule_note,
+)
 
 
 def add_handling_parser(sub):
@@ -87,7 +94,8 @@ def _run_handling(args) -> int:
             p = params[surface]
             values = " ".join(f"{n}={float(np.asarray(getattr(p, n))):g}" for n in numeric_names() if n != "V")
             comment = (f"jaxsbw {VERSION}; surface={surface}; tire={args.tire}; preset={args.preset}; "
-                       "steady turns on a flat road (docs/handling.md)\nparams: " + values)
+                       f"steady turns on a flat road (docs/handling.md){schedule_note(p.feel_schedule)}\nparams: "
+                       + values)
             columns = {k: np.asarray(getattr(r, k)) for k in FIGURE_UNITS}
             write_csv(out / f"handling_{surface}.csv", columns, FIGURE_UNITS, comment=comment)
             n = r.lateral_acceleration.shape[-1]

@@ -14,6 +14,7 @@ from .common import (
     model_overrides,
     parse_overrides,
     read_schedule,
+    schedule_note,
 )
 
 
@@ -135,4 +136,5 @@ def _provenance(surface, params, i, steer, road):
     ground = f"road_input={road}" if road in ROAD_INPUTS else f"road={road}"
     side = (f"; handwheel={params.handwheel}; driver={params.driver}; friction_law={params.friction_law}"
             if params.handwheel != "none" or params.friction_law != "none" else "")  # the paper's header otherwise
-    return f"jaxsbw {VERSION}; surface={surface}; {driver}; {ground}; tire={params.tire}{side}\nparams: {pairs}"
+    return (f"jaxsbw {VERSION}; surface={surface}; {driver}; {ground}; tire={params.tire}{side}"
+            f"{schedule_note(params.feel_schedule)}\nparams: {pairs}")

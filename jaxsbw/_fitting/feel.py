@@ -23,10 +23,9 @@ from .._custom_types import History
 from .._engine.integrator import as_integrator
 from .._model.bicycle import bicycle_state_space
 from .._model.params import Params, paper_params, stack_params
-from .._simulation.simulate import simulate_batch
-from .._simulation.validation import raise_on_failure
 from .._model.road_feel import ScaleFactors
-from .._simulation.validation import output_grid
+from .._simulation.simulate import simulate_batch
+from .._simulation.validation import output_grid, raise_on_failure
 from .feel_schedule import (
     DEFAULT_FACTORS,
     DEFAULT_REGULARISATION,
