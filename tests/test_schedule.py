@@ -140,6 +140,8 @@ def test_simulate_with_a_schedule_is_simulate_with_the_scheduled_factors():
     ref = jaxsbw.simulate(p.replace(a=3 * p.a, b=2 * p.b, c=4 * p.c), t1=0.5)
     np.testing.assert_array_equal(np.asarray(got.feedback_torque), np.asarray(ref.feedback_torque))
     np.testing.assert_array_equal(np.asarray(got.delta_fw), np.asarray(ref.delta_fw))
+    # The warnings read the loop's modes from the scheduled Params (its multipliers padded too).
+    assert got.warnings == ref.warnings == ()
 
 
 @pytest.mark.slow

@@ -286,6 +286,10 @@ def loop_modes(params: Params, single: bool):
     padded = eqx.tree_at(lambda p: [getattr(p, name) for name in leaves], params,
                          [x[rows] for x in leaves.values()]).replace(tire="linear", steer_input="sine",
                                                                      road_input="sine", ctrl_antiwindup="clamp")
+    if params.feel_schedule is not None:
+        # The schedule's multipliers are leaves of one value per scenario too (a scalar for one).
+        padded = padded.replace(feel_schedule=jax.tree.map(
+            lambda x: np.asarray(x, dtype=np.float64).reshape(-1)[rows], params.feel_schedule))
     z = np.linalg.eigvals(np.asarray(closed_loop_transitions(padded))[:batch]).astype(complex)  # (B, n)
     s = np.log(np.where(z == 0, 1e-300, z)) / params.ctrl_period
     zeta = np.where(np.abs(s) > 0, -s.real / np.maximum(np.abs(s), 1e-300), 1.0)
