@@ -399,9 +399,17 @@ def tune_feel(
       multipliers over the normalised log speed (a power law of V costs nothing);
       `regularisation` (-, default 0): weight of the squared log multipliers, the pull towards the
       preset's factors, needed (> 0) where there are more factors than figures.
+    - The weave's metrics that the factors move, `torque_gradient_0g`, `torque_gradient_0p1g`
+      (N m per m/s^2), `hysteresis_ay` (m/s^2), `steering_stiffness` (N m/rad), `torque_peak`
+      (N m), may be targets too, in the same three forms: one weave per knot speed
+      (`weave_params(surface, V=knot, ay_peak=ay_peak, **overrides)`, `t1`, `dt`, `t_start` as
+      above) is simulated once, before the first iteration (with `handwheel="none"` the torque is
+      linear in the factors and the weave's other signals do not depend on them; the handwheel
+      side is refused).
     - `surface`, `preset` (in `**overrides`, default `"tuned"`) and `**overrides`: the car, as
       `jaxsbw.paper_params` (the paper's linear tire by default); `ay_peak`, `t1`, `dt` and
-      `t_start` do not apply (the figures are the loop's equilibrium).
+      `t_start` apply only to the weave's targets (the steady-state figures are the loop's
+      equilibrium).
 
     Returns a [`jaxsbw.FeelScheduleResult`][]: `params` (with `feel_schedule`), the figures
     before and after, `converged`.
