@@ -376,8 +376,9 @@ def optimise(
     - `callback`: called on the host as `callback(iteration, loss, validation_loss)` for every
       iterate after the first (progress printing).
     - `stationarity`: a `Stationarity` test (the stop reason `"stationary"`, converged), `None`
-      for none; `"default"`: `Stationarity()` for residuals without a `validation`, none for a
-      scalar objective or with a `validation` (early stopping decides there).
+      for none; `"default"`: `Stationarity()` for a least-squares solver without a `validation`
+      (early stopping decides there), none for a minimiser (a `Stationarity` given to one on
+      residuals linearises them anew when the loss stalls).
 
     **Returns:** an `Optimisation`.
 
@@ -402,8 +403,10 @@ def optimise(
             f"solver={type(solver).__name__} is not allowed; give an optimistix least-squares solver or minimiser"
         )
     if isinstance(stationarity, str) and stationarity == "default":
-        # With a validation set early stopping decides (`patience`), on the validation loss.
-        stationarity = None if out_struct.shape == () or validation is not None else Stationarity()
+        # A least-squares solver holds the Jacobian the test reads; a minimiser would need a new
+        # linearisation compiled into its loop. With a validation set early stopping decides.
+        least_squares = isinstance(solver, optx.AbstractLeastSquaresSolver)
+        stationarity = Stationarity() if least_squares and validation is None else None
     if not (stationarity is None or isinstance(stationarity, Stationarity)):
         raise ValueError(f"stationarity={stationarity!r} is not allowed; give a Stationarity, None or 'default'")
     if stationarity is not None and out_struct.shape == ():
@@ -566,8 +569,9 @@ def _stationary(fn, args, test: Stationarity, state: _LoopState, solver_state, k
 
         operand = info
     else:
+        # A minimiser's objective wraps the residuals (`_SumOfSquares.fn`): linearise those.
         def decrement(y):
-            return gauss_newton_decrement(lambda z: fn(z, args)[0], y)
+            return gauss_newton_decrement(lambda z: fn.fn(z, args), y)
 
         operand = state.best_y
     dynamic, static = eqx.partition(operand, eqx.is_array)
