@@ -367,6 +367,10 @@ def mode_table(params: Params):
     padded = eqx.tree_at(lambda p: [getattr(p, name) for name in leaves], params,
                          [x[rows] for x in leaves.values()]).replace(tire="linear", steer_input="sine",
                                                                      road_input="sine", ctrl_antiwindup="clamp")
+    if params.feel_schedule is not None:
+        # The schedule's multipliers are leaves of one value per scenario too (a scalar for one).
+        padded = padded.replace(feel_schedule=jax.tree.map(
+            lambda x: np.asarray(x, dtype=np.float64).reshape(-1)[rows], params.feel_schedule))
     T = np.asarray(closed_loop_transitions(padded))[:batch]
     z, s, zeta = _eigen(T, params.ctrl_period)
     everything = np.ones(z.shape, bool)
