@@ -86,6 +86,7 @@ from ._simulation.simulate import (
     ModelLimits as ModelLimits,
     Trajectory as Trajectory,
     simulate as simulate,
+    simulate_batch as simulate_batch,
     simulate_surfaces as simulate_surfaces,
 )
 from ._errors import SimulationError as SimulationError, Status as Status

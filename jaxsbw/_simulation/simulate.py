@@ -467,7 +467,8 @@ def simulate_batch(params: Params, *, t1, dt=None, steering=None, road=None, roa
     """[`jaxsbw.simulate`][] for `params` whose leaves are `(B,)`: a `Trajectory` with a leading
     axis `B`, without raising for failed scenarios. `road_feel` may be a
     [`jaxsbw.PerScenarioRoadFeel`][];
-    `steering` and `road` one trace `(samples,)` or one per scenario `(B, samples)`.
+    `steering` (rad at the handwheel), `steering_torque` (N m) and `road` (m) one trace
+    `(samples,)` or one per scenario `(B, samples)`; `t1` and `dt` in s, as for `simulate`.
     `single=True` takes one scenario's `params` (scalar leaves) and returns no batch axis."""
     require_x64()
     if not isinstance(params, Params):
