@@ -79,12 +79,14 @@ from ._engine.integrator import (
     Exponential as Exponential,
 )
 from ._simulation.simulate import (
+    HANDWHEEL_DAMPING_WARNING as HANDWHEEL_DAMPING_WARNING,
     LOOP_DAMPING_WARNING as LOOP_DAMPING_WARNING,
     SATURATION_WARNING_FRACTION as SATURATION_WARNING_FRACTION,
     SMALL_ANGLE_LIMIT as SMALL_ANGLE_LIMIT,
     ModelLimits as ModelLimits,
     Trajectory as Trajectory,
     simulate as simulate,
+    simulate_batch as simulate_batch,
     simulate_surfaces as simulate_surfaces,
 )
 from ._errors import SimulationError as SimulationError, Status as Status
@@ -109,6 +111,7 @@ from ._simulation.roads import (
 
 # --- Analyses: frequency response, steady-state handling, step steer ------------------------
 from ._simulation.frequency import (
+    HANDWHEEL_OUTPUTS as HANDWHEEL_OUTPUTS,
     RESPONSE_OUTPUTS as RESPONSE_OUTPUTS,
     frequency_response as frequency_response,
     gain_unit as gain_unit,
@@ -147,6 +150,7 @@ from ._fitting.optimise import (
     AbstractFitResult as AbstractFitResult,
     ConvergenceWarning as ConvergenceWarning,
     Optimisation as Optimisation,
+    Stationarity as Stationarity,
     make_solver as make_solver,
     optimise as optimise,
 )

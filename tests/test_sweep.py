@@ -32,6 +32,8 @@ def metrics_of(traj):
         peak_motor_current_incl_start=np.max(np.abs(traj.motor_current)),
         # After the start transient: the samples from t = 0.1 s on (docs/sweeps.md).
         peak_motor_current=np.max(np.abs(np.asarray(traj.motor_current)[np.asarray(traj.t) >= 0.1 - 1e-12])),
+        peak_handwheel_torque=np.max(np.abs(traj.handwheel_torque)),
+        peak_torsion_bar_torque=np.max(np.abs(traj.torsion_bar_torque)),
     )
 
 
@@ -643,3 +645,24 @@ def test_bench_chunks_experiment_tables_one_chunk():
     assert set(rows) == {("linear", 8, 8)}
     ms, pick = rows["linear", 8, 8]
     assert ms > 0 and pick == default_chunk(8, jaxsbw.paper_params("dry"), 2) == 4  # every worker a chunk
+
+
+@pytest.mark.slow  # two programs of the handwheel side; test_metrics_equal_simulate_per_scenario checks the same reductions by default
+def test_handwheel_torque_metrics_equal_simulate():
+    """`peak_handwheel_torque` and `peak_torsion_bar_torque` of a sweep with the handwheel side
+    (hands off but for a driver-torque sine) equal the peaks of `simulate`'s trajectories, and
+    differ from each other and from the feedback torque's."""
+    base = jaxsbw.paper_params("dry", preset="tuned", handwheel="actuator", driver="torque",
+                               steer_torque_amp=2.0, steer_freq=3.0, road_input="flat")
+    rows = dict(V=[12.0, 30.0])
+    names = ["peak_handwheel_torque", "peak_torsion_bar_torque", "peak_feedback_torque"]
+    result = jaxsbw.sweep(base, samples=rows, t1=0.3, metrics=names, progress=False)
+    for i, V in enumerate(rows["V"]):
+        traj = jaxsbw.simulate(base.replace(V=V), t1=0.3)
+        peaks = [np.max(np.abs(np.asarray(getattr(traj, n)))) for n in ("handwheel_torque", "torsion_bar_torque",
+                                                                         "feedback_torque")]
+        for name, value in zip(names, peaks):
+            np.testing.assert_allclose(result.metrics[name][i], value, rtol=1e-12, err_msg=f"{name} V={V}")
+        # The driver's own torque: the sine's largest sample.
+        assert peaks[0] == pytest.approx(2.0 * np.max(np.abs(np.sin(6 * np.pi * np.asarray(traj.t)))), rel=1e-12)
+        assert len({round(float(x), 6) for x in peaks}) == 3

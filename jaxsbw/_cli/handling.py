@@ -6,7 +6,14 @@ import time
 import numpy as np
 
 from .._config import VERSION
-from .common import OUT_HELP, add_set_option, parse_overrides
+from .common import (
+    OUT_HELP,
+    add_schedule_option,
+    add_set_option,
+    parse_overrides,
+    read_schedule,
+    schedule_note,
+)
 
 
 def add_handling_parser(sub):
@@ -30,6 +37,7 @@ def add_handling_parser(sub):
     p.add_argument("--points", type=int, default=41,
                    help="lateral accelerations per curve, from 0 to 0.95 of the tire's limit (default 41)")
     add_set_option(p)
+    add_schedule_option(p)
     p.add_argument("--out", required=True, help=OUT_HELP)
     p.set_defaults(run=_run_handling)
 
@@ -69,6 +77,8 @@ def _run_handling(args) -> int:
     if args.points < 2:
         raise ValueError(f"--points={args.points!r} is not allowed; it must be an integer >= 2")
     surfaces = list(SURFACES) if args.surface == "all" else [args.surface]
+    if args.schedule is not None:
+        overrides["feel_schedule"] = read_schedule(args.schedule, surfaces, args.preset)
     params = {s: paper_params(s, preset=args.preset, tire=args.tire, **overrides) for s in surfaces}
     check_output_dir(args.out)
     print(f"jaxsbw handling: {', '.join(surfaces)}; {args.tire} tire, {args.preset} factors; "
@@ -84,7 +94,8 @@ def _run_handling(args) -> int:
             p = params[surface]
             values = " ".join(f"{n}={float(np.asarray(getattr(p, n))):g}" for n in numeric_names() if n != "V")
             comment = (f"jaxsbw {VERSION}; surface={surface}; tire={args.tire}; preset={args.preset}; "
-                       "steady turns on a flat road (docs/handling.md)\nparams: " + values)
+                       f"steady turns on a flat road (docs/handling.md){schedule_note(p.feel_schedule)}\nparams: "
+                       + values)
             columns = {k: np.asarray(getattr(r, k)) for k in FIGURE_UNITS}
             write_csv(out / f"handling_{surface}.csv", columns, FIGURE_UNITS, comment=comment)
             n = r.lateral_acceleration.shape[-1]

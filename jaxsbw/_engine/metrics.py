@@ -69,6 +69,8 @@ METRICS = dict(
     peak_motor_voltage=("motor_voltage", "peak"),
     peak_motor_current=(AFTER_START, "peak"),
     peak_motor_current_incl_start=("motor_current", "peak"),
+    peak_handwheel_torque=("handwheel_torque", "peak"),
+    peak_torsion_bar_torque=("torsion_bar_torque", "peak"),
 )
 
 

@@ -1,0 +1,259 @@
+"""The handwheel side in the linear analyses and the warnings (docs/choices.md, "The handwheel
+side's damping"): the sampled loop's transition and frequency response against a state space
+of the handwheel side built here from its equations (docs/model.md section 13) with scipy and
+python-control; the handwheel side's mode and its warning."""
+
+import control
+import numpy as np
+import pytest
+import scipy.linalg
+
+import jaxsbw
+from jaxsbw._simulation.simulate import _handwheel_warnings, handwheel_modes
+
+# The handwheel side alone: Eq. (48)'s factors at zero, so the feedback motor sees no road
+# wheel (the road wheel still follows the handwheel), hands off but for the driver's torque.
+ALONE = dict(preset="tuned", handwheel="actuator", driver="torque", a=0.0, b=0.0, c=0.0, road_input="flat",
+             V=30.0, fm_active_damping=0.7, fm_active_damping_slope=0.03)
+
+
+def handwheel_recursion(p):
+    """`(A, B1, B2, C, D)` of the sampled handwheel side with the feel command at zero, written
+    out here: `x_{k+1} = A x_k + B1 T_k + B2 T_{k+1}`, `y_k = C x_k + D T_k`, for
+    `x = (theta_hw, omega_hw, theta_c, omega_c, i, u, I)` (the held voltage and the current
+    loop's integral after the sample's update), the driver's torque `T_k` at the samples held
+    first-order between them, `y = (theta_hw, T_tb, T_d)`."""
+    f = {k: float(getattr(p, k)) for k in ("hw_inertia", "hw_damping", "tb_stiffness", "tb_damping", "fm_gear",
+                                           "fm_inertia", "fm_damping", "fm_torque_constant", "fm_resistance",
+                                           "fm_inductance", "fm_kp", "fm_ki", "fm_active_damping",
+                                           "fm_active_damping_slope", "V")}
+    Ts = p.ctrl_period
+    J, c, k, ctb, N, Jm, cm, Kt, R, L = (f[n] for n in ("hw_inertia", "hw_damping", "tb_stiffness", "tb_damping",
+                                                         "fm_gear", "fm_inertia", "fm_damping",
+                                                         "fm_torque_constant", "fm_resistance", "fm_inductance"))
+    c_ad = f["fm_active_damping"] + f["fm_active_damping_slope"] * f["V"]
+    # Continuous states (theta, omega, theta_c, omega_c, i) and, held over the period, the
+    # voltage u, the driver's torque T and its slope S (T' = S).
+    M = np.zeros((8, 8))
+    M[0, 1] = 1.0
+    M[1, :] = np.array([-k, -c - ctb, k, ctb, 0, 0, 1.0, 0]) / J
+    M[2, 3] = 1.0
+    M[3, :] = np.array([k, ctb, -k, -ctb - N**2 * cm, N * Kt, 0, 0, 0]) / (N**2 * Jm)
+    M[4, :] = np.array([0, 0, 0, -Kt * N, -R, 1.0, 0, 0]) / L
+    M[6, 7] = 1.0
+    E = scipy.linalg.expm(M * Ts)[:5]  # the continuous states one period on
+    # x_{k+1}'s continuous part from (x_c, u, T_k, S_k), S_k = (T_{k+1} - T_k) / Ts.
+    A = np.zeros((7, 7))
+    B1, B2 = np.zeros(7), np.zeros(7)
+    A[:5, :5], A[:5, 5] = E[:, :5], E[:, 5]
+    B1[:5] = E[:, 6] - E[:, 7] / Ts
+    B2[:5] = E[:, 7] / Ts
+    # The ECU at sample k+1: e = i_cmd - i, i_cmd = -c_ad omega_c / (N Kt) (no road feel),
+    # u = kp e + ki I + Kt N omega_c, I_{k+1} = I_k + Ts e.
+    e = np.zeros(7)
+    e_b1, e_b2 = 0.0, 0.0
+    row_omega_c, row_i = A[3], A[4]
+    e = -c_ad / (N * Kt) * row_omega_c - row_i
+    e_b1 = -c_ad / (N * Kt) * B1[3] - B1[4]
+    e_b2 = -c_ad / (N * Kt) * B2[3] - B2[4]
+    integral = np.eye(7)[6]
+    A[5] = f["fm_kp"] * e + f["fm_ki"] * integral + Kt * N * row_omega_c
+    B1[5] = f["fm_kp"] * e_b1 + Kt * N * B1[3]
+    B2[5] = f["fm_kp"] * e_b2 + Kt * N * B2[3]
+    A[6] = integral + Ts * e
+    B1[6], B2[6] = Ts * e_b1, Ts * e_b2
+    C = np.zeros((3, 7))
+    C[0, 0] = 1.0
+    C[1, :4] = [k, ctb, -k, -ctb]
+    D = np.array([0.0, 0.0, 1.0])
+    return A, B1, B2, C, D
+
+
+@pytest.fixture(scope="module")
+def alone():
+    return jaxsbw.paper_params("dry", **ALONE)
+
+
+@pytest.mark.slow  # a second compilation of the loop's matrices; the frequency response below checks the same recursion
+def test_transition_holds_the_handwheel_side_s_own_eigenvalues(alone):
+    """With the feel command at zero the whole loop's transition is block-triangular: its
+    eigenvalues are the road-wheel loop's and those of the handwheel side written out here
+    (the column free, the current loop, the active damping, the free handwheel's integrator)."""
+    A, *_ = handwheel_recursion(alone)
+    T = np.asarray(jaxsbw.closed_loop_transition(alone))
+    assert T.shape == (len(jaxsbw.state_names(False, "actuator")),) * 2
+    z_all = np.linalg.eigvals(T)
+    for z in np.linalg.eigvals(A):
+        assert np.min(np.abs(z_all - z)) <= 1e-9 * max(abs(z), 1e-3), z
+    assert np.any(np.abs(np.linalg.eigvals(A) - 1.0) < 1e-12)  # hands off, no feel: the rim is free
+
+
+def test_frequency_response_from_the_driver_s_torque_matches_python_control(alone):
+    """The handwheel angle and the torsion bar's torque per N m of the driver's torque,
+    against python-control's response of the recursion written out here (the torque's
+    straight line over each period: the input `T_k` and `T_{k+1} = z T_k`)."""
+    A, B1, B2, C, D = handwheel_recursion(alone)
+    freqs = np.array([0.3, 2.0, 15.0, 120.0])
+    omega = 2 * np.pi * freqs
+    z = np.exp(1j * omega * alone.ctrl_period)
+    sys = control.ss(A, np.stack([B1, B2], axis=1), C, np.stack([D, np.zeros(3)], axis=1), dt=alone.ctrl_period)
+    H = control.frequency_response(sys, omega).complex  # (3 outputs, 2 inputs, freqs)
+    expected = H[:, 0] + z * H[:, 1]
+    got = jaxsbw.frequency_response(alone, freqs, input="steering_torque",
+                                    outputs=("delta_sw", "torsion_bar_torque", "handwheel_torque"))
+    for k, name in enumerate(("delta_sw", "torsion_bar_torque", "handwheel_torque")):
+        np.testing.assert_allclose(np.asarray(got[name]), expected[k], rtol=1e-9, err_msg=name)
+    with pytest.raises(ValueError, match="input='delta_sw' is not allowed.*steering_torque"):
+        jaxsbw.frequency_response(alone, freqs, input="delta_sw")
+
+
+def test_the_handwheel_mode_and_its_warning():
+    """Hands off at 40 m/s without the active damping the handwheel's coupling with the car has
+    a lightly damped mode (1.36 Hz, damping ratio 0.057, experiments/handwheel_modes.py): its
+    warning names it; with the default damping the mode is damped beyond 0.3 and no line
+    appears. (One compilation: both scenarios in one batch of the modes' transition.)"""
+    base = dict(preset="sbw", V=40.0, driver="torque", road_input="flat")
+    batch = jaxsbw.stack_params([jaxsbw.paper_params("dry", **base, fm_active_damping=0.0,
+                                                     fm_active_damping_slope=0.0), jaxsbw.paper_params("dry", **base)])
+    before, after = handwheel_modes(batch, single=False)
+    radius, freq, zeta, growth, linear = before
+    assert radius < 1.0 and freq == pytest.approx(1.36, abs=0.01) and zeta == pytest.approx(0.057, abs=0.001)
+    (line,) = _handwheel_warnings(before, "torque")
+    assert "1.36 Hz" in line and "0.057" in line and "lightly damped" in line and "driver='torque'" in line
+    assert after[2] > 0.3 and _handwheel_warnings(after, "torque") == []
+    # A growing mode is called unstable; the loop's own line, when it names the mode, is not repeated.
+    assert "is unstable" in _handwheel_warnings(np.array([1.01, 2.0, -0.01, 1.01, 1.0]), "hands")[0]
+    assert _handwheel_warnings(before, "torque", reported=before) == []
+
+
+@pytest.mark.slow  # compiles the sbw preset's simulation; test_the_handwheel_mode_and_its_warning covers the lines
+def test_trajectory_warnings_carry_the_handwheel_line():
+    base = dict(preset="sbw", V=40.0, driver="torque", steer_torque_amp=0.0, road_input="flat")
+    before = jaxsbw.simulate(jaxsbw.paper_params("dry", **base, fm_active_damping=0.0, fm_active_damping_slope=0.0),
+                             t1=0.01)
+    assert len([w for w in before.warnings if "handwheel side" in w and "1.36 Hz" in w]) == 1
+    assert np.all(np.isnan(np.asarray(jaxsbw.simulate(jaxsbw.paper_params("dry"), t1=0.01).limits.handwheel_mode)))
+
+
+# --- Gradients of one controller sample through the new parts ----------------------------
+
+HAND_VOLTAGE = 5  # fm_voltage among the handwheel side's rows (HANDWHEEL_STATES)
+
+def _one_sample(base, names, k=3.0):
+    """`(x, z0) -> (held rows, road-wheel voltage, next error integral, friction forcing)` of one
+    controller sample of the engine at state `z0`: the driver's straight line and the ECU's
+    current loop with the active damping (`hold_handwheel`), the road-wheel controller with
+    its anti-windup (`sampled_controller`, `next_error_integral`) and the friction's forcing
+    of the exponential step (`nonlinear_forcing`), the parameters `names` set to `x`."""
+    import jax.numpy as jnp
+
+    from jaxsbw._engine.integrator import Exponential
+    from jaxsbw._engine.plant import forcing_maps, nonlinear_forcing
+    from jaxsbw._engine.sampling import Traces, hold_handwheel, sampled_controller
+    from jaxsbw._engine.state import engine_rows
+    from jaxsbw._model.position_controller import next_error_integral
+
+    rows = engine_rows(base)
+
+    def f(x, z0):
+        p = base.replace(**dict(zip(names, x)))
+        z = hold_handwheel(z0, jnp.asarray(k), p, Traces())
+        u, ref, _, _, v = sampled_controller(z, k, p, Exponential(), unclipped=True)
+        integral = next_error_integral(z[rows["error_integral"]], ref, z[rows["delta_fw"]], p, v)
+        _, P = forcing_maps(p)
+        forcing = nonlinear_forcing(P @ jnp.concatenate([z[rows.steering], u[None]]), p)
+        return jnp.concatenate([z[rows.hand], jnp.stack([u, v, integral]), forcing])
+
+    return f, rows
+
+
+def _state(base, rows, hw_angle):
+    """A state away from every switch: the column and the rack turning (friction's smooth
+    slope), the current loop inside its limit, the road-wheel error set by `hw_angle`."""
+    z = np.zeros(rows.size)
+    values = dict(hw_angle=hw_angle, hw_rate=0.4, column_angle=hw_angle - 0.01, column_rate=0.5, fm_current=1.0,
+                  fm_integral=0.01, p18=0.3 * float(base.Jt), delta_fw=0.002, error_integral=1e-4, beta=0.01, r=0.05)
+    for name, value in values.items():
+        z[rows[name]] = value
+    return z
+
+
+@pytest.mark.parametrize("law, states", [("back_calculation", ((0.4, True),)),
+                                         ("clamp", ((0.4, True), (0.045, False)))])
+def test_gradients_of_one_sample_match_central_differences(law, states):
+    """`jax.jacfwd` of one sample in a parameter of each new part (the active damping's slope
+    and the current loop's gain, the column's and the rack's friction, the back-calculation's
+    tracking time, the integral gain that the clamp switches off) against central
+    differences. The anti-windup laws are piecewise: each state lies well inside one piece
+    (the unclipped voltage beyond 1.5 times the limit, or below half of it), where the
+    derivative is that piece's, and the clamp's integral does not move with the gain beyond
+    the limit."""
+    import jax
+    import jax.numpy as jnp
+
+    base = jaxsbw.paper_params("dry", preset="tuned", handwheel="actuator", driver="torque", column_friction=0.5,
+                               rack_friction=20.0, ctrl_antiwindup=law, steer_torque_amp=2.0, steer_input="ramp_hold",
+                               steer_t0=0.0)
+    names = ("fm_active_damping_slope", "fm_kp", "column_friction", "rack_friction", "ctrl_tracking_time", "ctrl_ki")
+    f, rows = _one_sample(base, names)
+    f = jax.jit(f)  # one program for every state and evaluation below
+    jacobian = jax.jit(jax.jacfwd(f))
+    x0 = jnp.array([float(getattr(base, n)) for n in names])
+    hand = rows.hand.stop - rows.hand.start
+    for hw_angle, beyond in states:
+        z0 = jnp.asarray(_state(base, rows, hw_angle))
+        out = np.asarray(f(x0, z0))
+        u, v, integral = out[hand : hand + 3]
+        assert (abs(v) > 1.5 * float(base.v_max)) if beyond else (abs(v) < 0.5 * float(base.v_max)), v
+        assert abs(out[HAND_VOLTAGE]) < 0.8 * float(base.fm_v_max)  # the current loop inside its limit
+        jac = np.asarray(jacobian(x0, z0))
+        for i, name in enumerate(names):
+            h = 1e-6 * float(x0[i])
+            e = jnp.zeros(len(names)).at[i].set(h)
+            fd = (np.asarray(f(x0 + e, z0)) - np.asarray(f(x0 - e, z0))) / (2 * h)
+            np.testing.assert_allclose(jac[:, i], fd, rtol=1e-6, atol=1e-9 * np.max(np.abs(fd)) + 1e-14,
+                                       err_msg=f"{name} ({hw_angle})")
+        # Each part answers to its own parameter: the current loop's voltage to the damping and
+        # the gain, the forcing to the frictions, the integral to the anti-windup's.
+        col = {n: jac[:, i] for i, n in enumerate(names)}
+        assert col["fm_active_damping_slope"][HAND_VOLTAGE] != 0 and col["fm_kp"][HAND_VOLTAGE] != 0
+        assert col["column_friction"][-1] != 0 and col["rack_friction"][-2] != 0
+        tracking, gain = col["ctrl_tracking_time"][hand + 2], col["ctrl_ki"][hand + 2]
+        if law == "back_calculation":
+            assert tracking != 0 and gain != 0
+        elif beyond:  # the clamp beyond the limit: the integral is held, whatever the gain
+            assert tracking == 0 and gain == 0 and integral == pytest.approx(1e-4, rel=1e-15)
+        else:  # below it the clamp is the rectangle rule: no tracking time, the gain acts through v only
+            assert tracking == 0 and integral != pytest.approx(1e-4, rel=1e-6)
+
+
+@pytest.mark.slow  # about 60 s on two loaded cores (the loop's forward-mode rule compiles); the one-sample test covers the parts by default
+def test_gradients_through_a_short_simulation_match_central_differences():
+    """`jax.jacfwd` of a loss of a 0.2-s simulation (the handwheel side, friction, the
+    back-calculation anti-windup with the road-wheel voltage at its limit in most samples)
+    in one parameter of each, against central differences. The loss is piecewise smooth in
+    the parameters (a sample's voltage crossing the limit switches the law); no sample of
+    this run sits at a switch, so the derivative is the piece's."""
+    import jax
+    import jax.numpy as jnp
+
+    base = jaxsbw.paper_params("dry", preset="sbw", driver="torque", steer_torque_amp=3.0, steer_freq=2.0,
+                               road_input="flat", ctrl_antiwindup="back_calculation", v_max=40.0)
+    names = ("fm_active_damping_slope", "column_friction", "ctrl_tracking_time")
+    traj = jaxsbw.simulate(base, t1=0.2, dt=0.01)
+    assert np.mean(np.abs(np.asarray(traj.motor_voltage)) >= 40.0 - 1e-9) > 0.5
+
+    @jax.jit
+    def loss(x):
+        p = base.replace(**dict(zip(names, x)))
+        t = jaxsbw.simulate(p, t1=0.2, dt=0.01)
+        return jnp.mean(t.handwheel_torque * t.delta_sw) + jnp.mean(t.torsion_bar_torque**2) + 10 * jnp.mean(t.delta_fw)
+
+    x0 = jnp.array([float(getattr(base, n)) for n in names])
+    grad = np.asarray(jax.jacfwd(loss)(x0))
+    for i, name in enumerate(names):
+        h = 1e-5 * float(x0[i])
+        e = jnp.zeros(len(names)).at[i].set(h)
+        fd = (float(loss(x0 + e)) - float(loss(x0 - e))) / (2 * h)
+        assert grad[i] == pytest.approx(fd, rel=1e-5, abs=1e-10), name
+        assert fd != 0, name
