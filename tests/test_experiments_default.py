@@ -99,6 +99,7 @@ SLOW_SMOKE = {
     "eager_vmap_cost": "eager vmap compiles op by op; the figure is a timing",
     "end_to_end": "Levenberg-Marquardt through the loop; tests/test_end_to_end.py runs its pieces by default",
     "feel_schedule": "tune_feel's loop over the knots compiles; tests/test_schedule.py checks schedules by default",
+    "handwheel_modes": "the handwheel side's transitions and simulations at two speeds compile (tens of seconds)",
     "fit_convergence": "the feel fit over three surfaces compiles for about 20 s; tests/test_fit.py fits by default",
     "fit_scale_factors": "the feel fit and the gradient costs; tests/test_fit.py checks recovery and gradients",
     "friction_substeps": "Dopri8 through the handwheel side; tests/test_handwheel.py checks friction by default",

@@ -194,3 +194,15 @@ def test_adjoint_memory_smoke():
     forward, grad = experiment.main(t1=0.05)
     assert grad["temp_mib"] > forward["temp_mib"] > 0
     assert 0 < grad["stored_carries_mib"] < grad["store_limit_mib"]
+
+
+@pytest.mark.slow  # the handwheel side's transitions and simulations compile (tens of seconds)
+def test_handwheel_modes_smoke():
+    # experiments/handwheel_modes.py at two speeds: a least damped mode per driver, with and
+    # without active damping, at each speed, finite.
+    experiment = _load("handwheel_modes")
+    out = experiment.main(smoke=True)
+    assert len(out) == 2 * len(experiment.DRIVERS)
+    for key, m in out.items():
+        assert np.shape(m)[0] == 2 and np.all(np.isfinite(m)), key
+
