@@ -28,6 +28,11 @@ def pytest_configure(config):
         os.environ["JAXSBW_TEST_CACHE_DIR"] = os.environ["JAXSBW_CACHE_DIR"] = directory
         config._jaxsbw_cache_owner = directory
     enable_compilation_cache(os.environ["JAXSBW_TEST_CACHE_DIR"])
+    # Opt-in measurement of compilations and CPU time per test (tests/compile_stats.py).
+    if os.environ.get("JAXSBW_COMPILE_STATS"):
+        from compile_stats import CompileStats
+
+        config.pluginmanager.register(CompileStats(os.environ["JAXSBW_COMPILE_STATS"]), "compile_stats")
 
 
 def pytest_unconfigure(config):
