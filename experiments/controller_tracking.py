@@ -44,11 +44,12 @@ def spectral_radius(params):
 
 
 def main(t1=10.0, smoke=False):
-    # --smoke: 0.2 s of each input on dry, one period and stiffness at the extreme speeds (seconds).
+    # --smoke: 5 s of each input on dry, one period and stiffness at the extreme speeds (seconds;
+    # the t1 of tests/test_loop.py's runs, so the test suite compiles these programs once).
     surfaces, periods, stiffnesses, speeds = (jaxsbw.SURFACES, (5e-4, 1e-3, 2e-3), (1e-6, 165000.0, 500000.0),
                                               (3.0, 5.0, 10.0, 20.0, 30.0, 40.0))
     if smoke:
-        t1, surfaces, periods, stiffnesses, speeds = 0.2, ("dry",), (1e-3,), (165000.0,), (3.0, 40.0)
+        t1, surfaces, periods, stiffnesses, speeds = 5.0, ("dry",), (1e-3,), (165000.0,), (3.0, 40.0)
     rows = []
     for surface in surfaces:
         for steer in jaxsbw.STEER_INPUTS:

@@ -12,19 +12,20 @@ import jaxsbw
 @pytest.fixture(scope="module")
 def dry():
     params = jaxsbw.paper_params("dry")
-    return params, jaxsbw.simulate(params, t1=4.0)
+    # 5 s: the t1 of the step and ramp below and of experiments/controller_tracking.py's smoke run.
+    return params, jaxsbw.simulate(params, t1=5.0)
 
 
 def test_grid_dtype_and_status(dry):
     params, traj = dry
-    assert traj.t.shape == (4001,)
+    assert traj.t.shape == (5001,)
     np.testing.assert_allclose(np.diff(traj.t), 1e-3, rtol=1e-12)
     for name in jaxsbw.SIGNAL_UNITS:
         value = getattr(traj, name)
-        assert value.shape == (4001,), name
+        assert value.shape == (5001,), name
         assert value.dtype == jnp.float64, name
         assert np.all(np.isfinite(value)), name
-    assert traj.state.shape == (4001, len(jaxsbw.STATE_NAMES))
+    assert traj.state.shape == (5001, len(jaxsbw.STATE_NAMES))
     assert bool(traj.ok) and traj.message == "ok"
 
 
@@ -49,10 +50,10 @@ def test_loop_coupling_tau_e_loads_the_actuator():
     """The aligning moment enters the actuator (Eq. 13): with Cf -> 0 the rack force and the
     steady tie-rod deflection vanish; with the paper's Cf the deflection is Ctr * tau_e."""
     base = jaxsbw.paper_params("dry", steer_input="step", steer_t0=0.1)
-    traj = jaxsbw.simulate(base, t1=3.0)
+    traj = jaxsbw.simulate(base, t1=5.0)  # the t1 of the step below: one compiled program for both
     q16 = traj.state[-1, 4]
     np.testing.assert_allclose(q16, base.Ctr * traj.tau_e[-1], rtol=1e-4)
-    unloaded = jaxsbw.simulate(base.replace(Cf=1e-6), t1=3.0)
+    unloaded = jaxsbw.simulate(base.replace(Cf=1e-6), t1=5.0)
     assert abs(unloaded.state[-1, 4]) < 1e-4 * abs(q16)  # residual of the settling transient
 
 

@@ -12,6 +12,8 @@ import jaxsbw
 from jaxsbw._fitting.training import train_loss
 
 SURFACE = "dry"
+# The training runs without validation below take one length, so they share one compiled loop.
+STEPS = 30
 
 
 @pytest.fixture(scope="module")
@@ -88,7 +90,7 @@ def test_history_reports_normalised_mse(sim_data, trained):
                        "val_normalised_mse"]
     table = np.loadtxt(lines, delimiter=",")
     np.testing.assert_array_equal(table[:, 4], hist.train_normalised_mse)
-    _, no_val = jaxsbw.train_mlp(*sim_data[0], max_steps=2)
+    _, no_val = jaxsbw.train_mlp(*sim_data[0], max_steps=STEPS)
     assert np.all(np.isnan(no_val.val_normalised_mse)) and np.all(np.isfinite(no_val.train_normalised_mse))
     # The history is a fit result: the network it returned, its losses, its stop.
     assert hist.params is model and hist.losses is hist.train_mse and hist.converged == (hist.stop_reason in
@@ -139,9 +141,9 @@ def test_lm_beats_first_order_in_iterations(sim_data):
 
 def test_deterministic_for_seed(sim_data):
     (x, y), _, _ = sim_data
-    a, _ = jaxsbw.train_mlp(x, y, max_steps=5, seed=1)
-    b, _ = jaxsbw.train_mlp(x, y, max_steps=5, seed=1)
-    c, _ = jaxsbw.train_mlp(x, y, max_steps=5, seed=2)
+    a, _ = jaxsbw.train_mlp(x, y, max_steps=STEPS, seed=1)
+    b, _ = jaxsbw.train_mlp(x, y, max_steps=STEPS, seed=1)
+    c, _ = jaxsbw.train_mlp(x, y, max_steps=STEPS, seed=2)
     assert bool(eqx.tree_equal(a, b))
     assert not np.array_equal(np.asarray(a.w1), np.asarray(c.w1))
 
@@ -150,8 +152,8 @@ def test_training_invariant_to_unit_of_x2(sim_data):
     (x, y), _, _ = sim_data
     x_m = np.array(x, copy=True)
     x_m[:, 0] /= 100.0  # X2 in m instead of cm
-    m_cm, h_cm = jaxsbw.train_mlp(x, y, max_steps=30, patience=30)
-    m_m, h_m = jaxsbw.train_mlp(x_m, y, max_steps=30, patience=30)
+    m_cm, h_cm = jaxsbw.train_mlp(x, y, max_steps=STEPS, patience=STEPS)
+    m_m, h_m = jaxsbw.train_mlp(x_m, y, max_steps=STEPS, patience=STEPS)
     np.testing.assert_allclose(h_m.train_mse, h_cm.train_mse, rtol=1e-6)
     np.testing.assert_allclose(
         np.asarray(jax.vmap(m_m)(x_m)), np.asarray(jax.vmap(m_cm)(x)), rtol=1e-7, atol=1e-7
@@ -246,15 +248,16 @@ def test_all_surfaces_network_inputs(getkey):
 
 
 def test_dataset_split_by_scenario():
-    x, y = jaxsbw.make_dataset("icy", n_scenarios=4, t1=0.2, seed=0, subsample=20)
-    assert x.shape == (40, 3) and y.shape == (40,)
+    # The sim_data fixture's shapes (8 scenarios of 1.5 s): its compiled simulation serves.
+    x, y = jaxsbw.make_dataset("icy", n_scenarios=8, t1=1.5, seed=0, subsample=15)
+    assert x.shape == (800, 3) and y.shape == (800,)
     params = jaxsbw.paper_params("icy")
     np.testing.assert_allclose(y, x @ np.array([float(params.a), float(params.b), float(params.c)]), rtol=1e-12)
-    parts = jaxsbw.split_by_scenario(x, y, n_scenarios=4, fractions=(2, 1, 1))
+    parts = jaxsbw.split_by_scenario(x, y, n_scenarios=8, fractions=(2, 1, 1))
     rows = [{tuple(r) for r in p[0]} for p in parts]
-    assert [len(r) for r in rows] == [20, 10, 10]
+    assert [len(r) for r in rows] == [400, 200, 200]
     assert not (rows[0] & rows[1]) and not (rows[0] & rows[2]) and not (rows[1] & rows[2])
-    x2, _ = jaxsbw.make_dataset("icy", n_scenarios=4, t1=0.2, seed=0, subsample=20)
+    x2, _ = jaxsbw.make_dataset("icy", n_scenarios=8, t1=1.5, seed=0, subsample=15)
     np.testing.assert_array_equal(x, x2)
 
 

@@ -113,24 +113,22 @@ def test_quarter_car_matches_python_control(surface):
 
 
 def power_inputs(t, theta):
-    return jnp.stack([8.0 * jnp.sin(2 * jnp.pi * 0.9 * t) + 3.0, 40.0 * jnp.sin(2 * jnp.pi * 2.3 * t)])
+    # The two inputs, and theta[0] passed on: 1 flips a sign in the field below.
+    return jnp.stack([8.0 * jnp.sin(2 * jnp.pi * 0.9 * t) + 3.0, 40.0 * jnp.sin(2 * jnp.pi * 2.3 * t), theta[0]])
 
 
 def actuator_with_energy(x, u, p):
-    return jnp.concatenate(
-        [jaxsbw.actuator_vector_field(x[:7], u, p), jaxsbw.actuator_power_balance(x[:7], u, p)[None]]
-    )
+    """The actuator with its supplied energy as an extra state; with u[2] = 1 the p6/Jwm term is
+    flipped (a sign slip), with u[2] = 0 it is the model (adding 0 changes no bit). One field for
+    both, so that both tests run one compiled solver."""
+    dx = jaxsbw.actuator_vector_field(x[:7], u[:2], p).at[2].add(-2 * u[2] * x[1] / p.Jwm)
+    return jnp.concatenate([dx, jaxsbw.actuator_power_balance(x[:7], u[:2], p)[None]])
 
 
-def actuator_with_energy_wrong_sign(x, u, p):
-    dx = jaxsbw.actuator_vector_field(x[:7], u, p).at[2].add(-2 * x[1] / p.Jwm)  # flip p6/Jwm
-    return jnp.concatenate([dx, jaxsbw.actuator_power_balance(x[:7], u, p)[None]])
-
-
-def _energy_defect(field, t_end):
+def _energy_defect(wrong_sign, t_end):
     params = jaxsbw.paper_params("dry")
     ts = np.linspace(0.0, t_end, 201)
-    xs = solve_submodel(field, np.zeros(8), power_inputs, params, ts)
+    xs = solve_submodel(actuator_with_energy, np.zeros(8), power_inputs, params, ts, (wrong_sign,))
     H = np.asarray(jax.vmap(lambda x: jaxsbw.actuator_energy(x[:7], params))(jnp.asarray(xs)))
     return H, xs[:, 7]
 
@@ -141,7 +139,7 @@ def test_actuator_energy_balance():
     The energy integral rides along as an extra state, so the check is limited only by the
     solver tolerance (rtol 1e-11), not by a quadrature of sampled power.
     """
-    H, supplied = _energy_defect(actuator_with_energy, 0.5)
+    H, supplied = _energy_defect(0.0, 0.5)
     assert H.max() > 1e-3  # energy is stored and moved: the check is not vacuous
     scale = np.abs(supplied).max() + H.max()
     np.testing.assert_allclose(H - H[0], supplied, atol=1e-8 * scale)
@@ -149,7 +147,7 @@ def test_actuator_energy_balance():
 
 def test_energy_balance_detects_a_wrong_sign():
     """The same balance fails for a sign slip in one coupling term."""
-    H, supplied = _energy_defect(actuator_with_energy_wrong_sign, 0.05)  # it grows unbounded
+    H, supplied = _energy_defect(1.0, 0.05)  # it grows unbounded
     assert np.max(np.abs(H - H[0] - supplied)) > 1e-2 * np.max(np.abs(H))
 
 
@@ -200,8 +198,9 @@ def _x2_over_w(params, omega):
 def test_quarter_car_amplitude_ratio(surface):
     params = jaxsbw.paper_params(surface)
     for f in [0.4, 1.0, 3.0, 8.0]:
-        # 40 s lets the slowest mode (decay ~0.3 1/s) fade to e^-12; fit 4 whole periods.
-        ts = np.linspace(40.0, 40.0 + 4.0 / f, 801)
+        # 40 s lets the slowest mode (decay ~0.3 1/s) fade to e^-12; fit 4 whole periods, saved
+        # at as many times as test_quarter_car_matches_python_control's (one compiled solver).
+        ts = np.linspace(40.0, 40.0 + 4.0 / f, 30000)
         xs = solve_submodel(
             jaxsbw.quarter_car_vector_field,
             np.zeros(4),

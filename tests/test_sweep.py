@@ -15,7 +15,10 @@ import pytest
 import jaxsbw
 from jaxsbw._cli import main
 
+# One output grid and chunk for the default metrics: the sweeps below that need no other
+# shape run the `mixed` fixture's compiled program (t1=T1, chunks of CHUNK scenarios).
 T1 = 1.0
+CHUNK = 4
 
 
 def metrics_of(traj):
@@ -41,7 +44,7 @@ ROWS = dict(V=[10.0, 25.0, 10.0, 10.0], steer_amp=[0.52, 0.3, 1.2, 0.52], w_amp=
 @pytest.fixture(scope="module")
 def mixed():
     base = jaxsbw.paper_params("wet")
-    result = jaxsbw.sweep(base, samples=ROWS, t1=T1, chunk_size=4, progress=False)
+    result = jaxsbw.sweep(base, samples=ROWS, t1=T1, chunk_size=CHUNK, progress=False)
     return base, result
 
 
@@ -104,9 +107,9 @@ def test_step_limit_is_reported_per_row():
 def test_grid_order_chunking_and_padding():
     base = jaxsbw.paper_params("dry")
     grid = {"V": [8.0, 16.0, 24.0], "k2": [4000.0, 12000.0]}
-    # chunk_size 4 (two chunks, the second padded) against one chunk of 6.
-    a = jaxsbw.sweep(base, grid=grid, t1=0.3, chunk_size=4, progress=False, metrics=["peak_x2", "peak_tau_e"])
-    b = jaxsbw.sweep(base, samples=a.params, t1=0.3, chunk_size=6, progress=False, metrics=["peak_x2", "peak_tau_e"])
+    # chunk_size 4 (two chunks, the second padded) against one chunk of 6; every default metric.
+    a = jaxsbw.sweep(base, grid=grid, t1=T1, chunk_size=CHUNK, progress=False)
+    b = jaxsbw.sweep(base, samples=a.params, t1=T1, chunk_size=6, progress=False)
     np.testing.assert_array_equal(a.params["V"], [8, 8, 16, 16, 24, 24])
     np.testing.assert_array_equal(a.params["k2"], [4000, 12000] * 3)
     for name in a.metrics:
@@ -261,7 +264,7 @@ def test_sharded_adaptive_equals_one_device():
 
 def test_threads_equal_one_worker():
     base = jaxsbw.paper_params("dry")
-    kw = dict(grid={"V": np.linspace(6.0, 34.0, 9)}, t1=0.3, chunk_size=2, progress=False)
+    kw = dict(grid={"V": np.linspace(6.0, 34.0, 9)}, t1=T1, chunk_size=CHUNK, progress=False)  # 3 chunks
     a = jaxsbw.sweep(base, workers=1, **kw)
     b = jaxsbw.sweep(base, workers=3, **kw)
     for name in a.metrics:
@@ -313,8 +316,8 @@ def test_sweep_over_a_mesh_spanning_two_processes_equals_one_device():
 
 def test_cli_sweep_writes_metrics_and_heatmaps(tmp_path, capsys):
     out = tmp_path / "sweep"
-    argv = ["sweep", "--param", "V=5:30:3", "--param", "k2=3000,15000", "--t1", "0.2", "--out", str(out),
-            "--cache-dir", "none"]
+    argv = ["sweep", "--param", "V=5:30:3", "--param", "k2=3000,15000", "--t1", str(T1), "--chunk-size", str(CHUNK),
+            "--out", str(out), "--cache-dir", "none"]
     assert main(argv) == 0
     names = sorted(p.name for p in out.iterdir())
     assert "sweep.csv" in names and "sweep.npz" in names
@@ -423,8 +426,8 @@ def test_road_feel_callable_equals_eq48():
 def test_same_sweep_twice_is_bit_identical():
     base = jaxsbw.paper_params("dry", v_max=60.0)  # some rows reach the voltage limit
     grid = {"V": [8.0, 16.0, 24.0], "steer_amp": [0.2, 0.6]}
-    a = jaxsbw.sweep(base, grid=grid, t1=0.5, chunk_size=4, progress=False)
-    b = jaxsbw.sweep(base, grid=grid, t1=0.5, chunk_size=4, progress=False)
+    a = jaxsbw.sweep(base, grid=grid, t1=T1, chunk_size=CHUNK, progress=False)
+    b = jaxsbw.sweep(base, grid=grid, t1=T1, chunk_size=CHUNK, progress=False)
     for name in a.metrics:
         np.testing.assert_array_equal(a.metrics[name], b.metrics[name])
     np.testing.assert_array_equal(a.status, b.status)
