@@ -270,7 +270,7 @@ def test_warning_for_an_unstable_loop():
     # The paper's loop is damped at every speed: no line (its least damped mode is the
     # actuator's structural pair near 500 Hz).
     for V in (3.0, 40.0):
-        paper = jaxsbw.simulate(jaxsbw.paper_params("dry", V=V), t1=0.05)
+        paper = jaxsbw.simulate(jaxsbw.paper_params("dry", V=V), t1=1.0)  # the t1 of the paper runs above
         assert not any("closed loop" in w for w in paper.warnings)
         assert np.asarray(paper.limits.loop_mode)[0] < 1.0
 

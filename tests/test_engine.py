@@ -54,7 +54,7 @@ def test_linear_tire_equals_an_independent_sampled_data_loop(case):
 
 def test_the_recorded_voltage_is_the_held_clipped_sample():
     params = jaxsbw.paper_params("dry", V=30.0, ctrl_antiwindup="none")
-    traj = jaxsbw.simulate(params, t1=1.0)
+    traj = jaxsbw.simulate(params, t1=2.0)  # the shape of tests/test_controller.py's run without anti-windup
     s = np.asarray(traj.state)
     rate = params.steer_amp * 2 * np.pi * params.steer_freq * np.cos(2 * np.pi * params.steer_freq * traj.t)
     rate_ref = rate / params.steering_ratio
