@@ -128,17 +128,27 @@ class CompileStats:
             values = [x for x in jax.tree.leaves(static) if not callable(x)]
             return f"{tree} {values} {sorted(set(shapes))}"
 
+        stats = self
+
+        class Wrapper:
+            """Records the call, then calls the compiled function; anything else (`.lower`,
+            which experiments/engine_kernels.py uses) is the compiled function's."""
+
+            def __init__(self, name, original):
+                self.name, self.original = name, original
+
+            def __call__(self, *args, **kwargs):
+                signature = f"{self.name} {describe((args, kwargs))}"
+                if signature not in stats.seen:
+                    stats.seen.add(signature)
+                    stats._record().setdefault("first", []).append(signature)
+                return self.original(*args, **kwargs)
+
+            def __getattr__(self, attribute):
+                return getattr(self.original, attribute)
+
         def wrap(module, name):
-            original = getattr(module, name)
-
-            def wrapper(*args, **kwargs):
-                signature = f"{name} {describe((args, kwargs))}"
-                if signature not in self.seen:
-                    self.seen.add(signature)
-                    self._record().setdefault("first", []).append(signature)
-                return original(*args, **kwargs)
-
-            setattr(module, name, wrapper)
+            setattr(module, name, Wrapper(name, getattr(module, name)))
 
         wrap(simulate, "_simulate_batch")
         wrap(sweep, "_run_chunk")
@@ -164,6 +174,10 @@ class CompileStats:
         # What is not in a test (imports, collection) is the process total less the tests.
         for name in ("cpu", "wall", "child_cpu"):
             self.outside[name] -= record[name]
+
+    def pytest_runtest_logreport(self, report):
+        if self.current is not None and report.failed:
+            self.current["failed"] = True
 
     def pytest_unconfigure(self, config):
         cpu, wall, child = self.start

@@ -12,6 +12,27 @@ jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 
+# Most of the default run's time is XLA compiling: each distinct structure (tire, inputs, the
+# anti-windup law, ctrl_period, a road-feel network), batch size and output grid (t1, dt) of a
+# simulation is one program, compiled once per worker and loaded by the other from the
+# persistent cache below. A default test therefore takes a shape other tests already use:
+# t1 = 1.0 s for a run of the paper's model (tests/test_sweep.py's T1, test_controller.py),
+# 1.5 s for tests/test_engine.py's linear cases (and test_mlp.py's network run), 5.0 s for a
+# settled step or ramp (tests/test_loop.py), sweeps in chunks of 4 at t1 = 1.0 s. Measure what a
+# change costs with tests/compile_stats.py.
+PAPER_T1 = 1.0
+
+
+@pytest.fixture(scope="session")
+def dry_paper_run():
+    """`(params, traj)`: `paper_params("dry")` simulated for `PAPER_T1` = 1.0 s (1001 samples at
+    the controller's 1 ms), the paper's operating point. Shared by every file that needs the plain
+    run; its compiled program also serves any `simulate(paper_params(surface, **values), t1=1.0)`
+    of the default structure (a changed value is not a new program, a changed static field is)."""
+    params = jaxsbw.paper_params("dry")
+    return params, jaxsbw.simulate(params, t1=PAPER_T1)
+
+
 @pytest.fixture
 def getkey():
     keys = iter(jax.random.split(jax.random.key(5678), 1000))

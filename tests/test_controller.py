@@ -118,7 +118,7 @@ def test_fade_in_removes_the_start_transient():
     assert first[0.2] < 0.5
 
 
-def test_warnings_flag_saturation_linear_tire_and_slip():
+def test_warnings_flag_saturation_linear_tire_and_slip(dry_paper_run):
     traj = jaxsbw.simulate(jaxsbw.paper_params("dry", preset="tuned", V=34.0, ctrl_antiwindup="none"), t1=2.0)
     assert traj.status == 0
     saturation = [w for w in traj.warnings if "motor voltage at the limit" in w]
@@ -130,7 +130,7 @@ def test_warnings_flag_saturation_linear_tire_and_slip():
     ay = np.abs(np.asarray(traj.lateral_acceleration))
     assert (any("beyond mu g" in w for w in traj.warnings)) == bool(np.any(ay > 9.81))
     # The paper's operating point leaves nothing to report.
-    paper = jaxsbw.simulate(jaxsbw.paper_params("dry"), t1=1.0)
+    _, paper = dry_paper_run
     assert paper.warnings == ()
     # A side slip beyond the small-angle model (the brush tire's at 40 m/s, below): the line
     # gives the first sample beyond 10 deg and the peak.
@@ -180,11 +180,10 @@ def test_sweep_saturation_and_tracking_metrics():
     assert result.metrics["saturated_fraction"][0] == 0.0 and result.metrics["saturated_fraction"][1] > 0.1
 
 
-def test_warning_for_a_network_outside_its_training_box(tmp_path):
+def test_warning_for_a_network_outside_its_training_box(tmp_path, dry_paper_run):
     import jax
 
-    base = jaxsbw.paper_params("dry")
-    train = jaxsbw.simulate(base, t1=1.0)
+    base, train = dry_paper_run
     x = np.stack([100 * np.asarray(train.x2), np.asarray(train.delta_fw), np.asarray(train.tau_e)], axis=1)
     net = jaxsbw.RoadFeelMLP(3, 4, key=jax.random.PRNGKey(0), **jaxsbw.fit_normalisation(x, x @ [5.0, 2.0, 10.0]))
     np.testing.assert_array_equal(net.input_box, [x.min(axis=0), x.max(axis=0)])
