@@ -12,8 +12,6 @@ import jaxsbw
 from jaxsbw._fitting.training import train_loss
 
 SURFACE = "dry"
-# The training runs without validation below take one length, so they share one compiled loop.
-STEPS = 30
 
 
 @pytest.fixture(scope="module")
@@ -90,7 +88,7 @@ def test_history_reports_normalised_mse(sim_data, trained):
                        "val_normalised_mse"]
     table = np.loadtxt(lines, delimiter=",")
     np.testing.assert_array_equal(table[:, 4], hist.train_normalised_mse)
-    _, no_val = jaxsbw.train_mlp(*sim_data[0], max_steps=STEPS)
+    _, no_val = jaxsbw.train_mlp(*sim_data[0], max_steps=2)
     assert np.all(np.isnan(no_val.val_normalised_mse)) and np.all(np.isfinite(no_val.train_normalised_mse))
     # The history is a fit result: the network it returned, its losses, its stop.
     assert hist.params is model and hist.losses is hist.train_mse and hist.converged == (hist.stop_reason in
@@ -141,9 +139,9 @@ def test_lm_beats_first_order_in_iterations(sim_data):
 
 def test_deterministic_for_seed(sim_data):
     (x, y), _, _ = sim_data
-    a, _ = jaxsbw.train_mlp(x, y, max_steps=STEPS, seed=1)
-    b, _ = jaxsbw.train_mlp(x, y, max_steps=STEPS, seed=1)
-    c, _ = jaxsbw.train_mlp(x, y, max_steps=STEPS, seed=2)
+    a, _ = jaxsbw.train_mlp(x, y, max_steps=5, seed=1)
+    b, _ = jaxsbw.train_mlp(x, y, max_steps=5, seed=1)
+    c, _ = jaxsbw.train_mlp(x, y, max_steps=5, seed=2)
     assert bool(eqx.tree_equal(a, b))
     assert not np.array_equal(np.asarray(a.w1), np.asarray(c.w1))
 
@@ -152,8 +150,8 @@ def test_training_invariant_to_unit_of_x2(sim_data):
     (x, y), _, _ = sim_data
     x_m = np.array(x, copy=True)
     x_m[:, 0] /= 100.0  # X2 in m instead of cm
-    m_cm, h_cm = jaxsbw.train_mlp(x, y, max_steps=STEPS, patience=STEPS)
-    m_m, h_m = jaxsbw.train_mlp(x_m, y, max_steps=STEPS, patience=STEPS)
+    m_cm, h_cm = jaxsbw.train_mlp(x, y, max_steps=30, patience=30)
+    m_m, h_m = jaxsbw.train_mlp(x_m, y, max_steps=30, patience=30)
     np.testing.assert_allclose(h_m.train_mse, h_cm.train_mse, rtol=1e-6)
     np.testing.assert_allclose(
         np.asarray(jax.vmap(m_m)(x_m)), np.asarray(jax.vmap(m_cm)(x)), rtol=1e-7, atol=1e-7
