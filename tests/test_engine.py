@@ -54,7 +54,7 @@ def test_linear_tire_equals_an_independent_sampled_data_loop(case):
 
 def test_the_recorded_voltage_is_the_held_clipped_sample():
     params = jaxsbw.paper_params("dry", V=30.0, ctrl_antiwindup="none")
-    traj = jaxsbw.simulate(params, t1=1.0)
+    traj = jaxsbw.simulate(params, t1=2.0)  # the shape of tests/test_controller.py's run without anti-windup
     s = np.asarray(traj.state)
     rate = params.steer_amp * 2 * np.pi * params.steer_freq * np.cos(2 * np.pi * params.steer_freq * traj.t)
     rate_ref = rate / params.steering_ratio
@@ -69,9 +69,9 @@ def test_the_recorded_voltage_is_the_held_clipped_sample():
 
 def test_output_interval_only_decimates():
     params = jaxsbw.paper_params("icy", V=22.0)
-    fine = jaxsbw.simulate(params, t1=1.0)
-    coarse = jaxsbw.simulate(params, t1=1.0, dt=0.01)
-    assert coarse.t.shape == (101,)
+    fine = jaxsbw.simulate(params, t1=1.5)  # the t1 of the linear cases above: their compiled program
+    coarse = jaxsbw.simulate(params, t1=1.5, dt=0.01)
+    assert coarse.t.shape == (151,)
     for name in jaxsbw.SIGNAL_UNITS:
         np.testing.assert_allclose(getattr(coarse, name), getattr(fine, name)[::10], rtol=1e-12, atol=1e-13,
                                    err_msg=name)
