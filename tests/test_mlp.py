@@ -246,15 +246,16 @@ def test_all_surfaces_network_inputs(getkey):
 
 
 def test_dataset_split_by_scenario():
-    x, y = jaxsbw.make_dataset("icy", n_scenarios=4, t1=0.2, seed=0, subsample=20)
-    assert x.shape == (40, 3) and y.shape == (40,)
+    # The sim_data fixture's shapes (8 scenarios of 1.5 s): its compiled simulation serves.
+    x, y = jaxsbw.make_dataset("icy", n_scenarios=8, t1=1.5, seed=0, subsample=15)
+    assert x.shape == (800, 3) and y.shape == (800,)
     params = jaxsbw.paper_params("icy")
     np.testing.assert_allclose(y, x @ np.array([float(params.a), float(params.b), float(params.c)]), rtol=1e-12)
-    parts = jaxsbw.split_by_scenario(x, y, n_scenarios=4, fractions=(2, 1, 1))
+    parts = jaxsbw.split_by_scenario(x, y, n_scenarios=8, fractions=(2, 1, 1))
     rows = [{tuple(r) for r in p[0]} for p in parts]
-    assert [len(r) for r in rows] == [20, 10, 10]
+    assert [len(r) for r in rows] == [400, 200, 200]
     assert not (rows[0] & rows[1]) and not (rows[0] & rows[2]) and not (rows[1] & rows[2])
-    x2, _ = jaxsbw.make_dataset("icy", n_scenarios=4, t1=0.2, seed=0, subsample=20)
+    x2, _ = jaxsbw.make_dataset("icy", n_scenarios=8, t1=1.5, seed=0, subsample=15)
     np.testing.assert_array_equal(x, x2)
 
 
