@@ -5,6 +5,7 @@ every stop reason, the best-so-far iterate and the progress callback."""
 import math
 import warnings
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -22,6 +23,7 @@ from jaxsbw._fitting.optimise import (
     optimise,
     warn_unless_converged,
 )
+from jaxsbw._fitting.problem import AbstractFitProblem, solve
 
 RNG = np.random.default_rng(0)
 A = RNG.standard_normal((20, 3))
@@ -290,3 +292,32 @@ def test_bad_stationarity_options():
     with pytest.raises(ValueError, match="stationarity='yes' is not allowed"):
         optimise(linear_residuals, make_solver("lm", rtol=1e-8, atol=1e-8), jnp.zeros(3), max_steps=5,
                  stationarity="yes")
+
+
+class _LinearProblem(AbstractFitProblem):
+    """The linear least-squares problem above as a fit problem, with a settable round-off floor."""
+
+    floor: float | None = eqx.field(static=True)
+
+    ENTRY_POINT = "jaxsbw.demo"
+    METHODS = METHODS
+
+    def __call__(self, y, args):
+        return linear_residuals(y, args)
+
+    def loss_floor(self):
+        return self.floor
+
+
+def test_a_budget_spent_at_the_round_off_floor_counts_as_converged():
+    sgd = make_solver("sgd", rtol=0.0, atol=0.0, learning_rate=0.005)
+    y0 = jnp.asarray(Y_LSTSQ)  # the minimum: every iterate's loss is LOSS_MIN to round-off
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        run = solve(_LinearProblem(floor=LOSS_MIN * (1 + 1e-9)), sgd, y0, max_steps=3)
+    assert run.stop_reason == "round-off" and run.converged and "round-off" in CONVERGED_REASONS
+    # Above the floor, or where the problem knows none, the same run did not converge.
+    for floor in (LOSS_MIN * (1 - 1e-6), None):
+        with pytest.warns(ConvergenceWarning, match="jaxsbw.demo did not converge: it stopped on 'max_steps'"):
+            run = solve(_LinearProblem(floor=floor), sgd, y0, max_steps=3)
+        assert run.stop_reason == "max_steps" and not run.converged

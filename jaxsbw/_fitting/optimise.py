@@ -47,14 +47,18 @@ STOP_REASONS: tuple[str, ...] = (
     "solver failed",  # the solver reported a failure (for example a singular linear solve)
     "non-finite loss",
     "stationary",  # the loss stopped falling at a first-order stationary point (`Stationarity`)
+    "round-off",  # the step budget ran out with the loss at the problem's round-off floor
 )
-_RUNNING, _MAX_STEPS, _TARGET, _PATIENCE, _CONVERGED, _FAILED, _NONFINITE, _STATIONARY = range(len(STOP_REASONS))
+# "round-off" is decided after the loop, by `solve` (problem.py), so it has no code here.
+_RUNNING, _MAX_STEPS, _TARGET, _PATIENCE, _CONVERGED, _FAILED, _NONFINITE, _STATIONARY = range(len(STOP_REASONS) - 1)
 
 # The stop reasons of a finished fit: the solver's own termination test, the target loss,
 # early stopping (the monitored loss stopped improving, by design for a training with a
-# validation set), or the driver's stationarity test. Every other reason leaves a result that
+# validation set), the driver's stationarity test, or a loss at round-off (the budget ran out
+# where no step can lower the loss by more than the arithmetic's error; `solve` decides it from
+# the problem's `loss_floor`). Every other reason leaves a result that
 # is not a solution.
-CONVERGED_REASONS: tuple[str, ...] = ("converged", "target", "patience", "stationary")
+CONVERGED_REASONS: tuple[str, ...] = ("converged", "target", "patience", "stationary", "round-off")
 
 _ADVICE = {
     "max_steps": "raise max_steps if the loss is still falling; if it oscillates, take smaller or controlled "
@@ -262,7 +266,7 @@ class AbstractFitResult(eqx.Module):
 
     @property
     def converged(self) -> bool:
-        """Whether `stop_reason` is one of `CONVERGED_REASONS` (`converged`, `target`, `patience`)."""
+        """Whether `stop_reason` is one of `CONVERGED_REASONS`."""
         return is_converged(self.stop_reason)
 
 
@@ -279,7 +283,7 @@ class Optimisation(AbstractFitResult):
       each iterate.
     - `compile_time` (s): tracing and compilation, before the loop starts.
     - `best_iteration`, `stop_reason` (one of `STOP_REASONS`); `converged` (property): whether
-      the stop reason is one of `CONVERGED_REASONS` (`converged`, `target`, `patience`).
+      the stop reason is one of `CONVERGED_REASONS`.
     - `params`, `losses` (properties, [`jaxsbw.AbstractFitResult`][]): `y` and `loss`.
     """
 

@@ -11,6 +11,7 @@ returns a result built on the driver's, an `AbstractFitResult` (`optimise.py`).
 """
 
 import abc
+import dataclasses
 
 import equinox as eqx
 from equinox import AbstractClassVar
@@ -39,6 +40,12 @@ class AbstractFitProblem(eqx.Module):
         unless a problem states them in its own unit."""
         return losses
 
+    def loss_floor(self) -> float | None:
+        """The driver's loss below which this problem's residuals are round-off, or `None`
+        where the problem knows no absolute scale of its residuals. A run that spends its step
+        budget at or below it has converged (stop reason `"round-off"`)."""
+        return None
+
 
 def solve(problem: AbstractFitProblem, solver, y0, *, max_steps: int, advice=None, **driver) -> Optimisation:
     """Minimise the sum of squared residuals of `problem` from `y0` with the optimistix `solver`
@@ -49,6 +56,9 @@ def solve(problem: AbstractFitProblem, solver, y0, *, max_steps: int, advice=Non
     not a method: equinox wraps a Module's methods in one more frame, which the warning's
     `stacklevel` counts."""
     run = optimise(problem, solver, y0, max_steps=max_steps, **driver)
+    floor = problem.loss_floor()
+    if run.stop_reason == "max_steps" and floor is not None and run.loss[run.best_iteration] <= floor:
+        run = dataclasses.replace(run, stop_reason="round-off")
     if not run.converged:
         warn_unless_converged(problem.ENTRY_POINT, run.stop_reason, problem.reported_losses(run.loss),
                               None if advice is None else advice(run), stacklevel=4)

@@ -45,8 +45,9 @@ class TrainHistory(AbstractFitResult):
       or lowest training MSE without a validation set).
     - `method`; `stop_reason`, why the loop ended: `"max_steps"`, `"target"` (the training
       MSE reached `target_mse`), `"patience"`, `"converged"` (Levenberg-Marquardt's Cauchy
-      termination, or a first-order step below `rtol`/`atol`), `"solver failed"` or
-      `"non-finite loss"`.
+      termination, or a first-order step below `rtol`/`atol`), `"round-off"` (the step
+      budget ran out with the RMS residual below 1e-12 of the targets' standard deviation:
+      converged to the arithmetic's precision), `"solver failed"` or `"non-finite loss"`.
     """
 
     iteration: Int[np.ndarray, " iterations"]
@@ -149,6 +150,9 @@ def _residuals(flat, args):
     return jax.vmap(m.standardised)(z) - (y - m.out_mean) / m.out_std
 
 
+ROUND_OFF_RMS = 1e-12  # standardised RMS residual at which a training has reached round-off
+
+
 class TrainingProblem(AbstractFitProblem):
     """The network's training on a data set: the standardised residuals of `model` with the
     flat trainable weights `y` on `(inputs, targets)`, times `residual_scale` (1 for
@@ -172,6 +176,12 @@ class TrainingProblem(AbstractFitProblem):
 
     def reported_losses(self, losses):
         return losses * float(self.mse_per_loss)
+
+    def loss_floor(self) -> float:
+        # Residuals are standardised by the targets' spread: an RMS residual of 1e-12 of it is
+        # some thousand times float64's epsilon, below what any further step can resolve
+        # (a network that interpolates its data ends near 1e-15).
+        return self.inputs.shape[0] * self.residual_scale**2 * ROUND_OFF_RMS**2
 
 
 def train_mlp(
