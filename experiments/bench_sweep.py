@@ -99,9 +99,11 @@ def time_scipy(peers, params, t1):
 
 
 def relative_errors(values, reference):
-    """Per metric, the largest |value - reference| / |reference| over the scenarios (0 where both are 0)."""
+    """Per metric both have, the largest |value - reference| / |reference| over the scenarios (0
+    where both are 0). The peers compute the paper's metrics, not the sweep's newer ones (the
+    handwheel side's, the tracking error)."""
     out = {}
-    for k in reference:
+    for k in (k for k in reference if k in values):
         v, ref = np.asarray(values[k]), np.asarray(reference[k])
         out[k] = float(np.max(np.abs(v - ref) / np.where(ref != 0, np.abs(ref), 1.0)))
     return out
