@@ -254,11 +254,11 @@ def _ramp(params, V, t1, ramp, amp):
     return p, jaxsbw.simulate(p, t1=t1, dt=0.01)
 
 
-def _check_ramp(p, traj, V, hold_rtol, ramp_tol):
+def _check_ramp(p, traj, V, hold_rtol, ramp_tol, points=201):
     ay = np.asarray(traj.lateral_acceleration)
     T = np.asarray(traj.feedback_torque)
     t = np.asarray(traj.t)
-    r = jaxsbw.steady_state_handling(p, [V], lateral_accelerations=np.linspace(0.0, 1.05 * ay.max(), 201))
+    r = jaxsbw.steady_state_handling(p, [V], lateral_accelerations=np.linspace(0.0, 1.05 * ay.max(), points))
     grid = np.asarray(r.lateral_acceleration[0])
     steady_T = np.interp(ay, grid, np.asarray(r.torque[0]))
     steady_sw = np.interp(ay, grid, np.asarray(r.handwheel_angle[0]))
@@ -278,10 +278,14 @@ def test_slow_ramp_simulation_ends_in_the_steady_turn_linear():
 @pytest.mark.slow
 @pytest.mark.parametrize("tire", ["brush", "magic"])
 def test_slow_ramp_simulation_ends_in_the_steady_turn_saturating(tire):
-    # Up to about 0.8 g on dry, where the brush tire's moment has passed its peak.
-    p, traj = _ramp(_car(tire=tire), 25.0, t1=16.0, ramp=12.0, amp=1.0)
+    # Up to about 0.95 g on dry, where the brush tire's moment has passed its peak. Past the
+    # peak the steady turn is reached slowly: after a 3.5-s hold the feedback torque still
+    # moves by 6e-5 of itself a second, after 11.5 s by 2e-10, so the hold is 11.5 s.
+    p, traj = _ramp(_car(tire=tire), 25.0, t1=24.0, ramp=12.0, amp=1.0)
     assert 6.0 < float(np.max(traj.lateral_acceleration)) < 9.5
-    _check_ramp(p, traj, 25.0, hold_rtol=1e-5, ramp_tol=0.02)
+    # A fine grid: near the Magic Formula's peak, linear interpolation on 201 points is off by
+    # 1.1e-5 of the torque (on 2001 points by 4e-7).
+    _check_ramp(p, traj, 25.0, hold_rtol=1e-5, ramp_tol=0.02, points=2001)
 
 
 def test_cli_handling_writes_csvs_and_plots(tmp_path, capsys):
