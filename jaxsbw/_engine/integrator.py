@@ -7,6 +7,7 @@ strings `"exponential"` and `"adaptive"` as a shorthand for the defaults (`as_in
 """
 
 import abc
+import functools
 import math
 
 import diffrax
@@ -183,12 +184,17 @@ class Adaptive(AbstractIntegrator):
 INTEGRATOR_NAMES = {"exponential": Exponential, "adaptive": Adaptive}
 
 
+@functools.cache
+def _by_name(name: str) -> AbstractIntegrator:
+    return INTEGRATOR_NAMES[name]()  # made once: an equinox Module costs tens of us to build
+
+
 def as_integrator(integrator) -> AbstractIntegrator:
     """`integrator` as an `AbstractIntegrator`: an instance as it is, `"exponential"` or
     `"adaptive"` as that class with its defaults; `ValueError` for anything else."""
     if isinstance(integrator, AbstractIntegrator):
         return integrator
     if isinstance(integrator, str) and integrator in INTEGRATOR_NAMES:
-        return INTEGRATOR_NAMES[integrator]()
+        return _by_name(integrator)
     raise ValueError(f"integrator={integrator!r} is not allowed; it must be jaxsbw.Exponential(...), "
                      f"jaxsbw.Adaptive(...) or one of the names {tuple(INTEGRATOR_NAMES)}")

@@ -90,6 +90,11 @@ def _to_float64(x):
         return x
     if _not_a_number(x):  # left as it is, for `__check_init__` to refuse by name
         return x
+    if not isinstance(x, jax.Array):  # on the host first: JAX converts a float64 array 3x faster
+        try:
+            return jnp.asarray(np.asarray(x, dtype=np.float64))
+        except (TypeError, ValueError):
+            pass
     return jnp.asarray(x, dtype=jnp.float64)
 
 
@@ -99,6 +104,19 @@ def _not_a_number(x) -> bool:
         return True
     dtype = getattr(x, "dtype", None)
     return dtype is not None and np.dtype(dtype).kind in "bUSO"
+
+
+class _plain_method:
+    """A method reached as a plain bound function. Equinox makes every method read from a
+    Module a pytree (a `BoundMethod`, so that it can be passed to `jax.jit`), which costs more
+    than a `replace` itself (about 85 us); nobody jits `params.replace`."""
+
+    def __init__(self, function):
+        self.function = function
+        functools.update_wrapper(self, function)
+
+    def __get__(self, instance, owner=None):
+        return self.function if instance is None else functools.partial(self.function, instance)
 
 
 class Params(eqx.Module):
@@ -285,15 +303,30 @@ class Params(eqx.Module):
         _check_relaxation(self)
         _check_handwheel(self)
         _check_schedule(self.feel_schedule)
+        _ALL_CHECKED[id(self)] = self  # what `concrete_leaves_checked` checks, checked
 
+    @_plain_method
     def replace(self, **overrides) -> "Params":
         """Return a copy with the named fields replaced (validated as in `paper_params`)."""
         _check_names(overrides)
         for name, value in overrides.items():
             _check_one_scenario(name, value, getattr(self, name))
+        _check_convertible(overrides)
+        if overrides.keys() <= _independent_names():
+            # Only values that no other check reads: a copy with them converted and checked, what
+            # `Params(**values)` would give without rebuilding the other 80 fields (equinox's
+            # construction cost most of a short simulation, and it runs again under every eager
+            # `vmap` of a function that calls `replace`).
+            copy = object.__new__(Params)
+            fields = copy.__dict__
+            fields.update(self.__dict__)
+            for name, value in overrides.items():
+                fields[name] = _checked_float64(name, value)
+            if _ALL_CHECKED.get(id(self)) is self:  # and so is the copy: its new values were checked now
+                _ALL_CHECKED[id(copy)] = copy
+            return copy
         values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         values.update(overrides)
-        _check_convertible(overrides)
         if "relaxation" not in overrides and implies_relaxation(overrides):
             values["relaxation"] = True
         if "friction_law" not in overrides and values["friction_law"] == "none" and implies_friction(overrides):
@@ -321,19 +354,32 @@ def numeric_names() -> tuple[str, ...]:
     return tuple(f.name for f in dataclasses.fields(Params) if "unit" in f.metadata and not f.metadata.get("static"))
 
 
+@functools.cache
+def _independent_names() -> frozenset[str]:
+    """The numeric fields whose check reads no other field: their range alone (not the
+    relaxation lengths and friction torques, which are checked against the structure)."""
+    return frozenset(numeric_names()) - {"relax_f", "relax_r", "column_friction", "rack_friction"}
+
+
 def structure_names() -> tuple[str, ...]:
     """The static fields of `Params`: the inputs, the tire and the controller's sample period."""
     return tuple(f.name for f in dataclasses.fields(Params) if f.name not in numeric_names() + ("feel_schedule",))
 
 
+@functools.cache
 def _all_names() -> tuple[str, ...]:
     return tuple(f.name for f in dataclasses.fields(Params))
 
 
+@functools.cache
+def _all_names_set() -> frozenset[str]:
+    return frozenset(_all_names())
+
+
 def _check_names(overrides: dict) -> None:
-    allowed = _all_names()
     for name in overrides:
-        if name not in allowed:
+        if name not in _all_names_set():
+            allowed = _all_names()
 
             close = difflib.get_close_matches(str(name), allowed, n=1, cutoff=0.6)
             close = close or [a for a in allowed if a.lower() == str(name).lower()][:1]
@@ -458,6 +504,20 @@ def _check_value(name: str, value) -> None:
         _CHECKED[key] = value
 
 
+def _checked_float64(name: str, value):
+    """`value` converted by the field's converter, checked (`ValueError`) on the host before
+    it is sent to the device (a Python number is not read back)."""
+    if isinstance(value, jax.Array):
+        value = _to_float64(value)
+        _check_value(name, value)
+        return value
+    _check_value(name, value)
+    value = _to_float64(value)
+    if isinstance(value, jax.Array):
+        _CHECKED[(id(value), Params.__dataclass_fields__[name].metadata["kind"])] = value
+    return value
+
+
 def _check_value_now(name: str, value) -> None:
     kind = Params.__dataclass_fields__[name].metadata["kind"]
     if _not_a_number(value):
@@ -487,13 +547,22 @@ def _check_one_scenario(name: str, value, current) -> None:
             )
 
 
+# `Params` whose concrete leaves all passed `concrete_leaves_checked` (a `Params` is immutable),
+# and the copies `replace` made of them: an entry point called again on one (in a loop, or
+# under an eager `vmap` of a function that calls `replace`) does not check its 77 leaves again.
+_ALL_CHECKED: "weakref.WeakValueDictionary[int, Params]" = weakref.WeakValueDictionary()
+
+
 def concrete_leaves_checked(params: "Params") -> tuple[str, ...]:
     """Check every concrete numeric leaf of `params` now (`ValueError` naming it), whatever
     built the `Params` (`eqx.tree_at`, `eqx.apply_updates` and `jax.tree.map` skip
     `__check_init__`); return the names of the traced leaves, for `check_params_in_graph`."""
+    fields = params.__dict__  # not 77 reads through equinox's attribute lookup
+    if _ALL_CHECKED.get(id(params)) is params:
+        return tuple(name for name in numeric_names() if isinstance(fields[name], jax.core.Tracer))
     traced = []
     for name in numeric_names():
-        value = getattr(params, name)
+        value = fields[name]
         if isinstance(value, jax.core.Tracer):
             traced.append(name)
         else:
@@ -501,6 +570,7 @@ def concrete_leaves_checked(params: "Params") -> tuple[str, ...]:
     _check_relaxation(params)  # the lengths against the structure (traced ones are skipped)
     _check_handwheel(params)
     _check_schedule(params.feel_schedule)
+    _ALL_CHECKED[id(params)] = params
     return tuple(traced)
 
 

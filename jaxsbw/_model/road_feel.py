@@ -8,6 +8,7 @@ the entry points take (`None` for Eq. 48, a bare callable such as a `RoadFeelMLP
 """
 
 import abc
+import functools
 from typing import ClassVar
 
 import equinox as eqx
@@ -175,12 +176,17 @@ class PerScenarioRoadFeel(AbstractRoadFeel):
         return getattr(self.networks, "input_box", None)  # (B, 2, n)
 
 
+@functools.cache
+def _eq48() -> "Eq48RoadFeel":
+    return Eq48RoadFeel()  # made once: an equinox Module costs tens of us to build
+
+
 def road_feel_law(road_feel) -> AbstractRoadFeel:
     """`road_feel` as an `AbstractRoadFeel`: a law as it is, `None` as Eq. (48), a callable as
     the network of every scenario. (The entry points check a callable's output at the door,
     `_simulation/validation.py`.)"""
     if road_feel is None:
-        return Eq48RoadFeel()
+        return _eq48()
     if isinstance(road_feel, AbstractRoadFeel):
         return road_feel
     if callable(road_feel):

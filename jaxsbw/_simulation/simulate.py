@@ -29,6 +29,7 @@ from .._model.params import (
 )
 from .._model.road_feel import AbstractRoadFeel, PerScenarioRoadFeel, ScaleFactors
 from .._model.tire import tire_model
+from . import eager_vmap
 from .validation import (
     check_driver_traces,
     check_road_feel,
@@ -411,10 +412,9 @@ def _feel_box(road_feel: AbstractRoadFeel, batch):
     return out.at[:, :, : box.shape[-1]].set(jax.lax.stop_gradient(box))
 
 
-@eqx.filter_jit
-def _simulate_batch(params: Params, road_feel: AbstractRoadFeel, n: int, dt: float, decimation: int,
-                    integrator: AbstractIntegrator, progress: bool, single: bool = False, traces: Traces = Traces(),
-                    check: tuple[str, ...] = (), throw: bool = False) -> Trajectory:
+def _simulate_batch_body(params: Params, road_feel: AbstractRoadFeel, traces: Traces, n: int, dt: float,
+                         decimation: int, integrator: AbstractIntegrator, progress: bool, single: bool = False,
+                         check: tuple[str, ...] = (), throw: bool = False) -> Trajectory:
     if single:  # one scenario: a batch of one inside the compiled function (no dispatch per leaf)
         params = jax.tree.map(lambda x: jnp.asarray(x)[None], params)
         traces = Traces(*(None if x is None else jnp.asarray(x)[None] for x in traces))
@@ -452,6 +452,9 @@ def _simulate_batch(params: Params, road_feel: AbstractRoadFeel, n: int, dt: flo
     return jax.tree.map(lambda x: x[0], traj) if single else traj
 
 
+_simulate_batch = eqx.filter_jit(_simulate_batch_body)
+
+
 def simulate_batch(params: Params, *, t1, dt=None, steering=None, road=None, road_feel=None, integrator="exponential",
                    progress=False, single=False, throw=False, steering_torque=None) -> Trajectory:
     """[`jaxsbw.simulate`][] for `params` whose leaves are `(B,)`: a `Trajectory` with a leading
@@ -475,21 +478,28 @@ def simulate_batch(params: Params, *, t1, dt=None, steering=None, road=None, roa
     # inside the compiled function.
     check = concrete_leaves_checked(params) + tuple(name for name, x in zip(Traces._fields, traces) if is_traced(x))
     traced = is_traced((params, traces, road_feel))
+    static = (n, dt, decimation, integrator, bool(progress), single, check, bool(throw) and traced)
     try:
-        traj = _simulate_batch(params, road_feel, n, dt, decimation, integrator, bool(progress), single,
-                               traces, check, bool(throw) and traced)
+        # Inside an eager vmap: one cached jit(vmap) program (eager_vmap.py); else the jitted one.
+        traj = eager_vmap.call(_simulate_batch_body, (params, road_feel, traces), static) if traced else None
+        if traj is None:
+            traj = _simulate_batch(params, road_feel, traces, *static)
     except eqx.EquinoxRuntimeError as e:
         reraise_readable(e)
         raise
     # The parameters ride along for the loop's modes (computed when read): the caller's own
-    # leaves, so the compiled program returns none of them (nor batches them under vmap).
-    return eqx.tree_at(lambda x: x.limits.params, traj, params, is_leaf=lambda x: x is None)
+    # leaves, so the compiled program returns none of them (nor batches them under vmap). Set
+    # on the trajectory just made, which nothing else holds (`eqx.tree_at` would rebuild it, at
+    # the cost of a short simulation).
+    object.__setattr__(traj.limits, "params", params)
+    return traj
 
 
 def check_batch_shape(params: Params, single: bool) -> int | None:
     """The number of scenarios of `params` (`None` for one scenario), or `ValueError` in the
     user's terms when its leaves do not have the shape the entry point takes."""
-    shapes = {name: jnp.shape(getattr(params, name)) for name in numeric_names()}
+    fields = params.__dict__  # not 77 reads through equinox's attribute lookup
+    shapes = {name: np.shape(fields[name]) for name in numeric_names()}
     if single:
         stacked = {k: v for k, v in shapes.items() if v != ()}
         if stacked:

@@ -1,0 +1,150 @@
+"""An entry point called inside an eager `jax.vmap`, run as one cached `jit(vmap)` program.
+
+Inside an eager `jax.vmap` (no `jit` around it) the batch trace is JAX's current trace, so even
+a jitted function called with concrete arrays takes JAX's Python path: its program is batched
+equation by equation and dispatched again on every call, at a cost that grows with its
+arguments and outputs (a `Params` has 77 leaves, a `Trajectory` 27). Here such a call is
+recognised at the door (its tracers are the batch tracers of one eager `vmap`, holding concrete
+arrays) and the arrays inside them are handed to one `jax.jit(jax.vmap(fun))`, compiled once per
+structure, which JAX dispatches on its C++ path; the results are handed back to the `vmap` as
+its batch tracers. Anything else (`jit`, `grad`, nested `vmap`, a `vmap` inside `grad`) is left to
+JAX's own transformations: `call` returns `None`.
+
+This reads JAX's batch tracers (`jax._src.interpreters.batching`, jax 0.10): if a future JAX
+changes them so that a call is not recognised, `call` returns `None` and the entry point runs
+as before, only slower (tests/test_transforms.py checks that the path is taken).
+"""
+
+import logging
+
+import equinox as eqx
+import jax
+import numpy as np
+from jax._src import core
+from jax._src.interpreters import batching
+
+# `jit(vmap(fun))` by the call's structure: the pytree, which leaves are arrays and their batch
+# axes, the static leaves and arguments.
+_PROGRAMS: dict = {}
+# The batch tracer's type for a batched output's type: JAX computes it from the array on every
+# tracer it makes (the cost of about 27 outputs); it depends on that type alone.
+_UNBATCHED_AVALS: dict = {}
+# How many calls took the path (for the test that checks it is taken).
+calls = 0
+
+
+def _batch_trace(leaves):
+    """The batch trace of one eager `vmap` if every tracer among `leaves` is its batch tracer,
+    holding a concrete array, and it is the current trace; else `None`."""
+    trace = None
+    for x in leaves:
+        if isinstance(x, core.Tracer):
+            if type(x) is not batching.BatchTracer or isinstance(x.val, core.Tracer):
+                return None
+            if trace is None:
+                trace = x._trace
+            elif x._trace is not trace:
+                return None
+    if (trace is None or type(trace.parent_trace) is not core.EvalTrace or core.trace_ctx.trace is not trace
+            or trace.axis_data.spmd_name is not None or getattr(trace.axis_data, "_ema", None) is not None):
+        return None
+    return trace
+
+
+class _Program:
+    """One compiled `jit(vmap(fun))` over the flat array leaves of a call."""
+
+    def __init__(self, fun, treedef, kinds, static_leaves, static_args):
+        in_axes = [kind for kind in kinds if kind != "static"]
+        self.out_tree = None
+
+        def flat(*arrays):
+            arrays, statics = iter(arrays), iter(static_leaves)
+            leaves = [next(statics) if kind == "static" else next(arrays) for kind in kinds]
+            out = fun(*jax.tree.unflatten(treedef, leaves), *static_args)
+            leaves, self.out_tree = jax.tree.flatten(out)
+            return leaves
+
+        self.jitted = jax.jit(jax.vmap(flat, in_axes=in_axes))
+
+
+def call(fun, args: tuple, static_args: tuple = ()):
+    """`fun(*args, *static_args)` as one batched program when the call is made inside an eager
+    `jax.vmap` only (see the module's docstring); `None` when it is not, for the caller to run
+    `fun` as it would elsewhere. `args` are pytrees (their array leaves cross the program's
+    boundary, the others are static like `static_args`, which must be hashable)."""
+    global calls
+    leaves, treedef = jax.tree.flatten(args)
+    trace = _batch_trace(leaves)
+    if trace is None:
+        return None
+    kinds, arrays, statics = [], [], []
+    for x in leaves:
+        if type(x) is batching.BatchTracer:
+            kinds.append(x.batch_dim)  # an int, or None for an unbatched value
+            arrays.append(x.val)
+        elif isinstance(x, (jax.Array, np.ndarray)):
+            kinds.append(None)
+            arrays.append(x)
+        else:
+            kinds.append("static")
+            statics.append(x)
+    key = (fun, treedef, tuple(kinds), tuple(statics), static_args)
+    try:
+        program = _PROGRAMS.get(key)
+    except TypeError:  # an unhashable static leaf: not this path
+        return None
+    if program is None:
+        program = _PROGRAMS[key] = _Program(fun, treedef, kinds, tuple(statics), static_args)
+    _CALLBACK_LOGGER.addFilter(_quiet_check_failures)
+    try:
+        with core.set_current_trace(trace.parent_trace):
+            outs = program.jitted(*arrays)
+            # A check inside the program fails when it runs: wait for it, so that its error is
+            # raised here, as `eqx.filter_jit` raises it.
+            if outs:
+                outs[0].block_until_ready()
+    except jax.errors.JaxRuntimeError as e:
+        message = _equinox_message(str(e))
+        if message is None:
+            raise
+        raise eqx.EquinoxRuntimeError(message) from None
+    finally:
+        _CALLBACK_LOGGER.removeFilter(_quiet_check_failures)
+    calls += 1
+    return jax.tree.unflatten(program.out_tree, [_batched(trace, x) for x in outs])
+
+
+_CALLBACK_LOGGER = logging.getLogger("jax._src.callback")
+_EQUINOX_PREFIX = "_EquinoxRuntimeError: "
+
+
+def _quiet_check_failures(record: logging.LogRecord) -> bool:
+    """Leave out JAX's log line for a failed check (the error itself is raised), as
+    `eqx.filter_jit` does."""
+    return record.getMessage() != "jax.pure_callback failed"
+
+
+def _equinox_message(text: str) -> str | None:
+    """The message of an `eqx.error_if` that failed inside a program run by plain `jax.jit`
+    (JAX wraps it in a long runtime error), or `None`."""
+    start = text.find(_EQUINOX_PREFIX)
+    if start < 0:
+        return None
+    message = text[start + len(_EQUINOX_PREFIX):]
+    return message.split("\n\n\n--------------------")[0].strip()
+
+
+def _batched(trace, x):
+    """`x` (batched along its first axis) as a batch tracer of `trace`."""
+    aval = x.aval
+    unbatched = _UNBATCHED_AVALS.get(aval)
+    if unbatched is None:
+        tracer = batching.BatchTracer(trace, x, 0)
+        _UNBATCHED_AVALS[aval] = tracer.aval
+        return tracer
+    # What `BatchTracer.__init__` sets, with the type it would compute (which costs more than
+    # the rest of the call's own work).
+    tracer = object.__new__(batching.BatchTracer)
+    tracer._trace, tracer.aval, tracer.val, tracer.batch_dim, tracer.source_info = trace, unbatched, x, 0, None
+    return tracer
