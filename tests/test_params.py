@@ -123,6 +123,13 @@ def test_traced_parameter_out_of_range_raises_under_jit_and_vmap():
     # check runs inside the compiled function) it is the documented ValueError.
     with pytest.raises(ValueError, match=r"^parameter V=0 \(at batch index \[1\]\) is not allowed; it must be finite and >= 1 \(m/s\)\n"):
         jax.vmap(peak)(jnp.array([10.0, 0.0, 20.0, -3.0]))
+    # Good values through the same program: one batched call (the cached jit(vmap) program of
+    # _simulation/eager_vmap.py, which the refusal above compiled), equal to the jitted one's.
+    from jaxsbw._simulation import eager_vmap
+
+    calls, speeds = eager_vmap.calls, [10.0, 15.0, 20.0, 25.0]
+    np.testing.assert_allclose(jax.vmap(peak)(jnp.array(speeds)), [jax.jit(peak)(v) for v in speeds], rtol=1e-12)
+    assert eager_vmap.calls == calls + 1
 
 
 def test_traced_check_batch_index_under_nested_vmap_jit_and_grad():

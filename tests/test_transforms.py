@@ -8,6 +8,7 @@ central differences of the loss, computed without any transformation.
 
 import functools
 import tempfile
+import types
 
 import equinox as eqx
 import jax
@@ -184,6 +185,45 @@ def test_a_failed_simulation_under_jit_names_the_reason_and_the_scenario():
     np.testing.assert_array_equal(g(jnp.array([1.2e4, -2.5e4])), [True, False])
 
 
+@pytest.mark.slow  # compiles its own batched program; test_params.py's traced-range test takes the path by default
+def test_eager_vmap_runs_one_batched_program_equal_to_single_calls():
+    from jaxsbw._simulation import eager_vmap
+
+    before = eager_vmap.calls
+    traj = jax.vmap(lambda v: jaxsbw.simulate(P.replace(V=v), t1=0.01))(jnp.array([10.0, 20.0]))
+    # One cached jit(vmap) program ran on the batch's arrays (not JAX's batching of the call).
+    assert eager_vmap.calls == before + 1
+    for i, v in enumerate([10.0, 20.0]):
+        one = jaxsbw.simulate(P.replace(V=v), t1=0.01)
+        for name in ("t", "feedback_torque", "delta_fw", "tau_e", "state", "limits.abc"):
+            got = functools.reduce(getattr, name.split("."), traj)[i]
+            want = functools.reduce(getattr, name.split("."), one)
+            np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-13 * np.abs(want).max(), err_msg=name)
+        for name in ("status", "num_steps"):
+            np.testing.assert_array_equal(getattr(traj, name)[i], getattr(one, name), err_msg=name)
+    np.testing.assert_array_equal(traj.limits.params.V, [10.0, 20.0])  # the caller's parameters ride along
+    assert traj.ok.tolist() == [True, True] and traj.warnings == [(), ()]
+
+
+def test_the_eager_vmap_path_is_taken_only_inside_a_plain_eager_vmap():
+    """Under jit, grad, nested vmap or a vmap inside grad, JAX's own transformations run."""
+    from jaxsbw._simulation.eager_vmap import _batch_trace
+
+    seen = []
+
+    def probe(x):
+        seen.append(_batch_trace([x, jnp.ones(())]) is not None)
+        return x
+
+    x = jnp.array([1.0, 2.0])
+    jax.vmap(probe)(x)
+    jax.jit(jax.vmap(probe))(x)
+    jax.vmap(jax.vmap(probe))(x[None])
+    jax.grad(lambda z: jnp.sum(jax.vmap(probe)(z)))(x)
+    jax.vmap(jax.grad(probe))(x)
+    assert seen == [True, False, False, False, False]
+
+
 # --- Shapes and types at the door --------------------------------------------------------------
 
 
@@ -221,6 +261,38 @@ def test_public_functions_under_jit_work_or_say_what_to_use():
         jax.jit(lambda V: jnp.asarray(jaxsbw.iso8608_road("C", V=V, t1=0.1)))(10.0)
     with pytest.raises(ValueError, match=r"Trajectory.message cannot be traced .*use Trajectory.ok"):
         jax.jit(lambda V: jnp.asarray(len(jaxsbw.simulate(P.replace(V=V), t1=0.01).message)))(12.0)
+
+
+_UNDER_JIT = {  # each a function of a traced scalar v: what it returns, or the start of its refusal
+    "add_scale_factors": (lambda v: jaxsbw.add_scale_factors(jnp.full((2, 3), v), P.replace(a=v))[:, 3], None),
+    "iso8608_psd": (lambda v: jaxsbw.iso8608_psd(0.01 * v, "C"), None),
+    "scale_factors": (lambda v: jnp.asarray(jaxsbw.scale_factors(P.replace(V=v))), None),  # (a, b, c) concrete
+    "fit_normalisation": (lambda v: jaxsbw.fit_normalisation(jnp.ones((4, 3)) * v, jnp.arange(4.0))["out_std"],
+                          r"fit_normalisation cannot be traced .*concrete training data"),
+    "resample": (lambda v: jaxsbw.resample(np.linspace(0, 0.01, 11), jnp.ones(11) * v, 0.01, P.ctrl_period),
+                 r"resample cannot be traced .*before jit"),
+    "step_response_metrics": (lambda v: jaxsbw.step_response_metrics(
+        types.SimpleNamespace(t=jnp.arange(3.0) * v, delta_sw=jnp.ones(3), yaw_rate=jnp.ones(3))),
+        r"step_response_metrics cannot be traced .*the trajectory the jitted call returns"),
+    "weave_params": (lambda v: jaxsbw.weave_params("dry", ay_peak=v).V,
+                     r"weave_params's ay_peak cannot be traced .*pass a Python number"),
+    "simulate_factors": (lambda v: jaxsbw.simulate_factors(jnp.ones((3, 3)) * v, t1=0.01).status,
+                         r"simulate_factors cannot be traced .*make_fit_loss"),
+    "fit_loss": (lambda v: jaxsbw.fit_loss(jnp.ones((3, 3)) * v, "feel", t1=0.01),
+                 r"make_fit_loss \(and fit_loss\) cannot be traced .*build the loss outside jit"),
+    "Trajectory.warnings": (lambda v: jnp.asarray(len(jaxsbw.simulate(P.replace(V=v), t1=0.01).warnings)),
+                            r"Trajectory.warnings cannot be traced .*the trajectory the jitted call returns"),
+}
+
+
+@pytest.mark.parametrize("name", list(_UNDER_JIT))
+def test_public_functions_under_jit_are_jit_safe_or_refuse_tracers_by_name(name):
+    f, refusal = _UNDER_JIT[name]
+    if refusal is None:
+        assert np.all(np.isfinite(np.asarray(jax.jit(f)(12.0))))
+    else:
+        with pytest.raises(ValueError, match=refusal):
+            jax.jit(f)(12.0)
 
 
 @pytest.mark.slow

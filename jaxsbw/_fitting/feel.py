@@ -25,7 +25,7 @@ from .._model.bicycle import bicycle_state_space
 from .._model.params import Params, paper_params, stack_params
 from .._model.road_feel import ScaleFactors
 from .._simulation.simulate import simulate_batch
-from .._simulation.validation import output_grid, raise_on_failure
+from .._simulation.validation import output_grid, raise_on_failure, refuse_tracers
 from .feel_schedule import (
     DEFAULT_FACTORS,
     DEFAULT_REGULARISATION,
@@ -83,6 +83,8 @@ def weave_params(surface: str = "dry", *, ay_peak: float = WEAVE_AY, **overrides
 
     **Returns:** a [`jaxsbw.Params`][]; simulate it for `WEAVE_T1` = 15 s.
     """
+    refuse_tracers("weave_params's ay_peak", ay_peak, "pass a Python number: it sets the handwheel amplitude "
+                   "through a NumPy frequency response; trace steer_amp through Params.replace instead")
     if not (isinstance(ay_peak, (int, float)) and math.isfinite(ay_peak) and ay_peak > 0):
         raise ValueError(f"ay_peak={ay_peak!r} is not allowed; it must be a finite number > 0 (m/s^2)")
     options = dict(V=WEAVE_SPEED, steer_input="sine", steer_freq=WEAVE_FREQ, road_input="flat", tire="brush",

@@ -23,7 +23,7 @@ from .._model.loop import CM_PER_M
 from .._model.params import SURFACES, Params, paper_params, stack_params
 from .._model.road_feel import SCALE_FACTOR_UNITS, ScaleFactors
 from .._simulation.simulate import simulate_batch
-from .._simulation.validation import check_int, check_trace, output_grid, raise_on_failure
+from .._simulation.validation import check_int, check_trace, is_traced, output_grid, raise_on_failure, refuse_tracers
 from .optimise import FIT_METHODS, AbstractFitResult, make_solver
 from .problem import AbstractFitProblem, solve
 
@@ -78,6 +78,8 @@ class FeelObjective(eqx.Module):
             got = jnp.shape(getattr(self, name))
             if got != shape:
                 raise ValueError(f"FeelObjective.{name} has shape {got}; it must be {shape} (SURFACES order)")
+        if is_traced(self):  # made inside jit (its converter stages the values): nothing to check here
+            return
         values = [np.asarray(getattr(self, f)) for f in ("torque_gradient", "road_torque", "peak_band")]
         if not all(np.all(np.isfinite(v) & (v > 0)) for v in values):
             raise ValueError("FeelObjective: torque_gradient, road_torque and peak_band must be finite and > 0")
@@ -578,7 +580,13 @@ def make_fit_loss(target, *, surfaces=SURFACES, t1: float, dt: float | None = No
     [`jaxsbw.fit_scale_factors`][]; `integrator`: as in [`jaxsbw.simulate`][] (an
     [`jaxsbw.AbstractIntegrator`][], or its name).
     """
-    problem, _, init, _ = _build_problem(target, surfaces, t1, dt, None, overrides, integrator=integrator)
+    try:
+        problem, _, init, _ = _build_problem(target, surfaces, t1, dt, None, overrides, integrator=integrator)
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        # Inside the user's jit: the problem's build reads a simulation at the start with NumPy.
+        raise ValueError("make_fit_loss (and fit_loss) cannot be traced (inside jax.jit); build the loss outside "
+                         "jit, `loss, init = jaxsbw.make_fit_loss(target, ...)`, then jit `loss` (or "
+                         "jax.grad(loss)), which runs under any transformation") from None
     return _Loss(problem), np.asarray(init)
 
 
@@ -635,6 +643,8 @@ def simulate_factors(factors, *, surfaces=SURFACES, t1: float, dt: float | None 
     """The stacked trajectories of `surfaces` with scale factors `factors` `(S, 3)`
     (a leading surface axis on every field, as [`jaxsbw.simulate_surfaces`][]); `steering`,
     `road`, `integrator` as in [`jaxsbw.fit_scale_factors`][]."""
+    refuse_tracers("simulate_factors", factors, "it raises for a failed surface, which needs the result; use "
+                   "jaxsbw.make_fit_loss for a loss of the factors, or simulate_batch with throw=False")
     integrator = as_integrator(integrator)
     surfaces = _check_surfaces(surfaces)
     base = stack_params([paper_params(s, **overrides) for s in surfaces])

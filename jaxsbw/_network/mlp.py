@@ -15,7 +15,7 @@ from jaxtyping import Array, Float
 from .._config import require_x64
 from .._model.params import Params, paper_params
 from .._model.road_feel import ScaleFactors
-from .._simulation.validation import check_int, refuse_tracers
+from .._simulation.validation import check_int, is_traced, refuse_tracers
 
 # Inputs of the 3-input network, in order, with their units (X2 in cm as the paper's tables).
 INPUT_NAMES: tuple[str, ...] = ("x2_cm", "delta_fw", "tau_e")
@@ -175,6 +175,8 @@ def fit_normalisation(inputs, targets) -> dict:
     **Returns:** a dict with `in_mean`, `in_std`, `out_mean`, `out_std` and `input_box`
     (the inputs' smallest and largest values), the keyword arguments of [`jaxsbw.RoadFeelMLP`][].
     """
+    refuse_tracers("fit_normalisation", (inputs, targets),
+                   "compute it from the concrete training data, before jit (its statistics are Python numbers)")
     x = np.asarray(inputs, dtype=np.float64)
     y = np.asarray(targets, dtype=np.float64)
     in_std = x.std(axis=0)
@@ -200,11 +202,15 @@ def add_scale_factors(inputs, surface_or_params):
 
     **Returns:** an `(N, 6)` array.
     """
-    abc = scale_factors(surface_or_params)
-    x = np.asarray(inputs, dtype=np.float64)
+    p = surface_or_params
+    if isinstance(p, Params) and is_traced((inputs, ScaleFactors.in_effect(p))):  # inside jit, vmap or grad
+        abc, xp = ScaleFactors.in_effect(p).as_array(), jnp
+    else:
+        abc, xp = scale_factors(p), np
+    x = xp.asarray(inputs, dtype=np.float64)
     if x.ndim != 2 or x.shape[1] != 3:
         raise ValueError(f"inputs has shape {x.shape}; it must be (N, 3)")
-    return np.concatenate([x, np.broadcast_to(abc, (x.shape[0], 3))], axis=1)
+    return xp.concatenate([x, xp.broadcast_to(abc, (x.shape[0], 3))], axis=1)
 
 
 def scale_factors(surface_or_params) -> np.ndarray:
@@ -219,7 +225,8 @@ def scale_factors(surface_or_params) -> np.ndarray:
     factors = ScaleFactors.in_effect(p)  # at the parameters' speed, where they hold a schedule
     refuse_tracers("scale_factors(params)", factors,
                    "use jaxsbw.ScaleFactors.in_effect(params).as_array() inside jit/vmap/grad")
-    return np.asarray(factors.as_array(), dtype=np.float64)
+    # From the concrete leaves: `as_array` stacks them, which inside `jit` is a traced array.
+    return np.array([np.asarray(x, dtype=np.float64) for x in (factors.a, factors.b, factors.c)])
 
 
 class SurfaceRoadFeel(eqx.Module):

@@ -24,9 +24,10 @@ compiling anything.
 
 import math
 
+import jax.numpy as jnp
 import numpy as np
 
-from .validation import check_int, refuse_tracers
+from .validation import check_int, is_traced, refuse_tracers
 
 ROAD_CLASSES: tuple[str, ...] = ("A", "B", "C", "D", "E", "F", "G", "H")
 
@@ -50,6 +51,8 @@ def iso8608_psd(n, road_class: str, *, waviness: float = 2.0):
     geometric mean (`jaxsbw.ISO8608_GD_N0`, m^3)."""
     _check_class(road_class)
     _check_waviness(waviness)
+    if is_traced(n):  # inside jit, vmap or grad: the formula alone (its values cannot be checked here)
+        return ISO8608_GD_N0[road_class] * (jnp.asarray(n, dtype=jnp.float64) / N0) ** (-waviness)
     n = np.asarray(n, dtype=np.float64)
     if not np.all(np.isfinite(n) & (n > 0)):
         raise ValueError(f"n holds {float(n[~(np.isfinite(n) & (n > 0))].flat[0])!r}, which is not allowed; spatial "

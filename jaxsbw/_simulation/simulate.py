@@ -218,10 +218,8 @@ class ModelLimits(eqx.Module):
 
 def trajectory_warnings(traj: "Trajectory"):
     """[`Trajectory.warnings`][]: a tuple of strings, or a list of them for a batch."""
-    leaves = [traj.t, traj.motor_voltage, *jax.tree.leaves(traj.limits)]
-    if any(isinstance(x, jax.core.Tracer) for x in leaves):
-        raise ValueError("Trajectory.warnings needs concrete arrays; it is not available inside jit, vmap or grad "
-                         "(read it from the trajectory the call returns)")
+    refuse_tracers("Trajectory.warnings", [traj.t, traj.motor_voltage, traj.limits],
+                   "read it from the trajectory the jitted call returns")
     # Read back once (indexing device arrays scenario by scenario dispatches an op each), and
     # the loop's modes for the whole batch at once.
     params = traj.limits.params
@@ -558,9 +556,10 @@ def reraise_readable(error: Exception) -> None:
     message = InputMessages.last
     if message is not None and message in text:
         raise ValueError(message) from None
-    for line in text.splitlines():
-        if line.startswith("equinox.EquinoxRuntimeError: jaxsbw.simulate: "):
-            raise SimulationError(line.removeprefix("equinox.EquinoxRuntimeError: jaxsbw.simulate: ")) from None
+    for line in text.splitlines():  # equinox's report, or the message alone (eager_vmap.py)
+        head, found, reason = line.partition("jaxsbw.simulate: ")
+        if found and head in ("", "equinox.EquinoxRuntimeError: "):
+            raise SimulationError(reason) from None
 
 
 def simulate(

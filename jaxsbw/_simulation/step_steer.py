@@ -19,6 +19,7 @@ import math
 import numpy as np
 
 from .._model.loop import SIGNAL_UNITS
+from .validation import refuse_tracers
 
 STEP_STEER_RAMP_TIME = 0.15  # s: a linear ramp with a 10%-90% rise of 0.12 s (ISO 7401 asks <= 0.15 s)
 STEADY_WINDOW = 1.0  # s: the steady state is the mean over the record's last second
@@ -73,6 +74,8 @@ def step_response_metrics(traj, signal: str = "yaw_rate") -> dict:
     """
     if not isinstance(signal, str) or signal not in _SIGNALS:
         raise ValueError(f"signal={signal!r} is not allowed; choose one of {_SIGNALS}")
+    refuse_tracers("step_response_metrics", [getattr(traj, name, None) for name in ("t", "delta_sw", signal)],
+                   "compute it from the trajectory the jitted call returns (the metrics are read with NumPy)")
     try:
         t, steer, y = (np.asarray(getattr(traj, name), dtype=np.float64) for name in ("t", "delta_sw", signal))
     except AttributeError as e:

@@ -18,6 +18,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .._model.loop import SIGNAL_UNITS
+from .validation import refuse_tracers
 
 # A gap longer than this many median sampling intervals is refused: a logger that dropped
 # samples, which a straight line would bridge without a word.
@@ -292,6 +293,8 @@ def resample(t, x, t1: float, ctrl_period: float) -> np.ndarray:
     **Raises:** `ValueError` for times that do not increase or do not cover `[0, t1]`, a `t1`
     that is not a whole multiple of `ctrl_period`, or non-finite values.
     """
+    refuse_tracers("resample", (t, x), "resample the measured trace before jit (it is read with NumPy) and pass "
+                   "the result to simulate")
     t = np.asarray(t, dtype=np.float64)
     x = np.asarray(x, dtype=np.float64)
     if t.ndim != 1 or x.shape != t.shape or t.size < 2:
