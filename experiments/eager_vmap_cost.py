@@ -2,10 +2,12 @@
 
     PYTHONPATH=. python experiments/eager_vmap_cost.py
 
-Prints, for t1 = 0.01 s and 10 s, the first call (compilation included) and the median of
-repeated calls of each, in milliseconds; and `jax.vmap(jax.jit(f))`, the user's whole function
-jitted and then vmapped eagerly: one batched jitted call and nothing else, the floor of any eager
-`vmap` of a jitted function under JAX's dispatch.
+Prints, for t1 = 0.01 s, 1 s and 10 s, the first call of each (compilation included) and the
+minimum and median of repeated calls, in milliseconds, with the ratio of the minima to
+`jit(vmap)`'s. The calls of the ways are interleaved round by round, so that what else runs on
+the machine weighs on each alike. Besides the two ways, `jax.vmap(jax.jit(f))` (the user's whole
+function jitted and then vmapped eagerly: one batched jitted call and nothing else) and
+`jax.vmap(identity)` (a vmap around nothing) show what eager vmap costs in JAX itself.
 """
 
 import statistics
@@ -17,26 +19,32 @@ import jax.numpy as jnp
 import jaxsbw
 
 
-def main(cases=((0.01, 20), (10.0, 5)), n=16):
+def main(cases=((0.01, 300), (1.0, 60), (10.0, 8)), n=16):
     """Time each `(t1, repeats)` of `cases` over `n` scenarios; print and return
-    `{(t1, label): (first_ms, median_ms)}`."""
+    `{(t1, label): (first_ms, min_ms, median_ms)}`."""
     p = jaxsbw.paper_params("dry")
     V = jnp.linspace(8.0, 30.0, n)
     results = {}
     for t1, reps in cases:
         f = lambda v, t1=t1: jaxsbw.simulate(p.replace(V=v), t1=t1).feedback_torque  # noqa: E731
-        for label, g in (("eager vmap", jax.vmap(f)), ("jit(vmap)", jax.jit(jax.vmap(f))),
-                         ("vmap(jit)", jax.vmap(jax.jit(f)))):
+        ways = {"eager vmap": jax.vmap(f), "jit(vmap)": jax.jit(jax.vmap(f)), "vmap(jit)": jax.vmap(jax.jit(f)),
+                "vmap(identity)": jax.vmap(lambda v: v)}
+        first, times = {}, {label: [] for label in ways}
+        for label, g in ways.items():
             t0 = time.perf_counter()
             jax.block_until_ready(g(V))
-            first = time.perf_counter() - t0
-            times = []
-            for _ in range(reps):
+            first[label] = time.perf_counter() - t0
+        for _ in range(reps):
+            for label, g in ways.items():
                 t0 = time.perf_counter()
                 jax.block_until_ready(g(V))
-                times.append(time.perf_counter() - t0)
-            results[(t1, label)] = (1e3 * first, 1e3 * statistics.median(times))
-            print(f"t1={t1:5} s  {label:10}  first {1e3 * first:8.1f} ms   median {1e3 * statistics.median(times):8.2f} ms")
+                times[label].append(time.perf_counter() - t0)
+        base = min(times["jit(vmap)"])
+        for label in ways:
+            row = (1e3 * first[label], 1e3 * min(times[label]), 1e3 * statistics.median(times[label]))
+            results[(t1, label)] = row
+            print(f"t1={t1:5} s  {label:14}  first {row[0]:8.1f} ms   min {row[1]:8.3f} ms   median {row[2]:8.3f} ms"
+                  f"   min / jit(vmap)'s {min(times[label]) / base:5.2f}")
     return results
 
 

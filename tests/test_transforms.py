@@ -7,6 +7,8 @@ central differences of the loss, computed without any transformation.
 """
 
 import functools
+import pathlib
+import re
 import tempfile
 import types
 
@@ -156,6 +158,35 @@ def test_eager_vmap_raises_the_documented_error_with_the_batch_index():
         f(jnp.array([10.0, 20.0, -3.0]))
     with pytest.raises(eqx.EquinoxRuntimeError, match=r"parameter V=0 \(at batch index \[1\]\)"):
         eqx.filter_jit(f)(jnp.array([10.0, 0.0, -3.0]))
+
+
+def test_the_in_graph_check_of_a_trace_names_the_sample_and_the_batch_index():
+    """The check `simulate` runs on traced traces, alone (cheap), under jit and vmap; the
+    batch index under nested vmaps is test_params.py's (the same code)."""
+    from jaxsbw._model.params import InputMessages, check_params_in_graph
+
+    @eqx.filter_jit
+    @jax.vmap
+    def checked(steering, road):  # one scenario's traces, as simulate passes them: (1, samples)
+        traces = (("steering", steering[None]), ("road", road[None]))
+        return check_params_in_graph(P, (), traces, single=True)[1][0][1][0]
+
+    good = jnp.zeros((3, 5))
+    np.testing.assert_array_equal(checked(good, good), good)
+    message = r"steering\[3\]=inf \(at batch index \[1\]\) is not allowed; every sample of the steering trace must be finite"
+    with pytest.raises(eqx.EquinoxRuntimeError, match=message):
+        checked(good.at[1, 3].set(jnp.inf).at[2, 0].set(jnp.nan), good)
+    assert re.fullmatch(message, InputMessages.last)  # the line simulate raises as the ValueError
+    with pytest.raises(eqx.EquinoxRuntimeError, match=r"road\[4\]=-inf \(at batch index \[2\]\) is not allowed"):
+        checked(good, good.at[2, 4].set(-jnp.inf))
+
+
+def test_the_readme_error_paragraph_says_what_the_code_raises():
+    text = " ".join(open(pathlib.Path(__file__).parents[1] / "README.md").read().split())
+    # The message of an eager vmap (test_params.py and the slow test below raise it) ...
+    assert ('"parameter V=-3 (at batch index [2]) is not allowed; it must be finite and >= 1 (m/s)"' in text)
+    # ... and the advice for the user's own jit, which equinox's runtime error needs.
+    assert "wrap it with `eqx.filter_jit`" in text and "plain `jax.jit` buries the same message" in text
 
 
 @pytest.mark.slow
@@ -343,4 +374,8 @@ def test_sweep_result_load_is_the_inverse_of_save():
     for k in r.trajectories:
         np.testing.assert_array_equal(back.trajectories[k], r.trajectories[k])
     np.testing.assert_array_equal(back.status, r.status)
+    # SweepResult.ok of a traced result is a JAX array (inside jit), the concrete one's NumPy.
+    ok = jax.jit(lambda status: eqx.tree_at(lambda x: x.status, r, status).ok)(jnp.asarray(r.status))
+    np.testing.assert_array_equal(ok, [True, False, True, True])
+    np.testing.assert_array_equal(r.ok, [True, False, True, True])
     assert back.reasons == r.reasons and back.units() == r.units()
