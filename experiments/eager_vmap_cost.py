@@ -7,12 +7,16 @@ minimum and median of repeated calls, in milliseconds, with the ratio of the min
 `jit(vmap)`'s. The calls of the ways are interleaved round by round, so that what else runs on
 the machine weighs on each alike. Besides the two ways, `jax.vmap(jax.jit(f))` (the user's whole
 function jitted and then vmapped eagerly: one batched jitted call and nothing else) and
-`jax.vmap(identity)` (a vmap around nothing) show what eager vmap costs in JAX itself.
+`jax.vmap(identity)` (a vmap around nothing) show what eager vmap costs in JAX itself, and
+`jit(vmap) all` is `jit(vmap)` of `simulate` returning the whole `Trajectory` (but its
+parameters): what an eager call computes and hands back (every signal recorded, 27 arrays),
+where the user's jitted `f`, returning one signal, lets XLA leave the others out.
 """
 
 import statistics
 import time
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 
@@ -27,8 +31,11 @@ def main(cases=((0.01, 300), (1.0, 60), (10.0, 8)), n=16):
     results = {}
     for t1, reps in cases:
         f = lambda v, t1=t1: jaxsbw.simulate(p.replace(V=v), t1=t1).feedback_torque  # noqa: E731
+        # Every field but the parameters (which an eager call hands back as the caller's own).
+        whole = lambda v, t1=t1: eqx.tree_at(lambda x: x.limits.params,  # noqa: E731
+                                             jaxsbw.simulate(p.replace(V=v), t1=t1), None)
         ways = {"eager vmap": jax.vmap(f), "jit(vmap)": jax.jit(jax.vmap(f)), "vmap(jit)": jax.vmap(jax.jit(f)),
-                "vmap(identity)": jax.vmap(lambda v: v)}
+                "jit(vmap) all": jax.jit(jax.vmap(whole)), "vmap(identity)": jax.vmap(lambda v: v)}
         first, times = {}, {label: [] for label in ways}
         for label, g in ways.items():
             t0 = time.perf_counter()

@@ -46,7 +46,8 @@ def test_controller_tracking_reports_a_stable_loop():
 def test_eager_vmap_cost_times_both_ways():
     # The script behind the eager-vmap figure (docs/engine.md): 2 scenarios, 0.01 s, one repeat.
     results = load_experiment("eager_vmap_cost").main(cases=((0.01, 1),), n=2)
-    assert set(results) == {(0.01, "eager vmap"), (0.01, "jit(vmap)"), (0.01, "vmap(jit)"), (0.01, "vmap(identity)")}
+    assert set(results) == {(0.01, "eager vmap"), (0.01, "jit(vmap)"), (0.01, "vmap(jit)"),
+                            (0.01, "jit(vmap) all"), (0.01, "vmap(identity)")}
     assert all(first > 0 and 0 < fastest <= median for first, fastest, median in results.values())
 
 

@@ -497,6 +497,8 @@ def check_batch_shape(params: Params, single: bool) -> int | None:
     """The number of scenarios of `params` (`None` for one scenario), or `ValueError` in the
     user's terms when its leaves do not have the shape the entry point takes."""
     fields = params.__dict__  # not 77 reads through equinox's attribute lookup
+    if single and all(getattr(fields[name], "shape", None) == () for name in numeric_names()):
+        return None  # the common case, without building the table below
     shapes = {name: np.shape(fields[name]) for name in numeric_names()}
     if single:
         stacked = {k: v for k, v in shapes.items() if v != ()}
