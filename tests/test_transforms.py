@@ -234,6 +234,16 @@ def test_eager_vmap_runs_one_batched_program_equal_to_single_calls():
             np.testing.assert_array_equal(getattr(traj, name)[i], getattr(one, name), err_msg=name)
     np.testing.assert_array_equal(traj.limits.params.V, [10.0, 20.0])  # the caller's parameters ride along
     assert traj.ok.tolist() == [True, True] and traj.warnings == [(), ()]
+    # A road-feel law closed over the batch (directly, or a closure deeper) cannot be built
+    # apart from the vmap: JAX batches the call, with the same result as under jit.
+    def law_of(s, deeper):
+        inner = lambda x: 10.0 * s * x[1]  # noqa: E731
+        return (lambda x: inner(x)) if deeper else inner
+
+    for deeper in (False, True):
+        f = lambda v, s: jaxsbw.simulate(P.replace(V=v), t1=0.01, road_feel=law_of(s, deeper)).road_feel_current  # noqa: E731
+        args = jnp.array([10.0, 20.0]), jnp.array([1.0, 2.0])
+        np.testing.assert_allclose(jax.vmap(f)(*args), jax.jit(jax.vmap(f))(*args), rtol=1e-12, atol=1e-15)
 
 
 def test_the_eager_vmap_path_is_taken_only_inside_a_plain_eager_vmap():

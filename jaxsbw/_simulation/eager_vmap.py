@@ -31,6 +31,19 @@ _PROGRAMS: dict = {}
 _UNBATCHED_AVALS: dict = {}
 # How many calls took the path (for the test that checks it is taken).
 calls = 0
+_NOT_THIS_PATH = object()  # a structure whose program closes over the batch's tracers
+
+
+def _closes_over_tracers(function) -> bool:
+    """Whether a function holds a tracer in its closure (`lambda x: s * x` inside the vmap)."""
+    for cell in getattr(function, "__closure__", None) or ():
+        try:
+            contents = cell.cell_contents
+        except ValueError:  # an empty cell
+            continue
+        if any(isinstance(x, core.Tracer) for x in jax.tree.leaves(contents)):
+            return True
+    return False
 
 
 def _batch_trace(leaves):
@@ -86,6 +99,8 @@ def call(fun, args: tuple, static_args: tuple = ()):
         elif isinstance(x, (jax.Array, np.ndarray)):
             kinds.append(None)
             arrays.append(x)
+        elif callable(x) and _closes_over_tracers(x):  # a law closed over the batch: JAX's own batching
+            return None
         else:
             kinds.append("static")
             statics.append(x)
@@ -93,6 +108,8 @@ def call(fun, args: tuple, static_args: tuple = ()):
     try:
         program = _PROGRAMS.get(key)
     except TypeError:  # an unhashable static leaf: not this path
+        return None
+    if program is _NOT_THIS_PATH:
         return None
     if program is None:
         program = _PROGRAMS[key] = _Program(fun, treedef, kinds, tuple(statics), static_args)
@@ -104,6 +121,11 @@ def call(fun, args: tuple, static_args: tuple = ()):
             # raised here, as `eqx.filter_jit` raises it.
             if outs:
                 outs[0].block_until_ready()
+    except jax.errors.UnexpectedTracerError:
+        # A tracer of the batch reached the program some other way (a function nested in a
+        # closure, say): the program cannot be built apart from the vmap; JAX batches the call.
+        _PROGRAMS[key] = _NOT_THIS_PATH
+        return None
     except jax.errors.JaxRuntimeError as e:
         message = _equinox_message(str(e))
         if message is None:
