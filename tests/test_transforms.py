@@ -262,7 +262,8 @@ def test_the_eager_vmap_path_is_taken_only_inside_a_plain_eager_vmap():
     jax.vmap(jax.vmap(probe))(x[None])
     jax.grad(lambda z: jnp.sum(jax.vmap(probe)(z)))(x)
     jax.vmap(jax.grad(probe))(x)
-    assert seen == [True, False, False, False, False]
+    jax.vmap(probe, axis_name="i")(x)  # a named axis, which a collective in a road-feel law may use
+    assert seen == [True, False, False, False, False, False]
 
 
 # --- Shapes and types at the door --------------------------------------------------------------

@@ -59,6 +59,7 @@ def _batch_trace(leaves):
             elif x._trace is not trace:
                 return None
     if (trace is None or type(trace.parent_trace) is not core.EvalTrace or core.trace_ctx.trace is not trace
+            or trace.axis_data.name is not core.no_axis_name  # a named axis: collectives may use it
             or trace.axis_data.spmd_name is not None or getattr(trace.axis_data, "_ema", None) is not None):
         return None
     return trace
