@@ -307,6 +307,7 @@ def test_public_functions_under_jit_work_or_say_what_to_use():
 
 _UNDER_JIT = {  # each a function of a traced scalar v: what it returns, or the start of its refusal
     "add_scale_factors": (lambda v: jaxsbw.add_scale_factors(jnp.full((2, 3), v), P.replace(a=v))[:, 3], None),
+    "add_scale_factors(surface)": (lambda v: jaxsbw.add_scale_factors(jnp.full((2, 3), v), "wet")[:, 3], None),
     "iso8608_psd": (lambda v: jaxsbw.iso8608_psd(0.01 * v, "C"), None),
     "scale_factors": (lambda v: jnp.asarray(jaxsbw.scale_factors(P.replace(V=v))), None),  # (a, b, c) concrete
     "fit_normalisation": (lambda v: jaxsbw.fit_normalisation(jnp.ones((4, 3)) * v, jnp.arange(4.0))["out_std"],

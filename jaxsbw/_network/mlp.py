@@ -202,11 +202,12 @@ def add_scale_factors(inputs, surface_or_params):
 
     **Returns:** an `(N, 6)` array.
     """
-    p = surface_or_params
-    if isinstance(p, Params) and is_traced((inputs, ScaleFactors.in_effect(p))):  # inside jit, vmap or grad
-        abc, xp = ScaleFactors.in_effect(p).as_array(), jnp
+    factors = ScaleFactors.in_effect(surface_or_params) if isinstance(surface_or_params, Params) else None
+    if is_traced((inputs, factors)):  # inside jit, vmap or grad: the same columns, as JAX arrays
+        xp = jnp
+        abc = factors.as_array() if factors is not None else jnp.asarray(scale_factors(surface_or_params))
     else:
-        abc, xp = scale_factors(p), np
+        abc, xp = scale_factors(surface_or_params), np
     x = xp.asarray(inputs, dtype=np.float64)
     if x.ndim != 2 or x.shape[1] != 3:
         raise ValueError(f"inputs has shape {x.shape}; it must be (N, 3)")
@@ -217,7 +218,11 @@ def scale_factors(surface_or_params) -> np.ndarray:
     """Eq. (48)'s `(a [A/cm], b [A/rad], c [A/(N m)])` of a surface name or a `Params` (at its
     speed `V`, where it holds a `jaxsbw.FactorSchedule`)."""
 
-    p = paper_params(surface_or_params) if isinstance(surface_or_params, str) else surface_or_params
+    if isinstance(surface_or_params, str):
+        with jax.ensure_compile_time_eval():  # Table 1's numbers, concrete inside jit too
+            p = paper_params(surface_or_params)
+    else:
+        p = surface_or_params
     if not isinstance(p, Params):
         raise ValueError(
             f"surface_or_params={surface_or_params!r} is not allowed; give a surface name or a jaxsbw.Params"

@@ -12,7 +12,8 @@ JAX's own transformations: `call` returns `None`.
 
 This reads JAX's batch tracers (`jax._src.interpreters.batching`, jax 0.10): if a future JAX
 changes them so that a call is not recognised, `call` returns `None` and the entry point runs
-as before, only slower (tests/test_transforms.py checks that the path is taken).
+as before, only slower (tests/test_params.py checks that the path is taken, and
+tests/test_transforms.py where it is not).
 """
 
 import logging
