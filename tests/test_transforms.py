@@ -390,4 +390,8 @@ def test_sweep_result_load_is_the_inverse_of_save():
     ok = jax.jit(lambda status: eqx.tree_at(lambda x: x.status, r, status).ok)(jnp.asarray(r.status))
     np.testing.assert_array_equal(ok, [True, False, True, True])
     np.testing.assert_array_equal(r.ok, [True, False, True, True])
+    for what, read in (("reasons", lambda x: x.reasons), ("failures", lambda x: x.failures()),
+                       ("save", lambda x: x.save(tempfile.mkdtemp()))):
+        with pytest.raises(ValueError, match=rf"SweepResult.{what} cannot be traced .*; "):
+            jax.jit(lambda status: read(eqx.tree_at(lambda x: x.status, r, status)))(jnp.asarray(r.status))
     assert back.reasons == r.reasons and back.units() == r.units()
