@@ -14,7 +14,6 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from .._errors import Status
 from .._model.friction import friction_substeps_needed
 from .._model.params import Params
 from .adaptive import adaptive_advance
@@ -48,7 +47,15 @@ class AbstractIntegrator(eqx.Module):
         engine's state `(rows, B)` one period on with the voltage `u` (V) held and the error
         integral set to `I_next`, each scenario's status code and the steps taken; `segment`
         `(2, B)` is a road trace's straight line over the period (`None`: the analytic road).
+        `code` is `None` for an integrator that cannot fail within a period, and `steps` is
+        `steps_per_period` where that is not `None`.
         `valid` `(B,)` is `False` where the integrator cannot be set up for a scenario."""
+
+    @property
+    def steps_per_period(self) -> int | None:
+        """The steps `advance` counts in every period, when that is fixed (the engine then
+        counts them after the loop rather than in it); `None` where they vary."""
+        return None
 
     @property
     @abc.abstractmethod
@@ -107,12 +114,16 @@ class Exponential(AbstractIntegrator):
     def advancer(self, p: Params, road_trace: bool, constants=None):
         disc = self.constants(p, road_trace) if constants is None else constants
         step = exponential_advance(disc, p, self._substeps(p))
-        ok = jnp.full(jnp.shape(p.V), Status.OK, jnp.int32)
 
         def advance(z, u, error_integral_next, t0, segment=None):
-            return step(z, u, error_integral_next), ok, 1
+            # The exact step cannot fail once discretised (`valid`); it is one step a period.
+            return step(z, u, error_integral_next), None, self.steps_per_period
 
         return advance, disc.valid
+
+    @property
+    def steps_per_period(self) -> int:
+        return 1
 
     @property
     def oscillator_inputs(self) -> bool:

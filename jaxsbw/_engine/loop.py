@@ -157,7 +157,12 @@ def loop_program(treedef, n_params: int, present, *, signals_in_loop: bool, road
                 segment = jnp.stack([w0, (sample_at(traces.road, i + 1) - w0) / Ts])
                 z = jnp.concatenate([z[: road_rows.start], segment, z[road_rows.stop :]])
             z, c, s = advance(z, u, integral, k * Ts, segment)
-            code, steps = jnp.where(code == Status.OK, c, code), steps + s
+            # An integrator that cannot fail, with a fixed count of steps, adds no work a step
+            # (two kernels a step otherwise, docs/engine.md).
+            if c is not None:
+                code = jnp.where(code == Status.OK, c, code)
+            if steps is not None:
+                steps = steps + s
             z = hold_handwheel(z, k + 1, p, traces, feel_law)
             return z, sampled_controller(z, k + 1, p, integrator, traces)[0], code, steps
 
@@ -179,7 +184,8 @@ def loop_program(treedef, n_params: int, present, *, signals_in_loop: bool, road
         code0 = jnp.where(valid, jnp.full(batch, Status.OK, jnp.int32), Status.NOT_DISCRETISED)
         z0 = hold_handwheel(initial_state(p), jnp.zeros(()), p, traces, feel_law)
         u0 = sampled_controller(z0, jnp.zeros(()), p, integrator, traces)[0]
-        return (z0, u0, observer.init(batch), code0, jnp.zeros(batch, jnp.int32))
+        steps0 = jnp.zeros(batch, jnp.int32) if integrator.steps_per_period is None else None
+        return (z0, u0, observer.init(batch), code0, steps0)
 
     def interval(carry, i, consts):
         """Output interval i: record output sample i, then `decimation` periods to i + 1.
@@ -205,6 +211,8 @@ def loop_program(treedef, n_params: int, present, *, signals_in_loop: bool, road
         _, observe = steps_of(consts)
         z, u, partial, code, steps = carry
         partial, code, last = observe(partial, code, z, u, jnp.asarray((n - 1) * decimation, jnp.float64))
+        if steps is None:  # a fixed count a period, every period taken
+            steps = jnp.full(code.shape, (n - 1) * decimation * integrator.steps_per_period)
         # Floats only, for the forward-mode rule (the counts are exact in float64).
         return partial, outs, last, code.astype(jnp.float64), steps.astype(jnp.float64)
 

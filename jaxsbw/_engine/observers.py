@@ -47,26 +47,47 @@ class TrajectoryObserver(eqx.Module):
         return out, jnp.transpose(rows[:states], (2, 1, 0))
 
 
+# XLA's CPU compiler fuses a concatenation of at most 8 operands into the kernels that compute
+# them; the running reductions of more signals in one array became a kernel per signal and a
+# concatenation every step (25 kernels a step for the 12 default metrics against 10 for 7).
+MAX_FUSED_ROWS = 8
+
+
 class MetricsObserver(eqx.Module):
     """Running reductions of the signals the metrics name (no samples are kept).
 
     `finish` gives `name -> (B,)` for every metric of `specs` (`name -> (signal, reduction)`).
+    `aliases`: `(signal, same_as)` pairs of signals that are one quantity in this loop
+    (`identical_signals`, `jaxsbw/_model/loop.py`): their reductions are kept once.
+    The partial results are rows of a few arrays of at most `MAX_FUSED_ROWS` rows each, so
+    that each array's update is one fused kernel a step.
     """
 
     specs: dict = eqx.field(static=True)
+    aliases: tuple = eqx.field(static=True, default=())
     signals_in_loop = True
 
-    def _pairs(self):
-        return sorted(set(self.specs.values()))
+    def _pair(self, signal, reduction):
+        return dict(self.aliases).get(signal, signal), reduction
+
+    def _groups(self):
+        pairs = sorted({self._pair(*spec) for spec in self.specs.values()})
+        n_groups = -(-len(pairs) // MAX_FUSED_ROWS)
+        size = -(-len(pairs) // n_groups)
+        return [pairs[i : i + size] for i in range(0, len(pairs), size)]
 
     def init(self, batch_shape):
-        return jnp.stack([_metrics.neutral(red, batch_shape) for _, red in self._pairs()])
+        return tuple(jnp.stack([_metrics.neutral(red, batch_shape) for _, red in group]) for group in self._groups())
 
-    def update(self, rows, sample, alive, signals):
+    def update(self, partial, sample, alive, signals):
         values = _metrics.with_tracking_error(signals(sample), t=sample.t)
-        new = [_metrics.update(red, rows[i], values[sig]) for i, (sig, red) in enumerate(self._pairs())]
-        return jnp.stack(new), None
+        return tuple(jnp.stack([_metrics.update(red, rows[i], values[sig]) for i, (sig, red) in enumerate(group)])
+                     for rows, group in zip(partial, self._groups())), None
 
-    def finish(self, rows, outs, out_last, n, signals):
-        index = {pair: i for i, pair in enumerate(self._pairs())}
-        return {name: _metrics.finish(red, rows[index[(sig, red)]], n) for name, (sig, red) in self.specs.items()}
+    def finish(self, partial, outs, out_last, n, signals):
+        index = {pair: (g, i) for g, group in enumerate(self._groups()) for i, pair in enumerate(group)}
+        out = {}
+        for name, (sig, red) in self.specs.items():
+            g, i = index[self._pair(sig, red)]
+            out[name] = _metrics.finish(red, partial[g][i], n)
+        return out

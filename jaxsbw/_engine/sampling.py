@@ -56,7 +56,7 @@ def inputs_at(z, k, p: Params, integrator, traces: Traces):
         rate = (delta_sw - sample_at(traces.steering, jnp.maximum(i - 1, 0))) / p.ctrl_period
     elif p.steer_input == "sine" and integrator.oscillator_inputs:
         # The oscillator carries the sine exactly; the fade-in window multiplies at the sample.
-        window, window_rate = fade_in(t, p)
+        window, window_rate = fade_in_at_sample(t, p)
         sine, cosine = z[rows["steer_sin"]], z[rows["steer_cos"]]
         delta_sw = window * sine
         rate = window * 2 * jnp.pi * p.steer_freq * cosine + window_rate * sine
@@ -69,6 +69,19 @@ def inputs_at(z, k, p: Params, integrator, traces: Traces):
     else:
         w, _ = road_height(t, p)
     return delta_sw, rate, w
+
+
+def fade_in_at_sample(t, p: Params):
+    """`fade_in(t, p)` at one sample time `t` (a scalar, s) of a batch: the same numbers, but
+    the window's cosine and sine are evaluated only while some scenario still fades in
+    (`t < max steer_fade_time`); after that, and with no fade-in at all (the default), the
+    window is exactly 1 and its rate 0 without them. In the time loop the trigonometry was a
+    third of a step's time (docs/engine.md, "Where the engine's time goes")."""
+    if jnp.ndim(t) != 0:
+        return fade_in(t, p)
+    shape = jnp.shape(p.steer_fade_time)
+    return jax.lax.cond(t < jnp.max(p.steer_fade_time), lambda: fade_in(t, p),
+                        lambda: (jnp.ones(shape), jnp.zeros(shape)))
 
 
 def sampled_controller(z, k, p: Params, integrator, traces: Traces = Traces(), unclipped: bool = False):

@@ -234,6 +234,16 @@ def plant_vector_field(x, voltage, road, params: Params):
     return jnp.concatenate(parts)
 
 
+def identical_signals(params: Params) -> tuple[tuple[str, str], ...]:
+    """`(signal, same_as)` pairs of `loop_signals` that are one quantity for the structure of
+    `params`: without the handwheel side the hands hold the feedback torque itself, so the
+    handwheel's and the torsion bar's torques are the feedback torque. A running reduction
+    needs only one of each (`_engine/observers.py`)."""
+    if params_layout(params).handwheel:
+        return ()
+    return (("handwheel_torque", "feedback_torque"), ("torsion_bar_torque", "feedback_torque"))
+
+
 def loop_signals(state, voltage, delta_sw, w, params: Params, road_feel=None) -> dict:
     """Every recorded signal at one controller sample.
 

@@ -29,6 +29,7 @@ from .._engine.observers import MetricsObserver, TrajectoryObserver
 from .._engine.sampling import Traces
 from .._engine.state import within_bounds
 from .._errors import Status
+from .._model.loop import identical_signals
 from .._model.params import Params
 from .._model.tire import tire_model
 from .process import enable_compilation_cache
@@ -73,7 +74,7 @@ def _chunk(rows, road_feel, options: SweepOptions):
     """Metrics (and, with `keep`, every signal) of one chunk of scenarios: `rows` is the
     chunk's `(params, traces)`."""
     params, traces = rows
-    observer = TrajectoryObserver() if options.keep else MetricsObserver(options.specs)
+    observer = TrajectoryObserver() if options.keep else MetricsObserver(options.specs, identical_signals(params))
     observed, status, _ = run(params, n=options.n, decimation=options.decimation, integrator=options.integrator,
                               road_feel=road_feel, observer=observer, traces=traces)
     if not options.keep:
