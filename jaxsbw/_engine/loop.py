@@ -43,7 +43,7 @@ from .._model.position_controller import next_error_integral
 from .._model.road_feel import ScaleFactors
 from .autodiff import ScanProgram, per_scenario_jvp
 from .integrator import AbstractIntegrator
-from .sampling import Traces, hold_handwheel, sample_at, sampled_controller
+from .sampling import Traces, hold_handwheel, sample_at, sampled_controller, without_fade_in
 from .signals import signals_function
 from .state import ROAD_ROWS, engine_rows, initial_state, within_bounds
 
@@ -61,6 +61,7 @@ def run(
     observer,
     progress: bool = False,
     traces: Traces = Traces(),
+    fade_in: bool = True,
 ):
     """Simulate a batch of scenarios from rest; return what `observer` keeps and the status.
 
@@ -75,11 +76,15 @@ def run(
       running reductions.
     - `traces`: sampled steering and road inputs `(B, K + 1)`, `K = (n - 1) decimation`, in
       place of the analytic inputs of `params` ([`Traces`][]); differentiable.
+    - `fade_in`: `False` where the sine has no fade-in in any scenario (`fades_in`,
+      `_engine/sampling.py`, decided on the caller's concrete values): the loop is then compiled
+      without the window.
 
     **Returns:** `(observed, status (B,) int32, steps (B,) int32)`; `steps` counts controller
     periods (exponential) or accepted diffrax steps (adaptive).
     """
-    config = dict(n=n, decimation=decimation, integrator=integrator, observer=observer, progress=progress)
+    config = dict(n=n, decimation=decimation, integrator=integrator, observer=observer, progress=progress,
+                  fade_in=fade_in)
     # The signals (and with them the road-feel law) enter the time loop only if the observer
     # reduces them there; otherwise they are evaluated after it, from the recorded samples.
     loop_params = params
@@ -116,7 +121,7 @@ def run(
 
 def loop_program(treedef, n_params: int, present, *, signals_in_loop: bool, road_feel, feel_law=None,
                  n, decimation,
-                 integrator: AbstractIntegrator, observer, progress) -> ScanProgram:
+                 integrator: AbstractIntegrator, observer, progress, fade_in: bool = True) -> ScanProgram:
     """The time loop as a `ScanProgram` (`_engine/autodiff.py`): its constants from the leaves
     (the parameters, the traces present and the integrator's constants, such as the
     discretisation), the carry at rest, one output interval as the scan's body, and
@@ -133,13 +138,17 @@ def loop_program(treedef, n_params: int, present, *, signals_in_loop: bool, road
         traces = Traces(*(next(extra) if here else None for here in present))
         return dict(p=p, traces=traces, integrator=integrator.constants(p, road_trace=traces.road is not None))
 
+    def params_of(consts):
+        # Without a fade-in the loop reads the constant 0: the window is 1, nothing computed.
+        return consts["p"] if fade_in else without_fade_in(consts["p"])
+
     def advancer(consts):
         p, traces = consts["p"], consts["traces"]
         return integrator.advancer(p, road_trace=traces.road is not None, constants=consts["integrator"])
 
     def steps_of(consts):
         """`(period, observe)` of the loop with these constants (closures built at trace time)."""
-        p, traces = consts["p"], consts["traces"]
+        p, traces = params_of(consts), consts["traces"]
         Ts = p.ctrl_period
         rows = engine_rows(p)
         road_rows = rows.span(*ROAD_ROWS)
@@ -178,7 +187,7 @@ def loop_program(treedef, n_params: int, present, *, signals_in_loop: bool, road
         return period, observe
 
     def init(consts):
-        p, traces = consts["p"], consts["traces"]
+        p, traces = params_of(consts), consts["traces"]
         batch = jnp.shape(p.V)
         _, valid = advancer(consts)
         code0 = jnp.where(valid, jnp.full(batch, Status.OK, jnp.int32), Status.NOT_DISCRETISED)

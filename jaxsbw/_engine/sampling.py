@@ -4,8 +4,10 @@ step is exponential) or sampled traces, and the voltage it computes and holds th
 
 from typing import NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .._model.handwheel import current_command, current_controller
 from .._model.inputs import driver_torque_input, fade_in, handwheel_angle, road_height
@@ -77,11 +79,29 @@ def fade_in_at_sample(t, p: Params):
     (`t < max steer_fade_time`); after that, and with no fade-in at all (the default), the
     window is exactly 1 and its rate 0 without them. In the time loop the trigonometry was a
     third of a step's time (docs/engine.md, "Where the engine's time goes")."""
+    T = p.steer_fade_time
+    shape = jnp.broadcast_shapes(jnp.shape(t), jnp.shape(T))
+    if not isinstance(T, jax.core.Tracer) and not np.any(np.asarray(T) != 0):  # `without_fade_in`
+        return jnp.ones(shape), jnp.zeros(shape)
     if jnp.ndim(t) != 0:
         return fade_in(t, p)
-    shape = jnp.shape(p.steer_fade_time)
     return jax.lax.cond(t < jnp.max(p.steer_fade_time), lambda: fade_in(t, p),
                         lambda: (jnp.ones(shape), jnp.zeros(shape)))
+
+
+def fades_in(params: Params) -> bool:
+    """Whether the loop must evaluate the fade-in window: `False` only where `steer_fade_time`
+    is concrete and zero in every scenario (the default), so that the compiled loop leaves the
+    window out (`without_fade_in`); traced values keep it (`fade_in_at_sample`)."""
+    T = params.steer_fade_time
+    return params.steer_input == "sine" and (isinstance(T, jax.core.Tracer) or bool(np.any(np.asarray(T) != 0)))
+
+
+def without_fade_in(params: Params) -> Params:
+    """`params` with `steer_fade_time` the constant 0 (s), for a loop compiled where
+    `fades_in(params)` was `False`: the window is then 1 and its rate 0 exactly, as
+    `fade_in` gives them for a zero fade-in time, with nothing evaluated."""
+    return eqx.tree_at(lambda q: q.steer_fade_time, params, 0.0)
 
 
 def sampled_controller(z, k, p: Params, integrator, traces: Traces = Traces(), unclipped: bool = False):

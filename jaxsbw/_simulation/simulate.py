@@ -13,7 +13,7 @@ from .._engine.blocks import closed_loop_transitions
 from .._engine.integrator import AbstractIntegrator, as_integrator
 from .._engine.loop import run
 from .._engine.observers import TrajectoryObserver
-from .._engine.sampling import Traces
+from .._engine.sampling import Traces, fades_in
 from .._errors import SimulationError, Status
 from .._model.loop import SIGNAL_UNITS, frictionless_loop, params_layout
 from .._model.params import (
@@ -414,7 +414,7 @@ def _feel_box(road_feel: AbstractRoadFeel, batch):
 @eqx.filter_jit
 def _simulate_batch(params: Params, road_feel: AbstractRoadFeel, n: int, dt: float, decimation: int,
                     integrator: AbstractIntegrator, progress: bool, single: bool = False, traces: Traces = Traces(),
-                    check: tuple[str, ...] = (), throw: bool = False) -> Trajectory:
+                    check: tuple[str, ...] = (), throw: bool = False, fade_in: bool = True) -> Trajectory:
     if single:  # one scenario: a batch of one inside the compiled function (no dispatch per leaf)
         params = jax.tree.map(lambda x: jnp.asarray(x)[None], params)
         traces = Traces(*(None if x is None else jnp.asarray(x)[None] for x in traces))
@@ -433,6 +433,7 @@ def _simulate_batch(params: Params, road_feel: AbstractRoadFeel, n: int, dt: flo
         observer=TrajectoryObserver(),
         progress=progress,
         traces=traces,
+        fade_in=fade_in,
     )
     # A NaN signal with the state in bounds (a network's NaN output, say) is a failure too.
     finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v), axis=-1) for v in signals.values()]), axis=0)
@@ -477,7 +478,7 @@ def simulate_batch(params: Params, *, t1, dt=None, steering=None, road=None, roa
     traced = is_traced((params, traces, road_feel))
     try:
         traj = _simulate_batch(params, road_feel, n, dt, decimation, integrator, bool(progress), single,
-                               traces, check, bool(throw) and traced)
+                               traces, check, bool(throw) and traced, fades_in(params))
     except eqx.EquinoxRuntimeError as e:
         reraise_readable(e)
         raise

@@ -26,7 +26,7 @@ from .._engine import blocks as _blocks, metrics as _metrics
 from .._engine.integrator import AbstractIntegrator, as_integrator
 from .._engine.loop import run
 from .._engine.observers import MetricsObserver, TrajectoryObserver
-from .._engine.sampling import Traces
+from .._engine.sampling import Traces, fades_in
 from .._engine.state import within_bounds
 from .._errors import Status
 from .._model.loop import identical_signals
@@ -55,6 +55,7 @@ class SweepOptions(eqx.Module):
     specs: dict = eqx.field(static=True)  # metric name -> (signal, reduction)
     keep: bool = eqx.field(static=True)  # also return every signal
     integrator: AbstractIntegrator
+    fade_in: bool = eqx.field(static=True, default=True)  # some scenario's sine fades in (`fades_in`)
 
 
 def _after_start_possible(specs: dict, t1: float, default: bool) -> dict:
@@ -76,7 +77,7 @@ def _chunk(rows, road_feel, options: SweepOptions):
     params, traces = rows
     observer = TrajectoryObserver() if options.keep else MetricsObserver(options.specs, identical_signals(params))
     observed, status, _ = run(params, n=options.n, decimation=options.decimation, integrator=options.integrator,
-                              road_feel=road_feel, observer=observer, traces=traces)
+                              road_feel=road_feel, observer=observer, traces=traces, fade_in=options.fade_in)
     if not options.keep:
         return observed, status, None
     t = jnp.arange(options.n, dtype=jnp.float64) * (options.decimation * params.ctrl_period)
@@ -244,7 +245,7 @@ def sweep(
         raise ValueError("gradients through a sweep over several processes are not supported; "
                          "pass devices=jax.local_devices()")
     options = SweepOptions(n=n_t, decimation=decimation, specs=specs, keep=bool(keep_trajectories),
-                           integrator=integrator)
+                           integrator=integrator, fade_in=fades_in(params))
     progress = progress and jax.process_index() == 0
     start_time = time.perf_counter()
 
