@@ -522,30 +522,31 @@ def check_params_in_graph(params: "Params", names: tuple[str, ...], traces=(), s
     if not inputs:
         return params, traces
     bads, payloads = [], []
-    for name, value in inputs:
+    if names:
+        # Every parameter at once, as rows of one array with each row's rule by mask: a few
+        # operations over (names, B) rather than a few per parameter (a third of a jitted
+        # simulate's compile time went to the per-parameter form, docs/engine.md).
+        values = jax.lax.stop_gradient(jnp.stack(jnp.broadcast_arrays(*[jnp.asarray(v) for _, v in inputs[:len(names)]])))
+        kinds = np.array([Params.__dataclass_fields__[name].metadata["kind"] for name in names])
+        ok = jnp.isfinite(values)
+        for kind in ("positive", "nonnegative", "friction", "speed"):
+            rows = kinds == kind
+            if rows.any():
+                rule = _RANGES[kind][1](values)
+                ok = ok & (rule | ~rows.reshape((-1,) + (1,) * (values.ndim - 1)))
+        bads.append(~ok)
+        payloads.append(jax.lax.bitcast_convert_type(values.astype(jnp.float32), jnp.uint32).astype(jnp.int64))
+    for _, value in inputs[len(names):]:  # a trace (B, samples): the first non-finite sample and what it is
         value = jax.lax.stop_gradient(value)
-        if name in Params.__dataclass_fields__:
-            kind = Params.__dataclass_fields__[name].metadata["kind"]
-            ok = jnp.isfinite(value)
-            if kind == "positive":
-                ok = ok & (value > 0)
-            elif kind == "nonnegative":
-                ok = ok & (value >= 0)
-            elif kind in ("friction", "speed"):
-                ok = ok & _RANGES[kind][1](value)
-            shown = jax.lax.bitcast_convert_type(value.astype(jnp.float32), jnp.uint32).astype(jnp.int64)
-            bads.append(~ok)
-        else:  # a trace (B, samples): the first non-finite sample and what it is
-            bad = ~jnp.isfinite(value)
-            k = jnp.argmax(bad, axis=-1)
-            at = jnp.take_along_axis(value, k[:, None], axis=-1)[:, 0]
-            sort = jnp.where(jnp.isnan(at), 0, jnp.where(at > 0, 1, 2))
-            shown = (sort << 30 | k).astype(jnp.int64)
-            bads.append(jnp.any(bad, axis=-1))
-        payloads.append(shown)
-    bad = jnp.stack(bads)  # (inputs, B)
+        bad = ~jnp.isfinite(value)
+        k = jnp.argmax(bad, axis=-1)
+        at = jnp.take_along_axis(value, k[:, None], axis=-1)[:, 0]
+        sort = jnp.where(jnp.isnan(at), 0, jnp.where(at > 0, 1, 2))
+        bads.append(jnp.any(bad, axis=-1)[None])
+        payloads.append((sort << 30 | k).astype(jnp.int64)[None])
+    bad = jnp.concatenate(bads)  # (inputs, B)
     first = jnp.argmax(bad, axis=0)  # the first failing input of each scenario
-    payload = jnp.take_along_axis(jnp.stack(payloads), first[None], axis=0)[0]
+    payload = jnp.take_along_axis(jnp.concatenate(payloads), first[None], axis=0)[0]
     failed = jnp.any(bad, axis=0)  # (B,)
     rows = bad.shape[1]
     position = batch_position(bad.astype(jnp.int32)).astype(jnp.int64)  # -1 outside vmap; `bad` is batched if any input is
