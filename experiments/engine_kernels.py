@@ -1,6 +1,6 @@
 """What one step of the sweep's compiled loop costs in kernels: the optimised HLO of one chunk
 (linear tire, sine, default metrics), each `while` loop's trip count and the kernels its body
-runs per iteration (fusions, copies), with their output shapes.
+runs per iteration (fusions, copies, concatenations, conditionals), with their output shapes.
 
     .venv/bin/python experiments/engine_kernels.py [--chunk 128] [--time]
 
@@ -16,7 +16,7 @@ import numpy as np
 
 import jaxsbw
 from jaxsbw._engine.metrics import metric_specs
-from jaxsbw._engine.sampling import Traces
+from jaxsbw._engine.sampling import Traces, fades_in
 from jaxsbw._simulation import sweep as _sweep
 from jaxsbw._simulation.scenarios import batched_params
 
@@ -41,7 +41,7 @@ def main(chunk=128, timed=False, n=10001):
     base = jaxsbw.paper_params("dry")
     params = jax.tree.map(np.asarray, batched_params(base, {"V": jax.numpy.linspace(6.0, 34.0, chunk)}, chunk))
     options = _sweep.SweepOptions(n=n, decimation=1, specs=metric_specs(None), keep=False,
-                                  integrator=jaxsbw.Exponential())
+                                  integrator=jaxsbw.Exponential(), fade_in=fades_in(params))  # as sweep builds it
     mesh = _sweep.mesh_of(None)
     compiled = _sweep._run_chunk.lower((params, Traces()), jaxsbw.Eq48RoadFeel(), options, mesh).compile()
     text = compiled.compiled.as_text()
@@ -53,7 +53,8 @@ def main(chunk=128, timed=False, n=10001):
         trips = trips.group(1) if trips else None
         kernels = []
         for line in blocks.get(body, []):
-            k = re.search(r"(%[\w.\-]+) = (\S+) (fusion|copy|custom-call|dot|while|call)\(", line)
+            k = re.search(r"(%[\w.\-]+) = (\S+) (fusion|copy|concatenate|conditional|custom-call|dot|while|call)\(",
+                          line)
             if k:
                 kernels.append(f"{k.group(3)} -> {k.group(2).split('{')[0]}")
         print(f"while body {body}: trip count {trips or '?'}, {len(kernels)} kernels an iteration")

@@ -3,6 +3,7 @@ files round-trip, gradients match finite differences, sharding and threads equal
 
 import json
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -62,6 +63,63 @@ def test_metrics_equal_simulate_per_scenario(mixed):
         for name, value in metrics_of(traj).items():
             np.testing.assert_allclose(result.metrics[name][i], value, rtol=1e-10, err_msg=f"row {i} {name}")
     assert float(result.metrics["peak_motor_voltage"][2]) == pytest.approx(base.v_max)
+
+
+def _loop_kernels(hlo_text: str, state_shape: str) -> tuple[list[str], list[str]]:
+    """The kernels (fusions, copies, concatenations, conditionals, calls) of the `while` body
+    of optimised HLO text that updates the state (an output of `state_shape`), and every
+    instruction they run (the body's and those of the computations it calls)."""
+    bodies, current = {}, None
+    for line in hlo_text.splitlines():
+        m = re.match(r"^(?:ENTRY )?(%[\w.\-]+) .*\{\s*$", line)
+        if m:
+            current = m.group(1)
+            bodies[current] = []
+        elif line.startswith("}"):
+            current = None
+        elif current:
+            bodies[current].append(line)
+    for line in hlo_text.splitlines():
+        if " while(" in line:
+            body = bodies[re.search(r"body=(%[\w.\-]+)", line).group(1)]
+            kernels = [x for x in body
+                       if re.search(r"= \S+ (fusion|copy|concatenate|conditional|custom-call|dot|call|while)\(", x)]
+            if any(f" = {state_shape}" in x for x in kernels):
+                seen, todo, instructions = set(), list(body), []
+                while todo:
+                    x = todo.pop()
+                    instructions.append(x)
+                    called = re.findall(r"(?:calls|body|condition|to_apply)=(%[\w.\-]+)", x)
+                    for group in re.findall(r"branch_computations=\{([^}]*)\}", x):
+                        called += re.findall(r"%[\w.\-]+", group)
+                    for name in called:
+                        if name not in seen:
+                            seen.add(name)
+                            todo.extend(bodies.get(name, []))
+                return kernels, instructions
+    raise AssertionError("no while body updates the state")
+
+
+def test_a_step_of_the_sweeps_loop_runs_few_kernels(mixed):
+    """A guard on the engine's speed: the dispatch of each kernel a step, not the arithmetic,
+    sets the time loop's cost (docs/engine.md, "Where the engine's time goes"). With the 12
+    default metrics a step was 26 kernels (a kernel per metric: XLA fuses no concatenation of
+    more than 8 arrays) and the fade-in window's trigonometry; now 17."""
+    from jaxsbw._engine.metrics import metric_specs
+    from jaxsbw._engine.sampling import Traces
+    from jaxsbw._simulation import sweep as _sweep
+    from jaxsbw._simulation.scenarios import batched_params
+
+    base, _ = mixed
+    params = jax.tree.map(np.asarray, batched_params(base, ROWS, CHUNK))
+    options = _sweep.SweepOptions(n=1001, decimation=1, specs=metric_specs(None), keep=False,
+                                  integrator=jaxsbw.Exponential(), fade_in=False)  # as the `mixed` sweep's
+    compiled = _sweep._run_chunk.lower((params, Traces()), jaxsbw.Eq48RoadFeel(), options,
+                                       _sweep.mesh_of(None)).compile()
+    kernels, instructions = _loop_kernels(compiled.compiled.as_text(), f"f64[18,{CHUNK}]")
+    assert len(kernels) <= 17, "\n".join(kernels)
+    assert any(re.search(r" multiply\(", x) for x in instructions)  # the fused computations were read
+    assert not any(re.search(r" (sine|cosine)\(", x) for x in instructions)  # no fade-in: no trigonometry
 
 
 @pytest.mark.slow  # two brush-tire programs; tests/test_traces.py compares kept trajectories with simulate by default
