@@ -3,8 +3,16 @@
 runs per iteration (fusions, copies, concatenations, conditionals), with their output shapes.
 
     .venv/bin/python experiments/engine_kernels.py [--chunk 128] [--time]
+    PYTHONPATH=TREE .venv/bin/python experiments/engine_kernels.py --sweep [--like-old]
 
 `--time` also times the chunk (10 s, best of 3) and prints ns per scenario-step.
+
+`--sweep` times `jaxsbw.sweep` (defaults, best of 3) on `experiments/bench_peers.py`'s 256
+saturating sine scenarios of 10 s and prints ms per scenario. It uses only the public API, so
+it also runs against an older checkout (`git worktree add /tmp/old COMMIT`, `PYTHONPATH=/tmp/old`):
+`--like-old` takes the controller and metrics the engine had before anti-windup and the newer
+metrics (`ctrl_antiwindup="none"` where the field exists; the seven metrics of then, the
+motor's peak current with the start), so that every tree computes the same numbers.
 """
 
 import argparse
@@ -15,10 +23,11 @@ import jax
 import numpy as np
 
 import jaxsbw
-from jaxsbw._engine.metrics import metric_specs
-from jaxsbw._engine.sampling import Traces, fades_in
-from jaxsbw._simulation import sweep as _sweep
-from jaxsbw._simulation.scenarios import batched_params
+
+# The default metrics before the metrics of the handwheel side, the saturation and the start
+# transient: what `--like-old` asks of every tree (the peak current then included the start).
+OLD_METRICS = ("peak_feedback_torque", "rms_feedback_torque", "peak_tau_e", "peak_x2", "tracking_rms_error",
+               "peak_motor_voltage")
 
 
 def _computations(text):
@@ -38,6 +47,11 @@ def _computations(text):
 def main(chunk=128, timed=False, n=10001):
     """Print the kernels of one chunk of `chunk` scenarios over `n` samples (10 s by default);
     return the number of `while` loops found."""
+    from jaxsbw._engine.metrics import metric_specs
+    from jaxsbw._engine.sampling import Traces, fades_in
+    from jaxsbw._simulation import sweep as _sweep
+    from jaxsbw._simulation.scenarios import batched_params
+
     base = jaxsbw.paper_params("dry")
     params = jax.tree.map(np.asarray, batched_params(base, {"V": jax.numpy.linspace(6.0, 34.0, chunk)}, chunk))
     options = _sweep.SweepOptions(n=n, decimation=1, specs=metric_specs(None), keep=False,
@@ -73,9 +87,41 @@ def main(chunk=128, timed=False, n=10001):
     return loops
 
 
+def sweep_time(like_old=False, repeats=3, n=256, t1=10.0):
+    """ms per scenario of `jaxsbw.sweep` on `n` saturating sine scenarios of `t1` s (V 6-34 m/s,
+    k2 and Caf at random, seed 0: `experiments/bench_peers.py`'s), the best of `repeats`."""
+    rng = np.random.default_rng(0)
+    base = jaxsbw.paper_params("dry")
+    samples = dict(V=np.linspace(6.0, 34.0, n), k2=rng.uniform(5e3, 2e4, n), Caf=base.Caf * rng.uniform(0.7, 1.3, n))
+    kw = dict(samples=samples, t1=t1, progress=False)
+    if like_old:
+        if hasattr(base, "ctrl_antiwindup"):
+            base = base.replace(ctrl_antiwindup="none")
+        try:
+            from jaxsbw._engine.metrics import METRICS
+        except ImportError:  # the flat layout of older trees
+            from jaxsbw._metrics import METRICS
+        current = "peak_motor_current_incl_start" if "peak_motor_current_incl_start" in METRICS else "peak_motor_current"
+        kw["metrics"] = list(OLD_METRICS) + [current]
+    jaxsbw.sweep(base, **kw)
+    best = np.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        result = jaxsbw.sweep(base, **kw)
+        best = min(best, time.perf_counter() - start)
+    print(f"jaxsbw.sweep, {n} scenarios of {t1:g} s{' (like-old)' if like_old else ''}: {best / n * 1e3:.3f} ms a "
+          f"scenario, {len(result.metrics)} metrics")
+    return best / n
+
+
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--chunk", type=int, default=128)
     parser.add_argument("--time", action="store_true")
+    parser.add_argument("--sweep", action="store_true", help="time jaxsbw.sweep on the 256 sine scenarios")
+    parser.add_argument("--like-old", action="store_true", help="with --sweep: the controller and metrics of old trees")
     a = parser.parse_args()
-    main(a.chunk, a.time)
+    if a.sweep:
+        sweep_time(a.like_old)
+    else:
+        main(a.chunk, a.time)
