@@ -3,9 +3,12 @@
 runs per iteration (fusions, copies, concatenations, conditionals), with their output shapes.
 
     .venv/bin/python experiments/engine_kernels.py [--chunk 128] [--time]
-    PYTHONPATH=TREE .venv/bin/python experiments/engine_kernels.py --sweep [--like-old]
+    PYTHONPATH=TREE .venv/bin/python experiments/engine_kernels.py --sweep [--like-old] | --compile
 
 `--time` also times the chunk (10 s, best of 3) and prints ns per scenario-step.
+
+`--compile` prints the compile times and program sizes of `simulate` under `jax.jit` and of
+one sweep chunk (linear and brush tire); it too runs against older checkouts of this layout.
 
 `--sweep` times `jaxsbw.sweep` (defaults, best of 3) on `experiments/bench_peers.py`'s 256
 saturating sine scenarios of 10 s and prints ms per scenario. It uses only the public API, so
@@ -87,6 +90,47 @@ def main(chunk=128, timed=False, n=10001):
     return loops
 
 
+def compile_times():
+    """Seconds to lower and to compile, and lines of StableHLO and optimised HLO, of three
+    programs: `simulate` under `jax.jit` (t1 = 1 s, so every parameter is traced and checked in
+    the graph), one sweep chunk of the linear tire (128 scenarios, 10 s, default metrics) and
+    one of the brush tire (64 step steers, 5 s)."""
+    import inspect
+
+    from jaxsbw._engine.metrics import metric_specs
+    from jaxsbw._engine.sampling import Traces
+    from jaxsbw._simulation import sweep as _sweep
+    from jaxsbw._simulation.scenarios import batched_params
+
+    def measure(fn, *args):
+        start = time.perf_counter()
+        lowered = fn.lower(*args)
+        middle, cpu = time.perf_counter(), time.process_time()
+        compiled = lowered.compile()
+        end, cpu = time.perf_counter(), time.process_time() - cpu
+        text = getattr(compiled, "compiled", compiled).as_text()
+        # CPU seconds as well: on a loaded machine they move less than the wall clock.
+        return dict(lower_s=round(middle - start, 2), compile_s=round(end - middle, 2), compile_cpu_s=round(cpu, 2),
+                    stablehlo_lines=getattr(lowered, "lowered", lowered).as_text().count("\n"),
+                    hlo_lines=text.count("\n"))
+
+    out = dict(simulate=measure(jax.jit(lambda p: jaxsbw.simulate(p, t1=1.0).feedback_torque),
+                                jaxsbw.paper_params("dry")))
+    for tire, chunk, t1 in (("linear", 128, 10.0), ("brush", 64, 5.0)):
+        base = jaxsbw.paper_params("dry") if tire == "linear" else jaxsbw.paper_params(
+            "dry", tire="brush", steer_input="step", steer_t0=0.5)
+        params = jax.tree.map(np.asarray, batched_params(base, {"V": np.linspace(8.0, 30.0, chunk)}, chunk))
+        kw = dict(n=int(round(t1 / base.ctrl_period)) + 1, decimation=1, specs=metric_specs(None), keep=False,
+                  integrator=jaxsbw.Exponential())
+        if "fade_in" in inspect.signature(_sweep.SweepOptions).parameters:
+            kw["fade_in"] = False  # as sweep builds it for these scenarios
+        out[f"sweep chunk, {tire}"] = measure(_sweep._run_chunk, (params, Traces()), jaxsbw.Eq48RoadFeel(),
+                                              _sweep.SweepOptions(**kw), _sweep.mesh_of(None))
+    for name, figures in out.items():
+        print(f"{name}: " + ", ".join(f"{k} {v}" for k, v in figures.items()))
+    return out
+
+
 def sweep_time(like_old=False, repeats=3, n=256, t1=10.0):
     """ms per scenario of `jaxsbw.sweep` on `n` saturating sine scenarios of `t1` s (V 6-34 m/s,
     k2 and Caf at random, seed 0: `experiments/bench_peers.py`'s), the best of `repeats`."""
@@ -120,8 +164,11 @@ if __name__ == "__main__":
     parser.add_argument("--time", action="store_true")
     parser.add_argument("--sweep", action="store_true", help="time jaxsbw.sweep on the 256 sine scenarios")
     parser.add_argument("--like-old", action="store_true", help="with --sweep: the controller and metrics of old trees")
+    parser.add_argument("--compile", action="store_true", help="compile times of simulate and two sweep chunks")
     a = parser.parse_args()
-    if a.sweep:
+    if a.compile:
+        compile_times()
+    elif a.sweep:
         sweep_time(a.like_old)
     else:
         main(a.chunk, a.time)
