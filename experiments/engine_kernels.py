@@ -141,11 +141,9 @@ def sweep_time(like_old=False, repeats=3, n=256, t1=10.0):
     if like_old:
         if hasattr(base, "ctrl_antiwindup"):
             base = base.replace(ctrl_antiwindup="none")
-        try:
-            from jaxsbw._engine.metrics import METRICS
-        except ImportError:  # the flat layout of older trees
-            from jaxsbw._metrics import METRICS
-        current = "peak_motor_current_incl_start" if "peak_motor_current_incl_start" in METRICS else "peak_motor_current"
+        # The public table, in every tree: the peak current with the start has its own name now.
+        current = ("peak_motor_current_incl_start" if "peak_motor_current_incl_start" in jaxsbw.METRICS
+                   else "peak_motor_current")
         kw["metrics"] = list(OLD_METRICS) + [current]
     jaxsbw.sweep(base, **kw)
     best = np.inf
