@@ -14,9 +14,8 @@ import resource
 import subprocess
 import sys
 
-import equinox as eqx
 import jax
-import jax.numpy as jnp
+from _load import sibling
 
 import jaxsbw
 from jaxsbw._engine import autodiff
@@ -26,11 +25,7 @@ def measure(what: str, t1: float) -> dict:
     """Compile and run one program (`"forward"` or `"grad"`) in this process: XLA's planned
     bytes and this process's peak resident set after the run (MiB)."""
     p0 = jaxsbw.paper_params("dry", V=18.0)
-    dyn, static = eqx.partition(p0, eqx.is_inexact_array)
-
-    def loss(d):
-        return jnp.mean(jaxsbw.simulate(eqx.combine(d, static), t1=t1).feedback_torque ** 2)
-
+    loss, dyn = sibling("bench_adjoint").loss_of(t1)
     fn = jax.jit(loss if what == "forward" else jax.grad(loss))
     compiled = fn.lower(dyn).compile()
     m = compiled.memory_analysis()
@@ -44,14 +39,19 @@ def measure(what: str, t1: float) -> dict:
                 store_limit_mib=autodiff.ADJOINT_STORE_BYTES / 2**20)
 
 
-def main(t1=10.0, what=("forward", "grad")):
+def main(t1=10.0, what=("forward", "grad"), in_process=False):
+    """Measure each program of `what` in a fresh process (`in_process`: in this one, a test's
+    size: the planned bytes are the same, the peak resident set is this process's); print and
+    return the rows."""
     rows = []
-    for w in what:
+    for w in what if not in_process else ():
         # The child imports what this process imports (the same jaxsbw).
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
         out = subprocess.run([sys.executable, __file__, "--t1", str(t1), "--what", w, "--child"], check=True,
                              capture_output=True, text=True, env=env)
         rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
+    if in_process:
+        rows = [measure(w, t1) for w in what]
     print(json.dumps(dict(rows=rows, load_average=os.getloadavg()), indent=1))
     return rows
 

@@ -41,13 +41,22 @@ def _best(fns, repeats):
     return best
 
 
-def main(*, t1=10.0, lanes=(autodiff.ADJOINT_SEGMENT_LANES,), store_bytes=autodiff.ADJOINT_STORE_BYTES, repeats=5,
-         jvp=False):
+def loss_of(t1):
+    """`(loss, leaves)`: the mean square feedback torque of a `t1`-s `simulate` at 18 m/s as a
+    function of every float leaf of `Params`, and those leaves' values (experiments/adjoint_memory.py
+    measures the same loss, so that its programs are these)."""
     p0 = jaxsbw.paper_params("dry", V=18.0)
     dyn, static = eqx.partition(p0, eqx.is_inexact_array)
 
     def loss(d):
         return jnp.mean(jaxsbw.simulate(eqx.combine(d, static), t1=t1).feedback_torque ** 2)
+
+    return loss, dyn
+
+
+def main(*, t1=10.0, lanes=(autodiff.ADJOINT_SEGMENT_LANES,), store_bytes=autodiff.ADJOINT_STORE_BYTES, repeats=5,
+         jvp=False):
+    loss, dyn = loss_of(t1)
 
     rows = {}
     saved = autodiff.ADJOINT_SEGMENT_LANES, autodiff.ADJOINT_STORE_BYTES

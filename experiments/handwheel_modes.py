@@ -81,31 +81,38 @@ def step(t1, **overrides):
     return float(np.abs(d).max()), float(d[-1]), per_second
 
 
-def main(smoke=False):
-    speeds = (10.0, 40.0) if smoke else SPEEDS
+def main(smoke=False, speeds=None, step_t1=None, drivers=DRIVERS):
+    """Print the four sections; return `{(driver, "without" | "defaults"): least damped mode per
+    speed}` and, under `"step"`, `{label: (peak, final (deg), peak-to-peak per second)}` of the
+    driver-torque step. `smoke`: two speeds and a 2-s step; `speeds`, `step_t1` (s) and
+    `drivers` (sections 2 and 3) override."""
+    speeds = ((10.0, 40.0) if smoke else SPEEDS) if speeds is None else tuple(speeds)
     p = jaxsbw.paper_params("dry", preset="sbw")
     print("1. current loop, column held: eigenvalues", np.round(np.linalg.eigvals(current_loop_held(p)), 4),
           "->", fmt(modes(current_loop_held(p), float(p.ctrl_period))))
     print("\n2. the handwheel side alone (column free, road-feel command 0): oscillatory modes f / zeta, slowest real")
-    for driver in DRIVERS:
+    for driver in drivers:
         for V in (10.0, 40.0):
             print(f"  {driver:6s} V = {V:4.0f}  without active damping: {fmt(handwheel_alone(driver, V, **WITHOUT))}")
             print(f"  {driver:6s} V = {V:4.0f}  defaults (c_ad {0.5 + 0.06 * V:.2f}):    "
                   f"{fmt(handwheel_alone(driver, V))}")
     print("\n3. whole loop (sbw, dry): least damped mode of the handwheel side and its coupling, f (Hz) / zeta")
     out = {}
-    for driver in DRIVERS:
+    for driver in drivers:
         for label, over in (("without", WITHOUT), ("defaults", {})):
             m = coupled(driver, speeds, **over)
             out[driver, label] = m
             cells = "  ".join(f"{V:g}: {f:.2f}/{z:.3f}" for V, (r, f, z, g, lin) in zip(speeds, m))
             print(f"  {driver:6s} {label:8s} {cells}")
     print("\n4. 4 N m driver-torque step at 40 m/s, dry, flat road: handwheel peak, final (deg), p-p per second")
-    t1 = 2.0 if smoke else 8.0
+    t1 = (2.0 if smoke else 8.0) if step_t1 is None else float(step_t1)
+    steps = {}
     for label, over in (("without active damping", WITHOUT), ("without, no voltage limit", dict(WITHOUT, v_max=1e5)),
                         ("defaults", {})):
         peak, final, pp = step(t1, **over)
+        steps[label] = (peak, final, pp)
         print(f"  {label:26s} peak {peak:7.1f}  final {final:6.2f}  p-p {[round(x, 2) for x in pp]}")
+    out["step"] = steps
     return out
 
 

@@ -13,6 +13,8 @@ simulation, and plots the handwheel angle, the front-wheel angle and the feedbac
 """
 
 import argparse
+import contextlib
+import io
 import subprocess
 import sys
 import tempfile
@@ -26,6 +28,7 @@ import numpy as np  # noqa: E402
 from _load import sibling
 
 import jaxsbw  # noqa: E402
+from jaxsbw._cli import main as cli_main  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 TRACE = HERE / "data" / "double_lane_change_100hz.csv"
@@ -62,9 +65,11 @@ def read_csv(path):
     return {h: data[:, i] for i, h in enumerate(header)}
 
 
-def main(out, smoke=False, docs=False, t1=None):
+def main(out, smoke=False, docs=False, t1=None, in_process=False):
     """Run the experiment (`smoke`: 2 s, the trace written into `out`; `t1` overrides the time);
-    return the command's worst difference from the API and the peak torques."""
+    return the command's worst difference from the API and the peak torques. `in_process`: run
+    the command through `jaxsbw`'s entry point in this process (the same code as the installed
+    command, without a fresh process's start; a test's size)."""
     t1 = (2.0 if smoke else 8.0) if t1 is None else float(t1)
     trace_path = TRACE if not smoke else Path(out) / "trace.csv"
     write_trace(trace_path, t1)
@@ -82,7 +87,15 @@ def main(out, smoke=False, docs=False, t1=None):
         shown = trace_path.relative_to(root) if trace_path.is_relative_to(root) else trace_path
         cmd = [sys.executable, "-m", "jaxsbw", "simulate", "--surface", "all", "--t1", str(t1), "--set", f"V={V}",
                "--preset", "tuned", "--steer", str(shown), "--road", "iso8608:C:1", "--out", str(Path(tmp) / "run")]
-        printed = subprocess.run(cmd, check=True, capture_output=True, text=True, cwd=root).stdout
+        if in_process:
+            printed_to = io.StringIO()
+            with contextlib.redirect_stdout(printed_to), contextlib.chdir(root):
+                code = cli_main(cmd[3:])
+            if code != 0:
+                raise RuntimeError(f"jaxsbw {' '.join(cmd[3:])} exited {code}")
+            printed = printed_to.getvalue()
+        else:
+            printed = subprocess.run(cmd, check=True, capture_output=True, text=True, cwd=root).stdout
         note = next(ln for ln in printed.splitlines() if "interpolated" in ln)
         worst = 0.0
         for i, s in enumerate(jaxsbw.SURFACES):

@@ -77,3 +77,18 @@ def test_end_to_end_jacobian_matches_finite_differences(e2e, setup):
         # Central differences of a smooth function at h = 1e-5: truncation ~1e-10 relative.
         np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-7 * np.max(np.abs(fd)))
         assert np.max(np.abs(g)) > 0
+
+
+def test_end_to_end_experiment_at_this_file_s_size(tmp_path):
+    # experiments/end_to_end.py at this file's t1, dt and network, two scenarios and three LM
+    # steps a path: both paths run and are written, the start is the least-squares linear map's
+    # few percent off, and three steps already lower the joint loss.
+    from helpers import load_experiment
+
+    results = load_experiment("end_to_end").main(smoke=True, out=tmp_path, t1=T1, dt=DT, hidden=HIDDEN, steps=3,
+                                                 adam_steps=0, n_scenarios=2)
+    assert (tmp_path / "results.md").is_file() and (tmp_path / "results.json").is_file()
+    e2e = results["end_to_end"]
+    assert max(e2e["initial_relative_rms_torque_error"]) > 0.03
+    assert max(e2e["relative_rms_torque_error"]) < max(e2e["initial_relative_rms_torque_error"])
+    assert np.isfinite(results["two_stage"]["relative_rms_torque_error"]).all()

@@ -42,7 +42,6 @@ def test_controller_tracking_reports_a_stable_loop():
     assert all(0 < r < 1 for r in radii.values()), radii
 
 
-@pytest.mark.slow  # eager vmap's first call compiles op by op (seconds): over the smoke set's budget
 def test_eager_vmap_cost_times_both_ways():
     # The script behind the eager-vmap figure (docs/engine.md): 2 scenarios, 0.01 s, one repeat.
     results = load_experiment("eager_vmap_cost").main(cases=((0.01, 1),), n=2)
@@ -55,16 +54,6 @@ def test_engine_kernels_lists_the_time_loop():
     assert load_experiment("engine_kernels").main(chunk=2, n=11) >= 1
 
 
-@pytest.mark.slow  # four programs and two transitions: over the smoke set's budget
-def test_relaxation_table_at_one_speed():
-    # One speed, 0.05 s of sine: with the 0.4/0.5 m lengths the default gains' loop grows at
-    # 20 m/s (docs/choices.md), without them it is damped; the fitted lag is sigma_f / V's order.
-    rows = load_experiment("relaxation").main(speeds=(20.0,), t1=0.05)
-    plain, relaxed = rows
-    assert plain["relax"] == (0.0, 0.0) and plain["spectral_radius"] < 1.0 < relaxed["spectral_radius"]
-    assert 0.3 < relaxed["lag_s"] / relaxed["sigma_over_V_s"] < 3.0
-
-
 _SCRIPTS = sorted(p.stem for p in EXPERIMENTS.glob("*.py") if not p.stem.startswith("_"))
 _LIBRARIES = ("peers", "fast_peers")  # imported by the other scripts; no main of their own
 
@@ -72,42 +61,40 @@ _LIBRARIES = ("peers", "fast_peers")  # imported by the other scripts; no main o
 # programs it shares (the same t1, grid and structure), so that it costs little more than its
 # own run time.
 DEFAULT_SMOKE = {
+    "adjoint_memory": "test_engine.py::test_adjoint_experiments_time_and_size_the_gradient",
     "bad_inputs": "test_experiments_default.py::test_bad_inputs_each_give_a_one_line_error",
+    "bench_adjoint": "test_engine.py::test_adjoint_experiments_time_and_size_the_gradient",
     "bench_chunks": "test_sweep.py::test_bench_chunks_experiment_tables_one_chunk",
     "controller_design": "test_controller.py::test_controller_design_experiment_at_one_speed",
     "controller_latency": "test_controller_rt.py::test_controller_latency_experiment_at_a_tiny_size",
     "controller_tracking": "test_experiments_default.py::test_controller_tracking_reports_a_stable_loop",
+    "eager_vmap_cost": "test_experiments_default.py::test_eager_vmap_cost_times_both_ways",
+    "end_to_end": "test_end_to_end.py::test_end_to_end_experiment_at_this_file_s_size",
     "engine_choices": "test_experiments_default.py::test_engine_choices_diffrax_section",
     "engine_kernels": "test_experiments_default.py::test_engine_kernels_lists_the_time_loop",
+    "feel_schedule": "test_schedule.py::test_feel_schedule_experiment_one_target",
+    "fit_convergence": "test_fit.py::test_fit_convergence_experiment_two_steps",
+    "fit_scale_factors": "test_fit.py::test_fit_scale_factors_experiment_recovers_table_1_and_checks_its_gradients",
     "frequency_response": "test_frequency.py::test_frequency_response_experiment_on_one_surface",
+    "friction_substeps": "test_handwheel.py::test_friction_substeps_experiment_error_falls_with_the_substeps",
     "handling_table": "test_handling.py::test_handling_table_experiment_checks_the_table_against_slow_ramps",
+    "handwheel_modes": "test_handwheel_loop.py::test_handwheel_modes_experiment_at_one_speed",
     "iso8608_psd": "test_road.py::test_experiment_smoke",
+    "measured_trace": "test_traces.py::test_measured_trace_experiment_through_the_command",
+    "relaxation": "test_relaxation.py::test_relaxation_experiment_at_one_speed",
     "reproduction_doc": "test_reproduce.py::test_reproduction_doc_experiment_writes_the_page_and_its_figures",
+    "saturating_blocks": "test_sweep.py::test_saturating_blocks_experiment_at_the_block_start_test_s_size",
     "step_steer": "test_step.py::test_experiment_at_a_tiny_size",
     "sysid": "test_sysid.py::test_sysid_experiment_at_the_default_tests_size",
+    "tires_and_feel": "test_feel.py::test_tires_and_feel_experiment_at_the_weave_s_length",
     "train_mlp": "test_mlp.py::test_train_mlp_experiment_defaults_on_a_linear_law",
 }
 # The scripts whose smallest run costs more than the default run can give one test (a few
 # seconds): each has a smoke run in `-m slow`, and the default run covers its subject otherwise.
 SLOW_SMOKE = {
-    "adjoint_memory": "two processes each compile a program, one of them the adjoint's reverse pass",
-    "bench_adjoint": "clears JAX's caches and compiles the adjoint's gradient (tens of seconds); tests/test_engine.py's adjoint "
-                     "tests are -m slow too",
     "bench_peers": "compiles the Numba peers; tests/test_fast_peers.py checks their right-hand side by default",
     "bench_simulate": "a fresh process and six gradient programs; tests/test_engine.py checks the accuracy",
     "bench_sweep": "the GEMM peak, scipy and the adaptive references; tests/test_sweep.py checks the sweep",
-    "eager_vmap_cost": "eager vmap compiles op by op; the figure is a timing",
-    "end_to_end": "Levenberg-Marquardt through the loop; tests/test_end_to_end.py runs its pieces by default",
-    "feel_schedule": "tune_feel's loop over the knots compiles; tests/test_schedule.py checks schedules by default",
-    "handwheel_modes": "the handwheel side's transitions and simulations at two speeds compile (tens of seconds)",
-    "fit_convergence": "the feel fit over three surfaces compiles for about 20 s; tests/test_fit.py fits by default",
-    "fit_scale_factors": "the feel fit and the gradient costs; tests/test_fit.py checks recovery and gradients",
-    "friction_substeps": "Dopri8 through the handwheel side; tests/test_handwheel.py checks friction by default",
-    "measured_trace": "runs the command line in a fresh process; tests/test_traces.py checks traces by default",
-    "saturating_blocks": "the sweep's chunk, the block-start path and the switch pass compile (20-40 s); "
-                         "tests/test_sweep.py checks the block-start path by default",
-    "relaxation": "four programs and two transitions; tests/test_relaxation.py checks relaxation by default",
-    "tires_and_feel": "the brush and linear weaves; tests/test_feel.py checks the feel metrics by default",
 }
 
 

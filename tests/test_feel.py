@@ -126,3 +126,19 @@ def test_tires_and_feel_experiment_smoke(tmp_path):
     # and on ice the same input saturates the tires at 0.1 g.
     assert m["wet/brush"]["torque_gradient_0p1g"] < m["dry/brush"]["torque_gradient_0p1g"]
     assert m["icy/brush"]["ay_peak"] == pytest.approx(0.1 * G, rel=0.01)
+
+
+def test_tires_and_feel_experiment_at_the_weave_s_length(tmp_path):
+    # experiments/tires_and_feel.py without its tuning, at the weave's own length (the linear
+    # tire's weave is test_weave_reaches_about_0p2g_and_feel_metrics_on_dry's program).
+    from helpers import load_experiment
+
+    result = load_experiment("tires_and_feel").main(out=str(tmp_path), smoke=True, t1=jaxsbw.WEAVE_T1, t_start=5.0)
+    assert (tmp_path / "aligning_moment.png").is_file() and (tmp_path / "feel_loop.png").is_file()
+    m = result["feel_metrics"]
+    # Less friction, less aligning torque: the brush tire's loop is lower on wet than on dry,
+    # and on ice the same input saturates the tires at 0.1 g.
+    assert m["wet/brush"]["torque_gradient_0p1g"] < m["dry/brush"]["torque_gradient_0p1g"]
+    assert m["icy/brush"]["ay_peak"] == pytest.approx(0.1 * G, rel=0.01)
+    # The linear tire's metrics are the weave test's: its slope the same at 0 g and 0.1 g.
+    assert m["dry/linear"]["torque_gradient_0p1g"] == pytest.approx(m["dry/linear"]["torque_gradient_0g"], rel=1e-3)

@@ -25,7 +25,7 @@ def table_1_torque():
     return np.asarray(jaxsbw.simulate_factors(TABLE_1, t1=T1, dt=DT).feedback_torque)
 
 
-# Slow (about 19 s); test_grad_through_solve_matches_finite_differences and
+# Slow (about 19 s); test_fit_scale_factors_experiment_recovers_table_1_and_checks_its_gradients and
 # test_tuned_preset_meets_the_feel keep the fit covered by default.
 @pytest.mark.slow
 def test_recovery_from_factors_off_by_two(table_1_torque):
@@ -100,6 +100,10 @@ def _central_difference(f, x, rel_step=1e-4):
     return g
 
 
+# Slow: test_fit_scale_factors_experiment_recovers_table_1_and_checks_its_gradients runs the same
+# check (jax.grad of make_fit_loss against central differences, both targets, the same points,
+# 1e-5, every component nonzero) through experiments/fit_scale_factors.py in the default run.
+@pytest.mark.slow
 @pytest.mark.parametrize("target", ["torque", "feel"])
 def test_grad_through_solve_matches_finite_differences(target, table_1_torque):
     loss, _ = make_fit_loss(table_1_torque if target == "torque" else "feel", t1=T1, dt=DT)
@@ -262,3 +266,31 @@ def test_the_feel_fit_at_motorway_speed_converges_on_its_kinked_minimum():
     report = jaxsbw.default_feel().report(*(lambda t: (t.feedback_torque, t))(
         jaxsbw.simulate_factors(fit.scale_factors, t1=10.0, dt=0.01, V=V)), fit.surfaces)
     assert report["dry"]["peak_torque"] > 5.0 and report["wet"]["below_previous"] and report["icy"]["below_previous"]
+
+
+def test_fit_scale_factors_experiment_recovers_table_1_and_checks_its_gradients():
+    # experiments/fit_scale_factors.py's recovery and gradient check (docs/tuning.md) on this
+    # file's grid: the fit is test_cli_fit_writes_factors_history_and_plot's program, the
+    # gradients those of test_grad_through_solve_matches_finite_differences (slow; this is its
+    # default-run cover).
+    from helpers import load_experiment
+
+    experiment = load_experiment("fit_scale_factors")
+    rec = experiment.recovery(T1, DT)
+    assert rec["max_relative_error_vs_table_1"] < 1e-6 and rec["max_relative_difference_fit_vs_closed_form"] < 1e-6
+    assert rec["iterations"] >= 1 and rec["history"][0] > 0.5
+    # jax.grad through the solve against central differences, for the torque target and the
+    # feel objective (its band and order penalties active at the experiment's point).
+    for name, check in experiment.gradient_check(T1, DT).items():
+        assert check["max_relative_error"] < 1e-5, (name, check["max_relative_error"])
+        assert np.all(np.asarray(check["grad"]) != 0), name
+
+
+def test_fit_convergence_experiment_two_steps():
+    # experiments/fit_convergence.py (docs/tuning.md's motorway fit) on this file's grid and
+    # two steps: the loss falls, and the fit says it stopped on max_steps.
+    from helpers import load_experiment
+
+    fit = load_experiment("fit_convergence").main(max_steps=2, t1=T1, dt=DT)
+    assert fit.stop_reason == "max_steps" and not fit.converged
+    assert len(fit.history) == 3 and fit.history[-1] < fit.history[0]

@@ -269,7 +269,6 @@ def test_cli_takes_a_driver_torque_trace_with_its_units(tmp_path, capsys):
     assert "--steering-torque" in capsys.readouterr().err
 
 
-@pytest.mark.slow  # Dopri8 at rtol 1e-11 through the handwheel side and friction compiles for about 10 s alone
 def test_friction_substeps_experiment_error_falls_with_the_substeps():
     # experiments/friction_substeps.py (docs/engine.md, "Friction") on its first case over
     # 0.05 s: against Dopri8, four substeps are far more accurate than two.

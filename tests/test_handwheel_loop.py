@@ -257,3 +257,20 @@ def test_gradients_through_a_short_simulation_match_central_differences():
         fd = (float(loss(x0 + e)) - float(loss(x0 - e))) / (2 * h)
         assert grad[i] == pytest.approx(fd, rel=1e-5, abs=1e-10), name
         assert fd != 0, name
+
+
+def test_handwheel_modes_experiment_at_one_speed():
+    # experiments/handwheel_modes.py (docs/choices.md, "The handwheel side's damping") hands off
+    # at 40 m/s and a 1-s step: without the active damping the coupled mode is the 1.36 Hz one
+    # of test_the_handwheel_mode_and_its_warning, with it damped beyond 0.3; the step with the
+    # damping peaks below the undamped one.
+    from helpers import load_experiment
+
+    out = load_experiment("handwheel_modes").main(speeds=(40.0,), step_t1=1.0, drivers=("torque",))
+    (_, f_without, zeta_without, _, _), = out["torque", "without"]
+    (_, _, zeta_with, _, _), = out["torque", "defaults"]
+    assert f_without == pytest.approx(1.36, abs=0.01) and zeta_without == pytest.approx(0.057, abs=0.001)
+    assert zeta_with > 0.3
+    steps = out["step"]
+    assert set(steps) == {"without active damping", "without, no voltage limit", "defaults"}
+    assert 0 < steps["defaults"][0] < steps["without active damping"][0]

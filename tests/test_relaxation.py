@@ -204,3 +204,15 @@ def test_bad_relaxation_settings_are_refused_by_name():
         jaxsbw.paper_params("dry", relax_f=0.3, relaxation=False)
     with pytest.raises(ValueError, match="relax_f=-0.1"):
         jaxsbw.paper_params("dry", relax_f=-0.1)
+
+
+def test_relaxation_experiment_at_one_speed():
+    # experiments/relaxation.py (docs/choices.md's relaxation table) at one speed over this
+    # file's 0.3 s: with the 0.4/0.5 m lengths the default gains' loop grows at 20 m/s, without
+    # them it is damped; the fitted lag is sigma_f / V's order.
+    from helpers import load_experiment
+
+    plain, relaxed = load_experiment("relaxation").main(speeds=(20.0,), t1=0.3)
+    assert plain["relax"] == (0.0, 0.0) and plain["spectral_radius"] < 1.0 < relaxed["spectral_radius"]
+    assert 0.3 < relaxed["lag_s"] / relaxed["sigma_over_V_s"] < 3.0
+    assert plain["message"] and 0.0 <= plain["saturated_fraction"] <= 1.0 and plain["peak_error_pct"] > 0

@@ -205,8 +205,6 @@ def test_a_network_with_the_speed_learns_a_schedule_that_one_without_cannot():
     assert float(np.max(np.abs(np.asarray(net.road_feel_current - eq48.road_feel_current)))) < 0.1 * scale
 
 
-@pytest.mark.slow  # tune_feel's Gauss-Newton loop over the knots compiles for about 6 s (the file's default tests
-# check the schedule through steady_state_handling and simulate)
 def test_feel_schedule_experiment_one_target():
     # experiments/feel_schedule.py (docs/tuning.md, "Feel across speed") for its constant
     # target with the monotone cubic: the tuned gradient is the target at every knot.

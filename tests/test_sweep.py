@@ -669,3 +669,16 @@ def test_handwheel_torque_metrics_equal_simulate():
         # The driver's own torque: the sine's largest sample.
         assert peaks[0] == pytest.approx(2.0 * np.max(np.abs(np.sin(6 * np.pi * np.asarray(traj.t)))), rel=1e-12)
         assert len({round(float(x), 6) for x in peaks}) == 3
+
+
+def test_saturating_blocks_experiment_at_the_block_start_test_s_size():
+    # experiments/saturating_blocks.py (docs/engine.md) on 8 scenarios of 0.6 s in chunks of
+    # 2, the shapes of test_block_start_path_equals_the_engine: the block-start path's metrics
+    # are the step loop's, the sweep crosses the voltage limit, every part is timed.
+    from helpers import load_experiment
+
+    r = load_experiment("saturating_blocks").main(L=16, repeats=1, t1=0.6, n_scenarios=8, chunk=2)
+    assert r["block_start_rel_diff_to_step_loop"] < 1e-9
+    assert r["saturating_scenarios"] > 0 and r["switches_max"] > 0
+    assert r["blocks_mean"] >= r["blocks_without_switches"]  # a switch only ever adds blocks
+    assert all(v > 0 for v in r["ns_per_scenario_sample"].values())

@@ -18,7 +18,7 @@ def _measured(name, noise=0.0, seed=0):
     return clean + sigma * np.random.default_rng(seed).standard_normal(clean.shape), sigma
 
 
-# All slow (about 20 s each); test_noisy_k2_error_is_within_its_standard_error identifies k2 by default.
+# All slow (about 20 s each); test_sysid_experiment_at_the_default_tests_size identifies k2 by default.
 @pytest.mark.parametrize("name", [pytest.param("k2", marks=pytest.mark.slow), pytest.param("Caf", marks=pytest.mark.slow), pytest.param("Cf", marks=pytest.mark.slow)])
 def test_recovers_the_truth_without_noise(name):
     measured, _ = _measured(name)
@@ -44,6 +44,9 @@ def test_every_method_identifies_k2(method):
         assert r.stop_reason == "converged" and abs(r.estimate / TRUTH["k2"] - 1) < 1e-8
 
 
+# Slow: test_sysid_experiment_at_the_default_tests_size makes the same noisy identification of k2
+# on this grid (seed 0 where this has seed 1) with the same three checks, in the default run.
+@pytest.mark.slow
 def test_noisy_k2_error_is_within_its_standard_error():
     measured, sigma = _measured("k2", noise=0.05, seed=1)
     r = jaxsbw.identify_parameter("k2", measured, params=jaxsbw.paper_params("dry"), t1=T1, dt=DT)
@@ -87,9 +90,10 @@ def test_bad_arguments():
 
 
 def test_sysid_experiment_at_the_default_tests_size(tmp_path):
-    # experiments/sysid.py for k2 on this file's grid (the identification compiled above), one
-    # noise-free fit and one noisy seed: the truth to rounding, and the noisy estimate within
-    # four standard errors.
+    # experiments/sysid.py for k2 on this file's grid, one noise-free fit and one noisy seed:
+    # the truth to rounding, the noisy estimate within four standard errors (seed-fixed; a
+    # biased estimator would miss), and the fit leaves the noise. The default run's
+    # identification of k2 (test_noisy_k2_error_is_within_its_standard_error is slow).
     from helpers import load_experiment
 
     results = load_experiment("sysid").main(out=tmp_path, names=("k2",), noises=(0.0, 0.05), seeds=1,
@@ -98,4 +102,5 @@ def test_sysid_experiment_at_the_default_tests_size(tmp_path):
     assert clean["max_abs_relative_error"] < 1e-8
     assert 0 < noisy["mean_relative_standard_error"] < 0.1
     assert noisy["max_abs_relative_error"] < 4 * noisy["mean_relative_standard_error"]
+    assert noisy["residual_rms_over_noise"] == pytest.approx(1.0, rel=0.2)
     assert (tmp_path / "results.md").read_text().count("| k2 | x2 |") == 2

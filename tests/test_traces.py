@@ -273,3 +273,14 @@ def test_cli_checks_t1_before_reading_a_trace_and_draws_the_road_for_the_grid(tm
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "t1=0.2005 is not allowed" in err and "e.g. 0.2 or 0.201" in err, err
     assert not out.exists()
+
+
+def test_measured_trace_experiment_through_the_command(tmp_path):
+    # experiments/measured_trace.py (docs/inputs.md) over 0.5 s, the command run through its
+    # entry point in this process: the command's CSV equals the API's run to its digits.
+    from helpers import load_experiment
+
+    result = load_experiment("measured_trace").main(str(tmp_path), smoke=True, t1=0.5, in_process=True)
+    assert result["worst"] < 1e-8
+    assert (tmp_path / "measured_trace.png").is_file()
+    assert set(result["peaks"]) == set(jaxsbw.SURFACES) and all(v > 0 for v in result["peaks"].values())
