@@ -150,8 +150,10 @@ def test_training_invariant_to_unit_of_x2(sim_data):
     (x, y), _, _ = sim_data
     x_m = np.array(x, copy=True)
     x_m[:, 0] /= 100.0  # X2 in m instead of cm
-    m_cm, h_cm = jaxsbw.train_mlp(x, y, max_steps=30, patience=30)
-    m_m, h_m = jaxsbw.train_mlp(x_m, y, max_steps=30, patience=30)
+    # Five steps, test_deterministic_for_seed's training (its compiled loop): any step that
+    # depended on the unit would part the two histories.
+    m_cm, h_cm = jaxsbw.train_mlp(x, y, max_steps=5)
+    m_m, h_m = jaxsbw.train_mlp(x_m, y, max_steps=5)
     np.testing.assert_allclose(h_m.train_mse, h_cm.train_mse, rtol=1e-6)
     np.testing.assert_allclose(
         np.asarray(jax.vmap(m_m)(x_m)), np.asarray(jax.vmap(m_cm)(x)), rtol=1e-7, atol=1e-7

@@ -61,11 +61,11 @@ def test_oversteering_bicycle_loses_stability_at_the_critical_speed(lf, lr, Caf,
     assert max_real(0.95 * v_crit) < 0 < max_real(1.05 * v_crit)
 
 
-LOOP_T1 = 1.0
+LOOP_T1 = 1.0  # the paper's run at its controller's grid: the program of conftest's dry_paper_run
 
 
 def _loop(params):
-    traj = jaxsbw.simulate(params, t1=LOOP_T1, dt=0.005)
+    traj = jaxsbw.simulate(params, t1=LOOP_T1)
     return np.stack([traj.delta_fw, traj.tau_e, traj.x2, traj.motor_current])
 
 
@@ -87,7 +87,7 @@ def test_loop_is_linear_below_the_voltage_limit(k, V):
 def test_voltage_limit_breaks_linearity():
     """The check above can fail: with the limit in reach, doubling the input does not double
     the response."""
-    base = jaxsbw.paper_params("dry", road_input="flat", v_max=60.0)
+    base = jaxsbw.paper_params("dry", w_amp=0.0, v_max=60.0)  # no road (the default structure: one program)
     one = _loop(base)
     two = _loop(base.replace(steer_amp=2 * float(base.steer_amp)))
     assert np.max(np.abs(two - 2 * one)) > 1e-3 * np.max(np.abs(two))
@@ -100,6 +100,6 @@ def test_jit_equals_no_jit():
     eager = jaxsbw.plant_vector_field(x, 42.0, road, params)
     jitted = jax.jit(jaxsbw.plant_vector_field)(x, 42.0, road, params)
     np.testing.assert_allclose(jitted, eager, rtol=1e-13)
-    direct = jaxsbw.simulate(params, t1=0.3).tau_e
-    inside_jit = jax.jit(lambda p: jaxsbw.simulate(p, t1=0.3).tau_e)(params)
+    direct = jaxsbw.simulate(params, t1=LOOP_T1).tau_e  # the dry_paper_run program (icy differs in values only)
+    inside_jit = jax.jit(lambda p: jaxsbw.simulate(p, t1=LOOP_T1).tau_e)(params)
     np.testing.assert_allclose(inside_jit, direct, rtol=1e-12, atol=1e-12)

@@ -207,12 +207,13 @@ def test_bad_relaxation_settings_are_refused_by_name():
 
 
 def test_relaxation_experiment_at_one_speed():
-    # experiments/relaxation.py (docs/choices.md's relaxation table) at one speed over this
-    # file's 0.3 s: with the 0.4/0.5 m lengths the default gains' loop grows at 20 m/s, without
-    # them it is damped; the fitted lag is sigma_f / V's order.
+    # experiments/relaxation.py (docs/choices.md's relaxation table) at one speed, its sine over
+    # the paper's 1 s (the plain one is conftest's dry_paper_run program; the lag's step is this
+    # file's): with the 0.4/0.5 m lengths the default gains' loop grows at 20 m/s, without them
+    # it is damped; the fitted lag is sigma_f / V's order.
     from helpers import load_experiment
 
-    plain, relaxed = load_experiment("relaxation").main(speeds=(20.0,), t1=0.3)
+    plain, relaxed = load_experiment("relaxation").main(speeds=(20.0,), t1=1.0)
     assert plain["relax"] == (0.0, 0.0) and plain["spectral_radius"] < 1.0 < relaxed["spectral_radius"]
     assert 0.3 < relaxed["lag_s"] / relaxed["sigma_over_V_s"] < 3.0
     assert plain["message"] and 0.0 <= plain["saturated_fraction"] <= 1.0 and plain["peak_error_pct"] > 0
