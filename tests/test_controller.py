@@ -119,8 +119,7 @@ def test_fade_in_removes_the_start_transient():
 
 
 def test_warnings_flag_saturation_linear_tire_and_slip(dry_paper_run):
-    # test_anti_windup_laws_equal_a_loop_written_here[none]'s program (the preset changes values only).
-    traj = jaxsbw.simulate(jaxsbw.paper_params("dry", preset="tuned", V=34.0, ctrl_antiwindup="none"), t1=1.5)
+    traj = jaxsbw.simulate(jaxsbw.paper_params("dry", preset="tuned", V=34.0, ctrl_antiwindup="none"), t1=2.0)
     assert traj.status == 0
     saturation = [w for w in traj.warnings if "motor voltage at the limit" in w]
     assert len(saturation) == 1
