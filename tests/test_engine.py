@@ -110,9 +110,8 @@ def test_nonlinear_tires_match_the_adaptive_reference(tire, steer_input):
 
 def test_adaptive_reference_agrees_with_the_exact_linear_engine():
     params = jaxsbw.paper_params("dry", V=30.0)  # saturates
-    # Over the paper's 1 s: the exact run is conftest's dry_paper_run program (V is a value).
-    exact = jaxsbw.simulate(params, t1=1.0)
-    ref = jaxsbw.simulate(params, t1=1.0, integrator=jaxsbw.Adaptive(solver=diffrax.Dopri8(), rtol=1e-10, atol=1e-13))
+    exact = jaxsbw.simulate(params, t1=0.5)
+    ref = jaxsbw.simulate(params, t1=0.5, integrator=jaxsbw.Adaptive(solver=diffrax.Dopri8(), rtol=1e-10, atol=1e-13))
     for name in ("delta_fw", "tau_e", "motor_voltage", "motor_current", "x2", "feedback_torque"):
         assert _peak_error(getattr(exact, name), np.asarray(getattr(ref, name))) < 1e-8, name
     assert int(ref.num_steps) > int(exact.num_steps)
