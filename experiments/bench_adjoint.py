@@ -55,7 +55,10 @@ def loss_of(t1):
 
 
 def main(*, t1=10.0, lanes=(autodiff.ADJOINT_SEGMENT_LANES,), store_bytes=autodiff.ADJOINT_STORE_BYTES, repeats=5,
-         jvp=False):
+         jvp=False, memory=False):
+    """Time each setting; print and return the rows. `memory`: also XLA's planned bytes of the
+    two programs timed (`memory_analysis`, of the executables already compiled: nothing more is
+    compiled), as `forward_bytes` and `grad_bytes` (temporaries, outputs, arguments)."""
     loss, dyn = loss_of(t1)
 
     rows = {}
@@ -81,6 +84,11 @@ def main(*, t1=10.0, lanes=(autodiff.ADJOINT_SEGMENT_LANES,), store_bytes=autodi
                               leaves=len(jax.tree.leaves(dyn)))
             if jvp:
                 rows[lane].update(jvp_ms=best["jvp"] * 1e3, jvp_over_forward=best["jvp"] / best["forward"])
+            if memory:
+                for name, fn in (("forward", forward), ("grad", grad)):
+                    m = fn.lower(dyn).compile().memory_analysis()
+                    rows[lane][f"{name}_bytes"] = dict(temp=m.temp_size_in_bytes, output=m.output_size_in_bytes,
+                                                       argument=m.argument_size_in_bytes)
     finally:
         autodiff.ADJOINT_SEGMENT_LANES, autodiff.ADJOINT_STORE_BYTES = saved
     out = dict(t1=t1, store_bytes=store_bytes, rows=rows, load_average=os.getloadavg())

@@ -325,15 +325,16 @@ def test_the_adjoint_recomputing_its_segments_gives_the_same_gradient(monkeypatc
 
 
 def test_adjoint_experiments_time_and_size_the_gradient():
-    # experiments/bench_adjoint.py and experiments/adjoint_memory.py (docs/engine.md) over
-    # 0.05 s, one repeat, in this process: both programs timed, every float leaf; the gradient's
-    # temporaries exceed the forward run's and its stored carries stay under the cap. The two
-    # scripts differentiate the same loss, so the second loads the first's programs.
+    # experiments/adjoint_memory.py (docs/engine.md) in this process over 0.05 s, which runs
+    # experiments/bench_adjoint.py's main on the same loss (one repeat): both programs timed,
+    # every float leaf; the gradient's temporaries exceed the forward run's and its stored
+    # carries stay under the cap. (A program with simulate inside the user's jit is not written
+    # to the persistent cache, so the two scripts share their programs only this way.)
     from helpers import load_experiment
 
-    out = load_experiment("bench_adjoint").main(t1=0.05, repeats=1)
-    (row,) = out["rows"].values()
-    assert row["forward_ms"] > 0 and row["grad_ms"] > 0 and row["leaves"] > 40
     forward, grad = load_experiment("adjoint_memory").main(t1=0.05, in_process=True)
+    row = grad["bench_adjoint"]
+    _, leaves = load_experiment("bench_adjoint").loss_of(0.05)
+    assert row["forward_ms"] > 0 and row["grad_ms"] > 0 and row["leaves"] == len(jax.tree.leaves(leaves)) > 40
     assert grad["temp_mib"] > forward["temp_mib"] > 0
     assert 0 < grad["stored_carries_mib"] < grad["store_limit_mib"]
