@@ -65,6 +65,7 @@ DEFAULT_SMOKE = {
     "bad_inputs": "test_experiments_default.py::test_bad_inputs_each_give_a_one_line_error",
     "bench_adjoint": "test_engine.py::test_adjoint_experiments_time_and_size_the_gradient",
     "bench_chunks": "test_sweep.py::test_bench_chunks_experiment_tables_one_chunk",
+    "bench_sweep": "test_sweep.py::test_bench_sweep_experiment_at_this_file_s_size",
     "controller_design": "test_controller.py::test_controller_design_experiment_at_one_speed",
     "controller_latency": "test_controller_rt.py::test_controller_latency_experiment_at_a_tiny_size",
     "controller_tracking": "test_experiments_default.py::test_controller_tracking_reports_a_stable_loop",
@@ -94,7 +95,6 @@ DEFAULT_SMOKE = {
 SLOW_SMOKE = {
     "bench_peers": "compiles the Numba peers; tests/test_fast_peers.py checks their right-hand side by default",
     "bench_simulate": "a fresh process and six gradient programs; tests/test_engine.py checks the accuracy",
-    "bench_sweep": "the GEMM peak, scipy and the adaptive references; tests/test_sweep.py checks the sweep",
 }
 
 

@@ -391,12 +391,15 @@ def test_cli_bad_input_one_line_and_nothing_written(args, pattern, tmp_path, cap
     assert not out.exists()
 
 
-@pytest.mark.slow  # tests/test_engine.py and the tests above check the same results
-def test_bench_sweep_smoke(tmp_path):
+def test_bench_sweep_experiment_at_this_file_s_size(tmp_path):
+    # experiments/bench_sweep.py (docs/engine.md's sweep table) on 4 sine and 2 brush scenarios
+    # over this file's T1 in chunks of CHUNK (its sine sweep is this file's program), one scipy
+    # run each, the adaptive references over the whole second (the brush step comes at 0.5 s).
     from helpers import load_experiment
 
     bench = load_experiment("bench_sweep")
-    r = bench.main(smoke=True, out=tmp_path, n=4, brush_n=2, t1=0.2, repeats=1, scipy_n=1)
+    r = bench.main(smoke=True, out=tmp_path, n=4, brush_n=2, t1=T1, chunk_size=CHUNK, repeats=1, scipy_n=1,
+                   t1_reference=T1)
     assert (tmp_path / "bench_sweep.md").is_file() and (tmp_path / "bench_sweep.json").is_file()
     assert r["sweep"]["ok"] == r["sweep"]["n"] == 4
     # The NumPy peer runs the same discretisation: equal to rounding. The adaptive reference
