@@ -66,10 +66,13 @@ def rel_err(actual, expected):
 EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
 
 
+@functools.cache
 def load_experiment(name):
     """Load `experiments/<name>.py` (a folder of scripts, not a package) as a module, by the
     folder's own loader (`experiments/_load.py`), with the folder on the path as when a script
-    runs."""
+    runs. Once per process: the tests that load a script share its module, and with it the
+    programs its module-level jitted functions compiled (a program with `simulate` inside a
+    user's jit is not written to the persistent cache, so a fresh module compiles them again)."""
     if str(EXPERIMENTS) not in sys.path:
         sys.path.insert(0, str(EXPERIMENTS))
     return importlib.import_module("_load").sibling(name)
