@@ -41,13 +41,25 @@ def _best(fns, repeats):
     return best
 
 
-def main(*, t1=10.0, lanes=(autodiff.ADJOINT_SEGMENT_LANES,), store_bytes=autodiff.ADJOINT_STORE_BYTES, repeats=5,
-         jvp=False):
+def loss_of(t1):
+    """`(loss, leaves)`: the mean square feedback torque of a `t1`-s `simulate` at 18 m/s as a
+    function of every float leaf of `Params`, and those leaves' values (experiments/adjoint_memory.py
+    measures the same loss, so that its programs are these)."""
     p0 = jaxsbw.paper_params("dry", V=18.0)
     dyn, static = eqx.partition(p0, eqx.is_inexact_array)
 
     def loss(d):
         return jnp.mean(jaxsbw.simulate(eqx.combine(d, static), t1=t1).feedback_torque ** 2)
+
+    return loss, dyn
+
+
+def main(*, t1=10.0, lanes=(autodiff.ADJOINT_SEGMENT_LANES,), store_bytes=autodiff.ADJOINT_STORE_BYTES, repeats=5,
+         jvp=False, memory=False):
+    """Time each setting; print and return the rows. `memory`: also XLA's planned bytes of the
+    two programs timed (`memory_analysis`, of the executables already compiled: nothing more is
+    compiled), as `forward_bytes` and `grad_bytes` (temporaries, outputs, arguments)."""
+    loss, dyn = loss_of(t1)
 
     rows = {}
     saved = autodiff.ADJOINT_SEGMENT_LANES, autodiff.ADJOINT_STORE_BYTES
@@ -72,6 +84,11 @@ def main(*, t1=10.0, lanes=(autodiff.ADJOINT_SEGMENT_LANES,), store_bytes=autodi
                               leaves=len(jax.tree.leaves(dyn)))
             if jvp:
                 rows[lane].update(jvp_ms=best["jvp"] * 1e3, jvp_over_forward=best["jvp"] / best["forward"])
+            if memory:
+                for name, fn in (("forward", forward), ("grad", grad)):
+                    m = fn.lower(dyn).compile().memory_analysis()
+                    rows[lane][f"{name}_bytes"] = dict(temp=m.temp_size_in_bytes, output=m.output_size_in_bytes,
+                                                       argument=m.argument_size_in_bytes)
     finally:
         autodiff.ADJOINT_SEGMENT_LANES, autodiff.ADJOINT_STORE_BYTES = saved
     out = dict(t1=t1, store_bytes=store_bytes, rows=rows, load_average=os.getloadavg())

@@ -449,12 +449,15 @@ def test_cli_bad_input_one_line_and_nothing_written(args, pattern, tmp_path, cap
     assert not out.exists()
 
 
-@pytest.mark.slow  # tests/test_engine.py and the tests above check the same results
-def test_bench_sweep_smoke(tmp_path):
+def test_bench_sweep_experiment_at_this_file_s_size(tmp_path):
+    # experiments/bench_sweep.py (docs/engine.md's sweep table) on 4 sine and 2 brush scenarios
+    # over this file's T1 in chunks of CHUNK (its sine sweep is this file's program), one scipy
+    # run each, the adaptive references over the whole second (the brush step comes at 0.5 s).
     from helpers import load_experiment
 
     bench = load_experiment("bench_sweep")
-    r = bench.main(smoke=True, out=tmp_path, n=4, brush_n=2, t1=0.2, repeats=1, scipy_n=1)
+    r = bench.main(smoke=True, out=tmp_path, n=4, brush_n=2, t1=T1, chunk_size=CHUNK, repeats=1, scipy_n=1,
+                   t1_reference=T1)
     assert (tmp_path / "bench_sweep.md").is_file() and (tmp_path / "bench_sweep.json").is_file()
     assert r["sweep"]["ok"] == r["sweep"]["n"] == 4
     # The NumPy peer runs the same discretisation: equal to rounding. The adaptive reference
@@ -727,3 +730,16 @@ def test_handwheel_torque_metrics_equal_simulate():
         # The driver's own torque: the sine's largest sample.
         assert peaks[0] == pytest.approx(2.0 * np.max(np.abs(np.sin(6 * np.pi * np.asarray(traj.t)))), rel=1e-12)
         assert len({round(float(x), 6) for x in peaks}) == 3
+
+
+def test_saturating_blocks_experiment_at_the_block_start_test_s_size():
+    # experiments/saturating_blocks.py (docs/engine.md) on 8 scenarios of 0.6 s in chunks of
+    # 2, the shapes of test_block_start_path_equals_the_engine: the block-start path's metrics
+    # are the step loop's, the sweep crosses the voltage limit, every part is timed.
+    from helpers import load_experiment
+
+    r = load_experiment("saturating_blocks").main(L=16, repeats=1, t1=0.6, n_scenarios=8, chunk=2)
+    assert r["block_start_rel_diff_to_step_loop"] < 1e-9
+    assert r["saturating_scenarios"] > 0 and r["switches_max"] > 0
+    assert r["blocks_mean"] >= r["blocks_without_switches"]  # a switch only ever adds blocks
+    assert all(v > 0 for v in r["ns_per_scenario_sample"].values())
