@@ -37,6 +37,7 @@ from _load import sibling
 
 import jaxsbw
 from jaxsbw._engine.metrics import metric_specs
+from jaxsbw._engine.sampling import fades_in
 from jaxsbw._simulation import sweep as _sweep
 from jaxsbw._simulation.scenarios import batched_params
 
@@ -136,7 +137,7 @@ def main(L=16, repeats=3, t1=10.0, n_scenarios=256, chunk=128):
     sub = {k: v[below] for k, v in samples.items()}
     params = jax.tree.map(np.asarray, batched_params(base, sub, chunk))
     options = _sweep.SweepOptions(n=n, decimation=1, specs=metric_specs(None), keep=False,
-                                  integrator=jaxsbw.Exponential())
+                                  integrator=jaxsbw.Exponential(), fade_in=fades_in(params))  # as sweep builds it
     mesh = _sweep.mesh_of(None)
 
     def step_loop():
