@@ -4,8 +4,10 @@ step is exponential) or sampled traces, and the voltage it computes and holds th
 
 from typing import NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .._model.handwheel import current_command, current_controller
 from .._model.inputs import driver_torque_input, fade_in, handwheel_angle, road_height
@@ -56,7 +58,7 @@ def inputs_at(z, k, p: Params, integrator, traces: Traces):
         rate = (delta_sw - sample_at(traces.steering, jnp.maximum(i - 1, 0))) / p.ctrl_period
     elif p.steer_input == "sine" and integrator.oscillator_inputs:
         # The oscillator carries the sine exactly; the fade-in window multiplies at the sample.
-        window, window_rate = fade_in(t, p)
+        window, window_rate = fade_in_at_sample(t, p)
         sine, cosine = z[rows["steer_sin"]], z[rows["steer_cos"]]
         delta_sw = window * sine
         rate = window * 2 * jnp.pi * p.steer_freq * cosine + window_rate * sine
@@ -69,6 +71,37 @@ def inputs_at(z, k, p: Params, integrator, traces: Traces):
     else:
         w, _ = road_height(t, p)
     return delta_sw, rate, w
+
+
+def fade_in_at_sample(t, p: Params):
+    """`fade_in(t, p)` at one sample time `t` (a scalar, s) of a batch: the same numbers, but
+    the window's cosine and sine are evaluated only while some scenario still fades in
+    (`t < max steer_fade_time`); after that, and with no fade-in at all (the default), the
+    window is exactly 1 and its rate 0 without them. In the time loop the trigonometry was a
+    third of a step's time (docs/engine.md, "Where the engine's time goes")."""
+    T = p.steer_fade_time
+    shape = jnp.broadcast_shapes(jnp.shape(t), jnp.shape(T))
+    if not isinstance(T, jax.core.Tracer) and not np.any(np.asarray(T) != 0):  # `without_fade_in`
+        return jnp.ones(shape), jnp.zeros(shape)
+    if jnp.ndim(t) != 0:
+        return fade_in(t, p)
+    return jax.lax.cond(t < jnp.max(p.steer_fade_time), lambda: fade_in(t, p),
+                        lambda: (jnp.ones(shape), jnp.zeros(shape)))
+
+
+def fades_in(params: Params) -> bool:
+    """Whether the loop must evaluate the fade-in window: `False` only where `steer_fade_time`
+    is concrete and zero in every scenario (the default), so that the compiled loop leaves the
+    window out (`without_fade_in`); traced values keep it (`fade_in_at_sample`)."""
+    T = params.steer_fade_time
+    return params.steer_input == "sine" and (isinstance(T, jax.core.Tracer) or bool(np.any(np.asarray(T) != 0)))
+
+
+def without_fade_in(params: Params) -> Params:
+    """`params` with `steer_fade_time` the constant 0 (s), for a loop compiled where
+    `fades_in(params)` was `False`: the window is then 1 and its rate 0 exactly, as
+    `fade_in` gives them for a zero fade-in time, with nothing evaluated."""
+    return eqx.tree_at(lambda q: q.steer_fade_time, params, 0.0)
 
 
 def sampled_controller(z, k, p: Params, integrator, traces: Traces = Traces(), unclipped: bool = False):

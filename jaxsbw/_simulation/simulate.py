@@ -13,7 +13,7 @@ from .._engine.blocks import closed_loop_transitions
 from .._engine.integrator import AbstractIntegrator, as_integrator
 from .._engine.loop import run
 from .._engine.observers import TrajectoryObserver
-from .._engine.sampling import Traces
+from .._engine.sampling import Traces, fades_in
 from .._errors import SimulationError, Status
 from .._model.loop import SIGNAL_UNITS, frictionless_loop, params_layout
 from .._model.params import (
@@ -412,7 +412,7 @@ def _feel_box(road_feel: AbstractRoadFeel, batch):
 
 def _simulate_batch_body(params: Params, road_feel: AbstractRoadFeel, traces: Traces, n: int, dt: float,
                          decimation: int, integrator: AbstractIntegrator, progress: bool, single: bool = False,
-                         check: tuple[str, ...] = (), throw: bool = False) -> Trajectory:
+                         check: tuple[str, ...] = (), throw: bool = False, fade_in: bool = True) -> Trajectory:
     if single:  # one scenario: a batch of one inside the compiled function (no dispatch per leaf)
         params = jax.tree.map(lambda x: jnp.asarray(x)[None], params)
         traces = Traces(*(None if x is None else jnp.asarray(x)[None] for x in traces))
@@ -431,6 +431,7 @@ def _simulate_batch_body(params: Params, road_feel: AbstractRoadFeel, traces: Tr
         observer=TrajectoryObserver(),
         progress=progress,
         traces=traces,
+        fade_in=fade_in,
     )
     # A NaN signal with the state in bounds (a network's NaN output, say) is a failure too.
     finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v), axis=-1) for v in signals.values()]), axis=0)
@@ -476,7 +477,7 @@ def simulate_batch(params: Params, *, t1, dt=None, steering=None, road=None, roa
     # inside the compiled function.
     check = concrete_leaves_checked(params) + tuple(name for name, x in zip(Traces._fields, traces) if is_traced(x))
     traced = is_traced((params, traces, road_feel))
-    static = (n, dt, decimation, integrator, bool(progress), single, check, bool(throw) and traced)
+    static = (n, dt, decimation, integrator, bool(progress), single, check, bool(throw) and traced, fades_in(params))
     try:
         # Inside an eager vmap: one cached jit(vmap) program (eager_vmap.py); else the jitted one.
         traj = eager_vmap.call(_simulate_batch_body, (params, road_feel, traces), static) if traced else None
