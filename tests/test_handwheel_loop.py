@@ -107,6 +107,126 @@ def test_frequency_response_from_the_driver_s_torque_matches_python_control(alon
         jaxsbw.frequency_response(alone, freqs, input="delta_sw")
 
 
+def _ecu_rows(p, omega_c, current, integral, feel):
+    """The ECU's current loop at a sample as rows over a recursion's state and inputs:
+    `(u, I_next)` from the rows of the column rate `omega_c`, the current `current`, the
+    integral before the update `integral` and the road-feel torque `feel` (Eq. 49) at that
+    sample: `e = -(T_fb + c_ad omega_c) / (N Kt) - i`, `u = kp e + ki I + Kt N omega_c`,
+    `I_next = I + Ts e` (the voltage limit removed)."""
+    N, Kt = float(p.fm_gear), float(p.fm_torque_constant)
+    c_ad = float(p.fm_active_damping) + float(p.fm_active_damping_slope) * float(p.V)
+    e = -(feel + c_ad * omega_c) / (N * Kt) - current
+    return float(p.fm_kp) * e + float(p.fm_ki) * integral + Kt * N * omega_c, integral + float(p.ctrl_period) * e
+
+
+def robot_recursion(p):
+    """`(A, B, C, D, n_in)` of the sampled handwheel side with `driver="angle"`, written out
+    here: the robot's angle is the straight line from `theta_k` to `theta_{k+1}` (rate `S_k`
+    held over the period), the column, the motor and the ECU follow it and the road-feel
+    torque `T_fb`. `x = (theta_c, omega_c, i, u, I)`, the inputs
+    `(theta_{k-1}, theta_k, theta_{k+1}, T_fb,k, T_fb,k+1)`, `y = (theta_hw, T_tb, T_robot)`
+    with the robot's torque `J_hw alpha_k + c_hw S_k + T_tb`, `alpha_k` the kink of its line at
+    `t_k`, `(theta_{k+1} - 2 theta_k + theta_{k-1}) / Ts^2`."""
+    f = {k: float(getattr(p, k)) for k in ("hw_inertia", "hw_damping", "tb_stiffness", "tb_damping", "fm_gear",
+                                           "fm_inertia", "fm_damping", "fm_torque_constant", "fm_resistance",
+                                           "fm_inductance")}
+    Ts = float(p.ctrl_period)
+    J, c, k, ctb, N, Jm, cm, Kt, R, L = f.values()
+    # Over the period: (theta, S, theta_c, omega_c, i, u), the angle's rate and the voltage held.
+    M = np.zeros((6, 6))
+    M[0, 1] = 1.0
+    M[2, 3] = 1.0
+    M[3, :] = np.array([k, ctb, -k, -ctb - N**2 * cm, N * Kt, 0]) / (N**2 * Jm)
+    M[4, :] = np.array([0, 0, 0, -Kt * N, -R, 1.0]) / L
+    E = scipy.linalg.expm(M * Ts)[2:5]  # (theta_c, omega_c, i) one period on
+    # As rows over (x | inputs): theta_k, S_k = (theta_{k+1} - theta_k) / Ts.
+    n, n_in = 5, 5
+    row = lambda i: np.eye(n + n_in)[i]  # noqa: E731
+    theta_prev, theta, theta_next, feel, feel_next = (row(n + j) for j in range(n_in))
+    slope = (theta_next - theta) / Ts
+    nxt = [E[j, 0] * theta + E[j, 1] * slope + E[j, 2:5] @ np.stack([row(0), row(1), row(2)]) + E[j, 5] * row(3)
+           for j in range(3)]
+    u, integral = _ecu_rows(p, nxt[1], nxt[2], row(4), feel_next)
+    AB = np.stack(nxt + [u, integral])
+    bar = k * (theta - row(0)) + ctb * (slope - row(1))
+    robot = J * (theta_next - 2 * theta + theta_prev) / Ts**2 + c * slope + bar
+    CD = np.stack([theta, bar, robot])
+    return AB[:, :n], AB[:, n:], CD[:, :n], CD[:, n:], n_in
+
+
+def hands_recursion(p):
+    """`(A, B, C, D, n_in)` of the sampled handwheel side with `driver="hands"` and the feel
+    command at zero, written out here: the arms pull the handwheel towards the intended angle
+    `q`, its straight line from `q_k` to `q_{k+1}`, `T_d = k_arm (q - theta) - c_arm omega`,
+    their inertia added to the handwheel's. `x = (theta, omega, theta_c, omega_c, i, u, I)`,
+    the inputs `(q_k, q_{k+1})`, `y = (theta_hw, T_tb, T_d)`."""
+    f = {k: float(getattr(p, k)) for k in ("hw_inertia", "hw_damping", "tb_stiffness", "tb_damping", "fm_gear",
+                                           "fm_inertia", "fm_damping", "fm_torque_constant", "fm_resistance",
+                                           "fm_inductance", "arm_stiffness", "arm_damping", "arm_inertia")}
+    Ts = float(p.ctrl_period)
+    J, c, k, ctb, N, Jm, cm, Kt, R, L, ka, ca, Ja = f.values()
+    # Over the period: (theta, omega, theta_c, omega_c, i, u, q, Q), the voltage and Q held.
+    M = np.zeros((8, 8))
+    M[0, 1] = 1.0
+    M[1, :] = np.array([-k - ka, -c - ctb - ca, k, ctb, 0, 0, ka, 0]) / (J + Ja)
+    M[2, 3] = 1.0
+    M[3, :] = np.array([k, ctb, -k, -ctb - N**2 * cm, N * Kt, 0, 0, 0]) / (N**2 * Jm)
+    M[4, :] = np.array([0, 0, 0, -Kt * N, -R, 1.0, 0, 0]) / L
+    M[6, 7] = 1.0
+    E = scipy.linalg.expm(M * Ts)[:5]
+    n, n_in = 7, 2
+    row = lambda i: np.eye(n + n_in)[i]  # noqa: E731
+    q, q_next = row(n), row(n + 1)
+    nxt = [E[j, :6] @ np.stack([row(i) for i in range(6)]) + E[j, 6] * q + E[j, 7] * (q_next - q) / Ts
+           for j in range(5)]
+    u, integral = _ecu_rows(p, nxt[3], nxt[4], row(6), 0.0)
+    AB = np.stack(nxt + [u, integral])
+    bar = k * (row(0) - row(2)) + ctb * (row(1) - row(3))
+    CD = np.stack([row(0), bar, ka * (q - row(0)) - ca * row(1)])
+    return AB[:, :n], AB[:, n:], CD[:, :n], CD[:, n:], n_in
+
+
+@pytest.mark.parametrize("driver", ["angle", "hands"])
+def test_frequency_response_of_the_robot_and_the_arms_matches_python_control(driver):
+    """The handwheel angle, the torsion bar's torque and the torque at the hands per radian
+    of the driver's angle (the robot's, or the arms' intended angle), against python-control's
+    response of the recursion written out here. The robot (`"angle"`) runs with the tuned
+    road feel on: the road-wheel loop does not see the handwheel side, so the feel torque's
+    own gain (`feedback_torque`, held to python-control in tests/test_frequency.py) drives the
+    recursion; the arms (`"hands"`) with the feel command at zero, where nothing comes back
+    from the road wheel. At 0.3 Hz the robot holds the feel torque plus the dampers' drag."""
+    if driver == "angle":
+        p = jaxsbw.paper_params("dry", preset="tuned", handwheel="actuator", driver="angle", V=30.0,
+                                fm_active_damping=0.7, fm_active_damping_slope=0.03)
+        A, B, C, D, n_in = robot_recursion(p)
+    else:
+        p = jaxsbw.paper_params("dry", **{**ALONE, "driver": "hands"})
+        A, B, C, D, n_in = hands_recursion(p)
+    freqs = np.array([0.3, 2.0, 15.0, 120.0])
+    names = ("delta_sw", "torsion_bar_torque", "handwheel_torque")
+    got = jaxsbw.frequency_response(p, freqs, input="delta_sw", outputs=names + ("feedback_torque",))
+    z = np.exp(2j * np.pi * freqs * float(p.ctrl_period))
+    H = control.frequency_response(control.ss(A, B, C, D, dt=float(p.ctrl_period)), 2 * np.pi * freqs).complex
+    # Each input's phasor relative to the driver's angle at t_k.
+    if driver == "angle":
+        feel = np.asarray(got["feedback_torque"])
+        assert np.all(np.abs(feel) > 0.1)  # N m/rad: the feel is on
+        phasors = [1 / z, np.ones_like(z), z, feel, z * feel]
+    else:
+        phasors = [np.ones_like(z), z]
+    expected = sum(H[:, j] * phasors[j] for j in range(n_in))
+    for k, name in enumerate(names):
+        np.testing.assert_allclose(np.asarray(got[name]), expected[k], rtol=1e-9, err_msg=name)
+    if driver == "angle":
+        np.testing.assert_array_equal(np.asarray(got["delta_sw"]), 1.0)  # the robot's own angle
+        # Slowly the column follows the handwheel and the current loop the command: the robot
+        # holds the feel torque plus the dampers' drag j omega (c_hw + N^2 c_fm + c_ad), within
+        # the current loop's lag (about 0.03 rad of the feel's phase at 0.3 Hz).
+        drag = float(p.hw_damping) + float(p.fm_gear) ** 2 * float(p.fm_damping) + 0.7 + 0.03 * 30.0
+        slow = feel[0] + 2j * np.pi * freqs[0] * drag
+        assert abs(got["handwheel_torque"][0] - slow) < 0.05 * abs(feel[0])
+
+
 def test_the_handwheel_mode_and_its_warning():
     """Hands off at 40 m/s without the active damping the handwheel's coupling with the car has
     a lightly damped mode (1.36 Hz, damping ratio 0.057, experiments/handwheel_modes.py): its
