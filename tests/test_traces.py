@@ -95,24 +95,46 @@ def test_a_road_trace_of_a_sine_approaches_the_analytic_sine_road():
     assert 1e-8 < error < 1e-4  # close, and not identical: the hold is not the sine
 
 
-# A known gap, kept visible: on this random-walk trace on ice the brush tire's aligning moment
-# with the default step (one ETDRK4 step a period) is off by 1.15e-6 of its peak at t = 0.266 s,
-# just beyond the 1e-6 the engine is held to; two substeps give 1.4e-7 (docs/engine.md).
-_BRUSH_DEFAULT_GAP = pytest.mark.xfail(strict=True, reason="tau_e 1.15e-6 of peak with one step a period")
+def test_a_trace_driving_a_nonlinear_tire_takes_two_substeps_by_default():
+    """The exponential step's substeps for a sampled trace (no compilation; the slow test
+    below holds the result to the adaptive reference): two for a nonlinear tire, the exact
+    step's one for the linear tire, friction's eight with friction, and never a change of
+    substeps the user gave or of the adaptive reference."""
+    from jaxsbw._engine.integrator import TRACE_SUBSTEPS
+
+    brush = jaxsbw.paper_params("icy", tire="brush")
+    default = jaxsbw.Exponential()
+    assert TRACE_SUBSTEPS == 2 and default.for_traces(brush, True) == jaxsbw.Exponential(substeps=2)
+    assert default.for_traces(brush, False) is default  # the analytic inputs: one step a period
+    assert default.for_traces(jaxsbw.paper_params("icy"), True) is default  # linear: exact, one step
+    friction = brush.replace(friction_law="coulomb", rack_friction=20.0)
+    assert default.for_traces(friction, True) == jaxsbw.Exponential(substeps=8)
+    assert jaxsbw.Exponential(substeps=1).for_traces(brush, True) == jaxsbw.Exponential(substeps=1)
+    order2 = jaxsbw.Exponential(order=2).for_traces(brush, True)
+    assert (order2.substeps, order2.order) == (2, 2)
+    adaptive = jaxsbw.Adaptive()
+    assert adaptive.for_traces(brush, True) is adaptive
 
 
 @pytest.mark.slow  # 6 s each; the engine's nonlinear step and the adaptive reference are tested in test_engine.py
-@pytest.mark.parametrize("tire, substeps", [pytest.param("brush", None, marks=_BRUSH_DEFAULT_GAP), ("brush", 2),
-                                            ("magic", None)])
+@pytest.mark.parametrize("tire, substeps", [("brush", None), ("brush", 1), ("magic", None)])
 def test_nonlinear_tires_with_traces_match_the_adaptive_reference(tire, substeps):
+    """A random-walk handwheel and road trace on ice, against Dopri8: by default the exponential
+    step takes `TRACE_SUBSTEPS` = 2 steps a period for a trace, and every signal stays within
+    1e-6 of its peak; one step a period (`substeps=1`, the analytic inputs' default) leaves
+    the brush tire's aligning moment at 1.15e-6, which is why (docs/engine.md)."""
     params = jaxsbw.paper_params("icy", tire=tire, V=20.0)
     n = _n(params, 0.5)
     steering, road = _walk(2, n, 0.1), _walk(3, n, 3e-3)  # well into the nonlinear range on ice
     fast = jaxsbw.simulate(params, t1=0.5, steering=steering, road=road,
                            integrator=jaxsbw.Exponential(substeps=substeps))
     ref = jaxsbw.simulate(params, t1=0.5, steering=steering, road=road, integrator=jaxsbw.Adaptive(rtol=1e-10, atol=1e-13))
-    for name in ("delta_fw", "yaw_rate", "tau_e", "x2", "feedback_torque", "motor_voltage"):
-        assert _peak_error(getattr(fast, name), np.asarray(getattr(ref, name))) < 1e-6, name
+    errors = {name: _peak_error(getattr(fast, name), np.asarray(getattr(ref, name)))
+              for name in ("delta_fw", "yaw_rate", "tau_e", "x2", "feedback_torque", "motor_voltage")}
+    if substeps == 1:  # the gap the default closes, measured
+        assert 1e-6 < max(errors.values()) < 2e-6, errors
+    else:
+        assert max(errors.values()) < 1e-6, errors
 
 
 @pytest.mark.slow  # decimation is checked by default in tests/test_engine.py (test_output_interval_only_decimates)

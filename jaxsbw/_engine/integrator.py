@@ -17,6 +17,7 @@ import numpy as np
 from .._errors import Status
 from .._model.friction import friction_substeps_needed
 from .._model.params import Params
+from .._model.tire import tire_model
 from .adaptive import adaptive_advance
 from .discretisation import (
     ETD_ORDERS,
@@ -26,6 +27,12 @@ from .discretisation import (
     has_forcing,
 )
 from .exponential import exponential_advance
+
+# ETDRK4 steps per period for the nonlinear tires when a sampled trace drives the loop, by
+# measurement (docs/engine.md, "The adaptive reference"): on a random-walk handwheel and road
+# trace on ice at 20 m/s one step a period leaves the brush tire's aligning moment 1.15e-6 of
+# its peak from the adaptive reference, two leave 1.4e-7 (the analytic inputs: 3.6e-8 with one).
+TRACE_SUBSTEPS = 2
 
 
 class AbstractIntegrator(eqx.Module):
@@ -49,6 +56,11 @@ class AbstractIntegrator(eqx.Module):
         integral set to `I_next`, each scenario's status code and the steps taken; `segment`
         `(2, B)` is a road trace's straight line over the period (`None`: the analytic road).
         `valid` `(B,)` is `False` where the integrator cannot be set up for a scenario."""
+
+    def for_traces(self, p: Params, traced: bool) -> "AbstractIntegrator":
+        """The integrator the engine runs for `p` when sampled traces drive the loop
+        (`traced`): itself, unless it needs finer steps for them."""
+        return self
 
     @property
     @abc.abstractmethod
@@ -78,9 +90,10 @@ class Exponential(AbstractIntegrator):
     **Arguments:**
 
     - `substeps`: exponential Runge-Kutta steps per controller period for the nonlinear
-      tires and friction (default `None`: the measured default, 1 for the tires and
-      `FRICTION_SUBSTEPS` = 8 with friction (`_model/friction.py`, docs/engine.md); the linear step, the linear tire's
-      without friction, is exact and takes one).
+      tires and friction (default `None`: the measured default, 1 for the tires, `TRACE_SUBSTEPS`
+      = 2 for them where a sampled trace (`steering=`, `road=`, `steering_torque=`) drives the
+      loop, and `FRICTION_SUBSTEPS` = 8 with friction (`_model/friction.py`, docs/engine.md);
+      the linear step, the linear tire's without friction, is exact and takes one).
     - `order`: 4 (ETDRK4, default) or 2 (ETD2RK), for the nonlinear tires.
     """
 
@@ -100,6 +113,13 @@ class Exponential(AbstractIntegrator):
         # where the friction model says it needs more.
         default = max(NONLINEAR_SUBSTEPS, friction_substeps_needed(p))
         return (default if self.substeps is None else self.substeps) if has_forcing(p) else 1
+
+    def for_traces(self, p: Params, traced: bool) -> "Exponential":
+        # A trace's samples move the nonlinear tires faster than the analytic inputs do: the
+        # measured default for them (`TRACE_SUBSTEPS`), unless substeps were given.
+        if self.substeps is not None or not traced or not tire_model(p.tire).needs_forcing:
+            return self
+        return Exponential(substeps=max(TRACE_SUBSTEPS, friction_substeps_needed(p)), order=self.order)
 
     def constants(self, p: Params, road_trace: bool):
         return discretise(p, self._substeps(p), self.order, road_trace=road_trace)
