@@ -377,3 +377,54 @@ def test_gradients_through_a_short_simulation_match_central_differences():
         fd = (float(loss(x0 + e)) - float(loss(x0 - e))) / (2 * h)
         assert grad[i] == pytest.approx(fd, rel=1e-5, abs=1e-10), name
         assert fd != 0, name
+
+
+# --- `jaxsbw response` with the handwheel side ---------------------------------------------
+
+def test_cli_response_writes_the_handwheel_pairs(tmp_path, capsys):
+    """`jaxsbw response --set handwheel=actuator --set driver=torque`: the driver's torque is
+    the input (the handwheel angle is an output), the torques at the hands and the bar are
+    written and plotted, each column the API's gain (the shapes of the test above: one
+    compiled program)."""
+    from jaxsbw._cli import main
+
+    out = tmp_path / "response"
+    side = ["--set", "handwheel=actuator", "--set", "driver=torque", "--set", "V=30"]
+    argv = ["response", "--surface", "dry", "--preset", "tuned", "--fmin", "0.3", "--fmax", "120", "--points", "4"]
+    assert main(argv + side + ["--out", str(out)]) == 0
+    assert sorted(p.name for p in out.glob("[!.]*")) == ["bode_dry.png", "response_dry.csv"]
+    lines = (out / "response_dry.csv").read_text().splitlines()
+    assert "handwheel=actuator; driver=torque" in lines[0]
+    header = [line for line in lines if not line.startswith("#")][0].split(",")
+    data = np.loadtxt(out / "response_dry.csv", delimiter=",", skiprows=3)
+    p = jaxsbw.paper_params("dry", preset="tuned", handwheel="actuator", driver="torque", V=30.0)
+    freqs = np.geomspace(0.3, 120.0, 4)
+    pairs = {("steering_torque", "delta_sw"): "rad/N m", ("steering_torque", "torsion_bar_torque"): "N m/N m",
+             ("steering_torque", "yaw_rate"): "(rad/s)/N m", ("w", "torsion_bar_torque"): "N m/m",
+             ("w", "delta_sw"): "rad/m"}
+    for (i, o), unit in pairs.items():
+        expected = jaxsbw.frequency_response(p, freqs, input=i, outputs=o)[o]
+        column = f"{i}_to_{o}"
+        got = data[:, header.index(f"{column}_re [{unit}]")] + 1j * data[:, header.index(f"{column}_im [{unit}]")]
+        np.testing.assert_allclose(got, expected, rtol=1e-8, err_msg=column)
+    # The driver's own torque is the input: no trivial pair, and no handwheel-angle input.
+    assert not any(h.startswith(("steering_torque_to_handwheel_torque", "delta_sw_to_")) for h in header)
+    capsys.readouterr()
+
+
+@pytest.mark.parametrize("extra, pattern", [
+    (["--pair", "steering_torque:delta_fw"], "the input steering_torque needs the handwheel side driven by a torque"),
+    (["--pair", "delta_sw:handwheel_torque"], "the output handwheel_torque needs the handwheel side"),
+    (["--pair", "delta_sw:torsion_bar_torque", "--set", "handwheel=actuator", "--set", "driver=torque"],
+     "with driver=torque the driver's input is steering_torque"),
+    (["--pair", "delta_sw"], "--pair 'delta_sw' is not allowed; give INPUT:OUTPUT"),
+    (["--pair", "delta_sw:torque"], "an output from ('delta_fw'"),
+])
+def test_cli_response_refuses_handwheel_pairs_it_cannot_compute(extra, pattern, tmp_path, capsys):
+    from jaxsbw._cli import main
+
+    out = tmp_path / "never"
+    assert main(["response", "--surface", "dry"] + extra + ["--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and pattern in err and "Traceback" not in err, err
+    assert not out.exists()
