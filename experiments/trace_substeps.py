@@ -5,7 +5,8 @@
    and 2 substeps per controller period against diffrax's Dopri8 at rtol 1e-10, driven for
    0.5 s by a random-walk handwheel trace and road trace (low-passed over 25 samples, as
    tests/test_traces.py draws them), for the brush and Magic Formula tires on ice at 20 m/s,
-   wet at 30 m/s and dry at 10 m/s, over several seeds.
+   wet at 30 m/s and dry at 10 m/s, over several seeds; on ice also a road trace alone (the
+   analytic handwheel sine) and a driver's torque trace through the handwheel side.
 2. **Cost**: a brush-tire sweep driven by one handwheel trace (`n` scenarios at 6-34 m/s on
    wet, `t1` s, the default metrics), best of `repeats` calls after the first (compilation),
    with 1 and 2 substeps.
@@ -32,24 +33,44 @@ def walk(seed, n, scale):
     return scale * np.convolve(x, np.ones(25) / 25, mode="same")
 
 
-def accuracy(t1=0.5, tires=("brush", "magic"), cases=CASES, seeds=(2, 10, 20, 30), substeps=(1, 2)):
-    """`{(tire, surface, V, seed, substeps): (worst signal, its error over its peak)}`."""
-    rows = {}
+def runs(tires=("brush", "magic"), cases=CASES, seeds=(2, 10, 20, 30), t1=0.5):
+    """`(label, params, inputs)` of the accuracy table: the handwheel and road traces of
+    tests/test_traces.py on every surface, a road trace alone and a driver's torque trace
+    (`handwheel="actuator"`, `driver="torque"`, `preset="tuned"`) on ice."""
+    out = []
     for tire in tires:
         for surface, V in cases:
             p = jaxsbw.paper_params(surface, tire=tire, V=V)
             n = int(round(t1 / p.ctrl_period)) + 1
             for seed in seeds:
-                inputs = dict(steering=walk(seed, n, 0.1), road=walk(seed + 1, n, 3e-3))
-                ref = jaxsbw.simulate(p, t1=t1, integrator=REFERENCE, **inputs)
-                for m in substeps:
-                    out = jaxsbw.simulate(p, t1=t1, integrator=jaxsbw.Exponential(substeps=m), **inputs)
-                    errs = {k: float(np.max(np.abs(np.asarray(getattr(out, k)) - np.asarray(getattr(ref, k))))
-                                     / np.max(np.abs(np.asarray(getattr(ref, k))))) for k in SIGNALS}
-                    worst = max(errs, key=errs.get)
-                    rows[tire, surface, V, seed, m] = (worst, errs[worst])
-                    print(f"{tire:5s} {surface:4s} {V:4.0f} m/s seed {seed:2d}  {m} substep(s): "
-                          f"{worst} {errs[worst]:.2e}", flush=True)
+                out.append((f"{tire:5s} {surface:4s} {V:2.0f} m/s, handwheel + road, seed {seed:2d}", p,
+                            dict(steering=walk(seed, n, 0.1), road=walk(seed + 1, n, 3e-3))))
+        p = jaxsbw.paper_params("icy", tire=tire, V=20.0)
+        n = int(round(t1 / p.ctrl_period)) + 1
+        for seed in seeds[:2]:
+            out.append((f"{tire:5s} icy  20 m/s, road only,      seed {seed:2d}", p, dict(road=walk(seed + 1, n, 3e-3))))
+        p = jaxsbw.paper_params("icy", tire=tire, V=20.0, preset="tuned", handwheel="actuator", driver="torque")
+        for seed in seeds[:2]:
+            out.append((f"{tire:5s} icy  20 m/s, driver torque,  seed {seed:2d}", p,
+                        dict(steering_torque=walk(seed, n, 1.0))))
+    return out
+
+
+def accuracy(t1=0.5, substeps=(1, 2), **kwargs):
+    """`{label: {substeps: (worst signal, its error over its peak)}}` of `runs(**kwargs)`."""
+    rows = {}
+    for label, p, inputs in runs(t1=t1, **kwargs):
+        ref = jaxsbw.simulate(p, t1=t1, integrator=REFERENCE, **inputs)
+        rows[label] = {}
+        for m in substeps:
+            out = jaxsbw.simulate(p, t1=t1, integrator=jaxsbw.Exponential(substeps=m), **inputs)
+            errs = {}
+            for k in SIGNALS + (("handwheel_torque",) if p.handwheel != "none" else ()):
+                expected = np.asarray(getattr(ref, k))
+                errs[k] = float(np.max(np.abs(np.asarray(getattr(out, k)) - expected)) / np.max(np.abs(expected)))
+            worst = max(errs, key=errs.get)
+            rows[label][m] = (worst, errs[worst])
+        print(label, "  ".join(f"{m} substep(s): {w} {e:.2e}" for m, (w, e) in rows[label].items()), flush=True)
     return rows
 
 

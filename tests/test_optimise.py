@@ -17,6 +17,7 @@ from jaxsbw._fitting.optimise import (
     METHODS,
     STOP_REASONS,
     ConvergenceWarning,
+    Optimisation,
     Stationarity,
     gauss_newton_decrement,
     make_solver,
@@ -321,3 +322,54 @@ def test_a_budget_spent_at_the_round_off_floor_counts_as_converged():
         with pytest.warns(ConvergenceWarning, match="jaxsbw.demo did not converge: it stopped on 'max_steps'"):
             run = solve(_LinearProblem(floor=floor), sgd, y0, max_steps=3)
         assert run.stop_reason == "max_steps" and not run.converged
+
+
+def test_the_fits_through_the_simulation_have_a_relative_round_off_floor():
+    """Every fit through the simulation states its floor (no compilation here): its residuals
+    are relative, so 1e-24 (an RMS relative error of 1e-12) per group of them; `at_round_off`,
+    which `solve` and the schedule's tuning apply, turns a spent budget at or below it into
+    `"round-off"` and leaves every other run alone. The end-to-end check is
+    tests/test_sysid.py::test_a_fit_through_the_simulation_at_round_off_converges_and_one_above_it_warns
+    (slow)."""
+    import dataclasses
+
+    import jaxsbw
+    from jaxsbw._fitting.feel import FeelProblem
+    from jaxsbw._fitting.feel_schedule import _ScheduleProblem
+    from jaxsbw._fitting.identification import IdentificationProblem
+    from jaxsbw._fitting.network_feel import NetworkFeelProblem
+    from jaxsbw._fitting.problem import ROUND_OFF_RMS, at_round_off, relative_loss_floor
+    from jaxsbw._fitting.scale_factors import ScaleFactorProblem
+
+    assert ROUND_OFF_RMS == 1e-12 and relative_loss_floor(3) == pytest.approx(3e-24, rel=1e-15)
+    p = jaxsbw.paper_params("dry")
+    floors = {
+        # one trace of residuals per surface
+        ScaleFactorProblem: dict(base=p, target=jnp.zeros((2, 5)), target_scale=jnp.ones(2), scale=jnp.ones((2, 3)),
+                                 indices=(0, 2), t1=0.04, dt=0.01),
+        # one relative error per metric
+        FeelProblem: dict(base=p, a=p.a, scale=jnp.ones(2), targets=jnp.ones(2), names=("torque_peak", "ay_peak"),
+                          t1=1.0, dt=0.01, t_start=0.5),
+        NetworkFeelProblem: dict(model=None, params=p, y0=jnp.zeros(3), targets=jnp.ones(1), regularisation=0.0,
+                                 names=("torque_peak",), t1=1.0, dt=0.01, t_start=0.5, min_samples=5.0),
+        # one trace of the measured signal
+        IdentificationProblem: dict(params=p, measured=jnp.zeros(5), init=1.0, scale=1.0, name="k2", signal="x2",
+                                    t1=0.04, dt=0.01),
+        # one relative error per figure and knot
+        _ScheduleProblem: dict(base=p, targets=jnp.ones((1, 3)), names=("torque_at_0p1g",), factors=("b",),
+                               speeds=(10.0, 20.0, 30.0), interpolation="linear", smoothness=0.0, regularisation=0.0),
+    }
+    groups = {ScaleFactorProblem: 2, FeelProblem: 2, NetworkFeelProblem: 1, IdentificationProblem: 1,
+              _ScheduleProblem: 3}
+    for cls, fields in floors.items():
+        assert cls(**fields).loss_floor() == pytest.approx(groups[cls] * 1e-24, rel=1e-15), cls.__name__
+    # A budget spent at 1.8e-31 (the dry weave tuning's losses, docs/tires.md), its best iterate the third.
+    loss = np.array([1.07, 1.07, 1.8e-31, 1.9e-31, 1.8e-31])
+    spent = Optimisation(y=jnp.zeros(2), loss=loss, validation_loss=np.full(5, np.nan), wall_time=np.zeros(5),
+                         compile_time=0.0, best_iteration=2, stop_reason="max_steps")
+    assert at_round_off(spent, relative_loss_floor(2)).stop_reason == "round-off"
+    assert at_round_off(spent, relative_loss_floor(2)).converged and not spent.converged
+    for floor in (1.7e-31, None):  # above the floor, or no floor: still spent, and warned about by solve
+        assert at_round_off(spent, floor).stop_reason == "max_steps"
+    for reason in ("converged", "solver failed", "non-finite loss"):  # only a spent budget is reconsidered
+        assert at_round_off(dataclasses.replace(spent, stop_reason=reason), 1.0).stop_reason == reason

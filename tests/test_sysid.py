@@ -1,5 +1,7 @@
 """System identification (docs/tuning.md): k2 from X2, Caf and Cf from tau_e, through the solve."""
 
+import warnings
+
 import jax
 import numpy as np
 import pytest
@@ -51,6 +53,32 @@ def test_noisy_k2_error_is_within_its_standard_error():
     assert 0 < r.standard_error < 0.1 * TRUTH["k2"]
     assert abs(err) < 4 * r.standard_error  # seed-fixed; a biased estimator would miss
     assert r.residual_rms == pytest.approx(sigma, rel=0.2)  # the fit leaves the noise
+
+
+@pytest.mark.slow  # the fit loop compiles anew (about 30 s on two loaded cores); tests/test_optimise.py checks the floors by default
+def test_a_fit_through_the_simulation_at_round_off_converges_and_one_above_it_warns():
+    """`identify_parameter` (relative residuals: the error over the measured signal's RMS)
+    with the solver's own termination test off (`rtol = atol = 0`) and a budget of 6 steps:
+    from 0.1 % off, Gauss-Newton reaches round-off in three or four steps and spends the rest
+    there, which is `"round-off"`, converged, with no warning; on a measurement with 5 % noise
+    the same budget ends far above the floor, `"max_steps"`, with the warning. (One compiled
+    program for both.)"""
+    from jaxsbw._fitting.problem import ROUND_OFF_RMS
+
+    truth, t1, dt = 12000.0, 0.5, 0.01
+    clean = np.asarray(jaxsbw.simulate(jaxsbw.paper_params("dry", k2=truth), t1=t1, dt=dt).x2)
+    kwargs = dict(params=jaxsbw.paper_params("dry"), t1=t1, dt=dt, init=1.001 * truth, max_steps=6, rtol=0.0, atol=0.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        r = jaxsbw.identify_parameter("k2", clean, **kwargs)
+    floor = ROUND_OFF_RMS**2  # one trace of relative residuals
+    assert r.stop_reason == "round-off" and r.converged and len(r.history) == 7
+    assert r.history[0] > 1e6 * floor and r.history.min() <= floor  # it got there, from well above
+    assert abs(r.estimate / truth - 1) < 1e-10
+    noisy = clean + 0.05 * np.sqrt(np.mean(clean**2)) * np.random.default_rng(0).standard_normal(clean.shape)
+    with pytest.warns(jaxsbw.ConvergenceWarning, match="jaxsbw.identify_parameter did not converge: it stopped on 'max_steps'"):
+        r = jaxsbw.identify_parameter("k2", noisy, **kwargs)
+    assert r.stop_reason == "max_steps" and not r.converged and r.history.min() > 1e-4  # (0.05)^2 of noise
 
 
 # Slow: the default run checks jax.grad with respect to k2 against central differences in

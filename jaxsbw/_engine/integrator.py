@@ -28,10 +28,11 @@ from .discretisation import (
 )
 from .exponential import exponential_advance
 
-# ETDRK4 steps per period for the nonlinear tires when a sampled trace drives the loop, by
-# measurement (docs/engine.md, "The adaptive reference"): on a random-walk handwheel and road
-# trace on ice at 20 m/s one step a period leaves the brush tire's aligning moment 1.15e-6 of
-# its peak from the adaptive reference, two leave 1.4e-7 (the analytic inputs: 3.6e-8 with one).
+# ETDRK4 steps per period for the nonlinear tires when a driver's trace (the handwheel angle or
+# torque, sampled) drives the loop, by measurement (docs/engine.md, "The adaptive reference",
+# experiments/trace_substeps.py): on a random-walk handwheel trace on ice at 20 m/s one step a
+# period leaves the brush tire's aligning moment 1.15e-6 of its peak from the adaptive
+# reference, two leave 1.4e-7. A road trace does not drive the tires and takes one.
 TRACE_SUBSTEPS = 2
 
 
@@ -58,8 +59,9 @@ class AbstractIntegrator(eqx.Module):
         `valid` `(B,)` is `False` where the integrator cannot be set up for a scenario."""
 
     def for_traces(self, p: Params, traced: bool) -> "AbstractIntegrator":
-        """The integrator the engine runs for `p` when sampled traces drive the loop
-        (`traced`): itself, unless it needs finer steps for them."""
+        """The integrator the engine runs for `p` when a driver's trace (`steering=` or
+        `steering_torque=`) drives the loop (`traced`): itself, unless it needs finer steps
+        for it."""
         return self
 
     @property
@@ -91,7 +93,7 @@ class Exponential(AbstractIntegrator):
 
     - `substeps`: exponential Runge-Kutta steps per controller period for the nonlinear
       tires and friction (default `None`: the measured default, 1 for the tires, `TRACE_SUBSTEPS`
-      = 2 for them where a sampled trace (`steering=`, `road=`, `steering_torque=`) drives the
+      = 2 for them where a driver's trace (`steering=` or `steering_torque=`) drives the
       loop, and `FRICTION_SUBSTEPS` = 8 with friction (`_model/friction.py`, docs/engine.md);
       the linear step, the linear tire's without friction, is exact and takes one).
     - `order`: 4 (ETDRK4, default) or 2 (ETD2RK), for the nonlinear tires.
@@ -115,8 +117,8 @@ class Exponential(AbstractIntegrator):
         return (default if self.substeps is None else self.substeps) if has_forcing(p) else 1
 
     def for_traces(self, p: Params, traced: bool) -> "Exponential":
-        # A trace's samples move the nonlinear tires faster than the analytic inputs do: the
-        # measured default for them (`TRACE_SUBSTEPS`), unless substeps were given.
+        # A driver's trace moves the nonlinear tires more abruptly than the analytic inputs
+        # do: the measured default for it (`TRACE_SUBSTEPS`), unless substeps were given.
         if self.substeps is not None or not traced or not tire_model(p.tire).needs_forcing:
             return self
         return Exponential(substeps=max(TRACE_SUBSTEPS, friction_substeps_needed(p)), order=self.order)

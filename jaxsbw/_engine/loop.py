@@ -79,7 +79,8 @@ def run(
     **Returns:** `(observed, status (B,) int32, steps (B,) int32)`; `steps` counts controller
     periods (exponential) or accepted diffrax steps (adaptive).
     """
-    integrator = integrator.for_traces(params, any(x is not None for x in traces))
+    # A driver's trace (the handwheel angle or torque) may ask the integrator for finer steps.
+    integrator = integrator.for_traces(params, traces.steering is not None or traces.steering_torque is not None)
     config = dict(n=n, decimation=decimation, integrator=integrator, observer=observer, progress=progress)
     # The signals (and with them the road-feel law) enter the time loop only if the observer
     # reduces them there; otherwise they are evaluated after it, from the recorded samples.

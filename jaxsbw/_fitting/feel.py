@@ -36,7 +36,7 @@ from .feel_schedule import (
     tune_schedule,
 )
 from .optimise import FIT_METHODS, AbstractFitResult, make_solver
-from .problem import AbstractFitProblem, solve
+from .problem import AbstractFitProblem, relative_loss_floor, solve
 from .scale_factors import _basis, simulate_with_factors
 
 G = 9.81  # m/s^2 per g, as the default `Params.g`
@@ -246,6 +246,10 @@ class FeelProblem(AbstractFitProblem):
         m = self.metrics(y * self.scale)
         values = jnp.stack([m[k] for k in self.names])
         return (values - self.targets) / jnp.abs(self.targets)
+
+    def loss_floor(self) -> float:
+        # One relative error per target metric.
+        return relative_loss_floor(len(self.names))
 
 
 class _WeaveAtKnots(eqx.Module):

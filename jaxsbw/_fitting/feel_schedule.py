@@ -26,6 +26,7 @@ from .._model.params import Params, paper_params
 from .._model.schedule import INTERPOLATIONS, FactorSchedule
 from .._simulation.handling import steady_state_handling
 from .optimise import FIT_METHODS, AbstractFitResult, make_solver, optimise, warn_unless_converged
+from .problem import at_round_off, relative_loss_floor
 
 # The steady-state figures a schedule can be tuned to (`jaxsbw.SteadyStateHandling`'s names).
 SCHEDULE_TARGETS: dict[str, str] = dict(
@@ -189,6 +190,11 @@ class _ScheduleProblem(eqx.Module):
             out.append(math.sqrt(self.regularisation) * u.ravel())
         return jnp.concatenate(out)
 
+    def loss_floor(self) -> float:
+        """The round-off floor (`AbstractFitProblem.loss_floor`): one relative error per figure
+        and knot (the smoothness and the pull towards the preset add to the loss)."""
+        return relative_loss_floor((len(self.names) + len(self.weave_names)) * len(self.speeds))
+
 
 def tune_schedule(targets: dict, surface: str = "dry", *, speeds, factors=DEFAULT_FACTORS,
                   interpolation: str = "linear", smoothness: float = DEFAULT_SMOOTHNESS,
@@ -236,6 +242,7 @@ def tune_schedule(targets: dict, surface: str = "dry", *, speeds, factors=DEFAUL
     figures = eqx.filter_jit(problem.all_figures)
     before = np.asarray(figures(u0))
     run = optimise(problem, make_solver(method, rtol=1e-10, atol=1e-12, allowed=FIT_METHODS), u0, max_steps=max_steps)
+    run = at_round_off(run, problem.loss_floor())
     u = run.y
     after = np.asarray(figures(u))
     names = names + weave_names

@@ -25,7 +25,7 @@ from .._model.params import Params
 from .._simulation.simulate import simulate
 from .._simulation.validation import output_grid
 from .optimise import FIT_METHODS, AbstractFitResult, make_solver
-from .problem import AbstractFitProblem, solve
+from .problem import AbstractFitProblem, relative_loss_floor, solve
 
 # Identifiable parameter -> the signal it is identified from by default.
 IDENTIFIABLE: dict[str, str] = dict(k2="x2", Caf="tau_e", Cf="tau_e")
@@ -99,6 +99,10 @@ class IdentificationProblem(AbstractFitProblem):
         # Relative residuals: their sum of squares is the relative mean squared error.
         r = self.simulated(self.theta(y)) - self.measured
         return r / (self.scale * math.sqrt(r.shape[0]))
+
+    def loss_floor(self) -> float:
+        # One trace of relative residuals (the error over the measured signal's RMS).
+        return relative_loss_floor(1)
 
 
 @eqx.filter_jit

@@ -33,7 +33,7 @@ from .._simulation.simulate import simulate
 from .dataset import make_dataset
 from .feel import WEAVE_AY, as_floats, check_feel_targets, feel_metrics, weave_params
 from .optimise import FIT_METHODS, AbstractFitResult, make_solver
-from .problem import AbstractFitProblem, solve
+from .problem import AbstractFitProblem, relative_loss_floor, solve
 from .training import train_mlp
 
 NETWORK_FEEL_T1 = 7.5  # s: one and a half weave periods; the first half is dropped as the start transient
@@ -72,6 +72,11 @@ class NetworkFeelProblem(AbstractFitProblem):
         values = jnp.stack([m[k] for k in self.names])
         errors = (values - self.targets) / jnp.abs(self.targets)
         return jnp.concatenate([errors, self.regularisation * (y - self.y0)])
+
+    def loss_floor(self) -> float:
+        # One relative error per target metric (the weights' pull adds to the loss, so a
+        # regularised tuning reaches the floor only where the weights did not move).
+        return relative_loss_floor(len(self.names))
 
 
 def initial_network(

@@ -49,7 +49,8 @@ STOP_REASONS: tuple[str, ...] = (
     "stationary",  # the loss stopped falling at a first-order stationary point (`Stationarity`)
     "round-off",  # the step budget ran out with the loss at the problem's round-off floor
 )
-# "round-off" is decided after the loop, by `solve` (problem.py), so it has no code here.
+# "round-off" is decided after the loop, by `at_round_off` (problem.py; `solve` and the schedule's
+# tuning call it), so it has no code here.
 _RUNNING, _MAX_STEPS, _TARGET, _PATIENCE, _CONVERGED, _FAILED, _NONFINITE, _STATIONARY = range(len(STOP_REASONS) - 1)
 
 # The stop reasons of a finished fit: the solver's own termination test, the target loss,

@@ -18,6 +18,27 @@ from equinox import AbstractClassVar
 
 from .optimise import Optimisation, optimise, warn_unless_converged
 
+# The RMS relative residual at which a fit has reached round-off: some thousand times float64's
+# epsilon, below what any further step through the simulation can resolve (a fit that meets its
+# targets exactly ends near 1e-15, the engine's own rounding).
+ROUND_OFF_RMS = 1e-12
+
+
+def relative_loss_floor(groups: int) -> float:
+    """The round-off floor (`AbstractFitProblem.loss_floor`) of a problem whose residuals are
+    relative in `groups` groups, each group's sum of squares a relative mean squared error
+    (one metric's relative error, one trace's error over its RMS and `sqrt(n)`): every group
+    at an RMS relative error of `ROUND_OFF_RMS`."""
+    return groups * ROUND_OFF_RMS**2
+
+
+def at_round_off(run: Optimisation, floor: float | None) -> Optimisation:
+    """`run` with a `"max_steps"` stop at or below the loss `floor` (its best iterate's) turned
+    into `"round-off"`, which counts as converged."""
+    if run.stop_reason == "max_steps" and floor is not None and run.loss[run.best_iteration] <= floor:
+        return dataclasses.replace(run, stop_reason="round-off")
+    return run
+
 
 class AbstractFitProblem(eqx.Module):
     """A least-squares problem through the simulation, in scaled unknowns `y`.
@@ -42,8 +63,9 @@ class AbstractFitProblem(eqx.Module):
 
     def loss_floor(self) -> float | None:
         """The driver's loss below which this problem's residuals are round-off, or `None`
-        where the problem knows no absolute scale of its residuals. A run that spends its step
-        budget at or below it has converged (stop reason `"round-off"`)."""
+        where the problem knows no scale of its residuals. A run that spends its step budget
+        at or below it has converged (stop reason `"round-off"`). The fits through the
+        simulation have relative residuals and say so with `relative_loss_floor`."""
         return None
 
 
@@ -55,10 +77,7 @@ def solve(problem: AbstractFitProblem, solver, y0, *, max_steps: int, advice=Non
     (`validation`, `patience`, `target_loss`, `options`, `callback`; `optimise`). A function,
     not a method: equinox wraps a Module's methods in one more frame, which the warning's
     `stacklevel` counts."""
-    run = optimise(problem, solver, y0, max_steps=max_steps, **driver)
-    floor = problem.loss_floor()
-    if run.stop_reason == "max_steps" and floor is not None and run.loss[run.best_iteration] <= floor:
-        run = dataclasses.replace(run, stop_reason="round-off")
+    run = at_round_off(optimise(problem, solver, y0, max_steps=max_steps, **driver), problem.loss_floor())
     if not run.converged:
         warn_unless_converged(problem.ENTRY_POINT, run.stop_reason, problem.reported_losses(run.loss),
                               None if advice is None else advice(run), stacklevel=4)

@@ -25,7 +25,7 @@ from .._model.road_feel import SCALE_FACTOR_UNITS, ScaleFactors
 from .._simulation.simulate import simulate_batch
 from .._simulation.validation import check_int, check_trace, output_grid, raise_on_failure
 from .optimise import FIT_METHODS, AbstractFitResult, make_solver
-from .problem import AbstractFitProblem, solve
+from .problem import AbstractFitProblem, relative_loss_floor, solve
 
 # The smooth peak's temperature, as a fraction of the band's upper edge (FeelObjective.residuals).
 PEAK_TEMPERATURE = 0.01
@@ -220,6 +220,11 @@ class ScaleFactorProblem(AbstractFitProblem):
     def __call__(self, y, args):
         # The residuals in the scaled factors, for `jaxsbw._fitting.optimise.optimise`.
         return self.residuals(y * self.scale)
+
+    def loss_floor(self) -> float:
+        # Each surface's torque trace is one group of relative residuals (its error over the
+        # target's, or the feel reference's, RMS); the feel's penalties vanish at the answer.
+        return relative_loss_floor(len(self.indices))
 
 
 # --------------------------------------------------------------------------------------------

@@ -24,7 +24,7 @@ from .._files import write_text
 from .._network.mlp import RoadFeelMLP, fit_normalisation
 from .._simulation.validation import check_int
 from .optimise import TRAIN_METHODS, AbstractFitResult, make_solver
-from .problem import AbstractFitProblem, solve
+from .problem import ROUND_OFF_RMS, AbstractFitProblem, solve
 
 
 class TrainHistory(AbstractFitResult):
@@ -150,7 +150,6 @@ def _residuals(flat, args):
     return jax.vmap(m.standardised)(z) - (y - m.out_mean) / m.out_std
 
 
-ROUND_OFF_RMS = 1e-12  # standardised RMS residual at which a training has reached round-off
 
 
 class TrainingProblem(AbstractFitProblem):
