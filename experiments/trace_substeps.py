@@ -11,7 +11,7 @@
    wet, `t1` s, the default metrics), best of `repeats` calls after the first (compilation),
    with 1 and 2 substeps.
 
-    .venv/bin/python experiments/trace_substeps.py [--smoke] [--n 64] [--t1 10]
+    .venv/bin/python experiments/trace_substeps.py [--smoke] [--only accuracy|cost] [--n 64] [--t1 10]
 """
 
 import argparse
@@ -33,10 +33,10 @@ def walk(seed, n, scale):
     return scale * np.convolve(x, np.ones(25) / 25, mode="same")
 
 
-def runs(tires=("brush", "magic"), cases=CASES, seeds=(2, 10, 20, 30), t1=0.5):
+def runs(tires=("brush", "magic"), cases=CASES, seeds=(2, 10, 20, 30), t1=0.5, others=True):
     """`(label, params, inputs)` of the accuracy table: the handwheel and road traces of
     tests/test_traces.py on every surface, a road trace alone and a driver's torque trace
-    (`handwheel="actuator"`, `driver="torque"`, `preset="tuned"`) on ice."""
+    (`handwheel="actuator"`, `driver="torque"`, `preset="tuned"`) on ice (`others`)."""
     out = []
     for tire in tires:
         for surface, V in cases:
@@ -45,6 +45,8 @@ def runs(tires=("brush", "magic"), cases=CASES, seeds=(2, 10, 20, 30), t1=0.5):
             for seed in seeds:
                 out.append((f"{tire:5s} {surface:4s} {V:2.0f} m/s, handwheel + road, seed {seed:2d}", p,
                             dict(steering=walk(seed, n, 0.1), road=walk(seed + 1, n, 3e-3))))
+        if not others:
+            continue
         p = jaxsbw.paper_params("icy", tire=tire, V=20.0)
         n = int(round(t1 / p.ctrl_period)) + 1
         for seed in seeds[:2]:
@@ -102,13 +104,15 @@ def cost(n=64, t1=10.0, repeats=3, substeps=(1, 2)):
     return out
 
 
-def main(smoke: bool = False, n=None, t1=None):
-    """Print and return `(accuracy rows, cost)`. `smoke`: 0.05 s of one case and seed, and a
-    4-scenario sweep of 0.2 s."""
-    if smoke:
-        rows = accuracy(t1=0.05, tires=("brush",), cases=CASES[:1], seeds=(2,))
-        return rows, cost(n=n or 4, t1=t1 or 0.2, repeats=1)
-    return accuracy(), cost(n=n or 64, t1=t1 or 10.0)
+def main(smoke: bool = False, n=None, t1=None, only=None):
+    """Print and return `(accuracy rows, cost)` (`None` for a part `only` leaves out: `"accuracy"`
+    or `"cost"`). `smoke`: 0.05 s of one case and seed, and a 4-scenario sweep of 0.2 s."""
+    rows = times = None
+    if only in (None, "accuracy"):
+        rows = accuracy(t1=0.05, tires=("brush",), cases=CASES[:1], seeds=(2,), others=False) if smoke else accuracy()
+    if only in (None, "cost"):
+        times = cost(n=n or 4, t1=t1 or 0.2, repeats=1) if smoke else cost(n=n or 64, t1=t1 or 10.0)
+    return rows, times
 
 
 if __name__ == "__main__":
@@ -116,5 +120,6 @@ if __name__ == "__main__":
     parser.add_argument("--smoke", action="store_true", help="one short case and a tiny sweep")
     parser.add_argument("--n", type=int, default=None, help="scenarios of the timed sweep (default 64)")
     parser.add_argument("--t1", type=float, default=None, help="simulated time of the timed sweep (s), default 10")
+    parser.add_argument("--only", choices=("accuracy", "cost"), default=None, help="run one part only")
     args = parser.parse_args()
-    main(smoke=args.smoke, n=args.n, t1=args.t1)
+    main(smoke=args.smoke, n=args.n, t1=args.t1, only=args.only)

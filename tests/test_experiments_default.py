@@ -108,6 +108,7 @@ SLOW_SMOKE = {
                          "tests/test_sweep.py checks the block-start path by default",
     "relaxation": "four programs and two transitions; tests/test_relaxation.py checks relaxation by default",
     "tires_and_feel": "the brush and linear weaves; tests/test_feel.py checks the feel metrics by default",
+    "trace_substeps": "Dopri8 and two brush sweeps compile; tests/test_traces.py checks the substep choice by default",
 }
 
 

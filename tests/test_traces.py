@@ -137,6 +137,18 @@ def test_nonlinear_tires_with_traces_match_the_adaptive_reference(tire, substeps
         assert max(errors.values()) < 1e-6, errors
 
 
+@pytest.mark.slow  # Dopri8 and two brush sweeps compile (about 30 s); the default run checks the substep choice
+def test_trace_substeps_experiment_smoke():
+    # experiments/trace_substeps.py (docs/engine.md) over 0.05 s of the traces above and a
+    # 4-scenario sweep: two substeps are more accurate than one, and both sweeps ran.
+    from helpers import load_experiment
+
+    rows, times = load_experiment("trace_substeps").main(smoke=True)
+    ((_, errors),) = rows.items()
+    assert errors[2][1] < errors[1][1] / 4 and errors[2][1] < 1e-6, errors
+    assert set(times) == {1, 2} and all(best > 0 for _, best in times.values())
+
+
 @pytest.mark.slow  # decimation is checked by default in tests/test_engine.py (test_output_interval_only_decimates)
 def test_decimated_output_of_a_trace_run_is_every_tenth_sample():
     params = jaxsbw.paper_params("wet")
