@@ -5,8 +5,10 @@
    and 2 substeps per controller period against diffrax's Dopri8 at rtol 1e-10, driven for
    0.5 s by a random-walk handwheel trace and road trace (low-passed over 25 samples, as
    tests/test_traces.py draws them), for the brush and Magic Formula tires on ice at 20 m/s,
-   wet at 30 m/s and dry at 10 m/s, over several seeds; on ice also a road trace alone (the
-   analytic handwheel sine) and a driver's torque trace through the handwheel side.
+   wet at 30 m/s and dry at 10 m/s, over several seeds; on ice also rougher walks (low-passed
+   over 5 and 1 samples; each label gives the handwheel trace's largest change per period over
+   its range), a road trace alone (the analytic handwheel sine) and a driver's torque trace
+   through the handwheel side.
 2. **Cost**: a brush-tire sweep driven by one handwheel trace (`n` scenarios at 6-34 m/s on
    wet, `t1` s, the default metrics), best of `repeats` calls after the first (compilation),
    with 1 and 2 substeps.
@@ -27,10 +29,15 @@ CASES = (("icy", 20.0), ("wet", 30.0), ("dry", 10.0))
 REFERENCE = jaxsbw.Adaptive(solver=diffrax.Dopri8(), rtol=1e-10, atol=1e-13)
 
 
-def walk(seed, n, scale):
-    """The tests' random trace: a random walk low-passed over 25 samples."""
+def walk(seed, n, scale, width=25):
+    """The tests' random trace: a random walk low-passed over `width` samples (25)."""
     x = np.cumsum(np.random.default_rng(seed).normal(size=n))
-    return scale * np.convolve(x, np.ones(25) / 25, mode="same")
+    return scale * np.convolve(x, np.ones(width) / width, mode="same")
+
+
+def roughness(x) -> float:
+    """A trace's largest change per period over its range."""
+    return float(np.max(np.abs(np.diff(x))) / np.ptp(x))
 
 
 def runs(tires=("brush", "magic"), cases=CASES, seeds=(2, 10, 20, 30), t1=0.5, others=True):
@@ -43,14 +50,22 @@ def runs(tires=("brush", "magic"), cases=CASES, seeds=(2, 10, 20, 30), t1=0.5, o
             p = jaxsbw.paper_params(surface, tire=tire, V=V)
             n = int(round(t1 / p.ctrl_period)) + 1
             for seed in seeds:
-                out.append((f"{tire:5s} {surface:4s} {V:2.0f} m/s, handwheel + road, seed {seed:2d}", p,
-                            dict(steering=walk(seed, n, 0.1), road=walk(seed + 1, n, 3e-3))))
+                steering = walk(seed, n, 0.1)
+                out.append((f"{tire:5s} {surface:4s} {V:2.0f} m/s, handwheel + road, seed {seed:2d} "
+                            f"(roughness {roughness(steering):.3f})", p,
+                            dict(steering=steering, road=walk(seed + 1, n, 3e-3))))
         if not others:
             continue
         p = jaxsbw.paper_params("icy", tire=tire, V=20.0)
         n = int(round(t1 / p.ctrl_period)) + 1
         for seed in seeds[:2]:
             out.append((f"{tire:5s} icy  20 m/s, road only,      seed {seed:2d}", p, dict(road=walk(seed + 1, n, 3e-3))))
+        # Rougher walks of the same seed (low-passed over fewer samples): roughness against error.
+        for width in (5, 1):
+            steering, road = walk(seeds[0], n, 0.1, width), walk(seeds[0] + 1, n, 3e-3, width)
+            out.append((f"{tire:5s} icy  20 m/s, handwheel + road, seed {seeds[0]:2d}, low-passed over {width:2d} "
+                        f"(roughness {roughness(steering):.3f})", jaxsbw.paper_params("icy", tire=tire, V=20.0),
+                        dict(steering=steering, road=road)))
         p = jaxsbw.paper_params("icy", tire=tire, V=20.0, preset="tuned", handwheel="actuator", driver="torque")
         for seed in seeds[:2]:
             out.append((f"{tire:5s} icy  20 m/s, driver torque,  seed {seed:2d}", p,
