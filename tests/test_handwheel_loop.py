@@ -1,7 +1,9 @@
 """The handwheel side in the linear analyses and the warnings (docs/choices.md, "The handwheel
 side's damping"): the sampled loop's transition and frequency response against a state space
 of the handwheel side built here from its equations (docs/model.md section 13) with scipy and
-python-control; the handwheel side's mode and its warning."""
+python-control, for each driver (the driver's torque; the robot and the arms, coupled with the
+road-wheel loop of tests/test_frequency.py through the feel torque); the handwheel side's mode
+and its warning; `jaxsbw response` with the handwheel side."""
 
 import control
 import numpy as np
@@ -9,6 +11,7 @@ import pytest
 import scipy.linalg
 
 import jaxsbw
+from jaxsbw._simulation.frequency import RESPONSE_OUTPUTS
 from jaxsbw._simulation.simulate import _handwheel_warnings, handwheel_modes
 
 # The handwheel side alone: Eq. (48)'s factors at zero, so the feedback motor sees no road
@@ -155,11 +158,11 @@ def robot_recursion(p):
 
 
 def hands_recursion(p):
-    """`(A, B, C, D, n_in)` of the sampled handwheel side with `driver="hands"` and the feel
-    command at zero, written out here: the arms pull the handwheel towards the intended angle
-    `q`, its straight line from `q_k` to `q_{k+1}`, `T_d = k_arm (q - theta) - c_arm omega`,
-    their inertia added to the handwheel's. `x = (theta, omega, theta_c, omega_c, i, u, I)`,
-    the inputs `(q_k, q_{k+1})`, `y = (theta_hw, T_tb, T_d)`."""
+    """`(A, B, C, D, n_in)` of the sampled handwheel side with `driver="hands"`, written out
+    here: the arms pull the handwheel towards the intended angle `q`, its straight line from
+    `q_k` to `q_{k+1}`, `T_d = k_arm (q - theta) - c_arm omega`, their inertia added to the
+    handwheel's; the motor follows the road-feel torque `T_fb`. `x = (theta, omega, theta_c,
+    omega_c, i, u, I)`, the inputs `(q_k, q_{k+1}, T_fb,k+1)`, `y = (theta_hw, T_tb, T_d)`."""
     f = {k: float(getattr(p, k)) for k in ("hw_inertia", "hw_damping", "tb_stiffness", "tb_damping", "fm_gear",
                                            "fm_inertia", "fm_damping", "fm_torque_constant", "fm_resistance",
                                            "fm_inductance", "arm_stiffness", "arm_damping", "arm_inertia")}
@@ -174,49 +177,78 @@ def hands_recursion(p):
     M[4, :] = np.array([0, 0, 0, -Kt * N, -R, 1.0, 0, 0]) / L
     M[6, 7] = 1.0
     E = scipy.linalg.expm(M * Ts)[:5]
-    n, n_in = 7, 2
+    n, n_in = 7, 3
     row = lambda i: np.eye(n + n_in)[i]  # noqa: E731
-    q, q_next = row(n), row(n + 1)
+    q, q_next, feel_next = row(n), row(n + 1), row(n + 2)
     nxt = [E[j, :6] @ np.stack([row(i) for i in range(6)]) + E[j, 6] * q + E[j, 7] * (q_next - q) / Ts
            for j in range(5)]
-    u, integral = _ecu_rows(p, nxt[3], nxt[4], row(6), 0.0)
+    u, integral = _ecu_rows(p, nxt[3], nxt[4], row(6), feel_next)
     AB = np.stack(nxt + [u, integral])
     bar = k * (row(0) - row(2)) + ctb * (row(1) - row(3))
     CD = np.stack([row(0), bar, ka * (q - row(0)) - ca * row(1)])
     return AB[:, :n], AB[:, n:], CD[:, :n], CD[:, n:], n_in
 
 
+def _closed_with_the_road_wheel(p, driver):
+    """`(A, B, C)` of the whole sampled loop with the tuned feel on, from `(q_k, q_{k+1})`
+    (the arms' intended angle) or, for the robot, `(theta_{k-1}, theta_k, theta_{k+1}, rate_k)`
+    (its angle's samples and the exact rate the road-wheel controller reads), to
+    `(theta_hw, T_tb, T_hands, yaw_rate, feedback_torque)`: the road-wheel loop of
+    tests/test_frequency.py (`_steering_loop`: the plant's Jacobians, scipy's expm, the
+    controller written out) driven by the handwheel's angle and rate at the samples over the
+    steering ratio, its feel torque driving the handwheel side's recursion above."""
+    from test_frequency import _steering_loop
+
+    Ar, Br, Cr = _steering_loop(p.replace(handwheel="none", driver="angle"))  # the road wheel alone: (ref, rate) -> outputs
+    feel, yaw = Cr[RESPONSE_OUTPUTS.index("feedback_torque")], Cr[RESPONSE_OUTPUTS.index("yaw_rate")]
+    ratio = float(p.steering_ratio)
+    if driver == "hands":
+        Ah, Bh, Ch, Dh, _ = hands_recursion(p)
+        # x = (road wheel | handwheel side); the reference is the handwheel's angle and rate at t_k,
+        # the feel torque at t_{k+1} the road wheel's one period on.
+        nr, nh = Ar.shape[0], Ah.shape[0]
+        ref = Br @ np.eye(nh)[:2] / ratio  # (nr, nh): the road wheel's input from (theta, omega)
+        A = np.block([[Ar, ref], [np.outer(Bh[:, 2], feel @ Ar), Ah + np.outer(Bh[:, 2], feel @ ref)]])
+        B = np.concatenate([np.zeros((nr, 2)), Bh[:, :2]])
+        C = np.block([[np.zeros((3, nr)), Ch], [np.stack([yaw, feel]), np.zeros((2, nh))]])
+        return A, B, C, np.concatenate([Dh[:, :2], np.zeros((2, 2))])
+    Ah, Bh, Ch, Dh, _ = robot_recursion(p)
+    # The robot's angle drives the road wheel (its sample and exact rate), which does not see
+    # the handwheel side; the feel torque at t_k and t_{k+1} drives the side.
+    nr, nh = Ar.shape[0], Ah.shape[0]
+    Bin = np.zeros((nr, 4))
+    Bin[:, 1], Bin[:, 3] = Br[:, 0] / ratio, Br[:, 1] / ratio
+    A = np.block([[Ar, np.zeros((nr, nh))], [np.outer(Bh[:, 4], feel @ Ar) + np.outer(Bh[:, 3], feel), Ah]])
+    B = np.concatenate([Bin, np.concatenate([Bh[:, :3], np.zeros((nh, 1))], axis=1) + np.outer(Bh[:, 4], feel @ Bin)])
+    C = np.block([[np.outer(Dh[:, 3], feel), Ch], [np.stack([yaw, feel]), np.zeros((2, nh))]])
+    D = np.concatenate([np.concatenate([Dh[:, :3], np.zeros((3, 1))], axis=1), np.zeros((2, 4))])
+    return A, B, C, D
+
+
 @pytest.mark.parametrize("driver", ["angle", "hands"])
 def test_frequency_response_of_the_robot_and_the_arms_matches_python_control(driver):
-    """The handwheel angle, the torsion bar's torque and the torque at the hands per radian
-    of the driver's angle (the robot's, or the arms' intended angle), against python-control's
-    response of the recursion written out here. The robot (`"angle"`) runs with the tuned
-    road feel on: the road-wheel loop does not see the handwheel side, so the feel torque's
-    own gain (`feedback_torque`, held to python-control in tests/test_frequency.py) drives the
-    recursion; the arms (`"hands"`) with the feel command at zero, where nothing comes back
-    from the road wheel. At 0.3 Hz the robot holds the feel torque plus the dampers' drag."""
-    if driver == "angle":
-        p = jaxsbw.paper_params("dry", preset="tuned", handwheel="actuator", driver="angle", V=30.0,
-                                fm_active_damping=0.7, fm_active_damping_slope=0.03)
-        A, B, C, D, n_in = robot_recursion(p)
-    else:
-        p = jaxsbw.paper_params("dry", **{**ALONE, "driver": "hands"})
-        A, B, C, D, n_in = hands_recursion(p)
+    """The handwheel angle, the torsion bar's torque, the torque at the hands (the robot's, or
+    the arms'), the yaw rate and the feel torque per radian of the driver's angle (the robot's,
+    or the arms' intended angle) with the tuned road feel on, against python-control's response
+    of the whole loop written out here: the road-wheel loop and the handwheel side, coupled
+    through the reference and the feel torque (`_closed_with_the_road_wheel`). At 0.3 Hz the
+    robot holds the feel torque plus the dampers' drag."""
+    p = jaxsbw.paper_params("dry", preset="tuned", handwheel="actuator", driver=driver, V=30.0,
+                            fm_active_damping=0.7, fm_active_damping_slope=0.03)
     freqs = np.array([0.3, 2.0, 15.0, 120.0])
-    names = ("delta_sw", "torsion_bar_torque", "handwheel_torque")
-    got = jaxsbw.frequency_response(p, freqs, input="delta_sw", outputs=names + ("feedback_torque",))
-    z = np.exp(2j * np.pi * freqs * float(p.ctrl_period))
-    H = control.frequency_response(control.ss(A, B, C, D, dt=float(p.ctrl_period)), 2 * np.pi * freqs).complex
+    names = ("delta_sw", "torsion_bar_torque", "handwheel_torque", "yaw_rate", "feedback_torque")
+    got = jaxsbw.frequency_response(p, freqs, input="delta_sw", outputs=names)
+    omega = 2 * np.pi * freqs
+    z = np.exp(1j * omega * float(p.ctrl_period))
+    H = control.frequency_response(control.ss(*_closed_with_the_road_wheel(p, driver), dt=float(p.ctrl_period)),
+                                   omega).complex
     # Each input's phasor relative to the driver's angle at t_k.
-    if driver == "angle":
-        feel = np.asarray(got["feedback_torque"])
-        assert np.all(np.abs(feel) > 0.1)  # N m/rad: the feel is on
-        phasors = [1 / z, np.ones_like(z), z, feel, z * feel]
-    else:
-        phasors = [np.ones_like(z), z]
-    expected = sum(H[:, j] * phasors[j] for j in range(n_in))
+    phasors = [np.ones_like(z), z] if driver == "hands" else [1 / z, np.ones_like(z), z, 1j * omega]
+    expected = sum(H[:, j] * phasor for j, phasor in enumerate(phasors))
     for k, name in enumerate(names):
         np.testing.assert_allclose(np.asarray(got[name]), expected[k], rtol=1e-9, err_msg=name)
+    feel = np.asarray(got["feedback_torque"])
+    assert abs(feel[0]) > 1.0  # N m/rad at 0.3 Hz: the feel is on, and the coupling is tested
     if driver == "angle":
         np.testing.assert_array_equal(np.asarray(got["delta_sw"]), 1.0)  # the robot's own angle
         # Slowly the column follows the handwheel and the current loop the command: the robot
