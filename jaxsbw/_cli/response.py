@@ -71,7 +71,7 @@ def parse_pairs(items, params) -> tuple:
         if input == "delta_sw" and driver != "delta_sw":
             raise ValueError(f"--pair {item!r} is not allowed: with driver=torque the driver's input is "
                              "steering_torque (the handwheel angle is an output)")
-        if output in HANDWHEEL_OUTPUTS and not side and not (output == "delta_sw" and input == "delta_sw"):
+        if output in HANDWHEEL_OUTPUTS and not side:
             raise ValueError(f"--pair {item!r} is not allowed: the output {output} needs the handwheel side "
                              "(--set handwheel=actuator, or --preset sbw); without it the hands hold feedback_torque")
         if (input, output) not in pairs:
@@ -85,8 +85,8 @@ def input_label(input: str, params) -> str:
         return "road height w"
     if input == "steering_torque":
         return "driver's torque steering_torque"
-    return "intended handwheel angle delta_sw" if params.handwheel != "none" and params.driver == "hands" else \
-        "handwheel angle delta_sw"
+    hands = params.handwheel != "none" and params.driver == "hands"
+    return "intended handwheel angle delta_sw" if hands else "handwheel angle delta_sw"
 
 
 def add_response_parser(sub):
