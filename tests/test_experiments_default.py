@@ -96,6 +96,8 @@ DEFAULT_SMOKE = {
 SLOW_SMOKE = {
     "bench_peers": "compiles the Numba peers; tests/test_fast_peers.py checks their right-hand side by default",
     "bench_simulate": "a fresh process and six gradient programs; tests/test_engine.py checks the accuracy",
+    "trace_substeps": "Dopri8 and two brush sweeps compile (35-40 s on two loaded cores); tests/test_traces.py checks "
+                      "the substep choice by default",
 }
 
 

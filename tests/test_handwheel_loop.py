@@ -1,7 +1,9 @@
 """The handwheel side in the linear analyses and the warnings (docs/choices.md, "The handwheel
 side's damping"): the sampled loop's transition and frequency response against a state space
 of the handwheel side built here from its equations (docs/model.md section 13) with scipy and
-python-control; the handwheel side's mode and its warning."""
+python-control, for each driver (the driver's torque; the robot and the arms, coupled with the
+road-wheel loop of tests/test_frequency.py through the feel torque); the handwheel side's mode
+and its warning; `jaxsbw response` with the handwheel side."""
 
 import control
 import numpy as np
@@ -9,6 +11,7 @@ import pytest
 import scipy.linalg
 
 import jaxsbw
+from jaxsbw._simulation.frequency import RESPONSE_OUTPUTS
 from jaxsbw._simulation.simulate import _handwheel_warnings, handwheel_modes
 
 # The handwheel side alone: Eq. (48)'s factors at zero, so the feedback motor sees no road
@@ -105,6 +108,155 @@ def test_frequency_response_from_the_driver_s_torque_matches_python_control(alon
         np.testing.assert_allclose(np.asarray(got[name]), expected[k], rtol=1e-9, err_msg=name)
     with pytest.raises(ValueError, match="input='delta_sw' is not allowed.*steering_torque"):
         jaxsbw.frequency_response(alone, freqs, input="delta_sw")
+
+
+def _ecu_rows(p, omega_c, current, integral, feel):
+    """The ECU's current loop at a sample as rows over a recursion's state and inputs:
+    `(u, I_next)` from the rows of the column rate `omega_c`, the current `current`, the
+    integral before the update `integral` and the road-feel torque `feel` (Eq. 49) at that
+    sample: `e = -(T_fb + c_ad omega_c) / (N Kt) - i`, `u = kp e + ki I + Kt N omega_c`,
+    `I_next = I + Ts e` (the voltage limit removed)."""
+    N, Kt = float(p.fm_gear), float(p.fm_torque_constant)
+    c_ad = float(p.fm_active_damping) + float(p.fm_active_damping_slope) * float(p.V)
+    e = -(feel + c_ad * omega_c) / (N * Kt) - current
+    return float(p.fm_kp) * e + float(p.fm_ki) * integral + Kt * N * omega_c, integral + float(p.ctrl_period) * e
+
+
+def robot_recursion(p):
+    """`(A, B, C, D, n_in)` of the sampled handwheel side with `driver="angle"`, written out
+    here: the robot's angle is the straight line from `theta_k` to `theta_{k+1}` (rate `S_k`
+    held over the period), the column, the motor and the ECU follow it and the road-feel
+    torque `T_fb`. `x = (theta_c, omega_c, i, u, I)`, the inputs
+    `(theta_{k-1}, theta_k, theta_{k+1}, T_fb,k, T_fb,k+1)`, `y = (theta_hw, T_tb, T_robot)`
+    with the robot's torque `J_hw alpha_k + c_hw S_k + T_tb`, `alpha_k` the kink of its line at
+    `t_k`, `(theta_{k+1} - 2 theta_k + theta_{k-1}) / Ts^2`."""
+    f = {k: float(getattr(p, k)) for k in ("hw_inertia", "hw_damping", "tb_stiffness", "tb_damping", "fm_gear",
+                                           "fm_inertia", "fm_damping", "fm_torque_constant", "fm_resistance",
+                                           "fm_inductance")}
+    Ts = float(p.ctrl_period)
+    J, c, k, ctb, N, Jm, cm, Kt, R, L = f.values()
+    # Over the period: (theta, S, theta_c, omega_c, i, u), the angle's rate and the voltage held.
+    M = np.zeros((6, 6))
+    M[0, 1] = 1.0
+    M[2, 3] = 1.0
+    M[3, :] = np.array([k, ctb, -k, -ctb - N**2 * cm, N * Kt, 0]) / (N**2 * Jm)
+    M[4, :] = np.array([0, 0, 0, -Kt * N, -R, 1.0]) / L
+    E = scipy.linalg.expm(M * Ts)[2:5]  # (theta_c, omega_c, i) one period on
+    # As rows over (x | inputs): theta_k, S_k = (theta_{k+1} - theta_k) / Ts.
+    n, n_in = 5, 5
+    row = lambda i: np.eye(n + n_in)[i]  # noqa: E731
+    theta_prev, theta, theta_next, feel, feel_next = (row(n + j) for j in range(n_in))
+    slope = (theta_next - theta) / Ts
+    nxt = [E[j, 0] * theta + E[j, 1] * slope + E[j, 2:5] @ np.stack([row(0), row(1), row(2)]) + E[j, 5] * row(3)
+           for j in range(3)]
+    u, integral = _ecu_rows(p, nxt[1], nxt[2], row(4), feel_next)
+    AB = np.stack(nxt + [u, integral])
+    bar = k * (theta - row(0)) + ctb * (slope - row(1))
+    robot = J * (theta_next - 2 * theta + theta_prev) / Ts**2 + c * slope + bar
+    CD = np.stack([theta, bar, robot])
+    return AB[:, :n], AB[:, n:], CD[:, :n], CD[:, n:], n_in
+
+
+def hands_recursion(p):
+    """`(A, B, C, D, n_in)` of the sampled handwheel side with `driver="hands"`, written out
+    here: the arms pull the handwheel towards the intended angle `q`, its straight line from
+    `q_k` to `q_{k+1}`, `T_d = k_arm (q - theta) - c_arm omega`, their inertia added to the
+    handwheel's; the motor follows the road-feel torque `T_fb`. `x = (theta, omega, theta_c,
+    omega_c, i, u, I)`, the inputs `(q_k, q_{k+1}, T_fb,k+1)`, `y = (theta_hw, T_tb, T_d)`."""
+    f = {k: float(getattr(p, k)) for k in ("hw_inertia", "hw_damping", "tb_stiffness", "tb_damping", "fm_gear",
+                                           "fm_inertia", "fm_damping", "fm_torque_constant", "fm_resistance",
+                                           "fm_inductance", "arm_stiffness", "arm_damping", "arm_inertia")}
+    Ts = float(p.ctrl_period)
+    J, c, k, ctb, N, Jm, cm, Kt, R, L, ka, ca, Ja = f.values()
+    # Over the period: (theta, omega, theta_c, omega_c, i, u, q, Q), the voltage and Q held.
+    M = np.zeros((8, 8))
+    M[0, 1] = 1.0
+    M[1, :] = np.array([-k - ka, -c - ctb - ca, k, ctb, 0, 0, ka, 0]) / (J + Ja)
+    M[2, 3] = 1.0
+    M[3, :] = np.array([k, ctb, -k, -ctb - N**2 * cm, N * Kt, 0, 0, 0]) / (N**2 * Jm)
+    M[4, :] = np.array([0, 0, 0, -Kt * N, -R, 1.0, 0, 0]) / L
+    M[6, 7] = 1.0
+    E = scipy.linalg.expm(M * Ts)[:5]
+    n, n_in = 7, 3
+    row = lambda i: np.eye(n + n_in)[i]  # noqa: E731
+    q, q_next, feel_next = row(n), row(n + 1), row(n + 2)
+    nxt = [E[j, :6] @ np.stack([row(i) for i in range(6)]) + E[j, 6] * q + E[j, 7] * (q_next - q) / Ts
+           for j in range(5)]
+    u, integral = _ecu_rows(p, nxt[3], nxt[4], row(6), feel_next)
+    AB = np.stack(nxt + [u, integral])
+    bar = k * (row(0) - row(2)) + ctb * (row(1) - row(3))
+    CD = np.stack([row(0), bar, ka * (q - row(0)) - ca * row(1)])
+    return AB[:, :n], AB[:, n:], CD[:, :n], CD[:, n:], n_in
+
+
+def _closed_with_the_road_wheel(p, driver):
+    """`(A, B, C)` of the whole sampled loop with the tuned feel on, from `(q_k, q_{k+1})`
+    (the arms' intended angle) or, for the robot, `(theta_{k-1}, theta_k, theta_{k+1}, rate_k)`
+    (its angle's samples and the exact rate the road-wheel controller reads), to
+    `(theta_hw, T_tb, T_hands, yaw_rate, feedback_torque)`: the road-wheel loop of
+    tests/test_frequency.py (`_steering_loop`: the plant's Jacobians, scipy's expm, the
+    controller written out) driven by the handwheel's angle and rate at the samples over the
+    steering ratio, its feel torque driving the handwheel side's recursion above."""
+    from test_frequency import _steering_loop
+
+    Ar, Br, Cr = _steering_loop(p.replace(handwheel="none", driver="angle"))  # the road wheel alone: (ref, rate) -> outputs
+    feel, yaw = Cr[RESPONSE_OUTPUTS.index("feedback_torque")], Cr[RESPONSE_OUTPUTS.index("yaw_rate")]
+    ratio = float(p.steering_ratio)
+    if driver == "hands":
+        Ah, Bh, Ch, Dh, _ = hands_recursion(p)
+        # x = (road wheel | handwheel side); the reference is the handwheel's angle and rate at t_k,
+        # the feel torque at t_{k+1} the road wheel's one period on.
+        nr, nh = Ar.shape[0], Ah.shape[0]
+        ref = Br @ np.eye(nh)[:2] / ratio  # (nr, nh): the road wheel's input from (theta, omega)
+        A = np.block([[Ar, ref], [np.outer(Bh[:, 2], feel @ Ar), Ah + np.outer(Bh[:, 2], feel @ ref)]])
+        B = np.concatenate([np.zeros((nr, 2)), Bh[:, :2]])
+        C = np.block([[np.zeros((3, nr)), Ch], [np.stack([yaw, feel]), np.zeros((2, nh))]])
+        return A, B, C, np.concatenate([Dh[:, :2], np.zeros((2, 2))])
+    Ah, Bh, Ch, Dh, _ = robot_recursion(p)
+    # The robot's angle drives the road wheel (its sample and exact rate), which does not see
+    # the handwheel side; the feel torque at t_k and t_{k+1} drives the side.
+    nr, nh = Ar.shape[0], Ah.shape[0]
+    Bin = np.zeros((nr, 4))
+    Bin[:, 1], Bin[:, 3] = Br[:, 0] / ratio, Br[:, 1] / ratio
+    A = np.block([[Ar, np.zeros((nr, nh))], [np.outer(Bh[:, 4], feel @ Ar) + np.outer(Bh[:, 3], feel), Ah]])
+    B = np.concatenate([Bin, np.concatenate([Bh[:, :3], np.zeros((nh, 1))], axis=1) + np.outer(Bh[:, 4], feel @ Bin)])
+    C = np.block([[np.outer(Dh[:, 3], feel), Ch], [np.stack([yaw, feel]), np.zeros((2, nh))]])
+    D = np.concatenate([np.concatenate([Dh[:, :3], np.zeros((3, 1))], axis=1), np.zeros((2, 4))])
+    return A, B, C, D
+
+
+@pytest.mark.parametrize("driver", ["angle", "hands"])
+def test_frequency_response_of_the_robot_and_the_arms_matches_python_control(driver):
+    """The handwheel angle, the torsion bar's torque, the torque at the hands (the robot's, or
+    the arms'), the yaw rate and the feel torque per radian of the driver's angle (the robot's,
+    or the arms' intended angle) with the tuned road feel on, against python-control's response
+    of the whole loop written out here: the road-wheel loop and the handwheel side, coupled
+    through the reference and the feel torque (`_closed_with_the_road_wheel`). At 0.3 Hz the
+    robot holds the feel torque plus the dampers' drag."""
+    p = jaxsbw.paper_params("dry", preset="tuned", handwheel="actuator", driver=driver, V=30.0,
+                            fm_active_damping=0.7, fm_active_damping_slope=0.03)
+    freqs = np.array([0.3, 2.0, 15.0, 120.0])
+    names = ("delta_sw", "torsion_bar_torque", "handwheel_torque", "yaw_rate", "feedback_torque")
+    got = jaxsbw.frequency_response(p, freqs, input="delta_sw", outputs=names)
+    omega = 2 * np.pi * freqs
+    z = np.exp(1j * omega * float(p.ctrl_period))
+    H = control.frequency_response(control.ss(*_closed_with_the_road_wheel(p, driver), dt=float(p.ctrl_period)),
+                                   omega).complex
+    # Each input's phasor relative to the driver's angle at t_k.
+    phasors = [np.ones_like(z), z] if driver == "hands" else [1 / z, np.ones_like(z), z, 1j * omega]
+    expected = sum(H[:, j] * phasor for j, phasor in enumerate(phasors))
+    for k, name in enumerate(names):
+        np.testing.assert_allclose(np.asarray(got[name]), expected[k], rtol=1e-9, err_msg=name)
+    feel = np.asarray(got["feedback_torque"])
+    assert abs(feel[0]) > 1.0  # N m/rad at 0.3 Hz: the feel is on, and the coupling is tested
+    if driver == "angle":
+        np.testing.assert_array_equal(np.asarray(got["delta_sw"]), 1.0)  # the robot's own angle
+        # Slowly the column follows the handwheel and the current loop the command: the robot
+        # holds the feel torque plus the dampers' drag j omega (c_hw + N^2 c_fm + c_ad), within
+        # the current loop's lag (about 0.03 rad of the feel's phase at 0.3 Hz).
+        drag = float(p.hw_damping) + float(p.fm_gear) ** 2 * float(p.fm_damping) + 0.7 + 0.03 * 30.0
+        slow = feel[0] + 2j * np.pi * freqs[0] * drag
+        assert abs(got["handwheel_torque"][0] - slow) < 0.05 * abs(feel[0])
 
 
 def test_the_handwheel_mode_and_its_warning():
@@ -274,3 +426,54 @@ def test_handwheel_modes_experiment_at_one_speed():
     steps = out["step"]
     assert set(steps) == {"without active damping", "without, no voltage limit", "defaults"}
     assert 0 < steps["defaults"][0] < steps["without active damping"][0]
+
+
+# --- `jaxsbw response` with the handwheel side ---------------------------------------------
+
+def test_cli_response_writes_the_handwheel_pairs(tmp_path, capsys):
+    """`jaxsbw response --set handwheel=actuator --set driver=torque`: the driver's torque is
+    the input (the handwheel angle is an output), the torques at the hands and the bar are
+    written and plotted, each column the API's gain (the shapes of the test above: one
+    compiled program)."""
+    from jaxsbw._cli import main
+
+    out = tmp_path / "response"
+    side = ["--set", "handwheel=actuator", "--set", "driver=torque", "--set", "V=30"]
+    argv = ["response", "--surface", "dry", "--preset", "tuned", "--fmin", "0.3", "--fmax", "120", "--points", "4"]
+    assert main(argv + side + ["--out", str(out)]) == 0
+    assert sorted(p.name for p in out.glob("[!.]*")) == ["bode_dry.png", "response_dry.csv"]
+    lines = (out / "response_dry.csv").read_text().splitlines()
+    assert "handwheel=actuator; driver=torque" in lines[0]
+    header = [line for line in lines if not line.startswith("#")][0].split(",")
+    data = np.loadtxt(out / "response_dry.csv", delimiter=",", skiprows=3)
+    p = jaxsbw.paper_params("dry", preset="tuned", handwheel="actuator", driver="torque", V=30.0)
+    freqs = np.geomspace(0.3, 120.0, 4)
+    pairs = {("steering_torque", "delta_sw"): "rad/N m", ("steering_torque", "torsion_bar_torque"): "N m/N m",
+             ("steering_torque", "yaw_rate"): "(rad/s)/N m", ("w", "torsion_bar_torque"): "N m/m",
+             ("w", "delta_sw"): "rad/m"}
+    for (i, o), unit in pairs.items():
+        expected = jaxsbw.frequency_response(p, freqs, input=i, outputs=o)[o]
+        column = f"{i}_to_{o}"
+        got = data[:, header.index(f"{column}_re [{unit}]")] + 1j * data[:, header.index(f"{column}_im [{unit}]")]
+        np.testing.assert_allclose(got, expected, rtol=1e-8, err_msg=column)
+    # The driver's own torque is the input: no trivial pair, and no handwheel-angle input.
+    assert not any(h.startswith(("steering_torque_to_handwheel_torque", "delta_sw_to_")) for h in header)
+    capsys.readouterr()
+
+
+@pytest.mark.parametrize("extra, pattern", [
+    (["--pair", "steering_torque:delta_fw"], "the input steering_torque needs the handwheel side driven by a torque"),
+    (["--pair", "delta_sw:handwheel_torque"], "the output handwheel_torque needs the handwheel side"),
+    (["--pair", "delta_sw:torsion_bar_torque", "--set", "handwheel=actuator", "--set", "driver=torque"],
+     "with driver=torque the driver's input is steering_torque"),
+    (["--pair", "delta_sw"], "--pair 'delta_sw' is not allowed; give INPUT:OUTPUT"),
+    (["--pair", "delta_sw:torque"], "an output from ('delta_fw'"),
+])
+def test_cli_response_refuses_handwheel_pairs_it_cannot_compute(extra, pattern, tmp_path, capsys):
+    from jaxsbw._cli import main
+
+    out = tmp_path / "never"
+    assert main(["response", "--surface", "dry"] + extra + ["--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and pattern in err and "Traceback" not in err, err
+    assert not out.exists()

@@ -17,6 +17,7 @@ import numpy as np
 
 from .._model.friction import friction_substeps_needed
 from .._model.params import Params
+from .._model.tire import tire_model
 from .adaptive import adaptive_advance
 from .discretisation import (
     ETD_ORDERS,
@@ -26,6 +27,13 @@ from .discretisation import (
     has_forcing,
 )
 from .exponential import exponential_advance
+
+# ETDRK4 steps per period for the nonlinear tires when a driver's trace (the handwheel angle or
+# torque, sampled) drives the loop, by measurement (docs/engine.md, "The adaptive reference",
+# experiments/trace_substeps.py): on a random-walk handwheel trace on ice at 20 m/s one step a
+# period leaves the brush tire's aligning moment 1.15e-6 of its peak from the adaptive
+# reference, two leave 1.4e-7. A road trace does not drive the tires and takes one.
+TRACE_SUBSTEPS = 2
 
 
 class AbstractIntegrator(eqx.Module):
@@ -51,6 +59,12 @@ class AbstractIntegrator(eqx.Module):
         `code` is `None` for an integrator that cannot fail within a period, and `steps` is
         `steps_per_period` where that is not `None`.
         `valid` `(B,)` is `False` where the integrator cannot be set up for a scenario."""
+
+    def for_traces(self, p: Params, traced: bool) -> "AbstractIntegrator":
+        """The integrator the engine runs for `p` when a driver's trace (`steering=` or
+        `steering_torque=`) drives the loop (`traced`): itself, unless it needs finer steps
+        for it."""
+        return self
 
     @property
     def steps_per_period(self) -> int | None:
@@ -86,9 +100,10 @@ class Exponential(AbstractIntegrator):
     **Arguments:**
 
     - `substeps`: exponential Runge-Kutta steps per controller period for the nonlinear
-      tires and friction (default `None`: the measured default, 1 for the tires and
-      `FRICTION_SUBSTEPS` = 8 with friction (`_model/friction.py`, docs/engine.md); the linear step, the linear tire's
-      without friction, is exact and takes one).
+      tires and friction (default `None`: the measured default, 1 for the tires, `TRACE_SUBSTEPS`
+      = 2 for them where a driver's trace (`steering=` or `steering_torque=`) drives the
+      loop, and `FRICTION_SUBSTEPS` = 8 with friction (`_model/friction.py`, docs/engine.md);
+      the linear step, the linear tire's without friction, is exact and takes one).
     - `order`: 4 (ETDRK4, default) or 2 (ETD2RK), for the nonlinear tires.
     """
 
@@ -108,6 +123,13 @@ class Exponential(AbstractIntegrator):
         # where the friction model says it needs more.
         default = max(NONLINEAR_SUBSTEPS, friction_substeps_needed(p))
         return (default if self.substeps is None else self.substeps) if has_forcing(p) else 1
+
+    def for_traces(self, p: Params, traced: bool) -> "Exponential":
+        # A driver's trace moves the nonlinear tires more abruptly than the analytic inputs
+        # do: the measured default for it (`TRACE_SUBSTEPS`), unless substeps were given.
+        if self.substeps is not None or not traced or not tire_model(p.tire).needs_forcing:
+            return self
+        return Exponential(substeps=max(TRACE_SUBSTEPS, friction_substeps_needed(p)), order=self.order)
 
     def constants(self, p: Params, road_trace: bool):
         return discretise(p, self._substeps(p), self.order, road_trace=road_trace)

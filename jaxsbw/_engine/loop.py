@@ -83,6 +83,8 @@ def run(
     **Returns:** `(observed, status (B,) int32, steps (B,) int32)`; `steps` counts controller
     periods (exponential) or accepted diffrax steps (adaptive).
     """
+    # A driver's trace (the handwheel angle or torque) may ask the integrator for finer steps.
+    integrator = integrator.for_traces(params, traces.steering is not None or traces.steering_torque is not None)
     config = dict(n=n, decimation=decimation, integrator=integrator, observer=observer, progress=progress,
                   fade_in=fade_in)
     # The signals (and with them the road-feel law) enter the time loop only if the observer
