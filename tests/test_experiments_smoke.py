@@ -202,7 +202,11 @@ def test_handwheel_modes_smoke():
     # without active damping, at each speed, finite.
     experiment = _load("handwheel_modes")
     out = experiment.main(smoke=True)
+    steps = out.pop("step")  # the driver-torque step: (peak, final (deg), peak-to-peak per second)
     assert len(out) == 2 * len(experiment.DRIVERS)
     for key, m in out.items():
         assert np.shape(m)[0] == 2 and np.all(np.isfinite(m)), key
+    assert set(steps) == {"without active damping", "without, no voltage limit", "defaults"}
+    for label, (peak, final, _) in steps.items():
+        assert np.isfinite(peak) and np.isfinite(final) and abs(peak) >= abs(final) > 0, label
 
