@@ -90,7 +90,10 @@ def call(fun, args: tuple, static_args: tuple = ()):
     boundary, the others are static like `static_args`, which must be hashable)."""
     global calls
     leaves, treedef = jax.tree.flatten(args)
-    trace = _batch_trace(leaves)
+    try:
+        trace = _batch_trace(leaves)
+    except AttributeError:  # a JAX whose traces are built otherwise: its own batching runs
+        trace = None
     if trace is None:
         return None
     kinds, arrays, statics = [], [], []
