@@ -28,6 +28,23 @@ def mz(alpha, mu=1.0):
     return jaxsbw.brush_aligning_moment(alpha, mu=mu, Fz=FZ, C_alpha=C_ALPHA, a=A_HALF)
 
 
+def test_the_brush_tires_tan_is_numpys_to_rounding():
+    """The brush model's slip ratio takes a tan written in vectorisable operations (Cephes'
+    reduction and rational function, `jaxsbw/_model/tire.py`): NumPy's tan to 4e-16 relative
+    up to 1e8 rad, the derivative JAX's rule `1 + tan^2`, nan for inf and nan."""
+    from jaxsbw._model.tire import _tan
+
+    x = np.concatenate([np.linspace(-1.56, 1.56, 20001), np.linspace(-1e3, 1e3, 20001), np.linspace(-1e8, 1e8, 2001),
+                        np.geomspace(1e-300, 1.0, 601), -np.geomspace(1e-300, 1.0, 601)])
+    got, want = np.asarray(jax.jit(_tan)(x)), np.tan(x)
+    nonzero = want != 0
+    assert np.max(np.abs(got - want)[nonzero] / np.abs(want[nonzero])) < 4e-16
+    assert np.all(got[~nonzero] == 0)
+    slope = jax.vmap(jax.grad(_tan))(x[:20001])
+    np.testing.assert_allclose(slope, 1 + np.tan(x[:20001]) ** 2, rtol=2e-15)
+    assert np.all(np.isnan(np.asarray(_tan(jnp.array([np.inf, -np.inf, np.nan])))))
+
+
 def test_brush_initial_slopes():
     np.testing.assert_allclose(jax.grad(fy)(0.0), C_ALPHA, rtol=1e-14)
     np.testing.assert_allclose(jax.grad(mz)(0.0), A_HALF * C_ALPHA / 3, rtol=1e-14)

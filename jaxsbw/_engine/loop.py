@@ -175,6 +175,10 @@ def loop_program(treedef, n_params: int, present, *, signals_in_loop: bool, road
             if steps is not None:
                 steps = steps + s
             z = hold_handwheel(z, k + 1, p, traces, feel_law)
+            # The next voltage reads the new state as computed, not a copy of the rows it needs
+            # of the step fused into its own kernel (the step is the loop's largest kernel;
+            # measured: 17% less CPU time a step, docs/engine.md).
+            z = jax.lax.optimization_barrier(z)
             return z, sampled_controller(z, k + 1, p, integrator, traces)[0], code, steps
 
         def observe(partial, code, z, u, k):

@@ -112,9 +112,13 @@ def sampled_controller(z, k, p: Params, integrator, traces: Traces = Traces(), u
     limit `v_k` (V) as a fifth entry (the anti-windup reads it)."""
     rows = engine_rows(p)
     delta_sw, rate, w = inputs_at(z, jnp.asarray(k, jnp.float64), p, integrator, traces)
-    delta_ref, rate_ref = delta_sw / p.steering_ratio, rate / p.steering_ratio
-    v = unclipped_voltage(delta_ref, rate_ref, z[rows["delta_fw"]], z[rows["p18"]] / p.Jt, z[rows["error_integral"]],
-                          p, z[rows["q16"]], z[rows["p2"]] / p.Lwa)
+    # Products by reciprocals, not divisions: XLA computes a division read by several kernels
+    # once, in a kernel of its own, where it copies a product into each reader (five kernels
+    # a step less in the time loop, docs/engine.md); the reciprocals are the loop's constants.
+    per_ratio = 1 / p.steering_ratio
+    delta_ref, rate_ref = delta_sw * per_ratio, rate * per_ratio
+    v = unclipped_voltage(delta_ref, rate_ref, z[rows["delta_fw"]], z[rows["p18"]] * (1 / p.Jt),
+                          z[rows["error_integral"]], p, z[rows["q16"]], z[rows["p2"]] * (1 / p.Lwa))
     out = (jnp.clip(v, -p.v_max, p.v_max), delta_ref, delta_sw, w)
     return out + (v,) if unclipped else out
 
