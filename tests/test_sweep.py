@@ -104,7 +104,8 @@ def test_a_step_of_the_sweeps_loop_runs_few_kernels(mixed):
     """A guard on the engine's speed: the dispatch of each kernel a step, not the arithmetic,
     sets the time loop's cost (docs/engine.md, "Where the engine's time goes"). With the 12
     default metrics a step was 28 kernels (a kernel per metric: XLA fuses no concatenation of
-    more than 8 arrays) and the fade-in window's trigonometry; now 17."""
+    more than 8 arrays) and the fade-in window's trigonometry, then 17; the products by
+    reciprocals in the controller and the barrier before the next voltage make it 13."""
     from jaxsbw._engine.metrics import metric_specs
     from jaxsbw._engine.sampling import Traces
     from jaxsbw._simulation import sweep as _sweep
@@ -117,7 +118,7 @@ def test_a_step_of_the_sweeps_loop_runs_few_kernels(mixed):
     compiled = _sweep._run_chunk.lower((params, Traces()), jaxsbw.Eq48RoadFeel(), options,
                                        _sweep.mesh_of(None)).compile()
     kernels, instructions = _loop_kernels(compiled.compiled.as_text(), f"f64[18,{CHUNK}]")
-    assert len(kernels) <= 17, "\n".join(kernels)
+    assert len(kernels) <= 13, "\n".join(kernels)
     assert any(re.search(r" multiply\(", x) for x in instructions)  # the fused computations were read
     assert not any(re.search(r" (sine|cosine)\(", x) for x in instructions)  # no fade-in: no trigonometry
 

@@ -57,10 +57,16 @@ def scenarios(grid, samples) -> dict:
 def batched_params(base: Params, swept: dict, n: int) -> Params:
     """One `Params` whose numeric leaves are `(n,)`; validated as `paper_params` validates."""
     fields = {f.name: getattr(base, f.name) for f in dataclasses.fields(base)}
+
+    def rows(x):
+        # NumPy for a concrete value: one eager JAX operation per leaf cost about 0.3 ms, some
+        # 20 ms of a sweep's fixed cost for the 74 leaves (docs/engine.md).
+        return jnp.broadcast_to(x, (n,)) if isinstance(x, jax.core.Tracer) else np.broadcast_to(np.asarray(x), (n,))
+
     for name in numeric_names():
-        fields[name] = swept[name] if name in swept else jnp.broadcast_to(jnp.asarray(fields[name]), (n,))
+        fields[name] = swept[name] if name in swept else rows(fields[name])
     if base.feel_schedule is not None:  # its multipliers are leaves too: one per scenario, as the others
-        fields["feel_schedule"] = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,)), base.feel_schedule)
+        fields["feel_schedule"] = jax.tree.map(rows, base.feel_schedule)
     if implies_relaxation(swept):  # swept relaxation lengths > 0 need the lag states, as in `paper_params`
         fields["relaxation"] = True
     return Params(**fields)  # __check_init__ checks every concrete value, naming the bad one
