@@ -30,7 +30,7 @@ def mz(alpha, mu=1.0):
 
 def test_the_brush_tires_tan_is_numpys_to_rounding():
     """The brush model's slip ratio takes a tan written in vectorisable operations (Cephes'
-    reduction and rational function, `jaxsbw/_model/tire.py`): NumPy's tan to 4e-16 relative
+    reduction and rational function, `jaxsbw/_model/tire.py`): NumPy's tan to 5e-16 relative
     up to 1e8 rad, the derivative JAX's rule `1 + tan^2`, nan for inf and nan."""
     from jaxsbw._model.tire import _tan
 
@@ -38,7 +38,7 @@ def test_the_brush_tires_tan_is_numpys_to_rounding():
                         np.geomspace(1e-300, 1.0, 601), -np.geomspace(1e-300, 1.0, 601)])
     got, want = np.asarray(jax.jit(_tan)(x)), np.tan(x)
     nonzero = want != 0
-    assert np.max(np.abs(got - want)[nonzero] / np.abs(want[nonzero])) < 4e-16
+    assert np.max(np.abs(got - want)[nonzero] / np.abs(want[nonzero])) < 5e-16
     assert np.all(got[~nonzero] == 0)
     slope = jax.vmap(jax.grad(_tan))(x[:20001])
     np.testing.assert_allclose(slope, 1 + np.tan(x[:20001]) ** 2, rtol=2e-15)

@@ -31,8 +31,8 @@ MAGIC_C_MOMENT = 2.4
 # Cephes' tan (S. L. Moshier): the argument reduced by the nearest multiple of pi/2, in three
 # parts, then a rational function of degree (3, 4) in z^2. Written in elementwise operations,
 # XLA vectorises it: its own `tan` is a scalar call, about 8.5 ns an element on this CPU
-# against 2.3 (a loop over 128 lanes), and the brush tire's ETDRK4 step takes 16 a step
-# (docs/engine.md).
+# against 2.3 (a loop over 128 lanes), and the brush tire's ETDRK4 step took 16 a step
+# (docs/engine.md, "Where the engine's time goes").
 _TAN_PI2 = (1.570796310901641845703125, 1.589325471229585672e-8, 6.123233995736765886e-17)
 _TAN_P = (-1.30936939181383777646e4, 1.15351664838587416140e6, -1.79565251976484877988e7)
 _TAN_Q = (1.36812963470692954678e4, -1.32089234440210967447e6, 2.50083801823357915839e7,
@@ -41,16 +41,18 @@ _TAN_Q = (1.36812963470692954678e4, -1.32089234440210967447e6, 2.500838018233579
 
 @jax.custom_jvp
 def _tan(x):
-    """`tan(x)` (x in rad) in vectorisable operations: within 4e-16 of NumPy's, relative, for
-    |x| <= 1e8 (tests/test_tires.py)."""
+    """`tan(x)` (x in rad) in vectorisable operations: within 5e-16 of NumPy's, relative, for
+    |x| <= 1e8 (tests/test_tire.py)."""
     n = jax.lax.round(x * (2 / jnp.pi))  # |z| <= pi/4
     d1, d2, d3 = _TAN_PI2
     z = ((x - n * d1) - n * d2) - n * d3
     zz = z * z
     num = (_TAN_P[0] * zz + _TAN_P[1]) * zz + _TAN_P[2]
     den = (((zz + _TAN_Q[0]) * zz + _TAN_Q[1]) * zz + _TAN_Q[2]) * zz + _TAN_Q[3]
-    y = z + z * (zz * num / den)
-    return jnp.where(jax.lax.rem(n, 2.0) == 0, y, -1.0 / y)  # tan(z + pi/2) = -1 / tan(z)
+    # tan(z) = z (den + zz num) / den, and tan(z + pi/2) = -1 / tan(z): one division either way.
+    top = z * (den + zz * num)
+    even = jax.lax.rem(n, 2.0) == 0
+    return jnp.where(even, top, -den) / jnp.where(even, den, top)
 
 
 @_tan.defjvp
@@ -68,7 +70,9 @@ def brush_slip_ratio(alpha, *, mu, Fz, C_alpha):
     **Arguments:** `alpha` slip angle (rad), `mu` friction coefficient (-), `Fz` vertical
     load (N), `C_alpha` cornering stiffness (N/rad).
     """
-    return C_alpha * _tan(alpha) / (3.0 * mu * Fz)
+    # A product by the reciprocal: XLA computes a division read by several kernels in a kernel
+    # of its own, where it copies a product into each reader (docs/engine.md).
+    return C_alpha * _tan(alpha) * (1.0 / (3.0 * mu * Fz))
 
 
 def _adhesion(theta):
