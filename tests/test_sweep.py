@@ -101,8 +101,8 @@ def _loop_kernels(hlo_text: str, state_shape: str) -> tuple[list[str], list[str]
 
 
 def test_a_step_of_the_sweeps_loop_runs_few_kernels(mixed):
-    """A guard on the engine's speed: the dispatch of each kernel a step, not the arithmetic,
-    sets the time loop's cost (docs/engine.md, "Where the engine's time goes"). With the 12
+    """A guard on the engine's speed: each kernel a step is a dispatch to XLA's thread pool
+    (docs/engine.md, "Where the engine's time goes"). With the 12
     default metrics a step was 28 kernels (a kernel per metric: XLA fuses no concatenation of
     more than 8 arrays) and the fade-in window's trigonometry, then 17; the products by
     reciprocals in the controller and the barrier before the next voltage make it 13."""
