@@ -113,7 +113,7 @@ def sampled_controller(z, k, p: Params, integrator, traces: Traces = Traces(), u
     rows = engine_rows(p)
     delta_sw, rate, w = inputs_at(z, jnp.asarray(k, jnp.float64), p, integrator, traces)
     # Products by reciprocals, not divisions: XLA computes a division read by several kernels
-    # once, in a kernel of its own, where it copies a product into each reader (five kernels
+    # once, in a kernel of its own, where it copies a product into each reader (four kernels
     # a step less in the time loop, docs/engine.md); the reciprocals are the loop's constants.
     per_ratio = 1 / p.steering_ratio
     delta_ref, rate_ref = delta_sw * per_ratio, rate * per_ratio
