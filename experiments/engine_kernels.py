@@ -2,10 +2,11 @@
 (linear tire, sine, default metrics), each `while` loop's trip count and the kernels its body
 runs per iteration (fusions, copies, concatenations, conditionals), with their output shapes.
 
-    .venv/bin/python experiments/engine_kernels.py [--chunk 128] [--time]
+    .venv/bin/python experiments/engine_kernels.py [--chunk 128] [--time] [--brush]
     PYTHONPATH=TREE .venv/bin/python experiments/engine_kernels.py --sweep [--like-old] | --compile
 
-`--time` also times the chunk (10 s, best of 3) and prints ns per scenario-step.
+`--time` also times the chunk (10 s, best of 3) and prints ns per scenario-step. `--brush`
+takes the brush tire's chunk instead (64 step steers of 5 s, the ETDRK4 step).
 
 `--compile` prints the compile times and program sizes of `simulate` under `jax.jit` and of
 one sweep chunk (linear and brush tire); it too runs against older checkouts of this layout.
@@ -47,15 +48,16 @@ def _computations(text):
     return blocks
 
 
-def main(chunk=128, timed=False, n=10001):
-    """Print the kernels of one chunk of `chunk` scenarios over `n` samples (10 s by default);
-    return the number of `while` loops found."""
+def main(chunk=128, timed=False, n=10001, brush=False):
+    """Print the kernels of one chunk of `chunk` scenarios over `n` samples (10 s by default;
+    with `brush`, step steers of the brush tire); return the number of `while` loops found."""
     from jaxsbw._engine.metrics import metric_specs
     from jaxsbw._engine.sampling import Traces, fades_in
     from jaxsbw._simulation import sweep as _sweep
     from jaxsbw._simulation.scenarios import batched_params
 
-    base = jaxsbw.paper_params("dry")
+    base = (jaxsbw.paper_params("dry", tire="brush", steer_input="step", steer_t0=0.5) if brush
+            else jaxsbw.paper_params("dry"))
     params = jax.tree.map(np.asarray, batched_params(base, {"V": jax.numpy.linspace(6.0, 34.0, chunk)}, chunk))
     options = _sweep.SweepOptions(n=n, decimation=1, specs=metric_specs(None), keep=False,
                                   integrator=jaxsbw.Exponential(), fade_in=fades_in(params))  # as sweep builds it
@@ -160,6 +162,7 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--chunk", type=int, default=128)
     parser.add_argument("--time", action="store_true")
+    parser.add_argument("--brush", action="store_true", help="the brush tire's chunk (64 step steers of 5 s)")
     parser.add_argument("--sweep", action="store_true", help="time jaxsbw.sweep on the 256 sine scenarios")
     parser.add_argument("--like-old", action="store_true", help="with --sweep: the controller and metrics of old trees")
     parser.add_argument("--compile", action="store_true", help="compile times of simulate and two sweep chunks")
@@ -169,4 +172,4 @@ if __name__ == "__main__":
     elif a.sweep:
         sweep_time(a.like_old)
     else:
-        main(a.chunk, a.time)
+        main(a.chunk if not a.brush or a.chunk != 128 else 64, a.time, 5001 if a.brush else 10001, a.brush)

@@ -178,7 +178,7 @@ def loop_program(treedef, n_params: int, present, *, signals_in_loop: bool, road
             # The next voltage reads the new state as computed, not a copy of the rows it needs
             # of the step fused into its own kernel (the step is the loop's largest kernel;
             # measured: 17% less CPU time a step, docs/engine.md).
-            z = jax.lax.optimization_barrier(z)
+            z = _fence(z)
             return z, sampled_controller(z, k + 1, p, integrator, traces)[0], code, steps
 
         def observe(partial, code, z, u, k):
@@ -232,6 +232,19 @@ def loop_program(treedef, n_params: int, present, *, signals_in_loop: bool, road
         return partial, outs, last, code.astype(jnp.float64), steps.astype(jnp.float64)
 
     return ScanProgram(setup, init, interval, finish, n - 1, progress)
+
+
+@jax.custom_jvp
+def _fence(x):
+    """`x`, computed before anything that reads it (`lax.optimization_barrier`); its tangent
+    passes unfenced, so that the derivative rules' loops fuse as they did without it (a fenced
+    tangent made the gradient of a 10-s `simulate` 5-10% slower, docs/engine.md)."""
+    return jax.lax.optimization_barrier(x)
+
+
+@_fence.defjvp
+def _fence_jvp(primals, tangents):
+    return _fence(primals[0]), tangents[0]
 
 
 class Sample(NamedTuple):
