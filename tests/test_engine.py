@@ -54,13 +54,16 @@ def test_linear_tire_equals_an_independent_sampled_data_loop(case):
 
 def test_the_recorded_voltage_is_the_held_clipped_sample():
     params = jaxsbw.paper_params("dry", V=30.0, ctrl_antiwindup="none")
-    traj = jaxsbw.simulate(params, t1=2.0)  # the shape of tests/test_controller.py's run without anti-windup
+    # t1 = 1.5 s: the compiled program of tests/test_controller.py's run without anti-windup
+    # (test_anti_windup_laws_equal_a_loop_written_here[none]); 655 of its samples are clipped.
+    traj = jaxsbw.simulate(params, t1=1.5)
     s = np.asarray(traj.state)
     rate = params.steer_amp * 2 * np.pi * params.steer_freq * np.cos(2 * np.pi * params.steer_freq * traj.t)
     rate_ref = rate / params.steering_ratio
     error = traj.delta_ref - s[:, 6]
     u = (params.ctrl_ff * params.Kwm / (params.Gr * params.Gmr) * rate_ref + params.ctrl_kp * error
          + params.ctrl_ki * s[:, 13] + params.ctrl_kd * (rate_ref - s[:, 5] / params.Jt))
+    assert np.sum(np.abs(u) > params.v_max) > 100  # the clip is exercised, not only the law
     np.testing.assert_allclose(traj.motor_voltage, np.clip(u, -params.v_max, params.v_max), rtol=1e-9, atol=1e-9)
     # The error integral advances by the rectangle rule: I_{k+1} = I_k + Ts e_k.
     np.testing.assert_allclose(np.diff(s[:, 13]), params.ctrl_period * error[:-1], rtol=1e-9, atol=1e-15)

@@ -28,8 +28,9 @@ def params():
 
 
 def test_integrator_shorthands_equal_the_objects(params):
-    _same(jaxsbw.simulate(params, t1=T1), jaxsbw.simulate(params, t1=T1, integrator=jaxsbw.Exponential()))
-    _same(jaxsbw.simulate(params, t1=T1, integrator="exponential"), jaxsbw.simulate(params, t1=T1))
+    # At the session's 1-s paper run (tests/conftest.py): its compiled program, not one of its own.
+    _same(jaxsbw.simulate(params, t1=1.0), jaxsbw.simulate(params, t1=1.0, integrator=jaxsbw.Exponential()))
+    _same(jaxsbw.simulate(params, t1=1.0, integrator="exponential"), jaxsbw.simulate(params, t1=1.0))
 
 
 def test_road_feel_shorthands_equal_the_objects(params, getkey):
