@@ -184,10 +184,11 @@ def main(smoke=False, rerun_search=False, speeds=None, designs=None, tracking_t1
             results[name]["tracking_percent"] = (plain, relaxed)
             print(f"  RMS tracking error at 10 m/s dry over {tracking_t1:g} s: {plain:.2f}% of the amplitude, with "
                   f"relaxation {relaxed:.2f}%")
-        if not smoke:
+        if not smoke and tracking_t1 is not None:  # tracking_t1=None: no tracking runs at all
             for V in (20.0, 34.0):
                 print(f"  RMS tracking error at {V:g} m/s dry without the voltage limit: "
-                      f"{tracking(gains, V, v_max=1e5):.2f}%, with it {tracking(gains, V):.2f}%")
+                      f"{tracking(gains, V, t1=tracking_t1, v_max=1e5):.2f}%, with it "
+                      f"{tracking(gains, V, t1=tracking_t1):.2f}%")
     if rerun_search:
         print("\nsearch (random samples, then Nelder-Mead):")
         best = search(bases)

@@ -72,9 +72,11 @@ def test_the_recorded_voltage_is_the_held_clipped_sample():
 
 def test_output_interval_only_decimates():
     params = jaxsbw.paper_params("icy", V=22.0)
-    fine = jaxsbw.simulate(params, t1=1.5)  # the t1 of the linear cases above: their compiled program
-    coarse = jaxsbw.simulate(params, t1=1.5, dt=0.01)
-    assert coarse.t.shape == (151,)
+    # Programs other tests compile: the session's 1-s paper run (tests/conftest.py) and, at
+    # dt = 0.01 s, tests/test_sysid.py's grid.
+    fine = jaxsbw.simulate(params, t1=1.0)
+    coarse = jaxsbw.simulate(params, t1=1.0, dt=0.01)
+    assert coarse.t.shape == (101,)
     for name in jaxsbw.SIGNAL_UNITS:
         np.testing.assert_allclose(getattr(coarse, name), getattr(fine, name)[::10], rtol=1e-12, atol=1e-13,
                                    err_msg=name)
