@@ -354,11 +354,17 @@ def test_gradient_through_a_sweep_with_respect_to_a_network():
     np.testing.assert_array_equal(ok(0.3), [True, True])
 
 
-@pytest.mark.parametrize("call", ["frequency_response", "actuator_state_space", "RoadFeelMLP"])
+_FLOAT64_ONLY = dict(frequency_response=lambda: jaxsbw.frequency_response(P, 1.0),
+                     actuator_state_space=lambda: jaxsbw.actuator_state_space(P),
+                     bicycle_state_space=lambda: jaxsbw.bicycle_state_space(P),
+                     quarter_car_state_space=lambda: jaxsbw.quarter_car_state_space(P),
+                     steady_state_handling=lambda: jaxsbw.steady_state_handling(P),
+                     RoadFeelMLP=lambda: jaxsbw.RoadFeelMLP(key=jax.random.PRNGKey(0)))
+
+
+@pytest.mark.parametrize("call", list(_FLOAT64_ONLY))
 def test_float32_after_import_is_refused(call):
-    fns = dict(frequency_response=lambda: jaxsbw.frequency_response(P, 1.0),
-               actuator_state_space=lambda: jaxsbw.actuator_state_space(P),
-               RoadFeelMLP=lambda: jaxsbw.RoadFeelMLP(key=jax.random.PRNGKey(0)))
+    fns = _FLOAT64_ONLY
     jax.config.update("jax_enable_x64", False)
     try:
         with pytest.raises(RuntimeError, match="jax_enable_x64"):

@@ -330,18 +330,25 @@ class FeelTuning(AbstractFitResult):
 
     @property
     def a(self) -> float:
-        return float(self.factors.a)
+        return self._float("a")
 
     @property
     def b(self) -> float:
-        return float(self.factors.b)
+        return self._float("b")
 
     @property
     def c(self) -> float:
-        return float(self.factors.c)
+        return self._float("c")
+
+    def _float(self, name: str) -> float:
+        value = getattr(self.factors, name)
+        refuse_tracers(f"FeelTuning.{name}", value, f"read FeelTuning.factors.{name} (a JAX array) inside jit")
+        return float(value)
 
     def as_dict(self) -> dict:
-        """JSON-ready summary: the factors before and after, the metrics, the losses."""
+        """JSON-ready summary: the factors before and after, the metrics, the losses (concrete
+        results only)."""
+        refuse_tracers("FeelTuning.as_dict", self, "read FeelTuning.factors and FeelTuning.history inside jit")
         return dict(surface=self.surface, **self.factors.as_dict(),
                     initial={k: v for k, v in self.initial.as_dict().items() if k != "a"},
                     targets=dict(self.targets), metrics_before=dict(self.metrics_before),

@@ -279,7 +279,9 @@ class FitResult(AbstractFitResult):
         return self.history
 
     def as_dict(self) -> dict:
-        """JSON-ready summary: factors and standard errors per surface, loss, iterations."""
+        """JSON-ready summary: factors and standard errors per surface, loss, iterations
+        (concrete results only)."""
+        refuse_tracers("FitResult.as_dict", self, "read FitResult.scale_factors or FitResult.params inside jit")
         return dict(
             surfaces=list(self.surfaces),
             scale_factors={s: ScaleFactors.from_array(self.scale_factors[i]).as_dict()

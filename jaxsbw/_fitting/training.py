@@ -22,7 +22,7 @@ from .._config import require_x64
 from .._custom_types import History
 from .._files import write_text
 from .._network.mlp import RoadFeelMLP, fit_normalisation
-from .._simulation.validation import check_int
+from .._simulation.validation import check_int, refuse_tracers
 from .optimise import TRAIN_METHODS, AbstractFitResult, make_solver
 from .problem import ROUND_OFF_RMS, AbstractFitProblem, solve
 
@@ -74,8 +74,9 @@ class TrainHistory(AbstractFitResult):
     def csv_text(self) -> str:
         """`iteration, train_mse_A2, val_mse_A2, wall_time_s, train_normalised_mse,
         val_normalised_mse` as CSV text, one row per iteration (the normalised columns last, so
-        the first four stay where they were)."""
-
+        the first four stay where they were). Concrete histories only."""
+        refuse_tracers("TrainHistory.csv_text (and to_csv)", self,
+                       "return the history from the jitted call and write it outside jit")
         data = np.column_stack([self.iteration, self.train_mse, self.val_mse, self.wall_time,
                                 self.train_normalised_mse, self.val_normalised_mse])
         buf = io.StringIO()

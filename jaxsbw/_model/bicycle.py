@@ -15,6 +15,7 @@ with friction `mu` and the static axle loads (`jaxsbw.AbstractTire`, docs/tires.
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from .._config import require_x64
 from .params import Params
 from .tire import tire_model
 
@@ -118,6 +119,7 @@ def bicycle_state_space(params: Params):
     alpha_f_eff, alpha_r_eff)` (rad, rad/s, rad, rad), `n = 4`; input `delta_fw` (rad),
     output `tau_e` (N m) (then `D = 0`: the moment acts on the lagged slip).
     """
+    require_x64()
     p = params
     mV = p.m * p.V
     k = p.Cf * (p.tp + p.tm)

@@ -8,6 +8,7 @@ vertical displacement used by the road-feel law.
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from .._config import require_x64
 from .params import Params
 
 
@@ -38,6 +39,7 @@ def quarter_car_state_space(params: Params):
     **Returns:** `A` `(4, 4)`, `B` `(4, 2)`, `C` `(1, 4)`, `D` `(1, 2)`, float64 arrays;
     inputs `(w, dw/dt)` (m, m/s), output `x2` (m).
     """
+    require_x64()
     p = params
     z = jnp.zeros_like(p.k1)
     one = jnp.ones_like(p.k1)

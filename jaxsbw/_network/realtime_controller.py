@@ -26,6 +26,7 @@ from jaxtyping import Array, Float
 from .._custom_types import ParamValue
 from .._model.params import Params
 from .._model.road_feel import ScaleFactors, eq48_current
+from .._simulation.validation import refuse_tracers
 
 
 class RoadFeelController(eqx.Module):
@@ -108,6 +109,8 @@ class RoadFeelController(eqx.Module):
         """`step` compiled ahead of time (`jax.jit(...).lower(...).compile()`), for the
         lowest dispatch latency in a real-time loop; a function `(state, measurements) ->
         (state, current)` with this controller's weights baked into its arguments."""
+        refuse_tracers("RoadFeelController.compiled_step", (self, state, measurements),
+                       "it compiles a program of its own; call RoadFeelController.step (or run) inside jit")
         state = self.init() if state is None else state
         measurements = jnp.zeros(3) if measurements is None else jnp.asarray(measurements, dtype=jnp.float64)
         fn = jax.jit(RoadFeelController._step).lower(self, state, measurements).compile()

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from .._config import VERSION
+from .._simulation.validation import refuse_tracers
 from .mlp import RoadFeelMLP
 
 MAGIC = b"JAXSBW-ROADFEEL-MLP\n"
@@ -37,6 +38,7 @@ def save_model(path, model: RoadFeelMLP) -> None:
     """
     if not isinstance(model, RoadFeelMLP):
         raise ValueError(f"model must be a jaxsbw.RoadFeelMLP, not {type(model).__name__}")
+    refuse_tracers("save_model", model, "return the model from the jitted call and save it outside jit")
     buf = io.BytesIO()
     eqx.tree_serialise_leaves(buf, model)
     payload = buf.getvalue()

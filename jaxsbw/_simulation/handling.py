@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
+from .._config import require_x64
 from .._model.bicycle import axle_loads, slip_forces
 from .._model.params import Params
 from .._model.road_feel import eq48_current
@@ -325,6 +326,7 @@ def steady_state_handling(params: Params, speeds=None, *, lateral_accelerations=
     **Raises:** `ValueError` for a speed that is not finite and positive, or a grid that is not
     increasing from 0.
     """
+    require_x64()
     if not isinstance(params, Params):
         raise ValueError(f"params={type(params).__name__} is not allowed; pass a jaxsbw.Params")
     if points < 2:

@@ -148,6 +148,9 @@ def check_trace(name: str, trace, *, periods: int, ctrl_period: float, rows: int
     what = f"{name} must be an array of {unit} on the controller's grid t_k = k ctrl_period"
     if isinstance(trace, (str, bytes, dict)) or trace is None:
         raise ValueError(f"{name}={trace!r} is not allowed; {what}")
+    if "file_unit" in getattr(trace, "_fields", ()):  # a jaxsbw.Trace, on its file's own times
+        raise ValueError(f"{name} is a jaxsbw.Trace, sampled on its file's own times; {what}: pass "
+                         f"jaxsbw.resample(trace.t, trace.x, t1, params.ctrl_period)")
     traced = is_traced(trace)
     if not traced:
         try:
