@@ -130,6 +130,24 @@ def test_hessian_of_a_loop_parameter():
     np.testing.assert_allclose(np.asarray(jax.vmap(jax.hessian(f))(jnp.asarray(thetas)))[0], ref, rtol=1e-4)
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["k2", "a", "weight", "trace"])
+def test_hessian_of_a_vmapped_batch_loss(kind):
+    """The Hessian of a batch loss (forward over reverse through a vmap) for the other kinds of
+    input: diagonal, each entry the central difference of the (checked) gradient."""
+    f, thetas = _loss_of(kind)
+    g = jax.grad(f)
+    H = np.asarray(jax.hessian(lambda z: jnp.sum(jax.vmap(f)(z)))(jnp.asarray(thetas)))
+    ref = []
+    for th in thetas:
+        h = 1e-4 * max(abs(th), 1.0)
+        ref.append((float(g(th + h)) - float(g(th - h))) / (2 * h))
+    # A curvature that is there to be checked, in the input's own scale (k2 is 1e4 N/m).
+    assert all(abs(r) * th**2 > 1e-7 * abs(float(f(th))) for r, th in zip(ref, thetas)), ref
+    np.testing.assert_allclose(H - np.diag(np.diag(H)), 0.0, atol=1e-12 * np.abs(H).max())
+    np.testing.assert_allclose(np.diag(H), ref, rtol=1e-4)
+
+
 # --- One validation, eager, jitted and vmapped -------------------------------------------------
 
 NEGATED = jax.tree.map(lambda x: -x, P)  # every mass, stiffness and inertia negative, no __check_init__
