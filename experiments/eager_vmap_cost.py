@@ -11,6 +11,9 @@ function jitted and then vmapped eagerly: one batched jitted call and nothing el
 `jit(vmap) all` is `jit(vmap)` of `simulate` returning the whole `Trajectory` (but its
 parameters): what an eager call computes and hands back (every signal recorded, 27 arrays),
 where the user's jitted `f`, returning one signal, lets XLA leave the others out.
+
+Then (`grad_cost`) the same for a derivative: eager `jax.grad` of one scenario's loss in `V`
+against `jax.jit(jax.grad(...))` and `jax.grad(jax.jit(...))`, at t1 = 1 s.
 """
 
 import statistics
@@ -55,5 +58,34 @@ def main(cases=((0.01, 300), (1.0, 60), (10.0, 8)), n=16):
     return results
 
 
+def grad_cost(t1=1.0, reps=40):
+    """Eager `jax.grad` of `mean(feedback_torque**2)` in `V` against its `jit`, one scenario:
+    print and return `{label: (first_ms, min_ms, median_ms)}`, the calls interleaved."""
+    p = jaxsbw.paper_params("dry")
+    loss = lambda v: jnp.mean(jaxsbw.simulate(p.replace(V=v), t1=t1).feedback_torque ** 2)  # noqa: E731
+    # `grad(jit)`: the user's loss jitted, then differentiated eagerly (no Python of jaxsbw runs
+    # in the repeated calls): what JAX itself charges for an eager derivative of the program.
+    ways = {"eager grad": jax.grad(loss), "jit(grad)": jax.jit(jax.grad(loss)), "grad(jit)": jax.grad(jax.jit(loss))}
+    v = jnp.asarray(12.0)
+    first, times = {}, {label: [] for label in ways}
+    for label, g in ways.items():
+        t0 = time.perf_counter()
+        jax.block_until_ready(g(v))
+        first[label] = time.perf_counter() - t0
+    for _ in range(reps):
+        for label, g in ways.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(g(v))
+            times[label].append(time.perf_counter() - t0)
+    base = min(times["jit(grad)"])
+    results = {}
+    for label in ways:
+        results[label] = (1e3 * first[label], 1e3 * min(times[label]), 1e3 * statistics.median(times[label]))
+        print(f"t1={t1:5} s  {label:14}  first {results[label][0]:8.1f} ms   min {results[label][1]:8.3f} ms   "
+              f"median {results[label][2]:8.3f} ms   min / jit(grad)'s {min(times[label]) / base:5.2f}")
+    return results
+
+
 if __name__ == "__main__":
     main()
+    grad_cost()
