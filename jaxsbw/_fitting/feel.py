@@ -308,7 +308,8 @@ class FeelTuning(AbstractFitResult):
     Fields: `surface`; `factors` and `initial` ([`jaxsbw.ScaleFactors`][], `a` in A/cm, `b` in
     A/rad, `c` in A/(N m)); `targets`, `metrics_before`, `metrics_after` (metric name -> value,
     `FEEL_METRIC_UNITS`); `history` (the loss, dimensionless, at the start and after each
-    iteration); `stop_reason`. `a`, `b`, `c` (properties) are the tuned factors as floats.
+    iteration); `stop_reason`. `a`, `b`, `c` (properties) are the tuned factors as floats (concrete
+    results only: inside `jit` read `factors`).
     """
 
     surface: str

@@ -108,7 +108,8 @@ class RoadFeelController(eqx.Module):
     def compiled_step(self, state=None, measurements=None):
         """`step` compiled ahead of time (`jax.jit(...).lower(...).compile()`), for the
         lowest dispatch latency in a real-time loop; a function `(state, measurements) ->
-        (state, current)` with this controller's weights baked into its arguments."""
+        (state, current)` with this controller's weights baked into its arguments. Not inside
+        `jit` (a `ValueError` there): it compiles a program of its own."""
         refuse_tracers("RoadFeelController.compiled_step", (self, state, measurements),
                        "it compiles a program of its own; call RoadFeelController.step (or run) inside jit")
         state = self.init() if state is None else state

@@ -33,8 +33,8 @@ def save_model(path, model: RoadFeelMLP) -> None:
     The file is written to a temporary file in the same directory and moved into place with
     `os.replace`, so `path` holds either the old file or the complete new one.
 
-    **Raises:** `ValueError` if `model` is not a `RoadFeelMLP`; `OSError` if the directory
-    cannot be written.
+    **Raises:** `ValueError` if `model` is not a `RoadFeelMLP` or is traced (inside `jit`);
+    `OSError` if the directory cannot be written.
     """
     if not isinstance(model, RoadFeelMLP):
         raise ValueError(f"model must be a jaxsbw.RoadFeelMLP, not {type(model).__name__}")
