@@ -141,3 +141,29 @@ def test_params_from_apply_updates_and_an_optax_step_are_refused_like_paper_para
     assert float(stepped.k2) < 0
     with pytest.raises(ValueError, match=r"^parameter k2=-1[0-9.e+]* is not allowed; it must be finite and > 0 \(N/m\)"):
         jaxsbw.simulate(stepped, t1=0.01)
+
+
+# --- Booleans and text where numbers belong ----------------------------------------------------
+
+_NOT_NUMBERS = {  # each refused before anything runs; NumPy would read True as 1.0 and "10" as 10.0
+    "sweep grid": (lambda: jaxsbw.sweep(P, t1=0.01, grid={"V": [True, 20.0]}, metrics=["peak_tau_e"]),
+                   r"values of 'V' must be numbers, not booleans or text: got \[True, 20.0\]"),
+    "sweep samples": (lambda: jaxsbw.sweep(P, t1=0.01, samples={"V": ["10", "20"]}, metrics=["peak_tau_e"]),
+                      r"values of 'V' must be numbers, not booleans or text"),
+    "steady_state_handling speeds": (lambda: jaxsbw.steady_state_handling(P, True),
+                                     r"speeds=True is not allowed; .*\(m/s\), not booleans or text"),
+    "steady_state_handling grid": (lambda: jaxsbw.steady_state_handling(P, lateral_accelerations=[0.0, "x"]),
+                                   r"lateral_accelerations=\[0.0, 'x'\] is not allowed"),
+    "frequency_response": (lambda: jaxsbw.frequency_response(P, [True, 2.0]),
+                           r"freqs=\[True, 2.0\] is not allowed; .*, not booleans or text"),
+    "simulate steering": (lambda: jaxsbw.simulate(P, t1=0.01, steering=np.zeros(11, bool)),
+                          r"steering is not allowed: it is not an array of numbers \(it holds booleans or text\); "
+                          r"steering must be an array of rad"),
+}
+
+
+@pytest.mark.parametrize("name", list(_NOT_NUMBERS))
+def test_booleans_and_text_are_refused_where_numbers_belong(name):
+    call, message = _NOT_NUMBERS[name]
+    with pytest.raises(ValueError, match=message):
+        call()

@@ -23,7 +23,14 @@ from .._model.loop import CM_PER_M
 from .._model.params import SURFACES, Params, paper_params, stack_params
 from .._model.road_feel import SCALE_FACTOR_UNITS, ScaleFactors
 from .._simulation.simulate import simulate_batch
-from .._simulation.validation import check_int, check_trace, is_traced, output_grid, raise_on_failure, refuse_tracers
+from .._simulation.validation import (
+    check_int,
+    check_trace,
+    is_traced,
+    output_grid,
+    raise_on_failure,
+    refuse_tracers,
+)
 from .optimise import FIT_METHODS, AbstractFitResult, make_solver
 from .problem import AbstractFitProblem, relative_loss_floor, solve
 

@@ -35,7 +35,7 @@ from .._engine.blocks import loop_matrices
 from .._engine.state import ROAD_ROWS, STEER_ROWS, engine_rows
 from .._model.loop import SIGNAL_UNITS, frictionless_loop
 from .._model.params import Params, numeric_names
-from .validation import check_traced_params
+from .validation import check_traced_params, holds_bools_or_text
 
 # The inputs a response is taken from: name -> (unit, the names of the engine's oscillator rows).
 # The driver's input is the steering oscillator: the handwheel angle (the robot's, or with
@@ -62,6 +62,8 @@ def _check_freqs(freqs, ctrl_period: float):
         # A traced frequency is checked when the program runs.
         bad = ~(jnp.isfinite(freqs) & (freqs > 0) & (freqs < nyquist))
         return eqx.error_if(freqs, bad, f"freqs is not allowed; it must hold {allowed}")
+    if holds_bools_or_text(freqs):  # 1.0 Hz from `True` would hide the caller's mistake
+        raise ValueError(f"freqs={freqs!r} is not allowed; it must be an array of {allowed}, not booleans or text")
     try:
         values = np.asarray(freqs, dtype=np.float64)
     except (TypeError, ValueError):

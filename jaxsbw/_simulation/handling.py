@@ -32,6 +32,7 @@ from .._model.bicycle import axle_loads, slip_forces
 from .._model.params import Params
 from .._model.road_feel import eq48_current
 from .._model.tire import tire_model
+from .validation import holds_bools_or_text
 
 DEFAULT_POINTS = 41
 DEFAULT_LIMIT_FRACTION = 0.95
@@ -279,6 +280,9 @@ def _figures(p: Params, grid):
 def _check_speeds(speeds):
     if isinstance(speeds, jax.core.Tracer):
         return jnp.atleast_1d(speeds)
+    if holds_bools_or_text(speeds):
+        raise ValueError(f"speeds={speeds!r} is not allowed; give one or more finite speeds > 0 (m/s), not booleans "
+                         "or text")
     arr = np.atleast_1d(np.asarray(speeds, dtype=np.float64))
     if arr.ndim != 1 or arr.size == 0 or not np.all(np.isfinite(arr)) or not np.all(arr > 0):
         raise ValueError(f"speeds={speeds!r} is not allowed; give one or more finite speeds > 0 (m/s)")
@@ -288,8 +292,8 @@ def _check_speeds(speeds):
 def _check_grid(lateral_accelerations):
     if lateral_accelerations is None or isinstance(lateral_accelerations, jax.core.Tracer):
         return lateral_accelerations
-    arr = np.asarray(lateral_accelerations, dtype=np.float64)
-    if (arr.ndim != 1 or arr.size < 2 or not np.all(np.isfinite(arr)) or arr[0] != 0.0
+    arr = None if holds_bools_or_text(lateral_accelerations) else np.asarray(lateral_accelerations, np.float64)
+    if (arr is None or arr.ndim != 1 or arr.size < 2 or not np.all(np.isfinite(arr)) or arr[0] != 0.0
             or not np.all(np.diff(arr) > 0)):
         raise ValueError(
             f"lateral_accelerations={lateral_accelerations!r} is not allowed; give an increasing 1-D array of "

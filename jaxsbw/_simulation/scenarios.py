@@ -8,11 +8,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._model.params import Params, implies_relaxation, numeric_names, structure_names
+from .validation import holds_bools_or_text
 
 
 def _as_values(name, values):
     if isinstance(values, (str, bytes)) or isinstance(values, Mapping):
         raise ValueError(f"values of {name!r} must be a sequence or array of numbers, not {type(values).__name__}")
+    if holds_bools_or_text(values):
+        raise ValueError(f"values of {name!r} must be numbers, not booleans or text: got {values!r}")
     if isinstance(values, jax.Array):
         arr = values
     else:

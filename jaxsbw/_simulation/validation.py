@@ -45,6 +45,17 @@ def is_traced(tree) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(tree))
 
 
+def holds_bools_or_text(values) -> bool:
+    """Whether `values` (a number, a sequence or an array) holds a boolean or a string where
+    numbers belong: NumPy turns `True` into 1.0 and `[True, 20.0]` into `[1.0, 20.0]` silently."""
+    if isinstance(values, (bool, np.bool_, str, bytes)):
+        return True
+    if isinstance(values, (list, tuple)):
+        return any(holds_bools_or_text(v) for v in values)
+    dtype = getattr(values, "dtype", None)
+    return dtype is not None and np.dtype(dtype).kind in "bUS"
+
+
 def refuse_tracers(what: str, tree, instead: str) -> None:
     """`ValueError` if `tree` is traced: `what` needs concrete values (NumPy, files, Python
     numbers); `instead` says what to do inside `jit`, `vmap` or `grad`."""
@@ -151,6 +162,9 @@ def check_trace(name: str, trace, *, periods: int, ctrl_period: float, rows: int
     if "file_unit" in getattr(trace, "_fields", ()):  # a jaxsbw.Trace, on its file's own times
         raise ValueError(f"{name} is a jaxsbw.Trace, sampled on its file's own times; {what}: pass "
                          f"jaxsbw.resample(trace.t, trace.x, t1, params.ctrl_period)")
+    if holds_bools_or_text(trace):
+        raise ValueError(f"{name} is not allowed: it is not an array of numbers (it holds booleans or text); "
+                         f"{what}")
     traced = is_traced(trace)
     if not traced:
         try:
