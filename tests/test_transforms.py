@@ -128,6 +128,11 @@ def test_hessian_of_a_loop_parameter():
     ref = (float(g(thetas[0] + h)) - float(g(thetas[0] - h))) / (2 * h)
     np.testing.assert_allclose(float(jax.hessian(f)(thetas[0])), ref, rtol=1e-4)
     np.testing.assert_allclose(np.asarray(jax.vmap(jax.hessian(f))(jnp.asarray(thetas)))[0], ref, rtol=1e-4)
+    # Reverse over reverse, alone and through a vmapped batch loss, gives the same.
+    np.testing.assert_allclose(float(jax.jacrev(jax.jacrev(f))(thetas[0])), ref, rtol=1e-4)
+    H = np.asarray(jax.jacrev(jax.grad(lambda z: jnp.sum(jax.vmap(f)(z))))(jnp.asarray(thetas)))
+    np.testing.assert_allclose(H[0, 0], ref, rtol=1e-4)
+    np.testing.assert_allclose([H[0, 1], H[1, 0]], 0.0, atol=1e-12 * abs(ref))
 
 
 @pytest.mark.slow
