@@ -167,3 +167,38 @@ def test_booleans_and_text_are_refused_where_numbers_belong(name):
     call, message = _NOT_NUMBERS[name]
     with pytest.raises(ValueError, match=message):
         call()
+
+
+# --- Entry points that run their own loops or NumPy --------------------------------------------
+
+_CONCRETE_ONLY = {  # each a function of a traced scalar v, refused before any work
+    "train_mlp": lambda v: jaxsbw.train_mlp(jnp.ones((8, 3)) * v, jnp.arange(8.0), max_steps=2)[0].b2,
+    "mse": lambda v: jnp.asarray(jaxsbw.mse(NET, jnp.ones((4, 3)) * v, jnp.zeros(4))),
+    "split_by_scenario": lambda v: jaxsbw.split_by_scenario(jnp.ones((6, 3)) * v, jnp.zeros(6), n_scenarios=3)[0][0],
+    "make_dataset": lambda v: jaxsbw.make_dataset("dry", n_scenarios=2, t1=0.01, seed=0, V=v)[0],
+    "identify_parameter": lambda v: jnp.asarray(
+        jaxsbw.identify_parameter("k2", jnp.zeros(11) * v, params=P, t1=0.01).estimate),
+    "fit_scale_factors": lambda v: jnp.asarray(jaxsbw.fit_scale_factors(jnp.ones((3, 11)) * v, t1=0.01).loss),
+    "closed_form_factors": lambda v: jaxsbw.closed_form_factors(jnp.ones((3, 11)) * v, t1=0.01)[0],
+    "tune_feel": lambda v: jnp.asarray(jaxsbw.tune_feel({"torque_at_0p1g": v}).a),
+    "tune_network_feel": lambda v: jnp.asarray(jaxsbw.tune_network_feel({"torque_at_0p1g": v}).loss),
+}
+_INSTEAD = {"mse": r"it reads NumPy results; inside jit use jnp.mean\(\(jax.vmap\(model\)\(inputs\) - targets\) \*\* 2\)",
+            "split_by_scenario": "split the concrete data with NumPy before jit",
+            "make_dataset": "build the data set outside jit", "closed_form_factors": "it solves with NumPy"}
+
+
+@pytest.mark.parametrize("name", list(_CONCRETE_ONLY))
+def test_fits_and_data_sets_refuse_tracers_by_name(name):
+    instead = _INSTEAD.get(name, "it runs its own compiled optimisation loop .*: call it outside jit")
+    with pytest.raises(ValueError, match=rf"^{name} cannot be traced \(inside jax.jit, jax.vmap or jax.grad\); {instead}"):
+        jax.jit(_CONCRETE_ONLY[name])(1.0)
+
+
+def test_roads_and_the_controller_refuse_tracers_in_their_numbers():
+    with pytest.raises(ValueError, match=r"iso8608_variance cannot be traced .*integrate jaxsbw.iso8608_psd"):
+        jax.jit(lambda w: jnp.asarray(jaxsbw.iso8608_variance("C", waviness=w)))(2.0)
+    with pytest.raises(ValueError, match=r"RoadFeelController's dt and cutoff_hz cannot be traced .*Python numbers"):
+        jax.jit(lambda d: jaxsbw.RoadFeelController(NET, dt=d).gain)(0.001)
+    # Concretely, as before.
+    assert jaxsbw.iso8608_variance("C") > 0 and float(jaxsbw.RoadFeelController(NET, dt=0.001).gain) > 0

@@ -18,7 +18,7 @@ from .._config import require_x64
 from .._engine.integrator import as_integrator
 from .._model.params import SURFACES, numeric_names, paper_params, stack_params
 from .._simulation.simulate import simulate_batch
-from .._simulation.validation import check_int, raise_on_failure
+from .._simulation.validation import check_int, concrete_only, raise_on_failure
 
 # Ranges of the scenario family (uniform draws). Handwheel amplitude in rad (the front
 # wheel sees it divided by the steering ratio), frequencies in Hz, speed in m/s. They span
@@ -55,6 +55,7 @@ def sample_scenarios(surface: str, *, n_scenarios: int, seed: int, ranges=None, 
     ]
 
 
+@concrete_only("build the data set outside jit (its arrays are NumPy arrays) and pass them in")
 def make_dataset(
     surface: str,
     *,
@@ -114,6 +115,7 @@ def make_dataset(
     return inputs, targets
 
 
+@concrete_only("split the concrete data with NumPy before jit")
 def split_by_scenario(inputs, targets, *, n_scenarios: int, fractions=(0.7, 0.15, 0.15), seed: int = 0):
     """Split scenario-major data into train / validation / test by whole scenarios.
 

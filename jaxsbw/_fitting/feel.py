@@ -25,7 +25,13 @@ from .._model.bicycle import bicycle_state_space
 from .._model.params import Params, paper_params, stack_params
 from .._model.road_feel import ScaleFactors
 from .._simulation.simulate import simulate_batch
-from .._simulation.validation import output_grid, raise_on_failure, refuse_tracers
+from .._simulation.validation import (
+    RUNS_ITS_OWN_LOOP,
+    concrete_only,
+    output_grid,
+    raise_on_failure,
+    refuse_tracers,
+)
 from .feel_schedule import (
     DEFAULT_FACTORS,
     DEFAULT_REGULARISATION,
@@ -357,6 +363,7 @@ class FeelTuning(AbstractFitResult):
                     stop_reason=self.stop_reason, converged=self.converged)
 
 
+@concrete_only(RUNS_ITS_OWN_LOOP)
 def tune_feel(
     targets: dict,
     surface: str = "dry",

@@ -30,6 +30,7 @@ from .._engine.integrator import as_integrator
 from .._model.params import Params
 from .._network.mlp import RoadFeelMLP
 from .._simulation.simulate import simulate
+from .._simulation.validation import RUNS_ITS_OWN_LOOP, concrete_only
 from .dataset import make_dataset
 from .feel import WEAVE_AY, as_floats, check_feel_targets, feel_metrics, weave_params
 from .optimise import FIT_METHODS, AbstractFitResult, make_solver
@@ -97,6 +98,7 @@ def initial_network(
     return model
 
 
+@concrete_only(RUNS_ITS_OWN_LOOP)
 def tune_network_feel(
     targets: dict,
     surface: str = "dry",

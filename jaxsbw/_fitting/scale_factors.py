@@ -24,8 +24,10 @@ from .._model.params import SURFACES, Params, paper_params, stack_params
 from .._model.road_feel import SCALE_FACTOR_UNITS, ScaleFactors
 from .._simulation.simulate import simulate_batch
 from .._simulation.validation import (
+    RUNS_ITS_OWN_LOOP,
     check_int,
     check_trace,
+    concrete_only,
     is_traced,
     output_grid,
     raise_on_failure,
@@ -414,6 +416,7 @@ def _basis(traj, base) -> np.ndarray:
     return kwm * cols
 
 
+@concrete_only(RUNS_ITS_OWN_LOOP + " (jaxsbw.make_fit_loss gives a loss to differentiate)")
 def fit_scale_factors(
     target,
     *,
@@ -626,6 +629,7 @@ class _Loss(eqx.Module):
         return self.problem.loss(factors)
 
 
+@concrete_only("it solves with NumPy: call it outside jit")
 def closed_form_factors(target, *, surfaces=SURFACES, t1: float, dt: float | None = None, integrator="exponential",
                         **overrides):
     """The least-squares oracle: `(a, b, c)` per surface by `numpy.linalg.lstsq` of the

@@ -54,6 +54,8 @@ class RoadFeelController(eqx.Module):
     def __init__(self, law=None, params: Params | None = None, *, dt: float = 1e-3, cutoff_hz: float | None = 100.0):
         if law is None and not isinstance(params, Params):
             raise ValueError("RoadFeelController needs a trained law or, for Eq. (48), params (a jaxsbw.Params)")
+        refuse_tracers("RoadFeelController's dt and cutoff_hz", (dt, cutoff_hz),
+                       "they fix the filter's gain and the compiled step: give Python numbers")
         if law is not None and not callable(law):
             raise ValueError(f"law={law!r} is not allowed; give a RoadFeelMLP (or a callable) or None")
         if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):

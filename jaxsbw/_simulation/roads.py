@@ -63,6 +63,8 @@ def iso8608_psd(n, road_class: str, *, waviness: float = 2.0):
 def iso8608_variance(road_class: str, *, waviness: float = 2.0, band=BAND) -> float:
     """The road's variance (m^2): the closed-form integral of `jaxsbw.iso8608_psd` over the
     spatial `band` (cycles/m; default 0.011-2.83, the band `jaxsbw.iso8608_road` generates)."""
+    refuse_tracers("iso8608_variance", (waviness, band), "it returns a Python float; inside jit integrate "
+                   "jaxsbw.iso8608_psd, which takes traced values")
     _check_class(road_class)
     _check_waviness(waviness)
     try:
