@@ -18,7 +18,7 @@ from .._config import require_x64
 from .._engine.integrator import as_integrator
 from .._model.params import SURFACES, numeric_names, paper_params, stack_params
 from .._simulation.simulate import simulate_batch
-from .._simulation.validation import check_int, concrete_only, raise_on_failure
+from .._simulation.validation import check_int, raise_on_failure, refuse_tracers
 
 # Ranges of the scenario family (uniform draws). Handwheel amplitude in rad (the front
 # wheel sees it divided by the steering ratio), frequencies in Hz, speed in m/s. They span
@@ -55,7 +55,6 @@ def sample_scenarios(surface: str, *, n_scenarios: int, seed: int, ranges=None, 
     ]
 
 
-@concrete_only("build the data set outside jit (its arrays are NumPy arrays) and pass them in")
 def make_dataset(
     surface: str,
     *,
@@ -94,6 +93,8 @@ def make_dataset(
 
     **Raises:** `ValueError` for a bad argument; `SimulationError` if a scenario fails.
     """
+    refuse_tracers("make_dataset", locals(), "build the data set outside jit (its arrays are NumPy arrays) and "
+                   "pass them in")
 
     require_x64()
     if surface not in SURFACES:
@@ -115,7 +116,6 @@ def make_dataset(
     return inputs, targets
 
 
-@concrete_only("split the concrete data with NumPy before jit")
 def split_by_scenario(inputs, targets, *, n_scenarios: int, fractions=(0.7, 0.15, 0.15), seed: int = 0):
     """Split scenario-major data into train / validation / test by whole scenarios.
 
@@ -131,6 +131,7 @@ def split_by_scenario(inputs, targets, *, n_scenarios: int, fractions=(0.7, 0.15
 
     **Returns:** a tuple of `(inputs, targets)` pairs, one per fraction.
     """
+    refuse_tracers("split_by_scenario", locals(), "split the concrete data with NumPy before jit")
     x = np.asarray(inputs)
     y = np.asarray(targets)
     if x.shape[0] != y.shape[0] or x.shape[0] % n_scenarios:

@@ -27,7 +27,6 @@ from .._model.road_feel import ScaleFactors
 from .._simulation.simulate import simulate_batch
 from .._simulation.validation import (
     RUNS_ITS_OWN_LOOP,
-    concrete_only,
     output_grid,
     raise_on_failure,
     refuse_tracers,
@@ -363,7 +362,6 @@ class FeelTuning(AbstractFitResult):
                     stop_reason=self.stop_reason, converged=self.converged)
 
 
-@concrete_only(RUNS_ITS_OWN_LOOP)
 def tune_feel(
     targets: dict,
     surface: str = "dry",
@@ -437,6 +435,7 @@ def tune_feel(
 
     **Raises:** `ValueError` for an unknown metric or a non-finite or zero target.
     """
+    refuse_tracers("tune_feel", locals(), RUNS_ITS_OWN_LOOP)
     if speeds is not None:
         weave_targets = isinstance(targets, dict) and any(k in WEAVE_SCHEDULE_TARGETS and k not in SCHEDULE_TARGETS
                                                           for k in targets)

@@ -23,7 +23,7 @@ from .._engine.integrator import as_integrator
 from .._model.loop import SIGNAL_UNITS
 from .._model.params import Params
 from .._simulation.simulate import simulate
-from .._simulation.validation import RUNS_ITS_OWN_LOOP, concrete_only, output_grid
+from .._simulation.validation import RUNS_ITS_OWN_LOOP, output_grid, refuse_tracers
 from .optimise import FIT_METHODS, AbstractFitResult, make_solver
 from .problem import AbstractFitProblem, relative_loss_floor, solve
 
@@ -110,7 +110,6 @@ def _signal_and_jacobian(problem: IdentificationProblem, theta):
     return problem.simulated(theta), jax.jacfwd(problem.simulated)(theta)
 
 
-@concrete_only(RUNS_ITS_OWN_LOOP)
 def identify_parameter(
     name: str,
     measured,
@@ -147,6 +146,7 @@ def identify_parameter(
     **Raises:** `ValueError` for an unknown parameter or signal, a measured trace of the
     wrong shape or with non-finite values, or a non-positive `init`.
     """
+    refuse_tracers("identify_parameter", locals(), RUNS_ITS_OWN_LOOP)
     require_x64()
     start = time.perf_counter()
     if name not in IDENTIFIABLE:

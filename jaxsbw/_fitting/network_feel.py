@@ -30,7 +30,7 @@ from .._engine.integrator import as_integrator
 from .._model.params import Params
 from .._network.mlp import RoadFeelMLP
 from .._simulation.simulate import simulate
-from .._simulation.validation import RUNS_ITS_OWN_LOOP, concrete_only
+from .._simulation.validation import RUNS_ITS_OWN_LOOP, refuse_tracers
 from .dataset import make_dataset
 from .feel import WEAVE_AY, as_floats, check_feel_targets, feel_metrics, weave_params
 from .optimise import FIT_METHODS, AbstractFitResult, make_solver
@@ -98,7 +98,6 @@ def initial_network(
     return model
 
 
-@concrete_only(RUNS_ITS_OWN_LOOP)
 def tune_network_feel(
     targets: dict,
     surface: str = "dry",
@@ -162,6 +161,7 @@ def tune_network_feel(
     **Raises:** `ValueError` for an unknown metric, a non-finite or zero target, a model that
     is not a 3-input `RoadFeelMLP`, or a start whose targeted metrics are not finite.
     """
+    refuse_tracers("tune_network_feel", locals(), RUNS_ITS_OWN_LOOP)
     start = time.perf_counter()
     check_feel_targets(targets)
     solver = make_solver(method, rtol=1e-10, atol=1e-12, allowed=NetworkFeelProblem.METHODS)

@@ -27,7 +27,6 @@ from .._simulation.validation import (
     RUNS_ITS_OWN_LOOP,
     check_int,
     check_trace,
-    concrete_only,
     is_traced,
     output_grid,
     raise_on_failure,
@@ -416,7 +415,6 @@ def _basis(traj, base) -> np.ndarray:
     return kwm * cols
 
 
-@concrete_only(RUNS_ITS_OWN_LOOP + " (jaxsbw.make_fit_loss gives a loss to differentiate)")
 def fit_scale_factors(
     target,
     *,
@@ -476,6 +474,8 @@ def fit_scale_factors(
     **Raises:** `ValueError` for a target of the wrong shape or with non-finite values, an
     unknown surface or method, or a bad option; `SimulationError` if a simulation fails.
     """
+    refuse_tracers("fit_scale_factors", locals(),
+                   RUNS_ITS_OWN_LOOP + " (jaxsbw.make_fit_loss gives a loss to differentiate)")
     start = time.perf_counter()
     solver = make_solver(method, rtol=rtol, atol=atol, learning_rate=learning_rate, allowed=ScaleFactorProblem.METHODS)
     if max_steps is not None:
@@ -629,7 +629,6 @@ class _Loss(eqx.Module):
         return self.problem.loss(factors)
 
 
-@concrete_only("it solves with NumPy: call it outside jit")
 def closed_form_factors(target, *, surfaces=SURFACES, t1: float, dt: float | None = None, integrator="exponential",
                         **overrides):
     """The least-squares oracle: `(a, b, c)` per surface by `numpy.linalg.lstsq` of the
@@ -641,6 +640,7 @@ def closed_form_factors(target, *, surfaces=SURFACES, t1: float, dt: float | Non
     `integrator` simulates the regressors: as in [`jaxsbw.simulate`][] (an
     [`jaxsbw.AbstractIntegrator`][], or its name).
     """
+    refuse_tracers("closed_form_factors", locals(), "it solves with NumPy: call it outside jit")
     problem, surfaces, init, traj = _build_problem(target, surfaces, t1, dt, None, overrides, integrator=integrator)
     if isinstance(problem.target, FeelObjective):
         raise ValueError("closed_form_factors needs a torque target array, not a feel objective")

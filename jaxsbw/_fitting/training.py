@@ -22,7 +22,7 @@ from .._config import require_x64
 from .._custom_types import History
 from .._files import write_text
 from .._network.mlp import RoadFeelMLP, fit_normalisation
-from .._simulation.validation import RUNS_ITS_OWN_LOOP, check_int, concrete_only, refuse_tracers
+from .._simulation.validation import RUNS_ITS_OWN_LOOP, check_int, refuse_tracers
 from .optimise import TRAIN_METHODS, AbstractFitResult, make_solver
 from .problem import ROUND_OFF_RMS, AbstractFitProblem, solve
 
@@ -184,7 +184,6 @@ class TrainingProblem(AbstractFitProblem):
         return self.inputs.shape[0] * self.residual_scale**2 * ROUND_OFF_RMS**2
 
 
-@concrete_only(RUNS_ITS_OWN_LOOP)
 def train_mlp(
     inputs,
     targets,
@@ -248,6 +247,7 @@ def train_mlp(
     **Raises:** `ValueError` for inputs not `(N, 3)` / `(N, 4)` / `(N, 6)`, targets not `(N,)`,
     mismatched `N`, non-finite data, an unknown method or a bad option.
     """
+    refuse_tracers("train_mlp", locals(), RUNS_ITS_OWN_LOOP)
     require_x64()
     if learning_rate is not None and method == "lm":
         learning_rate = None  # unused by LM
@@ -370,8 +370,9 @@ class _ValidationMSE(eqx.Module):
         return _mse(self.model.with_trainable(unravel(flat)), self.inputs, self.targets)
 
 
-@concrete_only("it reads NumPy results; inside jit use jnp.mean((jax.vmap(model)(inputs) - targets) ** 2)")
 def mse(model, inputs, targets) -> float:
     """Mean squared error (A^2) of `model` on `inputs` `(N, n)` against `targets` `(N,)`."""
+    refuse_tracers("mse", locals(),
+                   "it reads NumPy results; inside jit use jnp.mean((jax.vmap(model)(inputs) - targets) ** 2)")
     x, y = _check_data("evaluation", inputs, targets, model.n_inputs)
     return float(eqx.filter_jit(_mse)(model, x, y))

@@ -4,7 +4,6 @@ Each check raises `ValueError` naming the argument, its value and what is allowe
 work is done (docs/choices.md, "Bad input").
 """
 
-import functools
 import math
 
 import equinox as eqx
@@ -65,25 +64,8 @@ def refuse_tracers(what: str, tree, instead: str) -> None:
 
 
 # What a fit, tuning or training says when traced.
-RUNS_ITS_OWN_LOOP = "it runs its own compiled optimisation loop and reads NumPy results: call it outside jit, with concrete data"
-
-
-def concrete_only(instead: str):
-    """Decorate an entry point that needs concrete arguments (it runs NumPy, a compiled loop of
-    its own, or files): called with a tracer among them it raises `refuse_tracers`' error,
-    naming itself and saying what to do instead, rather than JAX's conversion error."""
-
-    def decorate(fn):
-        @functools.wraps(fn)
-        def entry_point(*args, **kwargs):
-            refuse_tracers(fn.__name__, (args, kwargs), instead)
-            return fn(*args, **kwargs)
-
-        return entry_point
-
-    return decorate
-
-
+RUNS_ITS_OWN_LOOP = ("it runs its own compiled optimisation loop and reads NumPy results: call it outside jit, "
+                     "with concrete data")
 
 
 def output_grid(t1, dt, ctrl_period: float) -> tuple[int, float, int]:
