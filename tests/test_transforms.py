@@ -382,7 +382,14 @@ _FLOAT64_ONLY = dict(frequency_response=lambda: jaxsbw.frequency_response(P, 1.0
                      bicycle_state_space=lambda: jaxsbw.bicycle_state_space(P),
                      quarter_car_state_space=lambda: jaxsbw.quarter_car_state_space(P),
                      steady_state_handling=lambda: jaxsbw.steady_state_handling(P),
-                     RoadFeelMLP=lambda: jaxsbw.RoadFeelMLP(key=jax.random.PRNGKey(0)))
+                     RoadFeelMLP=lambda: jaxsbw.RoadFeelMLP(key=jax.random.PRNGKey(0)),
+                     # The model's pointwise functions of a Params, which the engine calls too.
+                     actuator_vector_field=lambda: jaxsbw.actuator_vector_field(jnp.zeros(7), jnp.zeros(2), P),
+                     actuator_energy=lambda: jaxsbw.actuator_energy(jnp.zeros(7), P),
+                     bicycle_vector_field=lambda: jaxsbw.bicycle_vector_field(jnp.zeros(2), 0.01, P),
+                     axle_loads=lambda: jaxsbw.axle_loads(P),
+                     quarter_car_vector_field=lambda: jaxsbw.quarter_car_vector_field(jnp.zeros(4), jnp.zeros(2), P),
+                     eq48_current=lambda: jaxsbw.eq48_current(0.1, 0.01, 1.0, P))
 
 
 @pytest.mark.parametrize("call", list(_FLOAT64_ONLY))

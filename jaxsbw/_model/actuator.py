@@ -32,6 +32,7 @@ def actuator_vector_field(
 
     **Returns:** the derivative of `state`, in the state's units per second.
     """
+    require_x64()
     p = params
     p2, p6, q9, p13, q16, p18, _ = state
     Vw, tau_e = inputs
@@ -81,6 +82,7 @@ def actuator_state_space(params: Params):
 
 def actuator_energy(state: Float[Array, " 7"], params: Params):
     """Stored energy `H` (J) of the actuator: inductance, inertias and compliances."""
+    require_x64()
     p = params
     p2, p6, q9, p13, q16, p18, _ = state
     return (
@@ -96,6 +98,7 @@ def actuator_energy(state: Float[Array, " 7"], params: Params):
 def actuator_power_balance(state: Float[Array, " 7"], inputs: Float[Array, " 2"], params: Params):
     """Right-hand side of `dH/dt` (W): supplied electrical power minus dissipation minus
     the power delivered to the road, `Vw i - Rwa i^2 - Bwm w_m^2 - Br v^2 - Bt w_t^2 - tau_e w_t`."""
+    require_x64()
     p = params
     p2, p6, _, p13, _, p18, _ = state
     Vw, tau_e = inputs

@@ -35,6 +35,7 @@ def rear_slip_angle(state, params: Params):
 
 def axle_loads(params: Params):
     """Static vertical axle loads `(Fz_f, Fz_r) = (m g lr / L, m g lf / L)` (N), `L = lf + lr`."""
+    require_x64()
     p = params
     weight_per_length = p.m * p.g / (p.lf + p.lr)
     return weight_per_length * p.lr, weight_per_length * p.lf
@@ -67,6 +68,7 @@ def axle_forces(state, delta_fw, params: Params):
     """Lateral axle forces `(Fy_f, Fy_r)` (N) of the tire `params.tire` at the bicycle state
     (`(beta, r)`, with relaxation `(beta, r, alpha_f_eff, alpha_r_eff)`) and front-wheel angle
     `delta_fw` (rad), as `slip_forces` in `jaxsbw/_model/bicycle.py`."""
+    require_x64()
     Fyf, Fyr, _ = slip_forces(*tire_slip_angles(state, delta_fw, params), params)
     return Fyf, Fyr
 
@@ -76,6 +78,7 @@ def aligning_moment(state, delta_fw, params: Params):
     tire, the tire's own moment plus `tm Fy` for the brush and magic tires
     (`slip_forces` in `jaxsbw/_model/bicycle.py`), at the slip angle the front tire acts on
     (`tire_slip_angles`)."""
+    require_x64()
     p = params
     alpha_f, alpha_r = tire_slip_angles(state, delta_fw, p)
     return slip_forces(alpha_f, alpha_r, p)[2]
@@ -96,6 +99,7 @@ def bicycle_vector_field(
     **Returns:** `(dbeta/dt, dr/dt)` (rad/s, rad/s^2), then with relaxation
     `d(alpha_eff)/dt = (V / relax) (alpha - alpha_eff)` per axle (rad/s).
     """
+    require_x64()
     p = params
     r = state[1]
     Fyf, Fyr = axle_forces(state, delta_fw, p)

@@ -30,6 +30,7 @@ import functools
 
 import jax.numpy as jnp
 
+from .._config import require_x64
 from .actuator import ACTUATOR_STATES, actuator_vector_field
 from .bicycle import aligning_moment, bicycle_vector_field, front_slip_angle
 from .friction import column_friction_torque, dahl_rate, friction_states, kingpin_scale, rack_friction_torque
@@ -209,6 +210,7 @@ def plant_vector_field(x, voltage, road, params: Params):
 
     **Returns:** `dx/dt` `(13,)` (`(15,)`), each entry in its state's unit per second.
     """
+    require_x64()
     p = params
     rows = params_layout(p)
     delta_fw = x[rows["delta_fw"]]
@@ -259,6 +261,7 @@ def loop_signals(state, voltage, delta_sw, w, params: Params, road_feel=None) ->
 
     **Returns:** a dict with the signals of `jaxsbw.SIGNAL_UNITS` (but `t`).
     """
+    require_x64()
     p = params
     rows = params_layout(p)
     delta_fw = state[rows["delta_fw"]]

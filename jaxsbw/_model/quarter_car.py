@@ -25,6 +25,7 @@ def quarter_car_vector_field(
 
     **Returns:** the derivative of `state` (m/s, m/s^2, m/s, m/s^2).
     """
+    require_x64()
     p = params
     x1, v1, x2, v2 = state
     w, dw = road

@@ -15,6 +15,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from .._config import require_x64
 from .params import Params
 from .schedule import scheduled_factors
 
@@ -72,6 +73,7 @@ def eq48_current(x2_cm, delta_fw, tau_e, params: Params):
     `params.feel_schedule` the factors are scheduled by speed, `a(V), b(V), c(V)`
     (`jaxsbw.FactorSchedule`, docs/tuning.md); without one they are `params.a, b, c`.
     """
+    require_x64()
     return ScaleFactors.in_effect(params).current(x2_cm, delta_fw, tau_e)
 
 
