@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from helpers import load_experiment
 
 import jaxsbw
 from jaxsbw._fitting.feel import FeelTuning
@@ -202,3 +203,11 @@ def test_roads_and_the_controller_refuse_tracers_in_their_numbers():
         jax.jit(lambda d: jaxsbw.RoadFeelController(NET, dt=d).gain)(0.001)
     # Concretely, as before.
     assert jaxsbw.iso8608_variance("C") > 0 and float(jaxsbw.RoadFeelController(NET, dt=0.001).gain) > 0
+
+
+@pytest.mark.slow  # compiles a derivative of the loop of its own
+def test_eager_grad_cost_times_the_three_ways():
+    """The script behind docs/engine.md's eager-grad figures, at a tiny size."""
+    results = load_experiment("eager_vmap_cost").grad_cost(t1=0.01, reps=1)
+    assert set(results) == {"eager grad", "jit(grad)", "grad(jit)"}
+    assert all(first > 0 and 0 < fastest <= median for first, fastest, median in results.values())
