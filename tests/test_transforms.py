@@ -128,6 +128,29 @@ def test_hessian_of_a_loop_parameter():
     ref = (float(g(thetas[0] + h)) - float(g(thetas[0] - h))) / (2 * h)
     np.testing.assert_allclose(float(jax.hessian(f)(thetas[0])), ref, rtol=1e-4)
     np.testing.assert_allclose(np.asarray(jax.vmap(jax.hessian(f))(jnp.asarray(thetas)))[0], ref, rtol=1e-4)
+    # Reverse over reverse, alone and through a vmapped batch loss, gives the same.
+    np.testing.assert_allclose(float(jax.jacrev(jax.jacrev(f))(thetas[0])), ref, rtol=1e-4)
+    H = np.asarray(jax.jacrev(jax.grad(lambda z: jnp.sum(jax.vmap(f)(z))))(jnp.asarray(thetas)))
+    np.testing.assert_allclose(H[0, 0], ref, rtol=1e-4)
+    np.testing.assert_allclose([H[0, 1], H[1, 0]], 0.0, atol=1e-12 * abs(ref))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["k2", "a", "weight", "trace"])
+def test_hessian_of_a_vmapped_batch_loss(kind):
+    """The Hessian of a batch loss (forward over reverse through a vmap) for the other kinds of
+    input: diagonal, each entry the central difference of the (checked) gradient."""
+    f, thetas = _loss_of(kind)
+    g = jax.grad(f)
+    H = np.asarray(jax.hessian(lambda z: jnp.sum(jax.vmap(f)(z)))(jnp.asarray(thetas)))
+    ref = []
+    for th in thetas:
+        h = 1e-4 * max(abs(th), 1.0)
+        ref.append((float(g(th + h)) - float(g(th - h))) / (2 * h))
+    # A curvature that is there to be checked, in the input's own scale (k2 is 1e4 N/m).
+    assert all(abs(r) * th**2 > 1e-7 * abs(float(f(th))) for r, th in zip(ref, thetas)), ref
+    np.testing.assert_allclose(H - np.diag(np.diag(H)), 0.0, atol=1e-12 * np.abs(H).max())
+    np.testing.assert_allclose(np.diag(H), ref, rtol=1e-4)
 
 
 # --- One validation, eager, jitted and vmapped -------------------------------------------------
@@ -354,11 +377,24 @@ def test_gradient_through_a_sweep_with_respect_to_a_network():
     np.testing.assert_array_equal(ok(0.3), [True, True])
 
 
-@pytest.mark.parametrize("call", ["frequency_response", "actuator_state_space", "RoadFeelMLP"])
+_FLOAT64_ONLY = dict(frequency_response=lambda: jaxsbw.frequency_response(P, 1.0),
+                     actuator_state_space=lambda: jaxsbw.actuator_state_space(P),
+                     bicycle_state_space=lambda: jaxsbw.bicycle_state_space(P),
+                     quarter_car_state_space=lambda: jaxsbw.quarter_car_state_space(P),
+                     steady_state_handling=lambda: jaxsbw.steady_state_handling(P),
+                     RoadFeelMLP=lambda: jaxsbw.RoadFeelMLP(key=jax.random.PRNGKey(0)),
+                     # The model's pointwise functions of a Params, which the engine calls too.
+                     actuator_vector_field=lambda: jaxsbw.actuator_vector_field(jnp.zeros(7), jnp.zeros(2), P),
+                     actuator_energy=lambda: jaxsbw.actuator_energy(jnp.zeros(7), P),
+                     bicycle_vector_field=lambda: jaxsbw.bicycle_vector_field(jnp.zeros(2), 0.01, P),
+                     axle_loads=lambda: jaxsbw.axle_loads(P),
+                     quarter_car_vector_field=lambda: jaxsbw.quarter_car_vector_field(jnp.zeros(4), jnp.zeros(2), P),
+                     eq48_current=lambda: jaxsbw.eq48_current(0.1, 0.01, 1.0, P))
+
+
+@pytest.mark.parametrize("call", list(_FLOAT64_ONLY))
 def test_float32_after_import_is_refused(call):
-    fns = dict(frequency_response=lambda: jaxsbw.frequency_response(P, 1.0),
-               actuator_state_space=lambda: jaxsbw.actuator_state_space(P),
-               RoadFeelMLP=lambda: jaxsbw.RoadFeelMLP(key=jax.random.PRNGKey(0)))
+    fns = _FLOAT64_ONLY
     jax.config.update("jax_enable_x64", False)
     try:
         with pytest.raises(RuntimeError, match="jax_enable_x64"):

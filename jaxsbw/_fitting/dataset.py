@@ -18,7 +18,7 @@ from .._config import require_x64
 from .._engine.integrator import as_integrator
 from .._model.params import SURFACES, numeric_names, paper_params, stack_params
 from .._simulation.simulate import simulate_batch
-from .._simulation.validation import check_int, raise_on_failure
+from .._simulation.validation import check_int, raise_on_failure, refuse_tracers
 
 # Ranges of the scenario family (uniform draws). Handwheel amplitude in rad (the front
 # wheel sees it divided by the steering ratio), frequencies in Hz, speed in m/s. They span
@@ -93,6 +93,8 @@ def make_dataset(
 
     **Raises:** `ValueError` for a bad argument; `SimulationError` if a scenario fails.
     """
+    refuse_tracers("make_dataset", locals(), "build the data set outside jit (its arrays are NumPy arrays) and "
+                   "pass them in")
 
     require_x64()
     if surface not in SURFACES:
@@ -129,6 +131,7 @@ def split_by_scenario(inputs, targets, *, n_scenarios: int, fractions=(0.7, 0.15
 
     **Returns:** a tuple of `(inputs, targets)` pairs, one per fraction.
     """
+    refuse_tracers("split_by_scenario", locals(), "split the concrete data with NumPy before jit")
     x = np.asarray(inputs)
     y = np.asarray(targets)
     if x.shape[0] != y.shape[0] or x.shape[0] % n_scenarios:

@@ -25,7 +25,12 @@ from .._model.bicycle import bicycle_state_space
 from .._model.params import Params, paper_params, stack_params
 from .._model.road_feel import ScaleFactors
 from .._simulation.simulate import simulate_batch
-from .._simulation.validation import output_grid, raise_on_failure, refuse_tracers
+from .._simulation.validation import (
+    RUNS_ITS_OWN_LOOP,
+    output_grid,
+    raise_on_failure,
+    refuse_tracers,
+)
 from .feel_schedule import (
     DEFAULT_FACTORS,
     DEFAULT_REGULARISATION,
@@ -308,7 +313,8 @@ class FeelTuning(AbstractFitResult):
     Fields: `surface`; `factors` and `initial` ([`jaxsbw.ScaleFactors`][], `a` in A/cm, `b` in
     A/rad, `c` in A/(N m)); `targets`, `metrics_before`, `metrics_after` (metric name -> value,
     `FEEL_METRIC_UNITS`); `history` (the loss, dimensionless, at the start and after each
-    iteration); `stop_reason`. `a`, `b`, `c` (properties) are the tuned factors as floats.
+    iteration); `stop_reason`. `a`, `b`, `c` (properties) are the tuned factors as floats (concrete
+    results only: inside `jit` read `factors`).
     """
 
     surface: str
@@ -330,18 +336,25 @@ class FeelTuning(AbstractFitResult):
 
     @property
     def a(self) -> float:
-        return float(self.factors.a)
+        return self._float("a")
 
     @property
     def b(self) -> float:
-        return float(self.factors.b)
+        return self._float("b")
 
     @property
     def c(self) -> float:
-        return float(self.factors.c)
+        return self._float("c")
+
+    def _float(self, name: str) -> float:
+        value = getattr(self.factors, name)
+        refuse_tracers(f"FeelTuning.{name}", value, f"read FeelTuning.factors.{name} (a JAX array) inside jit")
+        return float(value)
 
     def as_dict(self) -> dict:
-        """JSON-ready summary: the factors before and after, the metrics, the losses."""
+        """JSON-ready summary: the factors before and after, the metrics, the losses (concrete
+        results only)."""
+        refuse_tracers("FeelTuning.as_dict", self, "read FeelTuning.factors and FeelTuning.history inside jit")
         return dict(surface=self.surface, **self.factors.as_dict(),
                     initial={k: v for k, v in self.initial.as_dict().items() if k != "a"},
                     targets=dict(self.targets), metrics_before=dict(self.metrics_before),
@@ -422,6 +435,7 @@ def tune_feel(
 
     **Raises:** `ValueError` for an unknown metric or a non-finite or zero target.
     """
+    refuse_tracers("tune_feel", locals(), RUNS_ITS_OWN_LOOP)
     if speeds is not None:
         weave_targets = isinstance(targets, dict) and any(k in WEAVE_SCHEDULE_TARGETS and k not in SCHEDULE_TARGETS
                                                           for k in targets)

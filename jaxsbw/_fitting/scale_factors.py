@@ -23,7 +23,15 @@ from .._model.loop import CM_PER_M
 from .._model.params import SURFACES, Params, paper_params, stack_params
 from .._model.road_feel import SCALE_FACTOR_UNITS, ScaleFactors
 from .._simulation.simulate import simulate_batch
-from .._simulation.validation import check_int, check_trace, is_traced, output_grid, raise_on_failure, refuse_tracers
+from .._simulation.validation import (
+    RUNS_ITS_OWN_LOOP,
+    check_int,
+    check_trace,
+    is_traced,
+    output_grid,
+    raise_on_failure,
+    refuse_tracers,
+)
 from .optimise import FIT_METHODS, AbstractFitResult, make_solver
 from .problem import AbstractFitProblem, relative_loss_floor, solve
 
@@ -279,7 +287,9 @@ class FitResult(AbstractFitResult):
         return self.history
 
     def as_dict(self) -> dict:
-        """JSON-ready summary: factors and standard errors per surface, loss, iterations."""
+        """JSON-ready summary: factors and standard errors per surface, loss, iterations
+        (concrete results only)."""
+        refuse_tracers("FitResult.as_dict", self, "read FitResult.scale_factors or FitResult.params inside jit")
         return dict(
             surfaces=list(self.surfaces),
             scale_factors={s: ScaleFactors.from_array(self.scale_factors[i]).as_dict()
@@ -464,6 +474,8 @@ def fit_scale_factors(
     **Raises:** `ValueError` for a target of the wrong shape or with non-finite values, an
     unknown surface or method, or a bad option; `SimulationError` if a simulation fails.
     """
+    refuse_tracers("fit_scale_factors", locals(),
+                   RUNS_ITS_OWN_LOOP + " (jaxsbw.make_fit_loss gives a loss to differentiate)")
     start = time.perf_counter()
     solver = make_solver(method, rtol=rtol, atol=atol, learning_rate=learning_rate, allowed=ScaleFactorProblem.METHODS)
     if max_steps is not None:
@@ -628,6 +640,7 @@ def closed_form_factors(target, *, surfaces=SURFACES, t1: float, dt: float | Non
     `integrator` simulates the regressors: as in [`jaxsbw.simulate`][] (an
     [`jaxsbw.AbstractIntegrator`][], or its name).
     """
+    refuse_tracers("closed_form_factors", locals(), "it solves with NumPy: call it outside jit")
     problem, surfaces, init, traj = _build_problem(target, surfaces, t1, dt, None, overrides, integrator=integrator)
     if isinstance(problem.target, FeelObjective):
         raise ValueError("closed_form_factors needs a torque target array, not a feel objective")

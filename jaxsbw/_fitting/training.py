@@ -22,7 +22,7 @@ from .._config import require_x64
 from .._custom_types import History
 from .._files import write_text
 from .._network.mlp import RoadFeelMLP, fit_normalisation
-from .._simulation.validation import check_int
+from .._simulation.validation import RUNS_ITS_OWN_LOOP, check_int, refuse_tracers
 from .optimise import TRAIN_METHODS, AbstractFitResult, make_solver
 from .problem import ROUND_OFF_RMS, AbstractFitProblem, solve
 
@@ -74,8 +74,9 @@ class TrainHistory(AbstractFitResult):
     def csv_text(self) -> str:
         """`iteration, train_mse_A2, val_mse_A2, wall_time_s, train_normalised_mse,
         val_normalised_mse` as CSV text, one row per iteration (the normalised columns last, so
-        the first four stay where they were)."""
-
+        the first four stay where they were). Concrete histories only."""
+        refuse_tracers("TrainHistory.csv_text (and to_csv)", self,
+                       "return the history from the jitted call and write it outside jit")
         data = np.column_stack([self.iteration, self.train_mse, self.val_mse, self.wall_time,
                                 self.train_normalised_mse, self.val_normalised_mse])
         buf = io.StringIO()
@@ -246,6 +247,7 @@ def train_mlp(
     **Raises:** `ValueError` for inputs not `(N, 3)` / `(N, 4)` / `(N, 6)`, targets not `(N,)`,
     mismatched `N`, non-finite data, an unknown method or a bad option.
     """
+    refuse_tracers("train_mlp", locals(), RUNS_ITS_OWN_LOOP)
     require_x64()
     if learning_rate is not None and method == "lm":
         learning_rate = None  # unused by LM
@@ -370,5 +372,7 @@ class _ValidationMSE(eqx.Module):
 
 def mse(model, inputs, targets) -> float:
     """Mean squared error (A^2) of `model` on `inputs` `(N, n)` against `targets` `(N,)`."""
+    refuse_tracers("mse", locals(),
+                   "it reads NumPy results; inside jit use jnp.mean((jax.vmap(model)(inputs) - targets) ** 2)")
     x, y = _check_data("evaluation", inputs, targets, model.n_inputs)
     return float(eqx.filter_jit(_mse)(model, x, y))

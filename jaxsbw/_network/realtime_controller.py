@@ -26,6 +26,7 @@ from jaxtyping import Array, Float
 from .._custom_types import ParamValue
 from .._model.params import Params
 from .._model.road_feel import ScaleFactors, eq48_current
+from .._simulation.validation import refuse_tracers
 
 
 class RoadFeelController(eqx.Module):
@@ -53,6 +54,8 @@ class RoadFeelController(eqx.Module):
     def __init__(self, law=None, params: Params | None = None, *, dt: float = 1e-3, cutoff_hz: float | None = 100.0):
         if law is None and not isinstance(params, Params):
             raise ValueError("RoadFeelController needs a trained law or, for Eq. (48), params (a jaxsbw.Params)")
+        refuse_tracers("RoadFeelController's dt and cutoff_hz", (dt, cutoff_hz),
+                       "they fix the filter's gain and the compiled step: give Python numbers")
         if law is not None and not callable(law):
             raise ValueError(f"law={law!r} is not allowed; give a RoadFeelMLP (or a callable) or None")
         if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
@@ -107,7 +110,10 @@ class RoadFeelController(eqx.Module):
     def compiled_step(self, state=None, measurements=None):
         """`step` compiled ahead of time (`jax.jit(...).lower(...).compile()`), for the
         lowest dispatch latency in a real-time loop; a function `(state, measurements) ->
-        (state, current)` with this controller's weights baked into its arguments."""
+        (state, current)` with this controller's weights baked into its arguments. Not inside
+        `jit` (a `ValueError` there): it compiles a program of its own."""
+        refuse_tracers("RoadFeelController.compiled_step", (self, state, measurements),
+                       "it compiles a program of its own; call RoadFeelController.step (or run) inside jit")
         state = self.init() if state is None else state
         measurements = jnp.zeros(3) if measurements is None else jnp.asarray(measurements, dtype=jnp.float64)
         fn = jax.jit(RoadFeelController._step).lower(self, state, measurements).compile()

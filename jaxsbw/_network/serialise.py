@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from .._config import VERSION
+from .._simulation.validation import refuse_tracers
 from .mlp import RoadFeelMLP
 
 MAGIC = b"JAXSBW-ROADFEEL-MLP\n"
@@ -32,11 +33,12 @@ def save_model(path, model: RoadFeelMLP) -> None:
     The file is written to a temporary file in the same directory and moved into place with
     `os.replace`, so `path` holds either the old file or the complete new one.
 
-    **Raises:** `ValueError` if `model` is not a `RoadFeelMLP`; `OSError` if the directory
-    cannot be written.
+    **Raises:** `ValueError` if `model` is not a `RoadFeelMLP` or is traced (inside `jit`);
+    `OSError` if the directory cannot be written.
     """
     if not isinstance(model, RoadFeelMLP):
         raise ValueError(f"model must be a jaxsbw.RoadFeelMLP, not {type(model).__name__}")
+    refuse_tracers("save_model", model, "return the model from the jitted call and save it outside jit")
     buf = io.BytesIO()
     eqx.tree_serialise_leaves(buf, model)
     payload = buf.getvalue()
