@@ -39,22 +39,8 @@ def main(cases=((0.01, 300), (1.0, 60), (10.0, 8)), n=16):
                                              jaxsbw.simulate(p.replace(V=v), t1=t1), None)
         ways = {"eager vmap": jax.vmap(f), "jit(vmap)": jax.jit(jax.vmap(f)), "vmap(jit)": jax.vmap(jax.jit(f)),
                 "jit(vmap) all": jax.jit(jax.vmap(whole)), "vmap(identity)": jax.vmap(lambda v: v)}
-        first, times = {}, {label: [] for label in ways}
-        for label, g in ways.items():
-            t0 = time.perf_counter()
-            jax.block_until_ready(g(V))
-            first[label] = time.perf_counter() - t0
-        for _ in range(reps):
-            for label, g in ways.items():
-                t0 = time.perf_counter()
-                jax.block_until_ready(g(V))
-                times[label].append(time.perf_counter() - t0)
-        base = min(times["jit(vmap)"])
-        for label in ways:
-            row = (1e3 * first[label], 1e3 * min(times[label]), 1e3 * statistics.median(times[label]))
+        for label, row in _interleaved(ways, V, reps, base="jit(vmap)", t1=t1).items():
             results[(t1, label)] = row
-            print(f"t1={t1:5} s  {label:14}  first {row[0]:8.1f} ms   min {row[1]:8.3f} ms   median {row[2]:8.3f} ms"
-                  f"   min / jit(vmap)'s {min(times[label]) / base:5.2f}")
     return results
 
 
@@ -66,23 +52,30 @@ def grad_cost(t1=1.0, reps=40):
     # `grad(jit)`: the user's loss jitted, then differentiated eagerly (no Python of jaxsbw runs
     # in the repeated calls): what JAX itself charges for an eager derivative of the program.
     ways = {"eager grad": jax.grad(loss), "jit(grad)": jax.jit(jax.grad(loss)), "grad(jit)": jax.grad(jax.jit(loss))}
-    v = jnp.asarray(12.0)
+    return _interleaved(ways, jnp.asarray(12.0), reps, base="jit(grad)", t1=t1)
+
+
+def _interleaved(ways, arg, reps, *, base, t1):
+    """Time every function of `ways` on `arg`: its first call, then `reps` rounds of one call
+    of each in turn; print and return `{label: (first_ms, min_ms, median_ms)}`, each line with
+    the ratio of its minimum to `base`'s."""
     first, times = {}, {label: [] for label in ways}
     for label, g in ways.items():
         t0 = time.perf_counter()
-        jax.block_until_ready(g(v))
+        jax.block_until_ready(g(arg))
         first[label] = time.perf_counter() - t0
     for _ in range(reps):
         for label, g in ways.items():
             t0 = time.perf_counter()
-            jax.block_until_ready(g(v))
+            jax.block_until_ready(g(arg))
             times[label].append(time.perf_counter() - t0)
-    base = min(times["jit(grad)"])
+    reference = min(times[base])
     results = {}
     for label in ways:
-        results[label] = (1e3 * first[label], 1e3 * min(times[label]), 1e3 * statistics.median(times[label]))
-        print(f"t1={t1:5} s  {label:14}  first {results[label][0]:8.1f} ms   min {results[label][1]:8.3f} ms   "
-              f"median {results[label][2]:8.3f} ms   min / jit(grad)'s {min(times[label]) / base:5.2f}")
+        row = (1e3 * first[label], 1e3 * min(times[label]), 1e3 * statistics.median(times[label]))
+        results[label] = row
+        print(f"t1={t1:5} s  {label:14}  first {row[0]:8.1f} ms   min {row[1]:8.3f} ms   median {row[2]:8.3f} ms"
+              f"   min / {base}'s {min(times[label]) / reference:5.2f}")
     return results
 
 
