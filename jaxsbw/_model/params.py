@@ -574,6 +574,60 @@ def concrete_leaves_checked(params: "Params") -> tuple[str, ...]:
     return tuple(traced)
 
 
+@functools.cache
+def _kind_rows() -> tuple[tuple[str, np.ndarray], ...]:
+    """For each range but "real": the rows of `numeric_names()` that must obey it."""
+    kinds = np.array([Params.__dataclass_fields__[name].metadata["kind"] for name in numeric_names()])
+    return tuple((kind, np.flatnonzero(kinds == kind)) for kind in _RANGES if kind != "real" and np.any(kinds == kind))
+
+
+def _all_in_range(values: np.ndarray) -> bool:
+    """Whether every row of `values` `(len(numeric_names()), n)` obeys its field's range."""
+    ok = np.isfinite(values)
+    for kind, rows in _kind_rows():
+        ok[rows] &= _RANGES[kind][1](values[rows])
+    return bool(ok.all())
+
+
+def broadcast_params(base: "Params", swept: dict, n: int) -> "Params | None":
+    """`base` with every numeric leaf a NumPy `(n,)` float64 array: the `swept` rows where given
+    (concrete `(n,)` float64 arrays), `base`'s value elsewhere; checked as `Params(**fields)`
+    checks them (ranges, relaxation, friction, schedule), at once over one array of all leaves.
+
+    `None` where a check fails (or `base` itself is not valid): the caller then builds the
+    `Params` field by field, whose checks raise the one-line message naming the value. A sweep
+    of a few hundred scenarios spent most of its fixed cost on those per-leaf conversions and
+    checks (docs/engine.md, "The step's arithmetic, and the sweep's fixed cost").
+    """
+    try:
+        concrete_leaves_checked(base)  # every leaf of `base` valid, whatever built it
+    except ValueError:
+        return None
+    names = numeric_names()
+    fields = base.__dict__
+    values = np.empty((len(names), n))
+    for i, name in enumerate(names):
+        values[i] = swept[name] if name in swept else np.asarray(fields[name])
+    if not _all_in_range(values):
+        return None
+    copy = object.__new__(Params)
+    copy.__dict__.update(fields)
+    copy.__dict__.update(zip(names, values))
+    if base.feel_schedule is not None:  # its multipliers are leaves too: one per scenario, as the others
+        copy.__dict__["feel_schedule"] = jax.tree.map(
+            lambda x: np.broadcast_to(np.asarray(x, np.float64), (n,)), base.feel_schedule)
+    if implies_relaxation(swept):  # swept relaxation lengths > 0 need the lag states, as in `paper_params`
+        copy.__dict__["relaxation"] = True
+    try:
+        _check_relaxation(copy)  # the lengths and friction torques against the structure
+        _check_handwheel(copy)
+        _check_schedule(copy.feel_schedule)
+    except ValueError:
+        return None
+    _ALL_CHECKED[id(copy)] = copy
+    return copy
+
+
 # The error code of `check_params_in_graph`: the failing scenario's flat batch position (the
 # smallest has the largest code, which is the one `eqx.branched_error_if` reports under vmap),
 # the failing input and what to show of it, packed into one int64.

@@ -7,8 +7,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._model.params import Params, implies_relaxation, numeric_names, structure_names
-from .validation import holds_bools_or_text
+from .._model.params import Params, broadcast_params, implies_relaxation, numeric_names, structure_names
+from .validation import holds_bools_or_text, is_traced
 
 
 def _as_values(name, values):
@@ -16,16 +16,16 @@ def _as_values(name, values):
         raise ValueError(f"values of {name!r} must be a sequence or array of numbers, not {type(values).__name__}")
     if holds_bools_or_text(values):
         raise ValueError(f"values of {name!r} must be numbers, not booleans or text: got {values!r}")
-    if isinstance(values, jax.Array):
+    if isinstance(values, jax.core.Tracer):
         arr = values
     else:
         try:
-            arr = np.asarray(values, dtype=np.float64)
+            arr = np.asarray(values, dtype=np.float64)  # NumPy for concrete values: no eager JAX operation
         except (TypeError, ValueError):
             raise ValueError(f"values of {name!r} must be numbers, got {values!r}") from None
     if arr.ndim != 1 or arr.shape[0] == 0:
         raise ValueError(f"values of {name!r} must be a non-empty 1-D sequence, got shape {tuple(arr.shape)}")
-    return jnp.asarray(arr, dtype=jnp.float64)
+    return jnp.asarray(arr, dtype=jnp.float64) if isinstance(arr, jax.core.Tracer) else arr
 
 
 def check_names(names) -> None:
@@ -53,12 +53,19 @@ def scenarios(grid, samples) -> dict:
             raise ValueError(f"every samples= array must have the same length, got {lengths}")
         return values
     # Row-major: the last name varies fastest, as itertools.product.
-    mesh = jnp.meshgrid(*values.values(), indexing="ij")
+    traced = any(isinstance(v, jax.core.Tracer) for v in values.values())
+    mesh = (jnp if traced else np).meshgrid(*values.values(), indexing="ij")
     return {k: m.reshape(-1) for k, m in zip(values, mesh)}
 
 
 def batched_params(base: Params, swept: dict, n: int) -> Params:
-    """One `Params` whose numeric leaves are `(n,)`; validated as `paper_params` validates."""
+    """One `Params` whose numeric leaves are `(n,)`; validated as `paper_params` validates.
+    Concrete values give NumPy leaves (what the chunks are sliced from)."""
+    if not is_traced((base, swept)):
+        fast = broadcast_params(base, swept, n)
+        if fast is not None:
+            return fast
+        # A value failed a check: the field-by-field construction below names it.
     fields = {f.name: getattr(base, f.name) for f in dataclasses.fields(base)}
 
     def rows(x):
@@ -96,7 +103,8 @@ def describe_base(base: Params, swept, steering=None, road=None, steering_torque
         unused.add("steer_torque_amp")
     if road is not None:
         unused |= {"w_amp", "road_freq"}
-    values = [f"{n}={float(getattr(base, n)):g}" for n in numeric_names() if n not in swept and n not in unused]
+    fields = base.__dict__  # NumPy's float of a JAX scalar costs a fifth of JAX's
+    values = [f"{n}={float(np.asarray(fields[n])):g}" for n in numeric_names() if n not in swept and n not in unused]
     traced_input = {"steer_input": steering is not None or steering_torque is not None, "road_input": road is not None}
     structure = [f"{f}={'trace' if traced_input.get(f) else getattr(base, f)}" for f in structure_names()]
     return " ".join(values + structure + (["steering_torque=trace"] if steering_torque is not None else []))

@@ -219,13 +219,14 @@ def sweep(
     specs = _after_start_possible(_metrics.metric_specs(metrics), t1, metrics is None)
     swept = scenarios(grid, samples)
     n = next(iter(swept.values())).shape[0] if swept else 1
+    # Concrete leaves are NumPy arrays, so each chunk is sliced by NumPy (a jnp gather per leaf
+    # and chunk cost about as much as a chunk's computation, measured).
     params = batched_params(base_params, swept, n)
-    # Concrete leaves go to the host once, so each chunk is sliced by NumPy (a jnp gather per
-    # leaf and chunk cost about as much as a chunk's computation, measured).
-    params = jax.tree.map(lambda x: x if isinstance(x, jax.core.Tracer) else np.asarray(x), params)
-    # Traced parameters (a gradient through the sweep, eqx.tree_at values) are range-checked in
-    # the graph, as simulate checks them; concrete ones were checked above.
-    params = check_traced_params(params)
+    if is_traced((base_params, swept)):
+        params = jax.tree.map(lambda x: x if isinstance(x, jax.core.Tracer) else np.asarray(x), params)
+        # Traced parameters (a gradient through the sweep, eqx.tree_at values) are range-checked
+        # in the graph, as simulate checks them; concrete ones were checked above.
+        params = check_traced_params(params)
     if compilation_cache is not None:
         enable_compilation_cache(compilation_cache)
     mesh = mesh_of(devices)
