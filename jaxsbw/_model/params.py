@@ -355,6 +355,11 @@ def numeric_names() -> tuple[str, ...]:
 
 
 @functools.cache
+def _numeric_set() -> frozenset[str]:
+    return frozenset(numeric_names())
+
+
+@functools.cache
 def _independent_names() -> frozenset[str]:
     """The numeric fields whose check reads no other field: their range alone (not the
     relaxation lengths and friction torques, which are checked against the structure)."""
@@ -537,7 +542,7 @@ def _check_value_now(name: str, value) -> None:
 
 def _check_one_scenario(name: str, value, current) -> None:
     """`replace` of a one-scenario `Params` takes one value per field."""
-    if name in numeric_names() and not isinstance(value, jax.core.Tracer) and not _not_a_number(value):
+    if name in _numeric_set() and not isinstance(value, jax.core.Tracer) and not _not_a_number(value):
         shape, have = np.shape(value), np.shape(current)
         if shape != have and shape != ():
             raise ValueError(

@@ -59,6 +59,12 @@ def _batch_trace(leaves):
                 trace = x._trace
             elif x._trace is not trace:
                 return None
+    return _eager(trace)
+
+
+def _eager(trace):
+    """`trace` if it is the batch trace of one eager `vmap` (its parent evaluates, no named
+    axis) and the current trace; else `None`."""
     if (trace is None or type(trace.parent_trace) is not core.EvalTrace or core.trace_ctx.trace is not trace
             or trace.axis_data.name is not core.no_axis_name  # a named axis: collectives may use it
             or trace.axis_data.spmd_name is not None or getattr(trace.axis_data, "_ema", None) is not None):
@@ -90,25 +96,41 @@ def call(fun, args: tuple, static_args: tuple = ()):
     boundary, the others are static like `static_args`, which must be hashable)."""
     global calls
     leaves, treedef = jax.tree.flatten(args)
+    # `_batch_trace` and the arguments of the program in one pass over the leaves: every tracer
+    # must be a batch tracer of one trace holding a concrete array (else JAX's own
+    # transformations run: `None`).
+    kinds, arrays, statics, trace = [], [], [], None
     try:
-        trace = _batch_trace(leaves)
+        for x in leaves:
+            kind = type(x)
+            if kind is batching.BatchTracer:
+                if trace is None:
+                    trace = x._trace
+                elif x._trace is not trace:
+                    return None
+                val = x.val
+                if isinstance(val, core.Tracer):
+                    return None
+                kinds.append(x.batch_dim)  # an int, or None for an unbatched value
+                arrays.append(val)
+            elif isinstance(x, core.Tracer):
+                return None
+            elif isinstance(x, (jax.Array, np.ndarray)):
+                kinds.append(None)
+                arrays.append(x)
+            elif callable(x) and _closes_over_tracers(x):  # a law closed over the batch: JAX's own batching
+                return None
+            else:
+                kinds.append("static")
+                statics.append(x)
+    except AttributeError:  # a JAX whose tracers are built otherwise: its own batching runs
+        return None
+    try:
+        trace = _eager(trace)
     except AttributeError:  # a JAX whose traces are built otherwise: its own batching runs
         trace = None
     if trace is None:
         return None
-    kinds, arrays, statics = [], [], []
-    for x in leaves:
-        if type(x) is batching.BatchTracer:
-            kinds.append(x.batch_dim)  # an int, or None for an unbatched value
-            arrays.append(x.val)
-        elif isinstance(x, (jax.Array, np.ndarray)):
-            kinds.append(None)
-            arrays.append(x)
-        elif callable(x) and _closes_over_tracers(x):  # a law closed over the batch: JAX's own batching
-            return None
-        else:
-            kinds.append("static")
-            statics.append(x)
     key = (fun, treedef, tuple(kinds), tuple(statics), static_args)
     try:
         program = _PROGRAMS.get(key)

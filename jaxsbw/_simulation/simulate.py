@@ -475,8 +475,12 @@ def simulate_batch(params: Params, *, t1, dt=None, steering=None, road=None, roa
                       for name, x in (("steering", steering), ("road", road), ("steering_torque", steering_torque))))
     # Concrete values are checked here (ValueError), whatever built the Params; traced ones
     # inside the compiled function.
-    check = concrete_leaves_checked(params) + tuple(name for name, x in zip(Traces._fields, traces) if is_traced(x))
-    traced = is_traced((params, traces, road_feel))
+    traced_leaves = concrete_leaves_checked(params)
+    traced_traces = tuple(name for name, x in zip(Traces._fields, traces) if is_traced(x))
+    check = traced_leaves + traced_traces
+    # Whether anything is traced, without flattening the 77 leaves again: the numeric leaves
+    # are known from the check, the schedule's and the law's are few.
+    traced = bool(check) or is_traced(params.feel_schedule) or is_traced(road_feel)
     static = (n, dt, decimation, integrator, bool(progress), single, check, bool(throw) and traced, fades_in(params))
     try:
         # Inside an eager vmap: one cached jit(vmap) program (eager_vmap.py); else the jitted one.
