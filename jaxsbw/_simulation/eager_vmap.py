@@ -14,6 +14,10 @@ This reads JAX's batch tracers (`jax._src.interpreters.batching`, jax 0.10): if 
 changes them so that a call is not recognised, `call` returns `None` and the entry point runs
 as before, only slower (tests/test_params.py checks that the path is taken, and
 tests/test_transforms.py where it is not).
+
+The same cache serves an eager call with concrete arguments (`concrete_call`): one `jax.jit`
+over the flat array leaves, without `eqx.filter_jit`'s partition of the arguments and outputs
+on every call.
 """
 
 import logging
@@ -22,6 +26,7 @@ import equinox as eqx
 import jax
 import numpy as np
 from jax._src import core
+from jax._src.array import ArrayImpl
 from jax._src.interpreters import batching
 
 # `jit(vmap(fun))` by the call's structure: the pytree, which leaves are arrays and their batch
@@ -73,9 +78,10 @@ def _eager(trace):
 
 
 class _Program:
-    """One compiled `jit(vmap(fun))` over the flat array leaves of a call."""
+    """One compiled `jit(vmap(fun))` over the flat array leaves of a call (`jit(fun)` where
+    `batched` is false)."""
 
-    def __init__(self, fun, treedef, kinds, static_leaves, static_args):
+    def __init__(self, fun, treedef, kinds, static_leaves, static_args, batched=True):
         in_axes = [kind for kind in kinds if kind != "static"]
         self.out_tree = None
 
@@ -83,10 +89,12 @@ class _Program:
             arrays, statics = iter(arrays), iter(static_leaves)
             leaves = [next(statics) if kind == "static" else next(arrays) for kind in kinds]
             out = fun(*jax.tree.unflatten(treedef, leaves), *static_args)
+            if not batched:  # the pytree itself: JAX builds it from the outputs faster
+                return out
             leaves, self.out_tree = jax.tree.flatten(out)
             return leaves
 
-        self.jitted = jax.jit(jax.vmap(flat, in_axes=in_axes))
+        self.jitted = jax.jit(jax.vmap(flat, in_axes=in_axes) if batched else flat)
 
 
 def call(fun, args: tuple, static_args: tuple = ()):
@@ -164,6 +172,39 @@ def call(fun, args: tuple, static_args: tuple = ()):
     return jax.tree.unflatten(program.out_tree, [_batched(trace, x) for x in outs])
 
 
+def concrete_call(fun, args: tuple, static_args: tuple = ()):
+    """`fun(*args, *static_args)` as one cached `jax.jit` program over the array leaves of
+    `args` when none of them is traced; `None` when one is (for the caller to run `fun` as it
+    would under a transformation). What `eqx.filter_jit` does for concrete arguments, at less
+    cost a call: equinox partitions the arguments and the outputs in Python on every call
+    (about 0.2 ms of a 0.5-ms simulation of 0.01 s, docs/engine.md). Dispatched
+    asynchronously, as a jitted call is: for a `fun` without runtime checks (`simulate`'s
+    concrete calls check their values at the door, none in the program)."""
+    leaves, treedef = jax.tree.flatten(args)
+    kinds, arrays, statics = [], [], []
+    for x in leaves:
+        if type(x) in _CONCRETE_ARRAYS:  # the common case, before the slower instance checks
+            kinds.append(None)
+            arrays.append(x)
+        elif isinstance(x, core.Tracer):
+            return None
+        elif isinstance(x, (jax.Array, np.ndarray)):
+            kinds.append(None)
+            arrays.append(x)
+        else:
+            kinds.append("static")
+            statics.append(x)
+    key = (fun, treedef, tuple(kinds), tuple(statics), static_args, False)
+    try:
+        program = _PROGRAMS.get(key)
+    except TypeError:  # an unhashable static leaf: `eqx.filter_jit` says what it needs
+        return None
+    if program is None:
+        program = _PROGRAMS[key] = _Program(fun, treedef, kinds, tuple(statics), static_args, batched=False)
+    return program.jitted(*arrays)
+
+
+_CONCRETE_ARRAYS = frozenset({ArrayImpl, np.ndarray})
 _CALLBACK_LOGGER = logging.getLogger("jax._src.callback")
 _EQUINOX_PREFIX = "_EquinoxRuntimeError: "
 

@@ -451,7 +451,15 @@ def _simulate_batch_body(params: Params, road_feel: AbstractRoadFeel, traces: Tr
     return jax.tree.map(lambda x: x[0], traj) if single else traj
 
 
-_simulate_batch = eqx.filter_jit(_simulate_batch_body)
+_simulate_batch_traced = eqx.filter_jit(_simulate_batch_body)
+
+
+def _simulate_batch(params: Params, road_feel: AbstractRoadFeel, traces: Traces, *static) -> Trajectory:
+    """`_simulate_batch_body` compiled: concrete arguments run one cached `jax.jit` program
+    (`eager_vmap.concrete_call`), traced ones (inside the user's `jit` or `grad`) go through
+    `eqx.filter_jit`."""
+    traj = eager_vmap.concrete_call(_simulate_batch_body, (params, road_feel, traces), static)
+    return _simulate_batch_traced(params, road_feel, traces, *static) if traj is None else traj
 
 
 def simulate_batch(params: Params, *, t1, dt=None, steering=None, road=None, road_feel=None, integrator="exponential",

@@ -10,6 +10,7 @@ the block-start path (`_engine/blocks.py`), and the engine runs again the scenar
 reached its limit. docs/sweeps.md gives the measured choices.
 """
 
+import functools
 import os
 import sys
 import time
@@ -127,6 +128,13 @@ def default_chunk(n: int, params: Params, workers: int) -> int:
     cap = CHUNK_CAP["nonlinear" if tire_model(params.tire).needs_forcing else "linear"]
     per_worker = max(1, n // max(1, workers))
     return min(cap, 1 << (per_worker.bit_length() - 1))
+
+
+@functools.cache
+def _pool(workers: int) -> ThreadPoolExecutor:
+    """The threads that run a sweep's chunks side by side, kept from sweep to sweep: starting
+    them cost about 0.25 ms a sweep, a tenth of a short sweep's fixed cost (docs/sweeps.md)."""
+    return ThreadPoolExecutor(max_workers=workers, thread_name_prefix="jaxsbw-sweep")
 
 
 def _default_workers(mesh) -> int:
@@ -269,8 +277,7 @@ def sweep(
             pieces = [one(i) for i in range(n_chunks)]
         else:
             # JAX releases the GIL while a compiled call runs: the threads keep every core busy.
-            with ThreadPoolExecutor(max_workers=min(workers, n_chunks)) as pool:
-                pieces = list(pool.map(one, range(n_chunks)))
+            pieces = list(_pool(min(workers, n_chunks)).map(one, range(n_chunks)))
         cat = (lambda xs: jnp.concatenate(xs)[:count]) if traced else (lambda xs: np.concatenate(xs)[:count])
         metrics_part = {k: cat([pc[0][k] for pc in pieces]) for k in specs}
         traj_part = None if pieces[0][2] is None else {k: cat([pc[2][k] for pc in pieces]) for k in pieces[0][2]}
