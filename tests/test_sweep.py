@@ -744,3 +744,40 @@ def test_saturating_blocks_experiment_at_the_block_start_test_s_size():
     assert r["saturating_scenarios"] > 0 and r["switches_max"] > 0
     assert r["blocks_mean"] >= r["blocks_without_switches"]  # a switch only ever adds blocks
     assert all(v > 0 for v in r["ns_per_scenario_sample"].values())
+
+
+def test_batched_params_checked_at_once_equal_the_field_by_field_construction():
+    # The sweep's concrete scenarios are built and checked over one array of all leaves
+    # (`broadcast_params`): the same leaves, structure and refusals as `Params(**fields)`,
+    # which checks each leaf on its own (and still names a failing value).
+    import dataclasses
+
+    from jaxsbw._model.params import Params, broadcast_params, numeric_names
+
+    schedule = jaxsbw.FactorSchedule(speeds=(5.0, 30.0), a=(1.0, 2.0))
+    cases = [
+        (jaxsbw.paper_params("dry"), dict(V=np.array([6.0, 20.0, 34.0]), k2=np.array([5e3, 1e4, 2e4]))),
+        (jaxsbw.paper_params("wet", feel_schedule=schedule),
+         dict(relax_f=np.array([0.2, 0.3, 0.4]), relax_r=np.array([0.5, 0.5, 0.6]))),
+        (jaxsbw.paper_params("icy", rack_friction=1.0), dict(rack_friction=np.array([0.0, 2.0, 4.0]))),
+    ]
+    for base, swept in cases:
+        fast = broadcast_params(base, swept, 3)
+        fields = {f.name: getattr(base, f.name) for f in dataclasses.fields(base)}
+        fields.update({k: np.broadcast_to(np.asarray(v), (3,)) for k, v in fields.items() if k in numeric_names()})
+        fields.update(swept)
+        if base.feel_schedule is not None:
+            fields["feel_schedule"] = jax.tree.map(lambda x: np.broadcast_to(np.asarray(x), (3,)), base.feel_schedule)
+        fields["relaxation"] = base.relaxation or "relax_f" in swept
+        slow = Params(**fields)
+        assert jax.tree.structure(fast) == jax.tree.structure(slow)
+        for a, b in zip(jax.tree.leaves(fast), jax.tree.leaves(slow)):
+            assert isinstance(a, np.ndarray) and a.dtype == np.float64 and a.shape == (3,)
+            np.testing.assert_array_equal(a, np.asarray(b))
+    # A value out of range, or against the structure: no fast result, the caller's
+    # field-by-field construction names it.
+    base = jaxsbw.paper_params("dry")
+    assert broadcast_params(base, dict(V=np.array([10.0, 0.5])), 2) is None
+    assert broadcast_params(base, dict(mu=np.array([0.5, np.nan])), 2) is None
+    assert broadcast_params(base, dict(rack_friction=np.array([0.0, 1.0])), 2) is None  # friction_law='none'
+    assert broadcast_params(base, dict(relax_f=np.array([0.0, 0.3])), 2) is None  # relaxation needs both > 0
