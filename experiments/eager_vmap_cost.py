@@ -14,6 +14,12 @@ where the user's jitted `f`, returning one signal, lets XLA leave the others out
 
 Then (`grad_cost`) the same for a derivative: eager `jax.grad` of one scenario's loss in `V`
 against `jax.jit(jax.grad(...))` and `jax.grad(jax.jit(...))`, at t1 = 1 s.
+
+Then (`fixed_cost`) what the entry points cost beside their simulation: `jaxsbw.sweep` of 256
+sine scenarios (V 6-34 m/s, k2 and Caf at random, as experiments/bench_peers.py) and an eager
+`jaxsbw.simulate`, both at t1 = 0.01 s (10 controller periods: little but the fixed cost), wall
+and CPU time, the sweep's Python alone (its chunk calls answered from a cache) and its
+compiled chunk alone.
 """
 
 import statistics
@@ -55,6 +61,67 @@ def grad_cost(t1=1.0, reps=40):
     return _interleaved(ways, jnp.asarray(12.0), reps, base="jit(grad)", t1=t1)
 
 
+def fixed_cost(n=256, reps=30, t1=0.01, rounds=2):
+    """Time a `sweep` of `n` sine scenarios (default workers, and one), its Python alone (the
+    chunk calls answered from a cache), its first chunk alone and an eager `simulate`, all at
+    `t1`, each called `reps` times in a row (as in a loop), the ways in turn for `rounds`
+    rounds: print and return `{label: (min_ms, median_ms, median_cpu_ms)}`."""
+    import numpy as np
+
+    from jaxsbw._engine.metrics import metric_specs
+    from jaxsbw._engine.sampling import Traces, fades_in
+    from jaxsbw._simulation import sweep as _sweep
+    from jaxsbw._simulation.scenarios import batched_params, take
+    from jaxsbw._simulation.validation import check_road_feel, output_grid
+
+    rng = np.random.default_rng(0)
+    base = jaxsbw.paper_params("dry")
+    samples = dict(V=np.linspace(6.0, 34.0, n), k2=rng.uniform(5e3, 2e4, n), Caf=base.Caf * rng.uniform(0.7, 1.3, n))
+    chunk = _sweep.default_chunk(n, base, _sweep._default_workers(None))
+    steps, _, decimation = output_grid(t1, None, base.ctrl_period)
+    params = batched_params(base, samples, n)
+    options = _sweep.SweepOptions(n=steps, decimation=decimation, specs=metric_specs(None), keep=False,
+                                  integrator=jaxsbw.Exponential(), fade_in=fades_in(params))
+    rows, law, mesh = take((params, Traces()), 0, chunk, n), check_road_feel(None), _sweep.mesh_of(None)
+    run_chunk, answers = _sweep._run_chunk, {}
+
+    def cached_chunk(rows, road_feel, options, mesh):  # one answer per output grid: no compiled work
+        if options.n not in answers:
+            answers[options.n] = jax.tree.map(np.asarray, run_chunk(rows, road_feel, options, mesh))
+        return answers[options.n]
+
+    def python_only():
+        _sweep._run_chunk = cached_chunk
+        try:
+            return jaxsbw.sweep(base, samples=samples, t1=t1, progress=False, workers=1).metrics
+        finally:
+            _sweep._run_chunk = run_chunk
+
+    ways = {
+        f"sweep, {n} scenarios": lambda: jaxsbw.sweep(base, samples=samples, t1=t1, progress=False).metrics,
+        f"sweep, {n}, 1 worker": lambda: jaxsbw.sweep(base, samples=samples, t1=t1, progress=False, workers=1).metrics,
+        "sweep's Python alone": python_only,
+        f"its chunk of {chunk}": lambda: run_chunk(rows, law, options, mesh),
+        "simulate, eager": lambda: jaxsbw.simulate(base, t1=t1).feedback_torque,
+    }
+    for g in ways.values():
+        jax.block_until_ready(g())
+    wall, cpu = {label: [] for label in ways}, {label: [] for label in ways}
+    for _ in range(rounds):
+        for label, g in ways.items():
+            for _ in range(reps):
+                t0, c0 = time.perf_counter(), time.process_time()
+                jax.block_until_ready(g())
+                wall[label].append(time.perf_counter() - t0)
+                cpu[label].append(time.process_time() - c0)
+    results = {}
+    for label in ways:
+        row = (1e3 * min(wall[label]), 1e3 * statistics.median(wall[label]), 1e3 * statistics.median(cpu[label]))
+        results[label] = row
+        print(f"t1={t1:5} s  {label:22}  min {row[0]:8.3f} ms   median {row[1]:8.3f} ms   median CPU {row[2]:8.3f} ms")
+    return results
+
+
 def _interleaved(ways, arg, reps, *, base, t1):
     """Time every function of `ways` on `arg`: its first call, then `reps` rounds of one call
     of each in turn; print and return `{label: (first_ms, min_ms, median_ms)}`, each line with
@@ -82,3 +149,4 @@ def _interleaved(ways, arg, reps, *, base, t1):
 if __name__ == "__main__":
     main()
     grad_cost()
+    fixed_cost()
