@@ -781,3 +781,13 @@ def test_batched_params_checked_at_once_equal_the_field_by_field_construction():
     assert broadcast_params(base, dict(mu=np.array([0.5, np.nan])), 2) is None
     assert broadcast_params(base, dict(rack_friction=np.array([0.0, 1.0])), 2) is None  # friction_law='none'
     assert broadcast_params(base, dict(relax_f=np.array([0.0, 0.3])), 2) is None  # relaxation needs both > 0
+
+
+@pytest.mark.slow  # two programs of their own (a sweep chunk and a simulation at 0.01 s); the default run times the script's vmap part
+def test_eager_vmap_cost_fixed_cost_times_every_way():
+    # experiments/eager_vmap_cost.py's `fixed_cost` (the sweep's fixed cost, docs/engine.md) at
+    # 4 scenarios, one call of each way.
+    from helpers import load_experiment
+
+    results = load_experiment("eager_vmap_cost").fixed_cost(n=4, reps=1, rounds=1)
+    assert len(results) == 5 and all(0 < fastest <= median for fastest, median, _ in results.values())
