@@ -19,7 +19,8 @@ Then (`fixed_cost`) what the entry points cost beside their simulation: `jaxsbw.
 sine scenarios (V 6-34 m/s, k2 and Caf at random, as experiments/bench_peers.py) and an eager
 `jaxsbw.simulate`, both at t1 = 0.01 s (10 controller periods: little but the fixed cost), wall
 and CPU time, the sweep's Python alone (its chunk calls answered from a cache) and its
-compiled chunk alone.
+compiled chunk alone; and (`custom_vmap_cost`) what `jax.custom_batching.custom_vmap` would add
+to an eager `vmap` (a batching rule that hands the batch to a cached `jit(vmap)` program).
 """
 
 import statistics
@@ -122,6 +123,25 @@ def fixed_cost(n=256, reps=30, t1=0.01, rounds=2):
     return results
 
 
+def custom_vmap_cost(n=16, reps=500):
+    """What `jax.custom_batching.custom_vmap` adds to an eager `vmap`: a function of 16 values
+    whose batching rule hands them to one cached `jit(vmap)` program (what
+    `jaxsbw/_simulation/eager_vmap.py` does for `simulate`), against `vmap` of the identity and
+    the program alone: print and return `{label: (first_ms, min_ms, median_ms)}`."""
+    program = jax.jit(jax.vmap(lambda v: 2.0 * v))
+
+    @jax.custom_batching.custom_vmap
+    def double(v):
+        return 2.0 * v
+
+    @double.def_vmap
+    def _rule(axis_size, in_batched, v):
+        return program(v), True
+
+    ways = {"vmap(custom_vmap)": jax.vmap(double), "vmap(identity)": jax.vmap(lambda v: v), "jit(vmap)": program}
+    return _interleaved(ways, jnp.linspace(8.0, 30.0, n), reps, base="jit(vmap)", t1=0.0)
+
+
 def _interleaved(ways, arg, reps, *, base, t1):
     """Time every function of `ways` on `arg`: its first call, then `reps` rounds of one call
     of each in turn; print and return `{label: (first_ms, min_ms, median_ms)}`, each line with
@@ -150,3 +170,4 @@ if __name__ == "__main__":
     main()
     grad_cost()
     fixed_cost()
+    custom_vmap_cost()

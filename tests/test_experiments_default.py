@@ -44,10 +44,15 @@ def test_controller_tracking_reports_a_stable_loop():
 
 def test_eager_vmap_cost_times_both_ways():
     # The script behind the eager-vmap figure (docs/engine.md): 2 scenarios, 0.01 s, one repeat.
-    results = load_experiment("eager_vmap_cost").main(cases=((0.01, 1),), n=2)
+    experiment = load_experiment("eager_vmap_cost")
+    results = experiment.main(cases=((0.01, 1),), n=2)
     assert set(results) == {(0.01, "eager vmap"), (0.01, "jit(vmap)"), (0.01, "vmap(jit)"),
                             (0.01, "jit(vmap) all"), (0.01, "vmap(identity)")}
     assert all(first > 0 and 0 < fastest <= median for first, fastest, median in results.values())
+    # And what custom_vmap would add (a function of two values: no simulation to compile).
+    costs = experiment.custom_vmap_cost(n=2, reps=1)
+    assert set(costs) == {"vmap(custom_vmap)", "vmap(identity)", "jit(vmap)"}
+    assert all(0 < fastest <= median for _, fastest, median in costs.values())
 
 
 def test_engine_kernels_lists_the_time_loop():
