@@ -111,7 +111,10 @@ def call(fun, args: tuple, static_args: tuple = ()):
     try:
         for x in leaves:
             kind = type(x)
-            if kind is batching.BatchTracer:
+            if kind in _CONCRETE_ARRAYS:  # most leaves: the unbatched parameters
+                kinds.append(None)
+                arrays.append(x)
+            elif kind is batching.BatchTracer:
                 if trace is None:
                     trace = x._trace
                 elif x._trace is not trace:
