@@ -18,8 +18,8 @@ against `jax.jit(jax.grad(...))` and `jax.grad(jax.jit(...))`, at t1 = 1 s.
 Then (`fixed_cost`) what the entry points cost beside their simulation: `jaxsbw.sweep` of 256
 sine scenarios (V 6-34 m/s, k2 and Caf at random, as experiments/bench_peers.py) and an eager
 `jaxsbw.simulate`, both at t1 = 0.01 s (10 controller periods: little but the fixed cost), wall
-and CPU time, the sweep's Python alone (its chunk calls answered from a cache) and its
-compiled chunk alone; and (`custom_vmap_cost`) what `jax.custom_batching.custom_vmap` would add
+and CPU time, the sweep's Python alone (its chunk calls answered from a cache), its compiled
+chunk alone and that chunk's discretisation; and (`custom_vmap_cost`) what `jax.custom_batching.custom_vmap` would add
 to an eager `vmap` (a batching rule that hands the batch to a cached `jit(vmap)` program).
 """
 
@@ -64,11 +64,13 @@ def grad_cost(t1=1.0, reps=40):
 
 def fixed_cost(n=256, reps=30, t1=0.01, rounds=2):
     """Time a `sweep` of `n` sine scenarios (default workers, and one), its Python alone (the
-    chunk calls answered from a cache), its first chunk alone and an eager `simulate`, all at
+    chunk calls answered from a cache), its first chunk alone and that chunk's discretisation
+    (`jax.jit` of `discretise`), and an eager `simulate`, all at
     `t1`, each called `reps` times in a row (as in a loop), the ways in turn for `rounds`
     rounds: print and return `{label: (min_ms, median_ms, median_cpu_ms)}`."""
     import numpy as np
 
+    from jaxsbw._engine.discretisation import discretise
     from jaxsbw._engine.metrics import metric_specs
     from jaxsbw._engine.sampling import Traces, fades_in
     from jaxsbw._simulation import sweep as _sweep
@@ -85,6 +87,7 @@ def fixed_cost(n=256, reps=30, t1=0.01, rounds=2):
                                   integrator=jaxsbw.Exponential(), fade_in=fades_in(params))
     rows, law, mesh = take((params, Traces()), 0, chunk, n), check_road_feel(None), _sweep.mesh_of(None)
     run_chunk, answers = _sweep._run_chunk, {}
+    discretised = jax.jit(discretise)  # the matrices of one period, what each chunk computes first
 
     def cached_chunk(rows, road_feel, options, mesh):  # one answer per output grid: no compiled work
         if options.n not in answers:
@@ -103,6 +106,7 @@ def fixed_cost(n=256, reps=30, t1=0.01, rounds=2):
         f"sweep, {n}, 1 worker": lambda: jaxsbw.sweep(base, samples=samples, t1=t1, progress=False, workers=1).metrics,
         "sweep's Python alone": python_only,
         f"its chunk of {chunk}": lambda: run_chunk(rows, law, options, mesh),
+        "the chunk's discretisation": lambda: discretised(rows[0]),
         "simulate, eager": lambda: jaxsbw.simulate(base, t1=t1).feedback_torque,
     }
     for g in ways.values():

@@ -790,4 +790,4 @@ def test_eager_vmap_cost_fixed_cost_times_every_way():
     from helpers import load_experiment
 
     results = load_experiment("eager_vmap_cost").fixed_cost(n=4, reps=1, rounds=1)
-    assert len(results) == 5 and all(0 < fastest <= median for fastest, median, _ in results.values())
+    assert len(results) == 6 and all(0 < fastest <= median for fastest, median, _ in results.values())
