@@ -59,7 +59,8 @@ docs/choices.md gives each in full. In short:
   (`paper_params(..., preset="tuned")`, docs/tuning.md) bring the peak handwheel torque to
   0.9-2.4 N m.
 - Our networks reach far lower MSEs than the paper's 3e-3 A^2 on 17 points (they interpolate)
-  and on simulated data (about 1e-6 to 1e-5 A^2 on currents of hundreds of amperes), because the
+  and on simulated data (held-out MSEs of about 1e-12 to 1e-10 A^2 on currents of hundreds of
+  amperes, where training stops at its goal of 1e-16 of the targets' variance), because the
   target, Eq. (48), is a smooth linear law sampled densely.
 
 """

@@ -127,17 +127,29 @@ def reproduce_tables_2_and_6(out: Path, *, max_steps: int, seed: int, log) -> di
     return dict(table=table, ours=ours, mse=res)
 
 
+# The training goal of the Fig. 10 networks, as a fraction of the targets' variance: an RMS
+# residual of 1e-8 of the currents' spread (a few microamperes on currents of hundreds of
+# amperes, five orders below the paper's 1 A at the peaks). LM reaches it in about 120-130
+# steps on the default data set; without a goal it runs out its 400 steps while the MSE still
+# creeps down, far above round-off, and warns that it did not converge.
+NETWORK_GOAL_RELATIVE_MSE = 1e-16
+
+
 def train_surface_networks(*, n_scenarios, t1, max_steps, seed, log) -> dict:
-    """One paper-sized network per surface, trained by LM on simulated Eq. (48) currents."""
+    """One paper-sized network per surface, trained by LM on simulated Eq. (48) currents, until
+    its training MSE reaches `NETWORK_GOAL_RELATIVE_MSE` of the targets' variance (A^2)."""
 
     nets = {}
     for k, s in enumerate(SURFACES):
-        log(f"  simulated data: {n_scenarios} scenarios of {t1:g} s on {s}, training (LM, {max_steps} steps) ...")
+        log(f"  simulated data: {n_scenarios} scenarios of {t1:g} s on {s}, training (LM, at most {max_steps} "
+            "steps) ...")
         x, y = make_dataset(s, n_scenarios=n_scenarios, t1=t1, seed=seed + k, subsample=10)
         train, val, test = split_by_scenario(x, y, n_scenarios=n_scenarios, seed=seed)
+        goal = NETWORK_GOAL_RELATIVE_MSE * float(np.var(train[1]))
         model, hist = train_mlp(*train, method="lm", validation=val, seed=seed, max_steps=max_steps,
-                                patience=max_steps)
+                                patience=max_steps, target_mse=goal)
         nets[s] = dict(model=model, history=hist, test_mse_A2=mse(model, *test), target_std_A=float(np.std(y)),
+                       goal_mse_A2=goal, steps=int(hist.iteration[-1]), stop_reason=hist.stop_reason,
                        train_time_s=float(hist.wall_time[-1]), compile_time_s=hist.compile_time)
     return nets
 
@@ -297,10 +309,15 @@ def _report(s, params_md, tables) -> str:
         "## Networks trained on simulated data (Fig. 10)",
         "",
         _md_table(
-            ["surface", "held-out MSE [A^2]", "target std [A]", "LM train time [s]", "compile [s]"],
-            [(x, f"{nets[x]['test_mse_A2']:.3g}", f"{nets[x]['target_std_A']:.4g}", f"{nets[x]['train_time_s']:.1f}",
+            ["surface", "held-out MSE [A^2]", "target std [A]", "goal MSE [A^2]", "LM steps", "stopped on",
+             "LM train time [s]", "compile [s]"],
+            [(x, f"{nets[x]['test_mse_A2']:.3g}", f"{nets[x]['target_std_A']:.4g}", f"{nets[x]['goal_mse_A2']:.3g}",
+              f"{nets[x]['steps']}", nets[x]["stop_reason"], f"{nets[x]['train_time_s']:.1f}",
               f"{nets[x]['compile_time_s']:.1f}") for x in SURFACES],
         ),
+        "",
+        f"Each network trains until its training MSE reaches {NETWORK_GOAL_RELATIVE_MSE:g} of its targets' "
+        "variance (an RMS residual of 1e-8 of their spread), within the step budget.",
         "",
         f"Paper: MSE about {PAPER_MSE_A2:g} A^2 and a difference of about {PAPER_PEAK_DIFFERENCE_A:g} A at the "
         f"peaks. Ours, network in the loop on the dry road: largest difference "
