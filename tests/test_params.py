@@ -222,3 +222,20 @@ def test_sweep_and_frequency_response_check_traced_parameters_in_the_graph():
 
     with pytest.raises(ValueError, match=r"^parameter k2=-5 is not allowed; it must be finite and > 0 \(N/m\)"):
         jax.grad(gain)(-5.0)
+
+
+def test_the_cache_of_eager_programs_is_bounded():
+    # A new static leaf on every call (a fresh lambda as the law) compiles on every call; the
+    # cache of eager programs (jaxsbw/_simulation/eager_vmap.py) keeps the newest, not all.
+    from jaxsbw._simulation import eager_vmap
+
+    saved = dict(eager_vmap._PROGRAMS)
+    try:
+        for i in range(eager_vmap._MAX_PROGRAMS + 10):
+            eager_vmap._remember(("a test's key", i), object())
+        assert len(eager_vmap._PROGRAMS) == eager_vmap._MAX_PROGRAMS
+        assert ("a test's key", eager_vmap._MAX_PROGRAMS + 9) in eager_vmap._PROGRAMS
+        assert ("a test's key", 0) not in eager_vmap._PROGRAMS
+    finally:
+        eager_vmap._PROGRAMS.clear()
+        eager_vmap._PROGRAMS.update(saved)

@@ -40,6 +40,19 @@ calls = 0
 _NOT_THIS_PATH = object()  # a structure whose program closes over the batch's tracers
 
 
+# At most this many programs are kept (the oldest go first): a caller passing a new static
+# leaf on every call (a fresh lambda as the road-feel law) compiles on every call, as under
+# `eqx.filter_jit`, and must not also grow this cache without bound.
+_MAX_PROGRAMS = 256
+
+
+def _remember(key, program):
+    if len(_PROGRAMS) >= _MAX_PROGRAMS:
+        del _PROGRAMS[next(iter(_PROGRAMS))]
+    _PROGRAMS[key] = program
+    return program
+
+
 def _closes_over_tracers(function) -> bool:
     """Whether a function holds a tracer in its closure (`lambda x: s * x` inside the vmap)."""
     for cell in getattr(function, "__closure__", None) or ():
@@ -150,7 +163,7 @@ def call(fun, args: tuple, static_args: tuple = ()):
     if program is _NOT_THIS_PATH:
         return None
     if program is None:
-        program = _PROGRAMS[key] = _Program(fun, treedef, kinds, tuple(statics), static_args)
+        program = _remember(key, _Program(fun, treedef, kinds, tuple(statics), static_args))
     _CALLBACK_LOGGER.addFilter(_quiet_check_failures)
     try:
         with core.set_current_trace(trace.parent_trace):
@@ -203,7 +216,7 @@ def concrete_call(fun, args: tuple, static_args: tuple = ()):
     except TypeError:  # an unhashable static leaf: `eqx.filter_jit` says what it needs
         return None
     if program is None:
-        program = _PROGRAMS[key] = _Program(fun, treedef, kinds, tuple(statics), static_args, batched=False)
+        program = _remember(key, _Program(fun, treedef, kinds, tuple(statics), static_args, batched=False))
     return program.jitted(*arrays)
 
 
