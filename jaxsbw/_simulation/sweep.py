@@ -133,7 +133,7 @@ def default_chunk(n: int, params: Params, workers: int) -> int:
 @functools.cache
 def _pool(workers: int) -> ThreadPoolExecutor:
     """The threads that run a sweep's chunks side by side, kept from sweep to sweep: starting
-    them cost about 0.25 ms a sweep, a tenth of a short sweep's fixed cost (docs/sweeps.md)."""
+    them cost about 0.25 ms a sweep, a fifth of its Python (docs/engine.md, "the sweep's fixed cost")."""
     return ThreadPoolExecutor(max_workers=workers, thread_name_prefix="jaxsbw-sweep")
 
 
