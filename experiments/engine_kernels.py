@@ -5,7 +5,8 @@ runs per iteration (fusions, copies, concatenations, conditionals), with their o
     .venv/bin/python experiments/engine_kernels.py [--chunk 128] [--time] [--brush]
     PYTHONPATH=TREE .venv/bin/python experiments/engine_kernels.py --sweep [--like-old] | --compile
 
-`--time` also times the chunk (10 s, best of 3) and prints ns per scenario-step. `--brush`
+`--time` also times the chunk (10 s, best of `--repeats` 3) and prints ns per scenario-step and
+the process's CPU time a step (under load it moves less than the wall clock). `--brush`
 takes the brush tire's chunk instead (64 step steers of 5 s, the ETDRK4 step).
 
 `--compile` prints the compile times and program sizes of `simulate` under `jax.jit` and of
@@ -48,7 +49,7 @@ def _computations(text):
     return blocks
 
 
-def main(chunk=128, timed=False, n=10001, brush=False):
+def main(chunk=128, timed=False, n=10001, brush=False, repeats=3):
     """Print the kernels of one chunk of `chunk` scenarios over `n` samples (10 s by default;
     with `brush`, step steers of the brush tire); return the number of `while` loops found."""
     from jaxsbw._engine.metrics import metric_specs
@@ -85,10 +86,16 @@ def main(chunk=128, timed=False, n=10001, brush=False):
             jax.block_until_ready(compiled((params, Traces()), None, options, mesh))
 
         call()
-        best = min((lambda s: (call(), time.perf_counter() - s)[1])(time.perf_counter()) for _ in range(3))
+        best = best_cpu = float("inf")
+        for _ in range(repeats):
+            start, cpu = time.perf_counter(), time.process_time()
+            call()
+            best = min(best, time.perf_counter() - start)
+            # The process's CPU time as well: under load it moves less than the wall clock.
+            best_cpu = min(best_cpu, time.process_time() - cpu)
         steps = n - 1
         print(f"chunk of {chunk}, one core: {best * 1e3:.1f} ms, {best / chunk / steps * 1e9:.1f} ns per "
-              f"scenario-step, {best / steps * 1e6:.2f} us per step")
+              f"scenario-step, {best / steps * 1e6:.2f} us per step (CPU {best_cpu / steps * 1e6:.2f} us per step)")
     return loops
 
 
@@ -162,6 +169,7 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--chunk", type=int, default=128)
     parser.add_argument("--time", action="store_true")
+    parser.add_argument("--repeats", type=int, default=3, help="with --time: the best of this many calls")
     parser.add_argument("--brush", action="store_true", help="the brush tire's chunk (64 step steers of 5 s)")
     parser.add_argument("--sweep", action="store_true", help="time jaxsbw.sweep on the 256 sine scenarios")
     parser.add_argument("--like-old", action="store_true", help="with --sweep: the controller and metrics of old trees")
@@ -172,4 +180,4 @@ if __name__ == "__main__":
     elif a.sweep:
         sweep_time(a.like_old)
     else:
-        main(a.chunk if not a.brush or a.chunk != 128 else 64, a.time, 5001 if a.brush else 10001, a.brush)
+        main(a.chunk if not a.brush or a.chunk != 128 else 64, a.time, 5001 if a.brush else 10001, a.brush, a.repeats)

@@ -118,7 +118,7 @@ def test_a_step_of_the_sweeps_loop_runs_few_kernels(mixed):
     compiled = _sweep._run_chunk.lower((params, Traces()), jaxsbw.Eq48RoadFeel(), options,
                                        _sweep.mesh_of(None)).compile()
     kernels, instructions = _loop_kernels(compiled.compiled.as_text(), f"f64[18,{CHUNK}]")
-    assert len(kernels) <= 13, "\n".join(kernels)
+    assert len(kernels) <= 8, "\n".join(kernels)
     assert any(re.search(r" multiply\(", x) for x in instructions)  # the fused computations were read
     assert not any(re.search(r" (sine|cosine)\(", x) for x in instructions)  # no fade-in: no trigonometry
 

@@ -67,6 +67,11 @@ class AbstractIntegrator(eqx.Module):
         return self
 
     @property
+    def can_fail(self) -> bool:
+        """Whether `advance` may report a failure (a status code) within a period."""
+        return True
+
+    @property
     def steps_per_period(self) -> int | None:
         """The steps `advance` counts in every period, when that is fixed (the engine then
         counts them after the loop rather than in it); `None` where they vary."""
@@ -143,6 +148,10 @@ class Exponential(AbstractIntegrator):
             return step(z, u, error_integral_next), None, self.steps_per_period
 
         return advance, disc.valid
+
+    @property
+    def can_fail(self) -> bool:
+        return False  # exact once discretised (`valid`)
 
     @property
     def steps_per_period(self) -> int:

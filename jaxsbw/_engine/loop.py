@@ -156,6 +156,9 @@ def loop_program(treedef, n_params: int, present, *, signals_in_loop: bool, road
         road_rows = rows.span(*ROAD_ROWS)
         signals = signals_function(p, road_feel) if signals_in_loop else None
         advance, _ = advancer(consts)
+        # The bounds' peaks among the observer's reductions: the check at the end tells the same
+        # (`_final_bounds`), where no failure of the integrator could come first.
+        bounds_at_end = _bounds_at_end(observer, integrator)
 
         def period(z, u, code, steps, k):
             """From sample k (state z, its held voltage u) to sample k + 1 and its voltage."""
@@ -184,8 +187,9 @@ def loop_program(treedef, n_params: int, present, *, signals_in_loop: bool, road
         def observe(partial, code, z, u, k):
             """Record output sample k (state z, voltage u): the observer's partial results."""
             _, _, delta_sw, w = sampled_controller(z, k, p, integrator, traces)
-            inside = within_bounds(z[rows["delta_fw"]], z[rows["beta"]], z[rows["x2"]])
-            code = jnp.where((code == Status.OK) & ~inside, Status.DIVERGED, code)
+            if not bounds_at_end:
+                inside = within_bounds(z[rows["delta_fw"]], z[rows["beta"]], z[rows["x2"]])
+                code = jnp.where((code == Status.OK) & ~inside, Status.DIVERGED, code)
             sample = Sample(z[rows.loop], u, delta_sw, w, k * Ts)
             partial, out = observer.update(partial, sample, code == Status.OK, signals)
             return partial, code, out
@@ -226,12 +230,23 @@ def loop_program(treedef, n_params: int, present, *, signals_in_loop: bool, road
         _, observe = steps_of(consts)
         z, u, partial, code, steps = carry
         partial, code, last = observe(partial, code, z, u, jnp.asarray((n - 1) * decimation, jnp.float64))
+        if _bounds_at_end(observer, integrator):
+            code = jnp.where((code == Status.OK) & ~within_bounds(*observer.bounds(partial)), Status.DIVERGED, code)
         if steps is None:  # a fixed count a period, every period taken
             steps = jnp.full(code.shape, (n - 1) * decimation * integrator.steps_per_period)
         # Floats only, for the forward-mode rule (the counts are exact in float64).
         return partial, outs, last, code.astype(jnp.float64), steps.astype(jnp.float64)
 
     return ScanProgram(setup, init, interval, finish, n - 1, progress)
+
+
+def _bounds_at_end(observer, integrator: AbstractIntegrator) -> bool:
+    """Whether the loop checks the divergence bounds once, from the observer's peaks of them,
+    rather than at every sample: where the observer keeps those peaks and the integrator
+    cannot fail within a period (then the bounds are the only failure after the start, and a
+    sample outside them anywhere gives the same status as the first one). A kernel a step less
+    (docs/engine.md)."""
+    return getattr(observer, "reduces_bounds", False) and not integrator.can_fail
 
 
 @jax.custom_jvp

@@ -13,6 +13,7 @@ import math
 from collections.abc import Mapping
 
 import jax.numpy as jnp
+import numpy as np
 
 from .._model.loop import SIGNAL_UNITS
 
@@ -83,6 +84,23 @@ def update(reduction: str, partial, x):
     """The partial result after one more sample `x`."""
     transform, combine_, _, _ = _REDUCTIONS[reduction]
     return combine_(partial, transform(x))
+
+
+def source_signal(signal: str) -> str:
+    """The signal `signal` is computed from at a sample: the current after the start transient
+    from the current (`after_start`), every other from itself."""
+    return "motor_current" if signal == AFTER_START else signal
+
+
+def update_rows(reductions, partial, x):
+    """`update` of every row at once: `partial` and `x` `(R, ...)`, row `i` reduced by
+    `reductions[i]`; one elementwise expression whose rows take their transform and their
+    combination by constant masks (the same operations as `update`'s, so the same numbers)."""
+    rows = lambda names: np.asarray([r in names for r in reductions])[(slice(None),) + (None,) * (x.ndim - 1)]  # noqa: E731
+    t = jnp.where(rows(("peak",)), jnp.abs(x), jnp.where(rows(("rms",)), jnp.square(x), x))
+    out = jnp.where(rows(("peak", "max")), _larger(partial, t), t)  # "final": the later one
+    out = jnp.where(rows(("min",)), _smaller(partial, t), out)
+    return jnp.where(rows(("rms", "mean")), partial + t, out)
 
 
 def finish(reduction: str, partial, n: int):

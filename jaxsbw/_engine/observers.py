@@ -11,10 +11,11 @@ from the first sample at which a scenario left the physical bounds.
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 
 from .._model.loop import SIGNAL_UNITS
 from . import metrics as _metrics
-from .loop import Sample
+from .loop import Sample, _fence
 
 _RECORDED = tuple(k for k in SIGNAL_UNITS if k != "t")
 
@@ -51,6 +52,12 @@ class TrajectoryObserver(eqx.Module):
 # them; the running reductions of more signals in one array became a kernel per signal and a
 # concatenation every step (25 kernels a step for the 12 default metrics against 10 for 7).
 MAX_FUSED_ROWS = 8
+# The divergence bounds (`within_bounds`, `jaxsbw/_engine/state.py`) as peaks: every sample is
+# inside them exactly when these peaks are (a NaN sample makes its peak NaN, outside).
+BOUND_PAIRS = (("delta_fw", "peak"), ("beta", "peak"), ("x2", "peak"))
+# Signals read directly by the accumulators' kernel, not through the stack of signals: the
+# saturation indicator reads only the held voltage and the limit.
+_DIRECT = ("voltage_saturated",)
 
 
 class MetricsObserver(eqx.Module):
@@ -59,35 +66,61 @@ class MetricsObserver(eqx.Module):
     `finish` gives `name -> (B,)` for every metric of `specs` (`name -> (signal, reduction)`).
     `aliases`: `(signal, same_as)` pairs of signals that are one quantity in this loop
     (`identical_signals`, `jaxsbw/_model/loop.py`): their reductions are kept once.
-    The partial results are rows of a few arrays of at most `MAX_FUSED_ROWS` rows each, so
-    that each array's update is one fused kernel a step.
+
+    A sample is two kernels (docs/engine.md, "The step's arithmetic"): the distinct signals the
+    reductions read, stacked (in stacks of at most `MAX_FUSED_ROWS` rows, each computed once
+    behind a barrier), and one elementwise update of every reduction at once, a row each of one
+    `(R, B)` array, each row's transform and combination chosen by constant masks. The
+    reductions include the peaks of the divergence bounds (`BOUND_PAIRS`), so that the loop
+    checks them once at the end (`reduces_bounds`, `bounds`) rather than at every sample.
     """
 
     specs: dict = eqx.field(static=True)
     aliases: tuple = eqx.field(static=True, default=())
     signals_in_loop = True
+    reduces_bounds = True
 
     def _pair(self, signal, reduction):
         return dict(self.aliases).get(signal, signal), reduction
 
-    def _groups(self):
-        pairs = sorted({self._pair(*spec) for spec in self.specs.values()})
-        n_groups = -(-len(pairs) // MAX_FUSED_ROWS)
-        size = -(-len(pairs) // n_groups)
-        return [pairs[i : i + size] for i in range(0, len(pairs), size)]
+    def _pairs(self):
+        """The reductions, one row each: the metrics' distinct `(signal, reduction)` pairs and the
+        bounds' peaks, those read directly last."""
+        pairs = {self._pair(*spec) for spec in self.specs.values()} | set(BOUND_PAIRS)
+        return sorted(pairs, key=lambda pair: (pair[0] in _DIRECT, pair))
+
+    def _stacked(self):
+        """The signals stacked for the reductions (the current after the start is the current)."""
+        sources = {_metrics.source_signal(sig) for sig, _ in self._pairs() if sig not in _DIRECT}
+        return sorted(sources)
 
     def init(self, batch_shape):
-        return tuple(jnp.stack([_metrics.neutral(red, batch_shape) for _, red in group]) for group in self._groups())
+        return jnp.stack([_metrics.neutral(red, batch_shape) for _, red in self._pairs()])
 
     def update(self, partial, sample, alive, signals):
-        values = _metrics.with_tracking_error(signals(sample), t=sample.t)
-        return tuple(jnp.stack([_metrics.update(red, rows[i], values[sig]) for i, (sig, red) in enumerate(group)])
-                     for rows, group in zip(partial, self._groups())), None
+        values = _metrics.with_tracking_error(signals(sample))
+        names = self._stacked()
+        stacks = [_fence(jnp.stack([values[k] for k in names[i : i + MAX_FUSED_ROWS]]))
+                  for i in range(0, len(names), MAX_FUSED_ROWS)]
+        pairs = self._pairs()
+        direct = [values[sig] for sig, _ in pairs if sig in _DIRECT]
+        rows = [names.index(_metrics.source_signal(sig)) for sig, _ in pairs if sig not in _DIRECT]
+        stacked = stacks[0] if len(stacks) == 1 else jnp.concatenate(stacks)
+        x = jnp.take(stacked, np.asarray(rows), axis=0) if rows != list(range(len(names))) else stacked
+        if direct:
+            x = jnp.concatenate([x, jnp.stack(direct)])
+        gated = np.asarray([sig == _metrics.AFTER_START for sig, _ in pairs])[:, None]
+        if gated.any():
+            x = jnp.where(gated, _metrics.after_start(x, sample.t), x)
+        return _metrics.update_rows([red for _, red in pairs], partial, x), None
+
+    def bounds(self, partial):
+        """The peaks `(delta_fw, beta, x2)` of the samples so far (rad, rad, m)."""
+        pairs = self._pairs()
+        return tuple(partial[pairs.index(pair)] for pair in BOUND_PAIRS)
 
     def finish(self, partial, outs, out_last, n, signals):
-        index = {pair: (g, i) for g, group in enumerate(self._groups()) for i, pair in enumerate(group)}
-        out = {}
-        for name, (sig, red) in self.specs.items():
-            g, i = index[self._pair(sig, red)]
-            out[name] = _metrics.finish(red, partial[g][i], n)
-        return out
+        index = {pair: i for i, pair in enumerate(self._pairs())}
+        return {name: _metrics.finish(red, partial[index[self._pair(sig, red)]], n)
+                for name, (sig, red) in self.specs.items()}
+
