@@ -42,6 +42,7 @@ from .._model.params import Params
 from .._model.position_controller import next_error_integral
 from .._model.road_feel import ScaleFactors
 from .autodiff import ScanProgram, per_scenario_jvp
+from .discretisation import has_forcing
 from .integrator import AbstractIntegrator
 from .sampling import Traces, hold_handwheel, sample_at, sampled_controller, without_fade_in
 from .signals import signals_function
@@ -85,6 +86,8 @@ def run(
     """
     # A driver's trace (the handwheel angle or torque) may ask the integrator for finer steps.
     integrator = integrator.for_traces(params, traces.steering is not None or traces.steering_torque is not None)
+    if hasattr(observer, "for_loop"):  # the reductions' layout by the step (`MetricsObserver`)
+        observer = observer.for_loop(has_forcing(params))
     config = dict(n=n, decimation=decimation, integrator=integrator, observer=observer, progress=progress,
                   fade_in=fade_in)
     # The signals (and with them the road-feel law) enter the time loop only if the observer

@@ -67,7 +67,8 @@ class MetricsObserver(eqx.Module):
     `aliases`: `(signal, same_as)` pairs of signals that are one quantity in this loop
     (`identical_signals`, `jaxsbw/_model/loop.py`): their reductions are kept once.
 
-    A sample is two kernels (docs/engine.md, "The step's arithmetic"): the distinct signals the
+    For the linear step (`one_array`, `for_loop`) a sample is two kernels (docs/engine.md, "A
+    sweep's step in 8 kernels"): the distinct signals the
     reductions read, stacked (in stacks of at most `MAX_FUSED_ROWS` rows, each computed once
     behind a barrier), and one elementwise update of every reduction at once, a row each of one
     `(R, B)` array, each row's transform and combination chosen by constant masks. The
@@ -77,8 +78,26 @@ class MetricsObserver(eqx.Module):
 
     specs: dict = eqx.field(static=True)
     aliases: tuple = eqx.field(static=True, default=())
+    one_array: bool = eqx.field(static=True, default=True)
     signals_in_loop = True
-    reduces_bounds = True
+
+    def for_loop(self, nonlinear: bool) -> "MetricsObserver":
+        """The observer for a loop whose step is nonlinear (a nonlinear tire or friction) or
+        not. With a nonlinear step the signals' stack is fused into the reductions and every
+        reduction of a signal recomputed it (the brush tire's aligning moment three times a
+        sample, measured slower): there the reductions stay in arrays of at most
+        `MAX_FUSED_ROWS` rows, each a kernel, and the loop checks the bounds every sample."""
+        return MetricsObserver(self.specs, self.aliases, not nonlinear)
+
+    @property
+    def reduces_bounds(self) -> bool:
+        return self.one_array
+
+    def _groups(self):
+        pairs = sorted({self._pair(*spec) for spec in self.specs.values()})
+        n_groups = -(-len(pairs) // MAX_FUSED_ROWS)
+        size = -(-len(pairs) // n_groups)
+        return [pairs[i : i + size] for i in range(0, len(pairs), size)]
 
     def _pair(self, signal, reduction):
         return dict(self.aliases).get(signal, signal), reduction
@@ -95,9 +114,16 @@ class MetricsObserver(eqx.Module):
         return sorted(sources)
 
     def init(self, batch_shape):
+        if not self.one_array:
+            return tuple(jnp.stack([_metrics.neutral(red, batch_shape) for _, red in group])
+                         for group in self._groups())
         return jnp.stack([_metrics.neutral(red, batch_shape) for _, red in self._pairs()])
 
     def update(self, partial, sample, alive, signals):
+        if not self.one_array:
+            values = _metrics.with_tracking_error(signals(sample), t=sample.t)
+            return tuple(jnp.stack([_metrics.update(red, rows[i], values[sig]) for i, (sig, red) in enumerate(group)])
+                         for rows, group in zip(partial, self._groups())), None
         values = _metrics.with_tracking_error(signals(sample))
         names = self._stacked()
         stacks = [_fence(jnp.stack([values[k] for k in names[i : i + MAX_FUSED_ROWS]]))
@@ -120,6 +146,10 @@ class MetricsObserver(eqx.Module):
         return tuple(partial[pairs.index(pair)] for pair in BOUND_PAIRS)
 
     def finish(self, partial, outs, out_last, n, signals):
+        if not self.one_array:
+            index = {pair: (g, i) for g, group in enumerate(self._groups()) for i, pair in enumerate(group)}
+            return {name: _metrics.finish(red, partial[index[self._pair(sig, red)][0]][index[self._pair(sig, red)][1]], n)
+                    for name, (sig, red) in self.specs.items()}
         index = {pair: i for i, pair in enumerate(self._pairs())}
         return {name: _metrics.finish(red, partial[index[self._pair(sig, red)]], n)
                 for name, (sig, red) in self.specs.items()}
