@@ -746,14 +746,13 @@ def test_saturating_blocks_experiment_at_the_block_start_test_s_size():
     assert all(v > 0 for v in r["ns_per_scenario_sample"].values())
 
 
-def test_bounds_checked_at_the_end_give_the_per_sample_status():
+def test_bounds_checked_at_the_end_give_the_per_sample_status(mixed):
     """The linear step's loop checks the divergence bounds once, from the peaks it reduces
-    (`MetricsObserver.reduces_bounds`), also when no metric asks for those signals: the status
-    and the failed row's NaN are those of `simulate`, whose loop checks every sample."""
-    base = jaxsbw.paper_params("dry")
-    r = jaxsbw.sweep(base, samples=dict(w_amp=[0.009, 5.0]), t1=0.2, metrics=["peak_tau_e"], progress=False)
-    assert list(r.ok) == [True, False] and "diverged" in r.reasons[1]
-    assert np.isnan(r.metrics["peak_tau_e"][1])
-    ok, diverged = (jaxsbw.simulate(base.replace(w_amp=amp), t1=0.2, throw=False) for amp in (0.009, 5.0))
-    assert int(np.asarray(ok.status)) == 0 and int(np.asarray(diverged.status)) != 0
-    np.testing.assert_allclose(r.metrics["peak_tau_e"][0], np.max(np.abs(ok.tau_e)), rtol=1e-12)
+    (`MetricsObserver.reduces_bounds`), also when no metric asks for those signals: the same
+    statuses, NaN rows and metrics as the `mixed` sweep, whose metrics are held to `simulate`
+    (a loop that checks every sample) above."""
+    base, full = mixed
+    r = jaxsbw.sweep(base, samples=ROWS, t1=T1, chunk_size=CHUNK, progress=False, metrics=["peak_tau_e"])
+    np.testing.assert_array_equal(r.status, full.status)
+    assert list(r.failures()) == [3] and np.isnan(r.metrics["peak_tau_e"][3])
+    np.testing.assert_array_equal(r.metrics["peak_tau_e"], full.metrics["peak_tau_e"])
