@@ -69,8 +69,8 @@ class MetricsObserver(eqx.Module):
 
     For the linear step (`one_array`, `for_loop`) a sample is two kernels (docs/engine.md, "A
     sweep's step in 8 kernels"): the distinct signals the
-    reductions read, stacked (in stacks of at most `MAX_FUSED_ROWS` rows, each computed once
-    behind a barrier), and one elementwise update of every reduction at once, a row each of one
+    reductions read, stacked (in stacks of at most `MAX_FUSED_ROWS` rows, behind a barrier: a
+    kernel of their own), and one elementwise update of every reduction at once, a row each of one
     `(R, B)` array, each row's transform and combination chosen by constant masks. The
     reductions include the peaks of the divergence bounds (`BOUND_PAIRS`), so that the loop
     checks them once at the end (`reduces_bounds`, `bounds`) rather than at every sample.
