@@ -192,11 +192,12 @@ def gradient(t1, repeats):
                 loss_rel_diff=abs(float(ms[0]) - float(value)) / float(value))
 
 
-def main(*, smoke=False, out=DEFAULT_OUT, n=None, brush_n=None, repeats=None, scipy_n=None, docs=False):
+def main(*, smoke=False, out=DEFAULT_OUT, n=None, brush_n=None, repeats=None, scipy_n=None, docs=False, t1=None,
+         brush_t1=None):
     n = (8 if smoke else 256) if n is None else n
     brush_n = (4 if smoke else 64) if brush_n is None else brush_n
-    t1 = 0.5 if smoke else 10.0
-    brush_t1 = 0.5 if smoke else 5.0
+    t1 = (0.5 if smoke else 10.0) if t1 is None else float(t1)
+    brush_t1 = (0.5 if smoke else 5.0) if brush_t1 is None else float(brush_t1)
     repeats = (1 if smoke else 3) if repeats is None else repeats
     scipy_n = (1 if smoke else 2) if scipy_n is None else scipy_n
     scipy_t1 = 0.2 if smoke else t1
@@ -448,9 +449,12 @@ if __name__ == "__main__":
     parser.add_argument("--brush-n", type=int, default=None)
     parser.add_argument("--repeats", type=int, default=None)
     parser.add_argument("--scipy-n", type=int, default=None)
+    parser.add_argument("--t1", type=float, default=None, help="the sine sweep's simulated time (s), default 10")
+    parser.add_argument("--brush-t1", type=float, default=None, help="the brush sweep's simulated time (s), default 5")
     parser.add_argument("--docs", action="store_true",
                         help="also rewrite the speed tables of README.md and docs/engine.md from this run")
     a = parser.parse_args()
     if a.docs and a.smoke:
         parser.error("--docs writes the full run's figures; leave out --smoke")
-    main(smoke=a.smoke, out=a.out, n=a.n, brush_n=a.brush_n, repeats=a.repeats, scipy_n=a.scipy_n, docs=a.docs)
+    main(smoke=a.smoke, out=a.out, n=a.n, brush_n=a.brush_n, repeats=a.repeats, scipy_n=a.scipy_n, docs=a.docs, t1=a.t1,
+         brush_t1=a.brush_t1)

@@ -15,6 +15,9 @@ On whatever CPU it is started on:
    each tire, below and at the voltage limit; and against the NumPy loop (linear tire).
 
     .venv/bin/python experiments/bench_simulate.py [--smoke] [--out DIR]
+
+`--smoke` (seconds, the default test run's): 0.5 s, one repeat, and of the derivatives the
+forward run, `jax.grad` and `jax.jacfwd` in one parameter (`SMOKE_GRADIENTS`).
 """
 
 import argparse
@@ -97,8 +100,15 @@ def peak_error(a, b):
     return out
 
 
-def gradients(t1, repeats):
-    """Forward and derivative times of one scalar of a `t1`-s trajectory; XLA's memory."""
+# The smoke run's derivatives: the forward run and the smallest program of each mode (reverse
+# and forward). The other four are reverse mode too and differ from the first only in how many
+# parameters they differentiate, so a smoke run of them checks nothing the first does not.
+SMOKE_GRADIENTS = ("forward", "grad, 1 parameter of the loop (ctrl_kp)", "jacfwd, 1 parameter of the loop (ctrl_kp)")
+
+
+def gradients(t1, repeats, only=None):
+    """Forward and derivative times of one scalar of a `t1`-s trajectory; XLA's memory.
+    `only`: the names of the cases to run (all six by default; `SMOKE_GRADIENTS`)."""
     base = jaxsbw.paper_params("dry", V=25.0)  # part of the time at the voltage limit
 
     def loss(p):
@@ -121,6 +131,8 @@ def gradients(t1, repeats):
     }
     rows = {}
     for name, (fn, args) in cases.items():
+        if only is not None and name not in only:
+            continue
         first, best, _ = timed(lambda fn=fn, args=args: fn(*args), repeats)
         memory = fn.lower(*args).compile().memory_analysis()
         rows[name] = dict(first_s=first, best_s=best, temp_bytes=int(getattr(memory, "temp_size_in_bytes", -1)))
@@ -171,7 +183,7 @@ def main(*, smoke=False, out=DEFAULT_OUT, t1=None, repeats=None):
     }
 
     # 4. Gradients.
-    grads = gradients(t1, repeats)
+    grads = gradients(t1, repeats, only=SMOKE_GRADIENTS if smoke else None)
     memory_1s = gradients(1.0, 0) if t1 > 1.0 else None
     load.append(list(os.getloadavg()))
 
@@ -258,7 +270,8 @@ def markdown(r) -> str:
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--smoke", action="store_true", help="0.5 s, one repeat")
+    parser.add_argument("--smoke", action="store_true",
+                        help="0.5 s, one repeat, three of the six derivatives (each mode once)")
     parser.add_argument("--out", default=str(DEFAULT_OUT))
     parser.add_argument("--t1", type=float, default=None, help="simulated time (s), default 10")
     parser.add_argument("--repeats", type=int, default=None)

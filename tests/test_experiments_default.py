@@ -8,6 +8,9 @@ import numpy as np
 import pytest
 from helpers import EXPERIMENTS, load_experiment
 
+import jaxsbw
+from jaxsbw._model.params import numeric_names
+
 
 def test_engine_choices_diffrax_section(tmp_path):
     # docs/engine.md cites this script's diffrax table: diffeqsolve driving the exponential
@@ -20,6 +23,44 @@ def test_engine_choices_diffrax_section(tmp_path):
     for row in rows.values():
         assert row["max_difference"] < 1e-12 and row["diffeqsolve_ms"] > 0 and row["scan_ms"] > 0
     assert (tmp_path / "engine_choices.md").is_file()
+
+
+# On tests/test_engine.py's worker, after its tests: its 0.5-s runs of the linear and the brush
+# tire and the brush tire's adaptive reference are programs this smoke run needs.
+@pytest.mark.xdist_group("tests/test_engine.py")
+def test_bench_simulate_smoke(tmp_path):
+    bench = load_experiment("bench_simulate")
+    r = bench.main(smoke=True, out=tmp_path)
+    assert (tmp_path / "bench_simulate.md").is_file() and json.loads((tmp_path / "bench_simulate.json").read_text())
+    assert not list(tmp_path.glob(".*.tmp"))  # no temp file left behind by the atomic write
+    # The engine against the adaptive reference and against the independent NumPy loop.
+    for name, row in r["accuracy"].items():
+        assert row["worst"] < 1e-6, (name, row)
+    assert r["numpy_loop_max_peak_difference"] < 1e-9
+    assert r["accuracy"]["brush, 22 m/s, 1.2 rad handwheel"]["peak_front_slip_rad"] > 0.05
+    # The forward run and one derivative of each mode (the full run's other four are reverse
+    # mode in more parameters).
+    assert set(r["gradients"]) == set(bench.SMOKE_GRADIENTS)
+    assert all(row["best_s"] > 0 and row["temp_bytes"] > 0 for row in r["gradients"].values())
+    assert r["fresh_process"]["import_s"] > 0 and r["fresh_process"]["first_call_s"] > 0
+
+
+# On tests/test_sweep.py's worker: 8 sine scenarios over its 1 s are two of its chunks of 4, and
+# two brush-tire scenarios over 1 s its bench_sweep smoke run's chunk of one.
+@pytest.mark.xdist_group("tests/test_sweep.py")
+def test_bench_peers_smoke(tmp_path):
+    bench = load_experiment("bench_peers")
+    r = bench.main(smoke=True, out=tmp_path, n=8, brush_n=2, t1=1.0, brush_t1=1.0)
+    assert (tmp_path / "bench_peers.md").is_file() and json.loads((tmp_path / "bench_peers.json").read_text())
+    assert r["sine"]["jaxsbw"]["at_limit"] >= 2  # the sweep saturates
+    for row in (r["sine"]["numba"], r["sine"]["numpy"], r["sine"]["numpy_peers"]):
+        assert row["max_rel_diff_to_jaxsbw"] < 1e-9
+    assert r["brush"]["numba_rel_diff_to_jaxsbw"] < 1e-9 and r["brush"]["numba_rel_to_adaptive"] < 1e-6
+    p0 = jaxsbw.paper_params("dry", V=18.0)  # the leaves bench_peers.gradient differentiates: every nonzero float
+    leaves = [n for n in numeric_names() if float(getattr(p0, n)) != 0.0]
+    assert r["gradient"]["max_diff_over_largest_log_derivative"] < 1e-5 and r["gradient"]["leaves"] == len(leaves)
+    assert r["sine"]["rhs_us"]["max_rel_diff"] < 1e-12
+    assert 0 < r["flops"]["numba_gflops"] < r["flops"]["peak_gflops"]
 
 
 def test_bad_inputs_each_give_a_one_line_error():
@@ -66,6 +107,8 @@ DEFAULT_SMOKE = {
     "bad_inputs": "test_experiments_default.py::test_bad_inputs_each_give_a_one_line_error",
     "bench_adjoint": "test_engine.py::test_adjoint_experiments_time_and_size_the_gradient",
     "bench_chunks": "test_sweep.py::test_bench_chunks_experiment_tables_one_chunk",
+    "bench_peers": "test_experiments_default.py::test_bench_peers_smoke",
+    "bench_simulate": "test_experiments_default.py::test_bench_simulate_smoke",
     "bench_sweep": "test_sweep.py::test_bench_sweep_experiment_at_this_file_s_size",
     "controller_design": "test_controller.py::test_controller_design_experiment_at_one_speed",
     "controller_latency": "test_controller_rt.py::test_controller_latency_experiment_at_a_tiny_size",
@@ -89,15 +132,8 @@ DEFAULT_SMOKE = {
     "step_steer": "test_step.py::test_experiment_at_a_tiny_size",
     "sysid": "test_sysid.py::test_sysid_experiment_at_the_default_tests_size",
     "tires_and_feel": "test_feel.py::test_tires_and_feel_experiment_at_the_weave_s_length",
+    "trace_substeps": "test_traces.py::test_trace_substeps_experiment_smoke",
     "train_mlp": "test_mlp.py::test_train_mlp_experiment_defaults_on_a_linear_law",
-}
-# The scripts whose smallest run costs more than the default run can give one test (a few
-# seconds): each has a smoke run in `-m slow`, and the default run covers its subject otherwise.
-SLOW_SMOKE = {
-    "bench_peers": "compiles the Numba peers; tests/test_fast_peers.py checks their right-hand side by default",
-    "bench_simulate": "a fresh process and six gradient programs; tests/test_engine.py checks the accuracy",
-    "trace_substeps": "Dopri8 and two brush sweeps compile (35-40 s on two loaded cores); tests/test_traces.py checks "
-                      "the substep choice by default",
 }
 
 
@@ -109,12 +145,11 @@ def test_every_experiment_script_loads_and_has_a_main(name):
     assert name in _LIBRARIES or callable(getattr(module, "main", None)), f"experiments/{name}.py has no main()"
 
 
-def test_every_experiment_script_has_a_smoke_run_in_the_default_run_or_a_reason():
+def test_every_experiment_script_has_a_smoke_run_in_the_default_run():
     # A new script must be listed above; each default smoke test named must exist and not be
-    # marked slow, and a slow-only script must have a slow test that loads it.
+    # marked slow.
     tests = EXPERIMENTS.parent / "tests"
-    assert sorted(set(DEFAULT_SMOKE) | set(SLOW_SMOKE) | set(_LIBRARIES)) == _SCRIPTS
-    assert not set(DEFAULT_SMOKE) & set(SLOW_SMOKE)
+    assert sorted(set(DEFAULT_SMOKE) | set(_LIBRARIES)) == _SCRIPTS
     for script, where in DEFAULT_SMOKE.items():
         file, name = where.split("::")
         lines = (tests / file).read_text().splitlines()
@@ -128,7 +163,3 @@ def test_every_experiment_script_has_a_smoke_run_in_the_default_run_or_a_reason(
         assert not any("mark.slow" in d for d in decorators), f"{where} is marked slow"
         body = "\n".join(lines[index:index + 40])
         assert f'load_experiment("{script}")' in body or f'_load("{script}")' in body, where
-    for script in SLOW_SMOKE:
-        assert any(f'load_experiment("{script}")' in p.read_text() or f'_load("{script}")' in p.read_text()
-                   for p in tests.glob("test_*.py")), f"experiments/{script}.py has no smoke run at all"
-

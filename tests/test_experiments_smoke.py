@@ -6,26 +6,9 @@ import numpy as np
 import pytest
 from helpers import load_experiment
 
-import jaxsbw
-from jaxsbw._model.params import numeric_names
-
 
 def _load(name):
     return load_experiment(name)
-
-
-@pytest.mark.slow  # tests/test_engine.py checks the same accuracy in the default run
-def test_bench_simulate_smoke(tmp_path):
-    bench = _load("bench_simulate")
-    r = bench.main(smoke=True, out=tmp_path)
-    assert (tmp_path / "bench_simulate.md").is_file() and json.loads((tmp_path / "bench_simulate.json").read_text())
-    assert not list(tmp_path.glob(".*.tmp"))  # no temp file left behind by the atomic write
-    # The engine against the adaptive reference and against the independent NumPy loop.
-    for name, row in r["accuracy"].items():
-        assert row["worst"] < 1e-6, (name, row)
-    assert r["numpy_loop_max_peak_difference"] < 1e-9
-    assert r["accuracy"]["brush, 22 m/s, 1.2 rad handwheel"]["peak_front_slip_rad"] > 0.05
-    assert all(row["best_s"] > 0 for row in r["gradients"].values())
 
 
 @pytest.mark.slow  # about 90 s on 2 busy cores: LM compiles for every configuration
@@ -137,22 +120,6 @@ def test_measured_trace_smoke(tmp_path):
     result = experiment.main(str(tmp_path), smoke=True)
     assert result["worst"] < 1e-8  # the command's CSV equals the API's run to its digits
     assert (tmp_path / "measured_trace.png").is_file()
-
-
-@pytest.mark.slow  # tests/test_fast_peers.py checks the peers' agreement in the default run
-def test_bench_peers_smoke(tmp_path):
-    bench = _load("bench_peers")
-    r = bench.main(smoke=True, out=tmp_path)
-    assert (tmp_path / "bench_peers.md").is_file() and json.loads((tmp_path / "bench_peers.json").read_text())
-    assert r["sine"]["jaxsbw"]["at_limit"] >= 2  # the sweep saturates
-    for row in (r["sine"]["numba"], r["sine"]["numpy"], r["sine"]["numpy_peers"]):
-        assert row["max_rel_diff_to_jaxsbw"] < 1e-9
-    assert r["brush"]["numba_rel_diff_to_jaxsbw"] < 1e-9 and r["brush"]["numba_rel_to_adaptive"] < 1e-6
-    p0 = jaxsbw.paper_params("dry", V=18.0)  # the leaves bench_peers.gradient differentiates: every nonzero float
-    leaves = [n for n in numeric_names() if float(getattr(p0, n)) != 0.0]
-    assert r["gradient"]["max_diff_over_largest_log_derivative"] < 1e-5 and r["gradient"]["leaves"] == len(leaves)
-    assert r["sine"]["rhs_us"]["max_rel_diff"] < 1e-12
-    assert 0 < r["flops"]["numba_gflops"] < r["flops"]["peak_gflops"]
 
 
 @pytest.mark.slow

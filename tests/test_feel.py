@@ -1,5 +1,7 @@
 """On-centre feel metrics (docs/tires.md) on synthetic traces with known answers, and the weave."""
 
+import contextlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -90,7 +92,11 @@ def test_tune_feel_every_method(method):
     # One metric, two factors: with the linear tire the torque at 0.1 g is linear in (b, c),
     # so Gauss-Newton (minimum-norm step) and BFGS hit the target exactly; LM (damped) and
     # Adam (steps of 1 % of the factors) go downhill.
-    r = jaxsbw.tune_feel({"torque_at_0p1g": 2.0}, "dry", method=method, max_steps=5, **CHEAP_WEAVE)
+    # Adam's five steps of 1 % stop on max_steps on purpose: its ConvergenceWarning is expected.
+    expected = (pytest.warns(jaxsbw.ConvergenceWarning, match=r"jaxsbw\.tune_feel did not converge: it stopped on "
+                             "'max_steps'") if method == "adam" else contextlib.nullcontext())
+    with expected:
+        r = jaxsbw.tune_feel({"torque_at_0p1g": 2.0}, "dry", method=method, max_steps=5, **CHEAP_WEAVE)
     before, after = r.metrics_before["torque_at_0p1g"], r.metrics_after["torque_at_0p1g"]
     assert abs(before / 2.0 - 1) > 0.5  # the tuned preset is far from this target
     history = np.asarray(r.history)

@@ -29,6 +29,12 @@ def trained(sim_data):
                             target_mse=1e-11)
 
 
+def _stopped_on_max_steps():
+    """The ConvergenceWarning of a training cut short on purpose (a few steps, to test what it
+    returns): expected, so it is asserted here and the run prints none."""
+    return pytest.warns(jaxsbw.ConvergenceWarning, match=r"jaxsbw\.train_mlp did not converge: it stopped on 'max_steps'")
+
+
 def _mse(model, x, y):
     return float(jnp.mean((jax.vmap(model)(jnp.asarray(x)) - jnp.asarray(y)) ** 2))
 
@@ -88,7 +94,8 @@ def test_history_reports_normalised_mse(sim_data, trained):
                        "val_normalised_mse"]
     table = np.loadtxt(lines, delimiter=",")
     np.testing.assert_array_equal(table[:, 4], hist.train_normalised_mse)
-    _, no_val = jaxsbw.train_mlp(*sim_data[0], max_steps=2)
+    with _stopped_on_max_steps():
+        _, no_val = jaxsbw.train_mlp(*sim_data[0], max_steps=2)
     assert np.all(np.isnan(no_val.val_normalised_mse)) and np.all(np.isfinite(no_val.train_normalised_mse))
     # The history is a fit result: the network it returned, its losses, its stop.
     assert hist.params is model and hist.losses is hist.train_mse and hist.converged == (hist.stop_reason in
@@ -139,9 +146,12 @@ def test_lm_beats_first_order_in_iterations(sim_data):
 
 def test_deterministic_for_seed(sim_data):
     (x, y), _, _ = sim_data
-    a, _ = jaxsbw.train_mlp(x, y, max_steps=5, seed=1)
-    b, _ = jaxsbw.train_mlp(x, y, max_steps=5, seed=1)
-    c, _ = jaxsbw.train_mlp(x, y, max_steps=5, seed=2)
+    with _stopped_on_max_steps():
+        a, _ = jaxsbw.train_mlp(x, y, max_steps=5, seed=1)
+    with _stopped_on_max_steps():
+        b, _ = jaxsbw.train_mlp(x, y, max_steps=5, seed=1)
+    with _stopped_on_max_steps():
+        c, _ = jaxsbw.train_mlp(x, y, max_steps=5, seed=2)
     assert bool(eqx.tree_equal(a, b))
     assert not np.array_equal(np.asarray(a.w1), np.asarray(c.w1))
 
@@ -152,8 +162,10 @@ def test_training_invariant_to_unit_of_x2(sim_data):
     x_m[:, 0] /= 100.0  # X2 in m instead of cm
     # Five steps, test_deterministic_for_seed's training (its compiled loop): any step that
     # depended on the unit would part the two histories.
-    m_cm, h_cm = jaxsbw.train_mlp(x, y, max_steps=5)
-    m_m, h_m = jaxsbw.train_mlp(x_m, y, max_steps=5)
+    with _stopped_on_max_steps():
+        m_cm, h_cm = jaxsbw.train_mlp(x, y, max_steps=5)
+    with _stopped_on_max_steps():
+        m_m, h_m = jaxsbw.train_mlp(x_m, y, max_steps=5)
     np.testing.assert_allclose(h_m.train_mse, h_cm.train_mse, rtol=1e-6)
     np.testing.assert_allclose(
         np.asarray(jax.vmap(m_m)(x_m)), np.asarray(jax.vmap(m_cm)(x)), rtol=1e-7, atol=1e-7
@@ -298,8 +310,9 @@ def test_train_mlp_experiment_defaults_on_a_linear_law(sim_data, trained):
     from helpers import load_experiment
 
     (x, _), _, _ = sim_data
-    result = load_experiment("train_mlp").defaults_on_linear_law(n_train=len(x), n_test=len(x), seeds=(0,),
-                                                                  max_steps=2)
+    with _stopped_on_max_steps():
+        result = load_experiment("train_mlp").defaults_on_linear_law(n_train=len(x), n_test=len(x), seeds=(0,),
+                                                                      max_steps=2)
     row = result["seeds"]["0"]
     assert row["iterations"] == 2 and row["held_out_normalised_mse"] < 1e-6, row
     assert result["worst_normalised_mse"] == row["held_out_normalised_mse"] and result["n_train"] == len(x)

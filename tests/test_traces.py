@@ -137,7 +137,6 @@ def test_nonlinear_tires_with_traces_match_the_adaptive_reference(tire, substeps
         assert max(errors.values()) < 1e-6, errors
 
 
-@pytest.mark.slow  # Dopri8 and two brush sweeps compile (about 30 s); the default run checks the substep choice
 def test_trace_substeps_experiment_smoke():
     # experiments/trace_substeps.py (docs/engine.md) over 0.05 s of the traces above and a
     # 4-scenario sweep: two substeps are more accurate than one, and both sweeps ran.
