@@ -11,6 +11,8 @@ import numpy as np
 import pytest
 from helpers import load_experiment
 
+import jaxsbw
+
 T1, DT, HIDDEN = 0.3, 0.01, 4
 
 
@@ -85,8 +87,10 @@ def test_end_to_end_experiment_at_this_file_s_size(tmp_path):
     # few percent off, and three steps already lower the joint loss.
     from helpers import load_experiment
 
-    results = load_experiment("end_to_end").main(smoke=True, out=tmp_path, t1=T1, dt=DT, hidden=HIDDEN, steps=3,
-                                                 adam_steps=0, n_scenarios=2)
+    # The two-stage path's training stops after its three steps on purpose: its warning is expected.
+    with pytest.warns(jaxsbw.ConvergenceWarning, match=r"jaxsbw\.train_mlp did not converge: it stopped on 'max_steps'"):
+        results = load_experiment("end_to_end").main(smoke=True, out=tmp_path, t1=T1, dt=DT, hidden=HIDDEN, steps=3,
+                                                     adam_steps=0, n_scenarios=2)
     assert (tmp_path / "results.md").is_file() and (tmp_path / "results.json").is_file()
     e2e = results["end_to_end"]
     assert max(e2e["initial_relative_rms_torque_error"]) > 0.03

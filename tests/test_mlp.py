@@ -16,9 +16,12 @@ SURFACE = "dry"
 
 @pytest.fixture(scope="module")
 def sim_data():
-    # 8 short scenarios of the documented family: 6 to train, 1 to validate, 1 to test.
+    # 8 short scenarios of the documented family: 6 to train, 1 to validate, 1 to test; every
+    # 30th sample (50 a scenario): the LM training below costs in proportion to the rows, and
+    # at 30 it reaches its target on held-out rows as it does at 15 (3e-13 against 1e-11 A^2,
+    # 137 against 126 steps, 15 against 24 CPU s, measured at load 8-9).
     n = 8
-    x, y = jaxsbw.make_dataset(SURFACE, n_scenarios=n, t1=1.5, seed=3, subsample=15)
+    x, y = jaxsbw.make_dataset(SURFACE, n_scenarios=n, t1=1.5, seed=3, subsample=30)
     return jaxsbw.split_by_scenario(x, y, n_scenarios=n, fractions=(6, 1, 1), seed=0)
 
 

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from helpers import load_experiment
 
+import jaxsbw
 from jaxsbw._cli import main
 from jaxsbw._report.reproduction import eq48_columns, table6_relations
 
@@ -17,7 +18,10 @@ def reproduced(tmp_path_factory):
     """`jaxsbw reproduce --smoke` once for this file: `(its directory, what it printed)`."""
     out = tmp_path_factory.mktemp("reproduce") / "rep"
     printed = io.StringIO()
-    with contextlib.redirect_stdout(printed):
+    # The smoke run's networks train for 60 steps only and stop on max_steps on purpose: their
+    # ConvergenceWarnings are expected (any other warning still shows: pytest.warns re-emits it).
+    with contextlib.redirect_stdout(printed), pytest.warns(
+            jaxsbw.ConvergenceWarning, match=r"jaxsbw\.train_mlp did not converge: it stopped on 'max_steps'"):
         assert main(["reproduce", "--smoke", "--out", str(out)]) == 0
     return out, printed.getvalue()
 
