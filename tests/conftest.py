@@ -58,10 +58,10 @@ def pytest_configure(config):
 
 def pytest_collection_modifyitems(config, items):
     # pyproject.toml runs `--dist loadgroup`: each file is one group, sent whole to one worker
-    # (what `--dist loadfile` does), so its tests reuse what it compiled; a test marked
-    # `@pytest.mark.xdist_group("tests/test_x.py")` joins that file's group instead and runs on
-    # its worker, after its tests, reusing the programs they compiled (an experiment's smoke run
-    # at the shapes of the file it names).
+    # (what `--dist loadfile` does), so its tests reuse what it compiled. A test marked
+    # `@pytest.mark.xdist_group("tests/test_engine.py")` joins that file's group instead and runs
+    # on its worker, so that it and that file's tests share the programs they compile (an
+    # experiment's smoke run at the shapes of the file it names).
     for item in items:
         if item.get_closest_marker("xdist_group") is None:
             item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::")[0]))
