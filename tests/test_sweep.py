@@ -118,7 +118,7 @@ def test_a_step_of_the_sweeps_loop_runs_few_kernels(mixed):
     compiled = _sweep._run_chunk.lower((params, Traces()), jaxsbw.Eq48RoadFeel(), options,
                                        _sweep.mesh_of(None)).compile()
     kernels, instructions = _loop_kernels(compiled.compiled.as_text(), f"f64[18,{CHUNK}]")
-    assert len(kernels) <= 13, "\n".join(kernels)
+    assert len(kernels) <= 8, "\n".join(kernels)
     assert any(re.search(r" multiply\(", x) for x in instructions)  # the fused computations were read
     assert not any(re.search(r" (sine|cosine)\(", x) for x in instructions)  # no fade-in: no trigonometry
 
@@ -744,3 +744,15 @@ def test_saturating_blocks_experiment_at_the_block_start_test_s_size():
     assert r["saturating_scenarios"] > 0 and r["switches_max"] > 0
     assert r["blocks_mean"] >= r["blocks_without_switches"]  # a switch only ever adds blocks
     assert all(v > 0 for v in r["ns_per_scenario_sample"].values())
+
+
+def test_bounds_checked_at_the_end_give_the_per_sample_status(mixed):
+    """The linear step's loop checks the divergence bounds once, from the peaks it reduces
+    (`MetricsObserver.reduces_bounds`), also when no metric asks for those signals: the same
+    statuses, NaN rows and metrics as the `mixed` sweep, whose metrics are held to `simulate`
+    (a loop that checks every sample) above."""
+    base, full = mixed
+    r = jaxsbw.sweep(base, samples=ROWS, t1=T1, chunk_size=CHUNK, progress=False, metrics=["peak_tau_e"])
+    np.testing.assert_array_equal(r.status, full.status)
+    assert list(r.failures()) == [3] and np.isnan(r.metrics["peak_tau_e"][3])
+    np.testing.assert_array_equal(r.metrics["peak_tau_e"], full.metrics["peak_tau_e"])
