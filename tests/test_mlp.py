@@ -16,9 +16,12 @@ SURFACE = "dry"
 
 @pytest.fixture(scope="module")
 def sim_data():
-    # 8 short scenarios of the documented family: 6 to train, 1 to validate, 1 to test.
+    # 8 short scenarios of the documented family: 6 to train, 1 to validate, 1 to test; every
+    # 30th sample (50 a scenario): the LM training below costs in proportion to the rows, and
+    # at 30 it reaches its target on held-out rows as it does at 15 (3e-13 against 1e-11 A^2,
+    # 137 against 126 steps, 15 against 24 CPU s, measured at load 8-9).
     n = 8
-    x, y = jaxsbw.make_dataset(SURFACE, n_scenarios=n, t1=1.5, seed=3, subsample=15)
+    x, y = jaxsbw.make_dataset(SURFACE, n_scenarios=n, t1=1.5, seed=3, subsample=30)
     return jaxsbw.split_by_scenario(x, y, n_scenarios=n, fractions=(6, 1, 1), seed=0)
 
 
@@ -27,6 +30,12 @@ def trained(sim_data):
     train, val, _ = sim_data
     return jaxsbw.train_mlp(*train, method="lm", validation=val, skip=True, max_steps=400, patience=100,
                             target_mse=1e-11)
+
+
+def _stopped_on_max_steps():
+    """The ConvergenceWarning of a training cut short on purpose (a few steps, to test what it
+    returns): expected, so it is asserted here and the run prints none."""
+    return pytest.warns(jaxsbw.ConvergenceWarning, match=r"jaxsbw\.train_mlp did not converge: it stopped on 'max_steps'")
 
 
 def _mse(model, x, y):
@@ -88,7 +97,8 @@ def test_history_reports_normalised_mse(sim_data, trained):
                        "val_normalised_mse"]
     table = np.loadtxt(lines, delimiter=",")
     np.testing.assert_array_equal(table[:, 4], hist.train_normalised_mse)
-    _, no_val = jaxsbw.train_mlp(*sim_data[0], max_steps=2)
+    with _stopped_on_max_steps():
+        _, no_val = jaxsbw.train_mlp(*sim_data[0], max_steps=2)
     assert np.all(np.isnan(no_val.val_normalised_mse)) and np.all(np.isfinite(no_val.train_normalised_mse))
     # The history is a fit result: the network it returned, its losses, its stop.
     assert hist.params is model and hist.losses is hist.train_mse and hist.converged == (hist.stop_reason in
@@ -139,9 +149,12 @@ def test_lm_beats_first_order_in_iterations(sim_data):
 
 def test_deterministic_for_seed(sim_data):
     (x, y), _, _ = sim_data
-    a, _ = jaxsbw.train_mlp(x, y, max_steps=5, seed=1)
-    b, _ = jaxsbw.train_mlp(x, y, max_steps=5, seed=1)
-    c, _ = jaxsbw.train_mlp(x, y, max_steps=5, seed=2)
+    with _stopped_on_max_steps():
+        a, _ = jaxsbw.train_mlp(x, y, max_steps=5, seed=1)
+    with _stopped_on_max_steps():
+        b, _ = jaxsbw.train_mlp(x, y, max_steps=5, seed=1)
+    with _stopped_on_max_steps():
+        c, _ = jaxsbw.train_mlp(x, y, max_steps=5, seed=2)
     assert bool(eqx.tree_equal(a, b))
     assert not np.array_equal(np.asarray(a.w1), np.asarray(c.w1))
 
@@ -152,8 +165,10 @@ def test_training_invariant_to_unit_of_x2(sim_data):
     x_m[:, 0] /= 100.0  # X2 in m instead of cm
     # Five steps, test_deterministic_for_seed's training (its compiled loop): any step that
     # depended on the unit would part the two histories.
-    m_cm, h_cm = jaxsbw.train_mlp(x, y, max_steps=5)
-    m_m, h_m = jaxsbw.train_mlp(x_m, y, max_steps=5)
+    with _stopped_on_max_steps():
+        m_cm, h_cm = jaxsbw.train_mlp(x, y, max_steps=5)
+    with _stopped_on_max_steps():
+        m_m, h_m = jaxsbw.train_mlp(x_m, y, max_steps=5)
     np.testing.assert_allclose(h_m.train_mse, h_cm.train_mse, rtol=1e-6)
     np.testing.assert_allclose(
         np.asarray(jax.vmap(m_m)(x_m)), np.asarray(jax.vmap(m_cm)(x)), rtol=1e-7, atol=1e-7
@@ -298,8 +313,9 @@ def test_train_mlp_experiment_defaults_on_a_linear_law(sim_data, trained):
     from helpers import load_experiment
 
     (x, _), _, _ = sim_data
-    result = load_experiment("train_mlp").defaults_on_linear_law(n_train=len(x), n_test=len(x), seeds=(0,),
-                                                                  max_steps=2)
+    with _stopped_on_max_steps():
+        result = load_experiment("train_mlp").defaults_on_linear_law(n_train=len(x), n_test=len(x), seeds=(0,),
+                                                                      max_steps=2)
     row = result["seeds"]["0"]
     assert row["iterations"] == 2 and row["held_out_normalised_mse"] < 1e-6, row
     assert result["worst_normalised_mse"] == row["held_out_normalised_mse"] and result["n_train"] == len(x)
