@@ -331,12 +331,19 @@ def test_the_sbw_preset_tracks_within_2_percent_at_10_m_s():
         assert np.sqrt(np.mean(e**2)) < 0.02 * float(traj.delta_ref.max())
 
 
-def test_loop_mode_is_nan_inside_jit_with_concrete_params():
+@pytest.mark.parametrize("name", ["loop_mode", "handwheel_mode"])
+def test_the_modes_refuse_to_be_read_inside_jit_with_concrete_params(name):
+    """Inside `jit` the trajectory is traced even for concrete parameters: the NumPy
+    eigendecomposition refuses by name (a NaN would read as a result), and the trajectory the
+    jitted call returns has the modes."""
     import jax
 
     params = jaxsbw.paper_params("dry", V=20.0, relax_f=0.4, relax_r=0.5)
-    mode = jax.jit(lambda: jaxsbw.simulate(params, t1=0.01, throw=False).limits.loop_mode)()
-    assert np.all(np.isnan(np.asarray(mode)))
+    with pytest.raises(ValueError, match=f"ModelLimits.{name} cannot be traced.*outside jit"):
+        jax.jit(lambda: getattr(jaxsbw.simulate(params, t1=0.01, throw=False).limits, name))()
+    returned = jax.jit(lambda: jaxsbw.simulate(params, t1=0.01, throw=False))()
+    assert np.asarray(getattr(returned.limits, name)).shape == (5,)
+    assert np.isfinite(np.asarray(returned.limits.loop_mode)).all()
 
 
 def test_the_loop_modes_are_computed_when_read_not_by_simulate(monkeypatch):

@@ -197,11 +197,10 @@ class ModelLimits(eqx.Module):
         [`jaxsbw.closed_loop_transition`][], the mode's frequency (Hz), damping ratio, growth
         per period, and 1 for the linear tire (0: the small-slip linearisation of a nonlinear
         one). Computed when read (one eigendecomposition per scenario, numpy): `simulate`
-        does not pay for it. `nan` for traced parameters (inside `jit` or `vmap`)."""
-        shape = jnp.shape(self.params.V)
-        if is_traced(self):  # read inside jit or vmap (the parameters may be concrete there)
-            return jnp.full(shape + (5,), jnp.nan)
-        return loop_modes(self.params, single=shape == ())
+        does not pay for it. A `ValueError` when read inside `jit` or `vmap` (even with
+        concrete parameters there): read it from the trajectory the jitted call returns."""
+        refuse_tracers("ModelLimits.loop_mode", self, _READ_OUTSIDE)
+        return loop_modes(self.params, single=jnp.shape(self.params.V) == ())
 
     @property
     def handwheel_mode(self):
@@ -209,11 +208,15 @@ class ModelLimits(eqx.Module):
         of [`jaxsbw.closed_loop_transition`][] that the road-wheel loop alone does not have
         (the handwheel, the column and the current loop, and their coupling with the road
         wheel), the largest beyond the unit circle, else the least damped; friction left out.
-        `nan` with `handwheel="none"` and for traced parameters."""
-        shape = jnp.shape(self.params.V)
-        if is_traced(self):
-            return jnp.full(shape + (5,), jnp.nan)
-        return handwheel_modes(self.params, single=shape == ())
+        `nan` with `handwheel="none"`; a `ValueError` inside `jit` or `vmap`, as `loop_mode`."""
+        refuse_tracers("ModelLimits.handwheel_mode", self, _READ_OUTSIDE)
+        return handwheel_modes(self.params, single=jnp.shape(self.params.V) == ())
+
+
+# What the modes' properties say when read inside a transformation: they are NumPy
+# eigendecompositions of the concrete transition.
+_READ_OUTSIDE = ("the modes are an eigendecomposition in NumPy: read them from the trajectory the jitted call "
+                 "returns (traj.limits.loop_mode outside jit)")
 
 
 def trajectory_warnings(traj: "Trajectory"):
