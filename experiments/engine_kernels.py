@@ -118,16 +118,7 @@ def _size(shape: str) -> int:
 def step_bytes(text: str, lanes: int):
     """`(kernels, bytes read, bytes written)` per scenario of the `while` body that updates the
     engine's state `(18, lanes)`."""
-    blocks, current = {}, None
-    for line in text.splitlines():
-        m = re.match(r"^(ENTRY )?(%[\w.\-]+) .*\{\s*$", line)
-        if m:
-            current = m.group(2)
-            blocks[current] = []
-        elif line.startswith("}"):
-            current = None
-        elif current:
-            blocks[current].append(line)
+    blocks = _computations(text)
     for name, lines in blocks.items():
         if name.startswith("%main") or "ENTRY" in name:
             continue
@@ -215,6 +206,7 @@ def unroll_times(chunk=128, unrolls=(1, 2), repeats=5):
 
 
 def _computations(text):
+    """The optimised HLO's computations, by name: `{name: [its lines]}`."""
     blocks, current = {}, None
     for line in text.splitlines():
         m = re.match(r"^(ENTRY )?(%[\w.\-]+) .*\{\s*$", line)
